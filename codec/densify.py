@@ -1,0 +1,165 @@
+"""Densification (section 2.5): new rows between every two adjacent decoded planes.
+
+Between planes r and r+1 (``k1`` apart) ``m`` new rows are inserted, so the output
+grid has ``(D1 - 1)(m + 1) + 1`` rows spaced ``k1 / (m + 1)``; plane r lands on
+output row ``r (m + 1)``.  A new row exists only over the overlap of the two planes'
+valid spans [v1, v2]; holes inside a plane's span are bridged linearly first (the
+paper profile's reading, paper notes).
+
+``laplace``: the discrete Laplace equation on each strip with the true spacings
+dy = k1 / (m + 1) across rows and dx = k2 along them::
+
+    (u[i-1,j] - 2 u[i,j] + u[i+1,j]) / dy^2 + (u[i,j-1] - 2 u[i,j] + u[i,j+1]) / dx^2 = 0
+
+with Dirichlet data: the two planes above and below, and at the two ends of each new
+row the values interpolated linearly between the planes' end samples.  All strips are
+solved at once as one symmetric positive-definite banded system (unknowns ordered
+column by column within a strip, so the half-bandwidth is m) by a banded Cholesky
+solve: O(unknowns * m^2), no iteration, exact to rounding.
+
+``cubic``: the paper's proposed improvement, a cubic (4-point Lagrange) polynomial
+through 4 consecutive planes, evaluated column by column at the new rows.  The
+stencil is centred on the gap and shifted inward at the first and last gap; where one
+of the outer planes is invalid at a column, that column falls back to the linear
+interpolation between the two bounding planes.
+"""
+
+import numpy as np
+from scipy.linalg import solveh_banded
+
+from .grid import fill_row_gaps, row_spans
+
+__all__ = ["METHODS", "densify", "laplace_strips"]
+
+METHODS = ("laplace", "cubic")
+
+
+def densify(grid, m, method="laplace"):
+    """Insert ``m`` rows between adjacent planes of ``grid``; returns a new Grid."""
+    if method not in METHODS:
+        raise ValueError(f"unknown densification method {method!r}: choose one of {', '.join(METHODS)}")
+    m = int(m)
+    if m < 0:
+        raise ValueError(f"the number of new rows per gap must be >= 0, got {m}")
+    if m == 0 or grid.shape[0] < 2:
+        return grid.replace()
+    planes = fill_row_gaps(grid.z_mm)
+    first, last = row_spans(~np.isnan(planes))
+    # The overlap of each pair of adjacent planes' spans, per gap.
+    lo = np.maximum(first[:-1], first[1:])
+    hi = np.minimum(last[:-1], last[1:])
+    exists = (first[:-1] >= 0) & (first[1:] >= 0) & (lo <= hi)
+    if method == "laplace":
+        new_rows = _laplace_gaps(planes, lo, hi, exists, m, grid.k1_mm / (m + 1), grid.k2_mm)
+    else:
+        new_rows = _cubic_gaps(planes, lo, hi, exists, m)
+    gaps, cols = new_rows.shape[0], planes.shape[1]
+    dense = np.empty((gaps, m + 1, cols))
+    dense[:, 0] = planes[:-1]
+    dense[:, 1:] = new_rows
+    dense = np.concatenate([dense.reshape(gaps * (m + 1), cols), planes[-1:]], axis=0)
+    # Plane rows keep the input's own validity (densification fills no hole in a plane).
+    dense[::m + 1][np.isnan(grid.z_mm)] = np.nan
+    return grid.replace(z_mm=dense, k1_mm=grid.k1_mm / (m + 1))
+
+
+def _linear_new_rows(top, bottom, m):
+    """(gaps, m, cols) values interpolated linearly between top and bottom planes."""
+    t = (np.arange(1, m + 1) / (m + 1))[None, :, None]
+    return (1 - t) * top[:, None, :] + t * bottom[:, None, :]
+
+
+def _span_mask(lo, hi, exists, cols):
+    j = np.arange(cols)
+    return exists[:, None] & (j >= lo[:, None]) & (j <= hi[:, None])
+
+
+def _laplace_gaps(planes, lo, hi, exists, m, dy, dx):
+    top, bottom = planes[:-1], planes[1:]
+    gaps, cols = top.shape
+    # Start from the linear interpolation: it is exact at the overlap's two end columns
+    # (the Dirichlet data there) and is what spans of one or two columns get.
+    out = _linear_new_rows(top, bottom, m)
+    inside = _span_mask(lo, hi, exists, cols)
+    out[~np.broadcast_to(inside[:, None, :], out.shape)] = np.nan
+    solvable = exists & (hi - lo >= 2)
+    if solvable.any():
+        g = np.nonzero(solvable)[0]
+        left = out[g, :, lo[g]]    # (strips, m): Dirichlet values at the left end
+        right = out[g, :, hi[g]]
+        # Interior columns lo+1 .. hi-1 of every strip, as (strip, column) pairs.
+        widths = hi[g] - lo[g] - 1
+        strip = np.repeat(np.arange(g.size), widths)
+        offsets = np.arange(widths.sum()) - np.repeat(np.cumsum(widths) - widths, widths)
+        col = lo[g][strip] + 1 + offsets
+        solution = laplace_strips(top[g[strip], col], bottom[g[strip], col], left, right,
+                                  strip, widths, dy, dx)
+        out[g[strip], :, col] = solution
+    return out
+
+
+def laplace_strips(top, bottom, left, right, strip, widths, dy, dx):
+    """Solve the Dirichlet Laplace problem on many strips of m rows at once.
+
+    ``top`` and ``bottom`` hold, for every interior column of every strip (in strip
+    order), the boundary values above and below; ``strip`` says which strip each column
+    belongs to and ``widths`` how many interior columns each strip has.  ``left`` and
+    ``right`` (strips, m) are the boundary values beyond the first and last interior
+    column.  Returns the (columns, m) solution.
+    """
+    m = left.shape[1]
+    n_cols = top.shape[0]
+    inv_dy2, inv_dx2 = 1.0 / dy ** 2, 1.0 / dx ** 2
+    ends = np.cumsum(widths)
+    first_col = np.zeros(n_cols, dtype=bool)
+    first_col[ends - widths] = True
+    last_col = np.zeros(n_cols, dtype=bool)
+    last_col[ends - 1] = True
+
+    # Right-hand side: every known neighbour moved across, per (column, row-in-strip).
+    rhs = np.zeros((n_cols, m))
+    rhs[:, 0] += top * inv_dy2
+    rhs[:, -1] += bottom * inv_dy2
+    rhs[first_col] += left * inv_dx2
+    rhs[last_col] += right * inv_dx2
+
+    # Upper banded form: ab[m - d, j] holds A[j - d, j].
+    size = n_cols * m
+    ab = np.zeros((m + 1, size))
+    ab[m] = 2 * inv_dy2 + 2 * inv_dx2
+    if m >= 2:
+        # Coupling to the row below in the same column; none from a column's last row
+        # to the next column's first.
+        down = np.full((n_cols, m), -inv_dy2)
+        down[:, 0] = 0.0
+        ab[m - 1] += down.ravel()
+    # Coupling to the same row of the next column, except across a strip boundary.
+    across = np.where(first_col, 0.0, -inv_dx2)
+    ab[0, m:] += np.repeat(across[1:], m)
+    solution = solveh_banded(ab, rhs.ravel(), check_finite=False)
+    return solution.reshape(n_cols, m)
+
+
+def _cubic_gaps(planes, lo, hi, exists, m):
+    n_planes, cols = planes.shape
+    top, bottom = planes[:-1], planes[1:]
+    out = _linear_new_rows(top, bottom, m)
+    points = min(4, n_planes)
+    if points > 2:
+        gap = np.arange(n_planes - 1)
+        start = np.clip(gap - 1, 0, n_planes - points)           # (gaps,)
+        stencil = start[:, None] + np.arange(points)               # (gaps, points)
+        target = gap[:, None] + np.arange(1, m + 1) / (m + 1)      # (gaps, m)
+        nodes = stencil[:, None, :].astype(float)                  # (gaps, 1, points)
+        # Lagrange weights w_p(t) = prod_{q != p} (t - x_q) / (x_p - x_q).
+        weights = np.ones((n_planes - 1, m, points))
+        for p in range(points):
+            for q in range(points):
+                if p != q:
+                    weights[..., p] *= (target - nodes[..., q]) / (nodes[..., p] - nodes[..., q])
+        values = np.einsum("gip,gpc->gic", weights, planes[stencil])
+        usable = ~np.isnan(values)
+        out[usable] = values[usable]
+    inside = _span_mask(lo, hi, exists, cols)
+    out[~np.broadcast_to(inside[:, None, :], out.shape)] = np.nan
+    return out

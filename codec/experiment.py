@@ -1,0 +1,60 @@
+"""The paper's experiment on one input (what ``surfpatch eval`` runs).
+
+The dense grid is the input (a mesh resampled with rows every plane_spacing/(M+1));
+the sparse grid is every (M+1)-th row of it; the sparse grid is encoded and decoded,
+and with M > 0 densified back and compared with the dense grid.
+"""
+
+import time
+
+from .codecs import PaperCodec
+from .densify import densify
+from .metrics import compression_rate, error_stats, reference_sizes
+
+__all__ = ["sparse_rows", "evaluate"]
+
+
+def sparse_rows(dense, m):
+    """Every (m+1)-th row of ``dense``: the planes that get encoded."""
+    return dense.replace(z_mm=dense.z_mm[::m + 1], k1_mm=dense.k1_mm * (m + 1))
+
+
+def evaluate(dense, transform="dct", q=100, m=0, method="laplace", precision=None):
+    """Run encode / decode / densify on one dense grid; return the figures as a dict."""
+    codec = PaperCodec(transform, q, precision)
+    sparse = sparse_rows(dense, m)
+
+    start = time.perf_counter()
+    record = codec.encode(sparse)
+    encoded = time.perf_counter()
+    decoded = codec.decode(record, origin_mm=sparse.origin_mm, pose=sparse.pose)
+    decoded_at = time.perf_counter()
+
+    sparse_err = error_stats(sparse, decoded)
+    result = {
+        "transform": transform, "q": codec.q, "precision": codec.precision,
+        "densify": m, "method": method if m > 0 else None,
+        "rows": sparse.shape[0], "cols": sparse.shape[1],
+        "k1_mm": sparse.k1_mm, "k2_mm": sparse.k2_mm,
+        "bytes": len(record.encode("ascii")),
+        "valid_points": sparse_err["valid_points"],
+        "rmse_mm": sparse_err["rmse_mm"], "max_abs_mm": sparse_err["max_abs_mm"],
+        "encode_ms": 1e3 * (encoded - start), "decode_ms": 1e3 * (decoded_at - encoded),
+    }
+    receiver_mesh = decoded
+    if m > 0:
+        start = time.perf_counter()
+        receiver_mesh = densify(decoded, m, method)
+        result["densify_ms"] = 1e3 * (time.perf_counter() - start)
+        reference = dense.replace(z_mm=dense.z_mm[:receiver_mesh.shape[0]])
+        dense_err = error_stats(reference, receiver_mesh)
+        result.update(dense_rows=receiver_mesh.shape[0], dense_valid_points=dense_err["valid_points"],
+                      dense_missing_points=dense_err["missing_points"],
+                      dense_rmse_mm=dense_err["rmse_mm"], dense_max_abs_mm=dense_err["max_abs_mm"])
+    else:
+        result["densify_ms"] = 0.0
+    sizes = reference_sizes(receiver_mesh, codec.precision)
+    result.update(sizes)
+    result["rate_vs_obj"] = compression_rate(result["bytes"], sizes["obj_bytes"])
+    result["rate_vs_xyz"] = compression_rate(result["bytes"], sizes["xyz_bytes"])
+    return result

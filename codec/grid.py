@@ -1,0 +1,125 @@
+"""The surface patch model: a regular grid of z values in millimetres.
+
+A :class:`Grid` holds ``z_mm`` of shape ``(D1, D2)``: D1 structured planes (rows) of
+D2 samples each, NaN where a sample is invalid.  In the patch frame, sample ``[r, c]``
+sits at::
+
+    x = origin_mm[0] + c * k2_mm        (along a row: the sample spacing)
+    y = origin_mm[1] + r * k1_mm        (across rows: the plane spacing)
+    z = z_mm[r, c]
+
+``pose`` is the 4 x 4 rigid transform from the patch frame to the coordinates of the
+input it came from (identity for a depth frame; the inverse of the alignment for a
+resampled mesh), so decoded output can be put back where it was.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["Grid", "row_spans", "fill_row_gaps"]
+
+
+@dataclass(eq=False)
+class Grid:
+    z_mm: np.ndarray
+    k1_mm: float = 1.0
+    k2_mm: float = 1.0
+    origin_mm: tuple = (0.0, 0.0)
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self):
+        z = np.asarray(self.z_mm, dtype=np.float64)
+        if z.ndim != 2:
+            raise InputError(f"a grid needs a 2-D array of z values, got shape {z.shape}")
+        # Infinite values are as invalid as missing ones.
+        z = np.where(np.isfinite(z), z, np.nan)
+        self.z_mm = z
+        for name in ("k1_mm", "k2_mm"):
+            value = float(getattr(self, name))
+            if not (np.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be a positive number of millimetres, got {value}")
+            setattr(self, name, value)
+        origin = tuple(float(v) for v in self.origin_mm)
+        if len(origin) != 2 or not all(np.isfinite(origin)):
+            raise InputError(f"origin_mm must be two finite numbers, got {self.origin_mm}")
+        self.origin_mm = origin
+        pose = np.asarray(self.pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise InputError("pose must be a finite 4 x 4 matrix")
+        self.pose = pose
+
+    @property
+    def shape(self):
+        return self.z_mm.shape
+
+    @property
+    def valid(self):
+        """Boolean mask of valid samples."""
+        return ~np.isnan(self.z_mm)
+
+    def replace(self, z_mm=None, **changes):
+        """A grid with the same placement and some fields changed."""
+        fields = dict(z_mm=self.z_mm if z_mm is None else z_mm, k1_mm=self.k1_mm,
+                      k2_mm=self.k2_mm, origin_mm=self.origin_mm, pose=self.pose)
+        fields.update(changes)
+        return Grid(**fields)
+
+    def xy_mm(self):
+        """Column x positions (D2,) and row y positions (D1,) in the patch frame."""
+        rows, cols = self.shape
+        x = self.origin_mm[0] + np.arange(cols) * self.k2_mm
+        y = self.origin_mm[1] + np.arange(rows) * self.k1_mm
+        return x, y
+
+    def points_mm(self):
+        """The valid samples as an (n, 3) array in the input's own coordinates,
+        in row-major order."""
+        x, y = self.xy_mm()
+        rows, cols = np.nonzero(self.valid)
+        local = np.column_stack([x[cols], y[rows], self.z_mm[rows, cols]])
+        if np.array_equal(self.pose, np.eye(4)):
+            return local
+        return local @ self.pose[:3, :3].T + self.pose[:3, 3]
+
+
+def row_spans(valid):
+    """First and last valid column of each row, 0-based, as two int arrays.
+
+    Rows with no valid sample get ``(-1, -1)``.  Vectorised over rows.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    any_valid = valid.any(axis=1)
+    first = np.argmax(valid, axis=1)
+    last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
+    first = np.where(any_valid, first, -1)
+    last = np.where(any_valid, last, -1)
+    return first, last
+
+
+def fill_row_gaps(z):
+    """Fill invalid samples strictly inside each row's valid span by linear
+    interpolation along the row; samples outside the span stay NaN.
+
+    This is the paper profile's reading for holes inside [v1, v2] (paper notes).
+    Vectorised: the nearest valid column on each side comes from running
+    maximum / minimum accumulations, not a loop.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    valid = ~np.isnan(z)
+    if valid.all():
+        return z.copy()
+    cols = np.arange(z.shape[1])
+    left = np.where(valid, cols, -1)
+    np.maximum.accumulate(left, axis=1, out=left)
+    right = np.where(valid, cols, z.shape[1])
+    right = np.minimum.accumulate(right[:, ::-1], axis=1)[:, ::-1]
+    inside = ~valid & (left >= 0) & (right < z.shape[1])
+    filled = z.copy()
+    r, c = np.nonzero(inside)
+    lo, hi = left[r, c], right[r, c]
+    t = (c - lo) / (hi - lo)
+    filled[r, c] = (1 - t) * z[r, lo] + t * z[r, hi]
+    return filled

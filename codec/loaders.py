@@ -1,0 +1,290 @@
+"""Turn files into grids, and grids into files.
+
+Inputs (by extension):
+
+* ``.png``, ``.tif``, ``.tiff``: a 16-bit depth frame, uint16 millimetres, 0 = invalid.
+  Row and column pitch default to 1 mm (``pitch_mm``): a scanner frame is already a
+  regular grid and the codec works in z.
+* ``.npy``: a 2-D array of z in mm; float with NaN = invalid, or unsigned integers with
+  0 = invalid.
+* ``.npz``: the project's own grid file, written by :func:`save_grid`: ``z_mm`` and
+  optionally ``k1_mm``, ``k2_mm``, ``origin_mm``, ``pose``.
+* ``.ply`` with an ``element range_grid``: a Stanford/Cyberware range scan in metres
+  (the bunny scans).  Grid rows follow y and columns x in the scan's own frame; the
+  regular grid takes the median pitch along each axis (about 0.5 x 0.7 mm for the
+  bunny), so x and y of a sample are approximated while z is exact.
+* any other ``.ply``, ``.obj``, ``.stl``, ``.off``: a triangle mesh, resampled by
+  structured planes (section 2.1, :mod:`.mesh`; needs open3d).
+
+Every failure is an :class:`InputError` whose one-line message names the file.
+Sizes are checked from headers before anything large is read.
+"""
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .grid import Grid
+from .meshtext import obj_text, ply_bytes, triangles, xyz_text
+from .records import MAX_SAMPLES
+
+__all__ = ["load_grid", "save_grid", "GRID_SUFFIXES", "MESH_SUFFIXES", "OUTPUT_SUFFIXES"]
+
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
+GRID_SUFFIXES = IMAGE_SUFFIXES + (".npy", ".npz")
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
+OUTPUT_SUFFIXES = (".npy", ".npz", ".png", ".ply", ".obj", ".xyz")
+
+
+def _fail(path, reason):
+    return InputError(f"{path}: {reason}")
+
+
+def is_mesh_path(path):
+    path = Path(path)
+    suffix = path.suffix.lower()
+    return suffix in MESH_SUFFIXES and not (suffix == ".ply" and _is_range_grid(path))
+
+
+def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca"):
+    """Load ``path`` as a :class:`Grid`.
+
+    ``pitch_mm`` (row, column) overrides the pitch of a depth frame or array;
+    ``plane_spacing_mm``, ``sample_spacing_mm`` and ``align`` set the resampling of a
+    mesh (:func:`.mesh.resample_mesh`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise _fail(path, "no such file" if not path.exists() else "not a regular file")
+    suffix = path.suffix.lower()
+    try:
+        if suffix in IMAGE_SUFFIXES:
+            grid = _load_image(path)
+        elif suffix == ".npy":
+            grid = _load_npy(path)
+        elif suffix == ".npz":
+            grid = _load_npz(path)
+        elif suffix == ".ply" and _is_range_grid(path):
+            grid = _load_range_grid(path)
+        elif suffix in MESH_SUFFIXES:
+            from .mesh import load_mesh, resample_mesh
+            return resample_mesh(load_mesh(path), plane_spacing_mm, sample_spacing_mm, align=align,
+                                 source=path)
+        else:
+            raise _fail(path, f"unsupported file type {suffix or '(none)'}: expected one of "
+                              f"{', '.join(GRID_SUFFIXES + MESH_SUFFIXES)}")
+    except InputError:
+        raise
+    except (OSError, ValueError, SyntaxError, zipfile.BadZipFile, KeyError, EOFError) as exc:
+        raise _fail(path, f"cannot read: {exc}") from None
+    if pitch_mm is not None:
+        grid = grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
+    return grid
+
+
+def _check_size(path, shape):
+    if len(shape) != 2:
+        raise _fail(path, f"expected a 2-D grid, got shape {tuple(shape)}")
+    if shape[0] < 1 or shape[1] < 1:
+        raise _fail(path, f"empty grid of shape {tuple(shape)}")
+    if shape[0] * shape[1] > MAX_SAMPLES:
+        raise _fail(path, f"grid of {shape[0]} x {shape[1]} exceeds the limit of {MAX_SAMPLES} samples")
+
+
+def _depth_from_integers(path, array):
+    if array.dtype.kind not in "ui":
+        raise _fail(path, f"expected integer depth in mm, got {array.dtype}")
+    if array.min(initial=0) < 0 or array.max(initial=0) > 65535:
+        raise _fail(path, "depth values outside 0..65535 mm")
+    z = array.astype(np.float64)
+    z[array == 0] = np.nan
+    return z
+
+
+def _load_image(path):
+    from PIL import Image
+
+    with Image.open(path) as image:
+        width, height = image.size
+        _check_size(path, (height, width))
+        if image.mode not in ("I;16", "I;16L", "I;16B", "I;16N", "I"):
+            raise _fail(path, f"not a 16-bit depth image (mode {image.mode}): expected uint16 millimetres")
+        array = np.asarray(image)
+    return Grid(_depth_from_integers(path, array))
+
+
+def _load_npy(path):
+    array = np.load(path, mmap_mode="r", allow_pickle=False)
+    _check_size(path, array.shape)
+    return Grid(_array_to_z(path, np.asarray(array)))
+
+
+def _array_to_z(path, array):
+    if array.dtype.kind == "f":
+        return np.array(array, dtype=np.float64)
+    if array.dtype.kind == "u":
+        return _depth_from_integers(path, array)
+    raise _fail(path, f"expected float z (NaN = invalid) or unsigned depth (0 = invalid), got {array.dtype}")
+
+
+def _npz_member_shape(archive, name):
+    with archive.open(name) as member:
+        version = np.lib.format.read_magic(member)
+        shape, _, _ = np.lib.format._read_array_header(member, version)
+    return shape
+
+
+def _load_npz(path):
+    with zipfile.ZipFile(path) as archive:
+        names = set(archive.namelist())
+        if "z_mm.npy" not in names:
+            found = ", ".join(sorted(n.removesuffix(".npy") for n in names)) or "nothing"
+            raise _fail(path, f"no 'z_mm' array (found: {found})")
+        _check_size(path, _npz_member_shape(archive, "z_mm.npy"))
+    with np.load(path, allow_pickle=False) as data:
+        fields = {"z_mm": _array_to_z(path, data["z_mm"])}
+        for key in ("k1_mm", "k2_mm"):
+            if key in data:
+                fields[key] = float(data[key])
+        if "origin_mm" in data:
+            fields["origin_mm"] = tuple(np.asarray(data["origin_mm"], dtype=float).ravel())
+        if "pose" in data:
+            fields["pose"] = np.asarray(data["pose"], dtype=float)
+    return Grid(**fields)
+
+
+# ------------------------------------------------------------- Stanford range grid
+
+def _read_ply_header(path):
+    with open(path, "rb") as f:
+        if f.read(4) != b"ply\n":
+            return None
+        lines = []
+        for _ in range(200):
+            line = f.readline()
+            if not line:
+                break
+            lines.append(line.decode("ascii", "replace").strip())
+            if lines[-1] == "end_header":
+                return lines, f.tell()
+    return None
+
+
+def _is_range_grid(path):
+    try:
+        header = _read_ply_header(path)
+    except OSError:
+        return False
+    return header is not None and any(line.startswith("element range_grid") for line in header[0])
+
+
+def _load_range_grid(path):
+    header, offset = _read_ply_header(path)
+    info, elements, props = {}, [], {}
+    for line in header:
+        t = line.split()
+        if t[:1] == ["format"] and t[1:2] != ["ascii"]:
+            raise _fail(path, f"only ascii range-grid PLY files are supported, got {' '.join(t[1:])}")
+        if t[:1] == ["obj_info"] and len(t) >= 3:
+            info[t[1]] = t[2]
+        elif t[:1] == ["element"] and len(t) == 3:
+            elements.append((t[1], int(t[2])))
+            props[t[1]] = []
+        elif t[:1] == ["property"] and elements:
+            props[elements[-1][0]].append(t[-1])
+    counts = dict(elements)
+    try:
+        rows, cols = int(info["num_rows"]), int(info["num_cols"])
+    except (KeyError, ValueError):
+        raise _fail(path, "range grid without obj_info num_rows / num_cols") from None
+    _check_size(path, (rows, cols))
+    n_vertices, n_cells = counts.get("vertex", 0), counts.get("range_grid", 0)
+    if n_cells != rows * cols:
+        raise _fail(path, f"range_grid has {n_cells} cells, expected num_rows x num_cols = {rows * cols}")
+    if props.get("vertex", [])[:3] != ["x", "y", "z"]:
+        raise _fail(path, "range-grid vertices must start with properties x y z")
+    if [name for name, _ in elements][:2] != ["vertex", "range_grid"]:
+        raise _fail(path, "expected the vertex element before the range_grid element")
+    with open(path, "rb") as f:
+        f.seek(offset)
+        lines = f.read().decode("ascii", "replace").split("\n")
+    if len(lines) < n_vertices + n_cells:
+        raise _fail(path, f"truncated: {len(lines)} data lines, expected {n_vertices + n_cells}")
+    width = len(props["vertex"])
+    vertices = np.array(" ".join(lines[:n_vertices]).split(), dtype=np.float64)
+    if vertices.size != n_vertices * width:
+        raise _fail(path, "vertex lines do not have one value per declared property")
+    xyz_m = vertices.reshape(n_vertices, width)[:, :3]
+    # A cell is "0" (no return) or "1 <vertex index>".
+    cells = lines[n_vertices:n_vertices + n_cells]
+    index = np.array([c.split()[1] if c[:1] == "1" else -1 for c in cells], dtype=np.int64)
+    if index.max(initial=-1) >= n_vertices:
+        raise _fail(path, "a range-grid cell refers to a vertex that does not exist")
+    grid_xyz = np.full((n_cells, 3), np.nan)
+    grid_xyz[index >= 0] = xyz_m[index[index >= 0]] * 1000.0   # metres -> mm
+    return _regular_grid(path, grid_xyz.reshape(rows, cols, 3))
+
+
+def _regular_grid(path, xyz):
+    """z(x, y) on the regular grid closest to a scanner's organised point grid."""
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    dx = np.nanmedian(np.diff(x, axis=1))
+    dy = np.nanmedian(np.diff(y, axis=0))
+    if not (np.isfinite(dx) and np.isfinite(dy) and dx != 0 and dy != 0):
+        raise _fail(path, "too few valid neighbouring cells to find the grid pitch")
+    # Make columns run along +x and rows along +y.
+    if dx < 0:
+        x, y, z = x[:, ::-1], y[:, ::-1], z[:, ::-1]
+    if dy < 0:
+        x, y, z = x[::-1], y[::-1], z[::-1]
+    k2, k1 = abs(dx), abs(dy)
+    rows, cols = np.indices(z.shape)
+    origin = (float(np.nanmedian(x - cols * k2)), float(np.nanmedian(y - rows * k1)))
+    return Grid(z, k1, k2, origin)
+
+
+# ----------------------------------------------------------------------- writers
+
+def save_grid(grid, path, precision=4):
+    """Write a grid by extension: .npy, .npz, .png (uint16 mm), .ply, .obj, .xyz.
+
+    Meshes and point lists are written in the input's own coordinates (``grid.pose``).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in OUTPUT_SUFFIXES:
+        raise _fail(path, f"unsupported output type {suffix or '(none)'}: expected one of "
+                          f"{', '.join(OUTPUT_SUFFIXES)}")
+    if suffix == ".npy":
+        np.save(path, grid.z_mm)
+    elif suffix == ".npz":
+        np.savez_compressed(path, z_mm=grid.z_mm, k1_mm=grid.k1_mm, k2_mm=grid.k2_mm,
+                            origin_mm=np.array(grid.origin_mm), pose=grid.pose)
+    elif suffix == ".png":
+        _save_png(grid, path)
+    else:
+        points = grid.points_mm()
+        if suffix == ".xyz":
+            path.write_text(xyz_text(points, precision))
+        elif suffix == ".obj":
+            path.write_text(obj_text(points, triangles(grid.valid), precision))
+        else:
+            path.write_bytes(ply_bytes(points, triangles(grid.valid)))
+
+
+def _save_png(grid, path):
+    from PIL import Image
+
+    valid = grid.valid
+    z = np.rint(np.where(valid, grid.z_mm, 0.0))
+    if np.any(valid & ((z < 1) | (z > 65535))):
+        raise _fail(path, "a uint16 PNG stores 1..65535 mm; this grid has valid z outside that range "
+                          "(write .npy or .npz instead)")
+    Image.fromarray(z.astype(np.uint16)).save(path)
+
+
+def write_sidecar(path, payload):
+    Path(path).write_text(json.dumps(payload, indent=2) + "\n")

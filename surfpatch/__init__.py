@@ -1,0 +1,7 @@
+"""surfpatch: streaming 3-D surface patch compression.
+
+Subpackages: :mod:`surfpatch.codec` (the codec), :mod:`surfpatch.daemon` (encoder and
+receiver daemons), :mod:`surfpatch.simulators` (synthetic scanners).
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,262 @@
+"""The ``surfpatch`` command line.
+
+Every subcommand has ``--help``.  Bad input ends with one line on stderr naming the
+input and the problem, and exit status 2; a bug ends with one line and status 1
+(``SURFPATCH_DEBUG=1`` shows the traceback).
+"""
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from surfpatch import __version__
+
+RECORD_SUFFIXES = {".dft": "dft", ".dct": "dct", ".dwt": "dwt"}
+# A paper record of a 640 x 480 frame is about 2.3 MB; nothing sane is 50 times that.
+MAX_RECORD_BYTES = 128 * 2 ** 20
+
+
+class UsageError(Exception):
+    """Bad input found by the command line itself (exit status 2)."""
+
+
+# ----------------------------------------------------------------- argument types
+
+def _int_in(low, high, what):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{what} must be {low}..{high}, got {value}")
+        return value
+    return parse
+
+
+def _positive_mm(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a length in mm, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"a length must be a positive number of mm, got {text}")
+    return value
+
+
+def _pitch(text):
+    parts = text.split(",")
+    if len(parts) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"expected MM or ROW_MM,COL_MM, got {text!r}")
+    values = [_positive_mm(p) for p in parts]
+    return (values[0], values[-1])
+
+
+def _add_input_options(parser):
+    group = parser.add_argument_group("input geometry")
+    group.add_argument("--plane-spacing", type=_positive_mm, default=3.0, metavar="MM",
+                       help="meshes: distance between the structured planes (rows) that are encoded "
+                            "(default 3, the paper's face setting)")
+    group.add_argument("--sample-spacing", type=_positive_mm, default=0.25, metavar="MM",
+                       help="meshes: distance between samples along a plane (default 0.25)")
+    group.add_argument("--align", choices=("pca", "none"), default="pca",
+                       help="meshes: rotate so the smallest extent is z (pca, default) or keep the "
+                            "mesh's own axes (none)")
+    group.add_argument("--pitch", type=_pitch, default=None, metavar="MM[,MM]",
+                       help="depth frames and arrays: row and column pitch in mm (default: from the "
+                            "file, else 1)")
+
+
+def _add_codec_options(parser):
+    group = parser.add_argument_group("codec (paper profile)")
+    group.add_argument("--transform", choices=("dft", "dct", "dwt"), default="dct",
+                       help="row transform (default dct)")
+    group.add_argument("--q", type=_int_in(1, 100, "Q"), default=100,
+                       help="quality: percentage of coefficients kept, 1..100 (default 100)")
+    group.add_argument("--precision", type=_int_in(0, 12, "precision"), default=None, metavar="N",
+                       help="decimal places of the coefficients (default: 5 for dft, 4 for dct and dwt, "
+                            "which keep Q=100 within 0.001 mm)")
+
+
+def _add_densify_options(parser):
+    group = parser.add_argument_group("densification (section 2.5)")
+    group.add_argument("--densify", type=_int_in(0, 64, "--densify"), default=0, metavar="M",
+                       help="insert M new rows between adjacent planes (default 0: none; the paper uses 3)")
+    group.add_argument("--method", choices=("laplace", "cubic"), default="laplace",
+                       help="laplace: the paper's Laplace fill; cubic: its proposed 4-plane cubic "
+                            "(default laplace)")
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="surfpatch",
+        description="Compress single-valued 3-D surface patches (depth frames, range scans, meshes) "
+                    "with the DFT/DCT/DWT structured-plane codec, and reconstruct them.")
+    parser.add_argument("--version", action="version", version=f"surfpatch {__version__}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands.required = True
+
+    encode = commands.add_parser(
+        "encode", help="encode a depth frame, scan or mesh to an ASCII record",
+        description="Encode INPUT to a paper-profile ASCII record (Tables 1-3). Writes RECORD and "
+                    "RECORD.json, the sidecar with the codec settings and the patch's pose.")
+    encode.add_argument("input", metavar="INPUT",
+                        help="depth frame (.png/.tif, uint16 mm), grid (.npy/.npz), range-grid .ply, "
+                             "or mesh (.obj/.ply/.stl/.off)")
+    encode.add_argument("-o", "--output", required=True, metavar="RECORD",
+                        help="record file to write (suggested suffix: .dft, .dct or .dwt)")
+    _add_codec_options(encode)
+    _add_input_options(encode)
+    encode.set_defaults(func=cmd_encode)
+
+    decode = commands.add_parser(
+        "decode", help="decode a record, optionally densify, and write a grid or mesh",
+        description="Decode RECORD and write OUTPUT by its extension: .npy (z in mm, NaN = invalid), "
+                    ".npz (grid with spacing and pose), .png (uint16 mm, 0 = invalid), .ply/.obj "
+                    "(mesh, two triangles per valid cell) or .xyz (points), in the input's own "
+                    "coordinates when RECORD.json is present.")
+    decode.add_argument("record", metavar="RECORD")
+    decode.add_argument("-o", "--output", required=True, metavar="OUTPUT")
+    decode.add_argument("--transform", choices=("dft", "dct", "dwt"), default=None,
+                        help="the record's transform (default: from RECORD.json, else the suffix)")
+    decode.add_argument("--precision", type=_int_in(0, 12, "precision"), default=4, metavar="N",
+                        help="decimal places for .obj/.xyz output (default 4)")
+    _add_densify_options(decode)
+    decode.set_defaults(func=cmd_decode)
+
+    evaluate = commands.add_parser(
+        "eval", help="run the paper's experiment on one input and print the figures",
+        description="The dense grid is INPUT (a mesh is resampled with rows every "
+                    "plane-spacing/(M+1) mm); the sparse grid is every (M+1)-th row of it. Encode "
+                    "the sparse grid, decode it, and with M > 0 densify it back; print bytes, errors "
+                    "(mm), compression rates against OBJ and xyz text, and timings.")
+    evaluate.add_argument("input", metavar="INPUT")
+    _add_codec_options(evaluate)
+    _add_densify_options(evaluate)
+    _add_input_options(evaluate)
+    evaluate.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluate.set_defaults(func=cmd_eval)
+    return parser
+
+
+# ------------------------------------------------------------------- subcommands
+
+def _load_input(args, m=0):
+    from surfpatch.codec import load_grid
+    return load_grid(args.input, pitch_mm=args.pitch, plane_spacing_mm=args.plane_spacing / (m + 1),
+                     sample_spacing_mm=args.sample_spacing, align=args.align)
+
+
+def _sidecar_path(record_path):
+    return Path(str(record_path) + ".json")
+
+
+def cmd_encode(args):
+    from surfpatch.codec import PaperCodec
+    grid = _load_input(args)
+    codec = PaperCodec(args.transform, args.q, args.precision)
+    record = codec.encode(grid)
+    output = Path(args.output)
+    output.write_text(record)
+    sidecar = {"codec": codec.get_config(), "source": str(args.input),
+               "origin_mm": list(grid.origin_mm), "pose": grid.pose.tolist()}
+    _sidecar_path(output).write_text(json.dumps(sidecar, indent=2) + "\n")
+    rows, cols = grid.shape
+    print(f"{output}: {len(record)} bytes, {rows} planes x {cols} samples, {args.transform} Q={args.q}",
+          file=sys.stderr)
+    return 0
+
+
+def _read_record(path):
+    from surfpatch.codec import RecordError
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{path}: no such file")
+    if path.stat().st_size > MAX_RECORD_BYTES:
+        raise RecordError(f"larger than the {MAX_RECORD_BYTES // 2 ** 20} MiB a record may be", None, str(path))
+    data = path.read_bytes()
+    try:
+        return data.decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise RecordError(f"not ASCII text (byte {exc.start})", None, str(path)) from None
+
+
+def _read_sidecar(record_path):
+    path = _sidecar_path(record_path)
+    if not path.is_file():
+        return None
+    try:
+        sidecar = json.loads(path.read_text())
+        config = sidecar["codec"]
+        return {"transform": config["transform"], "origin_mm": tuple(sidecar.get("origin_mm", (0.0, 0.0))),
+                "pose": sidecar.get("pose")}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise UsageError(f"{path}: not a surfpatch sidecar ({exc})") from None
+
+
+def cmd_decode(args):
+    from surfpatch.codec import decode, densify, save_grid
+    text = _read_record(args.record)
+    sidecar = _read_sidecar(args.record) or {}
+    transform = args.transform or sidecar.get("transform") or RECORD_SUFFIXES.get(Path(args.record).suffix.lower())
+    if transform is None:
+        raise UsageError(f"{args.record}: cannot tell the transform: pass --transform, keep RECORD.json "
+                         "beside it, or name it .dft, .dct or .dwt")
+    if sidecar and args.transform and args.transform != sidecar["transform"]:
+        raise UsageError(f"{args.record}: --transform {args.transform} contradicts its sidecar "
+                         f"({sidecar['transform']})")
+    grid = decode(text, transform, origin_mm=sidecar.get("origin_mm", (0.0, 0.0)),
+                  pose=sidecar.get("pose"), source=str(args.record))
+    if args.densify:
+        grid = densify(grid, args.densify, args.method)
+    save_grid(grid, args.output, precision=args.precision)
+    rows, cols = grid.shape
+    print(f"{args.output}: {rows} x {cols} grid, {int(grid.valid.sum())} valid samples", file=sys.stderr)
+    return 0
+
+
+def cmd_eval(args):
+    from surfpatch.codec import evaluate
+    dense = _load_input(args, m=args.densify)
+    result = evaluate(dense, args.transform, args.q, args.densify, args.method, args.precision)
+    result = {"input": str(args.input), **result}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        width = max(map(len, result))
+        for key, value in result.items():
+            shown = f"{value:.6g}" if isinstance(value, float) else value
+            print(f"{key:<{width}}  {shown}")
+    return 0
+
+
+# -------------------------------------------------------------------------- main
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from surfpatch.codec import SurfpatchError
+    try:
+        return args.func(args)
+    except (SurfpatchError, UsageError) as exc:
+        print(f"surfpatch: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        where = exc.filename if exc.filename else "I/O"
+        print(f"surfpatch: error: {where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("surfpatch: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a bug: one line for the user, the traceback on request
+        if os.environ.get("SURFPATCH_DEBUG"):
+            raise
+        print(f"surfpatch: internal error: {type(exc).__name__}: {exc} "
+              "(run with SURFPATCH_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
