@@ -160,7 +160,7 @@ def _load_npz(path):
 
 def _read_ply_header(path):
     with open(path, "rb") as f:
-        if f.read(4) != b"ply\n":
+        if f.readline(8).strip() != b"ply":   # LF or CRLF: bun045.ply has CRLF
             return None
         lines = []
         for _ in range(200):
