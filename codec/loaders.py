@@ -132,8 +132,9 @@ def _array_to_z(path, array):
 
 def _npz_member_shape(archive, name):
     with archive.open(name) as member:
-        version = np.lib.format.read_magic(member)
-        shape, _, _ = np.lib.format._read_array_header(member, version)
+        major, _ = np.lib.format.read_magic(member)
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, _, _ = read(member)
     return shape
 
 

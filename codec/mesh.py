@@ -3,9 +3,11 @@
 This is the only codec module that uses open3d, and it imports it only when called.
 
 1. Align: rotate the patch so its extents follow the axes with the smallest one on z
-   (``align="pca"``: principal axes of the area-weighted triangle centroids, largest
-   to x; z is signed so that the area-weighted mean normal points to +z, the scanner's
-   view; the frame is right-handed).  ``align="none"`` keeps the mesh as it is.
+   (``align="pca"``: principal axes of the area-weighted triangle centroids; the
+   largest extent goes to y, so the structured planes (rows, constant y) are stacked
+   along it and cut across the patch, as the paper's horizontal planes cut a face;
+   the middle one to x; z is signed so that the area-weighted mean normal points to
+   +z, the scanner's view; the frame is right-handed).  ``align="none"`` keeps the mesh as it is.
 2. Cut: structured planes y = y_r every ``plane_spacing_mm`` and sample lines
    x = x_c every ``sample_spacing_mm`` across the aligned bounding box.
 3. Intersect: one ray per (x_c, y_r) travelling along -z from above the box, through
@@ -61,7 +63,7 @@ def _alignment(vertices, tris):
     spread = centroids - centre
     covariance = (area[:, None, None] * spread[:, :, None] * spread[:, None, :]).sum(0) / area.sum()
     _, vectors = np.linalg.eigh(covariance)                     # ascending eigenvalues
-    x_axis, z_axis = vectors[:, 2], vectors[:, 0]
+    x_axis, z_axis = vectors[:, 1], vectors[:, 0]
     if normals.sum(0) @ z_axis < 0:                             # face the viewer at +z
         z_axis = -z_axis
     if x_axis[np.argmax(np.abs(x_axis))] < 0:                   # deterministic sign

@@ -1,0 +1,108 @@
+"""The `surfpatch` console script, run as a user runs it."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from support import EXAMPLES
+from surfpatch.codec import dumps, load_grid
+
+FRAME = EXAMPLES / "azure_kinect_room0_depth_mm.png"
+
+
+def surfpatch(*args, cwd=None):
+    exe = shutil.which("surfpatch", path=str(Path(sys.executable).parent)) or "surfpatch"
+    return subprocess.run([exe, *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+@pytest.mark.parametrize("command", [[], ["encode"], ["decode"], ["eval"]])
+def test_help_on_every_subcommand(command):
+    result = surfpatch(*command, "--help")
+    assert result.returncode == 0 and "usage: surfpatch" in result.stdout
+
+
+def test_encode_writes_the_record_and_its_sidecar(tmp_path):
+    record = tmp_path / "room.dwt"
+    result = surfpatch("encode", FRAME, "-o", record, "--transform", "dwt", "--q", "40")
+    assert result.returncode == 0, result.stderr
+    assert record.read_text() == dumps(load_grid(FRAME), "dwt", 40)
+    sidecar = json.loads(Path(str(record) + ".json").read_text())
+    assert sidecar["codec"] == {"id": "surfpatch.paper.v1", "transform": "dwt", "q": 40, "precision": 4}
+    assert str(record) in result.stderr
+
+
+@pytest.mark.parametrize("suffix", [".npy", ".png", ".ply", ".obj", ".npz", ".xyz"])
+def test_decode_to_every_output_type(tmp_path, suffix):
+    record = tmp_path / "room.dct"
+    assert surfpatch("encode", FRAME, "-o", record, "--q", "100").returncode == 0
+    out = tmp_path / f"out{suffix}"
+    result = surfpatch("decode", record, "-o", out)
+    assert result.returncode == 0, result.stderr
+    assert out.stat().st_size > 0
+    if suffix in (".npy", ".png", ".npz"):
+        original = load_grid(FRAME)
+        decoded = load_grid(out)
+        valid = original.valid
+        assert np.max(np.abs(decoded.z_mm[valid] - original.z_mm[valid])) < (0.5 + 1e-3 if suffix == ".png" else 1e-3)
+
+
+def test_decode_densify_and_transform_from_suffix(tmp_path):
+    record = tmp_path / "room.dft"
+    assert surfpatch("encode", FRAME, "-o", record, "--transform", "dft").returncode == 0
+    Path(str(record) + ".json").unlink()          # the suffix alone names the transform
+    out = tmp_path / "dense.npy"
+    result = surfpatch("decode", record, "-o", out, "--densify", "3", "--method", "cubic")
+    assert result.returncode == 0, result.stderr
+    assert np.load(out).shape == ((288 - 1) * 4 + 1, 320)
+
+
+def test_eval_json_has_the_promised_keys():
+    result = surfpatch("eval", FRAME, "--transform", "dct", "--q", "50", "--densify", "3", "--json")
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    for key in ("bytes", "valid_points", "rmse_mm", "max_abs_mm", "dense_rmse_mm", "dense_max_abs_mm",
+                "rate_vs_obj", "rate_vs_xyz", "encode_ms", "decode_ms", "densify_ms"):
+        assert key in figures, key
+    assert figures["rows"] == 72 and figures["dense_rows"] == 285 and figures["q"] == 50
+    assert 0 < figures["rate_vs_xyz"] < figures["rate_vs_obj"] < 1
+
+
+def test_eval_human_output():
+    result = surfpatch("eval", FRAME, "--q", "100")
+    assert result.returncode == 0 and "rmse_mm" in result.stdout and "{" not in result.stdout
+
+
+def _assert_clean_error(result, *fragments):
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    lines = result.stderr.strip().split("\n")
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0]
+
+
+def test_bad_inputs_exit_2_with_one_line(tmp_path):
+    _assert_clean_error(surfpatch("encode", tmp_path / "nope.png", "-o", tmp_path / "x.dct"), "nope.png", "no such file")
+    (tmp_path / "junk.png").write_bytes(b"not a png")
+    _assert_clean_error(surfpatch("eval", tmp_path / "junk.png"), "junk.png", "cannot read")
+    (tmp_path / "bad.dct").write_text("1 1 2 2 50\n1 2 3.0\n")
+    _assert_clean_error(surfpatch("decode", tmp_path / "bad.dct", "-o", tmp_path / "o.npy"), "bad.dct: header declares D1=2",
+                        "1 data lines")
+    (tmp_path / "bin.dct").write_bytes(b"\xff\xfe")
+    _assert_clean_error(surfpatch("decode", tmp_path / "bin.dct", "-o", tmp_path / "o.npy"), "not ASCII")
+    (tmp_path / "r.rec").write_text("1 1 1 1 100\n1 1 5.0\n")
+    _assert_clean_error(surfpatch("decode", tmp_path / "r.rec", "-o", tmp_path / "o.npy"), "cannot tell the transform")
+    _assert_clean_error(surfpatch("decode", tmp_path / "r.rec", "-o", tmp_path / "o.jpg", "--transform", "dct"),
+                        "unsupported output type")
+    _assert_clean_error(surfpatch("encode", FRAME, "-o", tmp_path / "missing-dir" / "x.dct"), "missing-dir")
+
+
+@pytest.mark.parametrize("args", [["--q", "0"], ["--q", "abc"], ["--transform", "fft"], ["--pitch", "-1"],
+                                  ["--precision", "40"]])
+def test_bad_options_exit_2(args):
+    result = surfpatch("eval", FRAME, *args)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
