@@ -17,7 +17,7 @@ daemon can report rates per frame; the tests check them against the texts.
 
 import numpy as np
 
-__all__ = ["triangles", "obj_text", "xyz_text", "obj_size", "xyz_size", "ply_bytes"]
+__all__ = ["triangles", "round_for_print", "obj_text", "xyz_text", "obj_size", "xyz_size", "ply_bytes"]
 
 _POWERS_OF_TEN = 10 ** np.arange(1, 19, dtype=np.int64)
 
@@ -37,15 +37,19 @@ def triangles(valid):
     return tris
 
 
-def _fixed(points, precision):
-    # Round first and add 0.0 so that tiny negatives print as 0.000, not -0.000.
-    return np.round(points, precision) + 0.0
+def round_for_print(values, precision):
+    """Values rounded to ``precision`` decimals, ready for ``%.{precision}f``.
+
+    Rounding first and adding 0.0 turns tiny negatives into +0.0, so they print as
+    0.000 and never as -0.000; the rounded double prints exactly its decimals.
+    """
+    return np.round(values, precision) + 0.0
 
 
 def obj_text(points, tris, precision):
     """Wavefront OBJ text of vertices ``points`` (n, 3) and 0-based ``tris``."""
     vertex = f"v %.{precision}f %.{precision}f %.{precision}f\n"
-    parts = [(vertex * len(points)) % tuple(_fixed(points, precision).ravel().tolist())]
+    parts = [(vertex * len(points)) % tuple(round_for_print(points, precision).ravel().tolist())]
     parts.append(("f %d %d %d\n" * len(tris)) % tuple((tris + 1).ravel().tolist()))
     return "".join(parts)
 
@@ -53,7 +57,7 @@ def obj_text(points, tris, precision):
 def xyz_text(points, precision):
     """Plain ``x y z`` lines of ``points`` (n, 3)."""
     line = f"%.{precision}f %.{precision}f %.{precision}f\n"
-    return (line * len(points)) % tuple(_fixed(points, precision).ravel().tolist())
+    return (line * len(points)) % tuple(round_for_print(points, precision).ravel().tolist())
 
 
 def _int_digits(values):
@@ -63,7 +67,7 @@ def _int_digits(values):
 
 def _fixed_chars(points, precision):
     """Total characters of all numbers of ``points`` printed as %.{precision}f."""
-    values = _fixed(np.asarray(points, dtype=np.float64), precision)
+    values = round_for_print(np.asarray(points, dtype=np.float64), precision)
     whole = np.floor(np.abs(values)).astype(np.int64)
     chars = _int_digits(whole) + (values < 0) + (precision + 1 if precision > 0 else 0)
     return int(chars.sum())

@@ -36,6 +36,7 @@ import numpy as np
 
 from .errors import RecordError
 from .grid import Grid, fill_row_gaps, row_spans
+from .meshtext import round_for_print
 from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept, dwt_lengths
 from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
 
@@ -80,8 +81,7 @@ def _format_rows(values, precision):
     rows, cols = values.shape
     if cols == 0:
         return [""] * rows
-    # Round first and add 0.0 so that tiny negatives print as 0.000, not -0.000.
-    values = np.round(values, precision) + 0.0
+    values = round_for_print(values, precision)
     template = " ".join([f"%.{precision}f"] * cols)
     return [template % tuple(row) for row in values.tolist()]
 
