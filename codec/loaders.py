@@ -3,8 +3,9 @@
 Inputs (by extension):
 
 * ``.png``, ``.tif``, ``.tiff``: a 16-bit depth frame, uint16 millimetres, 0 = invalid.
-  Row and column pitch default to 1 mm (``pitch_mm``): a scanner frame is already a
-  regular grid and the codec works in z.
+  Row and column pitch come from ``pitch_mm`` in a ``<file>.json`` sidecar (as the
+  simulator writes), else default to 1 mm: a scanner frame is already a regular grid
+  and the codec works in z.
 * ``.npy``: a 2-D array of z in mm; float with NaN = invalid, or unsigned integers with
   0 = invalid.
 * ``.npz``: the project's own grid file, written by :func:`save_grid`: ``z_mm`` and
@@ -80,9 +81,28 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
         raise
     except (OSError, ValueError, SyntaxError, zipfile.BadZipFile, KeyError, EOFError) as exc:
         raise _fail(path, f"cannot read: {exc}") from None
+    if pitch_mm is None and suffix in IMAGE_SUFFIXES + (".npy",):
+        pitch_mm = _sidecar_pitch(path)
     if pitch_mm is not None:
         grid = grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
     return grid
+
+
+def _sidecar_pitch(path):
+    """``pitch_mm`` from ``<file>.json`` beside a frame, or None when there is none."""
+    sidecar = Path(f"{path}.json")
+    if not sidecar.is_file():
+        return None
+    try:
+        meta = json.loads(sidecar.read_text())
+        if not isinstance(meta, dict) or "pitch_mm" not in meta:
+            return None                     # somebody else's JSON: not ours to read
+        k1, k2 = (float(v) for v in meta["pitch_mm"])
+    except (ValueError, TypeError) as exc:
+        raise _fail(sidecar, f"sidecar pitch_mm is not [row_mm, column_mm] ({exc})") from None
+    if not (k1 > 0 and k2 > 0 and np.isfinite(k1) and np.isfinite(k2)):
+        raise _fail(sidecar, f"sidecar pitch_mm must be positive, got {k1}, {k2}")
+    return (k1, k2)
 
 
 def _check_size(path, shape):
@@ -287,5 +307,3 @@ def _save_png(grid, path):
     Image.fromarray(z.astype(np.uint16)).save(path)
 
 
-def write_sidecar(path, payload):
-    Path(path).write_text(json.dumps(payload, indent=2) + "\n")

@@ -1,1 +1,46 @@
-"""surfpatch.simulators: synthetic depth-frame scanners built on open3d ray casting."""
+"""surfpatch.simulators: a synthetic depth scanner built on open3d ray casting.
+
+    >>> from surfpatch.simulators import build_simulator
+    >>> sim = build_simulator("tabletop", "pinhole", "structured-light", seed=1)
+    >>> frame = sim.render(0)          # frame.depth_mm: float mm, NaN = invalid
+
+Scenes (:mod:`.scenes`), cameras and poses (:mod:`.cameras`), sensor models
+(:mod:`.sensors`), rendering (:mod:`.render`), statistics (:mod:`.stats`) and output to
+files or a live ZeroMQ stream (:mod:`.output`).  open3d is imported when a simulator is
+built, not when this package is imported.
+"""
+
+from .cameras import POSES, OrthoCamera, PinholeCamera
+from .output import frame_pitch_mm, open_publisher, publish_frames, write_frame
+from .sensors import SENSORS
+from .stats import frame_stats
+
+__all__ = ["build_simulator", "OrthoCamera", "PinholeCamera", "POSES", "SENSORS", "frame_stats",
+           "frame_pitch_mm", "write_frame", "open_publisher", "publish_frames"]
+
+
+def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light", *, size=(640, 480),
+                    intrinsics=None, pitch_mm=0.5, pose="fixed", speed=None, fps=30.0, seed=0):
+    """A :class:`.render.Simulator` from names and numbers (what `surfpatch simulate` takes)."""
+    from surfpatch.codec.errors import InputError
+
+    from .render import Simulator
+    from .scenes import make_scene
+
+    width, height = size
+    if width < 1 or height < 1:
+        raise InputError(f"frame size must be positive, got {width}x{height}")
+    if not fps > 0:
+        raise InputError(f"fps must be > 0, got {fps}")
+    if camera == "pinhole":
+        fx, fy, cx, cy = intrinsics or (525.0, 525.0, (width - 1) / 2, (height - 1) / 2)
+        cam = PinholeCamera(width, height, fx, fy, cx, cy)
+    elif camera == "ortho":
+        cam = OrthoCamera(width, height, pitch_mm)
+    else:
+        raise InputError(f"unknown camera {camera!r}: choose ortho or pinhole")
+    if sensor not in SENSORS:
+        raise InputError(f"unknown sensor {sensor!r}: choose one of {', '.join(SENSORS)}")
+    if pose not in POSES:
+        raise InputError(f"unknown pose {pose!r}: choose one of {', '.join(POSES)}")
+    return Simulator(make_scene(scene), cam, SENSORS[sensor](), pose=pose, speed=speed, fps=fps, seed=seed)

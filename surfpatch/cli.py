@@ -138,7 +138,126 @@ def build_parser():
     _add_input_options(evaluate)
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate.set_defaults(func=cmd_eval)
+    _add_simulate_parser(commands)
     return parser
+
+
+def _size(text):
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    if not (0 < width <= 8192 and 0 < height <= 8192):
+        raise argparse.ArgumentTypeError(f"frame size must be 1..8192 pixels a side, got {text}")
+    return width, height
+
+
+def _intrinsics(text):
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY in pixels, got {text!r}") from None
+    if len(values) != 4 or values[0] <= 0 or values[1] <= 0:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY with FX, FY > 0, got {text!r}")
+    return values
+
+
+def _positive_float(what):
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
+        if not 0 < value < float("inf"):
+            raise argparse.ArgumentTypeError(f"{what} must be > 0, got {text}")
+        return value
+    return parse
+
+
+def _add_simulate_parser(commands):
+    simulate = commands.add_parser(
+        "simulate", help="render synthetic depth frames (open3d ray casting) to files or a live stream",
+        description="A simulated scanner: render a scene with a camera and a sensor model, and write the "
+                    "frames to DIR (PNG uint16 mm or float .npz, each with a JSON sidecar) or publish them "
+                    "live on a ZeroMQ endpoint in the daemon's wire format, paced at --fps.")
+    simulate.add_argument("--scene", default="tabletop", metavar="{face,tabletop,terrain,FILE}",
+                          help="built-in scene or a mesh file (OBJ, PLY, STL, OFF); default tabletop")
+    simulate.add_argument("--camera", choices=("ortho", "pinhole"), default="pinhole",
+                          help="pinhole (z-depth per pixel) or ortho (a regular x-y grid in mm); default pinhole")
+    simulate.add_argument("--size", type=_size, default=(640, 480), metavar="WxH", help="frame size (default 640x480)")
+    simulate.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
+                          help="pinhole intrinsics in pixels (default 525,525 and the image centre, Kinect-like)")
+    simulate.add_argument("--pitch", type=_positive_float("--pitch"), default=0.5, metavar="MM",
+                          help="ortho camera pixel pitch in mm (default 0.5)")
+    simulate.add_argument("--pose", choices=("fixed", "orbit", "scan", "rotate"), default="fixed",
+                          help="camera/object motion over time (default fixed)")
+    simulate.add_argument("--speed", type=float, default=None,
+                          help="motion speed: deg/s for orbit (10) and rotate (5), mm/s for scan (50)")
+    simulate.add_argument("--sensor", choices=("ideal", "tof", "structured-light"), default="structured-light",
+                          help="sensor model (default structured-light, Kinect-like)")
+    simulate.add_argument("--frames", type=_int_in(1, 10 ** 7, "--frames"), default=10, metavar="N",
+                          help="number of frames (default 10)")
+    simulate.add_argument("--fps", type=_positive_float("--fps"), default=30.0, metavar="F",
+                          help="frame rate: capture times and live pacing (default 30)")
+    simulate.add_argument("--seed", type=_int_in(0, 2 ** 63 - 1, "--seed"), default=0, metavar="S",
+                          help="noise seed: the same seed gives the same frames (default 0)")
+    target = simulate.add_mutually_exclusive_group()
+    target.add_argument("--out", metavar="DIR", help="write frames into DIR (created if missing)")
+    target.add_argument("--publish", metavar="ENDPOINT", help="bind ENDPOINT (e.g. tcp://127.0.0.1:5555) and publish")
+    simulate.add_argument("--format", choices=("png", "npz"), default="png",
+                          help="file format with --out: png (uint16 mm) or npz (float mm, NaN) (default png)")
+    simulate.add_argument("--sensor-id", default="sim0", metavar="NAME",
+                          help="sensor id on the wire (topic frame.NAME, default sim0)")
+    simulate.add_argument("--wait", type=_positive_float("--wait"), default=10.0, metavar="S",
+                          help="with --publish: seconds to wait for a subscriber (default 10)")
+    simulate.add_argument("--describe", action="store_true",
+                          help="print the sensor model and the statistics of frame 0 (fraction invalid, "
+                               "distinct values, flat-patch noise, render time) as JSON")
+    simulate.add_argument("--compare", metavar="FRAME",
+                          help="with --describe: the same statistics of a real frame, side by side")
+    simulate.set_defaults(func=cmd_simulate)
+
+
+def cmd_simulate(args):
+    from surfpatch.codec import InputError
+    from surfpatch.simulators import build_simulator, frame_stats, open_publisher, publish_frames, write_frame
+    if not (args.out or args.publish or args.describe):
+        raise UsageError("simulate: give --out DIR, --publish ENDPOINT or --describe")
+    if args.compare and not args.describe:
+        raise UsageError("simulate: --compare goes with --describe")
+    simulator = build_simulator(args.scene, args.camera, args.sensor, size=args.size, intrinsics=args.intrinsics,
+                                pitch_mm=args.pitch, pose=args.pose, speed=args.speed, fps=args.fps, seed=args.seed)
+    if args.describe:
+        frame = simulator.render(0)
+        report = {"sensor": simulator.sensor.describe(), "camera": simulator.camera.describe(),
+                  "scene": simulator.scene.name,
+                  "simulated": {**frame_stats(frame.depth_uint16()), "render_ms": round(frame.render_ms, 1)}}
+        if args.compare:
+            from surfpatch.codec import load_grid
+            report["real"] = {"file": args.compare, **frame_stats(load_grid(args.compare).z_mm)}
+        print(json.dumps(report, indent=1))
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for index in range(args.frames):
+            write_frame(simulator.render(index), simulator.camera, out, args.format)
+            if (index + 1) % max(1, args.frames // 10) == 0 or index + 1 == args.frames:
+                print(f"rendered {index + 1}/{args.frames} frames into {out}", file=sys.stderr)
+    if args.publish:
+        import zmq
+        context = zmq.Context()
+        try:
+            socket = open_publisher(context, args.publish)
+            print(f"publishing on {socket.last_endpoint.decode()}, waiting for a subscriber", file=sys.stderr)
+            summary = publish_frames(simulator, args.frames, socket, args.sensor_id, args.wait)
+        except zmq.ZMQError as exc:
+            raise InputError(f"{args.publish}: {exc}") from None
+        except TimeoutError as exc:
+            raise InputError(str(exc)) from None
+        finally:
+            context.term()
+        print(json.dumps(summary))
+    return 0
 
 
 # ------------------------------------------------------------------- subcommands

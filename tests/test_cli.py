@@ -106,3 +106,75 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path):
 def test_bad_options_exit_2(args):
     result = surfpatch("eval", FRAME, *args)
     assert result.returncode == 2 and "Traceback" not in result.stderr
+
+
+def test_simulate_writes_frames_that_encode(tmp_path):
+    result = surfpatch("simulate", "--scene", "face", "--camera", "ortho", "--size", "80x100", "--pitch", "2",
+                       "--sensor", "tof", "--frames", "3", "--seed", "5", "--out", tmp_path / "frames")
+    assert result.returncode == 0, result.stderr
+    frames = sorted((tmp_path / "frames").glob("frame_*.png"))
+    assert [f.name for f in frames] == ["frame_000000.png", "frame_000001.png", "frame_000002.png"]
+    record = tmp_path / "f.dct"
+    assert surfpatch("encode", frames[0], "-o", record).returncode == 0
+    assert record.read_text().startswith("2.0 2.0 100 80 100\n")      # pitch from the sidecar
+
+
+def test_simulate_describe_compares_with_a_real_frame():
+    result = surfpatch("simulate", "--size", "160x120", "--intrinsics", "131.25,131.25,79.5,59.5", "--describe",
+                       "--compare", EXAMPLES / "kinect_capture0001_depth_mm.png")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["sensor"]["model"] == "structured-light"
+    for side in ("simulated", "real"):
+        assert {"fraction_invalid", "distinct_values", "flat_patch_sigma_mm"} <= set(report[side])
+    assert report["real"]["distinct_values"] == 120
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--scene", "castle", "--out", "x"], "unknown scene 'castle'"),
+    (["--scene", "missing.obj", "--out", "x"], "missing.obj: no such mesh file"),
+    (["--size", "0x480", "--out", "x"], "frame size"),
+    (["--fps", "0", "--out", "x"], "--fps must be > 0"),
+    (["--fps", "-5", "--out", "x"], "--fps must be > 0"),
+    (["--frames", "10"], "give --out DIR, --publish ENDPOINT or --describe"),
+    (["--publish", "nonsense://here", "--frames", "1"], "nonsense://here"),
+])
+def test_simulate_bad_arguments(tmp_path, args, fragment):
+    result = surfpatch("simulate", *args, cwd=tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert fragment in result.stderr
+
+
+def test_simulate_unreadable_mesh(tmp_path):
+    (tmp_path / "bad.obj").write_text("nothing here\n")
+    result = surfpatch("simulate", "--scene", tmp_path / "bad.obj", "--out", tmp_path / "o")
+    _assert_clean_error(result, "bad.obj", "not a triangle mesh")
+
+
+def test_simulate_publishes_live(tmp_path):
+    import zmq
+
+    from surfpatch.daemon.wire import unpack
+    endpoint = f"ipc://{tmp_path / 'sim.ipc'}"
+    process = subprocess.Popen([shutil.which("surfpatch", path=str(Path(sys.executable).parent)), "simulate",
+                                "--scene", "terrain", "--size", "32x24", "--intrinsics", "26,26,15.5,11.5",
+                                "--sensor", "ideal", "--frames", "12", "--fps", "100", "--publish", endpoint],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    context = zmq.Context()
+    subscriber = context.socket(zmq.SUB)
+    subscriber.setsockopt(zmq.LINGER, 0)
+    subscriber.setsockopt(zmq.SUBSCRIBE, b"frame.sim0")
+    subscriber.connect(endpoint)
+    seqs = []
+    try:
+        while len(seqs) < 12 and subscriber.poll(20_000):
+            seqs.append(unpack(subscriber.recv_multipart()).seq)
+        out, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+        subscriber.close()
+        context.term()
+    assert seqs == list(range(12))
+    assert process.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["frames_sent"] == 12 and summary["frames_late"] >= 0

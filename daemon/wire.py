@@ -1,0 +1,196 @@
+"""The surfpatch wire format: the one module that packs and unpacks messages.
+
+Every message is a ZeroMQ multipart message of exactly four frames::
+
+    +---------------------------+  frame 0: topic, ASCII
+    | frame.<sensor>            |    "frame.<sensor>"  a depth frame (scanner -> encoder)
+    | record.<sensor>           |    "record.<sensor>" an encoded record (encoder -> receiver)
+    +---------------------------+    first, so SUB prefix filtering works per sensor
+    | surfpatch/<major>         |  frame 1: protocol signature and major version, ASCII
+    +---------------------------+    (the protocol version, not the package version)
+    | msgpack map               |  frame 2: header (at most 64 KiB), see below
+    +---------------------------+
+    | payload                   |  frame 3: frame: raw little-endian array bytes, row-major
+    |                           |           record: the ASCII record text
+    +---------------------------+
+
+Header keys (a map with string keys; unknown keys are ignored, so a newer minor
+version can add fields):
+
+===============  ========  =====================================================
+key              type      meaning
+===============  ========  =====================================================
+sensor           str       sensor id, ``[A-Za-z0-9_-]{1,64}``; equals the topic's
+seq              int       sequence number per sensor, from 0
+capture_ns       int       capture time, ns since the Unix epoch
+shape            [int,int] rows, columns
+dtype            str       frames: ``<u2`` (mm, 0 = invalid), ``<f4``, ``<f8`` (mm, NaN =
+                           invalid); records: ``ascii``
+units            str       ``mm``
+pitch_mm         [f, f]    optional: row and column pitch of a regular grid
+intrinsics       map       optional: fx, fy, cx, cy (pixels) of a pinhole camera
+pose             [16 f]    optional: camera-to-world 4 x 4, row-major
+codec            map       records: the codec config (``get_codec`` rebuilds it)
+===============  ========  =====================================================
+
+Readers are strict where it matters: the frame count, the signature and major version,
+the header size, msgpack limits sized to this schema (never msgpack's defaults), the
+types of the keys above, the dtype allow-list, a shape bound, and
+``prod(shape) * itemsize == len(payload)`` are all checked before any array is built.
+Every failure is a :class:`WireError` with a short stable ``reason`` (for counters)
+and a one-line message.
+"""
+
+import re
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+__all__ = ["PROTOCOL_MAJOR", "SIGNATURE", "WireError", "Message", "pack_frame", "pack_record",
+           "unpack", "frame_array", "MAX_HEADER_BYTES", "MAX_SAMPLES"]
+
+PROTOCOL_MAJOR = 1
+SIGNATURE = f"surfpatch/{PROTOCOL_MAJOR}".encode("ascii")
+MAX_HEADER_BYTES = 64 * 1024
+MAX_SAMPLES = 2 ** 24                      # 16.7 M samples: 4096 x 4096
+FRAME_DTYPES = {"<u2": np.dtype("<u2"), "<f4": np.dtype("<f4"), "<f8": np.dtype("<f8")}
+_DTYPE_KEYS = {np.uint16: "<u2", np.float32: "<f4", np.float64: "<f8"}
+KINDS = ("frame", "record")
+_SENSOR = re.compile(r"[A-Za-z0-9_-]{1,64}\Z")
+# msgpack limits sized to the schema: the longest array is the 16-float pose, the
+# largest map the header itself; strings are keys, ids and codec settings.
+_UNPACK_LIMITS = dict(max_array_len=32, max_map_len=32, max_str_len=256, max_bin_len=0, max_ext_len=0)
+
+
+class WireError(ValueError):
+    """A message that does not follow the wire format; ``reason`` names the check."""
+
+    def __init__(self, reason, message):
+        self.reason = reason
+        super().__init__(message)
+
+
+@dataclass
+class Message:
+    kind: str                  # "frame" or "record"
+    sensor: str
+    header: dict
+    payload: bytes = field(repr=False)
+
+    @property
+    def seq(self):
+        return self.header["seq"]
+
+    @property
+    def capture_ns(self):
+        return self.header["capture_ns"]
+
+
+def _check_sensor(sensor):
+    if not isinstance(sensor, str) or not _SENSOR.match(sensor):
+        raise WireError("bad_sensor", f"sensor id must match [A-Za-z0-9_-]{{1,64}}, got {sensor!r}")
+    return sensor
+
+
+def _pack(kind, header, payload):
+    sensor = _check_sensor(header["sensor"])
+    packed = msgpack.packb(header, use_bin_type=True)
+    if len(packed) > MAX_HEADER_BYTES:
+        raise WireError("header_too_large", f"header of {len(packed)} bytes exceeds {MAX_HEADER_BYTES}")
+    return [f"{kind}.{sensor}".encode("ascii"), SIGNATURE, packed, payload]
+
+
+def pack_frame(z, *, sensor, seq, capture_ns, pitch_mm=None, intrinsics=None, pose=None, **extra):
+    """Multipart frames of a depth frame ``z`` (uint16 mm, or float32/float64 mm)."""
+    z = np.asarray(z)
+    key = _DTYPE_KEYS.get(z.dtype.type)       # any byte order: converted to little-endian below
+    if key is None or z.ndim != 2:
+        raise WireError("bad_dtype", f"a frame is a 2-D uint16/float32/float64 array, got {z.dtype} {z.shape}")
+    header = {"sensor": sensor, "seq": int(seq), "capture_ns": int(capture_ns), "shape": list(z.shape),
+              "dtype": key, "units": "mm", **extra}
+    if pitch_mm is not None:
+        header["pitch_mm"] = [float(v) for v in pitch_mm]
+    if intrinsics is not None:
+        header["intrinsics"] = {k: float(intrinsics[k]) for k in ("fx", "fy", "cx", "cy")}
+    if pose is not None:
+        header["pose"] = [float(v) for v in np.asarray(pose, dtype=float).ravel()]
+    return _pack("frame", header, np.ascontiguousarray(z, dtype=FRAME_DTYPES[key]).tobytes())
+
+
+def pack_record(text, *, sensor, seq, capture_ns, shape, codec, **extra):
+    """Multipart frames of an ASCII record."""
+    payload = text.encode("ascii") if isinstance(text, str) else bytes(text)
+    header = {"sensor": sensor, "seq": int(seq), "capture_ns": int(capture_ns), "shape": list(shape),
+              "dtype": "ascii", "units": "mm", "codec": dict(codec), **extra}
+    return _pack("record", header, payload)
+
+
+def _expect(header, key, types, reason="bad_header"):
+    value = header.get(key)
+    if not isinstance(value, types) or isinstance(value, bool):
+        raise WireError(reason, f"header field {key!r} is missing or not {types}")
+    return value
+
+
+def unpack(parts):
+    """Validate a received multipart message and return a :class:`Message`."""
+    if len(parts) != 4:
+        raise WireError("bad_parts", f"expected 4 message frames, got {len(parts)}")
+    topic, signature, packed, payload = (bytes(p) for p in parts)
+    if not signature.startswith(b"surfpatch/"):
+        raise WireError("bad_signature", "not a surfpatch message (bad signature frame)")
+    if signature != SIGNATURE:
+        raise WireError("bad_version", f"unsupported protocol version {signature[10:20]!r}; "
+                                       f"this reader speaks {PROTOCOL_MAJOR}")
+    kind, _, sensor = topic.decode("ascii", "replace").partition(".")
+    if kind not in KINDS:
+        raise WireError("bad_topic", f"unknown topic {topic[:40]!r}")
+    if len(packed) > MAX_HEADER_BYTES:
+        raise WireError("header_too_large", f"header of {len(packed)} bytes exceeds {MAX_HEADER_BYTES}")
+    try:
+        header = msgpack.unpackb(packed, raw=False, strict_map_key=True, **_UNPACK_LIMITS)
+    except Exception as exc:   # msgpack raises several types for malformed or oversize input
+        raise WireError("bad_header", f"header is not valid msgpack within the limits: {type(exc).__name__}") from None
+    if not isinstance(header, dict):
+        raise WireError("bad_header", "header is not a map")
+    _check_sensor(_expect(header, "sensor", str))
+    if header["sensor"] != sensor:
+        raise WireError("bad_topic", f"topic sensor {sensor!r} differs from header sensor {header['sensor']!r}")
+    if _expect(header, "seq", int) < 0 or _expect(header, "capture_ns", int) < 0:
+        raise WireError("bad_header", "seq and capture_ns must be non-negative")
+    shape = _expect(header, "shape", list)
+    if len(shape) != 2 or not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in shape):
+        raise WireError("bad_shape", f"shape must be two positive integers, got {shape!r}")
+    if shape[0] * shape[1] > MAX_SAMPLES:
+        raise WireError("oversize", f"shape {shape[0]} x {shape[1]} exceeds {MAX_SAMPLES} samples")
+    dtype = _expect(header, "dtype", str)
+    if kind == "frame":
+        if dtype not in FRAME_DTYPES:
+            raise WireError("bad_dtype", f"dtype {dtype[:16]!r} is not one of {', '.join(FRAME_DTYPES)}")
+        expected = shape[0] * shape[1] * FRAME_DTYPES[dtype].itemsize
+        if len(payload) != expected:
+            raise WireError("size_mismatch", f"payload of {len(payload)} bytes, shape {shape[0]} x {shape[1]} "
+                                             f"{dtype} needs {expected}")
+    else:
+        if dtype != "ascii" or not isinstance(header.get("codec"), dict):
+            raise WireError("bad_header", "a record header needs dtype 'ascii' and a codec map")
+    for key, length in (("pitch_mm", 2), ("pose", 16)):
+        if key in header:
+            value = header[key]
+            if not (isinstance(value, list) and len(value) == length
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+                raise WireError("bad_header", f"header field {key!r} must be {length} numbers")
+    if "intrinsics" in header:
+        value = header["intrinsics"]
+        if not (isinstance(value, dict) and all(isinstance(value.get(k), (int, float)) for k in ("fx", "fy", "cx", "cy"))):
+            raise WireError("bad_header", "header field 'intrinsics' needs numbers fx, fy, cx, cy")
+    return Message(kind, sensor, header, payload)
+
+
+def frame_array(message):
+    """The depth frame of a validated frame message, as a read-only numpy array."""
+    if message.kind != "frame":
+        raise WireError("bad_topic", "not a frame message")
+    dtype = FRAME_DTYPES[message.header["dtype"]]
+    return np.frombuffer(message.payload, dtype=dtype).reshape(message.header["shape"])

@@ -1,0 +1,105 @@
+"""The wire format: round trips and every rejection, before any array is built."""
+
+import msgpack
+import numpy as np
+import pytest
+
+from surfpatch.daemon.wire import (MAX_HEADER_BYTES, SIGNATURE, WireError, frame_array, pack_frame,
+                                   pack_record, unpack)
+
+
+def _frame(**changes):
+    z = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    return pack_frame(z, sensor="cam-1", seq=7, capture_ns=123, pitch_mm=(1.0, 1.5),
+                      intrinsics={"fx": 525, "fy": 525, "cx": 1.5, "cy": 1.0}, pose=np.eye(4), **changes)
+
+
+def _with_header(parts, **header_changes):
+    header = msgpack.unpackb(parts[2])
+    header.update(header_changes)
+    return [parts[0], parts[1], msgpack.packb(header), parts[3]]
+
+
+def test_frame_round_trip():
+    message = unpack(_frame())
+    assert (message.kind, message.sensor, message.seq, message.capture_ns) == ("frame", "cam-1", 7, 123)
+    assert message.header["pitch_mm"] == [1.0, 1.5] and len(message.header["pose"]) == 16
+    np.testing.assert_array_equal(frame_array(message), np.arange(12).reshape(3, 4))
+
+
+@pytest.mark.parametrize("dtype", ["<u2", ">u2", "<f4", "<f8", ">f8"])
+def test_dtypes_travel_little_endian(dtype):
+    z = np.linspace(0, 5, 6).reshape(2, 3).astype(dtype)
+    message = unpack(pack_frame(z, sensor="s", seq=0, capture_ns=0))
+    assert message.header["dtype"] == "<" + np.dtype(dtype).str[1:]
+    np.testing.assert_array_equal(frame_array(message), z)
+
+
+def test_record_round_trip_and_unknown_keys_ignored():
+    parts = pack_record("1.0 1.0 1 1 100\n1 1 5.0000\n", sensor="s", seq=1, capture_ns=2, shape=(1, 1),
+                        codec={"id": "surfpatch.paper.v1", "transform": "dct", "q": 100, "precision": 4},
+                        future_field="ignored")
+    message = unpack(parts)
+    assert message.kind == "record" and message.payload.startswith(b"1.0 1.0")
+    assert message.header["codec"]["transform"] == "dct"
+
+
+def test_topic_is_first_for_prefix_filtering():
+    assert _frame()[0] == b"frame.cam-1" and _frame()[1] == SIGNATURE
+
+
+REJECTIONS = [
+    ("bad_parts", lambda p: p[:3]),
+    ("bad_parts", lambda p: p + [b"extra"]),
+    ("bad_signature", lambda p: [p[0], b"jupyter", p[2], p[3]]),
+    ("bad_version", lambda p: [p[0], b"surfpatch/2", p[2], p[3]]),
+    ("bad_topic", lambda p: [b"hello.cam-1"] + p[1:]),
+    ("bad_topic", lambda p: [b"frame.other"] + p[1:]),
+    ("bad_header", lambda p: [p[0], p[1], b"\xc1\xc1", p[3]]),
+    ("bad_header", lambda p: [p[0], p[1], msgpack.packb([1, 2, 3]), p[3]]),
+    # A msgpack "bomb": a header declaring a 2**31-element array is refused by the
+    # schema-sized limits before msgpack allocates it.
+    ("bad_header", lambda p: [p[0], p[1], b"\x81\xa1a\xdd\x7f\xff\xff\xff", p[3]]),
+    ("bad_header", lambda p: [p[0], p[1], msgpack.packb({"sensor": "cam-1", "x": "y" * 5000}), p[3]]),
+    ("header_too_large", lambda p: [p[0], p[1], b"\x00" * (MAX_HEADER_BYTES + 1), p[3]]),
+    ("bad_header", lambda p: _with_header(p, seq=-1)),
+    ("bad_header", lambda p: _with_header(p, seq=True)),
+    ("bad_header", lambda p: _with_header(p, capture_ns="now")),
+    ("bad_shape", lambda p: _with_header(p, shape=[3])),
+    ("bad_shape", lambda p: _with_header(p, shape=[3, 0])),
+    ("oversize", lambda p: _with_header(p, shape=[100000, 100000])),
+    ("bad_dtype", lambda p: _with_header(p, dtype="|O")),
+    ("bad_dtype", lambda p: _with_header(p, dtype="<i8")),
+    ("size_mismatch", lambda p: p[:3] + [p[3][:-2]]),
+    ("size_mismatch", lambda p: _with_header(p, dtype="<f8")),
+    ("bad_sensor", lambda p: _with_header(p, sensor="../etc")),
+    ("bad_header", lambda p: _with_header(p, pose=[1.0] * 15)),
+    ("bad_header", lambda p: _with_header(p, pitch_mm=["a", "b"])),
+    ("bad_header", lambda p: _with_header(p, intrinsics={"fx": 1})),
+]
+
+
+@pytest.mark.parametrize("reason, mutate", REJECTIONS)
+def test_rejections(reason, mutate):
+    with pytest.raises(WireError) as info:
+        unpack(mutate(_frame()))
+    assert info.value.reason == reason
+    assert "\n" not in str(info.value)
+
+
+def test_record_needs_codec():
+    parts = pack_record("x", sensor="s", seq=0, capture_ns=0, shape=(1, 1), codec={})
+    unpack(parts)
+    header = msgpack.unpackb(parts[2])
+    del header["codec"]
+    with pytest.raises(WireError, match="codec"):
+        unpack([parts[0], parts[1], msgpack.packb(header), parts[3]])
+
+
+def test_pack_refuses_what_unpack_would_refuse():
+    with pytest.raises(WireError):
+        pack_frame(np.zeros((2, 2), np.int64), sensor="s", seq=0, capture_ns=0)
+    with pytest.raises(WireError):
+        pack_frame(np.zeros(4, np.uint16), sensor="s", seq=0, capture_ns=0)
+    with pytest.raises(WireError):
+        pack_frame(np.zeros((2, 2), np.uint16), sensor="bad sensor", seq=0, capture_ns=0)
