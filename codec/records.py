@@ -76,14 +76,50 @@ def _check_transform(transform):
 
 # --------------------------------------------------------------------------- writer
 
+_POW10 = 10 ** np.arange(0, 19, dtype=np.int64)
+# Beyond 2**53 an integer count of 10**-precision units is no longer exact in a double.
+_EXACT_LIMIT = 2.0 ** 53
+
+
 def _format_rows(values, precision):
-    """Fixed-point text of each row of a 2-D float array, one string per row."""
+    """Fixed-point text of each row of a 2-D float array, one string per row.
+
+    The same bytes as ``"%.{precision}f"`` of each value rounded with ``np.round``
+    (tiny negatives print as 0.000, never -0.000), but built in one vectorised pass:
+    every number is k = rint(x * 10**precision) units, its characters are written into
+    one byte buffer at offsets from a cumulative sum of widths, digit by digit.  About
+    twice as fast as %-formatting, which dominated the encoder's time.
+    """
     rows, cols = values.shape
     if cols == 0:
         return [""] * rows
-    values = round_for_print(values, precision)
-    template = " ".join([f"%.{precision}f"] * cols)
-    return [template % tuple(row) for row in values.tolist()]
+    scaled = values * 10.0 ** precision
+    if not np.all(np.abs(scaled) < _EXACT_LIMIT):
+        template = " ".join([f"%.{precision}f"] * cols)
+        return [template % tuple(row) for row in round_for_print(values, precision).tolist()]
+    units = np.rint(scaled).astype(np.int64).ravel()
+    negative = units < 0
+    whole, fraction = np.divmod(np.abs(units), _POW10[precision])
+    digits = 1 + np.searchsorted(_POW10[1:], whole, side="right")
+    width = negative + digits + (precision + 1 if precision else 0)
+    start = np.empty(units.size, np.int64)
+    start[0] = 0
+    np.cumsum(width[:-1] + 1, out=start[1:])           # one separator after each number
+    total = int(start[-1] + width[-1] + 1)
+    text = np.full(total + 1, ord(" "), np.uint8)       # the extra byte takes unused digit slots
+    text[start.reshape(rows, cols)[:, -1] + width.reshape(rows, cols)[:, -1]] = ord("\n")
+    text[np.where(negative, start, total)] = ord("-")
+    last_digit = start + negative + digits - 1
+    for d in range(int(digits.max())):
+        whole, digit = np.divmod(whole, 10)
+        text[np.where(d < digits, last_digit - d, total)] = digit + ord("0")
+    if precision:
+        point = start + negative + digits
+        text[point] = ord(".")
+        for d in range(precision):
+            fraction, digit = np.divmod(fraction, 10)
+            text[point + precision - d] = digit + ord("0")
+    return text[:total].tobytes().decode("ascii").split("\n")[:-1]
 
 
 def _join(*parts):

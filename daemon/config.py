@@ -1,0 +1,212 @@
+"""Daemon settings, declared as data.
+
+Each daemon has one table of :class:`Setting` rows (name, type, default, validation,
+help).  Values are layered, each layer overriding the one before::
+
+    defaults  <  TOML file (--config FILE)  <  environment (SURFPATCH_<NAME>)  <  command line
+
+A TOML file holds a flat table of the same names (``transform = "dct"``); the
+environment spells them in upper case with dashes as underscores
+(``SURFPATCH_METRICS_PORT=9101``); list settings take comma-separated values there.
+Unknown names in a file are an error, so a typo is never silently ignored.
+"""
+
+import os
+import tomllib
+from dataclasses import dataclass
+
+from surfpatch.codec.errors import SurfpatchError
+
+__all__ = ["Setting", "ConfigError", "ENCODER_SETTINGS", "RECEIVER_SETTINGS", "resolve", "add_arguments",
+           "format_config"]
+
+
+class ConfigError(SurfpatchError):
+    """A bad setting: names the setting, the layer it came from and the problem."""
+
+
+def _choice(*options):
+    def check(value):
+        if value not in options:
+            raise ValueError(f"must be one of {', '.join(options)}")
+    return check
+
+
+def _between(low, high):
+    def check(value):
+        if not low <= value <= high:
+            raise ValueError(f"must be {low}..{high}")
+    return check
+
+
+def _endpoints(value):
+    for endpoint in value:
+        if "://" not in endpoint:
+            raise ValueError(f"{endpoint!r} is not a ZeroMQ endpoint (tcp://HOST:PORT, ipc://PATH)")
+
+
+def _endpoint(value):
+    if value is not None:
+        _endpoints([value])
+
+
+@dataclass(frozen=True)
+class Setting:
+    name: str
+    type: type
+    default: object
+    help: str
+    check: object = None
+    metavar: str = None
+    reloadable: bool = False     # takes effect on SIGHUP
+
+    @property
+    def env(self):
+        return "SURFPATCH_" + self.name.upper().replace("-", "_")
+
+    def convert(self, value, layer):
+        try:
+            if self.type is list:
+                if isinstance(value, str):
+                    value = [v.strip() for v in value.split(",") if v.strip()]
+                if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                    raise ValueError("must be a list of strings")
+            elif self.type is bool:
+                if isinstance(value, str):
+                    lowered = value.lower()
+                    if lowered not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+                        raise ValueError("must be true or false")
+                    value = lowered in ("1", "true", "yes", "on")
+                elif not isinstance(value, bool):
+                    raise ValueError("must be true or false")
+            elif value is not None:
+                if self.type in (int, float) and isinstance(value, bool):
+                    raise ValueError(f"must be a {self.type.__name__}")
+                value = self.type(value)
+            if self.check is not None and value is not None:
+                self.check(value)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{self.name} (from {layer}): {exc}") from None
+        return value
+
+
+_COMMON = [
+    Setting("config", str, None, "TOML file of settings (flat table of these names)", metavar="FILE"),
+    Setting("metrics-port", int, 0, "serve Prometheus metrics on 127.0.0.1:PORT (0: off)", _between(0, 65535),
+            metavar="PORT"),
+    Setting("metrics-host", str, "127.0.0.1", "address the metrics endpoint binds"),
+    Setting("log-format", str, "plain", "log lines as plain text or JSON lines", _choice("plain", "json")),
+    Setting("log-level", str, "info", "log level", _choice("debug", "info", "warning", "error")),
+    Setting("linger-ms", int, 1000, "how long close() may wait to flush messages (bounded shutdown)",
+            _between(0, 60000), metavar="MS"),
+    Setting("drain-s", float, 3.0, "on SIGTERM, how long to wait for in-flight work", _between(0, 60), metavar="S"),
+]
+
+ENCODER_SETTINGS = [
+    Setting("ingest", list, [], "endpoint(s) of scanners to connect to (repeat, or comma-separated)", _endpoints,
+            metavar="ENDPOINT"),
+    Setting("ingest-mode", str, "sub", "sub: subscribe to a publishing scanner (drops are counted); "
+            "pull: lossless back-pressure from a pushing scanner", _choice("sub", "pull")),
+    Setting("publish", str, None, "endpoint to bind for records (PUB)", _endpoint, metavar="ENDPOINT"),
+    Setting("profile", str, "paper", "codec profile", _choice("paper"), reloadable=True),
+    Setting("transform", str, "dct", "row transform", _choice("dft", "dct", "dwt"), reloadable=True),
+    Setting("q", int, 50, "quality, percentage of coefficients kept", _between(1, 100), reloadable=True),
+    Setting("precision", int, None, "decimal places (default: per transform)", _between(0, 12), reloadable=True),
+    Setting("workers", int, 2, "encoder worker processes", _between(1, 64), metavar="N"),
+    Setting("max-inflight", int, 8, "frames in the workers at once; beyond it SUB ingest drops (counted) "
+            "and PULL ingest pushes back", _between(1, 10000), metavar="N"),
+    Setting("wait-subscribers", int, 0, "start ingesting only when N receivers have subscribed", _between(0, 1000),
+            metavar="N"),
+    *_COMMON,
+]
+
+RECEIVER_SETTINGS = [
+    Setting("connect", list, [], "encoder endpoint(s) to subscribe to", _endpoints, metavar="ENDPOINT"),
+    Setting("out", str, None, "folder for frames.jsonl and per-frame files", metavar="DIR"),
+    Setting("save", list, [], "per-frame files to write into --out: any of npy, png, ply, obj", None,
+            metavar="EXT"),
+    Setting("keep-last", int, 0, "keep only the files of the last N frames per sensor (0: keep all)",
+            _between(0, 10 ** 9), metavar="N"),
+    Setting("densify", int, 0, "new rows between adjacent planes", _between(0, 64), metavar="M", reloadable=True),
+    Setting("method", str, "laplace", "densification method", _choice("laplace", "cubic"), reloadable=True),
+    Setting("publish", str, None, "endpoint to bind for reconstructed grids (PUB, frame.<sensor>)", _endpoint,
+            metavar="ENDPOINT"),
+    Setting("wait-subscribers", int, 0, "with --publish: start receiving only when N consumers have subscribed",
+            _between(0, 1000), metavar="N"),
+    *_COMMON,
+]
+
+
+def add_arguments(parser, table):
+    """argparse options for every setting of ``table``; unset options stay None."""
+    for setting in table:
+        flag = f"--{setting.name}"
+        kwargs = {"dest": setting.name.replace("-", "_"), "default": None, "metavar": setting.metavar,
+                  "help": f"{setting.help} (default: {format_value(setting.default)}; env {setting.env})"}
+        if setting.type is list:
+            parser.add_argument(flag, action="append", **kwargs)
+        elif setting.type is bool:
+            kwargs.pop("metavar")
+            parser.add_argument(flag, action="store_true", **kwargs)
+        else:
+            parser.add_argument(flag, **kwargs)
+
+
+def format_value(value):
+    if isinstance(value, list):
+        return ",".join(value) if value else "none"
+    return "none" if value is None else str(value)
+
+
+def resolve(table, cli=None, environ=None):
+    """Settings as a dict: defaults < TOML file < environment < command line."""
+    cli = cli or {}
+    environ = os.environ if environ is None else environ
+    by_name = {s.name: s for s in table}
+    values = {s.name: s.default for s in table}
+    config_path = cli.get("config") or environ.get("SURFPATCH_CONFIG")
+    if config_path:
+        try:
+            with open(config_path, "rb") as f:
+                data = tomllib.load(f)
+        except OSError as exc:
+            raise ConfigError(f"config {config_path}: {exc.strerror or exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config {config_path}: not valid TOML ({exc})") from None
+        for name, value in data.items():
+            if name not in by_name or name == "config":
+                raise ConfigError(f"config {config_path}: unknown setting {name!r}")
+            values[name] = by_name[name].convert(value, config_path)
+    for setting in table:
+        if setting.env in environ and setting.name != "config":
+            values[setting.name] = setting.convert(environ[setting.env], setting.env)
+    for name, value in cli.items():
+        if value is not None and name in by_name:
+            if by_name[name].type is list:
+                value = [v.strip() for item in value for v in item.split(",") if v.strip()]
+            values[name] = by_name[name].convert(value, f"--{name}")
+    values["config"] = config_path
+    return values
+
+
+def format_config(table, values):
+    """The resolved settings as TOML (what --print-config shows)."""
+    lines = []
+    for setting in table:
+        value = values[setting.name]
+        if setting.name == "config" or value is None:
+            lines.append(f"# {setting.name} = (unset)  # {setting.help}")
+        elif isinstance(value, list):
+            lines.append(f"{setting.name} = [{', '.join(repr(v).replace(chr(39), chr(34)) for v in value)}]")
+        elif isinstance(value, str):
+            lines.append(f'{setting.name} = "{value}"')
+        elif isinstance(value, bool):
+            lines.append(f"{setting.name} = {str(value).lower()}")
+        else:
+            lines.append(f"{setting.name} = {value}")
+    return "\n".join(lines) + "\n"
+
+
+def cli_values(args, table):
+    """The command-line layer from parsed argparse args."""
+    return {s.name: getattr(args, s.name.replace("-", "_"), None) for s in table}

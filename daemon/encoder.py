@@ -1,0 +1,375 @@
+"""The streaming encoder daemon: depth frames in, ASCII records out.
+
+::
+
+    scanner(s) --SUB/PULL--> [main loop] --PUSH--> worker 1..N --PUSH--> [main loop] --XPUB--> receivers
+                              validate,                encode            reorder,
+                              count, dispatch                            publish in order
+
+The main process owns every external socket.  It validates each frame's header (no
+array is built there), counts it, and hands it with the current codec config to a pool
+of worker processes over ZeroMQ PUSH/PULL (so the same design spreads over machines by
+pointing workers at another host).  Results come back tagged with their dispatch
+number and leave in dispatch order, hence in sequence order per sensor.
+
+Every frame that enters is accounted for: it becomes a record, or is counted (and
+logged) under an error reason (the wire's reasons, ``nan_flood`` for a frame with no
+valid sample, ``encode_failed``), or, with SUB ingest while ``max-inflight`` frames are
+already in the workers, under the drop reason ``behind``.  With PULL ingest the loop
+stops reading instead, and the scanner sees back-pressure.
+
+:func:`encode_frame` is the pure step (frame message in, record message out); the
+workers and the tests call it directly.
+"""
+
+import multiprocessing
+import struct
+import time
+from collections import Counter
+
+import msgpack
+import numpy as np
+
+from surfpatch.codec import Grid, SurfpatchError, get_codec
+
+from .lifecycle import Signals, Watchdog, sd_notify, setup_logging
+from .wire import WireError, frame_array, pack_record, unpack
+
+__all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
+
+MAX_MESSAGE_BYTES = 256 * 2 ** 20     # ZeroMQ drops a peer that sends more (MAXMSGSIZE)
+_ID = struct.Struct("<Q")
+
+
+def codec_config(settings):
+    """The codec config the settings describe (what travels in every record header)."""
+    config = {"id": "surfpatch.paper.v1", "transform": settings["transform"], "q": settings["q"],
+              "precision": settings["precision"]}
+    return get_codec(config).get_config()         # validated, precision filled in
+
+
+def frame_grid(message):
+    """The Grid of a validated frame message: invalid = 0 (uint16) or NaN (float)."""
+    z = frame_array(message).astype(np.float64)
+    if message.header["dtype"] == "<u2":
+        z[z == 0] = np.nan
+    pitch = message.header.get("pitch_mm", (1.0, 1.0))
+    if not all(np.isfinite(pitch)) or min(pitch) <= 0:
+        raise WireError("bad_header", f"pitch_mm must be positive, got {pitch}")
+    return Grid(z, pitch[0], pitch[1])
+
+
+def encode_frame(parts, config):
+    """Encode one frame message; return (record parts, figures).  Raises WireError
+    (reason = the failed check) or SurfpatchError."""
+    message = unpack(parts)
+    if message.kind != "frame":
+        raise WireError("bad_topic", "the encoder takes frame messages")
+    grid = frame_grid(message)
+    if not grid.valid.any():
+        raise WireError("nan_flood", "frame has no valid sample")
+    started = time.perf_counter()
+    record = get_codec(config).encode(grid)
+    encode_ms = 1e3 * (time.perf_counter() - started)
+    header = message.header
+    extra = {k: header[k] for k in ("intrinsics", "pose") if k in header}
+    out = pack_record(record, sensor=message.sensor, seq=message.seq, capture_ns=message.capture_ns,
+                      shape=header["shape"], codec=config, encode_ms=round(encode_ms, 3),
+                      frame_bytes=len(message.payload), **extra)
+    return out, {"encode_ms": encode_ms, "record_bytes": len(record), "frame_bytes": len(message.payload)}
+
+
+def worker_main(task_endpoint, result_endpoint):
+    """A worker process: PULL tasks, encode, PUSH results, until told to stop."""
+    import signal
+
+    import zmq
+    signal.signal(signal.SIGINT, signal.SIG_IGN)     # the main process decides when we stop
+    context = zmq.Context()
+    tasks = context.socket(zmq.PULL)
+    tasks.connect(task_endpoint)
+    results = context.socket(zmq.PUSH)
+    results.setsockopt(zmq.LINGER, 2000)
+    results.connect(result_endpoint)
+    while True:
+        task = tasks.recv_multipart()
+        if task[0] == b"stop":
+            break
+        task_id, config = task[0], msgpack.unpackb(task[1])
+        try:
+            record_parts, figures = encode_frame(task[2:], config)
+            results.send_multipart([task_id, b"ok", msgpack.packb(figures)] + record_parts)
+        except WireError as exc:
+            results.send_multipart([task_id, b"error", exc.reason.encode(), str(exc).encode()[:500]])
+        except (SurfpatchError, ValueError, MemoryError) as exc:
+            results.send_multipart([task_id, b"error", b"encode_failed", str(exc).encode()[:500]])
+    tasks.close(linger=0)
+    results.close()
+    context.term()
+
+
+class _Metrics:
+    """Prometheus metrics in a registry of this daemon's own."""
+
+    def __init__(self):
+        from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.frames_in = Counter("surfpatch_encoder_frames_in", "frames received", registry=r)
+        self.bytes_in = Counter("surfpatch_encoder_bytes_in", "bytes of frames received", registry=r)
+        self.records_out = Counter("surfpatch_encoder_records_out", "records published", registry=r)
+        self.bytes_out = Counter("surfpatch_encoder_bytes_out", "bytes of records published", registry=r)
+        self.errors = Counter("surfpatch_encoder_errors", "frames rejected, by reason", ["reason"], registry=r)
+        self.drops = Counter("surfpatch_encoder_drops", "frames dropped, by reason", ["reason"], registry=r)
+        self.gaps = Counter("surfpatch_encoder_sequence_gaps", "frames missing in a sensor's sequence", registry=r)
+        self.ratio = Gauge("surfpatch_encoder_compression_ratio", "raw frame bytes / record bytes, last record",
+                           registry=r)
+        self.inflight = Gauge("surfpatch_encoder_inflight", "frames in the workers", registry=r)
+        self.latency = Histogram("surfpatch_encoder_encode_seconds", "encode time per frame in a worker",
+                                 buckets=(0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0),
+                                 registry=r)
+
+
+class Encoder:
+    """The encoder daemon.  ``settings`` is a resolved dict (:mod:`.config`)."""
+
+    def __init__(self, settings, reload_settings=None, emit=print):
+        self.settings = settings
+        self._reload_settings = reload_settings
+        self.emit = emit                         # machine-readable events (JSON lines on stdout)
+        self.log = setup_logging("surfpatch.encoder", settings["log-format"], settings["log-level"])
+        self.config = codec_config(settings)
+        self.metrics = _Metrics()
+        self.counts = Counter()                  # plain mirror of the metrics, for the summary
+        self.last_seq = {}
+
+    # ------------------------------------------------------------------ set-up
+    def _open(self):
+        import zmq
+        self.zmq = zmq
+        self.context = zmq.Context()
+        try:
+            self._open_sockets()
+        except (zmq.ZMQError, SurfpatchError) as exc:
+            self.context.destroy(linger=0)
+            if isinstance(exc, SurfpatchError):
+                raise
+            raise SurfpatchError(f"{self.log.name.split('.')[-1]}: cannot open its sockets: {exc}") from None
+
+    def _open_sockets(self):
+        import zmq
+        s = self.settings
+        if not s["ingest"]:
+            raise SurfpatchError("encoder: no --ingest endpoint")
+        if not s["publish"]:
+            raise SurfpatchError("encoder: no --publish endpoint")
+        linger = s["linger-ms"]
+        self.publisher = self.context.socket(zmq.XPUB)
+        self.publisher.setsockopt(zmq.LINGER, linger)
+        self.publisher.setsockopt(zmq.SNDHWM, 1000)
+        self.publisher.bind(s["publish"])
+        self.ingest = []
+        for endpoint in s["ingest"]:
+            sock = self.context.socket(zmq.SUB if s["ingest-mode"] == "sub" else zmq.PULL)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+            sock.setsockopt(zmq.RCVHWM, 100)       # bounded memory: at most 100 queued frames per peer
+            if s["ingest-mode"] == "sub":
+                sock.setsockopt(zmq.SUBSCRIBE, b"")    # every topic: bad topics are counted, not ignored
+            sock.connect(endpoint)
+            self.ingest.append(sock)
+        # Workers: PUSH tasks to them, PULL results back, over loopback TCP.
+        self.tasks = self.context.socket(zmq.PUSH)
+        self.tasks.setsockopt(zmq.LINGER, 0)
+        task_port = self.tasks.bind_to_random_port("tcp://127.0.0.1")
+        self.results = self.context.socket(zmq.PULL)
+        self.results.setsockopt(zmq.LINGER, 0)
+        result_port = self.results.bind_to_random_port("tcp://127.0.0.1")
+        spawn = multiprocessing.get_context("spawn")
+        self.workers = [spawn.Process(target=worker_main, daemon=True,
+                                      args=(f"tcp://127.0.0.1:{task_port}", f"tcp://127.0.0.1:{result_port}"))
+                        for _ in range(s["workers"])]
+        for worker in self.workers:
+            worker.start()
+        if s["metrics-port"]:
+            from prometheus_client import start_http_server
+            self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"],
+                                                       registry=self.metrics.registry)
+
+    # --------------------------------------------------------------- the loop
+    def _count(self, kind, reason, message=None, **fields):
+        self.counts[f"{kind}:{reason}"] += 1
+        (self.metrics.errors if kind == "error" else self.metrics.drops).labels(reason).inc()
+        if message:
+            self.log.warning(message, extra={"fields": {"reason": reason, **fields}})
+
+    def _accept(self, parts):
+        """Validate one ingested message; dispatch it or count why not."""
+        self.counts["frames_in"] += 1
+        self.metrics.frames_in.inc()
+        self.metrics.bytes_in.inc(sum(len(p) for p in parts))
+        try:
+            message = unpack(parts)
+            if message.kind != "frame":
+                raise WireError("bad_topic", f"not a frame: {message.kind}.{message.sensor}")
+        except WireError as exc:
+            self._count("error", exc.reason, f"rejected frame: {exc}")
+            return
+        last = self.last_seq.get(message.sensor)
+        if last is not None and message.seq > last + 1:
+            self.counts["sequence_gaps"] += message.seq - last - 1
+            self.metrics.gaps.inc(message.seq - last - 1)
+        self.last_seq[message.sensor] = message.seq     # a restarted scanner starts again at 0
+        if len(self.pending) >= self.settings["max-inflight"]:
+            self._count("drop", "behind", "encoder behind: frame dropped", sensor=message.sensor, seq=message.seq)
+            return
+        task_id = self.next_task
+        self.next_task += 1
+        self.pending[task_id] = None
+        self.tasks.send_multipart([_ID.pack(task_id), msgpack.packb(self.config)] + list(parts), copy=False)
+
+    def _collect(self, reply):
+        task_id = _ID.unpack(reply[0])[0]
+        if task_id in self.pending:
+            self.pending[task_id] = reply
+        while self.pending and self.pending.get(self.next_release) is not None:
+            self._release(self.pending.pop(self.next_release))
+            self.next_release += 1
+        self.metrics.inflight.set(len(self.pending))
+
+    def _release(self, reply):
+        if reply[1] == b"ok":
+            figures = msgpack.unpackb(reply[2])
+            record = reply[3:]
+            self.publisher.send_multipart(record, copy=False)
+            self.counts["records_out"] += 1
+            self.metrics.records_out.inc()
+            self.metrics.bytes_out.inc(len(record[3]))
+            self.metrics.latency.observe(figures["encode_ms"] / 1e3)
+            self.metrics.ratio.set(figures["frame_bytes"] / max(1, figures["record_bytes"]))
+            self.counts["record_bytes"] += figures["record_bytes"]
+            self.counts["encode_ms"] += figures["encode_ms"]
+        else:
+            self._count("error", reply[2].decode(), f"frame not encoded: {reply[3].decode(errors='replace')}")
+
+    def _drain_subscriptions(self):
+        while self.publisher.poll(0):
+            event = self.publisher.recv()
+            if event[:1] == b"\x01":
+                self.subscribers += 1
+            elif event[:1] == b"\x00":
+                self.subscribers = max(0, self.subscribers - 1)
+
+    def _reload(self):
+        if self._reload_settings is None:
+            return
+        try:
+            fresh = self._reload_settings()
+            config = codec_config(fresh)
+        except (ValueError, SurfpatchError) as exc:
+            self.log.error(f"reload refused, keeping the running settings: {exc}")
+            return
+        self.config = config
+        self.log.info("reloaded codec settings", extra={"fields": config})
+
+    def _status(self):
+        c = self.counts
+        errors = sum(v for k, v in c.items() if k.startswith("error:"))
+        drops = sum(v for k, v in c.items() if k.startswith("drop:"))
+        sd_notify(f"STATUS=frames in {c['frames_in']}, records out {c['records_out']}, errors {errors}, "
+                  f"dropped {drops}, in flight {len(self.pending)}")
+
+    def summary(self):
+        c = self.counts
+        return {"event": "summary", "frames_in": c["frames_in"], "records_out": c["records_out"],
+                "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},
+                "drops": {k[5:]: v for k, v in c.items() if k.startswith("drop:")},
+                "sequence_gaps": c["sequence_gaps"],
+                "record_bytes_mean": c["record_bytes"] / c["records_out"] if c["records_out"] else None,
+                "encode_ms_mean": c["encode_ms"] / c["records_out"] if c["records_out"] else None}
+
+    def run(self, signals=None):
+        """Serve until SIGTERM/SIGINT; return the exit status."""
+        signals = signals or Signals().install()
+        self._open()
+        zmq = self.zmq
+        self.pending, self.next_task, self.next_release, self.subscribers = {}, 0, 0, 0
+        watchdog = Watchdog()
+        endpoint = self.publisher.getsockopt(zmq.LAST_ENDPOINT).decode()
+        sd_notify("READY=1")
+        self.emit({"event": "ready", "publish": endpoint, "workers": len(self.workers), "codec": self.config})
+        self.log.info("ready", extra={"fields": {"publish": endpoint, "workers": len(self.workers)}})
+        waiting = self.settings["wait-subscribers"] > 0
+        stopping_at = None
+        last_status = 0.0
+        poller = zmq.Poller()
+        poller.register(self.results, zmq.POLLIN)
+        poller.register(self.publisher, zmq.POLLIN)
+        ingest_registered = False
+        started = time.monotonic()
+        try:
+            while True:
+                watchdog.tick()
+                if signals.reload:
+                    signals.reload = False
+                    self._reload()
+                if signals.stop and stopping_at is None:
+                    sd_notify("STOPPING=1")
+                    self.log.info("stopping: draining frames in flight", extra={"fields": {"inflight": len(self.pending)}})
+                    stopping_at = time.monotonic()
+                if stopping_at is not None and (not self.pending
+                                                or time.monotonic() - stopping_at > self.settings["drain-s"]):
+                    break
+                # Ingest only when running, subscribed to, and (PULL) not over the in-flight bound.
+                want_ingest = (stopping_at is None and not waiting and not (
+                    self.settings["ingest-mode"] == "pull" and len(self.pending) >= self.settings["max-inflight"]))
+                if want_ingest != ingest_registered:
+                    for sock in self.ingest:
+                        poller.register(sock, zmq.POLLIN) if want_ingest else poller.unregister(sock)
+                    ingest_registered = want_ingest
+                events = dict(poller.poll(100))
+                if self.publisher in events:
+                    self._drain_subscriptions()
+                    if waiting and self.subscribers >= self.settings["wait-subscribers"]:
+                        waiting = False
+                        self.emit({"event": "ingesting", "subscribers": self.subscribers})
+                while self.results.poll(0):
+                    self._collect(self.results.recv_multipart())
+                for sock in self.ingest:
+                    if sock in events:
+                        for _ in range(50):          # take what is queued, but let results in too
+                            try:
+                                parts = sock.recv_multipart(zmq.NOBLOCK)
+                            except zmq.Again:
+                                break
+                            self._accept(parts)
+                if time.monotonic() - last_status > 5:
+                    self._status()
+                    last_status = time.monotonic()
+        finally:
+            lost = len(self.pending)
+            if lost:
+                self._count("drop", "shutdown", f"{lost} frames still in the workers at shutdown")
+            self._close()
+        summary = self.summary()
+        summary["elapsed_s"] = round(time.monotonic() - started, 3)
+        self.emit(summary)
+        self.log.info("stopped", extra={"fields": {"records_out": self.counts["records_out"]}})
+        return 0
+
+    def _close(self):
+        for _ in self.workers:
+            try:
+                self.tasks.send_multipart([b"stop"], self.zmq.NOBLOCK)
+            except self.zmq.Again:
+                break
+        for worker in self.workers:
+            worker.join(timeout=2)
+            if worker.is_alive():
+                worker.terminate()
+        for sock in self.ingest + [self.tasks, self.results]:
+            sock.close(linger=0)
+        self.publisher.close()                  # LINGER bounds this
+        if getattr(self, "metrics_server", None):
+            self.metrics_server.shutdown()
+        self.context.term()

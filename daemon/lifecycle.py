@@ -1,0 +1,99 @@
+"""What both daemons share: systemd notification, signals, logging, metrics server.
+
+* :func:`sd_notify` speaks the ``NOTIFY_SOCKET`` protocol (a datagram to a unix socket,
+  abstract when the path starts with ``@``).  Outside systemd it does nothing, and it
+  never raises: a daemon must not die because its supervisor went away.
+* :class:`Signals` installs handlers that only set flags (TERM/INT: stop, HUP: reload);
+  the main loop looks at the flags and acts.
+* :class:`Watchdog` sends ``WATCHDOG=1`` from the main loop at half the interval systemd
+  asked for (``WATCHDOG_USEC``), so a stuck loop really gets restarted.
+"""
+
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+import time
+
+__all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging"]
+
+
+def sd_notify(message):
+    """Send ``message`` (e.g. ``"READY=1"``) to systemd; True if it was sent."""
+    address = os.environ.get("NOTIFY_SOCKET")
+    if not address:
+        return False
+    if address.startswith("@"):
+        address = "\0" + address[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+            sock.connect(address)
+            sock.sendall(message.encode("utf-8"))
+        return True
+    except OSError:
+        return False
+
+
+class Signals:
+    """Flags set by SIGTERM / SIGINT (``stop``) and SIGHUP (``reload``)."""
+
+    def __init__(self):
+        self.stop = False
+        self.reload = False
+        self.stop_signal = None
+
+    def install(self):
+        signal.signal(signal.SIGTERM, self._on_stop)
+        signal.signal(signal.SIGINT, self._on_stop)
+        signal.signal(signal.SIGHUP, self._on_reload)
+        return self
+
+    def _on_stop(self, signum, frame):      # handlers only set flags: the loop acts
+        self.stop = True
+        self.stop_signal = signum
+
+    def _on_reload(self, signum, frame):
+        self.reload = True
+
+
+class Watchdog:
+    def __init__(self):
+        usec = os.environ.get("WATCHDOG_USEC")
+        pid = os.environ.get("WATCHDOG_PID")
+        enabled = usec and usec.isdigit() and (not pid or pid == str(os.getpid()))
+        self.interval_s = int(usec) / 2e6 if enabled else None
+        self._last = 0.0
+
+    def tick(self):
+        if self.interval_s is not None and time.monotonic() - self._last >= self.interval_s:
+            sd_notify("WATCHDOG=1")
+            self._last = time.monotonic()
+
+
+class _JsonFormatter(logging.Formatter):
+    def format(self, record):
+        entry = {"ts": round(record.created, 3), "level": record.levelname.lower(), "logger": record.name,
+                 "msg": record.getMessage()}
+        entry.update(getattr(record, "fields", {}))
+        return json.dumps(entry)
+
+
+class _PlainFormatter(logging.Formatter):
+    def format(self, record):
+        fields = " ".join(f"{k}={v}" for k, v in getattr(record, "fields", {}).items())
+        return f"{self.formatTime(record)} {record.levelname.lower()} {record.name}: {record.getMessage()}" + (
+            f" {fields}" if fields else "")
+
+
+def setup_logging(name, log_format="plain", level="info"):
+    """A logger writing to stderr in plain text or JSON lines; ``extra={"fields": {...}}``
+    adds structured fields."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_JsonFormatter() if log_format == "json" else _PlainFormatter())
+    logger = logging.getLogger(name)
+    logger.handlers[:] = [handler]
+    logger.setLevel(level.upper())
+    logger.propagate = False
+    return logger

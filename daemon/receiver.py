@@ -1,0 +1,253 @@
+"""The receiver daemon: records in, reconstructed surfaces out.
+
+::
+
+    encoder(s) --SUB--> decode --> densify (--densify M --method ...) --> sinks
+                                                                      |-> DIR/frames.jsonl (one line per record)
+                                                                      |-> DIR/<sensor>_<seq>.<npy|png|ply|obj>
+                                                                      '-> XPUB frame.<sensor> (float32 grids)
+
+Each record's header carries its codec config, so the receiver needs no out-of-band
+knowledge.  Sequence gaps are detected per sensor (PUB/SUB drops silently under load)
+and counted; a malformed record is logged and counted, and the receiver goes on.
+:func:`reconstruct` is the pure step; the loop around it owns the sockets.
+"""
+
+import json
+import time
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+
+from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid
+
+from .lifecycle import Signals, Watchdog, sd_notify, setup_logging
+from .wire import WireError, pack_frame, unpack
+
+__all__ = ["reconstruct", "Receiver"]
+
+MAX_MESSAGE_BYTES = 256 * 2 ** 20
+
+
+def reconstruct(parts, densify_m=0, method="laplace"):
+    """Decode (and densify) one record message; return (message, grid).
+
+    Raises WireError (reason = the failed check) or SurfpatchError (``bad_record``)."""
+    message = unpack(parts)
+    if message.kind != "record":
+        raise WireError("bad_topic", "the receiver takes record messages")
+    try:
+        codec = get_codec(message.header["codec"])
+    except (TypeError, ValueError) as exc:
+        raise WireError("bad_codec", f"record codec config: {exc}") from None
+    try:
+        text = message.payload.decode("ascii")
+    except UnicodeDecodeError:
+        raise WireError("bad_record", "record payload is not ASCII") from None
+    grid = codec.decode(text, source=f"record {message.sensor}#{message.seq}")
+    if list(grid.shape) != list(message.header["shape"]):
+        raise WireError("bad_record", f"record decodes to {grid.shape}, header says {message.header['shape']}")
+    if densify_m:
+        grid = densify(grid, densify_m, method)
+    return message, grid
+
+
+class Receiver:
+    def __init__(self, settings, reload_settings=None, emit=print):
+        self.settings = settings
+        self._reload_settings = reload_settings
+        self.emit = emit
+        self.log = setup_logging("surfpatch.receiver", settings["log-format"], settings["log-level"])
+        for ext in settings["save"]:
+            if ext not in ("npy", "png", "ply", "obj"):
+                raise SurfpatchError(f"receiver: --save {ext}: choose npy, png, ply or obj")
+        if settings["save"] and not settings["out"]:
+            raise SurfpatchError("receiver: --save needs --out DIR")
+        from prometheus_client import CollectorRegistry, Counter as PCounter, Histogram
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.m_records = PCounter("surfpatch_receiver_records", "records reconstructed", registry=r)
+        self.m_bytes = PCounter("surfpatch_receiver_bytes_in", "bytes of records received", registry=r)
+        self.m_errors = PCounter("surfpatch_receiver_errors", "records rejected, by reason", ["reason"], registry=r)
+        self.m_gaps = PCounter("surfpatch_receiver_sequence_gaps", "records missing per sensor", registry=r)
+        self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
+                                   buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
+        self.counts = Counter()
+        self.last_seq = {}
+        self.saved = {}
+
+    def _open(self):
+        import zmq
+        self.zmq = zmq
+        self.context = zmq.Context()
+        try:
+            self._open_sockets()
+        except (zmq.ZMQError, SurfpatchError) as exc:
+            self.context.destroy(linger=0)
+            if isinstance(exc, SurfpatchError):
+                raise
+            raise SurfpatchError(f"{self.log.name.split('.')[-1]}: cannot open its sockets: {exc}") from None
+
+    def _open_sockets(self):
+        import zmq
+        s = self.settings
+        if not s["connect"]:
+            raise SurfpatchError("receiver: no --connect endpoint")
+        self.sub = self.context.socket(zmq.SUB)
+        self.sub.setsockopt(zmq.LINGER, 0)
+        self.sub.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+        self.sub.setsockopt(zmq.RCVHWM, 1000)
+        self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
+        for endpoint in s["connect"]:
+            self.sub.connect(endpoint)
+        self.pub = None
+        if s["publish"]:
+            self.pub = self.context.socket(zmq.XPUB)
+            self.pub.setsockopt(zmq.LINGER, s["linger-ms"])
+            self.pub.bind(s["publish"])
+        self.jsonl = None
+        if s["out"]:
+            out = Path(s["out"])
+            out.mkdir(parents=True, exist_ok=True)
+            self.jsonl = open(out / "frames.jsonl", "a", buffering=1)
+        if s["metrics-port"]:
+            from prometheus_client import start_http_server
+            self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"], registry=self.registry)
+
+    def _log_line(self, **entry):
+        if self.jsonl is not None:
+            self.jsonl.write(json.dumps(entry) + "\n")
+
+    def _save(self, message, grid):
+        s = self.settings
+        keep = s["keep-last"]
+        paths = []
+        for ext in s["save"]:
+            path = Path(s["out"]) / f"{message.sensor}_{message.seq:08d}.{ext}"
+            save_grid(grid, path)
+            paths.append(path)
+        if keep:
+            history = self.saved.setdefault(message.sensor, deque())
+            history.append(paths)
+            while len(history) > keep:
+                for old in history.popleft():
+                    old.unlink(missing_ok=True)
+
+    def handle(self, parts):
+        """Reconstruct one message and feed the sinks; count what goes wrong."""
+        received_ns = time.time_ns()
+        self.counts["messages_in"] += 1
+        self.m_bytes.inc(sum(len(p) for p in parts))
+        try:
+            message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"])
+        except (WireError, SurfpatchError) as exc:
+            reason = getattr(exc, "reason", "bad_record")
+            self.counts[f"error:{reason}"] += 1
+            self.m_errors.labels(reason).inc()
+            self.log.warning(f"rejected record: {exc}", extra={"fields": {"reason": reason}})
+            self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(parts[-1]) if parts else 0,
+                           received_ns=received_ns)
+            return
+        last = self.last_seq.get(message.sensor)
+        gap = message.seq - last - 1 if last is not None and message.seq > last + 1 else 0
+        if gap:
+            self.counts["sequence_gaps"] += gap
+            self.m_gaps.inc(gap)
+            self.log.warning("sequence gap", extra={"fields": {"sensor": message.sensor, "missing": gap,
+                                                               "after": last}})
+        self.last_seq[message.sensor] = message.seq
+        if self.settings["save"]:
+            self._save(message, grid)
+        if self.pub is not None:
+            self.pub.send_multipart(pack_frame(grid.z_mm.astype(np.float32), sensor=message.sensor, seq=message.seq,
+                                               capture_ns=message.capture_ns, pitch_mm=(grid.k1_mm, grid.k2_mm)),
+                                    copy=False)
+        latency_ms = (time.time_ns() - message.capture_ns) / 1e6
+        self.counts["records"] += 1
+        self.m_records.inc()
+        self.m_latency.observe(latency_ms / 1e3)
+        self._log_line(sensor=message.sensor, seq=message.seq, ok=True, error=None, record_bytes=len(message.payload),
+                       latency_ms=round(latency_ms, 3), shape=list(grid.shape), gap_before=gap)
+
+    def summary(self):
+        c = self.counts
+        return {"event": "summary", "messages_in": c["messages_in"], "records": c["records"],
+                "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},
+                "sequence_gaps": c["sequence_gaps"]}
+
+    def run(self, signals=None):
+        signals = signals or Signals().install()
+        self._open()
+        zmq = self.zmq
+        watchdog = Watchdog()
+        subscribers, waiting = 0, self.settings.get("wait-subscribers", 0) > 0
+        sd_notify("READY=1")
+        ready = {"event": "ready"}
+        if self.pub is not None:
+            ready["publish"] = self.pub.getsockopt(zmq.LAST_ENDPOINT).decode()
+        self.emit(ready)
+        poller = zmq.Poller()
+        poller.register(self.sub, zmq.POLLIN)
+        if self.pub is not None:
+            poller.register(self.pub, zmq.POLLIN)
+        last_status = 0.0
+        stopping_at = None
+        try:
+            while True:
+                watchdog.tick()
+                if signals.reload:
+                    signals.reload = False
+                    self._reload()
+                if signals.stop and stopping_at is None:
+                    sd_notify("STOPPING=1")
+                    stopping_at = time.monotonic()
+                if stopping_at is not None:
+                    # Drain what is already queued, within the drain bound, then stop.
+                    if not self.sub.poll(0) or time.monotonic() - stopping_at > self.settings["drain-s"]:
+                        break
+                events = dict(poller.poll(100))
+                if self.pub is not None and self.pub in events:
+                    while self.pub.poll(0):
+                        event = self.pub.recv()
+                        subscribers += 1 if event[:1] == b"\x01" else -1 if event[:1] == b"\x00" else 0
+                    if waiting and subscribers >= self.settings["wait-subscribers"]:
+                        waiting = False
+                        self.emit({"event": "publishing", "subscribers": subscribers})
+                if self.sub in events and not waiting:
+                    for _ in range(50):
+                        try:
+                            parts = self.sub.recv_multipart(zmq.NOBLOCK)
+                        except zmq.Again:
+                            break
+                        self.handle(parts)
+                if time.monotonic() - last_status > 5:
+                    sd_notify(f"STATUS=records {self.counts['records']}, gaps {self.counts['sequence_gaps']}, "
+                              f"errors {sum(v for k, v in self.counts.items() if k.startswith('error:'))}")
+                    last_status = time.monotonic()
+        finally:
+            self._close()
+        self.emit(self.summary())
+        return 0
+
+    def _reload(self):
+        if self._reload_settings is None:
+            return
+        try:
+            fresh = self._reload_settings()
+        except ValueError as exc:
+            self.log.error(f"reload refused, keeping the running settings: {exc}")
+            return
+        for key in ("densify", "method"):
+            self.settings[key] = fresh[key]
+        self.log.info("reloaded", extra={"fields": {"densify": fresh["densify"], "method": fresh["method"]}})
+
+    def _close(self):
+        self.sub.close(linger=0)
+        if self.pub is not None:
+            self.pub.close()
+        if self.jsonl is not None:
+            self.jsonl.close()
+        if getattr(self, "metrics_server", None):
+            self.metrics_server.shutdown()
+        self.context.term()
