@@ -125,6 +125,8 @@ RECEIVER_SETTINGS = [
     Setting("out", str, None, "folder for frames.jsonl and per-frame files", metavar="DIR"),
     Setting("save", list, [], "per-frame files to write into --out: any of npy, png, ply, obj", None,
             metavar="EXT"),
+    Setting("save-last", bool, False, "at shutdown, write each sensor's last reconstruction into --out "
+            "(as every --save type, or ply)"),
     Setting("keep-last", int, 0, "keep only the files of the last N frames per sensor (0: keep all)",
             _between(0, 10 ** 9), metavar="N"),
     Setting("densify", int, 0, "new rows between adjacent planes", _between(0, 64), metavar="M", reloadable=True),

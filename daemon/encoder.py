@@ -91,6 +91,7 @@ def worker_main(task_endpoint, result_endpoint):
     results = context.socket(zmq.PUSH)
     results.setsockopt(zmq.LINGER, 2000)
     results.connect(result_endpoint)
+    results.send_multipart([b"hello"])               # imports done: ready for work
     while True:
         task = tasks.recv_multipart()
         if task[0] == b"stop":
@@ -191,6 +192,17 @@ class Encoder:
                         for _ in range(s["workers"])]
         for worker in self.workers:
             worker.start()
+        # READY only when every worker has imported the codec and said hello: frames that
+        # arrive earlier would wait in the pool's queue and be counted as "behind".
+        waiting_for = len(self.workers)
+        deadline = time.monotonic() + 60
+        while waiting_for and time.monotonic() < deadline:
+            if self.results.poll(200) and self.results.recv_multipart() == [b"hello"]:
+                waiting_for -= 1
+            if any(w.exitcode is not None for w in self.workers):
+                raise SurfpatchError("encoder: a worker process died while starting")
+        if waiting_for:
+            raise SurfpatchError("encoder: workers did not start within 60 s")
         if s["metrics-port"]:
             from prometheus_client import start_http_server
             self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"],

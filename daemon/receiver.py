@@ -62,8 +62,8 @@ class Receiver:
         for ext in settings["save"]:
             if ext not in ("npy", "png", "ply", "obj"):
                 raise SurfpatchError(f"receiver: --save {ext}: choose npy, png, ply or obj")
-        if settings["save"] and not settings["out"]:
-            raise SurfpatchError("receiver: --save needs --out DIR")
+        if (settings["save"] or settings["save-last"]) and not settings["out"]:
+            raise SurfpatchError("receiver: --save and --save-last need --out DIR")
         from prometheus_client import CollectorRegistry, Counter as PCounter, Histogram
         self.registry = CollectorRegistry()
         r = self.registry
@@ -76,6 +76,7 @@ class Receiver:
         self.counts = Counter()
         self.last_seq = {}
         self.saved = {}
+        self.last_grid = {}
 
     def _open(self):
         import zmq
@@ -119,11 +120,11 @@ class Receiver:
         if self.jsonl is not None:
             self.jsonl.write(json.dumps(entry) + "\n")
 
-    def _save(self, message, grid):
+    def _save(self, message, grid, types=None):
         s = self.settings
         keep = s["keep-last"]
         paths = []
-        for ext in s["save"]:
+        for ext in types or s["save"]:
             path = Path(s["out"]) / f"{message.sensor}_{message.seq:08d}.{ext}"
             save_grid(grid, path)
             paths.append(path)
@@ -157,6 +158,8 @@ class Receiver:
             self.log.warning("sequence gap", extra={"fields": {"sensor": message.sensor, "missing": gap,
                                                                "after": last}})
         self.last_seq[message.sensor] = message.seq
+        if self.settings["save-last"]:
+            self.last_grid[message.sensor] = (message, grid)
         if self.settings["save"]:
             self._save(message, grid)
         if self.pub is not None:
@@ -226,6 +229,8 @@ class Receiver:
                               f"errors {sum(v for k, v in self.counts.items() if k.startswith('error:'))}")
                     last_status = time.monotonic()
         finally:
+            for message, grid in self.last_grid.values():
+                self._save(message, grid, self.settings["save"] or ["ply"])
             self._close()
         self.emit(self.summary())
         return 0

@@ -11,12 +11,12 @@ built, not when this package is imported.
 """
 
 from .cameras import POSES, OrthoCamera, PinholeCamera
-from .output import frame_pitch_mm, open_publisher, publish_frames, write_frame
+from .output import frame_pitch_mm, publish_frames, write_frame
 from .sensors import SENSORS
 from .stats import frame_stats
 
 __all__ = ["build_simulator", "OrthoCamera", "PinholeCamera", "POSES", "SENSORS", "frame_stats",
-           "frame_pitch_mm", "write_frame", "open_publisher", "publish_frames"]
+           "frame_pitch_mm", "write_frame", "publish_frames"]
 
 
 def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light", *, size=(640, 480),

@@ -140,7 +140,83 @@ def build_parser():
     evaluate.set_defaults(func=cmd_eval)
     _add_simulate_parser(commands)
     _add_daemon_parsers(commands)
+    _add_demo_parsers(commands)
     return parser
+
+
+def _add_demo_parsers(commands):
+    demo = commands.add_parser(
+        "demo", help="simulator -> encoder -> receiver on loopback, with a measured summary",
+        description="Render frames with the simulator, start the encoder and receiver daemons on "
+                    "tcp://127.0.0.1, stream the frames at --fps, compare every reconstruction with the "
+                    "simulator's ground truth, shut everything down with SIGTERM and print a summary. The last "
+                    "reconstructed mesh, frames.jsonl and the daemons' logs stay in --out.")
+    demo.add_argument("--frames", type=_int_in(1, 100000, "--frames"), default=150, metavar="N",
+                      help="frames to stream (default 150)")
+    demo.add_argument("--fps", type=_positive_float("--fps"), default=30.0, metavar="F", help="rate (default 30)")
+    demo.add_argument("--scene", default="tabletop", metavar="{face,tabletop,terrain,FILE}",
+                      help="simulator scene (default tabletop)")
+    demo.add_argument("--camera", choices=("ortho", "pinhole"), default="pinhole")
+    demo.add_argument("--sensor", choices=("ideal", "tof", "structured-light"), default="structured-light")
+    demo.add_argument("--size", type=_size, default=(640, 480), metavar="WxH")
+    demo.add_argument("--pose", choices=("fixed", "orbit", "scan", "rotate"), default="fixed")
+    demo.add_argument("--transform", choices=("dft", "dct", "dwt"), default="dct")
+    demo.add_argument("--q", type=_int_in(1, 100, "Q"), default=20, help="quality (default 20)")
+    demo.add_argument("--workers", type=_int_in(1, 64, "--workers"), default=2, help="encoder workers (default 2)")
+    _add_densify_options(demo)
+    demo.add_argument("--seed", type=_int_in(0, 2 ** 63 - 1, "--seed"), default=0)
+    demo.add_argument("--out", default="demo-output", metavar="DIR", help="output folder (default demo-output)")
+    demo.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    demo.set_defaults(func=cmd_demo)
+
+    replay = commands.add_parser(
+        "replay", help="publish recorded depth frames (PNG/TIFF/npz) to encoders",
+        description="Bind ENDPOINT (XPUB), wait until a subscriber is present, publish FILES in order as "
+                    "frame.<sensor> messages at --fps, and exit when all are sent.")
+    replay.add_argument("files", nargs="+", metavar="FILES")
+    replay.add_argument("--endpoint", required=True, metavar="E", help="endpoint to bind, e.g. tcp://127.0.0.1:5555")
+    replay.add_argument("--fps", type=_positive_float("--fps"), default=30.0, metavar="F")
+    replay.add_argument("--sensor", default="replay", metavar="NAME", help="sensor id (default replay)")
+    replay.add_argument("--wait", type=_positive_float("--wait"), default=30.0, metavar="S",
+                        help="seconds to wait for a subscriber (default 30)")
+    replay.set_defaults(func=cmd_replay)
+
+
+def cmd_demo(args):
+    from surfpatch.daemon.demo import run_demo
+    summary = run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
+                       size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
+                       densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        width = max(map(len, summary))
+        for key, value in summary.items():
+            print(f"{key:<{width}}  {value}")
+    return 0 if summary["frames_dropped"] == 0 and summary["errors"] == 0 else 1
+
+
+def cmd_replay(args):
+    import zmq
+
+    from surfpatch.codec import InputError, load_grid
+    from surfpatch.daemon.replay import open_publisher, publish_stream, replay_frames
+    for path in args.files:                      # every file must load before anything is sent
+        load_grid(path)
+    context = zmq.Context()
+    try:
+        socket = open_publisher(context, args.endpoint)
+        print(f"publishing on {socket.last_endpoint.decode()}, waiting for a subscriber", file=sys.stderr)
+        summary = publish_stream(socket, replay_frames(args.files), args.fps, args.sensor, args.wait,
+                                 len(args.files))
+    except zmq.ZMQError as exc:
+        raise InputError(f"{args.endpoint}: {exc}") from None
+    except TimeoutError as exc:
+        raise InputError(str(exc)) from None
+    finally:
+        context.term()
+    print(json.dumps(summary))
+    return 0
 
 
 def _add_daemon_parsers(commands):
@@ -240,7 +316,8 @@ def _add_simulate_parser(commands):
 
 def cmd_simulate(args):
     from surfpatch.codec import InputError
-    from surfpatch.simulators import build_simulator, frame_stats, open_publisher, publish_frames, write_frame
+    from surfpatch.daemon.replay import open_publisher
+    from surfpatch.simulators import build_simulator, frame_stats, publish_frames, write_frame
     if not (args.out or args.publish or args.describe):
         raise UsageError("simulate: give --out DIR, --publish ENDPOINT or --describe")
     if args.compare and not args.describe:

@@ -9,7 +9,8 @@ import pytest
 pytest.importorskip("open3d")
 
 from surfpatch.codec import load_grid
-from surfpatch.simulators import build_simulator, frame_stats, open_publisher, publish_frames, write_frame
+from surfpatch.daemon.replay import open_publisher
+from surfpatch.simulators import build_simulator, frame_stats, publish_frames, write_frame
 from surfpatch.simulators.cameras import OrthoCamera, PinholeCamera
 from surfpatch.simulators.render import Simulator
 from surfpatch.simulators.scenes import Scene, make_scene

@@ -1,0 +1,79 @@
+"""Paced publishing of depth frames, and `surfpatch replay` of recorded ones.
+
+:func:`publish_stream` is the one paced publisher (the simulator's live mode uses it
+too).  It publishes on a bound XPUB socket and first waits until a subscriber has
+subscribed, which XPUB reports, so no frame is lost to ZeroMQ's slow-joiner effect.
+Frame i is due at start + i / fps on the monotonic clock: a late frame does not push
+the later ones back, so the rate does not drift; frames sent more than half a period
+after their slot are counted as late.
+"""
+
+import sys
+import time
+
+import numpy as np
+
+from .wire import pack_frame
+
+__all__ = ["open_publisher", "publish_stream", "replay_frames"]
+
+
+def open_publisher(context, endpoint):
+    """An XPUB socket bound to ``endpoint`` (``tcp://127.0.0.1:*`` picks a free port;
+    the socket's ``last_endpoint`` says which)."""
+    import zmq
+    socket = context.socket(zmq.XPUB)
+    socket.setsockopt(zmq.LINGER, 2000)          # bounded: close never hangs
+    socket.setsockopt(zmq.SNDHWM, 1000)
+    try:
+        socket.bind(endpoint)
+    except zmq.ZMQError:
+        socket.close(linger=0)
+        raise
+    return socket
+
+
+def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=None, progress=True):
+    """Publish ``frames``, an iterable of (depth array, header fields), at ``fps`` on a
+    bound XPUB ``socket`` (closed at the end); return a summary dict."""
+    import zmq
+    try:
+        if socket.poll(int(wait_s * 1000), zmq.POLLIN) == 0:
+            raise TimeoutError(f"{socket.last_endpoint.decode()}: no subscriber within {wait_s:g} s")
+        socket.recv()                             # the subscription message
+        period_s = 1.0 / fps
+        start = time.monotonic()
+        sent, late, worst_late_ms = 0, 0, 0.0
+        for index, (depth, fields) in enumerate(frames):
+            due = start + index * period_s
+            now = time.monotonic()
+            if now < due:
+                time.sleep(due - now)
+            elif now - due > period_s / 2:        # more than half a frame behind its slot
+                late += 1
+                worst_late_ms = max(worst_late_ms, 1e3 * (now - due))
+            socket.send_multipart(pack_frame(depth, sensor=sensor_id, seq=index, capture_ns=time.time_ns(),
+                                             **fields), copy=False)
+            sent += 1
+            if progress and total and (sent % max(1, total // 10) == 0 or sent == total):
+                print(f"sent {sent}/{total} frames", file=sys.stderr)
+        elapsed = time.monotonic() - start
+    finally:
+        socket.close()
+    return {"frames_sent": sent, "frames_late": late, "worst_late_ms": round(worst_late_ms, 1),
+            "elapsed_s": round(elapsed, 3), "achieved_fps": round(sent / elapsed, 2) if elapsed > 0 else None}
+
+
+def replay_frames(paths):
+    """(depth, header fields) of recorded frames: uint16 mm where the values allow,
+    float32 otherwise; the pitch from the file or its sidecar."""
+    from surfpatch.codec import load_grid
+    for path in paths:
+        grid = load_grid(path)
+        z = grid.z_mm
+        valid = ~np.isnan(z)
+        if np.all(np.abs(z[valid] - np.rint(z[valid])) < 1e-9) and np.all((z[valid] >= 1) & (z[valid] <= 65535)):
+            depth = np.where(valid, z, 0).astype(np.uint16)
+        else:
+            depth = z.astype(np.float32)
+        yield depth, {"pitch_mm": (grid.k1_mm, grid.k2_mm)}

@@ -1,0 +1,333 @@
+"""Encoder and receiver daemons: pure steps, real sockets, bad input, lifecycle, config."""
+
+import json
+import os
+import signal
+import socket
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from surfpatch.codec import Grid, PaperCodec, load_grid
+from surfpatch.daemon import config as cfg
+from surfpatch.daemon.demo import _Daemon
+from surfpatch.daemon.encoder import codec_config, encode_frame
+from surfpatch.daemon.lifecycle import sd_notify
+from surfpatch.daemon.receiver import Receiver, reconstruct
+from surfpatch.daemon.wire import SIGNATURE, pack_frame
+
+
+def synthetic_frame(seq, shape=(48, 64)):
+    """A uint16 depth frame in mm with a hole and a depth edge, different per seq."""
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    z = 1200 + 80 * np.sin(cols / 9.0 + seq / 5.0) + 3 * rows
+    z[10:20, 30:40] = 700                   # an object in front
+    z[25:28, 5:15] = 0                      # no return
+    return np.rint(z).astype(np.uint16)
+
+
+def frame_parts(seq, sensor="cam0", **fields):
+    return pack_frame(synthetic_frame(seq), sensor=sensor, seq=seq, capture_ns=time.time_ns(),
+                      pitch_mm=(1.5, 1.5), **fields)
+
+
+def offline(z, transform="dct", q=50):
+    grid = Grid(np.where(z == 0, np.nan, z.astype(float)), 1.5, 1.5)
+    codec = PaperCodec(transform, q)
+    return codec.decode(codec.encode(grid))
+
+
+CONFIG = {"id": "surfpatch.paper.v1", "transform": "dct", "q": 50, "precision": 4}
+
+
+def test_pure_steps_match_the_offline_codec():
+    record_parts, figures = encode_frame(frame_parts(3), CONFIG)
+    assert record_parts[0] == b"record.cam0" and record_parts[1] == SIGNATURE
+    header = msgpack.unpackb(record_parts[2])
+    assert header["seq"] == 3 and header["codec"] == CONFIG and header["shape"] == [48, 64]
+    assert figures["record_bytes"] == len(record_parts[3])
+    message, grid = reconstruct(record_parts)
+    np.testing.assert_array_equal(grid.z_mm, offline(synthetic_frame(3)).z_mm)
+    _, dense = reconstruct(record_parts, densify_m=2)
+    assert dense.shape == (47 * 3 + 1, 64)
+
+
+def test_codec_config_fills_in_the_precision():
+    settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"transform": "dft", "q": 30}, environ={})
+    assert codec_config(settings) == {"id": "surfpatch.paper.v1", "transform": "dft", "q": 30, "precision": 5}
+
+
+# ------------------------------------------------------------------ real sockets
+
+@pytest.fixture
+def pipeline(tmp_path):
+    """A scanner PUB socket, a running encoder and receiver, all on tcp://127.0.0.1."""
+    context = zmq.Context()
+    scanner = context.socket(zmq.XPUB)
+    scanner.setsockopt(zmq.LINGER, 0)
+    scanner.bind("tcp://127.0.0.1:*")
+    scanner_endpoint = scanner.getsockopt(zmq.LAST_ENDPOINT).decode()
+    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*", "--q", "50",
+                       "--workers", "2", "--wait-subscribers", "1", "--max-inflight", "1000"],
+                      tmp_path / "encoder.log")
+    receiver = None
+    try:
+        encoder_endpoint = encoder.wait_for("ready", 60)["publish"]
+        receiver = _Daemon(["receiver", "--connect", encoder_endpoint, "--out", str(tmp_path / "rx"),
+                            "--save", "npy"], tmp_path / "receiver.log")
+        receiver.wait_for("ready", 60)
+        encoder.wait_for("ingesting", 30)
+        assert scanner.poll(10_000)                  # the encoder's subscription
+        scanner.recv()
+        yield scanner, encoder, receiver, tmp_path / "rx"
+    finally:
+        for daemon in (encoder, receiver):
+            if daemon is not None and daemon.process.poll() is None:
+                daemon.process.kill()
+                daemon.process.wait()
+        scanner.close()
+        context.term()
+
+
+def _wait_lines(path, count, timeout_s=60):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.is_file():
+            lines = [json.loads(line) for line in path.read_text().splitlines()]
+            if len(lines) >= count:
+                return lines
+        time.sleep(0.05)
+    raise AssertionError(f"{path}: fewer than {count} lines after {timeout_s} s")
+
+
+def test_frames_flow_through_encoder_and_receiver_in_order(pipeline):
+    scanner, encoder, receiver, out = pipeline
+    for seq in range(20):
+        scanner.send_multipart(frame_parts(seq))
+    lines = _wait_lines(out / "frames.jsonl", 20)
+    assert [line["seq"] for line in lines] == list(range(20)) and all(line["ok"] for line in lines)
+    assert all(line["shape"] == [48, 64] and line["latency_ms"] > 0 for line in lines)
+    for seq in (0, 7, 19):
+        np.testing.assert_array_equal(np.load(out / f"cam0_{seq:08d}.npy"), offline(synthetic_frame(seq)).z_mm)
+    summary = encoder.stop()
+    assert encoder.process.returncode == 0
+    assert summary["frames_in"] == 20 and summary["records_out"] == 20 and not summary["errors"]
+    assert receiver.stop()["records"] == 20 and receiver.process.returncode == 0
+
+
+def _rss_kib(pid):
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+
+
+def _bad_messages():
+    good = frame_parts(0)
+    header = msgpack.unpackb(good[2])
+
+    def with_header(**changes):
+        return [good[0], good[1], msgpack.packb({**header, **changes}), good[3]]
+
+    return [
+        ("bad_parts", [os.urandom(64)]),
+        ("bad_parts", good[:3]),
+        ("bad_signature", [good[0], b"not-ours", good[2], good[3]]),
+        ("bad_version", [good[0], b"surfpatch/9", good[2], good[3]]),
+        ("bad_dtype", with_header(dtype="<i8")),
+        ("size_mismatch", [good[0], good[1], good[2], good[3][:-10]]),
+        ("bad_header", [good[0], good[1], b"\x81\xa1a\xdd\x7f\xff\xff\xff", good[3]]),   # msgpack bomb
+        ("oversize", with_header(shape=[1 << 20, 1 << 20])),
+        ("bad_topic", [b"scan.cam0"] + good[1:]),
+        ("bad_header", [b"record.cam0"] + good[1:]),              # a frame posing as a record
+        ("nan_flood", pack_frame(np.zeros((48, 64), np.uint16), sensor="cam0", seq=0, capture_ns=1)),
+    ]
+
+
+def test_malformed_frames_are_counted_and_good_frames_all_arrive(pipeline):
+    scanner, encoder, receiver, out = pipeline
+    bad = _bad_messages()
+    expected = {}
+    seq = 0
+    for reason, parts in bad:
+        scanner.send_multipart(parts)
+        scanner.send_multipart(frame_parts(seq))
+        expected[reason] = expected.get(reason, 0) + 1
+        seq += 1
+    lines = _wait_lines(out / "frames.jsonl", seq)
+    assert [line["seq"] for line in lines] == list(range(seq))
+    # Memory stays flat under a flood of large hostile frames (1 MiB each, wrong size).
+    time.sleep(0.5)
+    before = _rss_kib(encoder.process.pid)
+    junk = frame_parts(0)[:3] + [os.urandom(1 << 20)]
+    for _ in range(300):
+        scanner.send_multipart(junk)
+    scanner.send_multipart(frame_parts(seq))
+    _wait_lines(out / "frames.jsonl", seq + 1)
+    assert _rss_kib(encoder.process.pid) - before < 40_000        # KiB: 300 MiB went through
+    expected["size_mismatch"] += 300
+    summary = encoder.stop()
+    assert encoder.process.returncode == 0
+    assert summary["errors"] == expected
+    assert summary["records_out"] == seq + 1 and summary["frames_in"] == seq + 1 + len(bad) + 300
+
+
+def test_sigterm_drains_and_tells_systemd(tmp_path):
+    notify_path = tmp_path / "notify.sock"
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    listener.bind(str(notify_path))
+    listener.settimeout(30)
+    context = zmq.Context()
+    scanner = context.socket(zmq.XPUB)
+    scanner.setsockopt(zmq.LINGER, 0)
+    scanner.bind("tcp://127.0.0.1:*")
+    os.environ["NOTIFY_SOCKET"] = str(notify_path)
+    try:
+        encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(),
+                           "--publish", "tcp://127.0.0.1:*", "--workers", "1", "--max-inflight", "100"],
+                          tmp_path / "encoder.log")
+    finally:
+        del os.environ["NOTIFY_SOCKET"]
+    try:
+        assert listener.recv(4096) == b"READY=1"
+        encoder.wait_for("ready", 30)
+        assert scanner.poll(10_000)
+        scanner.recv()
+        for seq in range(10):
+            scanner.send_multipart(frame_parts(seq))
+        time.sleep(0.3)                                   # let the frames reach the encoder
+        started = time.monotonic()
+        summary = encoder.stop(timeout_s=10)
+        assert time.monotonic() - started < 5
+        assert encoder.process.returncode == 0
+        messages = []
+        listener.settimeout(1)
+        try:
+            while True:
+                messages.append(listener.recv(4096))
+        except socket.timeout:
+            pass
+        assert b"STOPPING=1" in messages
+        # Drained: what reached the encoder was encoded, none lost in the workers.
+        assert summary["records_out"] == summary["frames_in"] == 10
+        assert "shutdown" not in summary["drops"]
+    finally:
+        if encoder.process.poll() is None:
+            encoder.process.kill()
+        listener.close()
+        scanner.close()
+        context.term()
+
+
+def test_sighup_reloads_codec_settings(tmp_path):
+    config_file = tmp_path / "encoder.toml"
+    config_file.write_text('transform = "dct"\nq = 20\n')
+    context = zmq.Context()
+    scanner = context.socket(zmq.XPUB)
+    scanner.setsockopt(zmq.LINGER, 0)
+    scanner.bind("tcp://127.0.0.1:*")
+    encoder = _Daemon(["encoder", "--config", str(config_file), "--ingest",
+                       scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish", "tcp://127.0.0.1:*",
+                       "--workers", "1", "--wait-subscribers", "1"], tmp_path / "encoder.log")
+    records = context.socket(zmq.SUB)
+    records.setsockopt(zmq.LINGER, 0)
+    records.setsockopt(zmq.SUBSCRIBE, b"record.")
+    try:
+        records.connect(encoder.wait_for("ready", 60)["publish"])
+        encoder.wait_for("ingesting", 30)
+        assert scanner.poll(10_000)
+        scanner.recv()
+        scanner.send_multipart(frame_parts(0))
+        assert records.poll(20_000)
+        assert msgpack.unpackb(records.recv_multipart()[2])["codec"]["q"] == 20
+        config_file.write_text('transform = "dwt"\nq = 70\n')
+        encoder.process.send_signal(signal.SIGHUP)
+        time.sleep(0.5)
+        scanner.send_multipart(frame_parts(1))
+        assert records.poll(20_000)
+        codec = msgpack.unpackb(records.recv_multipart()[2])["codec"]
+        assert (codec["transform"], codec["q"]) == ("dwt", 70)
+    finally:
+        encoder.stop()
+        records.close()
+        scanner.close()
+        context.term()
+
+
+# ------------------------------------------------------------- receiver alone
+
+def _receiver(tmp_path, **changes):
+    settings = cfg.resolve(cfg.RECEIVER_SETTINGS, {"connect": ["tcp://127.0.0.1:1"], "out": str(tmp_path),
+                                                   **changes}, environ={})
+    receiver = Receiver(settings, emit=lambda event: None)
+    receiver.jsonl = open(tmp_path / "frames.jsonl", "a", buffering=1)
+    receiver.pub = None
+    return receiver
+
+
+def test_receiver_counts_gaps_and_bad_records(tmp_path):
+    receiver = _receiver(tmp_path)
+    for seq in (0, 1, 4, 5, 9):
+        parts, _ = encode_frame(frame_parts(seq), CONFIG)
+        receiver.handle(parts)
+    good, _ = encode_frame(frame_parts(10), CONFIG)
+    receiver.handle(good[:3] + [good[3][:-40]])                   # truncated record
+    receiver.handle(good[:3] + [b"\xff" * 20])                    # not ASCII
+    receiver.handle([b"garbage"])
+    receiver.jsonl.close()
+    assert receiver.counts["records"] == 5 and receiver.counts["sequence_gaps"] == 2 + 3
+    assert receiver.counts["error:bad_record"] == 2 and receiver.counts["error:bad_parts"] == 1
+    lines = [json.loads(line) for line in (tmp_path / "frames.jsonl").read_text().splitlines()]
+    assert [line["gap_before"] for line in lines if line["ok"]] == [0, 0, 2, 0, 3]
+    assert sum(not line["ok"] for line in lines) == 3
+
+
+# ----------------------------------------------------------------------- config
+
+def test_config_precedence(tmp_path):
+    toml = tmp_path / "c.toml"
+    toml.write_text('q = 30\ntransform = "dwt"\nworkers = 3\ningest = ["tcp://file:1"]\n')
+    table = cfg.ENCODER_SETTINGS
+    assert cfg.resolve(table, {}, environ={})["q"] == 50                                   # default
+    layered = cfg.resolve(table, {"config": str(toml)}, environ={"SURFPATCH_Q": "40"})
+    assert (layered["q"], layered["transform"], layered["workers"]) == (40, "dwt", 3)     # env > file > default
+    top = cfg.resolve(table, {"config": str(toml), "q": 10, "ingest": ["tcp://a:1,tcp://b:2"]},
+                      environ={"SURFPATCH_Q": "40", "SURFPATCH_INGEST": "tcp://env:1"})
+    assert top["q"] == 10 and top["ingest"] == ["tcp://a:1", "tcp://b:2"]                 # CLI > env
+    assert cfg.resolve(table, {}, environ={"SURFPATCH_CONFIG": str(toml)})["workers"] == 3
+
+
+@pytest.mark.parametrize("toml, env, fragment", [
+    ("qq = 3\n", {}, "unknown setting 'qq'"),
+    ("q = 300\n", {}, "q (from"),
+    ('transform = "fft"\n', {}, "must be one of dft, dct, dwt"),
+    ("q = [\n", {}, "not valid TOML"),
+    ("", {"SURFPATCH_WORKERS": "many"}, "workers (from SURFPATCH_WORKERS)"),
+    ("", {"SURFPATCH_INGEST": "localhost:5555"}, "not a ZeroMQ endpoint"),
+])
+def test_bad_config_names_the_setting_and_the_layer(tmp_path, toml, env, fragment):
+    (tmp_path / "c.toml").write_text(toml)
+    with pytest.raises(cfg.ConfigError, match=None) as info:
+        cfg.resolve(cfg.ENCODER_SETTINGS, {"config": str(tmp_path / "c.toml")}, environ=env)
+    assert fragment in str(info.value)
+
+
+def test_print_and_check_config_cli(tmp_path):
+    import subprocess
+    import sys
+    env = {**os.environ, "SURFPATCH_Q": "33"}
+    out = subprocess.run([sys.executable, "-m", "surfpatch", "encoder", "--print-config", "--transform", "dwt"],
+                         capture_output=True, text=True, env=env, check=True).stdout
+    assert 'transform = "dwt"' in out and "q = 33" in out
+    bad = subprocess.run([sys.executable, "-m", "surfpatch", "receiver", "--check-config", "--densify", "x"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "densify (from --densify)" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_sd_notify_is_a_no_op_outside_systemd(monkeypatch, tmp_path):
+    monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
+    assert sd_notify("READY=1") is False
+    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "nobody-listens"))
+    assert sd_notify("READY=1") is False          # never raises
