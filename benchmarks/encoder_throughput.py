@@ -13,6 +13,7 @@ machine's two cores are the encoder's, as beside a scanner.
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -69,9 +70,10 @@ def main(argv=None):
     frames = [distinct[i % 30].depth_uint16() for i in range(args.frames)]
     fields = [{"pitch_mm": frame_pitch_mm(distinct[i % 30], sim.camera)} for i in range(args.frames)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    logs = Path(tempfile.mkdtemp(prefix="surfpatch-bench-"))
     rows = []
     for rate in (float(r) for r in args.rates.split(",")):
-        rows.append(run_rate(frames, fields, rate, args.transform, args.q, args.workers, args.out.parent))
+        rows.append(run_rate(frames, fields, rate, args.transform, args.q, args.workers, logs))
         print(json.dumps(rows[-1]), file=sys.stderr)
     clean = [r["rate_fps"] for r in rows if r["records"] == r["frames"] and not r["drops"] and not r["errors"]]
     result = {"transform": args.transform, "q": args.q, "workers": args.workers, "runs": rows,

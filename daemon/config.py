@@ -117,6 +117,8 @@ ENCODER_SETTINGS = [
             "and PULL ingest pushes back", _between(1, 10000), metavar="N"),
     Setting("wait-subscribers", int, 0, "start ingesting only when N receivers have subscribed", _between(0, 1000),
             metavar="N"),
+    Setting("task-timeout-s", float, 10.0, "a frame with no result from the workers by then is counted as "
+            "encode_timeout (a worker died)", _between(0.1, 3600), metavar="S"),
     *_COMMON,
 ]
 

@@ -14,8 +14,10 @@ number and leave in dispatch order, hence in sequence order per sensor.
 
 Every frame that enters is accounted for: it becomes a record, or is counted (and
 logged) under an error reason (the wire's reasons, ``nan_flood`` for a frame with no
-valid sample, ``encode_failed``), or, with SUB ingest while ``max-inflight`` frames are
-already in the workers, under the drop reason ``behind``.  With PULL ingest the loop
+valid sample, ``encode_failed``, ``encode_timeout`` when no result came back within
+``task-timeout-s``, e.g. from a worker that died: it is restarted), or, with SUB ingest while
+``max-inflight`` frames are already in the workers, under the drop reason ``behind``
+(and ``shutdown`` for frames still queued when the daemon stops).  With PULL ingest the loop
 stops reading instead, and the scanner sees back-pressure.
 
 :func:`encode_frame` is the pure step (frame message in, record message out); the
@@ -186,12 +188,8 @@ class Encoder:
         self.results = self.context.socket(zmq.PULL)
         self.results.setsockopt(zmq.LINGER, 0)
         result_port = self.results.bind_to_random_port("tcp://127.0.0.1")
-        spawn = multiprocessing.get_context("spawn")
-        self.workers = [spawn.Process(target=worker_main, daemon=True,
-                                      args=(f"tcp://127.0.0.1:{task_port}", f"tcp://127.0.0.1:{result_port}"))
-                        for _ in range(s["workers"])]
-        for worker in self.workers:
-            worker.start()
+        self._worker_args = (f"tcp://127.0.0.1:{task_port}", f"tcp://127.0.0.1:{result_port}")
+        self.workers = [self._spawn_worker() for _ in range(s["workers"])]
         # READY only when every worker has imported the codec and said hello: frames that
         # arrive earlier would wait in the pool's queue and be counted as "behind".
         waiting_for = len(self.workers)
@@ -207,6 +205,19 @@ class Encoder:
             from prometheus_client import start_http_server
             self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"],
                                                        registry=self.metrics.registry)
+
+    def _spawn_worker(self):
+        worker = multiprocessing.get_context("spawn").Process(target=worker_main, args=self._worker_args,
+                                                               daemon=True)
+        worker.start()
+        return worker
+
+    def _check_workers(self):
+        """Restart a worker that died; its frame in flight will time out and be counted."""
+        for index, worker in enumerate(self.workers):
+            if worker.exitcode is not None:
+                self._count("error", "worker_died", f"worker {worker.pid} exited with {worker.exitcode}; restarting")
+                self.workers[index] = self._spawn_worker()
 
     # --------------------------------------------------------------- the loop
     def _count(self, kind, reason, message=None, **fields):
@@ -238,14 +249,30 @@ class Encoder:
         task_id = self.next_task
         self.next_task += 1
         self.pending[task_id] = None
+        self.dispatched_at[task_id] = time.monotonic()
         self.tasks.send_multipart([_ID.pack(task_id), msgpack.packb(self.config)] + list(parts), copy=False)
 
     def _collect(self, reply):
+        if reply == [b"hello"]:                  # a restarted worker is up
+            return
         task_id = _ID.unpack(reply[0])[0]
         if task_id in self.pending:
             self.pending[task_id] = reply
-        while self.pending and self.pending.get(self.next_release) is not None:
+        self._release_ready()
+
+    def _release_ready(self):
+        """Publish, in dispatch order, every result at the head of the queue; a head that
+        has waited longer than ``task-timeout-s`` is given up as ``encode_timeout``."""
+        now = time.monotonic()
+        timeout_s = self.settings["task-timeout-s"]
+        while self.next_release in self.pending:
+            if self.pending[self.next_release] is None:
+                if now - self.dispatched_at[self.next_release] <= timeout_s:
+                    break
+                self.pending[self.next_release] = [b"", b"error", b"encode_timeout",
+                                                   f"no result within {timeout_s:g} s".encode()]
             self._release(self.pending.pop(self.next_release))
+            del self.dispatched_at[self.next_release]
             self.next_release += 1
         self.metrics.inflight.set(len(self.pending))
 
@@ -305,7 +332,8 @@ class Encoder:
         signals = signals or Signals().install()
         self._open()
         zmq = self.zmq
-        self.pending, self.next_task, self.next_release, self.subscribers = {}, 0, 0, 0
+        self.pending, self.dispatched_at = {}, {}
+        self.next_task, self.next_release, self.subscribers = 0, 0, 0
         watchdog = Watchdog()
         endpoint = self.publisher.getsockopt(zmq.LAST_ENDPOINT).decode()
         sd_notify("READY=1")
@@ -347,6 +375,9 @@ class Encoder:
                         self.emit({"event": "ingesting", "subscribers": self.subscribers})
                 while self.results.poll(0):
                     self._collect(self.results.recv_multipart())
+                self._release_ready()
+                if stopping_at is None:
+                    self._check_workers()
                 for sock in self.ingest:
                     if sock in events:
                         for _ in range(50):          # take what is queued, but let results in too
@@ -360,8 +391,15 @@ class Encoder:
                     last_status = time.monotonic()
         finally:
             lost = len(self.pending)
+            for sock in self.ingest:                  # queued but never read: counted too
+                while sock.poll(0):
+                    sock.recv_multipart()
+                    self.counts["frames_in"] += 1
+                    lost += 1
             if lost:
-                self._count("drop", "shutdown", f"{lost} frames still in the workers at shutdown")
+                self.counts["drop:shutdown"] += lost
+                self.metrics.drops.labels("shutdown").inc(lost)
+                self.log.warning(f"{lost} frames not encoded at shutdown", extra={"fields": {"reason": "shutdown"}})
             self._close()
         summary = self.summary()
         summary["elapsed_s"] = round(time.monotonic() - started, 3)

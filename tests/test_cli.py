@@ -178,3 +178,53 @@ def test_simulate_publishes_live(tmp_path):
     assert process.returncode == 0, err
     summary = json.loads(out)
     assert summary["frames_sent"] == 12 and summary["frames_late"] >= 0
+
+
+def test_demo_runs_the_whole_pipeline(tmp_path):
+    result = surfpatch("demo", "--frames", "12", "--fps", "10", "--size", "160x120", "--q", "50",
+                       "--out", tmp_path / "demo", "--json")
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads(result.stdout)
+    for key in ("frames_sent", "frames_encoded", "frames_reconstructed", "frames_dropped", "errors",
+                "bytes_per_frame", "ratio_vs_raw", "ratio_vs_obj", "rmse_mm", "latency_p50_ms", "latency_p99_ms"):
+        assert key in summary, key
+    assert summary["frames_sent"] == summary["frames_encoded"] == summary["frames_reconstructed"] == 12
+    assert summary["frames_dropped"] == 0 and summary["errors"] == 0
+    assert summary["exit_status"] == {"encoder": 0, "receiver": 0}
+    assert 0 < summary["rmse_mm"] < 100 and summary["ratio_vs_obj"] > 1
+    assert (tmp_path / "demo" / "sim0_00000011.ply").is_file()
+
+
+def test_replay_publishes_recorded_frames(tmp_path):
+    import zmq
+
+    from surfpatch.daemon.wire import frame_array, unpack
+    endpoint = f"ipc://{tmp_path / 'replay.ipc'}"
+    frames = [EXAMPLES / "azure_kinect_room0_depth_mm.png", EXAMPLES / "kinect_capture0001_depth_mm.png"]
+    process = subprocess.Popen([shutil.which("surfpatch", path=str(Path(sys.executable).parent)), "replay",
+                                *map(str, frames), "--endpoint", endpoint, "--fps", "20", "--sensor", "rec"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    context = zmq.Context()
+    subscriber = context.socket(zmq.SUB)
+    subscriber.setsockopt(zmq.LINGER, 0)
+    subscriber.setsockopt(zmq.SUBSCRIBE, b"frame.rec")
+    subscriber.connect(endpoint)
+    received = []
+    try:
+        while len(received) < 2 and subscriber.poll(20_000):
+            received.append(unpack(subscriber.recv_multipart()))
+        out, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+        subscriber.close()
+        context.term()
+    assert process.returncode == 0, err
+    assert [m.seq for m in received] == [0, 1]
+    from PIL import Image
+    np.testing.assert_array_equal(frame_array(received[1]), np.asarray(Image.open(frames[1])))
+
+
+def test_replay_refuses_an_unreadable_file_before_sending(tmp_path):
+    (tmp_path / "bad.png").write_bytes(b"nope")
+    result = surfpatch("replay", tmp_path / "bad.png", "--endpoint", "tcp://127.0.0.1:*")
+    _assert_clean_error(result, "bad.png", "cannot read")

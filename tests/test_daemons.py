@@ -331,3 +331,48 @@ def test_sd_notify_is_a_no_op_outside_systemd(monkeypatch, tmp_path):
     assert sd_notify("READY=1") is False
     monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "nobody-listens"))
     assert sd_notify("READY=1") is False          # never raises
+
+
+def test_a_dead_worker_is_replaced_and_its_frame_counted(tmp_path):
+    context = zmq.Context()
+    scanner = context.socket(zmq.XPUB)
+    scanner.setsockopt(zmq.LINGER, 0)
+    scanner.bind("tcp://127.0.0.1:*")
+    encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
+                       "tcp://127.0.0.1:*", "--workers", "2", "--wait-subscribers", "1", "--max-inflight", "100",
+                       "--task-timeout-s", "2"], tmp_path / "encoder.log")
+    records = context.socket(zmq.SUB)
+    records.setsockopt(zmq.LINGER, 0)
+    records.setsockopt(zmq.SUBSCRIBE, b"record.")
+    try:
+        records.connect(encoder.wait_for("ready", 60)["publish"])
+        encoder.wait_for("ingesting", 30)
+        assert scanner.poll(10_000)
+        scanner.recv()
+        children = open(f"/proc/{encoder.process.pid}/task/{encoder.process.pid}/children").read().split()
+        workers = [pid for pid in children if b"spawn_main" in open(f"/proc/{pid}/cmdline", "rb").read()]
+        assert len(workers) == 2                      # (the other child is multiprocessing's resource tracker)
+        os.kill(int(workers[0]), signal.SIGKILL)
+        for seq in range(8):
+            scanner.send_multipart(frame_parts(seq))
+        seqs = []
+        while len(seqs) < 8 and records.poll(5_000):            # the task timeout is 2 s
+            seqs.append(msgpack.unpackb(records.recv_multipart()[2])["seq"])
+        # The pool works again: later frames all come out, from the live and the restarted worker.
+        for seq in range(8, 12):
+            scanner.send_multipart(frame_parts(seq))
+        later = []
+        while len(later) < 4 and records.poll(20_000):
+            later.append(msgpack.unpackb(records.recv_multipart()[2])["seq"])
+        summary = encoder.stop()
+        assert summary["errors"].get("worker_died") == 1
+        assert later == [8, 9, 10, 11]
+        # Frames already queued to the dead worker are counted as encode_timeout; the
+        # others came out, in order.
+        assert seqs == sorted(seqs) and len(seqs) + summary["errors"].get("encode_timeout", 0) == 8
+    finally:
+        if encoder.process.poll() is None:
+            encoder.process.kill()
+        records.close()
+        scanner.close()
+        context.term()
