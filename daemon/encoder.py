@@ -34,7 +34,7 @@ import numpy as np
 
 from surfpatch.codec import Grid, SurfpatchError, get_codec
 
-from .lifecycle import Signals, Watchdog, sd_notify, setup_logging
+from .lifecycle import Signals, Watchdog, open_context, sd_notify, setup_logging
 from .wire import WireError, frame_array, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
@@ -150,17 +150,11 @@ class Encoder:
     def _open(self):
         import zmq
         self.zmq = zmq
-        self.context = zmq.Context()
-        try:
-            self._open_sockets()
-        except (zmq.ZMQError, SurfpatchError) as exc:
-            self.context.destroy(linger=0)
-            if isinstance(exc, SurfpatchError):
-                raise
-            raise SurfpatchError(f"{self.log.name.split('.')[-1]}: cannot open its sockets: {exc}") from None
+        self.context = open_context(self._open_sockets, "encoder")
 
-    def _open_sockets(self):
+    def _open_sockets(self, context):
         import zmq
+        self.context = context
         s = self.settings
         if not s["ingest"]:
             raise SurfpatchError("encoder: no --ingest endpoint")

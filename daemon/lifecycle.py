@@ -17,7 +17,7 @@ import socket
 import sys
 import time
 
-__all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging"]
+__all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging", "open_context"]
 
 
 def sd_notify(message):
@@ -97,3 +97,22 @@ def setup_logging(name, log_format="plain", level="info"):
     logger.setLevel(level.upper())
     logger.propagate = False
     return logger
+
+
+def open_context(open_sockets, name):
+    """A ZeroMQ context with a daemon's sockets opened by ``open_sockets(context)``; on
+    failure the context is destroyed and a bind/connect error becomes one clear
+    SurfpatchError naming the daemon."""
+    import zmq
+
+    from surfpatch.codec.errors import SurfpatchError
+    context = zmq.Context()
+    try:
+        open_sockets(context)
+    except zmq.ZMQError as exc:
+        context.destroy(linger=0)
+        raise SurfpatchError(f"{name}: cannot open its sockets: {exc}") from None
+    except BaseException:
+        context.destroy(linger=0)
+        raise
+    return context

@@ -22,7 +22,7 @@ import numpy as np
 
 from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid
 
-from .lifecycle import Signals, Watchdog, sd_notify, setup_logging
+from .lifecycle import Signals, Watchdog, open_context, sd_notify, setup_logging
 from .wire import WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver"]
@@ -81,17 +81,11 @@ class Receiver:
     def _open(self):
         import zmq
         self.zmq = zmq
-        self.context = zmq.Context()
-        try:
-            self._open_sockets()
-        except (zmq.ZMQError, SurfpatchError) as exc:
-            self.context.destroy(linger=0)
-            if isinstance(exc, SurfpatchError):
-                raise
-            raise SurfpatchError(f"{self.log.name.split('.')[-1]}: cannot open its sockets: {exc}") from None
+        self.context = open_context(self._open_sockets, "receiver")
 
-    def _open_sockets(self):
+    def _open_sockets(self, context):
         import zmq
+        self.context = context
         s = self.settings
         if not s["connect"]:
             raise SurfpatchError("receiver: no --connect endpoint")

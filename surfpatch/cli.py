@@ -197,26 +197,33 @@ def cmd_demo(args):
 
 
 def cmd_replay(args):
-    import zmq
-
-    from surfpatch.codec import InputError, load_grid
-    from surfpatch.daemon.replay import open_publisher, publish_stream, replay_frames
+    from surfpatch.codec import load_grid
+    from surfpatch.daemon.replay import publish_stream, replay_frames
     for path in args.files:                      # every file must load before anything is sent
         load_grid(path)
+    _publish_to(args.endpoint, lambda socket: publish_stream(socket, replay_frames(args.files), args.fps,
+                                                            args.sensor, args.wait, len(args.files)))
+    return 0
+
+
+def _publish_to(endpoint, send):
+    """Bind an XPUB socket on ``endpoint``, run ``send(socket)``, print its summary."""
+    import zmq
+
+    from surfpatch.codec import InputError
+    from surfpatch.daemon.replay import open_publisher
     context = zmq.Context()
     try:
-        socket = open_publisher(context, args.endpoint)
+        socket = open_publisher(context, endpoint)
         print(f"publishing on {socket.last_endpoint.decode()}, waiting for a subscriber", file=sys.stderr)
-        summary = publish_stream(socket, replay_frames(args.files), args.fps, args.sensor, args.wait,
-                                 len(args.files))
+        summary = send(socket)
     except zmq.ZMQError as exc:
-        raise InputError(f"{args.endpoint}: {exc}") from None
+        raise InputError(f"{endpoint}: {exc}") from None
     except TimeoutError as exc:
         raise InputError(str(exc)) from None
     finally:
         context.term()
     print(json.dumps(summary))
-    return 0
 
 
 def _add_daemon_parsers(commands):
@@ -315,8 +322,6 @@ def _add_simulate_parser(commands):
 
 
 def cmd_simulate(args):
-    from surfpatch.codec import InputError
-    from surfpatch.daemon.replay import open_publisher
     from surfpatch.simulators import build_simulator, frame_stats, publish_frames, write_frame
     if not (args.out or args.publish or args.describe):
         raise UsageError("simulate: give --out DIR, --publish ENDPOINT or --describe")
@@ -341,19 +346,8 @@ def cmd_simulate(args):
             if (index + 1) % max(1, args.frames // 10) == 0 or index + 1 == args.frames:
                 print(f"rendered {index + 1}/{args.frames} frames into {out}", file=sys.stderr)
     if args.publish:
-        import zmq
-        context = zmq.Context()
-        try:
-            socket = open_publisher(context, args.publish)
-            print(f"publishing on {socket.last_endpoint.decode()}, waiting for a subscriber", file=sys.stderr)
-            summary = publish_frames(simulator, args.frames, socket, args.sensor_id, args.wait)
-        except zmq.ZMQError as exc:
-            raise InputError(f"{args.publish}: {exc}") from None
-        except TimeoutError as exc:
-            raise InputError(str(exc)) from None
-        finally:
-            context.term()
-        print(json.dumps(summary))
+        _publish_to(args.publish, lambda socket: publish_frames(simulator, args.frames, socket, args.sensor_id,
+                                                               args.wait))
     return 0
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zmq
 
-from surfpatch.codec import Grid, PaperCodec, load_grid
+from surfpatch.codec import Grid, PaperCodec
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.demo import _Daemon
 from surfpatch.daemon.encoder import codec_config, encode_frame
