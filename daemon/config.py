@@ -117,6 +117,10 @@ ENCODER_SETTINGS = [
             "and PULL ingest pushes back", _between(1, 10000), metavar="N"),
     Setting("wait-subscribers", int, 0, "start ingesting only when N receivers have subscribed", _between(0, 1000),
             metavar="N"),
+    Setting("max-message-mb", int, 64, "largest ingest message in MiB; ZeroMQ drops a peer that sends more",
+            _between(1, 1024), metavar="MIB"),
+    Setting("queue", int, 16, "frames queued per ingest socket (ZeroMQ RCVHWM): with max-message-mb, the bound "
+            "on ingest memory; SUB drops beyond it show up as sequence gaps", _between(1, 100000), metavar="N"),
     Setting("task-timeout-s", float, 10.0, "a frame with no result from the workers by then is counted as "
             "encode_timeout (a worker died)", _between(0.1, 3600), metavar="S"),
     *_COMMON,
@@ -137,6 +141,10 @@ RECEIVER_SETTINGS = [
             metavar="ENDPOINT"),
     Setting("wait-subscribers", int, 0, "with --publish: start receiving only when N consumers have subscribed",
             _between(0, 1000), metavar="N"),
+    Setting("max-message-mb", int, 32, "largest record in MiB; ZeroMQ drops a peer that sends more",
+            _between(1, 1024), metavar="MIB"),
+    Setting("queue", int, 64, "records queued (ZeroMQ RCVHWM): with max-message-mb, the bound on memory",
+            _between(1, 100000), metavar="N"),
     *_COMMON,
 ]
 

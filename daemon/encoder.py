@@ -39,7 +39,6 @@ from .wire import WireError, frame_array, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
 
-MAX_MESSAGE_BYTES = 256 * 2 ** 20     # ZeroMQ drops a peer that sends more (MAXMSGSIZE)
 _ID = struct.Struct("<Q")
 
 
@@ -169,8 +168,9 @@ class Encoder:
         for endpoint in s["ingest"]:
             sock = self.context.socket(zmq.SUB if s["ingest-mode"] == "sub" else zmq.PULL)
             sock.setsockopt(zmq.LINGER, 0)
-            sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
-            sock.setsockopt(zmq.RCVHWM, 100)       # bounded memory: at most 100 queued frames per peer
+            # Bounded memory: at most `queue` messages of at most max-message-mb each.
+            sock.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
+            sock.setsockopt(zmq.RCVHWM, s["queue"])
             if s["ingest-mode"] == "sub":
                 sock.setsockopt(zmq.SUBSCRIBE, b"")    # every topic: bad topics are counted, not ignored
             sock.connect(endpoint)

@@ -27,7 +27,6 @@ from .wire import WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver"]
 
-MAX_MESSAGE_BYTES = 256 * 2 ** 20
 
 
 def reconstruct(parts, densify_m=0, method="laplace"):
@@ -91,8 +90,8 @@ class Receiver:
             raise SurfpatchError("receiver: no --connect endpoint")
         self.sub = self.context.socket(zmq.SUB)
         self.sub.setsockopt(zmq.LINGER, 0)
-        self.sub.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
-        self.sub.setsockopt(zmq.RCVHWM, 1000)
+        self.sub.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
+        self.sub.setsockopt(zmq.RCVHWM, s["queue"])
         self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
         for endpoint in s["connect"]:
             self.sub.connect(endpoint)
