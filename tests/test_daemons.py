@@ -1,5 +1,6 @@
 """Encoder and receiver daemons: pure steps, real sockets, bad input, lifecycle, config."""
 
+import contextlib
 import json
 import os
 import signal
@@ -221,16 +222,16 @@ def test_sigterm_drains_and_tells_systemd(tmp_path):
         context.term()
 
 
-def test_sighup_reloads_codec_settings(tmp_path):
-    config_file = tmp_path / "encoder.toml"
-    config_file.write_text('transform = "dct"\nq = 20\n')
+@contextlib.contextmanager
+def encoder_with_records(tmp_path, *args):
+    """A scanner XPUB, an encoder process fed by it, and a SUB on its records; the
+    encoder's subscription to the scanner already received."""
     context = zmq.Context()
     scanner = context.socket(zmq.XPUB)
     scanner.setsockopt(zmq.LINGER, 0)
     scanner.bind("tcp://127.0.0.1:*")
-    encoder = _Daemon(["encoder", "--config", str(config_file), "--ingest",
-                       scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish", "tcp://127.0.0.1:*",
-                       "--workers", "1", "--wait-subscribers", "1"], tmp_path / "encoder.log")
+    encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
+                       "tcp://127.0.0.1:*", "--wait-subscribers", "1", *args], tmp_path / "encoder.log")
     records = context.socket(zmq.SUB)
     records.setsockopt(zmq.LINGER, 0)
     records.setsockopt(zmq.SUBSCRIBE, b"record.")
@@ -239,21 +240,34 @@ def test_sighup_reloads_codec_settings(tmp_path):
         encoder.wait_for("ingesting", 30)
         assert scanner.poll(10_000)
         scanner.recv()
+        yield scanner, encoder, records
+    finally:
+        if encoder.process.poll() is None:
+            encoder.process.kill()
+            encoder.process.wait()
+        records.close()
+        scanner.close()
+        context.term()
+
+
+def next_header(records):
+    assert records.poll(20_000)
+    return msgpack.unpackb(records.recv_multipart()[2])
+
+
+def test_sighup_reloads_codec_settings(tmp_path):
+    config_file = tmp_path / "encoder.toml"
+    config_file.write_text('transform = "dct"\nq = 20\n')
+    with encoder_with_records(tmp_path, "--config", str(config_file), "--workers", "1") as (scanner, encoder, records):
         scanner.send_multipart(frame_parts(0))
-        assert records.poll(20_000)
-        assert msgpack.unpackb(records.recv_multipart()[2])["codec"]["q"] == 20
+        assert next_header(records)["codec"]["q"] == 20
         config_file.write_text('transform = "dwt"\nq = 70\n')
         encoder.process.send_signal(signal.SIGHUP)
         time.sleep(0.5)
         scanner.send_multipart(frame_parts(1))
-        assert records.poll(20_000)
-        codec = msgpack.unpackb(records.recv_multipart()[2])["codec"]
+        codec = next_header(records)["codec"]
         assert (codec["transform"], codec["q"]) == ("dwt", 70)
-    finally:
         encoder.stop()
-        records.close()
-        scanner.close()
-        context.term()
 
 
 # ------------------------------------------------------------- receiver alone
@@ -334,21 +348,8 @@ def test_sd_notify_is_a_no_op_outside_systemd(monkeypatch, tmp_path):
 
 
 def test_a_dead_worker_is_replaced_and_its_frame_counted(tmp_path):
-    context = zmq.Context()
-    scanner = context.socket(zmq.XPUB)
-    scanner.setsockopt(zmq.LINGER, 0)
-    scanner.bind("tcp://127.0.0.1:*")
-    encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
-                       "tcp://127.0.0.1:*", "--workers", "2", "--wait-subscribers", "1", "--max-inflight", "100",
-                       "--task-timeout-s", "2"], tmp_path / "encoder.log")
-    records = context.socket(zmq.SUB)
-    records.setsockopt(zmq.LINGER, 0)
-    records.setsockopt(zmq.SUBSCRIBE, b"record.")
-    try:
-        records.connect(encoder.wait_for("ready", 60)["publish"])
-        encoder.wait_for("ingesting", 30)
-        assert scanner.poll(10_000)
-        scanner.recv()
+    with encoder_with_records(tmp_path, "--workers", "2", "--max-inflight", "100", "--task-timeout-s", "2") as (
+            scanner, encoder, records):
         children = open(f"/proc/{encoder.process.pid}/task/{encoder.process.pid}/children").read().split()
         workers = [pid for pid in children if b"spawn_main" in open(f"/proc/{pid}/cmdline", "rb").read()]
         assert len(workers) == 2                      # (the other child is multiprocessing's resource tracker)
@@ -361,18 +362,10 @@ def test_a_dead_worker_is_replaced_and_its_frame_counted(tmp_path):
         # The pool works again: later frames all come out, from the live and the restarted worker.
         for seq in range(8, 12):
             scanner.send_multipart(frame_parts(seq))
-        later = []
-        while len(later) < 4 and records.poll(20_000):
-            later.append(msgpack.unpackb(records.recv_multipart()[2])["seq"])
+        later = [next_header(records)["seq"] for _ in range(4)]
         summary = encoder.stop()
         assert summary["errors"].get("worker_died") == 1
         assert later == [8, 9, 10, 11]
         # Frames already queued to the dead worker are counted as encode_timeout; the
         # others came out, in order.
         assert seqs == sorted(seqs) and len(seqs) + summary["errors"].get("encode_timeout", 0) == 8
-    finally:
-        if encoder.process.poll() is None:
-            encoder.process.kill()
-        records.close()
-        scanner.close()
-        context.term()
