@@ -187,8 +187,9 @@ def cmd_demo(args):
     summary = run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
                        size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
                        densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out)
+    summary = _json_safe(summary)
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary, allow_nan=False))
     else:
         width = max(map(len, summary))
         for key, value in summary.items():
@@ -427,13 +428,18 @@ def cmd_decode(args):
     return 0
 
 
+def _json_safe(figures):
+    """NaN (no valid sample to measure) becomes null: JSON has no NaN."""
+    return {k: None if isinstance(v, float) and v != v else v for k, v in figures.items()}
+
+
 def cmd_eval(args):
     from surfpatch.codec import evaluate
     dense = _load_input(args, m=args.densify)
     result = evaluate(dense, args.transform, args.q, args.densify, args.method, args.precision)
-    result = {"input": str(args.input), **result}
+    result = _json_safe({"input": str(args.input), **result})
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(result, allow_nan=False))
     else:
         width = max(map(len, result))
         for key, value in result.items():

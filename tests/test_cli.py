@@ -228,3 +228,11 @@ def test_replay_refuses_an_unreadable_file_before_sending(tmp_path):
     (tmp_path / "bad.png").write_bytes(b"nope")
     result = surfpatch("replay", tmp_path / "bad.png", "--endpoint", "tcp://127.0.0.1:*")
     _assert_clean_error(result, "bad.png", "cannot read")
+
+
+def test_eval_of_a_grid_without_valid_samples_is_valid_json(tmp_path):
+    np.save(tmp_path / "empty.npy", np.full((3, 4), np.nan))
+    result = surfpatch("eval", tmp_path / "empty.npy", "--densify", "1", "--json")
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout, parse_constant=lambda name: pytest.fail(f"{name} in JSON"))
+    assert figures["valid_points"] == 0 and figures["rmse_mm"] is None and figures["rate_vs_obj"] is None
