@@ -141,7 +141,56 @@ def build_parser():
     _add_simulate_parser(commands)
     _add_daemon_parsers(commands)
     _add_demo_parsers(commands)
+    _add_report_parser(commands)
     return parser
+
+
+def _list_of(parse, choices=None, what="value"):
+    def parse_list(text):
+        items = [item.strip() for item in text.split(",") if item.strip()]
+        if not items:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}s")
+        if choices is not None:
+            bad = [item for item in items if item not in choices]
+            if bad:
+                raise argparse.ArgumentTypeError(f"unknown {what} {bad[0]!r}: choose from {', '.join(choices)}")
+            return items
+        return [parse(item) for item in items]
+    return parse_list
+
+
+def _add_report_parser(commands):
+    report = commands.add_parser(
+        "report", help="rerun the paper's experiments on your inputs and write figures and a web page",
+        description="Run the paper's sweep (every transform at every Q, sparse and densified) on each INPUT "
+                    "with the same code as `surfpatch eval`, and write into DIR: rmse_vs_q.png, rate_vs_q.png, "
+                    "error_<input>_<transform>_q<Q>.png at Q = 100 and 50, results.json and index.html. "
+                    "An input that cannot be read is reported and skipped.")
+    report.add_argument("inputs", nargs="+", metavar="INPUTS")
+    report.add_argument("--out", required=True, metavar="DIR")
+    report.add_argument("--q", type=_list_of(_int_in(1, 100, "Q"), what="Q"),
+                        default=[5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100], metavar="Q,Q,...",
+                        help="qualities (default 5,10,20,...,100)")
+    report.add_argument("--transforms", type=_list_of(str, ("dft", "dct", "dwt"), "transform"),
+                        default=["dft", "dct", "dwt"], metavar="T,T,...", help="default dft,dct,dwt")
+    report.add_argument("--densify", type=_int_in(0, 64, "--densify"), default=3, metavar="M",
+                        help="new rows between planes for the densified runs (default 3; 0: none)")
+    report.add_argument("--method", type=_list_of(str, ("laplace", "cubic"), "method"), default=["laplace", "cubic"],
+                        metavar="M,M", help="densification methods (default laplace,cubic)")
+    report.add_argument("--plane-spacing", type=_positive_mm, default=3.0, metavar="MM",
+                        help="meshes: distance between encoded planes (default 3)")
+    report.add_argument("--sample-spacing", type=_positive_mm, default=0.25, metavar="MM",
+                        help="meshes: distance along a plane (default 0.25)")
+    report.set_defaults(func=cmd_report)
+
+
+def cmd_report(args):
+    from surfpatch.report import run_report
+    results = run_report(args.inputs, args.out, args.q, args.transforms, args.densify, args.method,
+                         args.plane_spacing, args.sample_spacing)
+    print(f"{args.out}/index.html: {len(results['inputs'])} inputs, {len(results['rows'])} runs, "
+          f"{len(results['failures'])} failed", file=sys.stderr)
+    return 0 if results["inputs"] else 2
 
 
 def _add_demo_parsers(commands):

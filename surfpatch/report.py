@@ -1,0 +1,341 @@
+"""`surfpatch report`: the paper's experiments rerun on the user's data, as figures.
+
+For every input the paper's sweep runs through the same :func:`surfpatch.codec.evaluate`
+that `surfpatch eval` runs (meshes resampled as in section 2.1, with rows every
+plane-spacing/(M+1) for the densified runs; depth frames and scans as they are), and
+the report folder gets:
+
+* ``rmse_vs_q.png``: mean RMSE against Q per transform, sparse and densified side by
+  side (Fig. 13's layout), one line per densification method;
+* ``rate_vs_q.png``: mean compression rate against Q vs OBJ and vs xyz text, sparse and
+  densified (Fig. 14's layout);
+* ``error_<input>_<transform>_q<Q>.png`` at Q = 100 and 50: the reconstructed surface
+  shaded, and the signed error surface as a heat map in mm (Figs. 9-12);
+* ``results.json`` with every number plotted, and ``index.html``, a page with no
+  network use that shows the figures (beside it) with a paragraph each and a table of
+  this run's figures next to the paper's published ranges.
+
+An input that cannot be read is reported and skipped; the others go on, and the
+failures are listed at the end.  Plots use matplotlib's Agg backend (no display).
+"""
+
+import html
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from surfpatch.codec import PaperCodec, SurfpatchError, evaluate, load_grid
+
+__all__ = ["run_report", "PAPER_RANGES"]
+
+TRANSFORM_COLOURS = {"dft": "tab:blue", "dct": "tab:red", "dwt": "tab:green"}   # the paper's colours
+METHOD_STYLES = {"laplace": "-", "cubic": "--"}
+ERROR_QUALITIES = (100, 50)
+# The paper's published ranges (notes, last section), as (low, high) fractions.
+PAPER_RANGES = {
+    ("sparse", "obj"): {"dft": (0.90, 0.99), "dct": (0.90, 0.99), "dwt": (0.90, 0.99)},
+    ("sparse", "xyz"): {"dft": (0.68, 0.98), "dct": (0.68, 0.98), "dwt": (0.68, 0.94)},
+    ("dense", "obj"): {"dft": (0.975, 0.99), "dct": (0.975, 0.99), "dwt": (0.975, 0.99)},
+    ("dense", "xyz"): {"dft": (0.91, 0.995), "dct": (0.91, 0.995), "dwt": (0.91, 0.985)},
+}
+
+
+class _Progress:
+    """A one-line progress bar on a terminal, a line per tenth otherwise."""
+
+    def __init__(self, total, enabled=True):
+        self.total, self.done, self.enabled = max(1, total), 0, enabled
+        self.tty = sys.stderr.isatty()
+        self.started = time.monotonic()
+
+    def step(self, label):
+        self.done += 1
+        if not self.enabled:
+            return
+        share = self.done / self.total
+        if self.tty:
+            bar = "#" * int(30 * share)
+            print(f"\r[{bar:<30}] {self.done}/{self.total} {label[:40]:<40}", end="", file=sys.stderr, flush=True)
+            if self.done == self.total:
+                print(file=sys.stderr)
+        elif self.done == self.total or self.done % max(1, self.total // 10) == 0:
+            print(f"report: {self.done}/{self.total} runs ({time.monotonic() - self.started:.0f} s) {label}",
+                  file=sys.stderr)
+
+
+def _load(path, m, plane_spacing_mm, sample_spacing_mm):
+    return load_grid(path, plane_spacing_mm=plane_spacing_mm / (m + 1), sample_spacing_mm=sample_spacing_mm)
+
+
+def _name(path, taken):
+    stem = Path(path).stem.replace(" ", "_")
+    name, n = stem, 2
+    while name in taken:
+        name, n = f"{stem}_{n}", n + 1
+    taken.add(name)
+    return name
+
+
+def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100),
+               transforms=("dft", "dct", "dwt"), densify_m=3, methods=("laplace", "cubic"),
+               plane_spacing_mm=3.0, sample_spacing_mm=0.25, progress=True):
+    """Run the sweep and write the report into ``out_dir``; return results.json's content."""
+    import matplotlib
+    matplotlib.use("Agg")
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = {"qualities": list(qualities), "transforms": list(transforms), "densify": densify_m,
+                "methods": list(methods), "plane_spacing_mm": plane_spacing_mm,
+                "sample_spacing_mm": sample_spacing_mm}
+    runs_per_input = len(transforms) * len(qualities) * (1 + (len(methods) if densify_m else 0))
+    bar = _Progress(runs_per_input * len(inputs), progress)
+    rows, failures, described, names = [], [], [], set()
+    for path in inputs:
+        name = _name(path, names)
+        try:
+            sparse_source = _load(path, 0, plane_spacing_mm, sample_spacing_mm)
+            dense_source = _load(path, densify_m, plane_spacing_mm, sample_spacing_mm) if densify_m else None
+        except (SurfpatchError, OSError) as exc:
+            failures.append({"input": str(path), "error": str(exc)})
+            print(f"report: skipped: {exc}", file=sys.stderr)
+            bar.done += runs_per_input
+            continue
+        described.append({"name": name, "input": str(path), "shape": list(sparse_source.shape),
+                          "valid_points": int(sparse_source.valid.sum())})
+        for transform in transforms:
+            for q in qualities:
+                rows.append({"input": name, **evaluate(sparse_source, transform, q, 0)})
+                bar.step(f"{name} {transform} Q={q}")
+                for method in methods if densify_m else ():
+                    rows.append({"input": name, **evaluate(dense_source, transform, q, densify_m, method)})
+                    bar.step(f"{name} {transform} Q={q} M={densify_m} {method}")
+        for q in ERROR_QUALITIES:
+            if q in qualities:
+                for transform in transforms:
+                    _error_figure(sparse_source, transform, q, name, out / f"error_{name}_{transform}_q{q}.png")
+
+    results = {"settings": settings, "inputs": described, "failures": failures, "rows": rows,
+               "means": _means(rows, transforms, qualities, densify_m, methods)}
+    figures = []
+    if rows:
+        figures.append(_rmse_figure(results, out / "rmse_vs_q.png"))
+        figures.append(_rate_figure(results, out / "rate_vs_q.png"))
+    (out / "results.json").write_text(json.dumps(_finite(results), indent=1, allow_nan=False) + "\n")
+    _index_html(results, out)
+    if failures:
+        print(f"report: {len(failures)} input(s) failed: " + "; ".join(f["input"] for f in failures), file=sys.stderr)
+    return results
+
+
+def _finite(value):
+    """results.json has no NaN: a figure with nothing to measure is null."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def _mean(values):
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(values)) if values else None
+
+
+def _means(rows, transforms, qualities, m, methods):
+    """Means over inputs per (transform, Q, setting): what the line plots show."""
+    means = {}
+    for transform in transforms:
+        for q in qualities:
+            pick = [r for r in rows if r["transform"] == transform and r["q"] == q]
+            sparse = [r for r in pick if r["densify"] == 0]
+            entry = {"rmse_mm": _mean([r["rmse_mm"] for r in sparse]),
+                     "rate_vs_obj": _mean([r["rate_vs_obj"] for r in sparse]),
+                     "rate_vs_xyz": _mean([r["rate_vs_xyz"] for r in sparse])}
+            for method in methods if m else ():
+                dense = [r for r in pick if r["densify"] == m and r["method"] == method]
+                entry[method] = {"dense_rmse_mm": _mean([r["dense_rmse_mm"] for r in dense]),
+                                 "rate_vs_obj": _mean([r["rate_vs_obj"] for r in dense]),
+                                 "rate_vs_xyz": _mean([r["rate_vs_xyz"] for r in dense])}
+            means[f"{transform}/q{q}"] = entry
+    return means
+
+
+def _series(results, transform, getter):
+    qualities = results["settings"]["qualities"]
+    return qualities, [getter(results["means"][f"{transform}/q{q}"]) for q in qualities]
+
+
+def _inputs_title(results):
+    names = [d["name"] for d in results["inputs"]]
+    return ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+
+
+def _rmse_figure(results, path):
+    import matplotlib.pyplot as plt
+    settings = results["settings"]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4), sharey=False)
+    for transform in settings["transforms"]:
+        q, y = _series(results, transform, lambda e: e["rmse_mm"])
+        left.plot(q, y, "o-", color=TRANSFORM_COLOURS[transform], label=transform.upper())
+        for method in settings["methods"] if settings["densify"] else ():
+            q, y = _series(results, transform, lambda e: e[method]["dense_rmse_mm"])
+            right.plot(q, y, "o" + METHOD_STYLES.get(method, ":"), color=TRANSFORM_COLOURS[transform],
+                       label=f"{transform.upper()}, {method}")
+    left.set_title("Sparse planes: decoded vs encoded")
+    right.set_title(f"Densified (M = {settings['densify']}) vs dense grid")
+    for ax in (left, right):
+        ax.set_xlabel("quality Q (% of coefficients kept)")
+        ax.set_ylabel("mean RMSE (mm)")
+        ax.set_yscale("log")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"RMSE against Q, mean over {len(results['inputs'])} inputs ({_inputs_title(results)})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path.name
+
+
+def _rate_figure(results, path):
+    import matplotlib.pyplot as plt
+    settings = results["settings"]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    method = settings["methods"][0] if settings["methods"] else None
+    for transform in settings["transforms"]:
+        colour = TRANSFORM_COLOURS[transform]
+        for key, style, label in (("rate_vs_obj", "-", "vs OBJ"), ("rate_vs_xyz", "--", "vs xyz text")):
+            q, y = _series(results, transform, lambda e: None if e[key] is None else 100 * e[key])
+            left.plot(q, y, "o" + style, color=colour, label=f"{transform.upper()} {label}")
+            if settings["densify"] and method:
+                q, y = _series(results, transform,
+                               lambda e: None if e[method][key] is None else 100 * e[method][key])
+                right.plot(q, y, "o" + style, color=colour, label=f"{transform.upper()} {label}")
+    left.set_title("Sparse mesh")
+    right.set_title(f"Densified (M = {settings['densify']}, {method}), dense-mesh references")
+    for ax in (left, right):
+        ax.set_xlabel("quality Q (% of coefficients kept)")
+        ax.set_ylabel("compression rate (%)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Compression rate against Q, mean over {len(results['inputs'])} inputs", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path.name
+
+
+def _hillshade(z, k1, k2):
+    """Lambertian shading of a height grid lit from the upper left (NaN stays NaN)."""
+    filled = np.where(np.isnan(z), np.nanmean(z) if np.isfinite(z).any() else 0.0, z)
+    dz_dy, dz_dx = np.gradient(filled, k1, k2)
+    normal = np.stack([-dz_dx, -dz_dy, np.ones_like(z)])
+    normal /= np.linalg.norm(normal, axis=0)
+    light = np.array([-0.5, -0.5, 0.7])
+    shade = np.clip(np.tensordot(light / np.linalg.norm(light), normal, axes=1), 0, 1)
+    return np.where(np.isnan(z), np.nan, shade)
+
+
+def _error_figure(sparse, transform, q, name, path):
+    """The decoded surface shaded, and the signed error decoded - original in mm."""
+    import matplotlib.pyplot as plt
+    codec = PaperCodec(transform, q)
+    decoded = codec.decode(codec.encode(sparse))
+    error = decoded.z_mm - sparse.z_mm
+    error[np.isnan(sparse.z_mm)] = np.nan
+    # y up, as the patch sits in its frame (row 0 at the bottom).
+    extent = (0, sparse.shape[1] * sparse.k2_mm, 0, sparse.shape[0] * sparse.k1_mm)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    left.imshow(_hillshade(decoded.z_mm, decoded.k1_mm, decoded.k2_mm), cmap="gray", extent=extent,
+                aspect="equal", interpolation="nearest", origin="lower")
+    left.set_title(f"{name}: reconstructed surface, {transform.upper()} Q = {q}", fontsize=9)
+    finite = np.abs(error[np.isfinite(error)])
+    limit = float(np.percentile(finite, 99)) if finite.size else 1.0
+    limit = limit if limit > 0 else 1e-3
+    shown = right.imshow(error, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=extent, aspect="equal",
+                         interpolation="nearest", origin="lower")
+    rmse = float(np.sqrt(np.mean(finite ** 2))) if finite.size else float("nan")
+    right.set_title(f"signed error, RMSE {rmse:.3g} mm, max {finite.max() if finite.size else 0:.3g} mm "
+                    "(scale: 99th pct.)", fontsize=9)
+    fig.colorbar(shown, ax=right, label="decoded - input (mm)")
+    for ax in (left, right):
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=60)
+    plt.close(fig)
+
+
+def _range_text(values):
+    values = [v for v in values if v is not None]
+    return f"{100 * min(values):.1f}-{100 * max(values):.1f} %" if values else "-"
+
+
+def _index_html(results, out):
+    settings = results["settings"]
+    rows = results["rows"]
+    m = settings["densify"]
+    method = settings["methods"][0] if settings["methods"] else None
+    table = []
+    for (kind, reference), by_transform in PAPER_RANGES.items():
+        if kind == "dense" and not m:
+            continue
+        for transform in settings["transforms"]:
+            pick = [r for r in rows if r["transform"] == transform
+                    and (r["densify"] == 0 if kind == "sparse" else (r["densify"] == m and r["method"] == method))]
+            low, high = by_transform[transform]
+            table.append((f"{'sparse mesh' if kind == 'sparse' else f'densified (M = {m}, {method})'}",
+                          f"vs {'OBJ' if reference == 'obj' else 'xyz text'}", transform.upper(),
+                          _range_text([r[f"rate_vs_{reference}"] for r in pick]),
+                          f"{100 * low:.1f}-{100 * high:.1f} %"))
+    rmse_q = [q for q in settings["qualities"] if q >= 20]
+    for transform in settings["transforms"]:
+        values = [results["means"][f"{transform}/q{q}"]["rmse_mm"] for q in rmse_q]
+        values = [v for v in values if v is not None]
+        table.append(("sparse mesh", "mean RMSE for Q >= 20", transform.upper(),
+                      f"{min(values):.3g}-{max(values):.3g} mm" if values else "-", "about 0.5 mm"))
+    errors = sorted(p.name for p in out.glob("error_*.png"))
+    sections = [
+        ("rmse_vs_q.png", "RMSE against Q",
+         "Mean RMSE over the inputs, in mm (log scale). Left: the decoded sparse planes against the planes that "
+         "were encoded, the codec's own error. Right: the densified grid against the dense input, which adds the "
+         "error of filling the rows between planes; solid lines are the Laplace fill (paper, section 2.5), dashed "
+         "the 4-plane cubic the paper proposes as its improvement. Paper, Fig. 13."),
+        ("rate_vs_q.png", "Compression rate against Q",
+         "Mean compression rate 1 - record bytes / reference bytes, against a Wavefront OBJ of the reconstructed "
+         "mesh (solid) and a plain x y z list of its vertices (dashed), both printed with the record's decimals. "
+         "Right: the references are the densified mesh the receiver ends up with. Paper, Fig. 14."),
+    ]
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>surfpatch report</title>"
+             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
+             "img{max-width:100%;border:1px solid #ccc}table{border-collapse:collapse}"
+             "td,th{border:1px solid #bbb;padding:3px 8px;text-align:left}</style></head><body>",
+             "<h1>surfpatch report: the paper's experiments on this data</h1>",
+             f"<p>Inputs: {html.escape(', '.join(d['name'] + ' (' + 'x'.join(map(str, d['shape'])) + ')' for d in results['inputs'])) or 'none'}. "
+             f"Transforms {', '.join(t.upper() for t in settings['transforms'])}; Q = "
+             f"{', '.join(map(str, settings['qualities']))}; densification M = {m} "
+             f"({', '.join(settings['methods'])}). Every number is in <a href='results.json'>results.json</a>.</p>"]
+    if results["failures"]:
+        parts.append("<p><b>Inputs that could not be read:</b></p><ul>" + "".join(
+            f"<li>{html.escape(f['input'])}: {html.escape(f['error'])}</li>" for f in results["failures"]) + "</ul>")
+    for image, title, text in sections:
+        if (out / image).is_file():
+            parts.append(f"<h2>{title}</h2><p>{text}</p><img src='{image}' alt='{title}'>")
+    parts.append("<h2>This run beside the paper</h2><p>Ranges over all inputs and Q of this run, next to the "
+                 "ranges the paper publishes for its 16 face models.</p><table><tr><th>mesh</th><th>figure</th>"
+                 "<th>transform</th><th>this run</th><th>paper</th></tr>" + "".join(
+                     "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in table)
+                 + "</table>")
+    if errors:
+        parts.append("<h2>Reconstructed surfaces and error surfaces</h2><p>For each input at Q = 100 and 50: left, "
+                     "the decoded sparse surface, shaded; right, the signed error decoded - input in mm, red above "
+                     "and blue below, the colour scale clipped at the 99th percentile of |error| so that a few "
+                     "edge samples do not wash out the rest. Paper, Figs. 9-12.</p>")
+        parts += [f"<h3>{html.escape(name[6:-4])}</h3><img src='{name}' alt='{html.escape(name)}'>" for name in errors]
+    parts.append("</body></html>")
+    (out / "index.html").write_text("\n".join(parts) + "\n")

@@ -1,0 +1,83 @@
+"""`surfpatch report`: numbers equal `surfpatch eval`, every promised figure is real."""
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from support import EXAMPLES
+
+pytest.importorskip("matplotlib")
+
+FRAME = EXAMPLES / "azure_kinect_room0_depth_mm.png"
+TIMINGS = ("encode_ms", "decode_ms", "densify_ms")
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    from surfpatch.report import run_report
+    out = tmp_path_factory.mktemp("report")
+    missing = out / "missing.png"
+    results = run_report([FRAME, missing], out, qualities=(20, 50, 100), transforms=("dct", "dwt"), densify_m=1,
+                         methods=("laplace", "cubic"), progress=False)
+    return out, results, missing
+
+
+def test_numbers_equal_surfpatch_eval(report):
+    out, results, _ = report
+    saved = json.loads((out / "results.json").read_text())
+    assert len(saved["rows"]) == 2 * 3 * 3
+    for transform, q, m, method in (("dct", 50, 0, None), ("dwt", 20, 1, "cubic"), ("dct", 100, 1, "laplace")):
+        args = [sys.executable, "-m", "surfpatch", "eval", str(FRAME), "--transform", transform, "--q", str(q),
+                "--densify", str(m), "--json"] + (["--method", method] if method else [])
+        expected = json.loads(subprocess.run(args, capture_output=True, text=True, check=True).stdout)
+        row = next(r for r in saved["rows"] if r["transform"] == transform and r["q"] == q and r["densify"] == m
+                   and r["method"] == method)
+        for key, value in expected.items():
+            if key not in TIMINGS + ("input",):
+                assert row[key] == value, key
+
+
+def test_every_promised_figure_is_a_real_png(report):
+    out, _, _ = report
+    names = ["rmse_vs_q.png", "rate_vs_q.png"] + [f"error_azure_kinect_room0_depth_mm_{t}_q{q}.png"
+                                                  for t in ("dct", "dwt") for q in (100, 50)]
+    for name in names:
+        pixels = np.asarray(Image.open(out / name).convert("L"), dtype=float)
+        assert pixels.shape[0] > 200 and pixels.shape[1] > 400, name
+        assert pixels.var() > 50, f"{name} looks blank"
+
+
+def test_index_references_only_files_that_exist(report):
+    out, _, missing = report
+    page = (out / "index.html").read_text()
+    targets = re.findall(r"(?:src|href)='([^']+)'", page)
+    assert "rmse_vs_q.png" in targets and "results.json" in targets
+    assert all((out / target).is_file() for target in targets)
+    assert "http" not in page                          # nothing from the network
+    assert str(missing) in page                        # the failure is shown
+
+
+def test_unreadable_input_is_reported_and_skipped(report):
+    _, results, missing = report
+    assert [f["input"] for f in results["failures"]] == [str(missing)]
+    assert "no such file" in results["failures"][0]["error"]
+    assert [d["name"] for d in results["inputs"]] == ["azure_kinect_room0_depth_mm"]
+
+
+def test_report_cli(tmp_path):
+    run = lambda *inputs: subprocess.run([sys.executable, "-m", "surfpatch", "report", *map(str, inputs), "--out",
+                                          str(tmp_path / "r"), "--q", "50", "--transforms", "dct", "--densify", "0"],
+                                         capture_output=True, text=True)
+    ok = run(FRAME, tmp_path / "nope.obj")
+    assert ok.returncode == 0 and "1 failed" in ok.stderr and "Traceback" not in ok.stderr
+    assert (tmp_path / "r" / "rmse_vs_q.png").is_file()
+    nothing = run(tmp_path / "nope.obj")
+    assert nothing.returncode == 2
+    bad = subprocess.run([sys.executable, "-m", "surfpatch", "report", str(FRAME), "--out", str(tmp_path / "x"),
+                          "--transforms", "fft"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "unknown transform 'fft'" in bad.stderr
