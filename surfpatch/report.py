@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from surfpatch.codec import PaperCodec, SurfpatchError, evaluate, load_grid
+from surfpatch.codec.loaders import is_mesh_path
 
 __all__ = ["run_report", "PAPER_RANGES"]
 
@@ -116,7 +117,8 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
         for q in ERROR_QUALITIES:
             if q in qualities:
                 for transform in transforms:
-                    _error_figure(sparse_source, transform, q, name, out / f"error_{name}_{transform}_q{q}.png")
+                    _error_figure(sparse_source, transform, q, name, out / f"error_{name}_{transform}_q{q}.png",
+                                  height_up=is_mesh_path(path))
 
     results = {"settings": settings, "inputs": described, "failures": failures, "rows": rows,
                "means": _means(rows, transforms, qualities, densify_m, methods)}
@@ -241,24 +243,28 @@ def _hillshade(z, k1, k2):
     return np.where(np.isnan(z), np.nan, shade)
 
 
-def _error_figure(sparse, transform, q, name, path):
-    """The decoded surface shaded, and the signed error decoded - original in mm."""
+def _error_figure(sparse, transform, q, name, path, height_up):
+    """The decoded surface shaded, and the signed error decoded - original in mm.
+
+    A resampled mesh is a height field seen from +z, so y goes up; a depth frame is seen
+    from its camera looking along +z, so its rows run down the picture as in the frame."""
     import matplotlib.pyplot as plt
     codec = PaperCodec(transform, q)
     decoded = codec.decode(codec.encode(sparse))
     error = decoded.z_mm - sparse.z_mm
     error[np.isnan(sparse.z_mm)] = np.nan
-    # y up, as the patch sits in its frame (row 0 at the bottom).
-    extent = (0, sparse.shape[1] * sparse.k2_mm, 0, sparse.shape[0] * sparse.k1_mm)
+    origin = "lower" if height_up else "upper"
+    height_mm = sparse.shape[0] * sparse.k1_mm
+    extent = (0, sparse.shape[1] * sparse.k2_mm) + ((0, height_mm) if height_up else (height_mm, 0))
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
     left.imshow(_hillshade(decoded.z_mm, decoded.k1_mm, decoded.k2_mm), cmap="gray", extent=extent,
-                aspect="equal", interpolation="nearest", origin="lower")
+                aspect="equal", interpolation="nearest", origin=origin)
     left.set_title(f"{name}: reconstructed surface, {transform.upper()} Q = {q}", fontsize=9)
     finite = np.abs(error[np.isfinite(error)])
     limit = float(np.percentile(finite, 99)) if finite.size else 1.0
     limit = limit if limit > 0 else 1e-3
     shown = right.imshow(error, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=extent, aspect="equal",
-                         interpolation="nearest", origin="lower")
+                         interpolation="nearest", origin=origin)
     rmse = float(np.sqrt(np.mean(finite ** 2))) if finite.size else float("nan")
     right.set_title(f"signed error, RMSE {rmse:.3g} mm, max {finite.max() if finite.size else 0:.3g} mm "
                     "(scale: 99th pct.)", fontsize=9)
