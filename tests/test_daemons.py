@@ -369,3 +369,32 @@ def test_a_dead_worker_is_replaced_and_its_frame_counted(tmp_path):
         # Frames already queued to the dead worker are counted as encode_timeout; the
         # others came out, in order.
         assert seqs == sorted(seqs) and len(seqs) + summary["errors"].get("encode_timeout", 0) == 8
+
+
+def _free_port():
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_metrics_endpoint_counts_frames_errors_and_latency(tmp_path):
+    import urllib.request
+    port = _free_port()
+    with encoder_with_records(tmp_path, "--workers", "1", "--metrics-port", str(port)) as (scanner, encoder, records):
+        for seq in range(3):
+            scanner.send_multipart(frame_parts(seq))
+        scanner.send_multipart([b"junk"])
+        for _ in range(3):
+            next_header(records)
+        deadline = time.monotonic() + 10
+        while True:
+            text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+            if 'surfpatch_encoder_errors_total{reason="bad_parts"} 1.0' in text or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        encoder.stop()
+    assert "surfpatch_encoder_frames_in_total 4.0" in text
+    assert "surfpatch_encoder_records_out_total 3.0" in text
+    assert 'surfpatch_encoder_errors_total{reason="bad_parts"} 1.0' in text
+    assert "surfpatch_encoder_encode_seconds_count 3.0" in text
+    assert "surfpatch_encoder_compression_ratio" in text and "surfpatch_encoder_sequence_gaps_total 0.0" in text
