@@ -34,7 +34,7 @@ import numpy as np
 
 from surfpatch.codec import Grid, SurfpatchError, get_codec
 
-from .lifecycle import Signals, Watchdog, open_context, sd_notify, setup_logging
+from .lifecycle import Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, frame_array, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
@@ -160,14 +160,12 @@ class Encoder:
         if not s["publish"]:
             raise SurfpatchError("encoder: no --publish endpoint")
         linger = s["linger-ms"]
-        self.publisher = self.context.socket(zmq.XPUB)
-        self.publisher.setsockopt(zmq.LINGER, linger)
+        self.publisher = network_socket(self.context, zmq.XPUB, linger)
         self.publisher.setsockopt(zmq.SNDHWM, 1000)
         self.publisher.bind(s["publish"])
         self.ingest = []
         for endpoint in s["ingest"]:
-            sock = self.context.socket(zmq.SUB if s["ingest-mode"] == "sub" else zmq.PULL)
-            sock.setsockopt(zmq.LINGER, 0)
+            sock = network_socket(self.context, zmq.SUB if s["ingest-mode"] == "sub" else zmq.PULL)
             # Bounded memory: at most `queue` messages of at most max-message-mb each.
             sock.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
             sock.setsockopt(zmq.RCVHWM, s["queue"])

@@ -17,7 +17,7 @@ import socket
 import sys
 import time
 
-__all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging", "open_context"]
+__all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging", "open_context", "network_socket"]
 
 
 def sd_notify(message):
@@ -116,3 +116,18 @@ def open_context(open_sockets, name):
         context.destroy(linger=0)
         raise
     return context
+
+
+def network_socket(context, kind, linger_ms=0):
+    """A socket that may cross hosts: ZeroMQ heartbeats notice a frozen or vanished peer
+    within seconds (ping every 1 s, give up after 5 s without traffic), reconnection
+    backs off from 0.2 s to 5 s, and LINGER is bounded so close() never hangs."""
+    import zmq
+    sock = context.socket(kind)
+    sock.setsockopt(zmq.LINGER, linger_ms)
+    sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
+    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 5000)
+    sock.setsockopt(zmq.HEARTBEAT_TTL, 5000)
+    sock.setsockopt(zmq.RECONNECT_IVL, 200)
+    sock.setsockopt(zmq.RECONNECT_IVL_MAX, 5000)
+    return sock

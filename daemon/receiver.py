@@ -22,7 +22,7 @@ import numpy as np
 
 from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid
 
-from .lifecycle import Signals, Watchdog, open_context, sd_notify, setup_logging
+from .lifecycle import Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver"]
@@ -88,8 +88,7 @@ class Receiver:
         s = self.settings
         if not s["connect"]:
             raise SurfpatchError("receiver: no --connect endpoint")
-        self.sub = self.context.socket(zmq.SUB)
-        self.sub.setsockopt(zmq.LINGER, 0)
+        self.sub = network_socket(self.context, zmq.SUB)
         self.sub.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
         self.sub.setsockopt(zmq.RCVHWM, s["queue"])
         self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
@@ -97,8 +96,7 @@ class Receiver:
             self.sub.connect(endpoint)
         self.pub = None
         if s["publish"]:
-            self.pub = self.context.socket(zmq.XPUB)
-            self.pub.setsockopt(zmq.LINGER, s["linger-ms"])
+            self.pub = network_socket(self.context, zmq.XPUB, s["linger-ms"])
             self.pub.bind(s["publish"])
         self.jsonl = None
         if s["out"]:

@@ -398,3 +398,16 @@ def test_metrics_endpoint_counts_frames_errors_and_latency(tmp_path):
     assert 'surfpatch_encoder_errors_total{reason="bad_parts"} 1.0' in text
     assert "surfpatch_encoder_encode_seconds_count 3.0" in text
     assert "surfpatch_encoder_compression_ratio" in text and "surfpatch_encoder_sequence_gaps_total 0.0" in text
+
+
+def test_network_sockets_have_heartbeats_and_bounded_linger():
+    from surfpatch.daemon.lifecycle import network_socket
+    context = zmq.Context()
+    try:
+        sock = network_socket(context, zmq.SUB, linger_ms=250)
+        assert sock.getsockopt(zmq.LINGER) == 250
+        assert sock.getsockopt(zmq.HEARTBEAT_IVL) == 1000 and sock.getsockopt(zmq.HEARTBEAT_TIMEOUT) == 5000
+        assert sock.getsockopt(zmq.RECONNECT_IVL) == 200 and sock.getsockopt(zmq.RECONNECT_IVL_MAX) == 5000
+        sock.close()
+    finally:
+        context.term()
