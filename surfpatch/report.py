@@ -192,12 +192,20 @@ def _rmse_figure(results, path):
     left.set_title("Sparse planes: decoded vs encoded")
     right.set_title(f"Densified (M = {settings['densify']}) vs dense grid")
     for ax in (left, right):
-        ax.set_xlabel("quality Q (% of coefficients kept)")
-        ax.set_ylabel("mean RMSE (mm)")
         ax.set_yscale("log")
+    return _finish(fig, (left, right), "mean RMSE (mm)",
+                   f"RMSE against Q, mean over {len(results['inputs'])} inputs ({_inputs_title(results)})", path)
+
+
+def _finish(fig, axes, ylabel, title, path, legend_size=8):
+    """Axis labels, grid, legends and title of a Q-sweep figure; save and close it."""
+    import matplotlib.pyplot as plt
+    for ax in axes:
+        ax.set_xlabel("quality Q (% of coefficients kept)")
+        ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(f"RMSE against Q, mean over {len(results['inputs'])} inputs ({_inputs_title(results)})", fontsize=10)
+        ax.legend(fontsize=legend_size)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -220,16 +228,8 @@ def _rate_figure(results, path):
                 right.plot(q, y, "o" + style, color=colour, label=f"{transform.upper()} {label}")
     left.set_title("Sparse mesh")
     right.set_title(f"Densified (M = {settings['densify']}, {method}), dense-mesh references")
-    for ax in (left, right):
-        ax.set_xlabel("quality Q (% of coefficients kept)")
-        ax.set_ylabel("compression rate (%)")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(f"Compression rate against Q, mean over {len(results['inputs'])} inputs", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path.name
+    return _finish(fig, (left, right), "compression rate (%)",
+                   f"Compression rate against Q, mean over {len(results['inputs'])} inputs", path, legend_size=7)
 
 
 def _hillshade(z, k1, k2):
@@ -317,7 +317,7 @@ def _index_html(results, out):
          "mesh (solid) and a plain x y z list of its vertices (dashed), both printed with the record's decimals. "
          "Right: the references are the densified mesh the receiver ends up with. Paper, Fig. 14."),
     ]
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>surfpatch report</title>"
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>surfpatch report</title>"
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
              "img{max-width:100%;border:1px solid #ccc}table{border-collapse:collapse}"
              "td,th{border:1px solid #bbb;padding:3px 8px;text-align:left}</style></head><body>",

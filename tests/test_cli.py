@@ -151,31 +151,38 @@ def test_simulate_unreadable_mesh(tmp_path):
     _assert_clean_error(result, "bad.obj", "not a triangle mesh")
 
 
-def test_simulate_publishes_live(tmp_path):
+def subscribe_to_publisher(args, endpoint, topic, count):
+    """Run a publishing `surfpatch` command; return (messages a SUB received, returncode,
+    stdout, stderr)."""
     import zmq
 
     from surfpatch.daemon.wire import unpack
-    endpoint = f"ipc://{tmp_path / 'sim.ipc'}"
-    process = subprocess.Popen([shutil.which("surfpatch", path=str(Path(sys.executable).parent)), "simulate",
-                                "--scene", "terrain", "--size", "32x24", "--intrinsics", "26,26,15.5,11.5",
-                                "--sensor", "ideal", "--frames", "12", "--fps", "100", "--publish", endpoint],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    exe = shutil.which("surfpatch", path=str(Path(sys.executable).parent))
+    process = subprocess.Popen([exe, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     context = zmq.Context()
     subscriber = context.socket(zmq.SUB)
     subscriber.setsockopt(zmq.LINGER, 0)
-    subscriber.setsockopt(zmq.SUBSCRIBE, b"frame.sim0")
+    subscriber.setsockopt(zmq.SUBSCRIBE, topic)
     subscriber.connect(endpoint)
-    seqs = []
+    received = []
     try:
-        while len(seqs) < 12 and subscriber.poll(20_000):
-            seqs.append(unpack(subscriber.recv_multipart()).seq)
+        while len(received) < count and subscriber.poll(20_000):
+            received.append(unpack(subscriber.recv_multipart()))
         out, err = process.communicate(timeout=60)
     finally:
         process.kill()
         subscriber.close()
         context.term()
-    assert seqs == list(range(12))
-    assert process.returncode == 0, err
+    return received, process.returncode, out, err
+
+
+def test_simulate_publishes_live(tmp_path):
+    endpoint = f"ipc://{tmp_path / 'sim.ipc'}"
+    received, status, out, err = subscribe_to_publisher(
+        ["simulate", "--scene", "terrain", "--size", "32x24", "--intrinsics", "26,26,15.5,11.5", "--sensor", "ideal",
+         "--frames", "12", "--fps", "100", "--publish", endpoint], endpoint, b"frame.sim0", 12)
+    assert [m.seq for m in received] == list(range(12))
+    assert status == 0, err
     summary = json.loads(out)
     assert summary["frames_sent"] == 12 and summary["frames_late"] >= 0
 
@@ -196,29 +203,12 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
 
 
 def test_replay_publishes_recorded_frames(tmp_path):
-    import zmq
-
-    from surfpatch.daemon.wire import frame_array, unpack
+    from surfpatch.daemon.wire import frame_array
     endpoint = f"ipc://{tmp_path / 'replay.ipc'}"
     frames = [EXAMPLES / "azure_kinect_room0_depth_mm.png", EXAMPLES / "kinect_capture0001_depth_mm.png"]
-    process = subprocess.Popen([shutil.which("surfpatch", path=str(Path(sys.executable).parent)), "replay",
-                                *map(str, frames), "--endpoint", endpoint, "--fps", "20", "--sensor", "rec"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    context = zmq.Context()
-    subscriber = context.socket(zmq.SUB)
-    subscriber.setsockopt(zmq.LINGER, 0)
-    subscriber.setsockopt(zmq.SUBSCRIBE, b"frame.rec")
-    subscriber.connect(endpoint)
-    received = []
-    try:
-        while len(received) < 2 and subscriber.poll(20_000):
-            received.append(unpack(subscriber.recv_multipart()))
-        out, err = process.communicate(timeout=60)
-    finally:
-        process.kill()
-        subscriber.close()
-        context.term()
-    assert process.returncode == 0, err
+    received, status, out, err = subscribe_to_publisher(
+        ["replay", *frames, "--endpoint", endpoint, "--fps", "20", "--sensor", "rec"], endpoint, b"frame.rec", 2)
+    assert status == 0, err
     assert [m.seq for m in received] == [0, 1]
     from PIL import Image
     np.testing.assert_array_equal(frame_array(received[1]), np.asarray(Image.open(frames[1])))
