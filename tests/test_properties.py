@@ -5,7 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from surfpatch.codec import Grid, dumps, loads
+from support import GOLDEN
+from surfpatch.codec import Grid, RecordError, dumps, loads
 from surfpatch.codec.grid import row_spans
 
 TRANSFORMS = st.sampled_from(["dft", "dct", "dwt"])
@@ -56,3 +57,29 @@ def test_writing_is_deterministic_and_reparses_identically(grid, transform, q):
     # beyond the printing precision.
     again, _ = loads(dumps(decoded, transform, 100, precision=6), transform)
     np.testing.assert_allclose(again.z_mm, decoded.z_mm, atol=2 * grid.shape[1] * 5e-7 + 1e-9)
+
+
+GOLDEN_TEXTS = {t: (GOLDEN / f"relief_{t}_q50.txt").read_text() for t in ("dft", "dct", "dwt")}
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(["dft", "dct", "dwt"]), st.data())
+def test_mutated_records_fail_only_with_record_error(transform, data):
+    """Any edit of a valid record either still decodes to a grid of the declared shape
+    or raises RecordError: no other exception, no crash."""
+    text = GOLDEN_TEXTS[transform]
+    position = data.draw(st.integers(0, len(text) - 1))
+    edit = data.draw(st.sampled_from(["delete", "insert", "replace"]))
+    char = data.draw(st.sampled_from(list("0123456789 .-+e\nxnaif\t")))
+    if edit == "delete":
+        mutated = text[:position] + text[position + 1:]
+    elif edit == "insert":
+        mutated = text[:position] + char + text[position:]
+    else:
+        mutated = text[:position] + char + text[position + 1:]
+    try:
+        grid, header = loads(mutated, transform)
+    except RecordError:
+        return
+    assert grid.shape == (header.rows, header.cols)
+    assert np.all(np.isfinite(grid.z_mm[grid.valid]))

@@ -103,3 +103,23 @@ def test_pack_refuses_what_unpack_would_refuse():
         pack_frame(np.zeros(4, np.uint16), sensor="s", seq=0, capture_ns=0)
     with pytest.raises(WireError):
         pack_frame(np.zeros((2, 2), np.uint16), sensor="bad sensor", seq=0, capture_ns=0)
+
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 3), st.binary(max_size=300), st.integers(0, 2 ** 16))
+def test_garbled_messages_fail_only_with_wire_error(part, junk, where):
+    """Random bytes spliced into any frame of a good message: unpack either returns a
+    message whose payload fits its header, or raises WireError; nothing else."""
+    parts = _frame()
+    where = where % (len(parts[part]) + 1)
+    parts[part] = parts[part][:where] + junk + parts[part][where + len(junk) // 2:]
+    try:
+        message = unpack(parts)
+    except WireError:
+        return
+    if message.kind == "frame":
+        assert frame_array(message).size == message.header["shape"][0] * message.header["shape"][1]
