@@ -3,6 +3,8 @@
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from surfpatch.daemon.wire import (MAX_HEADER_BYTES, SIGNATURE, WireError, frame_array, pack_frame,
                                    pack_record, unpack)
@@ -104,9 +106,6 @@ def test_pack_refuses_what_unpack_would_refuse():
     with pytest.raises(WireError):
         pack_frame(np.zeros((2, 2), np.uint16), sensor="bad sensor", seq=0, capture_ns=0)
 
-
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 
 @settings(max_examples=300, deadline=None)
