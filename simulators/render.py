@@ -22,6 +22,14 @@ class Render:
     depth_mm: np.ndarray        # (H, W) ideal z-depth, NaN = no surface
     incidence_cos: np.ndarray   # (H, W) |cos| between the ray and the surface normal
     shadow: np.ndarray          # (H, W) True where the projector cannot see the hit
+    albedo: np.ndarray = None   # (H, W) reflectance of the surface hit (0 where nothing is)
+
+    def signal(self):
+        """Relative return signal of an active sensor: albedo * cos(incidence) / (z / 1 m)^2,
+        1.0 for a white surface facing the sensor at 1 m."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(np.isnan(self.depth_mm), 0.0,
+                            self.albedo * self.incidence_cos / (self.depth_mm / 1000.0) ** 2)
 
 
 @dataclass
@@ -47,6 +55,7 @@ class Simulator:
         self._raycaster = o3d.t.geometry.RaycastingScene()
         self._raycaster.add_triangles(o3d.core.Tensor(scene.vertices.astype(np.float32)),
                                       o3d.core.Tensor(scene.triangles.astype(np.uint32)))
+        self._albedo = np.append(scene.albedo, 0.0)     # the last entry for rays that miss
         origins, directions = camera.rays()
         # float32 throughout: open3d casts in float32, and at scanner depths its
         # rounding (< 0.001 mm below 8 m) is far below any sensor's noise.
@@ -72,6 +81,8 @@ class Simulator:
         found = np.isfinite(t)
         depth = np.where(found, t, np.nan).astype(np.float64)    # direction z = 1 in the camera frame
         normals = hit["primitive_normals"].numpy()
+        ids = hit["primitive_ids"].numpy().astype(np.int64)
+        albedo = self._albedo[np.where(found, ids, len(self._albedo) - 1)]
         incidence = np.where(found, np.abs(np.einsum("hwk,hwk->hw", normals, unit)), 0.0)
         shadow = np.zeros(depth.shape, bool)
         if getattr(self.sensor, "needs_projector", False):
@@ -87,7 +98,7 @@ class Simulator:
             blocked = self._raycaster.test_occlusions(self._o3d.core.Tensor.from_numpy(shadow_rays),
                                                       tnear=0.0, tfar=1.0).numpy()
             shadow = found & blocked.astype(bool)
-        return Render(depth, incidence, shadow)
+        return Render(depth, incidence, shadow, albedo)
 
     def render(self, index):
         """Frame ``index``: measured and ideal depth, and its metadata."""

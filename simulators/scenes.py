@@ -10,7 +10,8 @@ poses turn around (``centre``).
   scan.
 * ``tabletop``: a table top (1.6 x 1.2 m, 300 mm below the camera axis) in front of a wall
   at 2.6 m, with a sphere, two boxes and a standing torus on it: depth discontinuities,
-  grazing angles and occlusion shadows.
+  grazing angles, occlusion shadows, and reflectances from a pale wall (0.8) to a black
+  box (0.06).  Other scenes reflect 0.6 everywhere.
 * ``terrain``: a 2 x 2 m heightfield 1.5 m below a downward-looking scanner, made of
   seeded random ridges.
 * a mesh file (OBJ, PLY, STL, OFF): read by open3d, turned half a turn about x so that
@@ -35,6 +36,12 @@ class Scene:
     vertices: np.ndarray     # (n, 3) float64, mm
     triangles: np.ndarray    # (t, 3) int
     centre: np.ndarray       # (3,) the point orbits and rotations turn around
+    albedo: np.ndarray = None  # (t,) diffuse reflectance of each triangle, 0..1 (default 0.6)
+
+    def __post_init__(self):
+        if self.albedo is None:
+            self.albedo = np.full(len(self.triangles), 0.6)
+        self.albedo = np.asarray(self.albedo, dtype=np.float64)
 
 
 def _heightfield(x, y, depth, keep=None):
@@ -77,26 +84,30 @@ def _tabletop():
     g = o3d.geometry.TriangleMesh
     parts = []
 
-    def add(mesh, translate, rotate=None):
+    def add(mesh, translate, albedo, rotate=None):
         if rotate is not None:
             mesh.rotate(mesh.get_rotation_matrix_from_xyz(rotate), center=(0, 0, 0))
         mesh.translate(translate)
-        parts.append(_o3d_mesh(mesh))
+        parts.append(_o3d_mesh(mesh) + (albedo,))
 
+    # Reflectances as a room has them: a pale wall, a wooden table, a dark ball, a black
+    # box (an IR scanner loses most of it), painted objects.
     table_y = 300.0
-    add(g.create_box(1600, 20, 1200), (-800, table_y, 900))          # table top, upper face at y = 300
-    add(g.create_box(4000, 3000, 20), (-2000, -1500, 2600))          # wall
-    add(g.create_sphere(radius=120, resolution=48), (-380, table_y - 120, 1350))
-    add(g.create_box(260, 200, 220), (-60, table_y - 200, 1500))
-    add(g.create_box(120, 320, 120), (-90, table_y - 320, 1150), rotate=(0, np.pi / 6, 0))
+    add(g.create_box(1600, 20, 1200), (-800, table_y, 900), 0.45)    # table top, upper face at y = 300
+    add(g.create_box(4000, 3000, 20), (-2000, -1500, 2600), 0.8)     # wall
+    add(g.create_sphere(radius=120, resolution=48), (-380, table_y - 120, 1350), 0.25)
+    add(g.create_box(260, 200, 220), (-60, table_y - 200, 1500), 0.7)
+    add(g.create_box(120, 320, 120), (-90, table_y - 320, 1150), 0.06, rotate=(0, np.pi / 6, 0))
     add(g.create_torus(torus_radius=140, tube_radius=40, radial_resolution=48, tubular_resolution=24),
-        (420, table_y - 180, 1650), rotate=(0, np.pi / 5, 0))        # standing up (torus axis along z)
-    offset, vertices, tris = 0, [], []
-    for v, t in parts:
+        (420, table_y - 180, 1650), 0.6, rotate=(0, np.pi / 5, 0))   # standing up (torus axis along z)
+    offset, vertices, tris, albedo = 0, [], [], []
+    for v, t, a in parts:
         vertices.append(v)
         tris.append(t + offset)
+        albedo.append(np.full(len(t), a))
         offset += len(v)
-    return Scene("tabletop", np.vstack(vertices), np.vstack(tris), np.array([0.0, 150.0, 1500.0]))
+    return Scene("tabletop", np.vstack(vertices), np.vstack(tris), np.array([0.0, 150.0, 1500.0]),
+                 np.concatenate(albedo))
 
 
 def _terrain(seed=0):

@@ -4,6 +4,8 @@ Each model maps the ideal render (z-depth in mm, NaN = no surface) and its geome
 a measured frame, with a seeded ``numpy.random.Generator``; invalid = NaN.
 
 * ``ideal``: the ray-cast depth itself.
+* Both active sensors lose a pixel whose return signal, albedo * cos(incidence) /
+  (z / 1 m)^2, is below ``min_signal``: dark, oblique or far surfaces.
 * ``tof`` (time-of-flight, Azure-Kinect-like): Gaussian noise with
   sigma(z) = ``sigma_1m_mm`` * z / 1000 mm (3 mm at 1 m); flying pixels at depth edges
   (with ``flying_probability`` an edge pixel takes a value between the nearest and
@@ -79,6 +81,7 @@ class ToFSensor:
     grazing_cos: float = 0.08
     grazing_soft_cos: float = 0.17
     edge_threshold_mm: float = 30.0
+    min_signal: float = 0.02
     name = "tof"
 
     def sigma_mm(self, z_mm):
@@ -94,7 +97,7 @@ class ToFSensor:
         # Grazing incidence: certain dropout below grazing_cos, a falling chance above.
         ramp = (render.incidence_cos - self.grazing_cos) / (self.grazing_soft_cos - self.grazing_cos)
         dropped = rng.random(ideal.shape, dtype=np.float32) > np.clip(ramp, 0.0, 1.0)
-        z[dropped] = np.nan
+        z[dropped | (render.signal() < self.min_signal)] = np.nan
         return _range_mask(z, self.near_mm, self.far_mm)
 
     def describe(self):
@@ -112,6 +115,7 @@ class StructuredLightSensor:
     far_mm: float = 4000.0
     edge_hole_probability: float = 0.6
     edge_threshold_mm: float = 30.0
+    min_signal: float = 0.06
     name = "structured-light"
     needs_projector = True
 
@@ -126,7 +130,7 @@ class StructuredLightSensor:
         quantised = np.round(disparity * self.subpixel) / self.subpixel
         with np.errstate(divide="ignore", invalid="ignore"):
             z = np.where(quantised > 0, fb / quantised, np.nan)
-        z[render.shadow] = np.nan
+        z[render.shadow | (render.signal() < self.min_signal)] = np.nan
         holes = depth_edges(ideal, self.edge_threshold_mm) & (
             rng.random(ideal.shape, dtype=np.float32) < self.edge_hole_probability)
         z[holes] = np.nan

@@ -201,3 +201,14 @@ def test_publishing_delivers_every_frame_in_order():
     assert all(b.capture_ns >= a.capture_ns for a, b in zip(received, received[1:]))
     np.testing.assert_array_equal(frame_array(received[3]), sim.render(3).depth_uint16())
     assert result["frames_sent"] == 25 and "frames_late" in result
+
+
+@pytest.mark.parametrize("depth_mm, valid", [(2000.0, True), (2500.0, False)])
+def test_weak_returns_are_lost(depth_mm, valid):
+    """Signal = albedo cos / (z / 1 m)^2 against min_signal 0.06: a 0.3-albedo plane
+    facing the sensor gives 0.075 at 2 m (kept) and 0.048 at 2.5 m (lost)."""
+    scene = plane_scene(depth_mm)
+    scene.albedo[:] = 0.3
+    sensor = StructuredLightSensor(disparity_sigma_px=0.0, edge_hole_probability=0.0)
+    frame = Simulator(scene, OrthoCamera(32, 24, 1.0), sensor).render(0)
+    assert (~np.isnan(frame.depth_mm)).all() if valid else np.isnan(frame.depth_mm).all()
