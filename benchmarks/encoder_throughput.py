@@ -55,6 +55,16 @@ def run_rate(frames, fields, rate, transform, q, workers, log_dir):
             "encoder_cpu_ms_per_frame": round(1e3 * encoder.cpu_s / max(1, result.get("records_out", 1)), 2)}
 
 
+def sustained_rate(rows):
+    """The highest rate at which this run and every slower run lost nothing."""
+    best = None
+    for row in sorted(rows, key=lambda r: r["rate_fps"]):
+        if row["records"] != row["frames"] or row["drops"] or row["errors"]:
+            break
+        best = row["rate_fps"]
+    return best
+
+
 def main(argv=None):
     root = Path(__file__).resolve().parent.parent
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -75,9 +85,8 @@ def main(argv=None):
     for rate in (float(r) for r in args.rates.split(",")):
         rows.append(run_rate(frames, fields, rate, args.transform, args.q, args.workers, logs))
         print(json.dumps(rows[-1]), file=sys.stderr)
-    clean = [r["rate_fps"] for r in rows if r["records"] == r["frames"] and not r["drops"] and not r["errors"]]
     result = {"transform": args.transform, "q": args.q, "workers": args.workers, "runs": rows,
-              "highest_rate_without_drops_fps": max(clean) if clean else None}
+              "highest_rate_without_drops_fps": sustained_rate(rows)}
     Path(f"{args.out}_{args.transform}_q{args.q}.json").write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "runs"}))
 
