@@ -110,7 +110,9 @@ ENCODER_SETTINGS = [
     Setting("publish", str, None, "endpoint to bind for records (PUB)", _endpoint, metavar="ENDPOINT"),
     Setting("profile", str, "paper", "codec profile", _choice("paper"), reloadable=True),
     Setting("transform", str, "dct", "row transform", _choice("dft", "dct", "dwt"), reloadable=True),
-    Setting("q", int, 50, "quality, percentage of coefficients kept", _between(1, 100), reloadable=True),
+    # Default 20: the highest paper-profile Q that sustains 30 fps of 640 x 480 frames on two
+    # cores with headroom (results/daemon.md: 40 fps at Q = 20, 20-30 fps at Q = 50).
+    Setting("q", int, 20, "quality, percentage of coefficients kept", _between(1, 100), reloadable=True),
     Setting("precision", int, None, "decimal places (default: per transform)", _between(0, 12), reloadable=True),
     Setting("workers", int, 2, "encoder worker processes", _between(1, 64), metavar="N"),
     Setting("max-inflight", int, 8, "frames in the workers at once; beyond it SUB ingest drops (counted) "

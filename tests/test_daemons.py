@@ -304,7 +304,7 @@ def test_config_precedence(tmp_path):
     toml = tmp_path / "c.toml"
     toml.write_text('q = 30\ntransform = "dwt"\nworkers = 3\ningest = ["tcp://file:1"]\n')
     table = cfg.ENCODER_SETTINGS
-    assert cfg.resolve(table, {}, environ={})["q"] == 50                                   # default
+    assert cfg.resolve(table, {}, environ={})["q"] == 20                                   # default
     layered = cfg.resolve(table, {"config": str(toml)}, environ={"SURFPATCH_Q": "40"})
     assert (layered["q"], layered["transform"], layered["workers"]) == (40, "dwt", 3)     # env > file > default
     top = cfg.resolve(table, {"config": str(toml), "q": 10, "ingest": ["tcp://a:1,tcp://b:2"]},
