@@ -36,14 +36,19 @@ def _int_in(low, high, what):
     return parse
 
 
-def _positive_mm(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a length in mm, got {text!r}") from None
-    if not (value > 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"a length must be a positive number of mm, got {text}")
-    return value
+def _positive_float(what):
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
+        if not 0 < value < float("inf"):
+            raise argparse.ArgumentTypeError(f"{what} must be > 0, got {text}")
+        return value
+    return parse
+
+
+_positive_mm = _positive_float("a length in mm")
 
 
 def _pitch(text):
@@ -313,18 +318,6 @@ def _intrinsics(text):
     if len(values) != 4 or values[0] <= 0 or values[1] <= 0:
         raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY with FX, FY > 0, got {text!r}")
     return values
-
-
-def _positive_float(what):
-    def parse(text):
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
-        if not 0 < value < float("inf"):
-            raise argparse.ArgumentTypeError(f"{what} must be > 0, got {text}")
-        return value
-    return parse
 
 
 def _add_simulate_parser(commands):
