@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.codec import evaluate, load_grid
+from surfpatch.codec import evaluate, load_dense
 
 INPUTS = [
     # (name, path under the data folder, loader options)
@@ -32,13 +32,6 @@ QUALITIES = (5, 10, 20, 50, 100)
 SETTINGS = ((0, "laplace"), (3, "laplace"), (3, "cubic"))
 
 
-def _load(path, options, m):
-    options = dict(options)
-    if "plane_spacing_mm" in options:        # a mesh: dense rows every plane/(M+1)
-        options["plane_spacing_mm"] /= m + 1
-    return load_grid(path, **options)
-
-
 def run(data, quiet=False):
     rows = []
     for name, relative, options in INPUTS:
@@ -46,7 +39,7 @@ def run(data, quiet=False):
         if not path.is_file():
             print(f"skip {name}: {path} not found", file=sys.stderr)
             continue
-        grids = {m: _load(path, options, m) for m in {m for m, _ in SETTINGS}}
+        grids = {m: load_dense(path, m, **options) for m in {m for m, _ in SETTINGS}}
         for m, method in SETTINGS:
             for transform in TRANSFORMS:
                 for q in QUALITIES:

@@ -12,13 +12,13 @@ resampling of :mod:`.mesh`, and only when a mesh is loaded.
 from .codecs import PaperCodec, decode, encode, get_codec, register_codec
 from .densify import METHODS, densify
 from .errors import InputError, RecordError, SurfpatchError
-from .experiment import evaluate, sparse_rows
+from .experiment import evaluate, load_dense, sparse_rows
 from .grid import Grid
 from .loaders import load_grid, save_grid
 from .metrics import compression_rate, error_stats, reference_sizes
 from .records import DEFAULT_PRECISION, TRANSFORMS, dumps, loads
 
-__all__ = ["Grid", "encode", "decode", "densify", "evaluate", "sparse_rows", "load_grid",
+__all__ = ["Grid", "encode", "decode", "densify", "evaluate", "load_dense", "sparse_rows", "load_grid",
            "save_grid", "PaperCodec", "get_codec", "register_codec", "dumps", "loads",
            "error_stats", "reference_sizes", "compression_rate", "TRANSFORMS", "METHODS",
            "DEFAULT_PRECISION", "SurfpatchError", "InputError", "RecordError"]

@@ -8,10 +8,19 @@ and with M > 0 densified back and compared with the dense grid.
 import time
 
 from .codecs import PaperCodec
+from .loaders import load_grid
 from .densify import densify
 from .metrics import compression_rate, error_stats, reference_sizes
 
-__all__ = ["sparse_rows", "evaluate"]
+__all__ = ["load_dense", "sparse_rows", "evaluate"]
+
+
+def load_dense(path, m=0, plane_spacing_mm=3.0, sample_spacing_mm=0.25, **options):
+    """The dense grid of the experiment: a mesh is resampled with rows every
+    plane_spacing/(m+1), so that every (m+1)-th row lies plane_spacing apart; a depth
+    frame or scan is loaded as it is (``options`` go to :func:`load_grid`)."""
+    return load_grid(path, plane_spacing_mm=plane_spacing_mm / (m + 1), sample_spacing_mm=sample_spacing_mm,
+                     **options)
 
 
 def sparse_rows(dense, m):

@@ -34,7 +34,7 @@ import numpy as np
 
 from surfpatch.codec import Grid, SurfpatchError, get_codec
 
-from .lifecycle import Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
+from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, frame_array, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
@@ -143,7 +143,7 @@ class Encoder:
         self.config = codec_config(settings)
         self.metrics = _Metrics()
         self.counts = Counter()                  # plain mirror of the metrics, for the summary
-        self.last_seq = {}
+        self.sequences = SequenceGaps()
 
     # ------------------------------------------------------------------ set-up
     def _open(self):
@@ -230,11 +230,10 @@ class Encoder:
         except WireError as exc:
             self._count("error", exc.reason, f"rejected frame: {exc}")
             return
-        last = self.last_seq.get(message.sensor)
-        if last is not None and message.seq > last + 1:
-            self.counts["sequence_gaps"] += message.seq - last - 1
-            self.metrics.gaps.inc(message.seq - last - 1)
-        self.last_seq[message.sensor] = message.seq     # a restarted scanner starts again at 0
+        missing = self.sequences.missing_before(message.sensor, message.seq)
+        if missing:
+            self.counts["sequence_gaps"] += missing
+            self.metrics.gaps.inc(missing)
         if len(self.pending) >= self.settings["max-inflight"]:
             self._count("drop", "behind", "encoder behind: frame dropped", sensor=message.sensor, seq=message.seq)
             return

@@ -17,7 +17,8 @@ import socket
 import sys
 import time
 
-__all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging", "open_context", "network_socket"]
+__all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging", "open_context", "network_socket",
+           "SequenceGaps"]
 
 
 def sd_notify(message):
@@ -131,3 +132,18 @@ def network_socket(context, kind, linger_ms=0):
     sock.setsockopt(zmq.RECONNECT_IVL, 200)
     sock.setsockopt(zmq.RECONNECT_IVL_MAX, 5000)
     return sock
+
+
+class SequenceGaps:
+    """Per-sensor sequence tracking: how many numbers are missing before each one seen.
+
+    A number lower than the last (a restarted scanner starting again at 0) is no gap;
+    tracking goes on from it."""
+
+    def __init__(self):
+        self.last = {}
+
+    def missing_before(self, sensor, seq):
+        last = self.last.get(sensor)
+        self.last[sensor] = seq
+        return seq - last - 1 if last is not None and seq > last + 1 else 0

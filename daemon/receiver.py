@@ -22,7 +22,7 @@ import numpy as np
 
 from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid
 
-from .lifecycle import Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
+from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver"]
@@ -73,7 +73,7 @@ class Receiver:
         self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
         self.counts = Counter()
-        self.last_seq = {}
+        self.sequences = SequenceGaps()
         self.saved = {}
         self.last_grid = {}
 
@@ -141,14 +141,12 @@ class Receiver:
             self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(parts[-1]) if parts else 0,
                            received_ns=received_ns)
             return
-        last = self.last_seq.get(message.sensor)
-        gap = message.seq - last - 1 if last is not None and message.seq > last + 1 else 0
+        gap = self.sequences.missing_before(message.sensor, message.seq)
         if gap:
             self.counts["sequence_gaps"] += gap
             self.m_gaps.inc(gap)
             self.log.warning("sequence gap", extra={"fields": {"sensor": message.sensor, "missing": gap,
-                                                               "after": last}})
-        self.last_seq[message.sensor] = message.seq
+                                                               "after": message.seq - gap - 1}})
         if self.settings["save-last"]:
             self.last_grid[message.sensor] = (message, grid)
         if self.settings["save"]:

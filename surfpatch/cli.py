@@ -397,9 +397,8 @@ def cmd_simulate(args):
 # ------------------------------------------------------------------- subcommands
 
 def _load_input(args, m=0):
-    from surfpatch.codec import load_grid
-    return load_grid(args.input, pitch_mm=args.pitch, plane_spacing_mm=args.plane_spacing / (m + 1),
-                     sample_spacing_mm=args.sample_spacing, align=args.align)
+    from surfpatch.codec import load_dense
+    return load_dense(args.input, m, args.plane_spacing, args.sample_spacing, pitch_mm=args.pitch, align=args.align)
 
 
 def _sidecar_path(record_path):

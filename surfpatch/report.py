@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.codec import PaperCodec, SurfpatchError, evaluate, load_grid
+from surfpatch.codec import PaperCodec, SurfpatchError, evaluate, load_dense
 from surfpatch.codec.loaders import is_mesh_path
 
 __all__ = ["run_report", "PAPER_RANGES"]
@@ -67,10 +67,6 @@ class _Progress:
                   file=sys.stderr)
 
 
-def _load(path, m, plane_spacing_mm, sample_spacing_mm):
-    return load_grid(path, plane_spacing_mm=plane_spacing_mm / (m + 1), sample_spacing_mm=sample_spacing_mm)
-
-
 def _name(path, taken):
     stem = Path(path).stem.replace(" ", "_")
     name, n = stem, 2
@@ -98,8 +94,8 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
     for path in inputs:
         name = _name(path, names)
         try:
-            sparse_source = _load(path, 0, plane_spacing_mm, sample_spacing_mm)
-            dense_source = _load(path, densify_m, plane_spacing_mm, sample_spacing_mm) if densify_m else None
+            sparse_source = load_dense(path, 0, plane_spacing_mm, sample_spacing_mm)
+            dense_source = load_dense(path, densify_m, plane_spacing_mm, sample_spacing_mm) if densify_m else None
         except (SurfpatchError, OSError) as exc:
             failures.append({"input": str(path), "error": str(exc)})
             print(f"report: skipped: {exc}", file=sys.stderr)
