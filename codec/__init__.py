@@ -9,7 +9,7 @@ resampling of :mod:`.mesh`, and only when a mesh is loaded.
     >>> dense = densify(sparse, 3, "laplace")       # 3 new rows per gap
 """
 
-from .codecs import PaperCodec, decode, encode, get_codec, register_codec
+from .codecs import CompactCodec, PaperCodec, decode, encode, get_codec, register_codec
 from .densify import METHODS, densify
 from .errors import InputError, RecordError, SurfpatchError
 from .experiment import evaluate, load_dense, sparse_rows
@@ -19,6 +19,6 @@ from .metrics import compression_rate, error_stats, reference_sizes
 from .records import DEFAULT_PRECISION, TRANSFORMS, dumps, loads
 
 __all__ = ["Grid", "encode", "decode", "densify", "evaluate", "load_dense", "sparse_rows", "load_grid",
-           "save_grid", "PaperCodec", "get_codec", "register_codec", "dumps", "loads",
+           "save_grid", "PaperCodec", "CompactCodec", "get_codec", "register_codec", "dumps", "loads",
            "error_stats", "reference_sizes", "compression_rate", "TRANSFORMS", "METHODS",
            "DEFAULT_PRECISION", "SurfpatchError", "InputError", "RecordError"]

@@ -10,7 +10,7 @@ from .grid import Grid
 from .quality import check_q
 from .records import DEFAULT_PRECISION, TRANSFORMS, dumps, loads
 
-__all__ = ["PaperCodec", "get_codec", "register_codec", "encode", "decode"]
+__all__ = ["PaperCodec", "CompactCodec", "get_codec", "register_codec", "encode", "decode"]
 
 _REGISTRY = {}
 
@@ -62,6 +62,56 @@ class PaperCodec:
 
     def __repr__(self):
         return f"PaperCodec(transform={self.transform!r}, q={self.q}, precision={self.precision})"
+
+
+@register_codec
+class CompactCodec:
+    """The compact profile (:mod:`.compact`): error-bounded, or the paper's transform
+    with entropy-coded coefficients when ``transform`` is given."""
+
+    codec_id = "surfpatch.compact.v1"
+
+    def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None):
+        from .compact import _check_bound
+        self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
+        if transform is not None and transform not in TRANSFORMS:
+            raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
+        self.transform = transform
+        self.q = check_q(q)
+        if transform is None:
+            self.precision = None
+        else:
+            self.precision = DEFAULT_PRECISION[transform] if precision is None else int(precision)
+
+    def encode(self, grid):
+        from .compact import encode_compact
+        return encode_compact(grid, self.max_error_mm, self.relative_error, self.transform, self.q, self.precision)
+
+    def decode(self, text, source="record", origin_mm=None, pose=None):
+        """Grid of a compact record (its header carries placement and settings)."""
+        from .compact import decode_compact
+        grid = decode_compact(text, source)
+        changes = {}
+        if origin_mm is not None:
+            changes["origin_mm"] = origin_mm
+        if pose is not None:
+            changes["pose"] = pose
+        return grid.replace(**changes) if changes else grid
+
+    def get_config(self):
+        config = {"id": self.codec_id, "max_error_mm": self.max_error_mm, "relative_error": self.relative_error}
+        if self.transform is not None:
+            config.update(transform=self.transform, q=self.q, precision=self.precision)
+        return config
+
+    @classmethod
+    def from_config(cls, config):
+        return cls(**config)
+
+    def __repr__(self):
+        if self.transform is None:
+            return f"CompactCodec(max_error_mm={self.max_error_mm}, relative_error={self.relative_error})"
+        return f"CompactCodec(transform={self.transform!r}, q={self.q}, precision={self.precision})"
 
 
 def encode(grid: Grid, transform="dct", q=100, precision=None):

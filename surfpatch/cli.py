@@ -36,19 +36,30 @@ def _int_in(low, high, what):
     return parse
 
 
-def _positive_float(what):
+def _float_in(what, low, high, low_open=True, high_open=True):
+    """A parser for a number in an interval, with a one-line error naming it."""
     def parse(text):
         try:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
-        if not 0 < value < float("inf"):
-            raise argparse.ArgumentTypeError(f"{what} must be > 0, got {text}")
+        above = value > low if low_open else value >= low
+        below = value < high if high_open else value <= high
+        if not (above and below):
+            bounds = f"{'>' if low_open else '>='} {low:g}" + (f" and {'<' if high_open else '<='} {high:g}"
+                                                               if high != float("inf") else "")
+            raise argparse.ArgumentTypeError(f"{what} must be {bounds}, got {text}")
         return value
     return parse
 
 
+def _positive_float(what):
+    return _float_in(what, 0, float("inf"))
+
+
 _positive_mm = _positive_float("a length in mm")
+_non_negative_mm = _float_in("a max error in mm", 0, float("inf"), low_open=False)
+_fraction = _float_in("a relative error", 0, 1, low_open=False)
 
 
 def _pitch(text):
@@ -74,10 +85,11 @@ def _add_input_options(parser):
                             "file, else 1)")
 
 
-def _add_codec_options(parser):
+def _add_codec_options(parser, compact=False):
     group = parser.add_argument_group("codec (paper profile)")
-    group.add_argument("--transform", choices=("dft", "dct", "dwt"), default="dct",
-                       help="row transform (default dct)")
+    group.add_argument("--transform", choices=("dft", "dct", "dwt"), default=None if compact else "dct",
+                       help="row transform (default dct; with --profile compact, codes that transform's "
+                            "coefficients instead of bounding the error)")
     group.add_argument("--q", type=_int_in(1, 100, "Q"), default=100,
                        help="quality: percentage of coefficients kept, 1..100 (default 100)")
     group.add_argument("--precision", type=_int_in(0, 12, "precision"), default=None, metavar="N",
@@ -112,7 +124,17 @@ def build_parser():
                              "or mesh (.obj/.ply/.stl/.off)")
     encode.add_argument("-o", "--output", required=True, metavar="RECORD",
                         help="record file to write (suggested suffix: .dft, .dct or .dwt)")
-    _add_codec_options(encode)
+    encode.add_argument("--profile", choices=("paper", "compact"), default="paper",
+                        help="paper: the paper's Tables 1-3 text (default); compact: an error-bounded, "
+                             "entropy-coded record that is still ASCII (two lines: settings, base-85 payload)")
+    _add_codec_options(encode, compact=True)
+    group = encode.add_argument_group("compact profile")
+    group.add_argument("--max-error", type=_non_negative_mm, default=0.0, metavar="MM",
+                       help="every valid sample decodes within MM of the input (default 0: lossless, "
+                            "for integer-mm frames)")
+    group.add_argument("--relative-error", type=_fraction, default=0.0, metavar="R",
+                       help="...or within R * depth where that is larger: max(MM, R * z), the bound "
+                            "time-of-flight and structured-light noise calls for (default 0)")
     _add_input_options(encode)
     encode.set_defaults(func=cmd_encode)
 
@@ -147,7 +169,63 @@ def build_parser():
     _add_daemon_parsers(commands)
     _add_demo_parsers(commands)
     _add_report_parser(commands)
+    _add_bench_parser(commands)
     return parser
+
+
+def _add_bench_parser(commands):
+    bench = commands.add_parser(
+        "bench", help="compare the compact profile with the paper profile and other depth codecs",
+        description="On each FILE (depth frames: uint16 mm PNG/TIFF, or any grid): the compact profile at each "
+                    "--max-error (and at 1 mm + 0.25 %% of depth, Zdepth's bound), temporal compact over "
+                    "consecutive frames of one folder and shape, the paper profile and compact DCT at Q = 100, "
+                    "50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), JPEG-LS, "
+                    "LERC, SZ3, zfp, PNG and zstd at the same bounds. Every error is measured by decoding. "
+                    "Prints one line per run, then the compact-vs-best-peer table.")
+    bench.add_argument("files", nargs="+", metavar="FILES")
+    bench.add_argument("--max-error", type=_list_of(float, what="max error"), default=[0.0, 1.0, 2.0],
+                       metavar="MM,MM,...", help="bounds to run at (default 0,1,2)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object (runs and the bar table)")
+    bench.add_argument("--plot", metavar="PNG", help="draw ratio against measured max error per codec")
+    bench.add_argument("--no-peers", action="store_true", help="only surfpatch's own profiles")
+    bench.add_argument("--no-temporal", action="store_true", help="skip the temporal runs")
+    bench.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args):
+    from surfpatch.bench import bar_table, plot_bench, run_bench
+    for path in args.files:
+        if not Path(path).is_file():
+            raise UsageError(f"{path}: no such file")
+    if any(e < 0 for e in args.max_error):
+        raise UsageError("--max-error: bounds must be >= 0 mm")
+    progress = (lambda text: print(text, file=sys.stderr)) if not args.json or sys.stderr.isatty() else None
+    rows = run_bench(args.files, args.max_error, temporal=not args.no_temporal, peers=not args.no_peers,
+                     progress=progress or (lambda text: print(text, file=sys.stderr)))
+    table = bar_table(rows, args.max_error)
+    if args.plot:
+        plot_bench(rows, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"runs": rows, "bar": table}, indent=1))
+        return 0
+    print(f"{'file':<34} {'codec':<17} {'setting':<14} {'bytes':>9} {'ratio':>7} {'max mm':>8} {'rmse mm':>8} "
+          f"{'mask':>5} {'enc ms':>7} {'dec ms':>7}")
+    for r in rows:
+        name = Path(r["file"]).name[:34]
+        if "error" in r:
+            print(f"{name:<34} {r['codec']:<17} {r['setting']:<14} failed: {r['error']}")
+            continue
+        print(f"{name:<34} {r['codec']:<17} {r['setting']:<14} {r['bytes']:>9} {r['ratio']:>7.2f} "
+              f"{r['max_error_mm']:>8.3g} {r['rmse_mm']:>8.3g} {'yes' if r['mask_exact'] else 'no':>5} "
+              f"{r['encode_ms']:>7.1f} {r['decode_ms']:>7.1f}")
+    print()
+    print(f"{'file':<34} {'e mm':>5} {'compact':>8} {'best peer':<12} {'peer':>8}  compact no larger")
+    for t in table:
+        peer = f"{t['peer_ratio']:>8.2f}" if t["peer_ratio"] else f"{'-':>8}"
+        print(f"{Path(t['file']).name[:34]:<34} {t['max_error_mm']:>5g} {t['compact_ratio']:>8.2f} "
+              f"{(t['best_peer'] or '-'):<12} {peer}  {'yes' if t['compact_wins'] else 'NO'}")
+    return 0
 
 
 def _list_of(parse, choices=None, what="value"):
@@ -406,9 +484,19 @@ def _sidecar_path(record_path):
 
 
 def cmd_encode(args):
-    from surfpatch.codec import PaperCodec
+    from surfpatch.codec import CompactCodec, PaperCodec
     grid = _load_input(args)
-    codec = PaperCodec(args.transform, args.q, args.precision)
+    if args.profile == "compact":
+        codec = CompactCodec(args.max_error, args.relative_error, args.transform, args.q, args.precision)
+        settings = (f"compact {args.transform} Q={args.q}" if args.transform else
+                    f"compact max error {args.max_error:g} mm" +
+                    (f", relative {args.relative_error:g}" if args.relative_error else ""))
+    else:
+        if args.max_error or args.relative_error:
+            raise UsageError("--max-error and --relative-error need --profile compact")
+        args.transform = args.transform or "dct"
+        codec = PaperCodec(args.transform, args.q, args.precision)
+        settings = f"{args.transform} Q={args.q}"
     record = codec.encode(grid)
     output = Path(args.output)
     output.write_text(record)
@@ -416,8 +504,7 @@ def cmd_encode(args):
                "origin_mm": list(grid.origin_mm), "pose": grid.pose.tolist()}
     _sidecar_path(output).write_text(json.dumps(sidecar, indent=2) + "\n")
     rows, cols = grid.shape
-    print(f"{output}: {len(record)} bytes, {rows} planes x {cols} samples, {args.transform} Q={args.q}",
-          file=sys.stderr)
+    print(f"{output}: {len(record)} bytes, {rows} planes x {cols} samples, {settings}", file=sys.stderr)
     return 0
 
 
@@ -442,7 +529,7 @@ def _read_sidecar(record_path):
     try:
         sidecar = json.loads(path.read_text())
         config = sidecar["codec"]
-        return {"transform": config["transform"], "origin_mm": tuple(sidecar.get("origin_mm", (0.0, 0.0))),
+        return {"transform": config.get("transform") if config["id"] == "surfpatch.paper.v1" else None, "origin_mm": tuple(sidecar.get("origin_mm", (0.0, 0.0))),
                 "pose": sidecar.get("pose")}
     except (ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"{path}: not a surfpatch sidecar ({exc})") from None
@@ -450,7 +537,12 @@ def _read_sidecar(record_path):
 
 def cmd_decode(args):
     from surfpatch.codec import decode, densify, save_grid
+    from surfpatch.codec.compact import FORMAT, decode_compact
     text = _read_record(args.record)
+    if text.startswith(FORMAT + " "):
+        # A compact record says everything about itself in its first line.
+        grid = decode_compact(text, source=str(args.record))
+        return _write_decoded(grid, args)
     sidecar = _read_sidecar(args.record) or {}
     transform = args.transform or sidecar.get("transform") or RECORD_SUFFIXES.get(Path(args.record).suffix.lower())
     if transform is None:
@@ -461,6 +553,11 @@ def cmd_decode(args):
                          f"({sidecar['transform']})")
     grid = decode(text, transform, origin_mm=sidecar.get("origin_mm", (0.0, 0.0)),
                   pose=sidecar.get("pose"), source=str(args.record))
+    return _write_decoded(grid, args)
+
+
+def _write_decoded(grid, args):
+    from surfpatch.codec import densify, save_grid
     if args.densify:
         grid = densify(grid, args.densify, args.method)
     save_grid(grid, args.output, precision=args.precision)

@@ -1,0 +1,817 @@
+"""The compact profile: error-bounded, entropy-coded records that stay ASCII.
+
+A compact record is two lines of text::
+
+    surfpatch-compact/1 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0 frame=key bytes=30211 crc32=6b1f09aa
+    <payload: the binary payload in RFC 1924 base 85>
+
+The first line names the format and version and every codec setting; ``bytes`` and
+``crc32`` are the length and CRC-32 of the binary payload, so a truncated or
+corrupted record is rejected, never decoded to a wrong grid.  Optional header words
+are ``origin=x,y`` and ``pose=<16 numbers>`` (only when not the defaults) and, for a
+temporal frame, ``frame=delta ref=<crc32 of the reference frame's payload>``.
+
+**Error-bounded mode** (``mode=bound``).  Every valid sample decodes within
+``max(max_error, relative_error * |z|)`` millimetres of the input, by construction:
+
+1. *Levels.*  The distinct input values (in integer ``unit``\\ s: 1 mm for integer-mm
+   frames, ``max_error / 8`` otherwise) are covered greedily by the fewest
+   reconstruction levels that keep every value within its bound; each sample
+   becomes the index of its nearest level.  With bound 0 the levels are the distinct
+   values themselves, a per-frame dictionary: a Kinect frame has a few hundred.
+2. *Pyramid.*  The index image is coded coarse to fine, like an integer lifting
+   scheme without the update step: each step halves the stride along one axis,
+   and each new sample is predicted from its two neighbours on the coarser lattice
+   (their mean when both are valid, the valid one otherwise).  The mask is coded in
+   the same walk, before the values: whether a new sample is valid, in a context of
+   how many of those neighbours are.  Residuals are coded in contexts of how much
+   the two neighbours differ and of the stride, so a flat wall and a depth edge get
+   different models.  Every context's model is known before its step, so the
+   decoder does each step in a handful of numpy operations over the whole lattice.
+3. *Entropy coding* of each context's values: :mod:`.entropy`.
+
+Invalid samples stay invalid: the mask round-trips exactly.
+
+**Temporal frames** (``frame=delta``): the same walk, but a sample that was valid in
+the reference frame (the previous decoded frame of the same sensor) is predicted
+from the reference value instead, in contexts of how far the reference is from the
+spatial prediction; the mask is coded in contexts of the reference mask.  A key frame
+is sent every ``key_interval`` frames and whenever the stream cannot vouch for the
+reference, so a lost record costs at most one group.
+
+**Transform mode** (``mode=dft|dct|dwt``): the paper's per-row transforms, kept
+coefficients and Q rule (:mod:`.quality`), with every coefficient quantised to the
+same decimal the paper record prints (``precision``) and entropy-coded in contexts
+of its frequency instead of written as text.  It decodes to exactly the grid the
+paper record decodes to, at a fraction of the size.
+"""
+
+import functools
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from .entropy import MAX_MAGNITUDE, armour, dearmour, pack_streams, unpack_streams
+from .errors import InputError, RecordError
+from .grid import Grid, fill_row_gaps, row_spans
+from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept
+from .records import DEFAULT_PRECISION, MAX_SAMPLES, TRANSFORMS
+from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
+
+__all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse_compact_header",
+           "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS"]
+
+FORMAT = "surfpatch-compact/1"
+MAX_LEVELS = 2 ** 24
+_FLOAT_UNIT_FRACTION = 8       # a non-integer grid is counted in units of max_error / 8
+
+# Context layout of a bound-mode payload.  Stride classes: 0 = neighbours 1 sample
+# away, 1 = 2 samples, 2 = further.
+_STRIDES = 3
+_SPREAD = 11                   # residual classes by bit length of |a - b|, 0..10
+_ONE_SIDED = _SPREAD           # only one neighbour valid
+_NO_NEIGHBOUR = _SPREAD + 1
+_SPATIAL = _SPREAD + 2         # residual contexts per stride class
+_TEMPORAL = 11                 # temporal classes by bit length of |reference - spatial|
+_MASK = 3                      # valid neighbours: 0, 1 or 2
+
+_CTX_LEVELS = 0
+_CTX_MASK = 1
+
+
+def _layout(delta):
+    mask_count = _MASK * _STRIDES * (2 if delta else 1)
+    residual = _CTX_MASK + mask_count
+    temporal = residual + _SPATIAL * _STRIDES
+    total = temporal + (_TEMPORAL * _STRIDES if delta else 0)
+    return mask_count, residual, temporal, total
+
+
+# --------------------------------------------------------------------------- header
+
+@dataclass
+class CompactHeader:
+    mode: str
+    rows: int
+    cols: int
+    k1_mm: float
+    k2_mm: float
+    payload_bytes: int
+    crc32: int
+    max_error_mm: float = 0.0
+    relative_error: float = 0.0
+    unit_mm: float = 1.0
+    frame: str = "key"
+    ref: int = None
+    q: int = None
+    precision: int = None
+    origin_mm: tuple = (0.0, 0.0)
+    pose: np.ndarray = None
+
+    def dumps(self):
+        words = [FORMAT, f"mode={self.mode}", f"shape={self.rows}x{self.cols}",
+                 f"k1={self.k1_mm!r}", f"k2={self.k2_mm!r}"]
+        if self.mode == "bound":
+            words += [f"max_error={self.max_error_mm!r}", f"relative_error={self.relative_error!r}",
+                      f"unit={self.unit_mm!r}", f"frame={self.frame}"]
+            if self.frame == "delta":
+                words.append(f"ref={self.ref:08x}")
+        else:
+            words += [f"q={self.q}", f"precision={self.precision}"]
+        if tuple(self.origin_mm) != (0.0, 0.0):
+            words.append("origin=" + ",".join(repr(float(v)) for v in self.origin_mm))
+        if self.pose is not None and not np.array_equal(self.pose, np.eye(4)):
+            words.append("pose=" + ",".join(repr(float(v)) for v in np.ravel(self.pose)))
+        words += [f"bytes={self.payload_bytes}", f"crc32={self.crc32:08x}"]
+        return " ".join(words)
+
+
+def _positive(value, name, source):
+    if not (np.isfinite(value) and value > 0):
+        raise RecordError(f"header {name}={value!r} is not a positive number", 1, source)
+    return value
+
+
+def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
+    """The :class:`CompactHeader` of a compact record's first line."""
+    words = line.split(" ")
+    if not words or words[0] != FORMAT:
+        found = words[0][:40] if words and words[0] else "nothing"
+        raise RecordError(f"not a compact record: expected {FORMAT!r} first, found {found!r}", 1, source)
+    fields = {}
+    for word in words[1:]:
+        key, sep, value = word.partition("=")
+        if not sep or not value or key in fields:
+            raise RecordError(f"header word {word[:40]!r} is not a single key=value", 1, source)
+        fields[key] = value
+
+    def take(key, parse, default=None):
+        if key not in fields:
+            if default is not None:
+                return default
+            raise RecordError(f"header has no {key}=", 1, source)
+        text = fields.pop(key)
+        try:
+            return parse(text)
+        except (ValueError, OverflowError):
+            raise RecordError(f"header {key}={text[:40]!r} is not valid", 1, source) from None
+
+    def floats(text, count):
+        values = tuple(float(v) for v in text.split(","))
+        if len(values) != count or not all(np.isfinite(values)):
+            raise ValueError(text)
+        return values
+
+    mode = take("mode", str)
+    if mode not in ("bound",) + TRANSFORMS:
+        raise RecordError(f"header mode={mode!r} is not one of bound, {', '.join(TRANSFORMS)}", 1, source)
+    rows, cols = take("shape", lambda t: tuple(int(v) for v in t.split("x", 1)))
+    if rows < 1 or cols < 1:
+        raise RecordError(f"header shape={rows}x{cols} is empty", 1, source)
+    if rows * cols > max_samples:
+        raise RecordError(f"header shape={rows}x{cols} exceeds the {max_samples}-sample limit", 1, source)
+    header = CompactHeader(mode, rows, cols, _positive(take("k1", float), "k1", source),
+                           _positive(take("k2", float), "k2", source), 0, 0)
+    if mode == "bound":
+        header.max_error_mm = take("max_error", float)
+        header.relative_error = take("relative_error", float)
+        header.unit_mm = _positive(take("unit", float), "unit", source)
+        if not (np.isfinite(header.max_error_mm) and header.max_error_mm >= 0
+                and 0 <= header.relative_error < 1):
+            raise RecordError("header max_error / relative_error out of range", 1, source)
+        header.frame = take("frame", str)
+        if header.frame not in ("key", "delta"):
+            raise RecordError(f"header frame={header.frame!r} is not key or delta", 1, source)
+        if header.frame == "delta":
+            header.ref = take("ref", lambda t: int(t, 16))
+    else:
+        header.q = check_q(take("q", int))
+        header.precision = take("precision", int)
+        if not 0 <= header.precision <= 12:
+            raise RecordError(f"header precision={header.precision} is not 0..12", 1, source)
+    header.origin_mm = take("origin", lambda t: floats(t, 2), (0.0, 0.0))
+    header.pose = take("pose", lambda t: np.array(floats(t, 16)).reshape(4, 4), np.eye(4))
+    header.payload_bytes = take("bytes", int)
+    header.crc32 = take("crc32", lambda t: int(t, 16))
+    if fields:
+        raise RecordError(f"header has unknown words: {', '.join(sorted(fields))}", 1, source)
+    if not 0 < header.payload_bytes <= 16 * rows * cols + 4096:
+        raise RecordError(f"header bytes={header.payload_bytes} is impossible for {rows}x{cols}", 1, source)
+    return header
+
+
+def _record(header, payload):
+    header.payload_bytes = len(payload)
+    header.crc32 = zlib.crc32(payload)
+    return header.dumps() + "\n" + armour(payload) + "\n"
+
+
+def _split(text, source, max_samples):
+    if not isinstance(text, str):
+        raise RecordError("a record is text", None, source)
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    if len(lines) != 2:
+        raise RecordError(f"a compact record has 2 lines, this one has {len(lines)}", None, source)
+    header = parse_compact_header(lines[0], source, max_samples)
+    expected = header.payload_bytes + (header.payload_bytes + 3) // 4
+    if len(lines[1]) != expected:
+        raise RecordError(f"payload has {len(lines[1])} characters, the header's bytes={header.payload_bytes} "
+                          f"needs {expected}: the record is truncated or padded", 2, source)
+    payload = dearmour(lines[1], source)
+    if zlib.crc32(payload) != header.crc32:
+        raise RecordError(f"payload CRC-32 is {zlib.crc32(payload):08x}, the header says {header.crc32:08x}: "
+                          "the record is corrupted", 2, source)
+    return header, payload
+
+
+# --------------------------------------------------------------------------- levels
+
+def _cover(values, max_error_units, relative_error, half):
+    """Fewest levels with every value within its bound of one: greedy from the bottom.
+
+    ``values`` are sorted distinct integers.  The bound b(u) never grows faster than u,
+    so the values a level L covers above it end where u - L > b(u), at
+    max(L + b_min, (L - half (1 + R)) / (1 - R)); the loop runs once per level.
+    """
+    import bisect
+
+    if max_error_units - half < 1 and relative_error * (float(values[-1]) - half) - half < 1:
+        return values.copy()
+    ordered = values.tolist()
+    absolute = int(np.floor(max_error_units - half))
+    levels = []
+    start = 0
+    while start < len(ordered):
+        low = ordered[start]
+        step = max(absolute, int(np.floor(relative_error * (low - half) - half)))
+        level = low + step
+        top = level + absolute
+        if relative_error:
+            top = max(top, int(np.floor((level - half * (1 + relative_error)) / (1 - relative_error) - 1e-9)))
+        levels.append(level)
+        if len(levels) > MAX_LEVELS:
+            raise InputError(f"the bound needs more than {MAX_LEVELS} levels over this grid's range")
+        start = bisect.bisect_right(ordered, top, start + 1)
+    return np.array(levels, np.int64)
+
+
+def _quantise(z, max_error_mm, relative_error):
+    """(unit_mm, levels, index image, valid) for a grid, with the bound checked."""
+    valid = ~np.isnan(z)
+    values = z[valid]
+    integral = values.size == 0 or (np.all(values == np.rint(values)) and np.abs(values).max() < MAX_MAGNITUDE)
+    if integral:
+        unit, half = 1.0, 0.0
+    elif max_error_mm > 0:
+        unit, half = max_error_mm / _FLOAT_UNIT_FRACTION, 0.5
+    else:
+        raise InputError("lossless compact coding (max error 0) needs integer-mm samples; "
+                         "this grid has fractional values: give a max error above 0")
+    for attempt in range(3):
+        units = np.rint(values / unit)
+        if units.size and np.abs(units).max() >= MAX_MAGNITUDE / 4:
+            raise InputError(f"z values up to {np.abs(values).max():.6g} mm are too large for a "
+                             f"max error of {max_error_mm} mm")
+        units = units.astype(np.int64)
+        low = int(units.min()) if units.size else 0
+        span = int(units.max()) - low + 1 if units.size else 1
+        if span <= 4 * units.size + 65536:
+            # A table over the value range beats sorting: distinct values and each
+            # value's level in two passes.
+            present = np.bincount(units - low, minlength=span) > 0
+            distinct = np.flatnonzero(present) + low
+        else:
+            distinct = np.unique(units)
+        if distinct.size == 0:
+            distinct = np.zeros(1, np.int64)
+        levels = _cover(distinct, max_error_mm / unit, relative_error, half)
+        if span <= 4 * units.size + 65536 and levels.size > 1:
+            table = np.searchsorted(levels, np.arange(low, low + span))
+            index = table[units - low]
+        else:
+            index = np.searchsorted(levels, units)
+        index = np.clip(index, 1, levels.size - 1) if levels.size > 1 else np.zeros_like(index)
+        if levels.size > 1:
+            below = levels[index - 1]
+            index = np.where(np.abs(units - below) <= np.abs(levels[index] - units), index - 1, index)
+        error = np.abs(levels[index] * unit - values)
+        if np.all(error <= np.maximum(max_error_mm, relative_error * np.abs(values))):
+            image = np.zeros(z.shape, np.int64)
+            image[valid] = index
+            return unit, levels, image, valid
+        unit *= 1 - 1e-6          # floating-point rounding at a bin edge: a hair finer
+    raise AssertionError("error bound could not be met; this is a bug")
+
+
+# --------------------------------------------------------------------------- pyramid
+
+@dataclass(frozen=True)
+class _Step:
+    target: tuple          # slices of the new samples
+    before: tuple          # their neighbour on the coarser lattice before them
+    after: tuple           # ... and after them (one fewer when the last has none)
+    axis: int
+    missing_after: bool
+    stride_class: int
+
+
+@functools.lru_cache(maxsize=32)
+def _steps(rows, cols):
+    steps = []
+    stride = 1
+    while stride < max(rows, cols):
+        stride *= 2
+    while stride >= 2:
+        half = stride // 2
+        stride_class = 0 if half == 1 else 1 if half == 2 else 2
+        lattice_rows = slice(0, rows, stride)
+        n = len(range(half, cols, stride))
+        if n:
+            after = slice(stride, cols, stride)
+            steps.append(_Step((lattice_rows, slice(half, cols, stride)),
+                               (lattice_rows, slice(0, (n - 1) * stride + 1, stride)),
+                               (lattice_rows, after), 1, len(range(stride, cols, stride)) < n, stride_class))
+        n = len(range(half, rows, stride))
+        if n:
+            lattice_cols = slice(0, cols, half)
+            steps.append(_Step((slice(half, rows, stride), lattice_cols),
+                               (slice(0, (n - 1) * stride + 1, stride), lattice_cols),
+                               (slice(stride, rows, stride), lattice_cols), 0,
+                               len(range(stride, rows, stride)) < n, stride_class))
+        stride = half
+    return tuple(steps)
+
+
+def _neighbours(step, filled, valid):
+    a, b = filled[step.before], filled[step.after]
+    va, vb = valid[step.before], valid[step.after]
+    if step.missing_after:
+        last = (slice(None), slice(-1, None)) if step.axis == 1 else (slice(-1, None), slice(None))
+        b = np.concatenate([b, a[last]], axis=step.axis)
+        vb = np.concatenate([vb, np.zeros_like(va[last])], axis=step.axis)
+    return a, b, va, vb
+
+
+_BIT_LENGTH = np.frexp(np.arange(1024, dtype=np.float64))[1].astype(np.int64)
+
+
+def _bit_class(difference, classes):
+    """min(bit length of |difference|, classes - 1), by table lookup."""
+    return np.minimum(_BIT_LENGTH[np.minimum(np.abs(difference), 1023)], classes - 1)
+
+
+def _spatial(a, b, va, vb):
+    """Prediction and residual class of each new sample from its two neighbours."""
+    prediction = np.where(va == vb, (a + b) >> 1, np.where(va, a, b))
+    cls = np.where(va & vb, _bit_class(a - b, _SPREAD), np.where(va | vb, _ONE_SIDED, _NO_NEIGHBOUR))
+    return prediction, cls
+
+
+def _temporal_class(prediction, reference):
+    return _bit_class(prediction - reference, _TEMPORAL)
+
+
+def _rank_in_context(context, n_contexts):
+    """Position of each element among the earlier elements of its own context."""
+    counts = np.bincount(context, minlength=n_contexts)
+    order = np.argsort(context.astype(np.uint16), kind="stable")     # a radix sort for 16-bit keys
+    rank = np.empty_like(order)
+    rank[order] = np.arange(context.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    return rank, counts
+
+
+def _walk_encode(image, valid, reference=None):
+    """Context streams of an index image (and its reference index image, if delta)."""
+    delta = reference is not None
+    mask_count, residual_base, temporal_base, n_contexts = _layout(delta)
+    filled = np.zeros(image.shape, np.int64)
+    filled[0, 0] = image[0, 0] if valid[0, 0] else 0
+    mask_ctx, surprises, res_ctx, residuals = [], [], [], []
+    if delta:
+        ref_index, ref_valid = reference
+    for step in _steps(*image.shape):
+        a, b, va, vb = _neighbours(step, filled, valid)
+        target_valid = valid[step.target]
+        context = (va.astype(np.int64) + vb) + _MASK * step.stride_class
+        if delta:
+            expected = ref_valid[step.target]
+            context = context + _MASK * _STRIDES * expected
+        else:
+            expected = va | vb
+        mask_ctx.append(context.ravel())
+        surprises.append((target_valid != expected).ravel())
+        prediction, cls = _spatial(a, b, va, vb)
+        cls = residual_base + cls + _SPATIAL * step.stride_class
+        if delta:
+            has_ref = ref_valid[step.target]
+            t = ref_index[step.target]
+            cls = np.where(has_ref, temporal_base + _temporal_class(prediction, t)
+                           + _TEMPORAL * step.stride_class, cls)
+            prediction = np.where(has_ref, t, prediction)
+        values = image[step.target]
+        keep = target_valid.ravel()
+        res_ctx.append(cls.ravel()[keep])
+        residuals.append((values - prediction).ravel()[keep])
+        filled[step.target] = np.where(target_valid, values, prediction)
+    streams = [None] * n_contexts
+    mask_ctx = np.concatenate(mask_ctx) if mask_ctx else np.zeros(0, np.int64)
+    surprises = np.concatenate(surprises) if surprises else np.zeros(0, bool)
+    rank, _ = _rank_in_context(mask_ctx, mask_count)
+    for c in range(mask_count):
+        ordinals = np.sort(rank[surprises & (mask_ctx == c)])
+        streams[_CTX_MASK + c] = np.diff(ordinals, prepend=-1) - 1      # gaps between surprises
+    res_ctx = np.concatenate(res_ctx) if res_ctx else np.zeros(0, np.int64)
+    residuals = np.concatenate(residuals) if residuals else np.zeros(0, np.int64)
+    order = np.argsort(res_ctx.astype(np.uint16), kind="stable")
+    counts = np.bincount(res_ctx, minlength=n_contexts)
+    split = np.split(residuals[order], np.cumsum(counts)[:-1])
+    for c in range(residual_base, n_contexts):
+        streams[c] = split[c]
+    return streams
+
+
+def _walk_decode(streams, shape, first_value, first_valid, reference, source):
+    delta = reference is not None
+    mask_count, residual_base, temporal_base, n_contexts = _layout(delta)
+    rows, cols = shape
+    filled = np.zeros(shape, np.int64)
+    valid = np.zeros(shape, bool)
+    filled[0, 0], valid[0, 0] = first_value, first_valid
+    # Each mask context's surprises, as one flag array indexed by ordinal.
+    flags, flag_start, flag_len = [], np.zeros(mask_count, np.int64), np.zeros(mask_count, np.int64)
+    start = 0
+    for c in range(mask_count):
+        gaps = streams[_CTX_MASK + c]
+        if np.any(gaps < 0):
+            raise RecordError("the payload's mask has a negative gap", None, source)
+        ordinals = np.cumsum(gaps + 1) - 1
+        length = int(ordinals[-1]) + 1 if ordinals.size else 0
+        if length > rows * cols:
+            raise RecordError("the payload's mask runs past the grid", None, source)
+        f = np.zeros(length, bool)
+        f[ordinals] = True
+        flags.append(f)
+        flag_start[c], flag_len[c] = start, length
+        start += length
+    flags = np.concatenate(flags) if flags else np.zeros(0, bool)
+    mask_seen = np.zeros(mask_count, np.int64)
+    residual = np.concatenate(streams[residual_base:])
+    residual_start = np.concatenate([[0], np.cumsum([s.size for s in streams[residual_base:]])[:-1]])
+    residual_start = np.concatenate([np.zeros(residual_base, np.int64), residual_start])
+    residual_len = np.array([0] * residual_base + [s.size for s in streams[residual_base:]])
+    residual_seen = np.zeros(n_contexts, np.int64)
+    if delta:
+        ref_index, ref_valid = reference
+    for step in _steps(rows, cols):
+        a, b, va, vb = _neighbours(step, filled, valid)
+        context = (va.astype(np.int64) + vb) + _MASK * step.stride_class
+        if delta:
+            expected = ref_valid[step.target]
+            context = context + _MASK * _STRIDES * expected
+        else:
+            expected = va | vb
+        flat = context.ravel()
+        rank, counts = _rank_in_context(flat, mask_count)
+        ordinal = mask_seen[flat] + rank
+        mask_seen += counts
+        inside = ordinal < flag_len[flat]
+        surprise = np.zeros(flat.size, bool)
+        surprise[inside] = flags[flag_start[flat[inside]] + ordinal[inside]]
+        target_valid = expected ^ surprise.reshape(expected.shape)
+        valid[step.target] = target_valid
+        prediction, cls = _spatial(a, b, va, vb)
+        cls = residual_base + cls + _SPATIAL * step.stride_class
+        if delta:
+            has_ref = ref_valid[step.target]
+            t = ref_index[step.target]
+            cls = np.where(has_ref, temporal_base + _temporal_class(prediction, t)
+                           + _TEMPORAL * step.stride_class, cls)
+            prediction = np.where(has_ref, t, prediction)
+        keep = target_valid.ravel()
+        cls = cls.ravel()[keep]
+        rank, counts = _rank_in_context(cls, n_contexts)
+        position = residual_seen[cls] + rank
+        residual_seen += counts
+        if np.any(residual_seen > residual_len):
+            raise RecordError("the payload has fewer residuals than its mask needs", None, source)
+        values = prediction.ravel().copy()
+        values[keep] += residual[residual_start[cls] + position]
+        filled[step.target] = values.reshape(prediction.shape)
+    if np.any(residual_seen != residual_len) or np.any(mask_seen < flag_len):
+        raise RecordError("the payload has values left over after the last sample", None, source)
+    return filled, valid
+
+
+# --------------------------------------------------------------------------- bound mode
+
+def _level_stream(levels):
+    steps = np.diff(levels)
+    return np.concatenate([levels[:1], steps[:1], np.diff(steps)]) if levels.size > 1 else levels.copy()
+
+
+def _levels_from_stream(stream, source):
+    if stream.size == 0:
+        raise RecordError("the payload has no levels", None, source)
+    if stream.size == 1:
+        return stream.copy()
+    steps = np.cumsum(np.concatenate([stream[1:2], stream[2:]]))
+    if np.any(steps <= 0):
+        raise RecordError("the payload's levels are not increasing", None, source)
+    return np.concatenate([stream[:1], stream[0] + np.cumsum(steps)])
+
+
+def _bound_payload(image, valid, levels, reference=None):
+    streams = _walk_encode(image, valid, reference)
+    streams[_CTX_LEVELS] = np.concatenate([[int(valid[0, 0]), image[0, 0]], _level_stream(levels)])
+    return pack_streams(streams)
+
+
+def _bound_decode(header, payload, reference, source):
+    delta = reference is not None
+    n_contexts = _layout(delta)[3]
+    rows, cols = header.rows, header.cols
+    streams = unpack_streams(payload, n_contexts, 2 * rows * cols + MAX_LEVELS, source)
+    head = streams[_CTX_LEVELS]
+    if head.size < 3 or head[0] not in (0, 1):
+        raise RecordError("the payload's first sample is malformed", None, source)
+    levels = _levels_from_stream(head[2:], source)
+    ref = None
+    if delta:
+        ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source)
+    image, valid = _walk_decode(streams, (rows, cols), int(head[1]), bool(head[0]), ref, source)
+    if np.any(image[valid] < 0) or np.any(image[valid] >= levels.size):
+        raise RecordError("the payload indexes a level it does not have", None, source)
+    z = np.full((rows, cols), np.nan)
+    z[valid] = levels[image[valid]] * header.unit_mm
+    return z
+
+
+def _reference_index(reference_z, levels, unit, shape, source):
+    """Index of the current level nearest to each reference value, and the reference mask."""
+    if reference_z.shape != shape:
+        raise RecordError(f"the reference frame is {reference_z.shape[0]}x{reference_z.shape[1]}, "
+                          f"this frame {shape[0]}x{shape[1]}", 1, source)
+    ref_valid = ~np.isnan(reference_z)
+    units = np.where(ref_valid, reference_z, 0.0) / unit
+    index = np.clip(np.searchsorted(levels, units), 0, levels.size - 1)
+    below = np.maximum(index - 1, 0)
+    index = np.where(np.abs(units - levels[below]) <= np.abs(levels[index] - units), below, index)
+    return index.astype(np.int64), ref_valid
+
+
+def _check_bound(max_error_mm, relative_error):
+    max_error_mm = float(max_error_mm)
+    relative_error = float(relative_error)
+    if not (np.isfinite(max_error_mm) and max_error_mm >= 0):
+        raise ValueError(f"max error must be a number of millimetres >= 0, got {max_error_mm}")
+    if not 0 <= relative_error < 1:
+        raise ValueError(f"relative error must be in [0, 1), got {relative_error}")
+    return max_error_mm, relative_error
+
+
+def _header_for(grid, mode, **fields):
+    return CompactHeader(mode, grid.shape[0], grid.shape[1], grid.k1_mm, grid.k2_mm, 0, 0,
+                         origin_mm=grid.origin_mm, pose=grid.pose, **fields)
+
+
+def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None):
+    """(record text, reconstructed z, payload CRC) in bound mode."""
+    max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
+    unit, levels, image, valid = _quantise(grid.z_mm, max_error_mm, relative_error)
+    header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit)
+    ref = None
+    if reference is not None:
+        ref = _reference_index(reference, levels, unit, grid.shape, "reference")
+        header.frame, header.ref = "delta", reference_crc
+    payload = _bound_payload(image, valid, levels, ref)
+    z = np.full(grid.shape, np.nan)
+    z[valid] = levels[image[valid]] * unit
+    return _record(header, payload), z, zlib.crc32(payload)
+
+
+# --------------------------------------------------------------------------- transform mode
+
+_FREQ_CLASSES = 12
+
+
+def _coefficient_layout(transform, n, q):
+    """(frequency, is_sine) of each stored coefficient of a row of n samples, in order."""
+    if transform == "dct":
+        k = np.arange(dct_kept(n, q))
+        return k, np.zeros(k.size, bool)
+    if transform == "dwt":
+        k = np.arange(dwt_kept(n, q))
+        return k, np.zeros(k.size, bool)
+    m, kept = dft_terms(n), dft_kept(n, q)
+    freq = np.concatenate([[0, n // 2], np.arange(1, m + 1), np.arange(1, kept + 1)])
+    sine = np.concatenate([np.zeros(m + 2, bool), np.ones(kept, bool)])
+    return freq, sine
+
+
+def _coefficient_contexts(transform, lengths, q):
+    parts = []
+    for n in lengths.tolist():
+        freq, sine = _coefficient_layout(transform, n, q)
+        parts.append(3 + np.minimum(np.frexp(freq.astype(np.float64))[1], _FREQ_CLASSES - 1)
+                     + _FREQ_CLASSES * sine)
+    return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+
+def _row_coefficients(transform, segments, q):
+    n = segments.shape[1]
+    if transform == "dct":
+        return dct_rows(segments)[:, :dct_kept(n, q)]
+    if transform == "dwt":
+        return dwt_rows(segments)[:, :dwt_kept(n, q)]
+    a0, a_nyquist, a, b = dft_rows(segments)
+    return np.column_stack([a0, a_nyquist, a, b[:, :dft_kept(n, q)]])
+
+
+def _row_samples(transform, coefficients, n):
+    if transform == "dct":
+        return idct_rows(coefficients, n=n)
+    if transform == "dwt":
+        return idwt_rows(coefficients, n)
+    m = dft_terms(n)
+    return idft_rows(coefficients[:, 0], coefficients[:, 1], coefficients[:, 2:2 + m], coefficients[:, 2 + m:], n)
+
+
+def _encode_transform(grid, transform, q, precision):
+    q = check_q(q)
+    precision = DEFAULT_PRECISION[transform] if precision is None else int(precision)
+    if not 0 <= precision <= 12:
+        raise ValueError(f"precision must be 0..12 decimal places, got {precision}")
+    z = fill_row_gaps(grid.z_mm)
+    first, last = row_spans(~np.isnan(z))
+    present = np.nonzero(first >= 0)[0]
+    lengths = last[present] - first[present] + 1
+    scale = 10.0 ** precision
+    rows_units = [None] * present.size
+    for n in np.unique(lengths):
+        members = np.nonzero(lengths == n)[0]
+        rows = present[members]
+        segments = z[rows[:, None], first[rows, None] + np.arange(n)]
+        units = np.rint(_row_coefficients(transform, segments, q) * scale)
+        if units.size and np.abs(units).max() >= MAX_MAGNITUDE:
+            raise InputError(f"coefficients too large for {precision} decimals")
+        for i, row_units in zip(members.tolist(), units.astype(np.int64)):
+            rows_units[i] = row_units
+    coefficients = np.concatenate(rows_units) if rows_units else np.zeros(0, np.int64)
+    contexts = _coefficient_contexts(transform, lengths, q)
+    # The first coefficient of each row (its mean, in effect) is sent as the change
+    # from the row before.
+    starts = np.concatenate([[0], np.cumsum([r.size for r in rows_units])[:-1]]).astype(np.int64)
+    if starts.size:
+        coefficients[starts] = np.diff(coefficients[starts], prepend=0)
+    n_contexts = 3 + 2 * _FREQ_CLASSES
+    order = np.argsort(contexts, kind="stable")
+    counts = np.bincount(contexts, minlength=n_contexts)
+    streams = np.split(coefficients[order], np.cumsum(counts)[:-1])
+    v1 = np.where(first >= 0, first + 1, 0)
+    streams[0] = np.diff(v1, prepend=0)
+    streams[1] = np.diff(lengths, prepend=0)
+    streams[2] = np.zeros(0, np.int64)
+    payload = pack_streams(streams)
+    header = _header_for(grid, transform, q=q, precision=precision)
+    return _record(header, payload)
+
+
+def _decode_transform(header, payload, source):
+    rows, cols = header.rows, header.cols
+    n_contexts = 3 + 2 * _FREQ_CLASSES
+    streams = unpack_streams(payload, n_contexts, 4 * rows * cols + 2 * rows, source)
+    if streams[0].size != rows:
+        raise RecordError(f"the payload has {streams[0].size} row spans for {rows} rows", None, source)
+    v1 = np.cumsum(streams[0])
+    present = np.nonzero(v1 != 0)[0]
+    if streams[1].size != present.size:
+        raise RecordError("the payload's row lengths do not match its spans", None, source)
+    lengths = np.cumsum(streams[1])
+    first = v1[present] - 1
+    if np.any(first < 0) or np.any(lengths < 1) or np.any(first + lengths > cols):
+        raise RecordError(f"the payload has a row span outside 1..{cols}", None, source)
+    contexts = _coefficient_contexts(header.mode, lengths, header.q)
+    counts = np.bincount(contexts, minlength=n_contexts)
+    if any(streams[c].size != counts[c] for c in range(3, n_contexts)):
+        raise RecordError("the payload's coefficient counts do not match its row spans", None, source)
+    rank, _ = _rank_in_context(contexts, n_contexts)
+    offsets = np.concatenate([[0], np.cumsum([s.size for s in streams[3:]])[:-1]])
+    flat = np.concatenate(streams[3:]) if contexts.size else np.zeros(0, np.int64)
+    coefficients = flat[offsets[contexts - 3] + rank] if contexts.size else flat
+    sizes = np.array([_coefficient_layout(header.mode, n, header.q)[0].size for n in lengths.tolist()], np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    if starts.size:
+        coefficients[starts] = np.cumsum(coefficients[starts])
+    values = coefficients / 10.0 ** header.precision
+    z = np.full((rows, cols), np.nan)
+    for n in np.unique(lengths):
+        members = np.nonzero(lengths == n)[0]
+        block = np.stack([values[starts[i]:starts[i] + sizes[i]] for i in members.tolist()])
+        segments = _row_samples(header.mode, block, int(n))
+        if not np.all(np.isfinite(segments)):
+            raise RecordError("coefficients overflow: a decoded row is not finite", None, source)
+        rows_here = present[members]
+        z[rows_here[:, None], first[members, None] + np.arange(n)] = segments
+    return z
+
+
+# --------------------------------------------------------------------------- API
+
+def encode_compact(grid, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None):
+    """Compact record text of ``grid``: error-bounded, or with ``transform`` the
+    paper's transform with entropy-coded coefficients."""
+    if transform is None:
+        return _encode_bound(grid, max_error_mm, relative_error)[0]
+    if transform not in TRANSFORMS:
+        raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
+    return _encode_transform(grid, transform, q, precision)
+
+
+def decode_compact(text, source="record", max_samples=MAX_SAMPLES, reference=None):
+    """Grid of a compact record; RecordError for anything malformed.
+
+    A ``frame=delta`` record needs ``reference``, the previous decoded z array
+    (use :class:`TemporalDecoder` for a stream, which keeps it for you).
+    """
+    header, payload = _split(text, source, max_samples)
+    return _decode(header, payload, reference, source)
+
+
+def _decode(header, payload, reference, source):
+    if header.mode == "bound":
+        if header.frame == "delta" and reference is None:
+            raise RecordError("a delta frame needs its reference frame", 1, source)
+        z = _bound_decode(header, payload, reference if header.frame == "delta" else None, source)
+    else:
+        z = _decode_transform(header, payload, source)
+    return Grid(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose)
+
+
+class TemporalEncoder:
+    """Bound-mode frames of one sensor, each coded against the previous one.
+
+    A key frame starts every ``key_interval`` frames, after :meth:`reset` (call it on
+    a sequence gap) and whenever the shape or pitch changes; a delta frame that
+    would be larger than the key frame is sent as a key frame instead.
+    """
+
+    def __init__(self, max_error_mm=0.0, relative_error=0.0, key_interval=30):
+        self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
+        if int(key_interval) < 1:
+            raise ValueError(f"key interval must be at least 1 frame, got {key_interval}")
+        self.key_interval = int(key_interval)
+        self.reset()
+
+    def reset(self):
+        self._reference = None
+        self._since_key = 0
+
+    def encode(self, grid):
+        """Record text of the next frame."""
+        key, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error)
+        ref = self._reference
+        usable = (ref is not None and self._since_key < self.key_interval
+                  and ref[0].shape == grid.shape and ref[2] == (grid.k1_mm, grid.k2_mm))
+        text = key
+        if usable:
+            delta, z_delta, crc_delta = _encode_bound(grid, self.max_error_mm, self.relative_error, ref[0], ref[1])
+            if len(delta) < len(key):
+                text, z, crc = delta, z_delta, crc_delta
+        self._since_key = self._since_key + 1 if text is not key else 1
+        self._reference = (z, crc, (grid.k1_mm, grid.k2_mm))
+        return text
+
+
+class TemporalDecoder:
+    """Decodes one sensor's stream of compact records, keeping the reference frame.
+
+    A delta frame whose reference is not the last frame decoded (a record was lost)
+    raises RecordError; decoding resumes at the next key frame.
+    """
+
+    def __init__(self, max_samples=MAX_SAMPLES):
+        self.max_samples = max_samples
+        self.reset()
+
+    def reset(self):
+        self._reference = None
+
+    def decode(self, text, source="record"):
+        try:
+            header, payload = _split(text, source, self.max_samples)
+            reference = None
+            if header.mode == "bound" and header.frame == "delta":
+                if self._reference is None or self._reference[1] != header.ref:
+                    raise RecordError(f"delta frame against reference {header.ref:08x}, which was not the last "
+                                      "frame decoded (a record was lost): waiting for the next key frame",
+                                      1, source)
+                reference = self._reference[0]
+            grid = _decode(header, payload, reference, source)
+        except RecordError:
+            self._reference = None
+            raise
+        self._reference = (grid.z_mm, zlib.crc32(payload))
+        return grid
