@@ -71,9 +71,13 @@ class CompactCodec:
 
     codec_id = "surfpatch.compact.v1"
 
-    def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None):
+    def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None, key_interval=1):
         from .compact import _check_bound
         self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
+        # For streams (TemporalEncoder): the codec itself codes every frame alone.
+        self.key_interval = int(key_interval)
+        if self.key_interval < 1:
+            raise ValueError(f"key interval must be at least 1 frame, got {key_interval}")
         if transform is not None and transform not in TRANSFORMS:
             raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
         self.transform = transform
@@ -100,6 +104,8 @@ class CompactCodec:
 
     def get_config(self):
         config = {"id": self.codec_id, "max_error_mm": self.max_error_mm, "relative_error": self.relative_error}
+        if self.key_interval != 1:
+            config["key_interval"] = self.key_interval
         if self.transform is not None:
             config.update(transform=self.transform, q=self.q, precision=self.precision)
         return config

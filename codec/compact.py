@@ -5,9 +5,10 @@ A compact record is two lines of text::
     surfpatch-compact/1 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0 frame=key bytes=30211 crc32=6b1f09aa
     <payload: the binary payload in RFC 1924 base 85>
 
-The first line names the format and version and every codec setting; ``bytes`` and
-``crc32`` are the length and CRC-32 of the binary payload, so a truncated or
-corrupted record is rejected, never decoded to a wrong grid.  Optional header words
+The first line names the format and version and every codec setting; ``bytes`` is
+the length of the binary payload and ``crc32`` the CRC-32 of the header line before
+it followed by the payload, so a truncated or corrupted record (settings included)
+is rejected, never decoded to a wrong grid.  Optional header words
 are ``origin=x,y`` and ``pose=<16 numbers>`` (only when not the defaults) and, for a
 temporal frame, ``frame=delta ref=<crc32 of the reference frame's payload>``.
 
@@ -59,7 +60,7 @@ from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept
 from .records import DEFAULT_PRECISION, MAX_SAMPLES, TRANSFORMS
 from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
 
-__all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse_compact_header",
+__all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse_compact_header", "seal_record",
            "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS"]
 
 FORMAT = "surfpatch-compact/1"
@@ -74,18 +75,16 @@ _ONE_SIDED = _SPREAD           # only one neighbour valid
 _NO_NEIGHBOUR = _SPREAD + 1
 _SPATIAL = _SPREAD + 2         # residual contexts per stride class
 _TEMPORAL = 11                 # temporal classes by bit length of |reference - spatial|
-_MASK = 3                      # valid neighbours: 0, 1 or 2
-
-_CTX_LEVELS = 0
-_CTX_MASK = 1
+_CTX_LEVELS = 0               # first sample and levels
+_CTX_SURPRISES = 1            # gaps between mask exceptions where both neighbours agreed
+_CTX_UNCERTAIN = 2            # the same exception flags, bit by bit, where they did not
 
 
 def _layout(delta):
-    mask_count = _MASK * _STRIDES * (2 if delta else 1)
-    residual = _CTX_MASK + mask_count
+    """(first residual context, first temporal context, number of contexts)."""
+    residual = _CTX_UNCERTAIN + 1
     temporal = residual + _SPATIAL * _STRIDES
-    total = temporal + (_TEMPORAL * _STRIDES if delta else 0)
-    return mask_count, residual, temporal, total
+    return residual, temporal, temporal + (_TEMPORAL * _STRIDES if delta else 0)
 
 
 # --------------------------------------------------------------------------- header
@@ -201,9 +200,17 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     return header
 
 
-def _record(header, payload):
+def _checksum(header_text, payload):
+    """CRC-32 of the header line before its crc32 word, then the binary payload:
+    a changed setting is caught as surely as a changed payload byte."""
+    return zlib.crc32(payload, zlib.crc32(header_text.rsplit(" crc32=", 1)[0].encode("ascii")))
+
+
+def seal_record(header, payload):
+    """Record text of a header and its binary payload, with length and checksum set."""
     header.payload_bytes = len(payload)
-    header.crc32 = zlib.crc32(payload)
+    header.crc32 = 0
+    header.crc32 = _checksum(header.dumps(), payload)
     return header.dumps() + "\n" + armour(payload) + "\n"
 
 
@@ -221,9 +228,10 @@ def _split(text, source, max_samples):
         raise RecordError(f"payload has {len(lines[1])} characters, the header's bytes={header.payload_bytes} "
                           f"needs {expected}: the record is truncated or padded", 2, source)
     payload = dearmour(lines[1], source)
-    if zlib.crc32(payload) != header.crc32:
-        raise RecordError(f"payload CRC-32 is {zlib.crc32(payload):08x}, the header says {header.crc32:08x}: "
-                          "the record is corrupted", 2, source)
+    checksum = _checksum(lines[0], payload)
+    if checksum != header.crc32:
+        raise RecordError(f"record CRC-32 is {checksum:08x}, the header says {header.crc32:08x}: "
+                          "the record is corrupted", None, source)
     return header, payload
 
 
@@ -258,12 +266,39 @@ def _cover(values, max_error_units, relative_error, half):
     return np.array(levels, np.int64)
 
 
+def _nearest(levels, units):
+    """Index of the level nearest to each value (the lower one on a tie)."""
+    index = np.searchsorted(levels, units)
+    if levels.size == 1:
+        return np.zeros_like(index)
+    index = np.clip(index, 1, levels.size - 1)
+    return np.where(np.abs(units - levels[index - 1]) <= np.abs(levels[index] - units), index - 1, index)
+
+
+def _within_bound(decoded, values, max_error_mm, relative_error):
+    return bool(np.all(np.abs(decoded - values) <= np.maximum(max_error_mm, relative_error * np.abs(values))))
+
+
 def _quantise(z, max_error_mm, relative_error):
     """(unit_mm, levels, index image, valid) for a grid, with the bound checked."""
     valid = ~np.isnan(z)
     values = z[valid]
-    integral = values.size == 0 or (np.all(values == np.rint(values)) and np.abs(values).max() < MAX_MAGNITUDE)
+    image = np.zeros(z.shape, np.int64)
+    integral = values.size == 0 or (np.all(values == np.rint(values)) and np.abs(values).max() < MAX_MAGNITUDE / 4)
     if integral:
+        units = values.astype(np.int64)
+        low = int(units.min()) if units.size else 0
+        span = int(units.max()) - low + 1 if units.size else 1
+        if span <= 4 * units.size + 65536:
+            # Integer-mm frames: a table over the value range instead of sorting.  A
+            # sample's error is its value's, so the bound is checked once per value.
+            distinct = np.flatnonzero(np.bincount(units - low, minlength=span)) + low
+            levels = _cover(distinct if distinct.size else np.zeros(1, np.int64), max_error_mm, relative_error, 0.0)
+            table = _nearest(levels, np.arange(low, low + span))
+            if not _within_bound(levels[table[distinct - low]], distinct, max_error_mm, relative_error):
+                raise AssertionError("error bound could not be met; this is a bug")
+            image[valid] = table[units - low]
+            return 1.0, levels, image, valid
         unit, half = 1.0, 0.0
     elif max_error_mm > 0:
         unit, half = max_error_mm / _FLOAT_UNIT_FRACTION, 0.5
@@ -276,30 +311,10 @@ def _quantise(z, max_error_mm, relative_error):
             raise InputError(f"z values up to {np.abs(values).max():.6g} mm are too large for a "
                              f"max error of {max_error_mm} mm")
         units = units.astype(np.int64)
-        low = int(units.min()) if units.size else 0
-        span = int(units.max()) - low + 1 if units.size else 1
-        if span <= 4 * units.size + 65536:
-            # A table over the value range beats sorting: distinct values and each
-            # value's level in two passes.
-            present = np.bincount(units - low, minlength=span) > 0
-            distinct = np.flatnonzero(present) + low
-        else:
-            distinct = np.unique(units)
-        if distinct.size == 0:
-            distinct = np.zeros(1, np.int64)
+        distinct = np.unique(units) if units.size else np.zeros(1, np.int64)
         levels = _cover(distinct, max_error_mm / unit, relative_error, half)
-        if span <= 4 * units.size + 65536 and levels.size > 1:
-            table = np.searchsorted(levels, np.arange(low, low + span))
-            index = table[units - low]
-        else:
-            index = np.searchsorted(levels, units)
-        index = np.clip(index, 1, levels.size - 1) if levels.size > 1 else np.zeros_like(index)
-        if levels.size > 1:
-            below = levels[index - 1]
-            index = np.where(np.abs(units - below) <= np.abs(levels[index] - units), index - 1, index)
-        error = np.abs(levels[index] * unit - values)
-        if np.all(error <= np.maximum(max_error_mm, relative_error * np.abs(values))):
-            image = np.zeros(z.shape, np.int64)
+        index = _nearest(levels, units)
+        if _within_bound(levels[index] * unit, values, max_error_mm, relative_error):
             image[valid] = index
             return unit, levels, image, valid
         unit *= 1 - 1e-6          # floating-point rounding at a bin edge: a hair finer
@@ -355,12 +370,17 @@ def _neighbours(step, filled, valid):
     return a, b, va, vb
 
 
-_BIT_LENGTH = np.frexp(np.arange(1024, dtype=np.float64))[1].astype(np.int64)
-
-
 def _bit_class(difference, classes):
-    """min(bit length of |difference|, classes - 1), by table lookup."""
-    return np.minimum(_BIT_LENGTH[np.minimum(np.abs(difference), 1023)], classes - 1)
+    """min(bit length of |difference|, classes - 1), read off the exponent of a float32
+    (exact below 2**24; above, the class is the top one anyway)."""
+    exponent = (np.abs(difference).astype(np.float32).view(np.int32) >> 23) - 126
+    return np.clip(exponent, 0, classes - 1)
+
+
+def _certain(va, vb, expected):
+    """Samples whose validity both neighbours foretell: their exceptions are sent as
+    gaps, the other samples' mask bit by bit."""
+    return (va == vb) & (va == expected)
 
 
 def _spatial(a, b, va, vb):
@@ -386,46 +406,42 @@ def _rank_in_context(context, n_contexts):
 def _walk_encode(image, valid, reference=None):
     """Context streams of an index image (and its reference index image, if delta)."""
     delta = reference is not None
-    mask_count, residual_base, temporal_base, n_contexts = _layout(delta)
-    filled = np.zeros(image.shape, np.int64)
+    residual_base, temporal_base, n_contexts = _layout(delta)
+    filled = np.zeros(image.shape, np.int32)
     filled[0, 0] = image[0, 0] if valid[0, 0] else 0
-    mask_ctx, surprises, res_ctx, residuals = [], [], [], []
+    image = image.astype(np.int32)
+    surprises, uncertain_bits, res_ctx, residuals = [], [], [], []
     if delta:
         ref_index, ref_valid = reference
     for step in _steps(*image.shape):
         a, b, va, vb = _neighbours(step, filled, valid)
         target_valid = valid[step.target]
-        context = (va.astype(np.int64) + vb) + _MASK * step.stride_class
-        if delta:
-            expected = ref_valid[step.target]
-            context = context + _MASK * _STRIDES * expected
-        else:
-            expected = va | vb
-        mask_ctx.append(context.ravel())
-        surprises.append((target_valid != expected).ravel())
+        expected = ref_valid[step.target] if delta else va | vb
+        certain = _certain(va, vb, expected).ravel()
+        tv = target_valid.ravel()
+        surprise = tv != expected.ravel()
+        surprises.append(surprise[certain])
+        uncertain_bits.append(surprise[~certain])
         prediction, cls = _spatial(a, b, va, vb)
-        cls = residual_base + cls + _SPATIAL * step.stride_class
+        cls = cls + (residual_base + _SPATIAL * step.stride_class)
         if delta:
             has_ref = ref_valid[step.target]
             t = ref_index[step.target]
-            cls = np.where(has_ref, temporal_base + _temporal_class(prediction, t)
-                           + _TEMPORAL * step.stride_class, cls)
+            cls = np.where(has_ref, temporal_base + _TEMPORAL * step.stride_class + _temporal_class(prediction, t),
+                           cls)
             prediction = np.where(has_ref, t, prediction)
         values = image[step.target]
-        keep = target_valid.ravel()
-        res_ctx.append(cls.ravel()[keep])
-        residuals.append((values - prediction).ravel()[keep])
+        res_ctx.append(cls.ravel()[tv])
+        residuals.append((values - prediction).ravel()[tv])
         filled[step.target] = np.where(target_valid, values, prediction)
     streams = [None] * n_contexts
-    mask_ctx = np.concatenate(mask_ctx) if mask_ctx else np.zeros(0, np.int64)
-    surprises = np.concatenate(surprises) if surprises else np.zeros(0, bool)
-    rank, _ = _rank_in_context(mask_ctx, mask_count)
-    for c in range(mask_count):
-        ordinals = np.sort(rank[surprises & (mask_ctx == c)])
-        streams[_CTX_MASK + c] = np.diff(ordinals, prepend=-1) - 1      # gaps between surprises
-    res_ctx = np.concatenate(res_ctx) if res_ctx else np.zeros(0, np.int64)
-    residuals = np.concatenate(residuals) if residuals else np.zeros(0, np.int64)
-    order = np.argsort(res_ctx.astype(np.uint16), kind="stable")
+    none = [np.zeros(0, np.int64)]               # a 1 x 1 grid has no steps
+    ordinals = np.flatnonzero(np.concatenate(none + surprises))
+    streams[_CTX_SURPRISES] = np.diff(ordinals, prepend=-1) - 1       # gaps between surprises
+    streams[_CTX_UNCERTAIN] = np.concatenate(none + uncertain_bits).astype(np.int64)
+    res_ctx = np.concatenate(none + res_ctx)
+    residuals = np.concatenate(none + residuals).astype(np.int64)
+    order = np.argsort(res_ctx.astype(np.uint16), kind="stable")    # a radix sort for 16-bit keys
     counts = np.bincount(res_ctx, minlength=n_contexts)
     split = np.split(residuals[order], np.cumsum(counts)[:-1])
     for c in range(residual_base, n_contexts):
@@ -435,74 +451,65 @@ def _walk_encode(image, valid, reference=None):
 
 def _walk_decode(streams, shape, first_value, first_valid, reference, source):
     delta = reference is not None
-    mask_count, residual_base, temporal_base, n_contexts = _layout(delta)
+    residual_base, temporal_base, n_contexts = _layout(delta)
     rows, cols = shape
-    filled = np.zeros(shape, np.int64)
+    filled = np.zeros(shape, np.int32)
     valid = np.zeros(shape, bool)
     filled[0, 0], valid[0, 0] = first_value, first_valid
-    # Each mask context's surprises, as one flag array indexed by ordinal.
-    flags, flag_start, flag_len = [], np.zeros(mask_count, np.int64), np.zeros(mask_count, np.int64)
-    start = 0
-    for c in range(mask_count):
-        gaps = streams[_CTX_MASK + c]
-        if np.any(gaps < 0):
-            raise RecordError("the payload's mask has a negative gap", None, source)
-        ordinals = np.cumsum(gaps + 1) - 1
-        length = int(ordinals[-1]) + 1 if ordinals.size else 0
-        if length > rows * cols:
-            raise RecordError("the payload's mask runs past the grid", None, source)
-        f = np.zeros(length, bool)
-        f[ordinals] = True
-        flags.append(f)
-        flag_start[c], flag_len[c] = start, length
-        start += length
-    flags = np.concatenate(flags) if flags else np.zeros(0, bool)
-    mask_seen = np.zeros(mask_count, np.int64)
+    gaps = streams[_CTX_SURPRISES]
+    bits = streams[_CTX_UNCERTAIN]
+    if gaps.size > rows * cols or bits.size > rows * cols or np.any(gaps < 0) or np.any((bits != 0) & (bits != 1)):
+        raise RecordError("the payload's mask is malformed", None, source)
+    ordinals = np.cumsum(gaps + 1) - 1
+    if ordinals.size and ordinals[-1] >= rows * cols:
+        raise RecordError("the payload's mask runs past the grid", None, source)
+    # Flags indexed by ordinal, padded past any ordinal a grid this size can reach.
+    flags = np.zeros(rows * cols + 1, bool)
+    flags[ordinals] = True
+    uncertain = np.zeros(rows * cols + 1, bool)
+    uncertain[:bits.size] = bits != 0
+    certain_seen = uncertain_seen = 0
     residual = np.concatenate(streams[residual_base:])
-    residual_start = np.concatenate([[0], np.cumsum([s.size for s in streams[residual_base:]])[:-1]])
-    residual_start = np.concatenate([np.zeros(residual_base, np.int64), residual_start])
-    residual_len = np.array([0] * residual_base + [s.size for s in streams[residual_base:]])
+    if residual.size and np.abs(residual).max() > MAX_LEVELS:
+        raise RecordError("the payload has a residual larger than any level index", None, source)
+    residual = residual.astype(np.int32)
+    sizes = np.array([0] * residual_base + [s.size for s in streams[residual_base:]])
+    residual_start = np.cumsum(sizes) - sizes - sizes[:residual_base].sum()
     residual_seen = np.zeros(n_contexts, np.int64)
     if delta:
         ref_index, ref_valid = reference
     for step in _steps(rows, cols):
         a, b, va, vb = _neighbours(step, filled, valid)
-        context = (va.astype(np.int64) + vb) + _MASK * step.stride_class
-        if delta:
-            expected = ref_valid[step.target]
-            context = context + _MASK * _STRIDES * expected
-        else:
-            expected = va | vb
-        flat = context.ravel()
-        rank, counts = _rank_in_context(flat, mask_count)
-        ordinal = mask_seen[flat] + rank
-        mask_seen += counts
-        inside = ordinal < flag_len[flat]
-        surprise = np.zeros(flat.size, bool)
-        surprise[inside] = flags[flag_start[flat[inside]] + ordinal[inside]]
-        target_valid = expected ^ surprise.reshape(expected.shape)
+        expected = ref_valid[step.target] if delta else va | vb
+        certain = _certain(va, vb, expected).ravel()
+        before = np.cumsum(certain)                   # certain samples up to and including each
+        surprise = flags[certain_seen + before - 1]
+        guess = uncertain[uncertain_seen + np.arange(1, certain.size + 1) - before - 1]
+        certain_seen += int(before[-1])
+        uncertain_seen += certain.size - int(before[-1])
+        tv = expected.ravel() ^ np.where(certain, surprise, guess)
+        target_valid = tv.reshape(expected.shape)
         valid[step.target] = target_valid
         prediction, cls = _spatial(a, b, va, vb)
-        cls = residual_base + cls + _SPATIAL * step.stride_class
+        cls = cls + (residual_base + _SPATIAL * step.stride_class)
         if delta:
             has_ref = ref_valid[step.target]
             t = ref_index[step.target]
-            cls = np.where(has_ref, temporal_base + _temporal_class(prediction, t)
-                           + _TEMPORAL * step.stride_class, cls)
+            cls = np.where(has_ref, temporal_base + _TEMPORAL * step.stride_class + _temporal_class(prediction, t),
+                           cls)
             prediction = np.where(has_ref, t, prediction)
-        keep = target_valid.ravel()
-        cls = cls.ravel()[keep]
+        cls = cls.ravel()[tv]
         rank, counts = _rank_in_context(cls, n_contexts)
         position = residual_seen[cls] + rank
         residual_seen += counts
-        if np.any(residual_seen > residual_len):
+        if np.any(residual_seen > sizes):
             raise RecordError("the payload has fewer residuals than its mask needs", None, source)
-        values = prediction.ravel().copy()
-        values[keep] += residual[residual_start[cls] + position]
+        values = prediction.ravel()
+        values[tv] += residual[residual_start[cls] + position]
         filled[step.target] = values.reshape(prediction.shape)
-    if np.any(residual_seen != residual_len) or np.any(mask_seen < flag_len):
+    if np.any(residual_seen != sizes) or uncertain_seen != bits.size or (ordinals.size and ordinals[-1] >= certain_seen):
         raise RecordError("the payload has values left over after the last sample", None, source)
-    return filled, valid
+    return filled.astype(np.int64), valid
 
 
 # --------------------------------------------------------------------------- bound mode
@@ -531,7 +538,7 @@ def _bound_payload(image, valid, levels, reference=None):
 
 def _bound_decode(header, payload, reference, source):
     delta = reference is not None
-    n_contexts = _layout(delta)[3]
+    n_contexts = _layout(delta)[2]
     rows, cols = header.rows, header.cols
     streams = unpack_streams(payload, n_contexts, 2 * rows * cols + MAX_LEVELS, source)
     head = streams[_CTX_LEVELS]
@@ -555,11 +562,7 @@ def _reference_index(reference_z, levels, unit, shape, source):
         raise RecordError(f"the reference frame is {reference_z.shape[0]}x{reference_z.shape[1]}, "
                           f"this frame {shape[0]}x{shape[1]}", 1, source)
     ref_valid = ~np.isnan(reference_z)
-    units = np.where(ref_valid, reference_z, 0.0) / unit
-    index = np.clip(np.searchsorted(levels, units), 0, levels.size - 1)
-    below = np.maximum(index - 1, 0)
-    index = np.where(np.abs(units - levels[below]) <= np.abs(levels[index] - units), below, index)
-    return index.astype(np.int64), ref_valid
+    return _nearest(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int64), ref_valid
 
 
 def _check_bound(max_error_mm, relative_error):
@@ -589,7 +592,7 @@ def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_
     payload = _bound_payload(image, valid, levels, ref)
     z = np.full(grid.shape, np.nan)
     z[valid] = levels[image[valid]] * unit
-    return _record(header, payload), z, zlib.crc32(payload)
+    return seal_record(header, payload), z, zlib.crc32(payload)
 
 
 # --------------------------------------------------------------------------- transform mode
@@ -676,7 +679,7 @@ def _encode_transform(grid, transform, q, precision):
     streams[2] = np.zeros(0, np.int64)
     payload = pack_streams(streams)
     header = _header_for(grid, transform, q=q, precision=precision)
-    return _record(header, payload)
+    return seal_record(header, payload)
 
 
 def _decode_transform(header, payload, source):
@@ -754,8 +757,9 @@ class TemporalEncoder:
     """Bound-mode frames of one sensor, each coded against the previous one.
 
     A key frame starts every ``key_interval`` frames, after :meth:`reset` (call it on
-    a sequence gap) and whenever the shape or pitch changes; a delta frame that
-    would be larger than the key frame is sent as a key frame instead.
+    a sequence gap) and whenever the shape or pitch changes.  A delta frame larger
+    than the group's key frame (the scene moved) is coded as a key frame too, and the
+    smaller of the two is sent; otherwise each frame is coded once.
     """
 
     def __init__(self, max_error_mm=0.0, relative_error=0.0, key_interval=30):
@@ -768,19 +772,28 @@ class TemporalEncoder:
     def reset(self):
         self._reference = None
         self._since_key = 0
+        self._key_bytes = 0
 
     def encode(self, grid):
         """Record text of the next frame."""
-        key, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error)
         ref = self._reference
         usable = (ref is not None and self._since_key < self.key_interval
                   and ref[0].shape == grid.shape and ref[2] == (grid.k1_mm, grid.k2_mm))
-        text = key
+        text = None
         if usable:
-            delta, z_delta, crc_delta = _encode_bound(grid, self.max_error_mm, self.relative_error, ref[0], ref[1])
-            if len(delta) < len(key):
-                text, z, crc = delta, z_delta, crc_delta
-        self._since_key = self._since_key + 1 if text is not key else 1
+            text, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error, ref[0], ref[1])
+            if len(text) > self._key_bytes:
+                # Bigger than the last key frame (the scene moved): see if a key frame is smaller.
+                key = _encode_bound(grid, self.max_error_mm, self.relative_error)
+                if len(key[0]) <= len(text):
+                    text, z, crc = key
+                    usable = False
+        if text is None:
+            text, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error)
+        if usable:
+            self._since_key += 1
+        else:
+            self._since_key, self._key_bytes = 1, len(text)
         self._reference = (z, crc, (grid.k1_mm, grid.k2_mm))
         return text
 

@@ -49,13 +49,14 @@ def _constriction():
 
 
 def zigzag(values):
+    """0, -1, 1, -2, 2, ... -> 0, 1, 2, 3, 4, ...; bit operations, no branches."""
     values = np.asarray(values, dtype=np.int64)
-    return np.where(values >= 0, 2 * values, -2 * values - 1)
+    return (values << 1) ^ (values >> 63)
 
 
 def unzigzag(u):
     u = np.asarray(u, dtype=np.int64)
-    return np.where(u & 1, -((u + 1) >> 1), u >> 1)
+    return (u >> 1) ^ -(u & 1)
 
 
 def _bit_length(u):
@@ -210,22 +211,21 @@ def unpack_streams(data, n_contexts, max_values, source="record"):
     if total > max_values:
         raise RecordError(f"payload declares {total} values, more than the grid holds", None, source)
     words = np.frombuffer(words_bytes, "<u4").astype(np.uint32)
-    if words.size == 0 and total:
-        raise RecordError("the payload has no coded part", None, source)
     try:
-        coder = constriction.stream.stack.AnsCoder(words) if words.size else None
+        # No words is legitimate: values whose model leaves no choice cost no bits.
+        coder = constriction.stream.stack.AnsCoder(words) if words.size else constriction.stream.stack.AnsCoder()
         token_streams = []
         for count, probabilities in layout:
             if count == 0:
                 token_streams.append(np.zeros(0, np.int64))
                 continue
             model = constriction.stream.model.Categorical(probabilities, perfect=False)
-            token_streams.append(coder.decode(model, count).astype(np.int64))
-        tokens = np.concatenate(token_streams) if token_streams else np.zeros(0, np.int64)
+            token_streams.append(coder.decode(model, count))
+        tokens = np.concatenate(token_streams).astype(np.int64) if token_streams else np.zeros(0, np.int64)
         if np.any(tokens >= _MAX_TOKENS):
             raise RecordError("the payload decodes to an impossible token", None, source)
         big = tokens >= _DIRECT_TOKENS
-        u = tokens.copy()
+        u = tokens
         if np.any(big):
             bits = tokens[big] - 12                    # raw bits after the implicit leading 1
             remaining = bits.copy()
@@ -248,7 +248,7 @@ def unpack_streams(data, n_contexts, max_values, source="record"):
                 shift[active] += piece
                 active = active[shift[active] < bits[active]]
             u[big] = value + (np.int64(1) << bits)
-        if coder is not None and not coder.is_empty():
+        if not coder.is_empty():
             raise RecordError("the payload has coded data left over after the last value", None, source)
     except RecordError:
         raise

@@ -94,7 +94,8 @@ def _progress(text):
 
 def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="structured-light", size=(640, 480),
              pose="fixed", transform="dct", q=20, workers=2, densify=0, method="laplace", seed=0,
-             out_dir="demo-output", progress=True):
+             out_dir="demo-output", progress=True, profile="paper", max_error=1.0, relative_error=0.0,
+             key_interval=1):
     """Run the pipeline once; return the summary dict."""
     import zmq
 
@@ -122,8 +123,13 @@ def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="s
     context = zmq.Context()
     sim_socket = open_publisher(context, "tcp://127.0.0.1:*")
     sim_endpoint = sim_socket.getsockopt(zmq.LAST_ENDPOINT).decode()
-    encoder = _Daemon(["encoder", "--ingest", sim_endpoint, "--publish", "tcp://127.0.0.1:*", "--transform", transform,
-                       "--q", str(q), "--workers", str(workers), "--wait-subscribers", "1",
+    codec_args = ["--profile", profile, "--transform", transform, "--q", str(q), "--max-error", str(max_error),
+                  "--relative-error", str(relative_error), "--key-interval", str(key_interval)]
+    settings = (f"{transform} Q={q}" if profile == "paper" else
+                f"compact max error {max_error:g} mm" + (f" + {relative_error:g} z" if relative_error else "") +
+                (f", key frame every {key_interval}" if key_interval > 1 else ""))
+    encoder = _Daemon(["encoder", "--ingest", sim_endpoint, "--publish", "tcp://127.0.0.1:*", *codec_args,
+                       "--workers", str(workers), "--wait-subscribers", "1",
                        "--max-inflight", str(4 * workers), "--log-format", "json"], out / "encoder.log")
     receiver = None
     subscriber = context.socket(zmq.SUB)
@@ -139,7 +145,7 @@ def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="s
         subscriber.connect(receiver.wait_for("ready", 60)["publish"])
         receiver.wait_for("publishing", 30)
         encoder.wait_for("ingesting", 30)
-        say(f"streaming {frames} frames at {fps:g} fps: {transform} Q={q}, {workers} workers")
+        say(f"streaming {frames} frames at {fps:g} fps: {settings}, {workers} workers")
 
         result = {}
         streamer = threading.Thread(target=lambda: result.update(publish_stream(

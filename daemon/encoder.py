@@ -27,12 +27,14 @@ workers and the tests call it directly.
 import multiprocessing
 import struct
 import time
+import zlib
 from collections import Counter
 
 import msgpack
 import numpy as np
 
 from surfpatch.codec import Grid, SurfpatchError, get_codec
+from surfpatch.codec.compact import TemporalEncoder
 
 from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, frame_array, pack_record, unpack
@@ -44,9 +46,33 @@ _ID = struct.Struct("<Q")
 
 def codec_config(settings):
     """The codec config the settings describe (what travels in every record header)."""
-    config = {"id": "surfpatch.paper.v1", "transform": settings["transform"], "q": settings["q"],
-              "precision": settings["precision"]}
-    return get_codec(config).get_config()         # validated, precision filled in
+    if settings["profile"] == "compact":
+        config = {"id": "surfpatch.compact.v1", "max_error_mm": settings["max-error"],
+                  "relative_error": settings["relative-error"], "key_interval": settings["key-interval"]}
+    else:
+        config = {"id": "surfpatch.paper.v1", "transform": settings["transform"], "q": settings["q"],
+                  "precision": settings["precision"]}
+    return get_codec(config).get_config()         # validated, defaults filled in
+
+
+class _TemporalState:
+    """A worker's temporal encoders, one per sensor: all of a sensor's frames go to
+    the same worker, so the reference is always the frame this worker coded last."""
+
+    def __init__(self):
+        self.encoders = {}
+        self.last_seq = {}
+
+    def encode(self, grid, config, sensor, seq):
+        key = (sensor, tuple(sorted(config.items())))
+        encoder = self.encoders.get(key)
+        if encoder is None:
+            encoder = self.encoders[key] = TemporalEncoder(config["max_error_mm"], config["relative_error"],
+                                                           config["key_interval"])
+        if self.last_seq.get(sensor) != seq - 1:
+            encoder.reset()                          # a gap: the receiver's reference may differ
+        self.last_seq[sensor] = seq
+        return encoder.encode(grid)
 
 
 def frame_grid(message):
@@ -60,9 +86,10 @@ def frame_grid(message):
     return Grid(z, pitch[0], pitch[1])
 
 
-def encode_frame(parts, config):
+def encode_frame(parts, config, temporal=None):
     """Encode one frame message; return (record parts, figures).  Raises WireError
-    (reason = the failed check) or SurfpatchError."""
+    (reason = the failed check) or SurfpatchError.  ``temporal`` (a worker's
+    _TemporalState) codes compact frames against the sensor's previous frame."""
     message = unpack(parts)
     if message.kind != "frame":
         raise WireError("bad_topic", "the encoder takes frame messages")
@@ -70,7 +97,10 @@ def encode_frame(parts, config):
     if not grid.valid.any():
         raise WireError("nan_flood", "frame has no valid sample")
     started = time.perf_counter()
-    record = get_codec(config).encode(grid)
+    if temporal is not None and config.get("key_interval", 1) > 1:
+        record = temporal.encode(grid, config, message.sensor, message.seq)
+    else:
+        record = get_codec(config).encode(grid)
     encode_ms = 1e3 * (time.perf_counter() - started)
     header = message.header
     extra = {k: header[k] for k in ("intrinsics", "pose") if k in header}
@@ -93,13 +123,14 @@ def worker_main(task_endpoint, result_endpoint):
     results.setsockopt(zmq.LINGER, 2000)
     results.connect(result_endpoint)
     results.send_multipart([b"hello"])               # imports done: ready for work
+    temporal = _TemporalState()
     while True:
         task = tasks.recv_multipart()
         if task[0] == b"stop":
             break
         task_id, config = task[0], msgpack.unpackb(task[1])
         try:
-            record_parts, figures = encode_frame(task[2:], config)
+            record_parts, figures = encode_frame(task[2:], config, temporal)
             results.send_multipart([task_id, b"ok", msgpack.packb(figures)] + record_parts)
         except WireError as exc:
             results.send_multipart([task_id, b"error", exc.reason.encode(), str(exc).encode()[:500]])
@@ -173,15 +204,20 @@ class Encoder:
                 sock.setsockopt(zmq.SUBSCRIBE, b"")    # every topic: bad topics are counted, not ignored
             sock.connect(endpoint)
             self.ingest.append(sock)
-        # Workers: PUSH tasks to them, PULL results back, over loopback TCP.
-        self.tasks = self.context.socket(zmq.PUSH)
-        self.tasks.setsockopt(zmq.LINGER, 0)
-        task_port = self.tasks.bind_to_random_port("tcp://127.0.0.1")
+        # Workers: one PUSH socket each (with temporal coding a sensor's frames always
+        # go to the same worker, so it has the reference; otherwise frames take turns),
+        # PULL results back, over loopback TCP.
         self.results = self.context.socket(zmq.PULL)
         self.results.setsockopt(zmq.LINGER, 0)
         result_port = self.results.bind_to_random_port("tcp://127.0.0.1")
-        self._worker_args = (f"tcp://127.0.0.1:{task_port}", f"tcp://127.0.0.1:{result_port}")
-        self.workers = [self._spawn_worker() for _ in range(s["workers"])]
+        self.task_sockets, self._worker_args = [], []
+        for _ in range(s["workers"]):
+            sock = self.context.socket(zmq.PUSH)
+            sock.setsockopt(zmq.LINGER, 0)
+            port = sock.bind_to_random_port("tcp://127.0.0.1")
+            self.task_sockets.append(sock)
+            self._worker_args.append((f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{result_port}"))
+        self.workers = [self._spawn_worker(index) for index in range(s["workers"])]
         # READY only when every worker has imported the codec and said hello: frames that
         # arrive earlier would wait in the pool's queue and be counted as "behind".
         waiting_for = len(self.workers)
@@ -198,8 +234,8 @@ class Encoder:
             self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"],
                                                        registry=self.metrics.registry)
 
-    def _spawn_worker(self):
-        worker = multiprocessing.get_context("spawn").Process(target=worker_main, args=self._worker_args,
+    def _spawn_worker(self, index):
+        worker = multiprocessing.get_context("spawn").Process(target=worker_main, args=self._worker_args[index],
                                                                daemon=True)
         worker.start()
         return worker
@@ -209,7 +245,7 @@ class Encoder:
         for index, worker in enumerate(self.workers):
             if worker.exitcode is not None:
                 self._count("error", "worker_died", f"worker {worker.pid} exited with {worker.exitcode}; restarting")
-                self.workers[index] = self._spawn_worker()
+                self.workers[index] = self._spawn_worker(index)
 
     # --------------------------------------------------------------- the loop
     def _count(self, kind, reason, message=None, **fields):
@@ -241,7 +277,18 @@ class Encoder:
         self.next_task += 1
         self.pending[task_id] = None
         self.dispatched_at[task_id] = time.monotonic()
-        self.tasks.send_multipart([_ID.pack(task_id), msgpack.packb(self.config)] + list(parts), copy=False)
+        if self.config.get("key_interval", 1) > 1:       # temporal: a sensor keeps its worker
+            worker = zlib.crc32(message.sensor.encode()) % len(self.task_sockets)
+        else:
+            worker = task_id % len(self.task_sockets)
+        try:
+            self.task_sockets[worker].send_multipart([_ID.pack(task_id), msgpack.packb(self.config)] + list(parts),
+                                                     self.zmq.NOBLOCK, copy=False)
+        except self.zmq.Again:           # that worker is being restarted: never block the loop
+            del self.pending[task_id], self.dispatched_at[task_id]
+            self.next_task -= 1
+            self._count("drop", "worker_unavailable", "worker restarting: frame dropped", sensor=message.sensor,
+                        seq=message.seq)
 
     def _collect(self, reply):
         if reply == [b"hello"]:                  # a restarted worker is up
@@ -399,16 +446,16 @@ class Encoder:
         return 0
 
     def _close(self):
-        for _ in self.workers:
+        for sock in self.task_sockets:
             try:
-                self.tasks.send_multipart([b"stop"], self.zmq.NOBLOCK)
+                sock.send_multipart([b"stop"], self.zmq.NOBLOCK)
             except self.zmq.Again:
-                break
+                pass
         for worker in self.workers:
             worker.join(timeout=2)
             if worker.is_alive():
                 worker.terminate()
-        for sock in self.ingest + [self.tasks, self.results]:
+        for sock in self.ingest + self.task_sockets + [self.results]:
             sock.close(linger=0)
         self.publisher.close()                  # LINGER bounds this
         if getattr(self, "metrics_server", None):

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid
+from surfpatch.codec import CompactCodec, SurfpatchError, densify, get_codec, save_grid
+from surfpatch.codec.compact import TemporalDecoder
 
 from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, pack_frame, unpack
@@ -29,10 +30,13 @@ __all__ = ["reconstruct", "Receiver"]
 
 
 
-def reconstruct(parts, densify_m=0, method="laplace"):
+def reconstruct(parts, densify_m=0, method="laplace", temporal=None):
     """Decode (and densify) one record message; return (message, grid).
 
-    Raises WireError (reason = the failed check) or SurfpatchError (``bad_record``)."""
+    ``temporal`` (a dict, sensor -> TemporalDecoder, that the caller keeps) lets
+    compact records coded against the sensor's previous frame decode; without it they
+    are refused.  Raises WireError (reason = the failed check) or SurfpatchError
+    (``bad_record``)."""
     message = unpack(parts)
     if message.kind != "record":
         raise WireError("bad_topic", "the receiver takes record messages")
@@ -44,7 +48,12 @@ def reconstruct(parts, densify_m=0, method="laplace"):
         text = message.payload.decode("ascii")
     except UnicodeDecodeError:
         raise WireError("bad_record", "record payload is not ASCII") from None
-    grid = codec.decode(text, source=f"record {message.sensor}#{message.seq}")
+    source = f"record {message.sensor}#{message.seq}"
+    if temporal is not None and message.header["codec"].get("id") == CompactCodec.codec_id:
+        decoder = temporal.setdefault(message.sensor, TemporalDecoder())
+        grid = decoder.decode(text, source=source)
+    else:
+        grid = codec.decode(text, source=source)
     if list(grid.shape) != list(message.header["shape"]):
         raise WireError("bad_record", f"record decodes to {grid.shape}, header says {message.header['shape']}")
     if densify_m:
@@ -73,6 +82,7 @@ class Receiver:
         self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
         self.counts = Counter()
+        self.temporal = {}                       # sensor -> TemporalDecoder (compact delta frames)
         self.sequences = SequenceGaps()
         self.saved = {}
         self.last_grid = {}
@@ -132,7 +142,7 @@ class Receiver:
         self.counts["messages_in"] += 1
         self.m_bytes.inc(sum(len(p) for p in parts))
         try:
-            message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"])
+            message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"], self.temporal)
         except (WireError, SurfpatchError) as exc:
             reason = getattr(exc, "reason", "bad_record")
             self.counts[f"error:{reason}"] += 1

@@ -292,8 +292,16 @@ def _add_demo_parsers(commands):
     demo.add_argument("--sensor", choices=("ideal", "tof", "structured-light"), default="structured-light")
     demo.add_argument("--size", type=_size, default=(640, 480), metavar="WxH")
     demo.add_argument("--pose", choices=("fixed", "orbit", "scan", "rotate"), default="fixed")
-    demo.add_argument("--transform", choices=("dft", "dct", "dwt"), default="dct")
-    demo.add_argument("--q", type=_int_in(1, 100, "Q"), default=20, help="quality (default 20)")
+    demo.add_argument("--profile", choices=("paper", "compact"), default="paper",
+                      help="codec profile (default paper)")
+    demo.add_argument("--transform", choices=("dft", "dct", "dwt"), default="dct", help="paper profile transform")
+    demo.add_argument("--q", type=_int_in(1, 100, "Q"), default=20, help="paper profile quality (default 20)")
+    demo.add_argument("--max-error", type=_non_negative_mm, default=1.0, metavar="MM",
+                      help="compact profile bound (default 1)")
+    demo.add_argument("--relative-error", type=_fraction, default=0.0, metavar="R",
+                      help="compact profile depth-proportional bound (default 0)")
+    demo.add_argument("--key-interval", type=_int_in(1, 100000, "--key-interval"), default=1, metavar="N",
+                      help="compact profile: key frame every N, delta frames between (default 1)")
     demo.add_argument("--workers", type=_int_in(1, 64, "--workers"), default=2, help="encoder workers (default 2)")
     _add_densify_options(demo)
     demo.add_argument("--seed", type=_int_in(0, 2 ** 63 - 1, "--seed"), default=0)
@@ -318,7 +326,9 @@ def cmd_demo(args):
     from surfpatch.daemon.demo import run_demo
     summary = run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
                        size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
-                       densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out)
+                       densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,
+                       profile=args.profile, max_error=args.max_error, relative_error=args.relative_error,
+                       key_interval=args.key_interval)
     summary = _json_safe(summary)
     if args.json:
         print(json.dumps(summary, allow_nan=False))

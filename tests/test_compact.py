@@ -1,0 +1,267 @@
+"""The compact profile: exact error bounds, lossless, mask, temporal streams, damaged
+records, golden records, transform mode."""
+
+import base64
+import zlib
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from support import EXAMPLES, GOLDEN, golden_grid
+from surfpatch.codec import CompactCodec, Grid, InputError, PaperCodec, RecordError, get_codec, load_grid
+from surfpatch.codec.compact import (FORMAT, TemporalDecoder, TemporalEncoder, decode_compact, encode_compact,
+                                     parse_compact_header, seal_record)
+from surfpatch.codec.entropy import armour, dearmour, pack_streams, unpack_streams
+
+
+def within_bound(decoded, z, max_error, relative=0.0):
+    valid = ~np.isnan(z)
+    assert np.array_equal(np.isnan(decoded), ~valid), "the mask must round-trip exactly"
+    bound = np.maximum(max_error, relative * np.abs(z[valid]))
+    return np.all(np.abs(decoded[valid] - z[valid]) <= bound)
+
+
+def kinect_frame():
+    return load_grid(EXAMPLES / "kinect_capture0001_depth_mm.png")
+
+
+# ------------------------------------------------------------------ bound mode
+
+integer_grids = hnp.arrays(np.float64, st.tuples(st.integers(1, 24), st.integers(1, 24)),
+                           elements=st.one_of(st.integers(-70000, 70000).map(float), st.just(np.nan),
+                                              st.sampled_from([0.0, 65535.0, 2.0 ** 40])))
+float_grids = hnp.arrays(np.float64, st.tuples(st.integers(1, 20), st.integers(1, 20)),
+                         elements=st.one_of(st.floats(-1e5, 1e5, allow_nan=False), st.just(np.nan)))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(integer_grids, st.sampled_from([0.0, 0.5, 1.0, 2.0, 3.7, 50.0]), st.sampled_from([0.0, 0.001, 0.0025, 0.3]))
+def test_the_bound_holds_exactly_on_integer_grids(z, max_error, relative):
+    decoded = decode_compact(encode_compact(Grid(z), max_error, relative)).z_mm
+    assert within_bound(decoded, z, max_error, relative)
+    if max_error < 1 and relative * np.nanmax(np.abs(z), initial=0) < 1:
+        np.testing.assert_array_equal(decoded, z)          # nothing to merge: lossless, bit for bit
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(float_grids, st.sampled_from([1e-3, 0.01, 0.25, 1.0, 7.0]), st.sampled_from([0.0, 0.01]))
+def test_the_bound_holds_exactly_on_fractional_grids(z, max_error, relative):
+    decoded = decode_compact(encode_compact(Grid(z), max_error, relative)).z_mm
+    assert within_bound(decoded, z, max_error, relative)
+
+
+@pytest.mark.parametrize("z", [np.full((5, 7), np.nan), np.full((1, 1), 812.0), np.full((1, 1), np.nan),
+                               np.full((3, 9), 1234.0), np.arange(40.0).reshape(1, 40), np.arange(40.0).reshape(40, 1)])
+def test_degenerate_grids_round_trip(z):
+    for max_error in (0.0, 1.0):
+        decoded = decode_compact(encode_compact(Grid(z), max_error)).z_mm
+        assert within_bound(decoded, z, max_error)
+
+
+def test_lossless_is_bit_exact_on_a_real_frame_and_much_smaller_than_raw():
+    grid = kinect_frame()
+    text = encode_compact(grid, 0.0)
+    back = decode_compact(text)
+    np.testing.assert_array_equal(back.z_mm, grid.z_mm)
+    assert (back.k1_mm, back.k2_mm) == (grid.k1_mm, grid.k2_mm)
+    assert grid.z_mm.size * 2 / len(text) > 12          # measured 13.9:1, armour included
+
+
+def test_larger_bounds_give_smaller_records_within_the_bound():
+    grid = kinect_frame()
+    sizes = []
+    for max_error, relative in ((0, 0), (1, 0), (5, 0), (1, 0.01)):
+        text = encode_compact(grid, max_error, relative)
+        assert within_bound(decode_compact(text).z_mm, grid.z_mm, max_error, relative)
+        sizes.append(len(text))
+    assert sizes[0] >= sizes[1] > sizes[2] and sizes[3] < sizes[1]
+
+
+def test_fractional_samples_cannot_be_lossless():
+    with pytest.raises(InputError, match="integer-mm"):
+        encode_compact(Grid(np.array([[1.5, 2.0]])), 0.0)
+
+
+def test_a_record_is_two_printable_lines_with_its_settings_first():
+    text = encode_compact(kinect_frame(), 1.0, 0.0025)
+    header, payload = text.rstrip("\n").split("\n")
+    assert header.startswith(FORMAT + " mode=bound shape=480x640 ")
+    assert "max_error=1.0" in header and "relative_error=0.0025" in header and "frame=key" in header
+    fields = parse_compact_header(header)
+    raw = base64.b85decode(payload)                 # the standard library reads the armour too
+    covered = header.rsplit(" crc32=", 1)[0].encode()
+    assert fields.payload_bytes == len(raw) and fields.crc32 == zlib.crc32(covered + raw)
+    assert all(33 <= ord(c) < 127 for c in payload)
+
+
+def test_placement_travels_in_the_header():
+    pose = np.eye(4)
+    pose[:3, 3] = (1.5, -2.0, 3.25)
+    grid = Grid(golden_grid(), 3.0, 0.25, (10.0, -4.5), pose)
+    back = decode_compact(encode_compact(grid, 0.01))
+    assert (back.k1_mm, back.k2_mm, back.origin_mm) == (3.0, 0.25, (10.0, -4.5))
+    np.testing.assert_array_equal(back.pose, pose)
+
+
+# ------------------------------------------------------------------ damaged records
+
+def test_every_truncation_and_flipped_character_is_rejected():
+    text = encode_compact(Grid(golden_grid()), 0.05)
+    header, payload = text.rstrip("\n").split("\n")
+    for cut in (1, 7, len(payload) // 2, len(payload) - 1):
+        with pytest.raises(RecordError):
+            decode_compact(header + "\n" + payload[:cut] + "\n")
+    for position in range(0, len(payload), 3):
+        changed = "0" if payload[position] != "0" else "1"
+        with pytest.raises(RecordError, match="CRC|base-85|truncated"):
+            decode_compact(header + "\n" + payload[:position] + changed + payload[position + 1:] + "\n")
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda h: h.replace("surfpatch-compact/1", "surfpatch-compact/2"), "not a compact record"),
+    (lambda h: h.replace("shape=6x13", "shape=13x6"), "CRC"),
+    (lambda h: h.replace("max_error=0.05", "max_error=0.5"), "CRC"),
+    (lambda h: h.replace("shape=6x13", "shape=99999x99999"), "limit"),
+    (lambda h: h.replace("max_error=0.05", "max_error=-1"), "out of range"),
+    (lambda h: h.replace("frame=key", "frame=maybe"), "key or delta"),
+    (lambda h: h + " colour=blue", "unknown words"),
+    (lambda h: h.replace("k1=1.0", "k1=0"), "positive"),
+])
+def test_a_tampered_header_is_rejected_by_name(change, message):
+    header, payload = encode_compact(Grid(golden_grid()), 0.05).rstrip("\n").split("\n")
+    with pytest.raises(RecordError, match=message):
+        decode_compact(change(header) + "\n" + payload + "\n")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_mutated_payloads_raise_only_record_errors(data):
+    """With the CRC recomputed, damage reaches the payload decoder itself."""
+    header, payload = encode_compact(Grid(golden_grid()), 0.05).rstrip("\n").split("\n")
+    raw = bytearray(dearmour(payload))
+    for _ in range(data.draw(st.integers(1, 4))):
+        raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    raw = bytes(raw[:data.draw(st.integers(1, len(raw)))])
+    try:
+        grid = decode_compact(seal_record(parse_compact_header(header), raw))
+    except RecordError:
+        return
+    assert grid.shape == (6, 13)      # decoding garbage that happens to parse still gives the header's grid
+
+
+def test_entropy_streams_and_armour_round_trip():
+    rng = np.random.default_rng(1)
+    streams = [rng.integers(-3, 4, 1000), np.zeros(0, np.int64), rng.integers(-2 ** 40, 2 ** 40, 50),
+               np.array([5]), rng.geometric(0.01, 3000), np.zeros(70, np.int64)]
+    back = unpack_streams(pack_streams(streams), len(streams), 10 ** 6)
+    assert all(np.array_equal(a, b) for a, b in zip(streams, back))
+    for n in range(12):
+        data = rng.bytes(n)
+        assert armour(data) == base64.b85encode(data).decode() and dearmour(armour(data)) == data
+
+
+# ------------------------------------------------------------------ temporal
+
+def moving_frames(count=7, shape=(40, 56)):
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    frames = []
+    for t in range(count):
+        z = np.rint(900 + 40 * np.sin(cols / 7.0) + 2 * rows + (t % 3)).astype(float)
+        z[5:12, 10 + t:20 + t] = 640.0               # an object sliding across
+        z[30:33, :8] = np.nan
+        frames.append(Grid(z, 1.5, 1.5))
+    return frames
+
+
+def test_temporal_frames_decode_within_the_bound_and_resume_after_a_loss():
+    frames = moving_frames()
+    encoder = TemporalEncoder(1.0, key_interval=3)
+    records = [encoder.encode(grid) for grid in frames]
+    kinds = [r.split("\n", 1)[0].split(" frame=")[1].split(" ")[0] for r in records]
+    assert kinds[0] == "key" and kinds[3] == "key" and kinds[6] == "key" and "delta" in kinds
+    decoder = TemporalDecoder()
+    for grid, record in zip(frames, records):
+        assert within_bound(decoder.decode(record).z_mm, grid.z_mm, 1.0)
+    # Lose record 1: the delta frames after it are refused until the next key frame.
+    decoder = TemporalDecoder()
+    decoder.decode(records[0])
+    for index in (2,):
+        if kinds[index] == "delta":
+            with pytest.raises(RecordError, match="waiting for the next key frame"):
+                decoder.decode(records[index])
+    assert within_bound(decoder.decode(records[3]).z_mm, frames[3].z_mm, 1.0)
+    for grid, record in zip(frames[4:], records[4:]):
+        assert within_bound(decoder.decode(record).z_mm, grid.z_mm, 1.0)
+
+
+def test_a_static_scene_costs_much_less_as_delta_frames():
+    frames = [kinect_frame()] * 3
+    encoder = TemporalEncoder(0.0, key_interval=10)
+    sizes = [parse_compact_header(encoder.encode(grid).split("\n")[0]).payload_bytes for grid in frames]
+    assert sizes[1] < sizes[0] / 50 and sizes[2] == sizes[1]
+
+
+def test_a_delta_frame_alone_is_refused():
+    encoder = TemporalEncoder(0.0, key_interval=10)
+    frames = moving_frames(2)
+    encoder.encode(frames[0])
+    with pytest.raises(RecordError, match="needs its reference"):
+        decode_compact(encoder.encode(frames[1]))
+
+
+# ------------------------------------------------------------------ transform mode
+
+@pytest.mark.parametrize("transform", ["dft", "dct", "dwt"])
+@pytest.mark.parametrize("q", [100, 50, 10])
+def test_transform_mode_decodes_to_exactly_the_paper_profile_grid(transform, q):
+    grid = Grid(golden_grid())
+    paper = PaperCodec(transform, q)
+    expected = paper.decode(paper.encode(grid)).z_mm
+    text = encode_compact(grid, transform=transform, q=q)
+    assert text.startswith(f"{FORMAT} mode={transform} ")
+    np.testing.assert_array_equal(decode_compact(text).z_mm, expected)
+
+
+def test_transform_mode_is_a_fraction_of_the_paper_record():
+    grid = kinect_frame()
+    paper = PaperCodec("dct", 50).encode(grid)
+    compact = encode_compact(grid, transform="dct", q=50)
+    assert len(compact) < len(paper) / 2
+
+
+def test_the_codec_object_travels_as_config():
+    codec = CompactCodec(1.0, 0.0025)
+    assert codec.get_config() == {"id": "surfpatch.compact.v1", "max_error_mm": 1.0, "relative_error": 0.0025}
+    again = get_codec(codec.get_config())
+    grid = Grid(golden_grid())
+    assert again.encode(grid) == codec.encode(grid)
+    with pytest.raises(ValueError, match="relative error"):
+        CompactCodec(1.0, 1.5)
+
+
+# ------------------------------------------------------------------ golden records
+
+def golden_frame():
+    """A 48 x 64 crop of the bundled Kinect frame (BSD-3, examples/LICENSE.pcl_data)."""
+    return Grid(kinect_frame().z_mm[200:248, 300:364])
+
+
+GOLDEN_CASES = {
+    "compact_relief_e0.05.txt": lambda: encode_compact(Grid(golden_grid()), 0.05),
+    "compact_kinect_e0.txt": lambda: encode_compact(golden_frame(), 0.0),
+    "compact_kinect_e2.txt": lambda: encode_compact(golden_frame(), 2.0),
+    "compact_kinect_e1_r0.0025.txt": lambda: encode_compact(golden_frame(), 1.0, 0.0025),
+    "compact_relief_dct_q50.txt": lambda: encode_compact(Grid(golden_grid()), transform="dct", q=50),
+}
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN_CASES))
+def test_golden_compact_records_are_byte_exact_both_ways(name):
+    expected_text = (GOLDEN / name).read_text()
+    assert GOLDEN_CASES[name]() == expected_text
+    expected_grid = np.load(GOLDEN / name.replace(".txt", ".npy"))
+    decoded = decode_compact(expected_text).z_mm
+    assert decoded.tobytes() == expected_grid.tobytes()
