@@ -9,6 +9,7 @@ sample).  Peers come from `imagecodecs` (``pip install surfpatch[bench]``); with
 only surfpatch's own profiles run.
 """
 
+import re
 import time
 
 import numpy as np
@@ -175,12 +176,13 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
 
 
 def _temporal_rows(sequence, max_errors):
-    """Compact temporal frames over runs of consecutive frames of one shape and folder."""
+    """Compact temporal frames over runs of consecutive frames of one scene."""
     from pathlib import Path
     rows = []
     groups = []
     for path, grid in sequence:
-        key = (Path(path).parent, grid.shape)
+        # One scene's frames: same folder and shape, names that differ only in digits.
+        key = (Path(path).parent, grid.shape, re.sub(r"\d+", "#", Path(path).name))
         if groups and groups[-1][0] == key:
             groups[-1][1].append((path, grid))
         else:
@@ -226,7 +228,7 @@ def bar_table(rows, max_errors=(0, 1, 2)):
     return table
 
 
-def plot_bench(rows, path):
+def plot_bench(rows, out_path):
     """Ratio against measured max error, one panel per frame, one line per codec."""
     import matplotlib
     matplotlib.use("Agg")
@@ -256,5 +258,5 @@ def plot_bench(rows, path):
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=6)
     figure.tight_layout()
-    figure.savefig(path, dpi=110)
+    figure.savefig(out_path, dpi=110)
     plt.close(figure)

@@ -178,7 +178,7 @@ def _add_bench_parser(commands):
         "bench", help="compare the compact profile with the paper profile and other depth codecs",
         description="On each FILE (depth frames: uint16 mm PNG/TIFF, or any grid): the compact profile at each "
                     "--max-error (and at 1 mm + 0.25 %% of depth, Zdepth's bound), temporal compact over "
-                    "consecutive frames of one folder and shape, the paper profile and compact DCT at Q = 100, "
+                    "consecutive frames of one scene (same folder and shape, names differing only in digits), the paper profile and compact DCT at Q = 100, "
                     "50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), JPEG-LS, "
                     "LERC, SZ3, zfp, PNG and zstd at the same bounds. Every error is measured by decoding. "
                     "Prints one line per run, then the compact-vs-best-peer table.")
@@ -199,6 +199,8 @@ def cmd_bench(args):
             raise UsageError(f"{path}: no such file")
     if any(e < 0 for e in args.max_error):
         raise UsageError("--max-error: bounds must be >= 0 mm")
+    if args.plot and any(Path(args.plot).resolve() == Path(path).resolve() for path in args.files):
+        raise UsageError(f"--plot {args.plot}: that is one of the input frames")
     progress = (lambda text: print(text, file=sys.stderr)) if not args.json or sys.stderr.isatty() else None
     rows = run_bench(args.files, args.max_error, temporal=not args.no_temporal, peers=not args.no_peers,
                      progress=progress or (lambda text: print(text, file=sys.stderr)))

@@ -226,3 +226,74 @@ def test_eval_of_a_grid_without_valid_samples_is_valid_json(tmp_path):
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout, parse_constant=lambda name: pytest.fail(f"{name} in JSON"))
     assert figures["valid_points"] == 0 and figures["rmse_mm"] is None and figures["rate_vs_obj"] is None
+
+
+# ------------------------------------------------------------------ compact profile
+
+KINECT = EXAMPLES / "kinect_capture0001_depth_mm.png"
+
+
+def test_compact_encode_and_decode(tmp_path):
+    from surfpatch.codec.compact import decode_compact, encode_compact
+    record = tmp_path / "frame.spc"
+    result = surfpatch("encode", KINECT, "-o", record, "--profile", "compact", "--max-error", "1",
+                       "--relative-error", "0.0025")
+    assert result.returncode == 0, result.stderr
+    assert "compact max error 1 mm, relative 0.0025" in result.stderr
+    grid = load_grid(KINECT)
+    assert record.read_text() == encode_compact(grid, 1.0, 0.0025)
+    assert json.loads(Path(str(record) + ".json").read_text())["codec"]["id"] == "surfpatch.compact.v1"
+    out = tmp_path / "frame.npy"
+    result = surfpatch("decode", record, "-o", out)      # a compact record describes itself
+    assert result.returncode == 0, result.stderr
+    np.testing.assert_array_equal(np.load(out), decode_compact(record.read_text()).z_mm)
+    result = surfpatch("encode", KINECT, "-o", tmp_path / "t.spc", "--profile", "compact", "--transform", "dct",
+                       "--q", "30")
+    assert result.returncode == 0 and "compact dct Q=30" in result.stderr
+
+
+def test_compact_errors_exit_2_with_one_line(tmp_path):
+    _assert_clean_error(surfpatch("encode", KINECT, "-o", tmp_path / "x", "--max-error", "1"),
+                        "need --profile compact")
+    np.save(tmp_path / "frac.npy", np.array([[1.25, 2.5], [3.0, np.nan]]))
+    _assert_clean_error(surfpatch("encode", tmp_path / "frac.npy", "-o", tmp_path / "x", "--profile", "compact"),
+                        "integer-mm")
+    result = surfpatch("encode", KINECT, "-o", tmp_path / "x", "--profile", "compact", "--relative-error", "1.5")
+    assert result.returncode == 2 and "relative error must be >= 0 and < 1" in result.stderr.strip().split("\n")[-1]
+    surfpatch("encode", KINECT, "-o", tmp_path / "ok.spc", "--profile", "compact")
+    text = (tmp_path / "ok.spc").read_text()
+    (tmp_path / "cut.spc").write_text(text[:len(text) // 2] + "\n")
+    _assert_clean_error(surfpatch("decode", tmp_path / "cut.spc", "-o", tmp_path / "o.npy"), "cut.spc",
+                        "truncated")
+    (tmp_path / "flip.spc").write_text(text[:-10] + ("0" if text[-10] != "0" else "1") + text[-9:])
+    _assert_clean_error(surfpatch("decode", tmp_path / "flip.spc", "-o", tmp_path / "o.npy"), "flip.spc",
+                        "corrupted")
+
+
+def test_bench_measures_every_codec_and_writes_the_plot(tmp_path):
+    pytest.importorskip("imagecodecs")
+    crop = tmp_path / "crop.npy"
+    grid = load_grid(KINECT)
+    np.save(crop, grid.z_mm[100:228, 200:360])
+    np.save(tmp_path / "crop2.npy", grid.z_mm[101:229, 200:360])
+    result = surfpatch("bench", crop, tmp_path / "crop2.npy", "--max-error", "0,2", "--json",
+                       "--plot", tmp_path / "bench.png")
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)
+    runs = [r for r in report["runs"] if "bytes" in r]
+    codecs = {r["codec"] for r in runs}
+    assert {"compact", "compact-temporal", "paper-dct", "compact-dct", "jpegls", "lerc", "sz3", "zfp", "png",
+            "zstd"} <= codecs
+    for r in runs:
+        if r["codec"].startswith("compact") and r["bound_mm"] is not None:
+            bound = max(r["bound_mm"], r.get("relative_error", 0) * 4000)
+            assert r["max_error_mm"] <= bound and r["mask_exact"]
+    lossless = [r for r in runs if r["codec"] == "compact" and r["setting"] == "e=0"]
+    assert all(r["max_error_mm"] == 0 for r in lossless)
+    assert [t["max_error_mm"] for t in report["bar"]] == [0, 2, 0, 2]
+    assert all(t["compact_wins"] for t in report["bar"]), report["bar"]
+    assert (tmp_path / "bench.png").stat().st_size > 10_000
+    np.testing.assert_array_equal(np.load(tmp_path / "crop2.npy"), grid.z_mm[101:229, 200:360])   # inputs untouched
+    result = surfpatch("bench", crop, "--no-peers", "--no-temporal")
+    assert result.returncode == 0 and "compact" in result.stdout and "jpegls" not in result.stdout
+    _assert_clean_error(surfpatch("bench", tmp_path / "missing.png"), "missing.png", "no such file")

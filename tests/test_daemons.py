@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zmq
 
-from surfpatch.codec import Grid, PaperCodec
+from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.demo import _Daemon
 from surfpatch.daemon.encoder import codec_config, encode_frame
@@ -410,4 +410,84 @@ def test_network_sockets_have_heartbeats_and_bounded_linger():
         assert sock.getsockopt(zmq.RECONNECT_IVL) == 200 and sock.getsockopt(zmq.RECONNECT_IVL_MAX) == 5000
         sock.close()
     finally:
+        context.term()
+
+
+# ------------------------------------------------------------------ compact profile
+
+COMPACT = {"id": "surfpatch.compact.v1", "max_error_mm": 1.0, "relative_error": 0.0}
+
+
+def test_compact_settings_make_the_compact_codec():
+    settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "compact", "max-error": "2", "key-interval": "5"},
+                           environ={})
+    assert codec_config(settings) == {"id": "surfpatch.compact.v1", "max_error_mm": 2.0, "relative_error": 0.0,
+                                      "key_interval": 5}
+    with pytest.raises(cfg.ConfigError, match="relative-error"):
+        cfg.resolve(cfg.ENCODER_SETTINGS, {"relative-error": "1.5"}, environ={})
+
+
+def test_compact_temporal_records_decode_per_sensor_and_recover_from_a_loss():
+    from surfpatch.daemon.encoder import _TemporalState
+    config = {**COMPACT, "key_interval": 4}
+    state, decoders = _TemporalState(), {}
+
+    def still_frame(seq):                  # a still scene: delta frames pay
+        z = synthetic_frame(0)
+        return np.where(z > 0, z + seq % 3, 0).astype(np.uint16)
+
+    records = [encode_frame(pack_frame(still_frame(seq), sensor="cam0", seq=seq, capture_ns=time.time_ns(),
+                                       pitch_mm=(1.5, 1.5)), config, state)[0] for seq in range(8)]
+    kinds = [b" frame=delta " in r[3].split(b"\n", 1)[0] for r in records]
+    assert kinds == [False, True, True, True, False, True, True, True]
+    for seq, parts in enumerate(records):
+        _, grid = reconstruct(parts, temporal=decoders)
+        z = still_frame(seq).astype(float)
+        valid = z > 0
+        assert np.array_equal(~np.isnan(grid.z_mm), valid)
+        assert np.abs(grid.z_mm[valid] - z[valid]).max() <= 1.0
+    decoders = {}
+    reconstruct(records[0], temporal=decoders)
+    with pytest.raises(SurfpatchError, match="next key frame"):
+        reconstruct(records[2], temporal=decoders)                # record 1 was lost
+    reconstruct(records[4], temporal=decoders)                    # the next key frame
+    reconstruct(records[5], temporal=decoders)
+
+
+def test_compact_frames_flow_over_real_sockets(tmp_path):
+    from surfpatch.codec.compact import TemporalEncoder, TemporalDecoder
+    context = zmq.Context()
+    scanner = context.socket(zmq.XPUB)
+    scanner.setsockopt(zmq.LINGER, 0)
+    scanner.bind("tcp://127.0.0.1:*")
+    encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
+                       "tcp://127.0.0.1:*", "--profile", "compact", "--max-error", "1", "--key-interval", "5",
+                       "--workers", "2", "--wait-subscribers", "1", "--max-inflight", "1000"], tmp_path / "enc.log")
+    receiver = None
+    try:
+        endpoint = encoder.wait_for("ready", 60)["publish"]
+        receiver = _Daemon(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx"), "--save", "npy"],
+                           tmp_path / "rx.log")
+        receiver.wait_for("ready", 60)
+        encoder.wait_for("ingesting", 30)
+        assert scanner.poll(10_000)
+        scanner.recv()
+        for seq in range(12):
+            scanner.send_multipart(frame_parts(seq))
+        lines = _wait_lines(tmp_path / "rx" / "frames.jsonl", 12)
+        assert [line["seq"] for line in lines] == list(range(12)) and all(line["ok"] for line in lines)
+        offline_encoder, offline_decoder = TemporalEncoder(1.0, key_interval=5), TemporalDecoder()
+        for seq in range(12):
+            z = synthetic_frame(seq).astype(float)
+            expected = offline_decoder.decode(offline_encoder.encode(Grid(np.where(z == 0, np.nan, z), 1.5, 1.5)))
+            assert np.load(tmp_path / "rx" / f"cam0_{seq:08d}.npy").tobytes() == expected.z_mm.tobytes()
+        summary = encoder.stop()
+        assert summary["records_out"] == 12 and not summary["errors"]
+        assert receiver.stop()["records"] == 12
+    finally:
+        for daemon in (encoder, receiver):
+            if daemon is not None and daemon.process.poll() is None:
+                daemon.process.kill()
+                daemon.process.wait()
+        scanner.close()
         context.term()
