@@ -323,75 +323,25 @@ def _quantise(z, max_error_mm, relative_error):
 
 # --------------------------------------------------------------------------- pyramid
 
-@dataclass(frozen=True)
-class _Step:
-    target: tuple          # slices of the new samples
-    before: tuple          # their neighbour on the coarser lattice before them
-    after: tuple           # ... and after them (one fewer when the last has none)
-    axis: int
-    missing_after: bool
-    stride_class: int
-
-
 @functools.lru_cache(maxsize=32)
-def _steps(rows, cols):
-    steps = []
+def _step_arrays(rows, cols):
+    """(axis, half stride, stride) of each step of the walk, coarse to fine: each step
+    halves the stride along columns (axis 1), then along rows (axis 0)."""
+    axes, halves = [], []
     stride = 1
     while stride < max(rows, cols):
         stride *= 2
     while stride >= 2:
         half = stride // 2
-        stride_class = 0 if half == 1 else 1 if half == 2 else 2
-        lattice_rows = slice(0, rows, stride)
-        n = len(range(half, cols, stride))
-        if n:
-            after = slice(stride, cols, stride)
-            steps.append(_Step((lattice_rows, slice(half, cols, stride)),
-                               (lattice_rows, slice(0, (n - 1) * stride + 1, stride)),
-                               (lattice_rows, after), 1, len(range(stride, cols, stride)) < n, stride_class))
-        n = len(range(half, rows, stride))
-        if n:
-            lattice_cols = slice(0, cols, half)
-            steps.append(_Step((slice(half, rows, stride), lattice_cols),
-                               (slice(0, (n - 1) * stride + 1, stride), lattice_cols),
-                               (slice(stride, rows, stride), lattice_cols), 0,
-                               len(range(stride, rows, stride)) < n, stride_class))
+        if half < cols:
+            axes.append(1)
+            halves.append(half)
+        if half < rows:
+            axes.append(0)
+            halves.append(half)
         stride = half
-    return tuple(steps)
-
-
-def _neighbours(step, filled, valid):
-    a, b = filled[step.before], filled[step.after]
-    va, vb = valid[step.before], valid[step.after]
-    if step.missing_after:
-        last = (slice(None), slice(-1, None)) if step.axis == 1 else (slice(-1, None), slice(None))
-        b = np.concatenate([b, a[last]], axis=step.axis)
-        vb = np.concatenate([vb, np.zeros_like(va[last])], axis=step.axis)
-    return a, b, va, vb
-
-
-def _bit_class(difference, classes):
-    """min(bit length of |difference|, classes - 1), read off the exponent of a float32
-    (exact below 2**24; above, the class is the top one anyway)."""
-    exponent = (np.abs(difference).astype(np.float32).view(np.int32) >> 23) - 126
-    return np.clip(exponent, 0, classes - 1)
-
-
-def _certain(va, vb, expected):
-    """Samples whose validity both neighbours foretell: their exceptions are sent as
-    gaps, the other samples' mask bit by bit."""
-    return (va == vb) & (va == expected)
-
-
-def _spatial(a, b, va, vb):
-    """Prediction and residual class of each new sample from its two neighbours."""
-    prediction = np.where(va == vb, (a + b) >> 1, np.where(va, a, b))
-    cls = np.where(va & vb, _bit_class(a - b, _SPREAD), np.where(va | vb, _ONE_SIDED, _NO_NEIGHBOUR))
-    return prediction, cls
-
-
-def _temporal_class(prediction, reference):
-    return _bit_class(prediction - reference, _TEMPORAL)
+    halves = np.array(halves, np.int64)
+    return np.array(axes, np.int64), halves, 2 * halves
 
 
 def _rank_in_context(context, n_contexts):
@@ -403,113 +353,56 @@ def _rank_in_context(context, n_contexts):
     return rank, counts
 
 
+def _reference_arrays(reference, shape):
+    if reference is None:
+        return np.zeros((1, 1), np.int64), np.zeros((1, 1), bool), False
+    ref_index, ref_valid = reference
+    return np.ascontiguousarray(ref_index, np.int64), np.ascontiguousarray(ref_valid), True
+
+
 def _walk_encode(image, valid, reference=None):
     """Context streams of an index image (and its reference index image, if delta)."""
-    delta = reference is not None
-    residual_base, temporal_base, n_contexts = _layout(delta)
-    filled = np.zeros(image.shape, np.int32)
-    filled[0, 0] = image[0, 0] if valid[0, 0] else 0
-    image = image.astype(np.int32)
-    surprises, uncertain_bits, res_ctx, residuals = [], [], [], []
-    if delta:
-        ref_index, ref_valid = reference
-    for step in _steps(*image.shape):
-        a, b, va, vb = _neighbours(step, filled, valid)
-        target_valid = valid[step.target]
-        expected = ref_valid[step.target] if delta else va | vb
-        certain = _certain(va, vb, expected).ravel()
-        tv = target_valid.ravel()
-        surprise = tv != expected.ravel()
-        surprises.append(surprise[certain])
-        uncertain_bits.append(surprise[~certain])
-        prediction, cls = _spatial(a, b, va, vb)
-        cls = cls + (residual_base + _SPATIAL * step.stride_class)
-        if delta:
-            has_ref = ref_valid[step.target]
-            t = ref_index[step.target]
-            cls = np.where(has_ref, temporal_base + _TEMPORAL * step.stride_class + _temporal_class(prediction, t),
-                           cls)
-            prediction = np.where(has_ref, t, prediction)
-        values = image[step.target]
-        res_ctx.append(cls.ravel()[tv])
-        residuals.append((values - prediction).ravel()[tv])
-        filled[step.target] = np.where(target_valid, values, prediction)
-    streams = [None] * n_contexts
-    none = [np.zeros(0, np.int64)]               # a 1 x 1 grid has no steps
-    ordinals = np.flatnonzero(np.concatenate(none + surprises))
-    streams[_CTX_SURPRISES] = np.diff(ordinals, prepend=-1) - 1       # gaps between surprises
-    streams[_CTX_UNCERTAIN] = np.concatenate(none + uncertain_bits).astype(np.int64)
-    res_ctx = np.concatenate(none + res_ctx)
-    residuals = np.concatenate(none + residuals).astype(np.int64)
-    order = np.argsort(res_ctx.astype(np.uint16), kind="stable")    # a radix sort for 16-bit keys
-    counts = np.bincount(res_ctx, minlength=n_contexts)
-    split = np.split(residuals[order], np.cumsum(counts)[:-1])
-    for c in range(residual_base, n_contexts):
-        streams[c] = split[c]
+    from . import _walk
+    residual_base, temporal_base, n_contexts = _layout(reference is not None)
+    ref_index, ref_valid, delta = _reference_arrays(reference, image.shape)
+    contexts, residuals, certain, uncertain = _walk.encode_walk(
+        np.ascontiguousarray(image, np.int64), np.ascontiguousarray(valid), *_step_arrays(*image.shape),
+        ref_index, ref_valid, delta, residual_base, temporal_base)
+    grouped, counts = _walk.group_by_context(contexts, residuals, n_contexts)
+    streams = np.split(grouped, np.cumsum(counts)[:-1])
+    ordinals = np.flatnonzero(certain)
+    streams[_CTX_SURPRISES] = np.diff(ordinals, prepend=-1) - 1       # gaps between exceptions
+    streams[_CTX_UNCERTAIN] = uncertain.astype(np.int64)
     return streams
 
 
 def _walk_decode(streams, shape, first_value, first_valid, reference, source):
-    delta = reference is not None
-    residual_base, temporal_base, n_contexts = _layout(delta)
+    from . import _walk
+    residual_base, temporal_base, n_contexts = _layout(reference is not None)
     rows, cols = shape
-    filled = np.zeros(shape, np.int32)
-    valid = np.zeros(shape, bool)
-    filled[0, 0], valid[0, 0] = first_value, first_valid
-    gaps = streams[_CTX_SURPRISES]
-    bits = streams[_CTX_UNCERTAIN]
+    gaps, bits = streams[_CTX_SURPRISES], streams[_CTX_UNCERTAIN]
     if gaps.size > rows * cols or bits.size > rows * cols or np.any(gaps < 0) or np.any((bits != 0) & (bits != 1)):
         raise RecordError("the payload's mask is malformed", None, source)
     ordinals = np.cumsum(gaps + 1) - 1
     if ordinals.size and ordinals[-1] >= rows * cols:
         raise RecordError("the payload's mask runs past the grid", None, source)
-    # Flags indexed by ordinal, padded past any ordinal a grid this size can reach.
-    flags = np.zeros(rows * cols + 1, bool)
-    flags[ordinals] = True
-    uncertain = np.zeros(rows * cols + 1, bool)
-    uncertain[:bits.size] = bits != 0
-    certain_seen = uncertain_seen = 0
-    residual = np.concatenate(streams[residual_base:])
-    if residual.size and np.abs(residual).max() > MAX_LEVELS:
-        raise RecordError("the payload has a residual larger than any level index", None, source)
-    residual = residual.astype(np.int32)
-    sizes = np.array([0] * residual_base + [s.size for s in streams[residual_base:]])
-    residual_start = np.cumsum(sizes) - sizes - sizes[:residual_base].sum()
-    residual_seen = np.zeros(n_contexts, np.int64)
-    if delta:
-        ref_index, ref_valid = reference
-    for step in _steps(rows, cols):
-        a, b, va, vb = _neighbours(step, filled, valid)
-        expected = ref_valid[step.target] if delta else va | vb
-        certain = _certain(va, vb, expected).ravel()
-        before = np.cumsum(certain)                   # certain samples up to and including each
-        surprise = flags[certain_seen + before - 1]
-        guess = uncertain[uncertain_seen + np.arange(1, certain.size + 1) - before - 1]
-        certain_seen += int(before[-1])
-        uncertain_seen += certain.size - int(before[-1])
-        tv = expected.ravel() ^ np.where(certain, surprise, guess)
-        target_valid = tv.reshape(expected.shape)
-        valid[step.target] = target_valid
-        prediction, cls = _spatial(a, b, va, vb)
-        cls = cls + (residual_base + _SPATIAL * step.stride_class)
-        if delta:
-            has_ref = ref_valid[step.target]
-            t = ref_index[step.target]
-            cls = np.where(has_ref, temporal_base + _TEMPORAL * step.stride_class + _temporal_class(prediction, t),
-                           cls)
-            prediction = np.where(has_ref, t, prediction)
-        cls = cls.ravel()[tv]
-        rank, counts = _rank_in_context(cls, n_contexts)
-        position = residual_seen[cls] + rank
-        residual_seen += counts
-        if np.any(residual_seen > sizes):
-            raise RecordError("the payload has fewer residuals than its mask needs", None, source)
-        values = prediction.ravel()
-        values[tv] += residual[residual_start[cls] + position]
-        filled[step.target] = values.reshape(prediction.shape)
-    if np.any(residual_seen != sizes) or uncertain_seen != bits.size or (ordinals.size and ordinals[-1] >= certain_seen):
+    certain = np.zeros(rows * cols + 1, bool)
+    certain[ordinals] = True
+    sizes = np.array([0] * residual_base + [s.size for s in streams[residual_base:]], np.int64)
+    residual = np.concatenate([np.zeros(0, np.int64)] + list(streams[residual_base:]))
+    ref_index, ref_valid, delta = _reference_arrays(reference, shape)
+    image, valid, status = _walk.decode_walk(
+        (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), residual,
+        np.cumsum(sizes) - sizes - sizes[:residual_base].sum(), sizes, certain,
+        int(ordinals[-1]) + 1 if ordinals.size else 0, bits != 0, ref_index, ref_valid, delta,
+        residual_base, temporal_base)
+    if status == 1:
+        raise RecordError("the payload has fewer residuals than its mask needs", None, source)
+    if status == 2:
+        raise RecordError("the payload's mask ends before the grid does", None, source)
+    if status == 3:
         raise RecordError("the payload has values left over after the last sample", None, source)
-    return filled.astype(np.int64), valid
+    return image, valid
 
 
 # --------------------------------------------------------------------------- bound mode

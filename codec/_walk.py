@@ -1,0 +1,212 @@
+"""The compact profile's coarse-to-fine walk, compiled with numba.
+
+Both directions visit the same samples in the same order: step by step (see
+``compact._step_arrays``: each step halves the stride along one axis), and within a step
+the new samples in row-major order.  For each new sample, from its two neighbours
+``a`` and ``b`` on the coarser lattice (``b`` may be outside the grid):
+
+* mask: the validity it is *expected* to have is ``a or b`` valid (intra) or the
+  reference frame's validity (delta).  When both neighbours agree with that
+  expectation the sample is *certain*, and whether it is an exception goes to the
+  ``certain`` flags; otherwise to the ``uncertain`` flags;
+* value (valid samples only): predicted as the mean of ``a`` and ``b`` when both are
+  valid (or both invalid: then their filled-in predictions), else the valid one; in
+  a delta frame a sample valid in the reference is predicted as the reference value.
+  The residual goes to a context chosen from the bit length of ``|a - b|`` (or of
+  ``|reference - spatial prediction|``) and the stride;
+* an invalid sample takes its prediction as its value, so later steps always have
+  two numbers to work with.
+
+One loop per direction instead of a few dozen numpy passes per step: the walk is
+sequential in nature (each step reads the one before), and a compiled loop keeps a
+640 x 480 frame in a few milliseconds.
+"""
+
+import numpy as np
+from numba import njit
+
+from .compact import _NO_NEIGHBOUR as NO_NEIGHBOUR
+from .compact import _ONE_SIDED as ONE_SIDED
+from .compact import _SPATIAL as SPATIAL
+from .compact import _SPREAD as SPREAD
+from .compact import _TEMPORAL as TEMPORAL
+
+
+@njit(cache=True, inline="always")
+def _bit_class(d, top):
+    if d < 0:
+        d = -d
+    k = 0
+    while d > 0 and k < top:
+        d >>= 1
+        k += 1
+    return k
+
+
+@njit(cache=True, inline="always")
+def _visit(axis, half, rows, cols, r, c):
+    """Coordinates of the neighbours before and after, and whether after exists."""
+    if axis == 1:
+        return r, c - half, r, c + half, c + half < cols
+    return r - half, c, r + half, c, r + half < rows
+
+
+@njit(cache=True)
+def encode_walk(image, valid, axes, halves, strides, ref_index, ref_valid, delta, residual_base, temporal_base):
+    """(contexts, residuals, certain flags, uncertain flags) in walk order."""
+    rows, cols = image.shape
+    n = rows * cols
+    filled = np.zeros((rows, cols), np.int64)
+    filled[0, 0] = image[0, 0] if valid[0, 0] else 0
+    contexts = np.empty(n, np.int64)
+    residuals = np.empty(n, np.int64)
+    certain_flags = np.empty(n, np.bool_)
+    uncertain_flags = np.empty(n, np.bool_)
+    n_res = n_certain = n_uncertain = 0
+    for step in range(axes.size):
+        axis, half, stride = axes[step], halves[step], strides[step]
+        stride_class = 0 if half == 1 else (1 if half == 2 else 2)
+        if axis == 1:
+            r0, dr, c0, dc = 0, stride, half, stride
+        else:
+            r0, dr, c0, dc = half, stride, 0, half
+        for r in range(r0, rows, dr):
+            for c in range(c0, cols, dc):
+                ar, ac, br, bc, has_b = _visit(axis, half, rows, cols, r, c)
+                a = filled[ar, ac]
+                va = valid[ar, ac]
+                if has_b:
+                    b = filled[br, bc]
+                    vb = valid[br, bc]
+                else:
+                    b = a
+                    vb = False
+                expected = ref_valid[r, c] if delta else (va or vb)
+                tv = valid[r, c]
+                if va == vb and va == expected:
+                    certain_flags[n_certain] = tv != expected
+                    n_certain += 1
+                else:
+                    uncertain_flags[n_uncertain] = tv != expected
+                    n_uncertain += 1
+                if va == vb:
+                    prediction = (a + b) >> 1
+                elif va:
+                    prediction = a
+                else:
+                    prediction = b
+                if va and vb:
+                    cls = _bit_class(a - b, SPREAD - 1)
+                elif va or vb:
+                    cls = ONE_SIDED
+                else:
+                    cls = NO_NEIGHBOUR
+                cls += residual_base + SPATIAL * stride_class
+                if delta and ref_valid[r, c]:
+                    t = ref_index[r, c]
+                    cls = temporal_base + TEMPORAL * stride_class + _bit_class(prediction - t, TEMPORAL - 1)
+                    prediction = t
+                if tv:
+                    contexts[n_res] = cls
+                    residuals[n_res] = image[r, c] - prediction
+                    n_res += 1
+                    filled[r, c] = image[r, c]
+                else:
+                    filled[r, c] = prediction
+    return contexts[:n_res], residuals[:n_res], certain_flags[:n_certain], uncertain_flags[:n_uncertain]
+
+
+@njit(cache=True)
+def group_by_context(contexts, values, n_contexts):
+    """``values`` regrouped context by context, walk order kept within each; and the
+    count of each context.  A counting sort: one pass to count, one to place."""
+    counts = np.zeros(n_contexts, np.int64)
+    for i in range(contexts.size):
+        counts[contexts[i]] += 1
+    start = np.zeros(n_contexts, np.int64)
+    for k in range(1, n_contexts):
+        start[k] = start[k - 1] + counts[k - 1]
+    out = np.empty(values.size, np.int64)
+    for i in range(contexts.size):
+        k = contexts[i]
+        out[start[k]] = values[i]
+        start[k] += 1
+    return out, counts
+
+
+@njit(cache=True)
+def decode_walk(shape, first_value, first_valid, axes, halves, strides, residual, residual_start, residual_len,
+                certain_flags, certain_needed, uncertain_flags, ref_index, ref_valid, delta, residual_base,
+                temporal_base):
+    """(index image, valid mask, status): status 0 = every value used exactly;
+    1 = a context ran out of values; 2 = the mask flags ran out; 3 = values left over.
+
+    ``certain_flags`` is padded past any count a grid this size can use; the last
+    exception in it is at ``certain_needed - 1``."""
+    rows, cols = shape
+    filled = np.zeros((rows, cols), np.int64)
+    valid = np.zeros((rows, cols), np.bool_)
+    filled[0, 0] = first_value
+    valid[0, 0] = first_valid
+    used = np.zeros(residual_len.size, np.int64)
+    n_certain = n_uncertain = 0
+    for step in range(axes.size):
+        axis, half, stride = axes[step], halves[step], strides[step]
+        stride_class = 0 if half == 1 else (1 if half == 2 else 2)
+        if axis == 1:
+            r0, dr, c0, dc = 0, stride, half, stride
+        else:
+            r0, dr, c0, dc = half, stride, 0, half
+        for r in range(r0, rows, dr):
+            for c in range(c0, cols, dc):
+                ar, ac, br, bc, has_b = _visit(axis, half, rows, cols, r, c)
+                a = filled[ar, ac]
+                va = valid[ar, ac]
+                if has_b:
+                    b = filled[br, bc]
+                    vb = valid[br, bc]
+                else:
+                    b = a
+                    vb = False
+                expected = ref_valid[r, c] if delta else (va or vb)
+                if va == vb and va == expected:
+                    if n_certain >= certain_flags.size:
+                        return filled, valid, 2
+                    tv = expected != certain_flags[n_certain]
+                    n_certain += 1
+                else:
+                    if n_uncertain >= uncertain_flags.size:
+                        return filled, valid, 2
+                    tv = expected != uncertain_flags[n_uncertain]
+                    n_uncertain += 1
+                if va == vb:
+                    prediction = (a + b) >> 1
+                elif va:
+                    prediction = a
+                else:
+                    prediction = b
+                if va and vb:
+                    cls = _bit_class(a - b, SPREAD - 1)
+                elif va or vb:
+                    cls = ONE_SIDED
+                else:
+                    cls = NO_NEIGHBOUR
+                cls += residual_base + SPATIAL * stride_class
+                if delta and ref_valid[r, c]:
+                    t = ref_index[r, c]
+                    cls = temporal_base + TEMPORAL * stride_class + _bit_class(prediction - t, TEMPORAL - 1)
+                    prediction = t
+                valid[r, c] = tv
+                if tv:
+                    if used[cls] >= residual_len[cls]:
+                        return filled, valid, 1
+                    filled[r, c] = prediction + residual[residual_start[cls] + used[cls]]
+                    used[cls] += 1
+                else:
+                    filled[r, c] = prediction
+    if n_certain < certain_needed or n_uncertain != uncertain_flags.size:
+        return filled, valid, 3
+    for k in range(used.size):
+        if used[k] != residual_len[k]:
+            return filled, valid, 3
+    return filled, valid, 0
