@@ -19,7 +19,9 @@ the new samples in row-major order.  For each new sample, from its two neighbour
 
 One loop per direction instead of a few dozen numpy passes per step: the walk is
 sequential in nature (each step reads the one before), and a compiled loop keeps a
-640 x 480 frame in a few milliseconds.
+640 x 480 frame in a few milliseconds.  Work arrays come from the caller
+(``compact._work``) and are reused frame after frame: on this kind of machine the
+first touch of freshly allocated memory cost as much as the walk itself.
 """
 
 import numpy as np
@@ -32,15 +34,15 @@ from .compact import _SPREAD as SPREAD
 from .compact import _TEMPORAL as TEMPORAL
 
 
+_BIT_LENGTH = np.array([int(v).bit_length() for v in range(1024)], np.int64)
+
+
 @njit(cache=True, inline="always")
 def _bit_class(d, top):
+    """min(bit length of |d|, top), top <= 10."""
     if d < 0:
         d = -d
-    k = 0
-    while d > 0 and k < top:
-        d >>= 1
-        k += 1
-    return k
+    return min(_BIT_LENGTH[d], top) if d < 1024 else top
 
 
 @njit(cache=True, inline="always")
@@ -52,16 +54,12 @@ def _visit(axis, half, rows, cols, r, c):
 
 
 @njit(cache=True)
-def encode_walk(image, valid, axes, halves, strides, ref_index, ref_valid, delta, residual_base, temporal_base):
-    """(contexts, residuals, certain flags, uncertain flags) in walk order."""
+def encode_walk(image, valid, axes, halves, strides, ref_index, ref_valid, delta, residual_base, temporal_base,
+                filled, contexts, residuals, certain_flags, uncertain_flags):
+    """(contexts, residuals, certain flags, uncertain flags) in walk order, as views of
+    the work buffers passed in (``filled`` like ``image``, the others rows * cols long)."""
     rows, cols = image.shape
-    n = rows * cols
-    filled = np.zeros((rows, cols), np.int64)
     filled[0, 0] = image[0, 0] if valid[0, 0] else 0
-    contexts = np.empty(n, np.int64)
-    residuals = np.empty(n, np.int64)
-    certain_flags = np.empty(n, np.bool_)
-    uncertain_flags = np.empty(n, np.bool_)
     n_res = n_certain = n_uncertain = 0
     for step in range(axes.size):
         axis, half, stride = axes[step], halves[step], strides[step]
@@ -137,15 +135,17 @@ def group_by_context(contexts, values, n_contexts):
 @njit(cache=True)
 def decode_walk(shape, first_value, first_valid, axes, halves, strides, residual, residual_start, residual_len,
                 certain_flags, certain_needed, uncertain_flags, ref_index, ref_valid, delta, residual_base,
-                temporal_base):
-    """(index image, valid mask, status): status 0 = every value used exactly;
-    1 = a context ran out of values; 2 = the mask flags ran out; 3 = values left over.
+                temporal_base, levels, unit, filled_buffer, valid_buffer):
+    """(z in mm, NaN = invalid; status): status 0 = every value used exactly;
+    1 = a context ran out of values; 2 = the mask flags ran out; 3 = values left over;
+    4 = a sample indexes a level that does not exist.
 
     ``certain_flags`` is padded past any count a grid this size can use; the last
-    exception in it is at ``certain_needed - 1``."""
+    exception in it is at ``certain_needed - 1``.  ``filled_buffer`` and
+    ``valid_buffer`` are work arrays of the grid's shape (their contents do not matter:
+    every sample is written before it is read)."""
     rows, cols = shape
-    filled = np.zeros((rows, cols), np.int64)
-    valid = np.zeros((rows, cols), np.bool_)
+    filled, valid = filled_buffer, valid_buffer
     filled[0, 0] = first_value
     valid[0, 0] = first_valid
     used = np.zeros(residual_len.size, np.int64)
@@ -171,12 +171,12 @@ def decode_walk(shape, first_value, first_valid, axes, halves, strides, residual
                 expected = ref_valid[r, c] if delta else (va or vb)
                 if va == vb and va == expected:
                     if n_certain >= certain_flags.size:
-                        return filled, valid, 2
+                        return filled[:0, :0].astype(np.float64), 2
                     tv = expected != certain_flags[n_certain]
                     n_certain += 1
                 else:
                     if n_uncertain >= uncertain_flags.size:
-                        return filled, valid, 2
+                        return filled[:0, :0].astype(np.float64), 2
                     tv = expected != uncertain_flags[n_uncertain]
                     n_uncertain += 1
                 if va == vb:
@@ -199,14 +199,68 @@ def decode_walk(shape, first_value, first_valid, axes, halves, strides, residual
                 valid[r, c] = tv
                 if tv:
                     if used[cls] >= residual_len[cls]:
-                        return filled, valid, 1
+                        return filled[:0, :0].astype(np.float64), 1
                     filled[r, c] = prediction + residual[residual_start[cls] + used[cls]]
                     used[cls] += 1
                 else:
                     filled[r, c] = prediction
+    z = np.full((rows, cols), np.nan)
     if n_certain < certain_needed or n_uncertain != uncertain_flags.size:
-        return filled, valid, 3
+        return z, 3
     for k in range(used.size):
         if used[k] != residual_len[k]:
-            return filled, valid, 3
-    return filled, valid, 0
+            return z, 3
+    for r in range(rows):
+        for c in range(cols):
+            if valid[r, c]:
+                index = filled[r, c]
+                if index < 0 or index >= levels.size:
+                    return z, 4
+                z[r, c] = levels[index] * unit
+    return z, 0
+
+
+@njit(cache=True)
+def scan(z):
+    """(valid mask, every valid value an integer below 2**44, min, max, count)."""
+    rows, cols = z.shape
+    valid = np.zeros((rows, cols), np.bool_)
+    integral = True
+    low, high = np.inf, -np.inf
+    count = 0
+    for r in range(rows):
+        for c in range(cols):
+            v = z[r, c]
+            if v == v:
+                valid[r, c] = True
+                count += 1
+                if v < low:
+                    low = v
+                if v > high:
+                    high = v
+                if integral and (v != np.floor(v) or abs(v) >= 2.0 ** 44):
+                    integral = False
+    return valid, integral, low, high, count
+
+
+@njit(cache=True)
+def histogram_present(z, valid, low, span):
+    present = np.zeros(span, np.bool_)
+    rows, cols = z.shape
+    for r in range(rows):
+        for c in range(cols):
+            if valid[r, c]:
+                present[np.int64(z[r, c]) - low] = True
+    return present
+
+
+@njit(cache=True)
+def assign_levels(z, valid, table, low):
+    """Index image: each valid integer sample's entry in ``table`` (value - low)."""
+    rows, cols = z.shape
+    image = np.zeros((rows, cols), np.int64)
+    for r in range(rows):
+        for c in range(cols):
+            if valid[r, c]:
+                image[r, c] = table[np.int64(z[r, c]) - low]
+    return image

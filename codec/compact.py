@@ -48,6 +48,7 @@ paper record decodes to, at a fraction of the size.
 """
 
 import functools
+import threading
 import zlib
 from dataclasses import dataclass
 
@@ -61,7 +62,7 @@ from .records import DEFAULT_PRECISION, MAX_SAMPLES, TRANSFORMS
 from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
 
 __all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse_compact_header", "seal_record",
-           "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS"]
+           "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS", "warm_up"]
 
 FORMAT = "surfpatch-compact/1"
 MAX_LEVELS = 2 ** 24
@@ -281,24 +282,23 @@ def _within_bound(decoded, values, max_error_mm, relative_error):
 
 def _quantise(z, max_error_mm, relative_error):
     """(unit_mm, levels, index image, valid) for a grid, with the bound checked."""
-    valid = ~np.isnan(z)
+    from . import _walk
+    valid, integral, low, high, count = _walk.scan(np.ascontiguousarray(z, np.float64))
+    if count == 0:
+        return 1.0, np.zeros(1, np.int64), np.zeros(z.shape, np.int64), valid
+    if integral and high - low < 4 * count + 65536:
+        # Integer-mm frames: a table over the value range instead of sorting.  A
+        # sample's error is its value's, so the bound is checked once per value.
+        low, span = int(low), int(high - low) + 1
+        distinct = np.flatnonzero(_walk.histogram_present(z, valid, low, span)) + low
+        levels = _cover(distinct, max_error_mm, relative_error, 0.0)
+        table = _nearest(levels, np.arange(low, low + span))
+        if not _within_bound(levels[table[distinct - low]], distinct, max_error_mm, relative_error):
+            raise AssertionError("error bound could not be met; this is a bug")
+        return 1.0, levels, _walk.assign_levels(z, valid, table, low), valid
     values = z[valid]
     image = np.zeros(z.shape, np.int64)
-    integral = values.size == 0 or (np.all(values == np.rint(values)) and np.abs(values).max() < MAX_MAGNITUDE / 4)
     if integral:
-        units = values.astype(np.int64)
-        low = int(units.min()) if units.size else 0
-        span = int(units.max()) - low + 1 if units.size else 1
-        if span <= 4 * units.size + 65536:
-            # Integer-mm frames: a table over the value range instead of sorting.  A
-            # sample's error is its value's, so the bound is checked once per value.
-            distinct = np.flatnonzero(np.bincount(units - low, minlength=span)) + low
-            levels = _cover(distinct if distinct.size else np.zeros(1, np.int64), max_error_mm, relative_error, 0.0)
-            table = _nearest(levels, np.arange(low, low + span))
-            if not _within_bound(levels[table[distinct - low]], distinct, max_error_mm, relative_error):
-                raise AssertionError("error bound could not be met; this is a bug")
-            image[valid] = table[units - low]
-            return 1.0, levels, image, valid
         unit, half = 1.0, 0.0
     elif max_error_mm > 0:
         unit, half = max_error_mm / _FLOAT_UNIT_FRACTION, 0.5
@@ -307,12 +307,11 @@ def _quantise(z, max_error_mm, relative_error):
                          "this grid has fractional values: give a max error above 0")
     for attempt in range(3):
         units = np.rint(values / unit)
-        if units.size and np.abs(units).max() >= MAX_MAGNITUDE / 4:
+        if np.abs(units).max() >= MAX_MAGNITUDE / 4:
             raise InputError(f"z values up to {np.abs(values).max():.6g} mm are too large for a "
                              f"max error of {max_error_mm} mm")
         units = units.astype(np.int64)
-        distinct = np.unique(units) if units.size else np.zeros(1, np.int64)
-        levels = _cover(distinct, max_error_mm / unit, relative_error, half)
+        levels = _cover(np.unique(units), max_error_mm / unit, relative_error, half)
         index = _nearest(levels, units)
         if _within_bound(levels[index] * unit, values, max_error_mm, relative_error):
             image[valid] = index
@@ -353,6 +352,21 @@ def _rank_in_context(context, n_contexts):
     return rank, counts
 
 
+_WORK = threading.local()
+
+
+def _work(name, shape, dtype):
+    """A work array kept for the next frame of the same shape (per thread): fresh
+    memory is slow to touch the first time, and a stream's frames share a shape."""
+    pool = _WORK.__dict__.setdefault("pool", {})
+    key = (name, shape, np.dtype(dtype).str)
+    if key not in pool:
+        if len(pool) > 64:
+            pool.clear()
+        pool[key] = np.empty(shape, dtype)
+    return pool[key]
+
+
 def _reference_arrays(reference, shape):
     if reference is None:
         return np.zeros((1, 1), np.int64), np.zeros((1, 1), bool), False
@@ -365,9 +379,12 @@ def _walk_encode(image, valid, reference=None):
     from . import _walk
     residual_base, temporal_base, n_contexts = _layout(reference is not None)
     ref_index, ref_valid, delta = _reference_arrays(reference, image.shape)
+    n = image.size
     contexts, residuals, certain, uncertain = _walk.encode_walk(
         np.ascontiguousarray(image, np.int64), np.ascontiguousarray(valid), *_step_arrays(*image.shape),
-        ref_index, ref_valid, delta, residual_base, temporal_base)
+        ref_index, ref_valid, delta, residual_base, temporal_base, _work("filled", image.shape, np.int64),
+        _work("contexts", n, np.int64), _work("residuals", n, np.int64), _work("certain", n, bool),
+        _work("uncertain", n, bool))
     grouped, counts = _walk.group_by_context(contexts, residuals, n_contexts)
     streams = np.split(grouped, np.cumsum(counts)[:-1])
     ordinals = np.flatnonzero(certain)
@@ -376,7 +393,8 @@ def _walk_encode(image, valid, reference=None):
     return streams
 
 
-def _walk_decode(streams, shape, first_value, first_valid, reference, source):
+def _walk_decode(streams, shape, first_value, first_valid, reference, levels, unit, source):
+    """z in mm (NaN = invalid) of a payload's context streams."""
     from . import _walk
     residual_base, temporal_base, n_contexts = _layout(reference is not None)
     rows, cols = shape
@@ -391,18 +409,21 @@ def _walk_decode(streams, shape, first_value, first_valid, reference, source):
     sizes = np.array([0] * residual_base + [s.size for s in streams[residual_base:]], np.int64)
     residual = np.concatenate([np.zeros(0, np.int64)] + list(streams[residual_base:]))
     ref_index, ref_valid, delta = _reference_arrays(reference, shape)
-    image, valid, status = _walk.decode_walk(
+    z, status = _walk.decode_walk(
         (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), residual,
         np.cumsum(sizes) - sizes - sizes[:residual_base].sum(), sizes, certain,
         int(ordinals[-1]) + 1 if ordinals.size else 0, bits != 0, ref_index, ref_valid, delta,
-        residual_base, temporal_base)
+        residual_base, temporal_base, levels, float(unit), _work("filled", shape, np.int64),
+        _work("valid", shape, bool))
     if status == 1:
         raise RecordError("the payload has fewer residuals than its mask needs", None, source)
     if status == 2:
         raise RecordError("the payload's mask ends before the grid does", None, source)
     if status == 3:
         raise RecordError("the payload has values left over after the last sample", None, source)
-    return image, valid
+    if status == 4:
+        raise RecordError("the payload indexes a level it does not have", None, source)
+    return z
 
 
 # --------------------------------------------------------------------------- bound mode
@@ -441,12 +462,7 @@ def _bound_decode(header, payload, reference, source):
     ref = None
     if delta:
         ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source)
-    image, valid = _walk_decode(streams, (rows, cols), int(head[1]), bool(head[0]), ref, source)
-    if np.any(image[valid] < 0) or np.any(image[valid] >= levels.size):
-        raise RecordError("the payload indexes a level it does not have", None, source)
-    z = np.full((rows, cols), np.nan)
-    z[valid] = levels[image[valid]] * header.unit_mm
-    return z
+    return _walk_decode(streams, (rows, cols), int(head[1]), bool(head[0]), ref, levels, header.unit_mm, source)
 
 
 def _reference_index(reference_z, levels, unit, shape, source):
@@ -473,8 +489,8 @@ def _header_for(grid, mode, **fields):
                          origin_mm=grid.origin_mm, pose=grid.pose, **fields)
 
 
-def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None):
-    """(record text, reconstructed z, payload CRC) in bound mode."""
+def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False):
+    """(record text, reconstructed z or None, payload CRC) in bound mode."""
     max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
     unit, levels, image, valid = _quantise(grid.z_mm, max_error_mm, relative_error)
     header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit)
@@ -483,8 +499,10 @@ def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_
         ref = _reference_index(reference, levels, unit, grid.shape, "reference")
         header.frame, header.ref = "delta", reference_crc
     payload = _bound_payload(image, valid, levels, ref)
-    z = np.full(grid.shape, np.nan)
-    z[valid] = levels[image[valid]] * unit
+    z = None
+    if reconstruct:
+        z = np.full(grid.shape, np.nan)
+        z[valid] = levels[image[valid]] * unit
     return seal_record(header, payload), z, zlib.crc32(payload)
 
 
@@ -646,6 +664,15 @@ def _decode(header, payload, reference, source):
     return Grid(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose)
 
 
+def warm_up():
+    """Load (or, the first time, compile: several seconds) the compiled kernels, so
+    the first real frame is not the slow one.  The daemons call it before READY."""
+    grid = Grid(np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]]))
+    encoder, decoder = TemporalEncoder(1.0, key_interval=2), TemporalDecoder()
+    for _ in range(2):
+        decoder.decode(encoder.encode(grid))
+
+
 class TemporalEncoder:
     """Bound-mode frames of one sensor, each coded against the previous one.
 
@@ -674,15 +701,15 @@ class TemporalEncoder:
                   and ref[0].shape == grid.shape and ref[2] == (grid.k1_mm, grid.k2_mm))
         text = None
         if usable:
-            text, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error, ref[0], ref[1])
+            text, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error, ref[0], ref[1], True)
             if len(text) > self._key_bytes:
                 # Bigger than the last key frame (the scene moved): see if a key frame is smaller.
-                key = _encode_bound(grid, self.max_error_mm, self.relative_error)
+                key = _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True)
                 if len(key[0]) <= len(text):
                     text, z, crc = key
                     usable = False
         if text is None:
-            text, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error)
+            text, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True)
         if usable:
             self._since_key += 1
         else:

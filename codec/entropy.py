@@ -2,28 +2,25 @@
 
 A compact payload is a set of *context streams*: each context is a sequence of signed
 integers that share one probability model (residuals whose neighbours look alike, the
-gaps between invalid samples, ...).  :func:`pack_streams` writes them as::
+gaps between mask exceptions, ...).  :func:`pack_streams` writes them as::
 
-    varint  side-info length S
-    S bytes side info, raw-deflated:  for each context c = 0 .. C-1:
+    varint  side-information length S
+    S bytes side information, raw-deflated: for each context c = 0 .. C-1:
                 varint  n_c              number of values in the context
                 if n_c > 0:
-                  byte    K_c            alphabet size (largest token + 1)
+                  byte    K_c            alphabet size (largest token + 1, at least 2)
                   K_c bytes             -4 log2 of each token's frequency relative to the
                                          most frequent one, 0..126; 127 = absent
-    4k bytes  ANS words (little-endian uint32, constriction's stack coder): every
-              context's tokens in context order, then all raw bits
+    varint  W       number of 16-bit rANS words
+    2W bytes        the rANS words, little-endian: every context's tokens, in context order
+    the rest        the raw bits of every large value, little-endian bit order
 
 Each value v is zigzagged to u >= 0 (0, -1, 1, -2, ... -> 0, 1, 2, 3, ...) and split
-into a token and raw bits, as in JPEG XL's hybrid integers: u < 16 is its own token;
-a larger u with n significant bits is token 11 + n followed by its n - 1 low bits,
-sent with a uniform model.  A context's token model is its own frequency table,
-rounded to quarter steps of log2 (that costs under 0.002 bits per token) so a table
-is a few dozen bytes.
-
-The stack coder is `constriction <https://bamler-lab.github.io/constriction/>`_
-(Rust, vectorised over numpy arrays): a per-symbol Python loop would be a hundred
-times slower than the 10 ms a frame has.
+into a token and raw bits, as in JPEG XL's hybrid integers: u < 16 is its own token; a
+larger u with n significant bits is token 11 + n followed by its n - 1 low bits, sent
+as they are.  A context's table is the frequency of its tokens rounded to quarter
+steps of log2 (under 0.002 bits per token), so it costs a few dozen bytes; both sides
+turn it into the same 12-bit frequencies for the rANS coder (:mod:`._rans`).
 """
 
 import zlib
@@ -32,20 +29,17 @@ import numpy as np
 
 from .errors import RecordError
 
-__all__ = ["pack_streams", "unpack_streams", "armour", "dearmour", "zigzag", "unzigzag",
-           "MAX_MAGNITUDE"]
+__all__ = ["pack_streams", "unpack_streams", "armour", "dearmour", "zigzag", "unzigzag", "MAX_MAGNITUDE"]
 
-_DIRECT_TOKENS = 16
-MAX_MAGNITUDE = 2 ** 46          # |v| below this; raw bits are sent in pieces of 16
-_RAW_PIECE_BITS = 16
+MAX_MAGNITUDE = 2 ** 46          # |v| below this
 _ABSENT = 127
-_MAX_TOKENS = _DIRECT_TOKENS + 48
+_MAX_TOKENS = 16 + 48
 
 
-def _constriction():
-    # Imported here so that reading a paper-profile record never loads it.
-    import constriction
-    return constriction
+def _kernels():
+    # Compiled on first use (and cached on disk): reading a paper record never loads numba.
+    from . import _rans
+    return _rans
 
 
 def zigzag(values):
@@ -57,20 +51,6 @@ def zigzag(values):
 def unzigzag(u):
     u = np.asarray(u, dtype=np.int64)
     return (u >> 1) ^ -(u & 1)
-
-
-def _bit_length(u):
-    # frexp is exact for integers below 2**53: u = m * 2**e with 0.5 <= m < 1.
-    return np.frexp(u.astype(np.float64))[1].astype(np.int64)
-
-
-def _tokens(u):
-    """Token of each u >= 0 and the number of raw bits that follow it."""
-    n = _bit_length(u)
-    big = u >= _DIRECT_TOKENS
-    tokens = np.where(big, 11 + n, u)
-    raw_bits = np.where(big, n - 1, 0)
-    return tokens, raw_bits
 
 
 # --------------------------------------------------------------------------- varints
@@ -119,148 +99,116 @@ class _Reader:
 
 # --------------------------------------------------------------------------- tables
 
-def _table(tokens):
-    """Quantised table bytes and the model probabilities they stand for."""
-    counts = np.bincount(tokens, minlength=2)      # constriction needs two symbols at least
-    present = counts > 0
-    code = np.full(counts.size, _ABSENT, np.uint8)
-    code[present] = np.clip(np.rint(-4 * np.log2(counts[present] / counts.max())), 0, _ABSENT - 1)
-    return code
+def _table_codes(histogram):
+    """Quantised table bytes of each context's token histogram (rows of zeros: None)."""
+    codes = []
+    for counts in histogram:
+        if not counts.any():
+            codes.append(None)
+            continue
+        size = max(2, int(np.flatnonzero(counts)[-1]) + 1)     # a table has two entries at least
+        counts = counts[:size]
+        present = counts > 0
+        code = np.full(size, _ABSENT, np.uint8)
+        code[present] = np.clip(np.rint(-4 * np.log2(counts[present] / counts.max())), 0, _ABSENT - 1)
+        codes.append(code)
+    return codes
 
 
-def _probabilities(code):
-    return np.where(code == _ABSENT, 0.0, np.exp2(-code.astype(np.float64) / 4))
+def _tables(codes, n_contexts):
+    """(freq, cum, search order) arrays, one row per context, for the rANS kernels."""
+    rans = _kernels()
+    code = np.full((n_contexts, _MAX_TOKENS), _ABSENT, np.uint8)
+    for c, row in enumerate(codes):
+        if row is not None:
+            code[c, :row.size] = row
+    present = code != _ABSENT
+    weight = np.where(present, np.exp2(-code.astype(np.float64) / 4), 0.0)
+    total = np.maximum(weight.sum(axis=1, keepdims=True), 1e-300)
+    freq = np.where(present, np.maximum(1, np.floor(weight / total * rans.PROB_SCALE)), 0).astype(np.int64)
+    used = present.any(axis=1)
+    top = np.argmax(freq, axis=1)
+    freq[np.arange(n_contexts), top] += np.where(used, rans.PROB_SCALE - freq.sum(axis=1), 0)
+    order = np.argsort(-freq, axis=1, kind="stable")
+    order = np.where(np.take_along_axis(freq, order, axis=1) > 0, order, -1)
+    return freq, np.cumsum(freq, axis=1) - freq, order
 
 
 def pack_streams(streams):
     """Bytes of a list of signed int64 arrays, one per context (see the module doc)."""
-    constriction = _constriction()
-    side = []
-    chunks = []            # (tokens, probabilities), in decoding order
-    big_u = []
-    big_bits = []
-    for values in streams:
-        u = zigzag(values)
-        if u.size and int(u.max()) >= 2 * MAX_MAGNITUDE:
-            raise ValueError(f"a value of magnitude {int(np.abs(values).max())} is too large to code")
-        side.append(_varints([u.size]))
-        if u.size == 0:
-            continue
-        tokens, raw_bits = _tokens(u)
-        code = _table(tokens)
-        side.append(bytes([code.size]) + code.tobytes())
-        chunks.append((tokens.astype(np.int32), _probabilities(code)))
-        big = raw_bits > 0
-        big_u.append(u[big] - (np.int64(1) << raw_bits[big]))     # drop the implicit leading 1
-        big_bits.append(raw_bits[big])
-    coder = constriction.stream.stack.AnsCoder()
-    # The stack coder is last-in first-out: push in reverse decoding order.
-    if big_u and sum(b.size for b in big_bits):
-        rest, bits = np.concatenate(big_u), np.concatenate(big_bits)
-        raw_values, raw_sizes = [], []
-        while bits.size:          # rounds of 16-bit pieces, low bits first
-            piece = np.minimum(bits, _RAW_PIECE_BITS)
-            raw_values.append((rest & ((np.int64(1) << piece) - 1)).astype(np.int32))
-            raw_sizes.append((np.int64(1) << piece).astype(np.int32))
-            rest, bits = rest >> piece, bits - piece
-            keep = bits > 0
-            rest, bits = rest[keep], bits[keep]
-        coder.encode_reverse(np.concatenate(raw_values), constriction.stream.model.Uniform(),
-                             np.concatenate(raw_sizes))
-    for tokens, probabilities in reversed(chunks):
-        coder.encode_reverse(tokens, constriction.stream.model.Categorical(probabilities, perfect=False))
-    side_bytes = zlib.compress(b"".join(side), 9, wbits=-15)
-    words = coder.get_compressed().astype("<u4").tobytes()
-    return _varints([len(side_bytes)]) + side_bytes + words
+    rans = _kernels()
+    counts = np.array([len(v) for v in streams], np.int64)
+    values = np.concatenate([np.zeros(0, np.int64)] + [np.asarray(v, np.int64) for v in streams])
+    tokens, bits, raw, histogram, largest = rans.tokenize_streams(values, counts, _MAX_TOKENS)
+    if largest >= 2 * MAX_MAGNITUDE:
+        raise ValueError(f"a value of magnitude {largest // 2} is too large to code")
+    codes = _table_codes(histogram)
+    side = bytearray()
+    for count, code in zip(counts.tolist(), codes):
+        side += _varints([count])
+        if code is not None:
+            side += bytes([code.size]) + code.tobytes()
+    freq, cum, _ = _tables(codes, len(streams))
+    if tokens.size:
+        words = rans.rans_encode(tokens, np.repeat(np.arange(counts.size), counts), freq, cum)
+        raw_bytes = rans.pack_bits(raw, bits).tobytes()
+    else:
+        words, raw_bytes = np.zeros(0, np.uint16), b""
+    side_bytes = zlib.compress(bytes(side), 9, wbits=-15)
+    return (_varints([len(side_bytes)]) + side_bytes + _varints([words.size]) + words.astype("<u2").tobytes()
+            + raw_bytes)
 
 
 def unpack_streams(data, n_contexts, max_values, source="record"):
     """The context streams of :func:`pack_streams` bytes; RecordError on any damage.
 
-    ``max_values`` bounds every declared count, so a forged header cannot make the
+    ``max_values`` bounds every declared count, so a forged payload cannot make the
     decoder allocate more than the grid it describes.
     """
-    constriction = _constriction()
+    rans = _kernels()
     reader = _Reader(data, source)
     side_length = reader.varint(len(data))
     try:
-        side = zlib.decompressobj(wbits=-15)
-        side_bytes = side.decompress(reader.take(side_length), 80 * n_contexts + 16)
-        if side.unconsumed_tail or not side.eof:
+        inflater = zlib.decompressobj(wbits=-15)
+        side_bytes = inflater.decompress(reader.take(side_length), 80 * n_contexts + 16)
+        if inflater.unconsumed_tail or not inflater.eof:
             raise RecordError("the payload's side information is too long or cut short", None, source)
     except zlib.error as error:
         raise RecordError(f"the payload's side information is damaged ({error})", None, source) from None
-    words_bytes = data[reader.pos:]
-    if len(words_bytes) % 4:
-        raise RecordError("the payload's coded part is not whole 32-bit words", None, source)
+    n_words = reader.varint(len(data))
+    words = np.frombuffer(reader.take(2 * n_words), "<u2").astype(np.uint16)
+    raw_bytes = np.frombuffer(data[reader.pos:], np.uint8)
     side_reader = _Reader(side_bytes, source)
-    layout = []
-    for _ in range(n_contexts):
-        count = side_reader.varint(max_values)
-        if count == 0:
-            layout.append((0, None))
+    counts = np.zeros(n_contexts, np.int64)
+    codes = []
+    for c in range(n_contexts):
+        counts[c] = side_reader.varint(max_values)
+        if counts[c] == 0:
+            codes.append(None)
             continue
         size = side_reader.take(1)[0]
         code = np.frombuffer(side_reader.take(size), np.uint8)
         if size < 2 or size > _MAX_TOKENS or np.all(code == _ABSENT) or np.any(code > _ABSENT):
             raise RecordError("a token table in the payload is malformed", None, source)
-        layout.append((count, _probabilities(code)))
+        codes.append(code)
     if side_reader.pos != len(side_bytes):
         raise RecordError("the payload's side information has trailing bytes", None, source)
-    total = sum(count for count, _ in layout)
-    if total > max_values:
-        raise RecordError(f"payload declares {total} values, more than the grid holds", None, source)
-    words = np.frombuffer(words_bytes, "<u4").astype(np.uint32)
-    try:
-        # No words is legitimate: values whose model leaves no choice cost no bits.
-        coder = constriction.stream.stack.AnsCoder(words) if words.size else constriction.stream.stack.AnsCoder()
-        token_streams = []
-        for count, probabilities in layout:
-            if count == 0:
-                token_streams.append(np.zeros(0, np.int64))
-                continue
-            model = constriction.stream.model.Categorical(probabilities, perfect=False)
-            token_streams.append(coder.decode(model, count))
-        tokens = np.concatenate(token_streams).astype(np.int64) if token_streams else np.zeros(0, np.int64)
-        if np.any(tokens >= _MAX_TOKENS):
-            raise RecordError("the payload decodes to an impossible token", None, source)
-        big = tokens >= _DIRECT_TOKENS
-        u = tokens
-        if np.any(big):
-            bits = tokens[big] - 12                    # raw bits after the implicit leading 1
-            remaining = bits.copy()
-            value = np.zeros(bits.size, np.int64)
-            shift = np.zeros(bits.size, np.int64)
-            pieces = []
-            while remaining.size:
-                piece = np.minimum(remaining, _RAW_PIECE_BITS)
-                pieces.append(piece)
-                remaining = remaining - piece
-                remaining = remaining[remaining > 0]
-            sizes = np.concatenate(pieces)
-            raw = coder.decode(constriction.stream.model.Uniform(), (np.int64(1) << sizes).astype(np.int32))
-            start = 0
-            active = np.arange(bits.size)
-            for piece in pieces:
-                chunk = raw[start:start + piece.size].astype(np.int64)
-                start += piece.size
-                value[active] |= chunk << shift[active]
-                shift[active] += piece
-                active = active[shift[active] < bits[active]]
-            u[big] = value + (np.int64(1) << bits)
-        if not coder.is_empty():
-            raise RecordError("the payload has coded data left over after the last value", None, source)
-    except RecordError:
-        raise
-    except Exception as error:   # constriction raises its own errors on exhausted input
-        raise RecordError(f"the payload's coded part is damaged ({error})", None, source) from None
-    values = unzigzag(u)
-    out = []
-    start = 0
-    for stream in token_streams:
-        out.append(values[start:start + stream.size])
-        start += stream.size
-    return out
+    if counts.sum() > max_values:
+        raise RecordError(f"payload declares {counts.sum()} values, more than the grid holds", None, source)
+    freq, cum, order = _tables(codes, n_contexts)
+    tokens = np.zeros(0, np.int64)
+    if counts.sum():
+        tokens, status = rans.rans_decode(words, counts, freq, cum, order)
+        if status:
+            raise RecordError("the payload's coded part is " + ("cut short" if status == 1 else "damaged"),
+                              None, source)
+    elif words.size:
+        raise RecordError("the payload has coded words but no values", None, source)
+    values, status = rans.decode_values(tokens, raw_bytes)
+    if status:
+        raise RecordError("the payload's raw bits are " + ("cut short" if status == 1 else "too long"), None,
+                          source)
+    return np.split(values, np.cumsum(counts)[:-1])
 
 
 # --------------------------------------------------------------------------- armour

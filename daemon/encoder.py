@@ -34,7 +34,7 @@ import msgpack
 import numpy as np
 
 from surfpatch.codec import Grid, SurfpatchError, get_codec
-from surfpatch.codec.compact import TemporalEncoder
+from surfpatch.codec.compact import TemporalEncoder, warm_up
 
 from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, frame_array, pack_record, unpack
@@ -110,7 +110,7 @@ def encode_frame(parts, config, temporal=None):
     return out, {"encode_ms": encode_ms, "record_bytes": len(record), "frame_bytes": len(message.payload)}
 
 
-def worker_main(task_endpoint, result_endpoint):
+def worker_main(task_endpoints, result_endpoint):
     """A worker process: PULL tasks, encode, PUSH results, until told to stop."""
     import signal
 
@@ -118,10 +118,12 @@ def worker_main(task_endpoint, result_endpoint):
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the main process decides when we stop
     context = zmq.Context()
     tasks = context.socket(zmq.PULL)
-    tasks.connect(task_endpoint)
+    for endpoint in task_endpoints:                  # the shared queue and this worker's own
+        tasks.connect(endpoint)
     results = context.socket(zmq.PUSH)
     results.setsockopt(zmq.LINGER, 2000)
     results.connect(result_endpoint)
+    warm_up()                                        # the compact kernels, loaded or compiled
     results.send_multipart([b"hello"])               # imports done: ready for work
     temporal = _TemporalState()
     while True:
@@ -204,19 +206,23 @@ class Encoder:
                 sock.setsockopt(zmq.SUBSCRIBE, b"")    # every topic: bad topics are counted, not ignored
             sock.connect(endpoint)
             self.ingest.append(sock)
-        # Workers: one PUSH socket each (with temporal coding a sensor's frames always
-        # go to the same worker, so it has the reference; otherwise frames take turns),
-        # PULL results back, over loopback TCP.
+        # Workers PULL from a shared PUSH socket (frames go to whichever worker is free,
+        # and a dead worker is skipped) and from one PUSH socket of their own (with
+        # temporal coding a sensor's frames always go to the same worker, which keeps
+        # the reference); results come back on one PULL.  All over loopback TCP.
         self.results = self.context.socket(zmq.PULL)
         self.results.setsockopt(zmq.LINGER, 0)
         result_port = self.results.bind_to_random_port("tcp://127.0.0.1")
+        self.tasks = self.context.socket(zmq.PUSH)
+        self.tasks.setsockopt(zmq.LINGER, 0)
+        shared = f"tcp://127.0.0.1:{self.tasks.bind_to_random_port('tcp://127.0.0.1')}"
         self.task_sockets, self._worker_args = [], []
         for _ in range(s["workers"]):
             sock = self.context.socket(zmq.PUSH)
             sock.setsockopt(zmq.LINGER, 0)
             port = sock.bind_to_random_port("tcp://127.0.0.1")
             self.task_sockets.append(sock)
-            self._worker_args.append((f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{result_port}"))
+            self._worker_args.append(([shared, f"tcp://127.0.0.1:{port}"], f"tcp://127.0.0.1:{result_port}"))
         self.workers = [self._spawn_worker(index) for index in range(s["workers"])]
         # READY only when every worker has imported the codec and said hello: frames that
         # arrive earlier would wait in the pool's queue and be counted as "behind".
@@ -277,18 +283,19 @@ class Encoder:
         self.next_task += 1
         self.pending[task_id] = None
         self.dispatched_at[task_id] = time.monotonic()
-        if self.config.get("key_interval", 1) > 1:       # temporal: a sensor keeps its worker
-            worker = zlib.crc32(message.sensor.encode()) % len(self.task_sockets)
-        else:
-            worker = task_id % len(self.task_sockets)
+        task = [_ID.pack(task_id), msgpack.packb(self.config)] + list(parts)
+        if self.config.get("key_interval", 1) == 1:
+            self.tasks.send_multipart(task, copy=False)
+            return
+        # Temporal: the sensor's own worker, or a counted drop while it restarts.
+        worker = zlib.crc32(message.sensor.encode()) % len(self.task_sockets)
         try:
-            self.task_sockets[worker].send_multipart([_ID.pack(task_id), msgpack.packb(self.config)] + list(parts),
-                                                     self.zmq.NOBLOCK, copy=False)
-        except self.zmq.Again:           # that worker is being restarted: never block the loop
+            self.task_sockets[worker].send_multipart(task, self.zmq.NOBLOCK, copy=False)
+        except self.zmq.Again:
             del self.pending[task_id], self.dispatched_at[task_id]
             self.next_task -= 1
-            self._count("drop", "worker_unavailable", "worker restarting: frame dropped", sensor=message.sensor,
-                        seq=message.seq)
+            self._count("drop", "worker_unavailable", "sensor's worker restarting: frame dropped",
+                        sensor=message.sensor, seq=message.seq)
 
     def _collect(self, reply):
         if reply == [b"hello"]:                  # a restarted worker is up
@@ -446,7 +453,7 @@ class Encoder:
         return 0
 
     def _close(self):
-        for sock in self.task_sockets:
+        for sock in self.task_sockets:          # every worker has one: each gets its stop
             try:
                 sock.send_multipart([b"stop"], self.zmq.NOBLOCK)
             except self.zmq.Again:
@@ -455,7 +462,7 @@ class Encoder:
             worker.join(timeout=2)
             if worker.is_alive():
                 worker.terminate()
-        for sock in self.ingest + self.task_sockets + [self.results]:
+        for sock in self.ingest + self.task_sockets + [self.tasks, self.results]:
             sock.close(linger=0)
         self.publisher.close()                  # LINGER bounds this
         if getattr(self, "metrics_server", None):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from surfpatch.codec import CompactCodec, SurfpatchError, densify, get_codec, save_grid
-from surfpatch.codec.compact import TemporalDecoder
+from surfpatch.codec.compact import TemporalDecoder, warm_up
 
 from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, pack_frame, unpack
@@ -180,6 +180,7 @@ class Receiver:
 
     def run(self, signals=None):
         signals = signals or Signals().install()
+        warm_up()                        # the compact kernels: the first record is not the slow one
         self._open()
         zmq = self.zmq
         watchdog = Watchdog()

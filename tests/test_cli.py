@@ -272,7 +272,7 @@ def test_compact_errors_exit_2_with_one_line(tmp_path):
 
 def test_bench_measures_every_codec_and_writes_the_plot(tmp_path):
     pytest.importorskip("imagecodecs")
-    crop = tmp_path / "crop.npy"
+    crop = tmp_path / "crop1.npy"            # crop1, crop2: one scene's consecutive frames
     grid = load_grid(KINECT)
     np.save(crop, grid.z_mm[100:228, 200:360])
     np.save(tmp_path / "crop2.npy", grid.z_mm[101:229, 200:360])
