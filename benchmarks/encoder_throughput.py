@@ -28,7 +28,8 @@ def run_rate(frames, fields, rate, transform, q, workers, log_dir):
     context = zmq.Context()
     source = open_publisher(context, "tcp://127.0.0.1:*")
     encoder = _Daemon(["encoder", "--ingest", source.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
-                       "tcp://127.0.0.1:*", "--transform", transform, "--q", str(q), "--workers", str(workers),
+                       "tcp://127.0.0.1:*", "--profile", "paper", "--transform", transform, "--q", str(q),
+                       "--workers", str(workers),
                        "--wait-subscribers", "1", "--max-inflight", str(4 * workers), "--log-format", "json"],
                       log_dir / f"encoder_{rate}.log")
     counter = context.socket(zmq.SUB)

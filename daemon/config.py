@@ -108,19 +108,25 @@ ENCODER_SETTINGS = [
     Setting("ingest-mode", str, "sub", "sub: subscribe to a publishing scanner (drops are counted); "
             "pull: lossless back-pressure from a pushing scanner", _choice("sub", "pull")),
     Setting("publish", str, None, "endpoint to bind for records (PUB)", _endpoint, metavar="ENDPOINT"),
-    Setting("profile", str, "paper", "codec profile: paper (the paper's Tables 1-3 text) or compact "
-            "(error-bounded, entropy-coded, still ASCII)", _choice("paper", "compact"), reloadable=True),
+    # Default compact at 1 mm: on the demo's frames its records are 11x smaller than the
+    # paper profile's at Q = 20, every sample within 1 mm (the paper profile's RMSE is
+    # 14 mm) with the mask exact, at the same sustained rate (results/compact_bench.md,
+    # results/daemon.md).
+    Setting("profile", str, "compact", "codec profile: compact (error-bounded, entropy-coded, still ASCII) or "
+            "paper (the paper's Tables 1-3 text, with --transform and --q)", _choice("paper", "compact"),
+            reloadable=True),
     Setting("max-error", float, 1.0, "compact: every valid sample decodes within MM", _between(0, 1e6),
             reloadable=True, metavar="MM"),
     Setting("relative-error", float, 0.0, "compact: ...or within R * depth where larger, max(MM, R z)",
             _between(0, 0.999), reloadable=True, metavar="R"),
     Setting("key-interval", int, 1, "compact: code a sensor's frames against the previous one, with a key "
             "frame every N (1: every frame stands alone)", _between(1, 100000), reloadable=True, metavar="N"),
-    Setting("transform", str, "dct", "row transform", _choice("dft", "dct", "dwt"), reloadable=True),
+    Setting("transform", str, "dct", "paper: row transform", _choice("dft", "dct", "dwt"), reloadable=True),
     # Default 20: the highest paper-profile Q that sustains 30 fps of 640 x 480 frames on two
     # cores with headroom (results/daemon.md: 40 fps at Q = 20, 20-30 fps at Q = 50).
-    Setting("q", int, 20, "quality, percentage of coefficients kept", _between(1, 100), reloadable=True),
-    Setting("precision", int, None, "decimal places (default: per transform)", _between(0, 12), reloadable=True),
+    Setting("q", int, 20, "paper: quality, percentage of coefficients kept", _between(1, 100), reloadable=True),
+    Setting("precision", int, None, "paper: decimal places (default: per transform)", _between(0, 12),
+            reloadable=True),
     Setting("workers", int, 2, "encoder worker processes", _between(1, 64), metavar="N"),
     Setting("max-inflight", int, 8, "frames in the workers at once; beyond it SUB ingest drops (counted) "
             "and PULL ingest pushes back", _between(1, 10000), metavar="N"),

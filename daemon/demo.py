@@ -94,7 +94,7 @@ def _progress(text):
 
 def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="structured-light", size=(640, 480),
              pose="fixed", transform="dct", q=20, workers=2, densify=0, method="laplace", seed=0,
-             out_dir="demo-output", progress=True, profile="paper", max_error=1.0, relative_error=0.0,
+             out_dir="demo-output", progress=True, profile="compact", max_error=1.0, relative_error=0.0,
              key_interval=1):
     """Run the pipeline once; return the summary dict."""
     import zmq
@@ -211,6 +211,9 @@ def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="s
                         "receiver": receiver.process.returncode if receiver else None},
         "render_ms_mean": round(render_ms, 1),
         "settings": {"scene": scene, "camera": camera, "sensor": sensor, "size": list(size), "pose": pose,
-                     "transform": transform, "q": q, "workers": workers, "densify": densify, "method": method},
+                     "profile": profile,
+                     **({"transform": transform, "q": q} if profile == "paper" else
+                        {"max_error_mm": max_error, "relative_error": relative_error, "key_interval": key_interval}),
+                     "workers": workers, "densify": densify, "method": method},
         "output": str(out),
     }

@@ -294,8 +294,8 @@ def _add_demo_parsers(commands):
     demo.add_argument("--sensor", choices=("ideal", "tof", "structured-light"), default="structured-light")
     demo.add_argument("--size", type=_size, default=(640, 480), metavar="WxH")
     demo.add_argument("--pose", choices=("fixed", "orbit", "scan", "rotate"), default="fixed")
-    demo.add_argument("--profile", choices=("paper", "compact"), default="paper",
-                      help="codec profile (default paper)")
+    demo.add_argument("--profile", choices=("paper", "compact"), default="compact",
+                      help="codec profile (default compact, as the encoder daemon)")
     demo.add_argument("--transform", choices=("dft", "dct", "dwt"), default="dct", help="paper profile transform")
     demo.add_argument("--q", type=_int_in(1, 100, "Q"), default=20, help="paper profile quality (default 20)")
     demo.add_argument("--max-error", type=_non_negative_mm, default=1.0, metavar="MM",

@@ -57,7 +57,7 @@ def test_pure_steps_match_the_offline_codec():
 
 
 def test_codec_config_fills_in_the_precision():
-    settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"transform": "dft", "q": 30}, environ={})
+    settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "paper", "transform": "dft", "q": 30}, environ={})
     assert codec_config(settings) == {"id": "surfpatch.paper.v1", "transform": "dft", "q": 30, "precision": 5}
 
 
@@ -71,7 +71,8 @@ def pipeline(tmp_path):
     scanner.setsockopt(zmq.LINGER, 0)
     scanner.bind("tcp://127.0.0.1:*")
     scanner_endpoint = scanner.getsockopt(zmq.LAST_ENDPOINT).decode()
-    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*", "--q", "50",
+    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*", "--profile", "paper",
+                       "--q", "50",
                        "--workers", "2", "--wait-subscribers", "1", "--max-inflight", "1000"],
                       tmp_path / "encoder.log")
     receiver = None
@@ -231,7 +232,8 @@ def encoder_with_records(tmp_path, *args):
     scanner.setsockopt(zmq.LINGER, 0)
     scanner.bind("tcp://127.0.0.1:*")
     encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
-                       "tcp://127.0.0.1:*", "--wait-subscribers", "1", *args], tmp_path / "encoder.log")
+                       "tcp://127.0.0.1:*", "--wait-subscribers", "1", "--profile", "paper", *args],
+                      tmp_path / "encoder.log")
     records = context.socket(zmq.SUB)
     records.setsockopt(zmq.LINGER, 0)
     records.setsockopt(zmq.SUBSCRIBE, b"record.")
@@ -419,6 +421,8 @@ COMPACT = {"id": "surfpatch.compact.v1", "max_error_mm": 1.0, "relative_error": 
 
 
 def test_compact_settings_make_the_compact_codec():
+    default = cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={})
+    assert codec_config(default) == {"id": "surfpatch.compact.v1", "max_error_mm": 1.0, "relative_error": 0.0}
     settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "compact", "max-error": "2", "key-interval": "5"},
                            environ={})
     assert codec_config(settings) == {"id": "surfpatch.compact.v1", "max_error_mm": 2.0, "relative_error": 0.0,
