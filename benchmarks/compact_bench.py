@@ -14,8 +14,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from surfpatch.bench import ZDEPTH_BOUND, bar_table, plot_bench, run_bench
 
 FRAMES = ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/capture0002_depth_mm.png",

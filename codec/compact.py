@@ -2,7 +2,7 @@
 
 A compact record is two lines of text::
 
-    surfpatch-compact/1 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0 frame=key bytes=30211 crc32=6b1f09aa
+    surfpatch-compact/1 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0 frame=key bytes=35311 crc32=6b1f09aa
     <payload: the binary payload in RFC 1924 base 85>
 
 The first line names the format and version and every codec setting; ``bytes`` is
@@ -20,15 +20,16 @@ temporal frame, ``frame=delta ref=<crc32 of the reference frame's payload>``.
    reconstruction levels that keep every value within its bound; each sample
    becomes the index of its nearest level.  With bound 0 the levels are the distinct
    values themselves, a per-frame dictionary: a Kinect frame has a few hundred.
-2. *Pyramid.*  The index image is coded coarse to fine, like an integer lifting
-   scheme without the update step: each step halves the stride along one axis,
-   and each new sample is predicted from its two neighbours on the coarser lattice
-   (their mean when both are valid, the valid one otherwise).  The mask is coded in
-   the same walk, before the values: whether a new sample is valid, in a context of
-   how many of those neighbours are.  Residuals are coded in contexts of how much
-   the two neighbours differ and of the stride, so a flat wall and a depth edge get
-   different models.  Every context's model is known before its step, so the
-   decoder does each step in a handful of numpy operations over the whole lattice.
+2. *Walk* (:mod:`._walk`).  The index image is coded coarse to fine, like an
+   integer lifting scheme without the update step: each step halves the stride along
+   one axis, and each new sample is predicted from its two neighbours on the coarser
+   lattice (their mean when both are valid, the valid one otherwise).  The mask is
+   coded in the same walk, before the value: a sample's validity against what its
+   neighbours foretell (exceptions where they agree are sent as gaps, the rest bit
+   by bit).  Residuals are coded in contexts of how much the two neighbours differ
+   and of the stride, so a flat wall and a depth edge get different models.  Every
+   context depends only on the coarser lattice, so its values can be decoded before
+   the walk places them.
 3. *Entropy coding* of each context's values: :mod:`.entropy`.
 
 Invalid samples stay invalid: the mask round-trips exactly.
@@ -36,7 +37,7 @@ Invalid samples stay invalid: the mask round-trips exactly.
 **Temporal frames** (``frame=delta``): the same walk, but a sample that was valid in
 the reference frame (the previous decoded frame of the same sensor) is predicted
 from the reference value instead, in contexts of how far the reference is from the
-spatial prediction; the mask is coded in contexts of the reference mask.  A key frame
+spatial prediction; a sample's expected validity is the reference's.  A key frame
 is sent every ``key_interval`` frames and whenever the stream cannot vouch for the
 reference, so a lost record costs at most one group.
 
@@ -248,6 +249,9 @@ def _cover(values, max_error_units, relative_error, half):
     import bisect
 
     if max_error_units - half < 1 and relative_error * (float(values[-1]) - half) - half < 1:
+        if values.size > MAX_LEVELS:
+            raise InputError(f"the grid has {values.size} distinct values; a record holds at most {MAX_LEVELS} "
+                             "levels: give a larger max error")
         return values.copy()
     ordered = values.tolist()
     absolute = int(np.floor(max_error_units - half))

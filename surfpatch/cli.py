@@ -548,7 +548,7 @@ def _read_sidecar(record_path):
 
 
 def cmd_decode(args):
-    from surfpatch.codec import decode, densify, save_grid
+    from surfpatch.codec import decode
     from surfpatch.codec.compact import FORMAT, decode_compact
     text = _read_record(args.record)
     if text.startswith(FORMAT + " "):

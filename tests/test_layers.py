@@ -1,5 +1,6 @@
 """Layering: codec/ needs only numpy, scipy, pywt (open3d only in codec/mesh.py, loaded
-when a mesh is used); the project's daemon is surfpatch.daemon, never a bare `daemon`."""
+when a mesh is used; numba only in the compact profile's kernels, loaded when a compact
+record is coded); the project's daemon is surfpatch.daemon, never a bare `daemon`."""
 
 import ast
 import subprocess
@@ -8,7 +9,8 @@ from pathlib import Path
 
 from support import REPO
 
-NUMERIC_ONLY = {"zmq", "msgpack", "open3d"}
+NUMERIC_ONLY = {"zmq", "msgpack", "open3d", "numba"}
+ALLOWED = {"mesh.py": {"open3d"}, "_walk.py": {"numba"}, "_rans.py": {"numba"}}
 
 
 def _imports(path):
@@ -20,10 +22,10 @@ def _imports(path):
             yield node.module.split(".")[0]
 
 
-def test_codec_never_imports_the_wire_or_open3d_outside_the_mesh_module():
+def test_codec_never_imports_the_wire_and_keeps_open3d_and_numba_in_their_modules():
     for path in sorted((REPO / "codec").glob("*.py")):
         found = set(_imports(path)) & NUMERIC_ONLY
-        allowed = {"open3d"} if path.name == "mesh.py" else set()
+        allowed = ALLOWED.get(path.name, set())
         assert found <= allowed, f"{path.name} imports {sorted(found - allowed)}"
 
 
@@ -33,9 +35,10 @@ def _run(code, cwd):
 
 def test_importing_the_codec_and_reading_a_frame_does_not_load_open3d(tmp_path):
     out = _run(f"import sys; import surfpatch.codec as c; "
-               f"c.load_grid({str(REPO / 'examples' / 'kinect_capture0001_depth_mm.png')!r}); "
-               "print(sorted(m for m in ('open3d', 'zmq', 'msgpack') if m in sys.modules))", tmp_path)
-    assert out.strip() == "[]"
+               f"g = c.load_grid({str(REPO / 'examples' / 'kinect_capture0001_depth_mm.png')!r}); "
+               "c.decode(c.encode(g, 'dct', 20), 'dct'); "
+               "print(sorted(m for m in ('open3d', 'zmq', 'msgpack', 'numba') if m in sys.modules))", tmp_path)
+    assert out.strip() == "[]"           # the paper profile needs numpy, scipy and pywt only
 
 
 def test_project_modules_are_our_own_and_daemon_is_not_shadowed(tmp_path):
