@@ -11,6 +11,9 @@ the report folder gets:
   densified (Fig. 14's layout);
 * ``error_<input>_<transform>_q<Q>.png`` at Q = 100 and 50: the reconstructed surface
   shaded, and the signed error surface as a heat map in mm (Figs. 9-12);
+* ``rate_distortion.png`` for the inputs that are integer-mm depth frames: record bytes
+  against *measured* max error and RMSE for the compact profile, the paper profile and,
+  when imagecodecs is installed, the peers of `surfpatch bench` (the same runs);
 * ``results.json`` with every number plotted, and ``index.html``, a page with no
   network use that shows the figures (beside it) with a paragraph each and a table of
   this run's figures next to the paper's published ranges.
@@ -78,7 +81,7 @@ def _name(path, taken):
 
 def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100),
                transforms=("dft", "dct", "dwt"), densify_m=3, methods=("laplace", "cubic"),
-               plane_spacing_mm=3.0, sample_spacing_mm=0.25, progress=True):
+               plane_spacing_mm=3.0, sample_spacing_mm=0.25, progress=True, bench=True):
     """Run the sweep and write the report into ``out_dir``; return results.json's content."""
     import matplotlib
     matplotlib.use("Agg")
@@ -102,7 +105,7 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
             bar.done += runs_per_input
             continue
         described.append({"name": name, "input": str(path), "shape": list(sparse_source.shape),
-                          "valid_points": int(sparse_source.valid.sum())})
+                          "valid_points": int(sparse_source.valid.sum()), "depth_frame": _is_depth_frame(path)})
         for transform in transforms:
             for q in qualities:
                 rows.append({"input": name, **evaluate(sparse_source, transform, q, 0)})
@@ -118,15 +121,71 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
 
     results = {"settings": settings, "inputs": described, "failures": failures, "rows": rows,
                "means": _means(rows, transforms, qualities, densify_m, methods)}
+    frames = [d["input"] for d in described if d["depth_frame"]]
+    if bench and frames:
+        from surfpatch.bench import _imagecodecs, run_bench
+        if progress:
+            print(f"report: rate-distortion runs on {len(frames)} depth frame(s)", file=sys.stderr)
+        results["rate_distortion"] = run_bench(frames, temporal=False, peers=True)
+        results["rate_distortion_peers"] = _imagecodecs() is not None
     figures = []
     if rows:
         figures.append(_rmse_figure(results, out / "rmse_vs_q.png"))
         figures.append(_rate_figure(results, out / "rate_vs_q.png"))
+    if results.get("rate_distortion"):
+        figures.append(_rate_distortion_figure(results, out / "rate_distortion.png"))
     (out / "results.json").write_text(json.dumps(_finite(results), indent=1, allow_nan=False) + "\n")
     _index_html(results, out)
     if failures:
         print(f"report: {len(failures)} input(s) failed: " + "; ".join(f["input"] for f in failures), file=sys.stderr)
     return results
+
+
+def _is_depth_frame(path):
+    """A 16-bit depth image (integer mm): the kind of input the depth codecs take."""
+    return Path(path).suffix.lower() in (".png", ".tif", ".tiff")
+
+
+RD_COLOURS = {"compact": "black", "compact-dct": "tab:gray", "paper-dct": "tab:red", "jpegls": "tab:blue",
+              "lerc": "tab:orange", "sz3": "tab:green", "zfp": "tab:purple", "png": "tab:brown", "zstd": "tab:pink"}
+
+
+def _rate_distortion_figure(results, path):
+    """Total record bytes over the depth frames against the worst measured max error and
+    the mean RMSE, one line per codec through its settings."""
+    import matplotlib.pyplot as plt
+    runs = [r for r in results["rate_distortion"] if "bytes" in r and not r.get("relative_error")]
+    frames = sorted({r["file"] for r in runs})
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for codec in dict.fromkeys(r["codec"] for r in runs):
+        points = []
+        for setting in dict.fromkeys(r["setting"] for r in runs if r["codec"] == codec):
+            group = [r for r in runs if r["codec"] == codec and r["setting"] == setting]
+            if len(group) != len(frames):
+                continue                            # a setting a peer could not run on every frame
+            points.append((max(r["max_error_mm"] for r in group), float(np.mean([r["rmse_mm"] for r in group])),
+                           sum(r["bytes"] for r in group)))
+        if not points:
+            continue
+        points.sort()
+        style = dict(marker="o", ms=4, lw=2.4 if codec == "compact" else 1.2, color=RD_COLOURS.get(codec),
+                     label=codec)
+        floor = 0.02                                # lossless (and near-lossless) runs sit at 0.02 mm on the log axis
+        left.plot([max(p[0], floor) for p in points], [p[2] for p in points], **style)
+        right.plot([max(p[1], floor) for p in points], [p[2] for p in points], **style)
+    for ax, label in ((left, "worst measured max error over the frames, mm"), (right, "mean RMSE, mm")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(label + " (below 0.02 drawn at 0.02)")
+        ax.grid(True, which="both", alpha=0.3)
+    left.set_ylabel("bytes, all frames together")
+    left.legend(fontsize=7)
+    fig.suptitle(f"Rate against distortion on {len(frames)} depth frame(s): compact and paper profiles"
+                 + (" and the depth codecs" if results.get("rate_distortion_peers") else ""), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path.name
 
 
 def _finite(value):
@@ -312,6 +371,13 @@ def _index_html(results, out):
          "Mean compression rate 1 - record bytes / reference bytes, against a Wavefront OBJ of the reconstructed "
          "mesh (solid) and a plain x y z list of its vertices (dashed), both printed with the record's decimals. "
          "Right: the references are the densified mesh the receiver ends up with. Paper, Fig. 14."),
+        ("rate_distortion.png", "Rate against distortion, beside the depth codecs",
+         "On the inputs that are depth frames: the bytes of every codec's output, all frames together, against "
+         "the worst max error (left) and the mean RMSE (right) measured by decoding, over the valid samples. "
+         "compact is this project's error-bounded profile at max error 0, 1 and 2 mm (base-85 armour "
+         "included); paper-dct the paper's records at Q = 100, 50, 20; compact-dct the paper's DCT with "
+         "entropy-coded coefficients; the others are what `surfpatch bench` runs (JPEG-LS near-lossless, LERC, "
+         "SZ3, zfp, PNG and zstd on quantised values). Lower and further left is better."),
     ]
     parts = ["<!doctype html><html><head><meta charset='utf-8'><title>surfpatch report</title>"
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"

@@ -44,8 +44,8 @@ def test_numbers_equal_surfpatch_eval(report):
 
 def test_every_promised_figure_is_a_real_png(report):
     out, _, _ = report
-    names = ["rmse_vs_q.png", "rate_vs_q.png"] + [f"error_azure_kinect_room0_depth_mm_{t}_q{q}.png"
-                                                  for t in ("dct", "dwt") for q in (100, 50)]
+    names = ["rmse_vs_q.png", "rate_vs_q.png", "rate_distortion.png"] + [
+        f"error_azure_kinect_room0_depth_mm_{t}_q{q}.png" for t in ("dct", "dwt") for q in (100, 50)]
     for name in names:
         pixels = np.asarray(Image.open(out / name).convert("L"), dtype=float)
         assert pixels.shape[0] > 200 and pixels.shape[1] > 400, name
@@ -81,3 +81,19 @@ def test_report_cli(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "surfpatch", "report", str(FRAME), "--out", str(tmp_path / "x"),
                           "--transforms", "fft"], capture_output=True, text=True)
     assert bad.returncode == 2 and "unknown transform 'fft'" in bad.stderr
+
+
+def test_rate_distortion_runs_are_the_bench_runs(report):
+    from surfpatch.bench import run_bench
+    _, results, _ = report
+    runs = results["rate_distortion"]
+    codecs = {r["codec"] for r in runs}
+    assert {"compact", "paper-dct", "compact-dct"} <= codecs
+    if results["rate_distortion_peers"]:
+        assert {"jpegls", "lerc", "sz3", "zfp", "png", "zstd"} <= codecs
+    again = {(r["codec"], r["setting"]): r["bytes"] for r in run_bench([str(FRAME)], temporal=False, peers=False)}
+    for r in runs:
+        if (r["codec"], r["setting"]) in again:
+            assert r["bytes"] == again[(r["codec"], r["setting"])]
+    compact = [r for r in runs if r["codec"] == "compact"]
+    assert all(r["max_error_mm"] <= max(r["bound_mm"], r["relative_error"] * 16000) for r in compact)
