@@ -177,7 +177,7 @@ def _add_bench_parser(commands):
     bench = commands.add_parser(
         "bench", help="compare the compact profile with the paper profile and other depth codecs",
         description="On each FILE (depth frames: uint16 mm PNG/TIFF, or any grid): the compact profile at each "
-                    "--max-error (and at 1 mm + 0.25 %% of depth, Zdepth's bound), temporal compact over "
+                    "--max-error (and at 1 mm + 0.25 % of depth, Zdepth's bound), temporal compact over "
                     "consecutive frames of one scene (same folder and shape, names differing only in digits), the paper profile and compact DCT at Q = 100, "
                     "50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), JPEG-LS, "
                     "LERC, SZ3, zfp, PNG and zstd at the same bounds. Every error is measured by decoding. "
