@@ -2,6 +2,7 @@
 
     python benchmarks/encoder_throughput.py [--q 20] [--transform dct] [--frames 300]
                                             [--rates 20,30,40,50,60] [--out results/encoder_throughput]
+    python benchmarks/encoder_throughput.py --profile compact --max-error 1 ...
 
 Pre-renders structured-light tabletop frames (640 x 480), then for each rate streams
 them to a real `surfpatch encoder` process over tcp://127.0.0.1 while a light
@@ -24,12 +25,11 @@ from surfpatch.daemon.replay import open_publisher, publish_stream
 from surfpatch.simulators import build_simulator, frame_pitch_mm
 
 
-def run_rate(frames, fields, rate, transform, q, workers, log_dir):
+def run_rate(frames, fields, rate, codec_args, workers, log_dir):
     context = zmq.Context()
     source = open_publisher(context, "tcp://127.0.0.1:*")
     encoder = _Daemon(["encoder", "--ingest", source.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
-                       "tcp://127.0.0.1:*", "--profile", "paper", "--transform", transform, "--q", str(q),
-                       "--workers", str(workers),
+                       "tcp://127.0.0.1:*", *codec_args, "--workers", str(workers),
                        "--wait-subscribers", "1", "--max-inflight", str(4 * workers), "--log-format", "json"],
                       log_dir / f"encoder_{rate}.log")
     counter = context.socket(zmq.SUB)
@@ -69,8 +69,10 @@ def sustained_rate(rows):
 def main(argv=None):
     root = Path(__file__).resolve().parent.parent
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--profile", choices=("paper", "compact"), default="paper")
     parser.add_argument("--q", type=int, default=20)
     parser.add_argument("--transform", default="dct")
+    parser.add_argument("--max-error", type=float, default=1.0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--rates", default="20,30,40,50,60")
@@ -82,13 +84,18 @@ def main(argv=None):
     fields = [{"pitch_mm": frame_pitch_mm(distinct[i % 30], sim.camera)} for i in range(args.frames)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     logs = Path(tempfile.mkdtemp(prefix="surfpatch-bench-"))
+    if args.profile == "paper":
+        codec_args = ["--profile", "paper", "--transform", args.transform, "--q", str(args.q)]
+        settings, suffix = {"transform": args.transform, "q": args.q}, f"{args.transform}_q{args.q}"
+    else:
+        codec_args = ["--profile", "compact", "--max-error", str(args.max_error)]
+        settings, suffix = {"profile": "compact", "max_error_mm": args.max_error}, f"compact_{args.max_error:g}mm"
     rows = []
     for rate in (float(r) for r in args.rates.split(",")):
-        rows.append(run_rate(frames, fields, rate, args.transform, args.q, args.workers, logs))
+        rows.append(run_rate(frames, fields, rate, codec_args, args.workers, logs))
         print(json.dumps(rows[-1]), file=sys.stderr)
-    result = {"transform": args.transform, "q": args.q, "workers": args.workers, "runs": rows,
-              "highest_rate_without_drops_fps": sustained_rate(rows)}
-    Path(f"{args.out}_{args.transform}_q{args.q}.json").write_text(json.dumps(result, indent=1) + "\n")
+    result = {**settings, "workers": args.workers, "runs": rows, "highest_rate_without_drops_fps": sustained_rate(rows)}
+    Path(f"{args.out}_{suffix}.json").write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "runs"}))
 
 
