@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import RecordError
 
-__all__ = ["pack_streams", "unpack_streams", "armour", "dearmour", "zigzag", "unzigzag", "MAX_MAGNITUDE"]
+__all__ = ["pack_streams", "unpack_streams", "armour", "dearmour", "MAX_MAGNITUDE"]
 
 MAX_MAGNITUDE = 2 ** 46          # |v| below this
 _ABSENT = 127
@@ -40,17 +40,6 @@ def _kernels():
     # Compiled on first use (and cached on disk): reading a paper record never loads numba.
     from . import _rans
     return _rans
-
-
-def zigzag(values):
-    """0, -1, 1, -2, 2, ... -> 0, 1, 2, 3, 4, ...; bit operations, no branches."""
-    values = np.asarray(values, dtype=np.int64)
-    return (values << 1) ^ (values >> 63)
-
-
-def unzigzag(u):
-    u = np.asarray(u, dtype=np.int64)
-    return (u >> 1) ^ -(u & 1)
 
 
 # --------------------------------------------------------------------------- varints
