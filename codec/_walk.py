@@ -53,6 +53,27 @@ def _visit(axis, half, rows, cols, r, c):
     return r - half, c, r + half, c, r + half < rows
 
 
+@njit(cache=True, inline="always")
+def _predict(a, va, b, vb, base, has_ref, reference, temporal):
+    """A sample's prediction and residual context, the same in both directions: from
+    its neighbours, or in a delta frame from its reference value where it has one."""
+    if va == vb:
+        prediction = (a + b) >> 1
+    elif va:
+        prediction = a
+    else:
+        prediction = b
+    if va and vb:
+        cls = base + _bit_class(a - b, SPREAD - 1)
+    elif va or vb:
+        cls = base + ONE_SIDED
+    else:
+        cls = base + NO_NEIGHBOUR
+    if has_ref:
+        return reference, temporal + _bit_class(prediction - reference, TEMPORAL - 1)
+    return prediction, cls
+
+
 @njit(cache=True)
 def encode_walk(image, valid, axes, halves, strides, ref_index, ref_valid, delta, residual_base, temporal_base,
                 filled, contexts, residuals, certain_flags, uncertain_flags):
@@ -68,6 +89,8 @@ def encode_walk(image, valid, axes, halves, strides, ref_index, ref_valid, delta
             r0, dr, c0, dc = 0, stride, half, stride
         else:
             r0, dr, c0, dc = half, stride, 0, half
+        base = residual_base + SPATIAL * stride_class
+        temporal = temporal_base + TEMPORAL * stride_class
         for r in range(r0, rows, dr):
             for c in range(c0, cols, dc):
                 ar, ac, br, bc, has_b = _visit(axis, half, rows, cols, r, c)
@@ -80,30 +103,17 @@ def encode_walk(image, valid, axes, halves, strides, ref_index, ref_valid, delta
                     b = a
                     vb = False
                 expected = ref_valid[r, c] if delta else (va or vb)
+                certain = va == vb and va == expected
+                has_ref = delta and ref_valid[r, c]
+                prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[r, c] if has_ref else 0,
+                                           temporal)
                 tv = valid[r, c]
-                if va == vb and va == expected:
+                if certain:
                     certain_flags[n_certain] = tv != expected
                     n_certain += 1
                 else:
                     uncertain_flags[n_uncertain] = tv != expected
                     n_uncertain += 1
-                if va == vb:
-                    prediction = (a + b) >> 1
-                elif va:
-                    prediction = a
-                else:
-                    prediction = b
-                if va and vb:
-                    cls = _bit_class(a - b, SPREAD - 1)
-                elif va or vb:
-                    cls = ONE_SIDED
-                else:
-                    cls = NO_NEIGHBOUR
-                cls += residual_base + SPATIAL * stride_class
-                if delta and ref_valid[r, c]:
-                    t = ref_index[r, c]
-                    cls = temporal_base + TEMPORAL * stride_class + _bit_class(prediction - t, TEMPORAL - 1)
-                    prediction = t
                 if tv:
                     contexts[n_res] = cls
                     residuals[n_res] = image[r, c] - prediction
@@ -157,6 +167,8 @@ def decode_walk(shape, first_value, first_valid, axes, halves, strides, residual
             r0, dr, c0, dc = 0, stride, half, stride
         else:
             r0, dr, c0, dc = half, stride, 0, half
+        base = residual_base + SPATIAL * stride_class
+        temporal = temporal_base + TEMPORAL * stride_class
         for r in range(r0, rows, dr):
             for c in range(c0, cols, dc):
                 ar, ac, br, bc, has_b = _visit(axis, half, rows, cols, r, c)
@@ -169,7 +181,11 @@ def decode_walk(shape, first_value, first_valid, axes, halves, strides, residual
                     b = a
                     vb = False
                 expected = ref_valid[r, c] if delta else (va or vb)
-                if va == vb and va == expected:
+                certain = va == vb and va == expected
+                has_ref = delta and ref_valid[r, c]
+                prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[r, c] if has_ref else 0,
+                                           temporal)
+                if certain:
                     if n_certain >= certain_flags.size:
                         return filled[:0, :0].astype(np.float64), 2
                     tv = expected != certain_flags[n_certain]
@@ -179,23 +195,6 @@ def decode_walk(shape, first_value, first_valid, axes, halves, strides, residual
                         return filled[:0, :0].astype(np.float64), 2
                     tv = expected != uncertain_flags[n_uncertain]
                     n_uncertain += 1
-                if va == vb:
-                    prediction = (a + b) >> 1
-                elif va:
-                    prediction = a
-                else:
-                    prediction = b
-                if va and vb:
-                    cls = _bit_class(a - b, SPREAD - 1)
-                elif va or vb:
-                    cls = ONE_SIDED
-                else:
-                    cls = NO_NEIGHBOUR
-                cls += residual_base + SPATIAL * stride_class
-                if delta and ref_valid[r, c]:
-                    t = ref_index[r, c]
-                    cls = temporal_base + TEMPORAL * stride_class + _bit_class(prediction - t, TEMPORAL - 1)
-                    prediction = t
                 valid[r, c] = tv
                 if tv:
                     if used[cls] >= residual_len[cls]:
