@@ -8,7 +8,7 @@ format changes, its id changes, so old data never decodes with the wrong algorit
 from .errors import RecordError
 from .grid import Grid
 from .quality import check_q
-from .records import DEFAULT_PRECISION, TRANSFORMS, dumps, loads
+from .records import TRANSFORMS, dumps, loads, resolve_precision
 
 __all__ = ["PaperCodec", "CompactCodec", "get_codec", "register_codec", "encode", "decode"]
 
@@ -40,7 +40,7 @@ class PaperCodec:
             raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
         self.transform = transform
         self.q = check_q(q)
-        self.precision = DEFAULT_PRECISION[transform] if precision is None else int(precision)
+        self.precision = resolve_precision(transform, precision)
 
     def encode(self, grid):
         """Record text of ``grid``."""
@@ -85,7 +85,7 @@ class CompactCodec:
         if transform is None:
             self.precision = None
         else:
-            self.precision = DEFAULT_PRECISION[transform] if precision is None else int(precision)
+            self.precision = resolve_precision(transform, precision)
 
     def encode(self, grid):
         from .compact import encode_compact

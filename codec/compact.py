@@ -59,8 +59,7 @@ from .entropy import MAX_MAGNITUDE, armour, dearmour, pack_streams, unpack_strea
 from .errors import InputError, RecordError
 from .grid import Grid, fill_row_gaps, row_spans
 from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept
-from .records import DEFAULT_PRECISION, MAX_SAMPLES, TRANSFORMS
-from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
+from .records import MAX_SAMPLES, TRANSFORMS, resolve_precision, row_coefficients, row_samples
 
 __all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse_compact_header", "seal_record",
            "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS", "warm_up"]
@@ -538,30 +537,9 @@ def _coefficient_contexts(transform, lengths, q):
     return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
-def _row_coefficients(transform, segments, q):
-    n = segments.shape[1]
-    if transform == "dct":
-        return dct_rows(segments)[:, :dct_kept(n, q)]
-    if transform == "dwt":
-        return dwt_rows(segments)[:, :dwt_kept(n, q)]
-    a0, a_nyquist, a, b = dft_rows(segments)
-    return np.column_stack([a0, a_nyquist, a, b[:, :dft_kept(n, q)]])
-
-
-def _row_samples(transform, coefficients, n):
-    if transform == "dct":
-        return idct_rows(coefficients, n=n)
-    if transform == "dwt":
-        return idwt_rows(coefficients, n)
-    m = dft_terms(n)
-    return idft_rows(coefficients[:, 0], coefficients[:, 1], coefficients[:, 2:2 + m], coefficients[:, 2 + m:], n)
-
-
 def _encode_transform(grid, transform, q, precision):
     q = check_q(q)
-    precision = DEFAULT_PRECISION[transform] if precision is None else int(precision)
-    if not 0 <= precision <= 12:
-        raise ValueError(f"precision must be 0..12 decimal places, got {precision}")
+    precision = resolve_precision(transform, precision)
     z = fill_row_gaps(grid.z_mm)
     first, last = row_spans(~np.isnan(z))
     present = np.nonzero(first >= 0)[0]
@@ -572,7 +550,7 @@ def _encode_transform(grid, transform, q, precision):
         members = np.nonzero(lengths == n)[0]
         rows = present[members]
         segments = z[rows[:, None], first[rows, None] + np.arange(n)]
-        units = np.rint(_row_coefficients(transform, segments, q) * scale)
+        units = np.rint(row_coefficients(transform, segments, q) * scale)
         if units.size and np.abs(units).max() >= MAX_MAGNITUDE:
             raise InputError(f"coefficients too large for {precision} decimals")
         for i, row_units in zip(members.tolist(), units.astype(np.int64)):
@@ -628,7 +606,7 @@ def _decode_transform(header, payload, source):
     for n in np.unique(lengths):
         members = np.nonzero(lengths == n)[0]
         block = np.stack([values[starts[i]:starts[i] + sizes[i]] for i in members.tolist()])
-        segments = _row_samples(header.mode, block, int(n))
+        segments = row_samples(header.mode, block, int(n))
         if not np.all(np.isfinite(segments)):
             raise RecordError("coefficients overflow: a decoded row is not finite", None, source)
         rows_here = present[members]

@@ -40,7 +40,8 @@ from .meshtext import round_for_print
 from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept, dwt_lengths
 from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
 
-__all__ = ["TRANSFORMS", "DEFAULT_PRECISION", "MAX_SAMPLES", "Header", "dumps", "loads",
+__all__ = ["TRANSFORMS", "DEFAULT_PRECISION", "MAX_SAMPLES", "Header", "dumps", "loads", "resolve_precision",
+           "row_coefficients", "row_samples",
            "parse_header"]
 
 TRANSFORMS = ("dft", "dct", "dwt")
@@ -126,13 +127,42 @@ def _join(*parts):
     return " ".join(p for p in parts if p != "")
 
 
+def resolve_precision(transform, precision):
+    """The decimal places for ``transform``: ``precision``, or the transform's default."""
+    precision = DEFAULT_PRECISION[transform] if precision is None else int(precision)
+    if not 0 <= precision <= 12:
+        raise ValueError(f"precision must be 0..12 decimal places, got {precision}")
+    return precision
+
+
+def row_coefficients(transform, segments, q):
+    """The coefficients a record keeps for each row of ``segments`` (rows of one
+    length N), in the record's order: DCT B_1..B_n, DWT C_1..C_n (A3 D3 D2 D1),
+    DFT a0 aN a_1..a_M b_1..b_L."""
+    n = segments.shape[1]
+    if transform == "dct":
+        return dct_rows(segments)[:, :dct_kept(n, q)]
+    if transform == "dwt":
+        return dwt_rows(segments)[:, :dwt_kept(n, q)]
+    a0, a_nyquist, a, b = dft_rows(segments)
+    return np.column_stack([a0, a_nyquist, a, b[:, :dft_kept(n, q)]])
+
+
+def row_samples(transform, coefficients, n):
+    """Rows of N = ``n`` samples from :func:`row_coefficients`' layout (the inverse)."""
+    if transform == "dct":
+        return idct_rows(coefficients, n=n)
+    if transform == "dwt":
+        return idwt_rows(coefficients, n)
+    m = dft_terms(n)
+    return idft_rows(coefficients[:, 0], coefficients[:, 1], coefficients[:, 2:2 + m], coefficients[:, 2 + m:], n)
+
+
 def dumps(grid, transform, q, precision=None):
     """Encode a :class:`Grid` as record text in the paper's format for ``transform``."""
     _check_transform(transform)
     q = check_q(q)
-    precision = DEFAULT_PRECISION[transform] if precision is None else int(precision)
-    if not 0 <= precision <= 12:
-        raise ValueError(f"precision must be 0..12 decimal places, got {precision}")
+    precision = resolve_precision(transform, precision)
     z = fill_row_gaps(grid.z_mm)
     first, last = row_spans(~np.isnan(z))
     lines = [""] * grid.shape[0]
@@ -145,19 +175,18 @@ def dumps(grid, transform, q, precision=None):
         rows = present[lengths[present] == n]
         segments = z[rows[:, None], first[rows, None] + np.arange(n)]
         spans = [f"{v1} {v2}" for v1, v2 in zip((first[rows] + 1).tolist(), (last[rows] + 1).tolist())]
+        coefficients = row_coefficients(transform, segments, q)
         if transform == "dct":
-            body = _format_rows(dct_rows(segments)[:, :dct_kept(n, q)], precision)
+            body = _format_rows(coefficients, precision)
             row_lines = [_join(s, b) for s, b in zip(spans, body)]
         elif transform == "dwt":
             lengths_text = " ".join(map(str, dwt_lengths(n) + (n,)))
-            body = _format_rows(dwt_rows(segments)[:, :dwt_kept(n, q)], precision)
+            body = _format_rows(coefficients, precision)
             row_lines = [_join(s, lengths_text, b) for s, b in zip(spans, body)]
         else:
-            a0, a_nyquist, a, b = dft_rows(segments)
-            kept = dft_kept(n, q)
-            scalars = _format_rows(np.column_stack([a0, a_nyquist]), precision)
-            body = _format_rows(np.concatenate([a, b[:, :kept]], axis=1), precision)
-            row_lines = [_join(s, c, str(kept), b) for s, c, b in zip(spans, scalars, body)]
+            scalars = _format_rows(coefficients[:, :2], precision)
+            body = _format_rows(coefficients[:, 2:], precision)
+            row_lines = [_join(s, c, str(dft_kept(n, q)), b) for s, c, b in zip(spans, scalars, body)]
         for r, line in zip(rows.tolist(), row_lines):
             lines[r] = line
     header = Header(grid.k1_mm, grid.k2_mm, grid.shape[0], grid.shape[1], q)
@@ -257,7 +286,7 @@ def _parse_line(tokens, transform, header, line, source):
     values = _floats(tokens[2:4] + tokens[5:], line, source)
     if n % 2 == 1 and values[1] != 0:
         raise RecordError(f"aN must be 0 for odd N={n}, got {tokens[3]}", line, source)
-    return v1, v2, (values[0], values[1], values[2:2 + m], values[2 + m:])
+    return v1, v2, (values,)             # a0 aN a_1..a_M b_1..b_L: row_coefficients' layout
 
 
 def loads(text, transform, source="record", max_samples=MAX_SAMPLES):
@@ -288,14 +317,7 @@ def loads(text, transform, source="record", max_samples=MAX_SAMPLES):
     for n, members in groups.items():
         rows = np.array([m[0] for m in members])
         starts = np.array([m[1] - 1 for m in members])
-        parts = [m[2] for m in members]
-        if transform == "dct":
-            segments = idct_rows(np.stack([p[0] for p in parts]), n=n)
-        elif transform == "dwt":
-            segments = idwt_rows(np.stack([p[0] for p in parts]), n)
-        else:
-            segments = idft_rows(np.array([p[0] for p in parts]), np.array([p[1] for p in parts]),
-                                 np.stack([p[2] for p in parts]), np.stack([p[3] for p in parts]), n)
+        segments = row_samples(transform, np.stack([m[2][0] for m in members]), n)
         if not np.all(np.isfinite(segments)):
             bad = rows[~np.all(np.isfinite(segments), axis=1)][0]
             raise RecordError("coefficients overflow: the decoded row is not finite", int(bad) + 2, source)
