@@ -63,16 +63,16 @@ def test_codec_config_fills_in_the_precision():
 
 # ------------------------------------------------------------------ real sockets
 
-@pytest.fixture
-def pipeline(tmp_path):
-    """A scanner PUB socket, a running encoder and receiver, all on tcp://127.0.0.1."""
+@contextlib.contextmanager
+def running_pipeline(tmp_path, *codec_args):
+    """A scanner PUB socket, a running encoder (with ``codec_args``) and receiver, all
+    on tcp://127.0.0.1."""
     context = zmq.Context()
     scanner = context.socket(zmq.XPUB)
     scanner.setsockopt(zmq.LINGER, 0)
     scanner.bind("tcp://127.0.0.1:*")
     scanner_endpoint = scanner.getsockopt(zmq.LAST_ENDPOINT).decode()
-    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*", "--profile", "paper",
-                       "--q", "50",
+    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*", *codec_args,
                        "--workers", "2", "--wait-subscribers", "1", "--max-inflight", "1000"],
                       tmp_path / "encoder.log")
     receiver = None
@@ -92,6 +92,12 @@ def pipeline(tmp_path):
                 daemon.process.wait()
         scanner.close()
         context.term()
+
+
+@pytest.fixture
+def pipeline(tmp_path):
+    with running_pipeline(tmp_path, "--profile", "paper", "--q", "50") as parts:
+        yield parts
 
 
 def _wait_lines(path, count, timeout_s=60):
@@ -460,38 +466,17 @@ def test_compact_temporal_records_decode_per_sensor_and_recover_from_a_loss():
 
 def test_compact_frames_flow_over_real_sockets(tmp_path):
     from surfpatch.codec.compact import TemporalEncoder, TemporalDecoder
-    context = zmq.Context()
-    scanner = context.socket(zmq.XPUB)
-    scanner.setsockopt(zmq.LINGER, 0)
-    scanner.bind("tcp://127.0.0.1:*")
-    encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
-                       "tcp://127.0.0.1:*", "--profile", "compact", "--max-error", "1", "--key-interval", "5",
-                       "--workers", "2", "--wait-subscribers", "1", "--max-inflight", "1000"], tmp_path / "enc.log")
-    receiver = None
-    try:
-        endpoint = encoder.wait_for("ready", 60)["publish"]
-        receiver = _Daemon(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx"), "--save", "npy"],
-                           tmp_path / "rx.log")
-        receiver.wait_for("ready", 60)
-        encoder.wait_for("ingesting", 30)
-        assert scanner.poll(10_000)
-        scanner.recv()
+    with running_pipeline(tmp_path, "--profile", "compact", "--max-error", "1", "--key-interval", "5") as (
+            scanner, encoder, receiver, out):
         for seq in range(12):
             scanner.send_multipart(frame_parts(seq))
-        lines = _wait_lines(tmp_path / "rx" / "frames.jsonl", 12)
+        lines = _wait_lines(out / "frames.jsonl", 12)
         assert [line["seq"] for line in lines] == list(range(12)) and all(line["ok"] for line in lines)
         offline_encoder, offline_decoder = TemporalEncoder(1.0, key_interval=5), TemporalDecoder()
         for seq in range(12):
             z = synthetic_frame(seq).astype(float)
             expected = offline_decoder.decode(offline_encoder.encode(Grid(np.where(z == 0, np.nan, z), 1.5, 1.5)))
-            assert np.load(tmp_path / "rx" / f"cam0_{seq:08d}.npy").tobytes() == expected.z_mm.tobytes()
+            assert np.load(out / f"cam0_{seq:08d}.npy").tobytes() == expected.z_mm.tobytes()
         summary = encoder.stop()
         assert summary["records_out"] == 12 and not summary["errors"]
         assert receiver.stop()["records"] == 12
-    finally:
-        for daemon in (encoder, receiver):
-            if daemon is not None and daemon.process.poll() is None:
-                daemon.process.kill()
-                daemon.process.wait()
-        scanner.close()
-        context.term()
