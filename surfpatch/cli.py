@@ -178,8 +178,8 @@ def _add_bench_parser(commands):
         "bench", help="compare the compact profile with the paper profile and other depth codecs",
         description="On each FILE (depth frames: uint16 mm PNG/TIFF, or any grid): the compact profile at each "
                     "--max-error (and at 1 mm + 0.25 % of depth, Zdepth's bound), temporal compact over "
-                    "consecutive frames of one scene (same folder and shape, names differing only in digits), the paper profile and compact DCT at Q = 100, "
-                    "50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), JPEG-LS, "
+                    "consecutive frames of one scene (same folder and shape, names differing only in digits), "
+                    "the paper profile and compact DCT at Q = 100, 50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), JPEG-LS, "
                     "LERC, SZ3, zfp, PNG and zstd at the same bounds. Every error is measured by decoding. "
                     "Prints one line per run, then the compact-vs-best-peer table.")
     bench.add_argument("files", nargs="+", metavar="FILES")
@@ -249,7 +249,8 @@ def _add_report_parser(commands):
         "report", help="rerun the paper's experiments on your inputs and write figures and a web page",
         description="Run the paper's sweep (every transform at every Q, sparse and densified) on each INPUT "
                     "with the same code as `surfpatch eval`, and write into DIR: rmse_vs_q.png, rate_vs_q.png, "
-                    "error_<input>_<transform>_q<Q>.png at Q = 100 and 50, results.json and index.html. "
+                    "error_<input>_<transform>_q<Q>.png at Q = 100 and 50, rate_distortion.png for the inputs that "
+                    "are depth frames (the runs of `surfpatch bench`), results.json and index.html. "
                     "An input that cannot be read is reported and skipped.")
     report.add_argument("inputs", nargs="+", metavar="INPUTS")
     report.add_argument("--out", required=True, metavar="DIR")
