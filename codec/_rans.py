@@ -1,124 +1,193 @@
 """Compiled kernels of the compact profile's entropy coder (see :mod:`.entropy`).
 
-* ``tokenize_streams`` / ``decode_values``: JPEG XL-style hybrid integers.  u < 16 is its
-  own token; a larger u with n significant bits is token 11 + n and its n - 1 low bits.
+* ``split_value`` / ``join_value``: JPEG XL-style hybrid integers.  A signed v is
+  zigzagged to u >= 0; u < 16 is its own token; a larger u with k + 1 significant bits
+  is token 12 + k and its k low bits, sent raw.  The walk (:mod:`._walk`) uses the
+  same two helpers, so every section of a payload tokenises alike.
 * ``rans_encode`` / ``rans_decode``: a static range-ANS coder (Duda's rANS, in the
   byte-free 32-bit-state, 16-bit-word form of Giesen's ``rans64``/``ransword``):
-  state x in [2**16, 2**32), symbol frequencies out of 2**PROB_BITS, one table per
-  context.  The encoder runs backwards over the symbols and the decoder forwards.
-* ``pack_bits``: the raw low bits, little-endian, as they are (``decode_values``
-  reads them back).
+  states x in [2**16, 2**32), symbol frequencies out of 2**PROB_BITS, one table per
+  context, two states interleaved (even tokens on one, odd on the other).  The
+  encoder runs backwards over the symbols and the decoder forwards; the decoder
+  finds a slot's symbol in a ``slot_table``.
+* ``pack_bits`` / ``read_bits``: the raw low bits, little-endian, as they are.
+
+Work arrays are the caller's (``compact._work``): touching freshly allocated memory
+costs as much, on this kind of machine, as coding into it.
 """
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 PROB_BITS = 12
 PROB_SCALE = 1 << PROB_BITS
 DIRECT_TOKENS = 16
-_LOW = 1 << 16                  # lower bound of the coder state
+MAX_TOKENS = DIRECT_TOKENS + 48
+LOW = 1 << 16                   # lower bound of the coder state
+_X_MAX_UNIT = (LOW >> PROB_BITS) << 16
+
+
+@intrinsic
+def bit_length(typingctx, value):
+    """Number of significant bits of a non-negative int64 (0 for 0): one ``lzcnt``
+    instead of a loop or a table."""
+    def codegen(context, builder, signature, args):
+        zeros = builder.ctlz(args[0], ir.Constant(ir.IntType(1), 0))
+        return builder.sub(ir.Constant(ir.IntType(64), 64), zeros)
+    return types.int64(types.int64), codegen
+
+
+@njit(cache=True, inline="always")
+def split_value(v):
+    """(token, number of raw bits, raw bits) of a signed value."""
+    u = (v << 1) ^ (v >> 63)                        # zigzag
+    if u < DIRECT_TOKENS:
+        return u, 0, 0
+    k = bit_length(u) - 1
+    return 12 + k, k, u - (np.int64(1) << k)
+
+
+@njit(cache=True, inline="always")
+def join_value(token, raw):
+    """The signed value of a token and its raw bits."""
+    if token < DIRECT_TOKENS:
+        u = np.int64(token)
+    else:
+        u = (np.int64(1) << (token - 12)) + raw
+    return (u >> 1) ^ -(u & 1)                      # unzigzag
 
 
 @njit(cache=True)
-def tokenize_streams(values, counts, n_tokens):
-    """Tokens, raw bit counts and raw values of the signed ``values`` (context
-    streams one after another, ``counts`` long), with each context's token
-    histogram (``n_tokens`` wide) and the largest magnitude seen."""
-    tokens = np.empty(values.size, np.int64)
-    bits = np.zeros(values.size, np.int64)
-    raw = np.zeros(values.size, np.int64)
-    histogram = np.zeros((counts.size, n_tokens), np.int64)
+def tokenize(values, contexts, n_contexts, symbols, raw, nbits):
+    """Fill ``symbols`` (context * MAX_TOKENS + token), ``raw`` and ``nbits`` for
+    ``values`` (context ``contexts[i]``); return each context's token histogram and
+    the largest zigzagged magnitude."""
+    histogram = np.zeros((n_contexts, MAX_TOKENS), np.int64)
     largest = 0
-    i = 0
-    for c in range(counts.size):
-        for _ in range(counts[c]):
-            v = values[i]
-            u = (v << 1) ^ (v >> 63)                    # zigzag
-            if u > largest:
-                largest = u
-            if u < DIRECT_TOKENS:
-                t = u
-            else:
-                n = 0
-                w = u
-                while w > 0:
-                    w >>= 1
-                    n += 1
-                t = 11 + n
-                bits[i] = n - 1
-                raw[i] = u - (np.int64(1) << (n - 1))
-            tokens[i] = t
-            if t < n_tokens:
-                histogram[c, t] += 1
-            i += 1
-    return tokens, bits, raw, histogram, largest
+    for i in range(values.size):
+        v = values[i]
+        u = (v << 1) ^ (v >> 63)
+        if u > largest:
+            largest = u
+        t, k, bits = split_value(v)
+        symbols[i] = contexts[i] * MAX_TOKENS + min(t, MAX_TOKENS - 1)
+        nbits[i] = k
+        raw[i] = bits
+        if t < MAX_TOKENS:
+            histogram[contexts[i], t] += 1
+    return histogram, largest
 
 
 @njit(cache=True)
-def rans_encode(tokens, contexts, freq, cum):
-    """16-bit words of ``tokens``, token i coded with context ``contexts[i]``'s table.
+def rans_encode(symbols, n, freq, cum, words):
+    """Code ``symbols[:n]`` (context * MAX_TOKENS + token: an index into the
+    flattened ``freq`` and ``cum`` tables) into ``words``, last word first; returns
+    the number of words (read them reversed).
 
-    Plain int64 arithmetic: the state stays below 2**32, so every product fits, and a
-    symbol emits at most one word (its frequency is at least 1 of 2**12)."""
-    words = np.empty(tokens.size + 2, np.uint16)
+    Two interleaved states, as in Giesen's ``rans_byte`` example: symbol i goes to
+    state i % 2, so the two dependency chains (a division each) overlap.  Unsigned
+    arithmetic (its division is the cheap one): a state stays below 2**32, so every
+    product fits, and a symbol emits at most one word (its frequency is at least 1 of
+    2**12).  The loop body is written out for each state: a helper taking the arrays
+    costs numba reference counting on every call, which tripled the time."""
     n_words = 0
-    x = _LOW
-    x_max_unit = (_LOW >> PROB_BITS) << 16
-    for i in range(tokens.size - 1, -1, -1):
-        c = contexts[i]
-        s = tokens[i]
-        f = freq[c, s]
-        if x >= x_max_unit * f:            # keep the new state below 2**32
-            words[n_words] = x & 0xFFFF
-            n_words += 1
-            x >>= 16
-        q = x // f
-        x = (q << PROB_BITS) + (x - q * f) + cum[c, s]
-    words[n_words] = x & 0xFFFF
-    words[n_words + 1] = x >> 16
-    n_words += 2
-    return words[:n_words][::-1].copy()
+    x0 = x1 = np.uint64(LOW)
+    x_max_unit = np.uint64(_X_MAX_UNIT)
+    frequency, start_of = freq.ravel(), cum.ravel()
+    for i in range(n - 1, -1, -1):
+        entry = np.uint64(symbols[i])
+        f = np.uint64(frequency[entry])
+        start = np.uint64(start_of[entry])
+        if i & 1:
+            if x1 >= x_max_unit * f:                # keep the new state below 2**32
+                words[n_words] = x1 & np.uint64(0xFFFF)
+                n_words += 1
+                x1 >>= np.uint64(16)
+            q = x1 // f
+            x1 = (q << np.uint64(PROB_BITS)) + (x1 - q * f) + start
+        else:
+            if x0 >= x_max_unit * f:
+                words[n_words] = x0 & np.uint64(0xFFFF)
+                n_words += 1
+                x0 >>= np.uint64(16)
+            q = x0 // f
+            x0 = (q << np.uint64(PROB_BITS)) + (x0 - q * f) + start
+    for x in (x1, x0):                              # read back as x0 then x1
+        words[n_words] = x & np.uint64(0xFFFF)
+        words[n_words + 1] = x >> np.uint64(16)
+        n_words += 2
+    return n_words
+
+
+@njit(cache=True, inline="always")
+def start_states(words):
+    """(state of even tokens, state of odd tokens, next word) at the start of decoding."""
+    if words.size < 4:
+        return np.int64(LOW), np.int64(LOW), words.size
+    return ((np.int64(words[0]) << 16) | np.int64(words[1]), (np.int64(words[2]) << 16) | np.int64(words[3]), 4)
 
 
 @njit(cache=True)
-def rans_decode(words, counts, freq, cum, order):
-    """Tokens of ``counts[c]`` symbols per context c, in context order.  ``order[c]``
-    lists context c's symbols by falling frequency (the search's order).
+def slot_table(freq, cum):
+    """The symbol of every slot 0 .. 2**PROB_BITS - 1 of every context (0 where a
+    context has no table: the decoder never reads a context with no values)."""
+    n_contexts, width = freq.shape
+    symbol = np.zeros((n_contexts, PROB_SCALE), np.uint8)
+    for c in range(n_contexts):
+        for s in range(width):
+            for slot in range(cum[c, s], cum[c, s] + freq[c, s]):
+                symbol[c, slot] = s
+    return symbol
+
+
+@njit(cache=True)
+def rans_decode(words, contexts, freq, cum, symbol):
+    """Tokens of symbols coded with ``contexts[i]``'s table, i = 0, 1, ...
 
     Returns (tokens, status): status 0 = every word used; 1 = the words ran out;
-    2 = words left over or the final state is wrong (a damaged payload)."""
-    total = 0
-    for c in range(counts.size):
-        total += counts[c]
-    tokens = np.empty(total, np.int64)
-    if words.size < 2:
-        return tokens, 1
-    x = (np.int64(words[0]) << 16) | np.int64(words[1])
-    pos = 2
+    2 = words left over or a final state is wrong (a damaged payload)."""
+    tokens = np.empty(contexts.size, np.uint8)
+    x, x_next, pos = start_states(words)
     mask = PROB_SCALE - 1
-    width = order.shape[1]
-    out = 0
-    for c in range(counts.size):
-        for _ in range(counts[c]):
-            slot = x & mask
-            k = 0
-            s = order[c, 0]
-            while not (cum[c, s] <= slot < cum[c, s] + freq[c, s]):
-                k += 1
-                if k >= width or order[c, k] < 0:
-                    return tokens, 2
-                s = order[c, k]
-            tokens[out] = s
-            out += 1
-            x = freq[c, s] * (x >> PROB_BITS) + slot - cum[c, s]
-            while x < _LOW:
-                if pos >= words.size:
-                    return tokens, 1
-                x = (x << 16) | np.int64(words[pos])
-                pos += 1
-    if pos != words.size or x != _LOW:
+    for i in range(contexts.size):
+        c = contexts[i]
+        slot = x & mask
+        s = symbol[c, slot]
+        tokens[i] = s
+        x = freq[c, s] * (x >> PROB_BITS) + slot - cum[c, s]
+        if x < LOW:
+            if pos >= words.size:
+                return tokens, 1
+            x = (x << 16) | np.int64(words[pos])
+            pos += 1
+        x, x_next = x_next, x                       # the other state codes the next token
+    if pos != words.size or x != LOW or x_next != LOW:
         return tokens, 2
     return tokens, 0
+
+
+@njit(cache=True, inline="always")
+def read_bits(data, pos, acc, filled, k):
+    """(value of the next k raw bits, pos, acc, filled, ok) of the bit reader over
+    ``data``; ok is False when ``data`` ends first."""
+    v = np.uint64(0)
+    shift = 0
+    while k > 0:
+        take = min(k, 32)
+        while filled < take:
+            if pos >= data.size:
+                return np.int64(0), pos, acc, filled, False
+            acc |= np.uint64(data[pos]) << np.uint64(filled)
+            pos += 1
+            filled += 8
+        v |= (acc & np.uint64((1 << take) - 1)) << np.uint64(shift)
+        acc >>= np.uint64(take)
+        filled -= take
+        shift += take
+        k -= take
+    return np.int64(v), pos, acc, filled, True
 
 
 @njit(cache=True)
@@ -131,44 +200,32 @@ def decode_values(tokens, data):
     pos = 0
     for i in range(tokens.size):
         t = tokens[i]
-        if t < DIRECT_TOKENS:
-            u = np.int64(t)
-        else:
-            k = t - 12
-            v = np.uint64(0)
-            shift = 0
-            while k > 0:
-                take = min(k, 32)
-                while filled < take:
-                    if pos >= data.size:
-                        return values, 1
-                    acc |= np.uint64(data[pos]) << np.uint64(filled)
-                    pos += 1
-                    filled += 8
-                v |= (acc & np.uint64((1 << take) - 1)) << np.uint64(shift)
-                acc >>= np.uint64(take)
-                filled -= take
-                shift += take
-                k -= take
-            u = (np.int64(1) << (t - 12)) + np.int64(v)
-        values[i] = (u >> 1) ^ -(u & 1)             # unzigzag
+        bits = np.int64(0)
+        if t >= DIRECT_TOKENS:
+            bits, pos, acc, filled, ok = read_bits(data, pos, acc, filled, t - 12)
+            if not ok:
+                return values, 1
+        values[i] = join_value(t, bits)
     if pos != data.size or acc != np.uint64(0):
         return values, 2
     return values, 0
 
 
 @njit(cache=True)
-def pack_bits(values, bits):
+def pack_bits(raw, nbits, n):
+    """The low ``nbits[i]`` bits of ``raw[i]``, i < n, little-endian bit order."""
     total = 0
-    for i in range(bits.size):
-        total += bits[i]
+    for i in range(n):
+        total += nbits[i]
     out = np.zeros((total + 7) // 8, np.uint8)
     acc = np.uint64(0)
     filled = 0
     pos = 0
-    for i in range(values.size):
-        k = bits[i]
-        v = np.uint64(values[i])
+    for i in range(n):
+        k = np.int64(nbits[i])
+        if k == 0:
+            continue
+        v = np.uint64(raw[i])
         while k > 0:
             take = min(k, 32)
             acc |= (v & np.uint64((1 << take) - 1)) << np.uint64(filled)

@@ -7,13 +7,16 @@ the new samples in row-major order.  For each new sample, from its two neighbour
 
 * mask: the validity it is *expected* to have is ``a or b`` valid (intra) or the
   reference frame's validity (delta).  When both neighbours agree with that
-  expectation the sample is *certain*, and whether it is an exception goes to the
-  ``certain`` flags; otherwise to the ``uncertain`` flags;
+  expectation the sample is *certain*, and only the ordinals of the certain samples
+  that are exceptions are sent (as gaps, in the head section); every other sample's
+  exception flag is sent as it is;
 * value (valid samples only): predicted as the mean of ``a`` and ``b`` when both are
   valid (or both invalid: then their filled-in predictions), else the valid one; in
   a delta frame a sample valid in the reference is predicted as the reference value.
-  The residual goes to a context chosen from the bit length of ``|a - b|`` (or of
-  ``|reference - spatial prediction|``) and the stride;
+  The residual is coded with the context chosen from the bit length of ``|a - b|``
+  (or of ``|reference - spatial prediction|``) and the stride, in walk order: the
+  decoder knows a sample's context when it reaches it, so it decodes the token right
+  there and nothing is regrouped by context in either direction;
 * an invalid sample takes its prediction as its value, so later steps always have
   two numbers to work with.
 
@@ -27,6 +30,8 @@ first touch of freshly allocated memory cost as much as the walk itself.
 import numpy as np
 from numba import njit
 
+from ._rans import (DIRECT_TOKENS, LOW, MAX_TOKENS, PROB_BITS, PROB_SCALE, bit_length, join_value, read_bits,
+                    split_value, start_states)
 from .compact import _NO_NEIGHBOUR as NO_NEIGHBOUR
 from .compact import _ONE_SIDED as ONE_SIDED
 from .compact import _SPATIAL as SPATIAL
@@ -34,23 +39,10 @@ from .compact import _SPREAD as SPREAD
 from .compact import _TEMPORAL as TEMPORAL
 
 
-_BIT_LENGTH = np.array([int(v).bit_length() for v in range(1024)], np.int64)
-
-
 @njit(cache=True, inline="always")
 def _bit_class(d, top):
-    """min(bit length of |d|, top), top <= 10."""
-    if d < 0:
-        d = -d
-    return min(_BIT_LENGTH[d], top) if d < 1024 else top
-
-
-@njit(cache=True, inline="always")
-def _visit(axis, half, rows, cols, r, c):
-    """Coordinates of the neighbours before and after, and whether after exists."""
-    if axis == 1:
-        return r, c - half, r, c + half, c + half < cols
-    return r - half, c, r + half, c, r + half < rows
+    """min(bit length of |d|, top)."""
+    return min(bit_length(abs(d)), top)
 
 
 @njit(cache=True, inline="always")
@@ -74,172 +66,225 @@ def _predict(a, va, b, vb, base, has_ref, reference, temporal):
     return prediction, cls
 
 
+@njit(cache=True, inline="always")
+def _step_layout(axis, half, rows, cols):
+    """(first row, row step, first column, column step, neighbour offset in the
+    flattened grid) of a step's new samples."""
+    if axis == 1:
+        return 0, 2 * half, half, 2 * half, half
+    return half, 2 * half, 0, half, half * cols
+
+
+# The loops below index the flattened grids with unsigned integers: numba then
+# skips its negative-index wraparound, and with one loop body for both axes (the
+# neighbours are -offset and +offset away) LLVM keeps the loop tight.  Together
+# that made the walk three to five times faster than 2-D indexing.
+
 @njit(cache=True)
-def encode_walk(image, valid, axes, halves, strides, ref_index, ref_valid, delta, residual_base, temporal_base,
-                filled, contexts, residuals, certain_flags, uncertain_flags):
-    """(contexts, residuals, certain flags, uncertain flags) in walk order, as views of
-    the work buffers passed in (``filled`` like ``image``, the others rows * cols long)."""
-    rows, cols = image.shape
-    filled[0, 0] = image[0, 0] if valid[0, 0] else 0
-    n_res = n_certain = n_uncertain = 0
+def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid_grid, delta, residual_base,
+                temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain_flags):
+    """Walk an index image, tokenising each valid sample's residual as it goes.
+
+    ``filled_grid`` is the index image; the walk overwrites its invalid samples with
+    their predictions.  It fills the work arrays passed in: ``symbols`` (context *
+    MAX_TOKENS + token of each valid sample, in walk order, for
+    :func:`._rans.rans_encode`); ``raw`` and ``nbits`` (one entry per token that has
+    raw bits, for :func:`._rans.pack_bits`); ``histogram`` (zeroed by the caller)
+    counts each context's tokens; ``exceptions`` gets the ordinal, among the certain
+    samples, of each one whose validity is not the expected one; ``uncertain_flags``
+    the validity-is-unexpected flag of every uncertain sample.
+    Returns (valid samples, tokens with raw bits, exceptions, uncertain samples)."""
+    rows, cols = filled_grid.shape
+    filled, valid = filled_grid.ravel(), valid_grid.ravel()
+    ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
+    counts = histogram.ravel()              # indexed by symbol
+    if not valid[0]:
+        filled[0] = 0
+    n_res = n_raw = n_exceptions = n_certain = n_uncertain = 0
     for step in range(axes.size):
-        axis, half, stride = axes[step], halves[step], strides[step]
+        axis, half = axes[step], halves[step]
+        r0, dr, c0, dc, offset = _step_layout(axis, half, rows, cols)
         stride_class = 0 if half == 1 else (1 if half == 2 else 2)
-        if axis == 1:
-            r0, dr, c0, dc = 0, stride, half, stride
-        else:
-            r0, dr, c0, dc = half, stride, 0, half
         base = residual_base + SPATIAL * stride_class
         temporal = temporal_base + TEMPORAL * stride_class
+        off = np.uint64(offset)
         for r in range(r0, rows, dr):
+            row = np.uint64(r * cols)
+            limit = row + np.uint64(cols) if axis == 1 else np.uint64(rows * cols)
             for c in range(c0, cols, dc):
-                ar, ac, br, bc, has_b = _visit(axis, half, rows, cols, r, c)
-                a = filled[ar, ac]
-                va = valid[ar, ac]
-                if has_b:
-                    b = filled[br, bc]
-                    vb = valid[br, bc]
+                i = row + np.uint64(c)
+                a = np.int64(filled[i - off])
+                va = valid[i - off]
+                if i + off < limit:
+                    b = np.int64(filled[i + off])
+                    vb = valid[i + off]
                 else:
                     b = a
                     vb = False
-                expected = ref_valid[r, c] if delta else (va or vb)
-                certain = va == vb and va == expected
-                has_ref = delta and ref_valid[r, c]
-                prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[r, c] if has_ref else 0,
-                                           temporal)
-                tv = valid[r, c]
-                if certain:
-                    certain_flags[n_certain] = tv != expected
+                expected = ref_valid[i] if delta else (va or vb)
+                has_ref = delta and ref_valid[i]
+                prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[i] if has_ref else 0, temporal)
+                tv = valid[i]
+                if va == vb and va == expected:
+                    if tv != expected:
+                        exceptions[n_exceptions] = n_certain
+                        n_exceptions += 1
                     n_certain += 1
                 else:
                     uncertain_flags[n_uncertain] = tv != expected
                     n_uncertain += 1
                 if tv:
-                    contexts[n_res] = cls
-                    residuals[n_res] = image[r, c] - prediction
+                    token, k, bits = split_value(np.int64(filled[i]) - prediction)
+                    symbol = cls * MAX_TOKENS + token
+                    symbols[n_res] = symbol
+                    counts[np.uint64(symbol)] += 1
                     n_res += 1
-                    filled[r, c] = image[r, c]
+                    if k:
+                        raw[n_raw] = bits
+                        nbits[n_raw] = k
+                        n_raw += 1
                 else:
-                    filled[r, c] = prediction
-    return contexts[:n_res], residuals[:n_res], certain_flags[:n_certain], uncertain_flags[:n_uncertain]
+                    filled[i] = prediction
+    return n_res, n_raw, n_exceptions, n_uncertain
 
 
 @njit(cache=True)
-def group_by_context(contexts, values, n_contexts):
-    """``values`` regrouped context by context, walk order kept within each; and the
-    count of each context.  A counting sort: one pass to count, one to place."""
-    counts = np.zeros(n_contexts, np.int64)
-    for i in range(contexts.size):
-        counts[contexts[i]] += 1
-    start = np.zeros(n_contexts, np.int64)
-    for k in range(1, n_contexts):
-        start[k] = start[k - 1] + counts[k - 1]
-    out = np.empty(values.size, np.int64)
-    for i in range(contexts.size):
-        k = contexts[i]
-        out[start[k]] = values[i]
-        start[k] += 1
-    return out, counts
+def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncertain_flags, ref_index_grid,
+                ref_valid_grid, delta, residual_base, temporal_base, levels, unit, counts, freq, cum, symbol,
+                words, raw, filled_grid, valid_grid, z_grid):
+    """Fill ``z_grid`` (mm, NaN = invalid) from a residual section, decoding each
+    sample's token with the context the walk gives it; returns a status: 0 = every
+    value used exactly; 1 = a context has fewer values than the walk used; 2 = the mask flags ran out;
+    3 = values or mask flags left over; 4 = a sample indexes a level that does not
+    exist; 5 = the coded words ran out; 6 = the coded words are damaged (left over, or
+    a wrong final state); 7 = the raw bits ran out; 8 = raw bits left over.
 
-
-@njit(cache=True)
-def decode_walk(shape, first_value, first_valid, axes, halves, strides, residual, residual_start, residual_len,
-                certain_flags, certain_needed, uncertain_flags, ref_index, ref_valid, delta, residual_base,
-                temporal_base, levels, unit, filled_buffer, valid_buffer):
-    """(z in mm, NaN = invalid; status): status 0 = every value used exactly;
-    1 = a context ran out of values; 2 = the mask flags ran out; 3 = values left over;
-    4 = a sample indexes a level that does not exist.
-
-    ``certain_flags`` is padded past any count a grid this size can use; the last
-    exception in it is at ``certain_needed - 1``.  ``filled_buffer`` and
-    ``valid_buffer`` are work arrays of the grid's shape (their contents do not matter:
-    every sample is written before it is read)."""
+    ``exceptions`` are the ordinals among the certain samples of those whose
+    validity is not the expected one, increasing.  ``filled_grid`` and
+    ``valid_grid`` are work arrays of the grid's shape (every sample is written
+    before it is read)."""
     rows, cols = shape
-    filled, valid = filled_buffer, valid_buffer
-    filled[0, 0] = first_value
-    valid[0, 0] = first_valid
-    used = np.zeros(residual_len.size, np.int64)
-    n_certain = n_uncertain = 0
+    filled, valid, z = filled_grid.ravel(), valid_grid.ravel(), z_grid.ravel()
+    ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
+    slot_symbol, width = symbol.ravel(), freq.shape[1]
+    frequency, start = freq.ravel(), cum.ravel()
+    if first_valid and not 0 <= first_value < levels.size:
+        return 4
+    levels_mm = levels * unit
+    filled[0] = first_value
+    valid[0] = first_valid
+    z[0] = levels_mm[first_value] if first_valid else np.nan
+    used = np.zeros(counts.size, np.int64)
+    n_exceptions = n_certain = n_uncertain = 0
+    x, x_next, pos = start_states(words)
+    bit_pos = 0
+    acc = np.uint64(0)
+    acc_filled = 0
+    slot_mask = PROB_SCALE - 1
     for step in range(axes.size):
-        axis, half, stride = axes[step], halves[step], strides[step]
+        axis, half = axes[step], halves[step]
+        r0, dr, c0, dc, offset = _step_layout(axis, half, rows, cols)
         stride_class = 0 if half == 1 else (1 if half == 2 else 2)
-        if axis == 1:
-            r0, dr, c0, dc = 0, stride, half, stride
-        else:
-            r0, dr, c0, dc = half, stride, 0, half
         base = residual_base + SPATIAL * stride_class
         temporal = temporal_base + TEMPORAL * stride_class
+        off = np.uint64(offset)
         for r in range(r0, rows, dr):
+            row = np.uint64(r * cols)
+            limit = row + np.uint64(cols) if axis == 1 else np.uint64(rows * cols)
             for c in range(c0, cols, dc):
-                ar, ac, br, bc, has_b = _visit(axis, half, rows, cols, r, c)
-                a = filled[ar, ac]
-                va = valid[ar, ac]
-                if has_b:
-                    b = filled[br, bc]
-                    vb = valid[br, bc]
+                i = row + np.uint64(c)
+                a = np.int64(filled[i - off])
+                va = valid[i - off]
+                if i + off < limit:
+                    b = np.int64(filled[i + off])
+                    vb = valid[i + off]
                 else:
                     b = a
                     vb = False
-                expected = ref_valid[r, c] if delta else (va or vb)
-                certain = va == vb and va == expected
-                has_ref = delta and ref_valid[r, c]
-                prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[r, c] if has_ref else 0,
-                                           temporal)
-                if certain:
-                    if n_certain >= certain_flags.size:
-                        return filled[:0, :0].astype(np.float64), 2
-                    tv = expected != certain_flags[n_certain]
+                expected = ref_valid[i] if delta else (va or vb)
+                has_ref = delta and ref_valid[i]
+                prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[i] if has_ref else 0, temporal)
+                if va == vb and va == expected:
+                    surprise = n_exceptions < exceptions.size and exceptions[n_exceptions] == n_certain
+                    n_exceptions += surprise
                     n_certain += 1
                 else:
                     if n_uncertain >= uncertain_flags.size:
-                        return filled[:0, :0].astype(np.float64), 2
-                    tv = expected != uncertain_flags[n_uncertain]
+                        return 2
+                    surprise = uncertain_flags[n_uncertain] != 0
                     n_uncertain += 1
-                valid[r, c] = tv
-                if tv:
-                    if used[cls] >= residual_len[cls]:
-                        return filled[:0, :0].astype(np.float64), 1
-                    filled[r, c] = prediction + residual[residual_start[cls] + used[cls]]
-                    used[cls] += 1
-                else:
-                    filled[r, c] = prediction
-    z = np.full((rows, cols), np.nan)
-    if n_certain < certain_needed or n_uncertain != uncertain_flags.size:
-        return z, 3
-    for k in range(used.size):
-        if used[k] != residual_len[k]:
-            return z, 3
-    for r in range(rows):
-        for c in range(cols):
-            if valid[r, c]:
-                index = filled[r, c]
+                tv = expected != surprise
+                valid[i] = tv
+                if not tv:
+                    filled[i] = prediction
+                    z[i] = np.nan
+                    continue
+                used[cls] += 1                          # checked against counts at the end
+                slot = x & slot_mask
+                token = slot_symbol[np.uint64(cls * PROB_SCALE + slot)]
+                entry = np.uint64(cls * width + token)
+                x = frequency[entry] * (x >> PROB_BITS) + slot - start[entry]
+                if x < LOW:
+                    if pos >= words.size:
+                        return 5
+                    x = (x << 16) | np.int64(words[pos])
+                    pos += 1
+                x, x_next = x_next, x                   # the other state decodes the next token
+                bits = np.int64(0)
+                if token >= DIRECT_TOKENS:
+                    bits, bit_pos, acc, acc_filled, ok = read_bits(raw, bit_pos, acc, acc_filled, token - 12)
+                    if not ok:
+                        return 7
+                index = prediction + join_value(token, bits)
                 if index < 0 or index >= levels.size:
-                    return z, 4
-                z[r, c] = levels[index] * unit
-    return z, 0
+                    return 4
+                filled[i] = index
+                z[i] = levels_mm[np.uint64(index)]
+    if n_exceptions != exceptions.size or n_uncertain != uncertain_flags.size:
+        return 3
+    for k in range(used.size):
+        if used[k] > counts[k]:
+            return 1
+        if used[k] < counts[k]:
+            return 3
+    if pos != words.size or x != LOW or x_next != LOW:
+        return 6
+    if bit_pos != raw.size or acc != np.uint64(0):
+        return 8
+    return 0
+
+
+#: Values a depth camera's uint16 frames take: ``scan`` marks which of them occur.
+TABLE_SPAN = 65536
 
 
 @njit(cache=True)
-def scan(z):
-    """(valid mask, every valid value an integer below 2**44, min, max, count)."""
-    rows, cols = z.shape
-    valid = np.zeros((rows, cols), np.bool_)
-    integral = True
+def scan(z_grid, valid_grid, present, image_grid):
+    """Fill ``valid_grid`` (not NaN), mark in ``present`` (zeroed by the caller,
+    TABLE_SPAN long) every integer value in [0, TABLE_SPAN) and, while every value
+    so far is one, write it to ``image_grid`` (for :func:`assign_levels`, which then
+    need not read z again); return (every valid value an integer below 2**44, every
+    valid value marked in ``present``, min, max, count)."""
+    z, valid, image = z_grid.ravel(), valid_grid.ravel(), image_grid.ravel()
+    integral = in_table = True
     low, high = np.inf, -np.inf
     count = 0
-    for r in range(rows):
-        for c in range(cols):
-            v = z[r, c]
-            if v == v:
-                valid[r, c] = True
-                count += 1
-                if v < low:
-                    low = v
-                if v > high:
-                    high = v
-                if integral and (v != np.floor(v) or abs(v) >= 2.0 ** 44):
-                    integral = False
-    return valid, integral, low, high, count
+    for k in range(z.size):
+        i = np.uint64(k)
+        v = z[i]
+        valid[i] = v == v
+        if v == v:
+            count += 1
+            low = min(low, v)
+            high = max(high, v)
+            if in_table and 0 <= v < TABLE_SPAN and v == np.floor(v):
+                present[np.uint64(v)] = True
+                image[i] = np.int32(v)
+                continue
+            in_table = False
+            if integral and (v != np.floor(v) or abs(v) >= 2.0 ** 44):
+                integral = False
+    return integral, in_table, low, high, count
 
 
 @njit(cache=True)
@@ -254,12 +299,38 @@ def histogram_present(z, valid, low, span):
 
 
 @njit(cache=True)
-def assign_levels(z, valid, table, low):
-    """Index image: each valid integer sample's entry in ``table`` (value - low)."""
-    rows, cols = z.shape
-    image = np.zeros((rows, cols), np.int64)
-    for r in range(rows):
-        for c in range(cols):
-            if valid[r, c]:
-                image[r, c] = table[np.int64(z[r, c]) - low]
-    return image
+def assign_levels(z_grid, valid_grid, table, low, image_grid, in_table):
+    """Fill ``image_grid`` with each valid integer sample's entry in ``table`` (at
+    value - low), 0 elsewhere; with ``in_table``, ``image_grid`` already holds the
+    values (:func:`scan` wrote them) and z is not read."""
+    z, valid, image = z_grid.ravel(), valid_grid.ravel(), image_grid.ravel()
+    for k in range(image.size):
+        i = np.uint64(k)
+        if not valid[i]:
+            image[i] = 0
+        elif in_table:
+            image[i] = table[np.uint64(image[i] - low)]
+        else:
+            image[i] = table[np.uint64(np.int64(z[i]) - low)]
+
+
+@njit(cache=True)
+def cover_levels(values, max_error_units, relative_error, half, limit):
+    """Greedy levels over sorted distinct ``values`` (see ``compact._cover``); stops
+    after ``limit`` levels."""
+    levels = np.empty(min(values.size, limit), np.int64)
+    absolute = np.int64(np.floor(max_error_units - half))
+    n = start = 0
+    while start < values.size and n < limit:
+        low = values[start]
+        step = max(absolute, np.int64(np.floor(relative_error * (low - half) - half)))
+        level = low + step
+        top = level + absolute
+        if relative_error:
+            top = max(top, np.int64(np.floor((level - half * (1 + relative_error)) / (1 - relative_error) - 1e-9)))
+        levels[n] = level
+        n += 1
+        start += 1
+        while start < values.size and values[start] <= top:
+            start += 1
+    return levels[:n]

@@ -69,7 +69,7 @@ class CompactCodec:
     """The compact profile (:mod:`.compact`): error-bounded, or the paper's transform
     with entropy-coded coefficients when ``transform`` is given."""
 
-    codec_id = "surfpatch.compact.v1"
+    codec_id = "surfpatch.compact.v2"
 
     def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None, key_interval=1):
         from .compact import _check_bound

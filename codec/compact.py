@@ -2,7 +2,7 @@
 
 A compact record is two lines of text::
 
-    surfpatch-compact/1 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0 frame=key bytes=35311 crc32=6b1f09aa
+    surfpatch-compact/2 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0 frame=key bytes=35382 crc32=939c9678
     <payload: the binary payload in RFC 1924 base 85>
 
 The first line names the format and version and every codec setting; ``bytes`` is
@@ -28,9 +28,11 @@ temporal frame, ``frame=delta ref=<crc32 of the reference frame's payload>``.
    neighbours foretell (exceptions where they agree are sent as gaps, the rest bit
    by bit).  Residuals are coded in contexts of how much the two neighbours differ
    and of the stride, so a flat wall and a depth edge get different models.  Every
-   context depends only on the coarser lattice, so its values can be decoded before
-   the walk places them.
-3. *Entropy coding* of each context's values: :mod:`.entropy`.
+   context depends only on the coarser lattice, so the decoder knows each sample's
+   context when the walk reaches it and decodes its token there.
+3. *Entropy coding* (:mod:`.entropy`).  The payload is two sections: the *head*
+   (first sample and levels, mask exception gaps, the other mask flags), coded
+   stream by stream, then the residuals in walk order.
 
 Invalid samples stay invalid: the mask round-trips exactly.
 
@@ -55,7 +57,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .entropy import MAX_MAGNITUDE, armour, dearmour, pack_streams, unpack_streams
+from .entropy import (MAX_MAGNITUDE, MAX_TOKENS, armour, dearmour, encode_section, join_sections, pack_streams,
+                      read_section, split_sections, unpack_streams)
 from .errors import InputError, RecordError
 from .grid import Grid, fill_row_gaps, row_spans
 from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept
@@ -64,7 +67,10 @@ from .records import MAX_SAMPLES, TRANSFORMS, resolve_precision, row_coefficient
 __all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse_compact_header", "seal_record",
            "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS", "warm_up"]
 
-FORMAT = "surfpatch-compact/1"
+FORMAT = "surfpatch-compact/2"
+#: Earlier compact formats, and why this version does not read them.
+_RETIRED_FORMATS = {"surfpatch-compact/1": "the format of surfpatch 0.1 (residuals grouped by context, one rANS "
+                                           "state), which this version no longer reads"}
 MAX_LEVELS = 2 ** 24
 _FLOAT_UNIT_FRACTION = 8       # a non-integer grid is counted in units of max_error / 8
 
@@ -76,16 +82,17 @@ _ONE_SIDED = _SPREAD           # only one neighbour valid
 _NO_NEIGHBOUR = _SPREAD + 1
 _SPATIAL = _SPREAD + 2         # residual contexts per stride class
 _TEMPORAL = 11                 # temporal classes by bit length of |reference - spatial|
+# The head section's streams.
 _CTX_LEVELS = 0               # first sample and levels
 _CTX_SURPRISES = 1            # gaps between mask exceptions where both neighbours agreed
 _CTX_UNCERTAIN = 2            # the same exception flags, bit by bit, where they did not
+_HEAD_CONTEXTS = 3
 
 
 def _layout(delta):
-    """(first residual context, first temporal context, number of contexts)."""
-    residual = _CTX_UNCERTAIN + 1
-    temporal = residual + _SPATIAL * _STRIDES
-    return residual, temporal, temporal + (_TEMPORAL * _STRIDES if delta else 0)
+    """(first spatial, first temporal context, number of contexts) of the residual section."""
+    temporal = _SPATIAL * _STRIDES
+    return 0, temporal, temporal + (_TEMPORAL * _STRIDES if delta else 0)
 
 
 # --------------------------------------------------------------------------- header
@@ -136,6 +143,9 @@ def _positive(value, name, source):
 def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     """The :class:`CompactHeader` of a compact record's first line."""
     words = line.split(" ")
+    if words and words[0] in _RETIRED_FORMATS:
+        raise RecordError(f"{words[0]} is {_RETIRED_FORMATS[words[0]]}: re-encode the frame with this version",
+                          1, source)
     if not words or words[0] != FORMAT:
         found = words[0][:40] if words and words[0] else "nothing"
         raise RecordError(f"not a compact record: expected {FORMAT!r} first, found {found!r}", 1, source)
@@ -236,6 +246,21 @@ def _split(text, source, max_samples):
     return header, payload
 
 
+_WORK = threading.local()
+
+
+def _work(name, shape, dtype):
+    """A work array kept for the next frame of the same shape (per thread): fresh
+    memory is slow to touch the first time, and a stream's frames share a shape."""
+    pool = _WORK.__dict__.setdefault("pool", {})
+    key = (name, shape, np.dtype(dtype).str)
+    if key not in pool:
+        if len(pool) > 64:
+            pool.clear()
+        pool[key] = np.empty(shape, dtype)
+    return pool[key]
+
+
 # --------------------------------------------------------------------------- levels
 
 def _cover(values, max_error_units, relative_error, half):
@@ -243,31 +268,19 @@ def _cover(values, max_error_units, relative_error, half):
 
     ``values`` are sorted distinct integers.  The bound b(u) never grows faster than u,
     so the values a level L covers above it end where u - L > b(u), at
-    max(L + b_min, (L - half (1 + R)) / (1 - R)); the loop runs once per level.
+    max(L + b_min, (L - half (1 + R)) / (1 - R)) (:func:`._walk.cover_levels`).
     """
-    import bisect
-
+    from . import _walk
     if max_error_units - half < 1 and relative_error * (float(values[-1]) - half) - half < 1:
         if values.size > MAX_LEVELS:
             raise InputError(f"the grid has {values.size} distinct values; a record holds at most {MAX_LEVELS} "
                              "levels: give a larger max error")
         return values.copy()
-    ordered = values.tolist()
-    absolute = int(np.floor(max_error_units - half))
-    levels = []
-    start = 0
-    while start < len(ordered):
-        low = ordered[start]
-        step = max(absolute, int(np.floor(relative_error * (low - half) - half)))
-        level = low + step
-        top = level + absolute
-        if relative_error:
-            top = max(top, int(np.floor((level - half * (1 + relative_error)) / (1 - relative_error) - 1e-9)))
-        levels.append(level)
-        if len(levels) > MAX_LEVELS:
-            raise InputError(f"the bound needs more than {MAX_LEVELS} levels over this grid's range")
-        start = bisect.bisect_right(ordered, top, start + 1)
-    return np.array(levels, np.int64)
+    levels = _walk.cover_levels(np.ascontiguousarray(values, np.int64), float(max_error_units),
+                                float(relative_error), float(half), MAX_LEVELS + 1)
+    if len(levels) > MAX_LEVELS:
+        raise InputError(f"the bound needs more than {MAX_LEVELS} levels over this grid's range")
+    return levels
 
 
 def _nearest(levels, units):
@@ -284,23 +297,35 @@ def _within_bound(decoded, values, max_error_mm, relative_error):
 
 
 def _quantise(z, max_error_mm, relative_error):
-    """(unit_mm, levels, index image, valid) for a grid, with the bound checked."""
+    """(unit_mm, levels, index image, valid) for a grid, with the bound checked.
+
+    The index image (int32) and mask are this thread's work arrays: they hold until
+    its next frame of the same shape."""
     from . import _walk
-    valid, integral, low, high, count = _walk.scan(np.ascontiguousarray(z, np.float64))
+    z = np.ascontiguousarray(z, np.float64)
+    valid, image = _work("valid", z.shape, bool), _work("image", z.shape, np.int32)
+    present = _work("present", _walk.TABLE_SPAN, bool)
+    present[:] = False
+    integral, in_table, low, high, count = _walk.scan(z, valid, present, image)
     if count == 0:
-        return 1.0, np.zeros(1, np.int64), np.zeros(z.shape, np.int64), valid
+        image[:] = 0
+        return 1.0, np.zeros(1, np.int64), image, valid
     if integral and high - low < 4 * count + 65536:
         # Integer-mm frames: a table over the value range instead of sorting.  A
         # sample's error is its value's, so the bound is checked once per value.
         low, span = int(low), int(high - low) + 1
-        distinct = np.flatnonzero(_walk.histogram_present(z, valid, low, span)) + low
+        if in_table:
+            distinct = np.flatnonzero(present[low:low + span]) + low
+        else:
+            distinct = np.flatnonzero(_walk.histogram_present(z, valid, low, span)) + low
         levels = _cover(distinct, max_error_mm, relative_error, 0.0)
-        table = _nearest(levels, np.arange(low, low + span))
+        table = _nearest(levels, np.arange(low, low + span)).astype(np.int32)
         if not _within_bound(levels[table[distinct - low]], distinct, max_error_mm, relative_error):
             raise AssertionError("error bound could not be met; this is a bug")
-        return 1.0, levels, _walk.assign_levels(z, valid, table, low), valid
+        _walk.assign_levels(z, valid, table, low, image, in_table)
+        return 1.0, levels, image, valid
     values = z[valid]
-    image = np.zeros(z.shape, np.int64)
+    image[:] = 0
     if integral:
         unit, half = 1.0, 0.0
     elif max_error_mm > 0:
@@ -327,8 +352,8 @@ def _quantise(z, max_error_mm, relative_error):
 
 @functools.lru_cache(maxsize=32)
 def _step_arrays(rows, cols):
-    """(axis, half stride, stride) of each step of the walk, coarse to fine: each step
-    halves the stride along columns (axis 1), then along rows (axis 0)."""
+    """(axis, half stride) of each step of the walk, coarse to fine: each step halves
+    the stride along columns (axis 1), then along rows (axis 0)."""
     axes, halves = [], []
     stride = 1
     while stride < max(rows, cols):
@@ -342,8 +367,7 @@ def _step_arrays(rows, cols):
             axes.append(0)
             halves.append(half)
         stride = half
-    halves = np.array(halves, np.int64)
-    return np.array(axes, np.int64), halves, 2 * halves
+    return np.array(axes, np.int64), np.array(halves, np.int64)
 
 
 def _rank_in_context(context, n_contexts):
@@ -355,78 +379,63 @@ def _rank_in_context(context, n_contexts):
     return rank, counts
 
 
-_WORK = threading.local()
-
-
-def _work(name, shape, dtype):
-    """A work array kept for the next frame of the same shape (per thread): fresh
-    memory is slow to touch the first time, and a stream's frames share a shape."""
-    pool = _WORK.__dict__.setdefault("pool", {})
-    key = (name, shape, np.dtype(dtype).str)
-    if key not in pool:
-        if len(pool) > 64:
-            pool.clear()
-        pool[key] = np.empty(shape, dtype)
-    return pool[key]
-
-
 def _reference_arrays(reference, shape):
     if reference is None:
-        return np.zeros((1, 1), np.int64), np.zeros((1, 1), bool), False
+        return np.zeros((1, 1), np.int32), np.zeros((1, 1), bool), False
     ref_index, ref_valid = reference
-    return np.ascontiguousarray(ref_index, np.int64), np.ascontiguousarray(ref_valid), True
+    return np.ascontiguousarray(ref_index, np.int32), np.ascontiguousarray(ref_valid), True
 
 
 def _walk_encode(image, valid, reference=None):
-    """Context streams of an index image (and its reference index image, if delta)."""
+    """(residual section bytes, mask exception gaps, uncertain mask flags) of an index
+    image (int32, C order; and its reference index image and mask, if delta).
+
+    The walk writes each invalid sample's prediction into ``image`` (a copy would
+    cost a pass over the frame): only the valid samples mean anything afterwards."""
     from . import _walk
     residual_base, temporal_base, n_contexts = _layout(reference is not None)
     ref_index, ref_valid, delta = _reference_arrays(reference, image.shape)
     n = image.size
-    contexts, residuals, certain, uncertain = _walk.encode_walk(
-        np.ascontiguousarray(image, np.int64), np.ascontiguousarray(valid), *_step_arrays(*image.shape),
-        ref_index, ref_valid, delta, residual_base, temporal_base, _work("filled", image.shape, np.int64),
-        _work("contexts", n, np.int64), _work("residuals", n, np.int64), _work("certain", n, bool),
-        _work("uncertain", n, bool))
-    grouped, counts = _walk.group_by_context(contexts, residuals, n_contexts)
-    streams = np.split(grouped, np.cumsum(counts)[:-1])
-    ordinals = np.flatnonzero(certain)
-    streams[_CTX_SURPRISES] = np.diff(ordinals, prepend=-1) - 1       # gaps between exceptions
-    streams[_CTX_UNCERTAIN] = uncertain.astype(np.int64)
-    return streams
+    symbols = _work("symbols", n, np.uint16)
+    raw, nbits = _work("raw", n, np.int64), _work("nbits", n, np.uint8)
+    exceptions, uncertain = _work("exceptions", n, np.int64), _work("uncertain", n, np.int64)
+    histogram = np.zeros((n_contexts, MAX_TOKENS), np.int64)
+    n_res, n_raw, n_exceptions, n_uncertain = _walk.encode_walk(
+        image, valid, *_step_arrays(*image.shape), ref_index, ref_valid, delta,
+        residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain)
+    section = encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16))
+    gaps = np.diff(exceptions[:n_exceptions], prepend=-1) - 1
+    return section, gaps, uncertain[:n_uncertain]
 
 
-def _walk_decode(streams, shape, first_value, first_valid, reference, levels, unit, source):
-    """z in mm (NaN = invalid) of a payload's context streams."""
+def _walk_decode(section, gaps, bits, shape, first_value, first_valid, reference, levels, unit, source):
+    """z in mm (NaN = invalid) of a residual section and the head's mask streams."""
     from . import _walk
     residual_base, temporal_base, n_contexts = _layout(reference is not None)
     rows, cols = shape
-    gaps, bits = streams[_CTX_SURPRISES], streams[_CTX_UNCERTAIN]
     if gaps.size > rows * cols or bits.size > rows * cols or np.any(gaps < 0) or np.any((bits != 0) & (bits != 1)):
         raise RecordError("the payload's mask is malformed", None, source)
-    ordinals = np.cumsum(gaps + 1) - 1
-    if ordinals.size and ordinals[-1] >= rows * cols:
-        raise RecordError("the payload's mask runs past the grid", None, source)
-    certain = np.zeros(rows * cols + 1, bool)
-    certain[ordinals] = True
-    sizes = np.array([0] * residual_base + [s.size for s in streams[residual_base:]], np.int64)
-    residual = np.concatenate([np.zeros(0, np.int64)] + list(streams[residual_base:]))
+    exceptions = np.cumsum(gaps + 1) - 1
     ref_index, ref_valid, delta = _reference_arrays(reference, shape)
-    z, status = _walk.decode_walk(
-        (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), residual,
-        np.cumsum(sizes) - sizes - sizes[:residual_base].sum(), sizes, certain,
-        int(ordinals[-1]) + 1 if ordinals.size else 0, bits != 0, ref_index, ref_valid, delta,
-        residual_base, temporal_base, levels, float(unit), _work("filled", shape, np.int64),
-        _work("valid", shape, bool))
-    if status == 1:
-        raise RecordError("the payload has fewer residuals than its mask needs", None, source)
-    if status == 2:
-        raise RecordError("the payload's mask ends before the grid does", None, source)
-    if status == 3:
-        raise RecordError("the payload has values left over after the last sample", None, source)
-    if status == 4:
-        raise RecordError("the payload indexes a level it does not have", None, source)
+    z = np.empty(shape)
+    status = _walk.decode_walk(
+        (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), exceptions, bits,
+        ref_index, ref_valid, delta, residual_base, temporal_base, levels, float(unit), section.counts,
+        section.freq, section.cum, section.symbol, section.words, section.raw,
+        _work("filled", shape, np.int32), _work("decoded valid", shape, bool), z)
+    if status:
+        raise RecordError(_DECODE_FAULTS[status], None, source)
     return z
+
+
+_DECODE_FAULTS = {1: "the payload has fewer residuals than its mask needs",
+                  2: "the payload's mask ends before the grid does",
+                  3: "the payload has values left over after the last sample",
+                  4: "the payload indexes a level it does not have",
+                  5: "the payload's coded part is cut short",
+                  6: "the payload's coded part is damaged",
+                  7: "the payload's raw bits are cut short",
+                  8: "the payload's raw bits are too long"}
 
 
 # --------------------------------------------------------------------------- bound mode
@@ -448,24 +457,28 @@ def _levels_from_stream(stream, source):
 
 
 def _bound_payload(image, valid, levels, reference=None):
-    streams = _walk_encode(image, valid, reference)
-    streams[_CTX_LEVELS] = np.concatenate([[int(valid[0, 0]), image[0, 0]], _level_stream(levels)])
-    return pack_streams(streams)
+    """Payload: the head section (first sample, levels, mask streams), then the
+    residual section in walk order."""
+    first = [int(valid[0, 0]), int(image[0, 0])]
+    section, gaps, uncertain = _walk_encode(image, valid, reference)
+    head = [np.concatenate([first, _level_stream(levels)]), gaps, uncertain]
+    return join_sections([pack_streams(head), section])
 
 
 def _bound_decode(header, payload, reference, source):
     delta = reference is not None
-    n_contexts = _layout(delta)[2]
     rows, cols = header.rows, header.cols
-    streams = unpack_streams(payload, n_contexts, 2 * rows * cols + MAX_LEVELS, source)
-    head = streams[_CTX_LEVELS]
+    head_bytes, section_bytes = split_sections(payload, 2, source)
+    head, gaps, bits = unpack_streams(head_bytes, _HEAD_CONTEXTS, 2 * rows * cols + MAX_LEVELS + 2, source)
     if head.size < 3 or head[0] not in (0, 1):
         raise RecordError("the payload's first sample is malformed", None, source)
     levels = _levels_from_stream(head[2:], source)
+    section = read_section(section_bytes, _layout(delta)[2], rows * cols, source)
     ref = None
     if delta:
         ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source)
-    return _walk_decode(streams, (rows, cols), int(head[1]), bool(head[0]), ref, levels, header.unit_mm, source)
+    return _walk_decode(section, gaps, bits, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
+                        header.unit_mm, source)
 
 
 def _reference_index(reference_z, levels, unit, shape, source):
@@ -474,7 +487,7 @@ def _reference_index(reference_z, levels, unit, shape, source):
         raise RecordError(f"the reference frame is {reference_z.shape[0]}x{reference_z.shape[1]}, "
                           f"this frame {shape[0]}x{shape[1]}", 1, source)
     ref_valid = ~np.isnan(reference_z)
-    return _nearest(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int64), ref_valid
+    return _nearest(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int32), ref_valid
 
 
 def _check_bound(max_error_mm, relative_error):
@@ -643,7 +656,7 @@ def _decode(header, payload, reference, source):
         z = _bound_decode(header, payload, reference if header.frame == "delta" else None, source)
     else:
         z = _decode_transform(header, payload, source)
-    return Grid(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose)
+    return Grid.decoded(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose)
 
 
 def warm_up():

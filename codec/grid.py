@@ -51,6 +51,16 @@ class Grid:
             raise InputError("pose must be a finite 4 x 4 matrix")
         self.pose = pose
 
+    @classmethod
+    def decoded(cls, z_mm, k1_mm, k2_mm, origin_mm, pose):
+        """A grid of a decoder's fresh float64 array (NaN = invalid, no infinities)
+        and a placement its record's parser has checked: no copy, no second pass
+        over the samples (which cost a decoder a tenth of its time)."""
+        grid = cls.__new__(cls)
+        grid.z_mm, grid.k1_mm, grid.k2_mm = z_mm, float(k1_mm), float(k2_mm)
+        grid.origin_mm, grid.pose = tuple(float(v) for v in origin_mm), np.asarray(pose, dtype=np.float64)
+        return grid
+
     @property
     def shape(self):
         return self.z_mm.shape

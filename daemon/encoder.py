@@ -47,7 +47,7 @@ _ID = struct.Struct("<Q")
 def codec_config(settings):
     """The codec config the settings describe (what travels in every record header)."""
     if settings["profile"] == "compact":
-        config = {"id": "surfpatch.compact.v1", "max_error_mm": settings["max-error"],
+        config = {"id": "surfpatch.compact.v2", "max_error_mm": settings["max-error"],
                   "relative_error": settings["relative-error"], "key_interval": settings["key-interval"]}
     else:
         config = {"id": "surfpatch.paper.v1", "transform": settings["transform"], "q": settings["q"],

@@ -121,7 +121,7 @@ def test_every_truncation_and_flipped_character_is_rejected():
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda h: h.replace("surfpatch-compact/1", "surfpatch-compact/2"), "not a compact record"),
+    (lambda h: h.replace("surfpatch-compact/2", "surfpatch-compact/3"), "not a compact record"),
     (lambda h: h.replace("shape=6x13", "shape=13x6"), "CRC"),
     (lambda h: h.replace("max_error=0.05", "max_error=0.5"), "CRC"),
     (lambda h: h.replace("shape=6x13", "shape=99999x99999"), "limit"),
@@ -134,6 +134,18 @@ def test_a_tampered_header_is_rejected_by_name(change, message):
     header, payload = encode_compact(Grid(golden_grid()), 0.05).rstrip("\n").split("\n")
     with pytest.raises(RecordError, match=message):
         decode_compact(change(header) + "\n" + payload + "\n")
+
+
+def test_a_version_1_record_is_refused_with_the_reason():
+    header, payload = encode_compact(Grid(golden_grid()), 0.05).rstrip("\n").split("\n")
+    with pytest.raises(RecordError, match="surfpatch-compact/1 is the format of surfpatch 0.1.*re-encode"):
+        decode_compact(header.replace("surfpatch-compact/2", "surfpatch-compact/1") + "\n" + payload + "\n")
+
+
+@pytest.mark.parametrize("payload, message", [("00,00", "not base-85"), ("~~~~~", "above 2"), ("000000", "length")])
+def test_bad_armour_is_named(payload, message):
+    with pytest.raises(RecordError, match=message):
+        dearmour(payload)
 
 
 @settings(max_examples=200, deadline=None)
@@ -150,6 +162,37 @@ def test_mutated_payloads_raise_only_record_errors(data):
     except RecordError:
         return
     assert grid.shape == (6, 13)      # decoding garbage that happens to parse still gives the header's grid
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_mutated_delta_frames_raise_only_record_errors(data):
+    """The same for a delta frame of a real crop: the walk-order residual section, its
+    two rANS states and the reference's contexts all meet damage."""
+    z = golden_frame().z_mm
+    encoder = TemporalEncoder(1.0, key_interval=4)
+    key = encoder.encode(Grid(z))
+    moved = z.copy()
+    moved[10:20, 10:30] += 3.0
+    delta = encoder.encode(Grid(moved))
+    header, payload = delta.rstrip("\n").split("\n")
+    assert "frame=delta" in header
+    raw = bytearray(dearmour(payload))
+    for _ in range(data.draw(st.integers(1, 3))):
+        raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    raw = bytes(raw[:data.draw(st.integers(1, len(raw)))])
+    decoder = TemporalDecoder()
+    decoder.decode(key)
+    try:
+        grid = decoder.decode(seal_record(parse_compact_header(header), raw))
+    except RecordError:
+        return
+    assert grid.shape == z.shape
+
+
+def test_the_entropy_layer_and_its_kernels_agree_on_the_alphabet():
+    from surfpatch.codec import _rans, entropy
+    assert entropy.MAX_TOKENS == _rans.MAX_TOKENS
 
 
 def test_entropy_streams_and_armour_round_trip():
@@ -234,7 +277,7 @@ def test_transform_mode_is_a_fraction_of_the_paper_record():
 
 def test_the_codec_object_travels_as_config():
     codec = CompactCodec(1.0, 0.0025)
-    assert codec.get_config() == {"id": "surfpatch.compact.v1", "max_error_mm": 1.0, "relative_error": 0.0025}
+    assert codec.get_config() == {"id": "surfpatch.compact.v2", "max_error_mm": 1.0, "relative_error": 0.0025}
     again = get_codec(codec.get_config())
     grid = Grid(golden_grid())
     assert again.encode(grid) == codec.encode(grid)

@@ -423,15 +423,15 @@ def test_network_sockets_have_heartbeats_and_bounded_linger():
 
 # ------------------------------------------------------------------ compact profile
 
-COMPACT = {"id": "surfpatch.compact.v1", "max_error_mm": 1.0, "relative_error": 0.0}
+COMPACT = {"id": "surfpatch.compact.v2", "max_error_mm": 1.0, "relative_error": 0.0}
 
 
 def test_compact_settings_make_the_compact_codec():
     default = cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={})
-    assert codec_config(default) == {"id": "surfpatch.compact.v1", "max_error_mm": 1.0, "relative_error": 0.0}
+    assert codec_config(default) == {"id": "surfpatch.compact.v2", "max_error_mm": 1.0, "relative_error": 0.0}
     settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "compact", "max-error": "2", "key-interval": "5"},
                            environ={})
-    assert codec_config(settings) == {"id": "surfpatch.compact.v1", "max_error_mm": 2.0, "relative_error": 0.0,
+    assert codec_config(settings) == {"id": "surfpatch.compact.v2", "max_error_mm": 2.0, "relative_error": 0.0,
                                       "key_interval": 5}
     with pytest.raises(cfg.ConfigError, match="relative-error"):
         cfg.resolve(cfg.ENCODER_SETTINGS, {"relative-error": "1.5"}, environ={})

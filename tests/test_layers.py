@@ -10,7 +10,7 @@ from pathlib import Path
 from support import REPO
 
 NUMERIC_ONLY = {"zmq", "msgpack", "open3d", "numba"}
-ALLOWED = {"mesh.py": {"open3d"}, "_walk.py": {"numba"}, "_rans.py": {"numba"}}
+ALLOWED = {"mesh.py": {"open3d"}, "_walk.py": {"numba"}, "_rans.py": {"numba"}, "_armour.py": {"numba"}}
 
 
 def _imports(path):
