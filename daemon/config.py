@@ -107,7 +107,16 @@ ENCODER_SETTINGS = [
             metavar="ENDPOINT"),
     Setting("ingest-mode", str, "sub", "sub: subscribe to a publishing scanner (drops are counted); "
             "pull: lossless back-pressure from a pushing scanner", _choice("sub", "pull")),
-    Setting("publish", str, None, "endpoint to bind for records (PUB)", _endpoint, metavar="ENDPOINT"),
+    Setting("publish", str, None, "endpoint to bind for records (PUB; ROUTER with --delivery reliable)", _endpoint,
+            metavar="ENDPOINT"),
+    Setting("delivery", str, "live", "live: PUB/SUB, a slow or absent receiver loses records (counted as its "
+            "sequence gaps); reliable: spooled to --spool, acknowledged, resent, every record delivered once",
+            _choice("live", "reliable")),
+    Setting("spool", str, None, "reliable: the spool folder (the unit's StateDirectory)", metavar="DIR"),
+    Setting("spool-max-mb", int, 1024, "reliable: spool size bound; when full, PULL ingest pushes back and SUB "
+            "ingest drops frames (counted as spool_full)", _between(1, 10 ** 7), metavar="MIB"),
+    Setting("spool-max-age-s", float, 86400.0, "reliable: records older than this are evicted even if not "
+            "acknowledged (counted; receivers get a gap)", _between(1, 10 ** 9), metavar="S"),
     # Default compact at 1 mm: on the demo's frames its records are 11x smaller than the
     # paper profile's at Q = 20, every sample within 1 mm (the paper profile's RMSE is
     # 14 mm) with the mask exact, at the same sustained rate (results/compact_bench.md,
@@ -143,6 +152,12 @@ ENCODER_SETTINGS = [
 
 RECEIVER_SETTINGS = [
     Setting("connect", list, [], "encoder endpoint(s) to subscribe to", _endpoints, metavar="ENDPOINT"),
+    Setting("delivery", str, "live", "live: SUB; reliable: DEALER to the encoder's ROUTER, acknowledged, "
+            "deduplicated (position kept in --out/frames.jsonl)", _choice("live", "reliable")),
+    Setting("name", str, None, "reliable: this receiver's id at the encoder (default: the host name); a "
+            "restarted receiver with the same name resumes where it was", metavar="ID"),
+    Setting("credit", int, 64, "reliable: records in flight beyond the last acknowledgement", _between(1, 1024),
+            metavar="N"),
     Setting("out", str, None, "folder for frames.jsonl and per-frame files", metavar="DIR"),
     Setting("save", list, [], "per-frame files to write into --out: any of npy, png, ply, obj", None,
             metavar="EXT"),

@@ -36,8 +36,10 @@ import numpy as np
 from surfpatch.codec import Grid, SurfpatchError, get_codec
 from surfpatch.codec.compact import TemporalEncoder, warm_up
 
+from .delivery import ReliableSender
 from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
-from .wire import WireError, frame_array, pack_record, unpack
+from .spool import Spool, SpoolError
+from .wire import WireError, frame_array, pack_parts, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
 
@@ -193,8 +195,21 @@ class Encoder:
         if not s["publish"]:
             raise SurfpatchError("encoder: no --publish endpoint")
         linger = s["linger-ms"]
-        self.publisher = network_socket(self.context, zmq.XPUB, linger)
-        self.publisher.setsockopt(zmq.SNDHWM, 1000)
+        self.spool = self.sender = None
+        if s["delivery"] == "reliable":
+            if not s["spool"]:
+                raise SurfpatchError("encoder: --delivery reliable needs --spool DIR")
+            try:
+                self.spool = Spool.open(s["spool"], s["spool-max-mb"] * 2 ** 20, s["spool-max-age-s"])
+            except SpoolError as exc:
+                raise SurfpatchError(f"encoder: {exc}") from None
+            self.publisher = network_socket(self.context, zmq.ROUTER, linger)
+            self.publisher.setsockopt(zmq.ROUTER_HANDOVER, 1)     # a restarted receiver takes its id back
+            self.publisher.setsockopt(zmq.SNDHWM, 100000)        # credit bounds what is in flight
+            self.sender = ReliableSender(self.publisher, self.spool, self._count)
+        else:
+            self.publisher = network_socket(self.context, zmq.XPUB, linger)
+            self.publisher.setsockopt(zmq.SNDHWM, 1000)
         self.publisher.bind(s["publish"])
         self.ingest = []
         for endpoint in s["ingest"]:
@@ -279,6 +294,10 @@ class Encoder:
         if len(self.pending) >= self.settings["max-inflight"]:
             self._count("drop", "behind", "encoder behind: frame dropped", sensor=message.sensor, seq=message.seq)
             return
+        if self.spool is not None and self.spool.full():
+            self._count("drop", "spool_full", "spool full (receivers behind): frame dropped", sensor=message.sensor,
+                        seq=message.seq)
+            return
         task_id = self.next_task
         self.next_task += 1
         self.pending[task_id] = None
@@ -325,7 +344,10 @@ class Encoder:
         if reply[1] == b"ok":
             figures = msgpack.unpackb(reply[2])
             record = reply[3:]
-            self.publisher.send_multipart(record, copy=False)
+            if self.spool is not None:
+                self.spool.append(pack_parts(record))    # sent once committed (run: every turn)
+            else:
+                self.publisher.send_multipart(record, copy=False)
             self.counts["records_out"] += 1
             self.metrics.records_out.inc()
             self.metrics.bytes_out.inc(len(record[3]))
@@ -337,6 +359,15 @@ class Encoder:
             self._count("error", reply[2].decode(), f"frame not encoded: {reply[3].decode(errors='replace')}")
 
     def _drain_subscriptions(self):
+        """Subscription events (live) or receivers' hello/ack messages (reliable)."""
+        if self.sender is not None:
+            for _ in range(1000):
+                try:
+                    self.sender.handle(self.publisher.recv_multipart(self.zmq.NOBLOCK))
+                except self.zmq.Again:
+                    break
+            self.subscribers = len(self.sender.peers)
+            return
         while self.publisher.poll(0):
             event = self.publisher.recv()
             if event[:1] == b"\x01":
@@ -370,7 +401,9 @@ class Encoder:
                 "drops": {k[5:]: v for k, v in c.items() if k.startswith("drop:")},
                 "sequence_gaps": c["sequence_gaps"],
                 "record_bytes_mean": c["record_bytes"] / c["records_out"] if c["records_out"] else None,
-                "encode_ms_mean": c["encode_ms"] / c["records_out"] if c["records_out"] else None}
+                "encode_ms_mean": c["encode_ms"] / c["records_out"] if c["records_out"] else None,
+                **({"spool": {**self.spool.counts, "next_seq": self.spool.next_seq, "bytes": self.spool.stored_bytes,
+                              "acks": dict(self.spool.acks)}} if self.spool is not None else {})}
 
     def run(self, signals=None):
         """Serve until SIGTERM/SIGINT; return the exit status."""
@@ -386,7 +419,7 @@ class Encoder:
         self.log.info("ready", extra={"fields": {"publish": endpoint, "workers": len(self.workers)}})
         waiting = self.settings["wait-subscribers"] > 0
         stopping_at = None
-        last_status = 0.0
+        last_status = last_trim = 0.0
         poller = zmq.Poller()
         poller.register(self.results, zmq.POLLIN)
         poller.register(self.publisher, zmq.POLLIN)
@@ -406,13 +439,15 @@ class Encoder:
                                                 or time.monotonic() - stopping_at > self.settings["drain-s"]):
                     break
                 # Ingest only when running, subscribed to, and (PULL) not over the in-flight bound.
-                want_ingest = (stopping_at is None and not waiting and not (
-                    self.settings["ingest-mode"] == "pull" and len(self.pending) >= self.settings["max-inflight"]))
+                pull = self.settings["ingest-mode"] == "pull"
+                want_ingest = (stopping_at is None and not waiting and not (pull and (
+                    len(self.pending) >= self.settings["max-inflight"]
+                    or (self.spool is not None and self.spool.full()))))
                 if want_ingest != ingest_registered:
                     for sock in self.ingest:
                         poller.register(sock, zmq.POLLIN) if want_ingest else poller.unregister(sock)
                     ingest_registered = want_ingest
-                events = dict(poller.poll(100))
+                events = dict(poller.poll(20 if self.spool is not None else 100))
                 if self.publisher in events:
                     self._drain_subscriptions()
                     if waiting and self.subscribers >= self.settings["wait-subscribers"]:
@@ -421,6 +456,12 @@ class Encoder:
                 while self.results.poll(0):
                     self._collect(self.results.recv_multipart())
                 self._release_ready()
+                if self.spool is not None:
+                    self.spool.commit()                  # group commit: this turn's records are now stored
+                    self.sender.pump()
+                    if time.monotonic() - last_trim > 1.0:
+                        self.spool.trim()
+                        last_trim = time.monotonic()
                 if stopping_at is None:
                     self._check_workers()
                 for sock in self.ingest:
@@ -465,6 +506,8 @@ class Encoder:
         for sock in self.ingest + self.task_sockets + [self.tasks, self.results]:
             sock.close(linger=0)
         self.publisher.close()                  # LINGER bounds this
+        if self.spool is not None:
+            self.spool.close()                  # commits, and keeps the receivers' acks
         if getattr(self, "metrics_server", None):
             self.metrics_server.shutdown()
         self.context.term()

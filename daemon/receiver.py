@@ -14,6 +14,8 @@ and counted; a malformed record is logged and counted, and the receiver goes on.
 """
 
 import json
+import os
+import socket
 import time
 from collections import Counter, deque
 from pathlib import Path
@@ -23,6 +25,7 @@ import numpy as np
 from surfpatch.codec import CompactCodec, SurfpatchError, densify, get_codec, save_grid
 from surfpatch.codec.compact import TemporalDecoder, warm_up
 
+from .delivery import ReliableReceiver
 from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
 from .wire import WireError, pack_frame, unpack
 
@@ -98,24 +101,63 @@ class Receiver:
         s = self.settings
         if not s["connect"]:
             raise SurfpatchError("receiver: no --connect endpoint")
-        self.sub = network_socket(self.context, zmq.SUB)
-        self.sub.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
-        self.sub.setsockopt(zmq.RCVHWM, s["queue"])
-        self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
-        for endpoint in s["connect"]:
-            self.sub.connect(endpoint)
+        self.sub, self.links = None, {}
+        if s["delivery"] == "reliable":
+            # One DEALER per encoder, each with its own position in that encoder's spool.
+            name = (s["name"] or socket.gethostname()).encode()
+            positions = self._delivery_positions()
+            for endpoint in s["connect"]:
+                dealer = network_socket(self.context, zmq.DEALER)
+                dealer.setsockopt(zmq.ROUTING_ID, name)
+                dealer.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
+                dealer.setsockopt(zmq.RCVHWM, s["credit"] + 16)   # credit bounds what can arrive
+                dealer.connect(endpoint)
+                epoch, seq = positions.get(endpoint, (None, None))
+                self.links[dealer] = (endpoint, ReliableReceiver(dealer, epoch, seq, s["credit"]))
+        else:
+            self.sub = network_socket(self.context, zmq.SUB)
+            self.sub.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
+            self.sub.setsockopt(zmq.RCVHWM, s["queue"])
+            self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
+            for endpoint in s["connect"]:
+                self.sub.connect(endpoint)
         self.pub = None
         if s["publish"]:
             self.pub = network_socket(self.context, zmq.XPUB, s["linger-ms"])
             self.pub.bind(s["publish"])
         self.jsonl = None
         if s["out"]:
-            out = Path(s["out"])
-            out.mkdir(parents=True, exist_ok=True)
-            self.jsonl = open(out / "frames.jsonl", "a", buffering=1)
+            Path(s["out"]).mkdir(parents=True, exist_ok=True)
+            self.jsonl = open(Path(s["out"]) / "frames.jsonl", "a", buffering=1)
         if s["metrics-port"]:
             from prometheus_client import start_http_server
             self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"], registry=self.registry)
+
+    def _delivery_positions(self):
+        """endpoint -> (epoch, last seq delivered), from the delivery log (frames.jsonl):
+        the lines written before a crash are what was delivered.  A torn last line
+        (a crash mid-write) is cut off first."""
+        if not self.settings["out"]:
+            return {}
+        out = Path(self.settings["out"])
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / "frames.jsonl"
+        if not path.exists():
+            return {}
+        data = path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            with open(path, "r+b") as f:
+                f.truncate(data.rfind(b"\n") + 1)
+            data = data[:data.rfind(b"\n") + 1]
+        positions = {}
+        for line in data.splitlines():
+            try:
+                entry = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(entry, dict) and "spool_seq" in entry and "endpoint" in entry:
+                positions[entry["endpoint"]] = (entry["epoch"], entry["spool_seq"])
+        return positions
 
     def _log_line(self, **entry):
         if self.jsonl is not None:
@@ -136,8 +178,10 @@ class Receiver:
                 for old in history.popleft():
                     old.unlink(missing_ok=True)
 
-    def handle(self, parts):
-        """Reconstruct one message and feed the sinks; count what goes wrong."""
+    def handle(self, parts, delivery=None):
+        """Reconstruct one message and feed the sinks; count what goes wrong.
+        ``delivery`` (reliable mode: endpoint, epoch, seq) goes into its log line."""
+        delivery = {} if delivery is None else dict(zip(("endpoint", "epoch", "spool_seq"), delivery))
         received_ns = time.time_ns()
         self.counts["messages_in"] += 1
         self.m_bytes.inc(sum(len(p) for p in parts))
@@ -149,7 +193,7 @@ class Receiver:
             self.m_errors.labels(reason).inc()
             self.log.warning(f"rejected record: {exc}", extra={"fields": {"reason": reason}})
             self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(parts[-1]) if parts else 0,
-                           received_ns=received_ns)
+                           received_ns=received_ns, **delivery)
             return
         gap = self.sequences.missing_before(message.sensor, message.seq)
         if gap:
@@ -170,13 +214,18 @@ class Receiver:
         self.m_records.inc()
         self.m_latency.observe(latency_ms / 1e3)
         self._log_line(sensor=message.sensor, seq=message.seq, ok=True, error=None, record_bytes=len(message.payload),
-                       latency_ms=round(latency_ms, 3), shape=list(grid.shape), gap_before=gap)
+                       latency_ms=round(latency_ms, 3), shape=list(grid.shape), gap_before=gap, **delivery)
 
     def summary(self):
         c = self.counts
-        return {"event": "summary", "messages_in": c["messages_in"], "records": c["records"],
-                "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},
-                "sequence_gaps": c["sequence_gaps"]}
+        summary = {"event": "summary", "messages_in": c["messages_in"], "records": c["records"],
+                   "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},
+                   "sequence_gaps": c["sequence_gaps"]}
+        if self.links:
+            summary["delivery"] = {"spool_gap_records": c["spool_gap_records"],
+                                   **{k: sum(link.counts[k] for _, link in self.links.values())
+                                      for k in ("duplicates", "out_of_order", "gap_seqs", "hellos")}}
+        return summary
 
     def run(self, signals=None):
         signals = signals or Signals().install()
@@ -191,7 +240,10 @@ class Receiver:
             ready["publish"] = self.pub.getsockopt(zmq.LAST_ENDPOINT).decode()
         self.emit(ready)
         poller = zmq.Poller()
-        poller.register(self.sub, zmq.POLLIN)
+        for sock in ([self.sub] if self.sub is not None else list(self.links)):
+            poller.register(sock, zmq.POLLIN)
+        for _, link in self.links.values():
+            link.hello()
         if self.pub is not None:
             poller.register(self.pub, zmq.POLLIN)
         last_status = 0.0
@@ -207,7 +259,8 @@ class Receiver:
                     stopping_at = time.monotonic()
                 if stopping_at is not None:
                     # Drain what is already queued, within the drain bound, then stop.
-                    if not self.sub.poll(0) or time.monotonic() - stopping_at > self.settings["drain-s"]:
+                    queued = any(sock.poll(0) for sock in ([self.sub] if self.sub is not None else self.links))
+                    if not queued or time.monotonic() - stopping_at > self.settings["drain-s"]:
                         break
                 events = dict(poller.poll(100))
                 if self.pub is not None and self.pub in events:
@@ -224,6 +277,10 @@ class Receiver:
                         except zmq.Again:
                             break
                         self.handle(parts)
+                for dealer, (endpoint, link) in self.links.items():
+                    if dealer in events and not waiting:
+                        self._receive_reliably(dealer, endpoint, link)
+                    link.tick()
                 if time.monotonic() - last_status > 5:
                     sd_notify(f"STATUS=records {self.counts['records']}, gaps {self.counts['sequence_gaps']}, "
                               f"errors {sum(v for k, v in self.counts.items() if k.startswith('error:'))}")
@@ -234,6 +291,40 @@ class Receiver:
             self._close()
         self.emit(self.summary())
         return 0
+
+    def _receive_reliably(self, dealer, endpoint, link):
+        """Deliver what one encoder sent, make the log durable, then acknowledge."""
+        zmq = self.zmq
+        delivered = False
+        for _ in range(50):
+            try:
+                frames = dealer.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            try:
+                action = link.handle(frames)
+            except WireError as exc:
+                self.counts[f"error:{exc.reason}"] += 1
+                self.m_errors.labels(exc.reason).inc()
+                self.log.warning(f"rejected delivery message: {exc}", extra={"fields": {"reason": exc.reason}})
+                continue
+            if action is None:
+                continue
+            kind, body = action
+            if kind == "rec":
+                self.handle(body, (endpoint, link.epoch, link.delivered))
+            else:
+                first, last = body
+                self.counts["spool_gap_records"] += last - first + 1
+                self.log.warning("the encoder's spool lost records", extra={"fields": {"first": first, "last": last}})
+                self._log_line(ok=False, error=f"gap: spool seqs {first}..{last} lost by the encoder",
+                               endpoint=endpoint, epoch=link.epoch, spool_seq=last)
+            delivered = True
+        if delivered:
+            if self.jsonl is not None:           # the log is the position: durable before the ack
+                self.jsonl.flush()
+                os.fsync(self.jsonl.fileno())
+            link.ack()
 
     def _reload(self):
         if self._reload_settings is None:
@@ -248,7 +339,8 @@ class Receiver:
         self.log.info("reloaded", extra={"fields": {"densify": fresh["densify"], "method": fresh["method"]}})
 
     def _close(self):
-        self.sub.close(linger=0)
+        for sock in ([self.sub] if self.sub is not None else list(self.links)):
+            sock.close(linger=0)
         if self.pub is not None:
             self.pub.close()
         if self.jsonl is not None:

@@ -39,16 +39,43 @@ types of the keys above, the dtype allow-list, a shape bound, and
 ``prod(shape) * itemsize == len(payload)`` are all checked before any array is built.
 Every failure is a :class:`WireError` with a short stable ``reason`` (for counters)
 and a one-line message.
+
+**Reliable delivery** (``--delivery reliable``, encoder ROUTER, receiver DEALER) wraps
+those messages in a *delivery envelope*: three control frames, then the record's four
+frames for ``rec``::
+
+    frame 0  surfpatch-rel/1          signature and version of the delivery protocol
+    frame 1  rec | gap | hello | ack  the kind
+    frame 2  <u64 epoch, <u64 seq, <u64 extra   (24 bytes, little-endian)
+    frames 3-6  (rec only) the record message above
+
+=====  =====================  ===============================================
+kind   direction              meaning of seq / extra
+=====  =====================  ===============================================
+start  encoder -> receiver    the first seq it will send / 0: a receiver with no
+                              position in this epoch starts there
+rec    encoder -> receiver    the record's spool seq / 0
+gap    encoder -> receiver    first lost seq / last lost seq (damaged or evicted)
+hello  receiver -> encoder    last seq delivered (2**64 - 1: none) / credit
+ack    receiver -> encoder    last seq delivered, cumulative / credit
+=====  =====================  ===============================================
+
+``epoch`` names the encoder's spool (it changes only when the spool is new), so
+(epoch, seq) names a record for good.  *Credit* is how many records the receiver
+lets be in flight beyond its acknowledgement.  In the spool a record is stored as
+:func:`pack_parts` of its frames: a u32 count, then each frame as u32 length + bytes.
 """
 
 import re
+import struct
 from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
 
 __all__ = ["PROTOCOL_MAJOR", "SIGNATURE", "WireError", "Message", "pack_frame", "pack_record",
-           "unpack", "frame_array", "MAX_HEADER_BYTES", "MAX_SAMPLES"]
+           "unpack", "frame_array", "MAX_HEADER_BYTES", "MAX_SAMPLES", "DELIVERY_SIGNATURE", "Delivery",
+           "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ"]
 
 PROTOCOL_MAJOR = 1
 SIGNATURE = f"surfpatch/{PROTOCOL_MAJOR}".encode("ascii")
@@ -194,3 +221,73 @@ def frame_array(message):
         raise WireError("bad_topic", "not a frame message")
     dtype = FRAME_DTYPES[message.header["dtype"]]
     return np.frombuffer(message.payload, dtype=dtype).reshape(message.header["shape"])
+
+
+# --------------------------------------------------------------------------- reliable delivery
+
+DELIVERY_SIGNATURE = b"surfpatch-rel/1"
+DELIVERY_KINDS = (b"start", b"rec", b"gap", b"hello", b"ack")
+NO_SEQ = 2 ** 64 - 1                      # "nothing delivered yet" in hello / ack
+_DELIVERY = struct.Struct("<QQQ")
+_COUNT = struct.Struct("<I")
+
+
+@dataclass
+class Delivery:
+    kind: str                  # "start", "rec", "gap", "hello" or "ack"
+    epoch: int
+    seq: int
+    extra: int
+    parts: list = field(default_factory=list, repr=False)      # rec: the record's four frames
+
+
+def pack_delivery(kind, epoch, seq, extra=0, parts=()):
+    """Frames of a delivery envelope (see the module doc)."""
+    return [DELIVERY_SIGNATURE, kind.encode("ascii"), _DELIVERY.pack(epoch, seq, extra)] + list(parts)
+
+
+def unpack_delivery(frames):
+    """The :class:`Delivery` of received envelope frames (a ROUTER's identity frame
+    already removed); WireError for anything off."""
+    if len(frames) < 3 or bytes(frames[0]) != DELIVERY_SIGNATURE:
+        raise WireError("bad_signature", "not a surfpatch delivery message")
+    kind = bytes(frames[1])
+    if kind not in DELIVERY_KINDS:
+        raise WireError("bad_kind", f"unknown delivery kind {kind[:16]!r}")
+    if len(frames) != (7 if kind == b"rec" else 3):
+        raise WireError("bad_parts", f"a {kind.decode()} message has {7 if kind == b'rec' else 3} frames, "
+                                     f"got {len(frames)}")
+    if len(frames[2]) != _DELIVERY.size:
+        raise WireError("bad_header", f"delivery header of {len(frames[2])} bytes, expected {_DELIVERY.size}")
+    epoch, seq, extra = _DELIVERY.unpack(bytes(frames[2]))
+    return Delivery(kind.decode(), epoch, seq, extra, [bytes(f) for f in frames[3:]])
+
+
+def pack_parts(parts):
+    """One bytes object of a message's frames, for the spool."""
+    out = [_COUNT.pack(len(parts))]
+    for part in parts:
+        out += [_COUNT.pack(len(part)), bytes(part)]
+    return b"".join(out)
+
+
+def unpack_parts(body, max_parts=4):
+    """The frames of :func:`pack_parts` bytes; WireError when they do not add up."""
+    if len(body) < _COUNT.size:
+        raise WireError("bad_parts", "spooled message too short")
+    count = _COUNT.unpack_from(body)[0]
+    if count > max_parts:
+        raise WireError("bad_parts", f"spooled message has {count} frames, at most {max_parts}")
+    parts, offset = [], _COUNT.size
+    for _ in range(count):
+        if offset + _COUNT.size > len(body):
+            raise WireError("bad_parts", "spooled message cut short")
+        size = _COUNT.unpack_from(body, offset)[0]
+        offset += _COUNT.size
+        if offset + size > len(body):
+            raise WireError("bad_parts", "spooled message cut short")
+        parts.append(body[offset:offset + size])
+        offset += size
+    if offset != len(body):
+        raise WireError("bad_parts", "spooled message has trailing bytes")
+    return parts

@@ -1,0 +1,345 @@
+"""The encoder's on-disk spool: every record it publishes in reliable mode, kept until
+every receiver has acknowledged it.
+
+A spool is a folder::
+
+    epoch                  the spool's identity: 16 hex digits, written once (fsynced)
+    00000000000000000000.seg   segments, named by the seq of their first entry
+    00000000000000004096.seg
+    acks.json              each receiver's cumulative acknowledgement (rewritten atomically)
+
+A segment is a sequence of entries, each::
+
+    +------+------+-----------+-----------+------------+----------+
+    | SPE1 | u32  | u32       | u64 epoch | u64 seq    | body     |
+    |      | size | crc32c    |           |            | (size B) |
+    +------+------+-----------+-----------+------------+----------+
+
+little-endian; the CRC32C covers epoch, seq and body; the body is the record's
+wire parts (:func:`.wire.pack_parts`).  Seqs are consecutive over the spool's life,
+across restarts; (epoch, seq) names a record everywhere (receivers deduplicate by
+it).
+
+**Durability.**  :meth:`Spool.append` writes an entry into the OS's buffers;
+:meth:`Spool.commit` fsyncs the open segment, and only then do the entries count as
+stored (the encoder publishes nothing before that).  The encoder commits once per
+turn of its loop: the group-commit window is one turn, at most ``commit-ms``.
+
+**Recovery** (:meth:`Spool.open`).  Every segment is read entry by entry.  A torn
+tail (a short entry at the very end of the last segment, from a crash mid-write) is
+cut off.  An entry whose CRC does not match, or whose header is impossible, is
+skipped: when the next intact entry can be found (a scan for its magic and a valid
+CRC), the seqs in between become a *gap* (a seq with no entry), which receivers
+are told about explicitly; otherwise the rest of the segment is cut off.  Numbering
+goes on past every seq the spool or a receiver has seen, so a seq is never reused.
+
+**Bounds.**  ``max_bytes`` and ``max_age_s``: :meth:`Spool.full` says when the bytes
+are used up (the encoder then stops taking frames: PULL ingest sees back-pressure,
+SUB ingest counts ``spool_full`` drops), and :meth:`Spool.trim` deletes whole
+segments that every receiver has acknowledged, and segments older than
+``max_age_s`` whether acknowledged or not (counted as ``evicted``: a receiver that
+comes back later is told they are a gap).
+"""
+
+import json
+import os
+import secrets
+import struct
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import crc32c
+
+__all__ = ["Spool", "SpoolError", "ENTRY_MAGIC", "MAX_ENTRY_BYTES"]
+
+ENTRY_MAGIC = b"SPE1"
+_HEAD = struct.Struct("<4sII")             # magic, body size, crc32c
+_NAME = struct.Struct("<QQ")               # epoch, seq
+MAX_ENTRY_BYTES = 256 * 2 ** 20            # an entry's body; anything larger is damage
+SEGMENT_ENTRIES = 4096                     # entries per segment file
+
+
+class SpoolError(OSError):
+    """The spool folder cannot be used (not writable, a foreign file, ...)."""
+
+
+@dataclass
+class _Segment:
+    path: Path
+    first_seq: int
+    entries: dict = field(default_factory=dict)     # seq -> (offset, size)
+    size: int = 0
+    written_s: float = 0.0                          # when its last entry was written
+
+    @property
+    def last_seq(self):
+        return max(self.entries) if self.entries else self.first_seq - 1
+
+
+def _entry_bytes(epoch, seq, body):
+    name = _NAME.pack(epoch, seq)
+    crc = crc32c.crc32c(body, crc32c.crc32c(name))
+    return _HEAD.pack(ENTRY_MAGIC, len(body), crc) + name + body
+
+
+class Spool:
+    """An open spool (one process at a time: the encoder)."""
+
+    def __init__(self, folder, max_bytes=1 << 30, max_age_s=3600.0):
+        self.folder = Path(folder)
+        self.max_bytes = int(max_bytes)
+        self.max_age_s = float(max_age_s)
+        self.segments = []                  # oldest first; a seq with no entry is a gap
+        self.acks = {}                      # receiver id -> highest seq acknowledged
+        self.counts = {"recovered": 0, "torn_tail_bytes": 0, "corrupt_entries": 0, "evicted": 0, "trimmed": 0}
+        self._file = None
+        self._uncommitted = 0
+        self.next_seq = self.durable_seq = 0
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def open(cls, folder, max_bytes=1 << 30, max_age_s=3600.0):
+        spool = cls(folder, max_bytes, max_age_s)
+        spool._open()
+        return spool
+
+    def _open(self):
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            epoch_file = self.folder / "epoch"
+            if epoch_file.exists():
+                text = epoch_file.read_text().strip()
+                if len(text) != 16 or any(ch not in "0123456789abcdef" for ch in text):
+                    raise SpoolError(f"spool {self.folder}: its epoch file is not 16 hex digits")
+                self.epoch = int(text, 16)
+            else:
+                self.epoch = secrets.randbits(63)
+                _write_atomically(epoch_file, f"{self.epoch:016x}\n")
+            acks_file = self.folder / "acks.json"
+            if acks_file.exists():
+                try:
+                    acks = json.loads(acks_file.read_text())
+                    self.acks = {str(k): int(v) for k, v in acks.items()}
+                except (ValueError, TypeError, AttributeError):
+                    self.acks = {}          # rewritten at the next ack; receivers say where they are
+            names = sorted(p for p in self.folder.iterdir() if p.suffix == ".seg")
+            for index, path in enumerate(names):
+                try:
+                    first = int(path.stem)
+                except ValueError:
+                    raise SpoolError(f"spool {self.folder}: {path.name} is not a segment name") from None
+                self._recover(path, first, last=index == len(names) - 1)
+        except OSError as exc:
+            if isinstance(exc, SpoolError):
+                raise
+            raise SpoolError(f"spool {self.folder}: {exc.strerror or exc}") from None
+        # Never reuse a seq a receiver may have seen: past every entry, every segment
+        # name and every acknowledgement (a damaged last entry may have been delivered).
+        self.next_seq = max([s.last_seq + 1 for s in self.segments] + [s.first_seq for s in self.segments]
+                            + [a + 1 for a in self.acks.values()] + [0])
+        self.durable_seq = self.next_seq
+
+    def _recover(self, path, first_seq, last):
+        data = path.read_bytes()
+        segment = _Segment(path, first_seq, written_s=path.stat().st_mtime)
+        offset, expected = 0, first_seq
+        while offset < len(data):
+            entry = self._parse(data, offset)
+            if entry is None:
+                resume = self._resync(data, offset + 1)
+                if resume is not None:          # damage with intact entries after it
+                    self.counts["corrupt_entries"] += 1
+                    offset = resume
+                    continue
+                if last and self._runs_past_end(data, offset):
+                    self.counts["torn_tail_bytes"] += len(data) - offset    # a crash mid-write
+                else:
+                    self.counts["corrupt_entries"] += 1
+                data = data[:offset]            # nothing intact follows: cut it off
+                with open(path, "r+b") as f:
+                    f.truncate(offset)
+                    os.fsync(f.fileno())
+                break
+            epoch, seq, size = entry
+            if epoch == self.epoch and seq >= expected:
+                segment.entries[seq] = (offset, size)
+                expected = seq + 1
+                self.counts["recovered"] += 1
+            else:
+                self.counts["corrupt_entries"] += 1     # a foreign or out-of-order entry: skipped
+            offset += _HEAD.size + _NAME.size + size
+        segment.size = len(data)
+        self.segments.append(segment)
+
+    def _parse(self, data, offset):
+        """(epoch, seq, body size) of an intact entry at ``offset``, else None."""
+        end_head = offset + _HEAD.size + _NAME.size
+        if end_head > len(data):
+            return None
+        magic, size, crc = _HEAD.unpack_from(data, offset)
+        if magic != ENTRY_MAGIC or size > MAX_ENTRY_BYTES or end_head + size > len(data):
+            return None
+        name = data[offset + _HEAD.size:end_head]
+        if crc32c.crc32c(data[end_head:end_head + size], crc32c.crc32c(name)) != crc:
+            return None
+        epoch, seq = _NAME.unpack(name)
+        return epoch, seq, size
+
+    def _runs_past_end(self, data, offset):
+        """True when the entry at ``offset`` is cut short by the end of the data."""
+        if offset + _HEAD.size > len(data):
+            return True
+        magic, size, _ = _HEAD.unpack_from(data, offset)
+        return magic == ENTRY_MAGIC and offset + _HEAD.size + _NAME.size + size > len(data)
+
+    def _resync(self, data, start):
+        """Offset of the next intact entry after damage, or None."""
+        position = data.find(ENTRY_MAGIC, start)
+        while position >= 0:
+            if self._parse(data, position) is not None:
+                return position
+            position = data.find(ENTRY_MAGIC, position + 1)
+        return None
+
+    # ------------------------------------------------------------------ writing
+    @property
+    def stored_bytes(self):
+        return sum(s.size for s in self.segments)
+
+    def full(self):
+        return self.stored_bytes >= self.max_bytes
+
+    def append(self, body):
+        """Write one entry (not yet durable: see :meth:`commit`); return its seq."""
+        if len(body) > MAX_ENTRY_BYTES:
+            raise ValueError(f"a spool entry holds at most {MAX_ENTRY_BYTES} bytes, got {len(body)}")
+        segment = self.segments[-1] if self.segments else None
+        if segment is None or len(segment.entries) >= SEGMENT_ENTRIES:
+            segment = self._new_segment()
+        seq = self.next_seq
+        entry = _entry_bytes(self.epoch, seq, body)
+        if self._file is None or self._file.name != str(segment.path):
+            self._close_file()
+            self._file = open(segment.path, "ab")
+        self._file.write(entry)
+        segment.entries[seq] = (segment.size, len(body))
+        segment.size += len(entry)
+        segment.written_s = time.time()
+        self.next_seq += 1
+        self._uncommitted += 1
+        return seq
+
+    def _new_segment(self):
+        self.commit()
+        path = self.folder / f"{self.next_seq:020d}.seg"
+        path.touch()
+        _fsync_folder(self.folder)
+        segment = _Segment(path, self.next_seq, written_s=time.time())
+        self.segments.append(segment)
+        return segment
+
+    def commit(self):
+        """Make every appended entry durable (fsync); return how many were committed.
+        ``durable_seq`` is then the first seq not yet stored: only seqs below it may
+        be sent."""
+        committed, self._uncommitted = self._uncommitted, 0
+        if self._file is not None and committed:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        self.durable_seq = self.next_seq
+        return committed
+
+    def _close_file(self):
+        if self._file is not None:
+            self.commit()
+            self._file.close()
+            self._file = None
+
+    def close(self):
+        self._close_file()
+        self._save_acks()
+
+    # ------------------------------------------------------------------ reading
+    def next_stored(self, seq):
+        """The smallest stored seq >= ``seq``, or None: the seqs before it are a gap."""
+        for segment in self.segments:
+            if segment.entries and segment.last_seq >= seq:
+                for candidate in range(max(seq, segment.first_seq), segment.last_seq + 1):
+                    if candidate in segment.entries:
+                        return candidate
+        return None
+
+    def read(self, seq):
+        """The body of entry ``seq``; None when it has none (damaged, evicted, trimmed)."""
+        for segment in reversed(self.segments):
+            if segment.first_seq <= seq:
+                place = segment.entries.get(seq)
+                if place is None:
+                    return None
+                if self._file is not None and self._file.name == str(segment.path):
+                    self._file.flush()
+                offset, size = place
+                with open(segment.path, "rb") as f:
+                    f.seek(offset + _HEAD.size + _NAME.size)
+                    return f.read(size)
+        return None
+
+    def skip_to(self, seq):
+        """Start numbering at ``seq`` (a receiver has seen seqs this spool lost)."""
+        if seq > self.next_seq:
+            self.commit()
+            self.next_seq = self.durable_seq = seq
+            if self.segments:
+                self._new_segment()
+
+    # ------------------------------------------------------------------ acks and trimming
+    def acknowledge(self, receiver, seq):
+        """Record that ``receiver`` has every entry up to ``seq``."""
+        if seq > self.acks.get(receiver, -1):
+            self.acks[receiver] = min(seq, self.next_seq - 1)
+
+    def _save_acks(self):
+        try:
+            _write_atomically(self.folder / "acks.json", json.dumps(self.acks))
+        except OSError:
+            pass                            # receivers restate their position when they connect
+
+    def trim(self, now_s=None):
+        """Delete segments every receiver has acknowledged, and segments older than
+        max_age_s (their unacknowledged entries counted as evicted); never the open one."""
+        now_s = time.time() if now_s is None else now_s
+        acked_by_all = min(self.acks.values()) if self.acks else -1
+        removed = 0
+        while len(self.segments) > 1:
+            oldest = self.segments[0]
+            expired = now_s - oldest.written_s > self.max_age_s
+            if oldest.last_seq > acked_by_all and not expired:
+                break
+            self.counts["evicted"] += sum(1 for seq in oldest.entries if seq > acked_by_all)
+            self.counts["trimmed"] += len(oldest.entries)
+            oldest.path.unlink(missing_ok=True)
+            self.segments.pop(0)
+            removed += 1
+        if removed:
+            _fsync_folder(self.folder)
+            self._save_acks()
+        return removed
+
+
+def _write_atomically(path, text):
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_folder(path.parent)
+
+
+def _fsync_folder(folder):
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

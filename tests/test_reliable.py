@@ -1,0 +1,338 @@
+"""Reliable delivery: the spool (durability, recovery from torn and damaged segments,
+bounds), the delivery protocol against a model, and the daemons over real sockets
+with the receiver and the encoder killed."""
+
+import json
+import os
+import signal
+import time
+
+import pytest
+import zmq
+from hypothesis import settings
+from hypothesis import strategies as st
+from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
+
+from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
+from surfpatch.daemon.demo import _Daemon
+from surfpatch.daemon.spool import ENTRY_MAGIC, Spool
+from surfpatch.daemon.wire import (NO_SEQ, WireError, pack_delivery, pack_parts, unpack_delivery, unpack_parts)
+
+from test_daemons import frame_parts
+
+
+def body(n):
+    return pack_parts([b"record.cam0", b"surfpatch/1", b"h%d" % n, b"payload %d " % n * 20])
+
+
+# ------------------------------------------------------------------ the spool
+
+def test_entries_survive_a_reopen_with_their_seqs(tmp_path):
+    spool = Spool.open(tmp_path)
+    seqs = [spool.append(body(n)) for n in range(10)]
+    assert spool.commit() == 10 and seqs == list(range(10)) and spool.durable_seq == 10
+    spool.close()
+    again = Spool.open(tmp_path)
+    assert again.epoch == spool.epoch and again.next_seq == 10
+    assert [again.read(n) for n in range(10)] == [body(n) for n in range(10)]
+    assert again.counts["recovered"] == 10 and again.counts["corrupt_entries"] == 0
+
+
+def test_a_torn_tail_is_cut_off_and_its_seq_reused(tmp_path):
+    spool = Spool.open(tmp_path)
+    for n in range(5):
+        spool.append(body(n))
+    spool.close()
+    segment = next(tmp_path.glob("*.seg"))
+    size = segment.stat().st_size
+    with open(segment, "r+b") as f:
+        f.truncate(size - 7)                         # a crash in the middle of the last entry
+    again = Spool.open(tmp_path)
+    assert again.counts["torn_tail_bytes"] > 0 and again.next_seq == 4
+    assert again.read(3) == body(3) and again.read(4) is None
+    assert again.append(body(99)) == 4               # never committed, so never sent: the seq is free
+
+
+def test_a_damaged_entry_becomes_a_gap_and_the_rest_survives(tmp_path):
+    spool = Spool.open(tmp_path)
+    for n in range(6):
+        spool.append(body(n))
+    spool.close()
+    segment = next(tmp_path.glob("*.seg"))
+    data = bytearray(segment.read_bytes())
+    third = [i for i in range(len(data)) if data.startswith(ENTRY_MAGIC, i)][2]
+    data[third + 40] ^= 0xFF                         # a flipped byte in entry 2's body
+    segment.write_bytes(bytes(data))
+    again = Spool.open(tmp_path)
+    assert again.counts["corrupt_entries"] == 1
+    assert again.read(2) is None and again.next_stored(2) == 3
+    assert [again.read(n) for n in (0, 1, 3, 4, 5)] == [body(n) for n in (0, 1, 3, 4, 5)]
+
+
+def test_a_deleted_segment_is_a_gap_and_seqs_are_never_reused(tmp_path, monkeypatch):
+    monkeypatch.setattr("surfpatch.daemon.spool.SEGMENT_ENTRIES", 4)
+    spool = Spool.open(tmp_path)
+    for n in range(12):
+        spool.append(body(n))
+    spool.acknowledge("rx", 11)                      # a receiver saw everything
+    spool.close()
+    segments = sorted(tmp_path.glob("*.seg"))
+    assert len(segments) == 3
+    segments[1].unlink()
+    segments[2].unlink()                             # the newest one too
+    again = Spool.open(tmp_path)
+    assert again.next_stored(4) is None and again.read(5) is None
+    assert again.next_seq == 12                      # past the receiver's acknowledgement
+
+
+def test_trimming_keeps_what_a_receiver_still_needs_and_evicts_by_age(tmp_path, monkeypatch):
+    monkeypatch.setattr("surfpatch.daemon.spool.SEGMENT_ENTRIES", 4)
+    spool = Spool.open(tmp_path, max_age_s=60)
+    for n in range(12):
+        spool.append(body(n))
+    spool.commit()
+    spool.acknowledge("a", 11)
+    spool.acknowledge("b", 5)
+    assert spool.trim() == 1 and spool.next_stored(0) == 4       # b still needs 4 and 5
+    assert spool.counts["evicted"] == 0
+    assert spool.trim(now_s=time.time() + 3600) == 1              # too old: gone, counted for b
+    assert spool.counts["evicted"] == 2 and spool.next_stored(0) == 8
+
+
+def test_the_byte_bound_reports_full(tmp_path):
+    spool = Spool.open(tmp_path, max_bytes=2000)
+    while not spool.full():
+        spool.append(body(1))
+    assert spool.stored_bytes >= 2000
+
+
+def test_parts_and_envelopes_round_trip_and_reject_damage():
+    parts = [b"a", b"", b"ccc", b"d" * 1000]
+    assert unpack_parts(pack_parts(parts)) == parts
+    for bad in (pack_parts(parts)[:-1], pack_parts(parts) + b"x", pack_parts([b"x"] * 5)):
+        with pytest.raises(WireError):
+            unpack_parts(bad)
+    message = unpack_delivery(pack_delivery("rec", 7, 3, 0, parts))
+    assert (message.kind, message.epoch, message.seq, message.parts) == ("rec", 7, 3, parts)
+    for frames in ([b"x", b"rec", b"0" * 24], pack_delivery("rec", 1, 2)[:2] + [b"short"],
+                   pack_delivery("ack", 1, 2) + [b"extra"], [pack_delivery("ack", 1, 2)[0], b"nope", b"0" * 24]):
+        with pytest.raises(WireError):
+            unpack_delivery(frames)
+
+
+# ------------------------------------------------------------------ the protocol against a model
+
+class _Wire:
+    """A socket stand-in: what one side sent, for the other to take."""
+
+    def __init__(self):
+        self.queue = []
+
+    def send_multipart(self, frames, copy=True):
+        self.queue.append([bytes(f) for f in frames])
+
+
+class DeliveryModel(RuleBasedStateMachine):
+    """Send, deliver, acknowledge, lose messages in transit, kill and restart either
+    side: every record stored is delivered exactly once, in order, and what is in
+    flight never exceeds the credit."""
+
+    CREDIT = 4
+
+    def __init__(self):
+        super().__init__()
+        import tempfile
+        self.folder = tempfile.mkdtemp()
+        self.spool = Spool.open(self.folder)
+        self.to_receiver, self.to_encoder = _Wire(), _Wire()
+        self.sender = ReliableSender(self.to_receiver, self.spool)
+        self.delivered = []                 # what reached the sinks (persisted by the receiver)
+        self.position = None                # the receiver's durable position
+        self.stored = 0
+        self._start_receiver()
+
+    def _start_receiver(self):
+        self.receiver = ReliableReceiver(self.to_encoder, self.spool.epoch if self.position is not None else None,
+                                         self.position, credit=self.CREDIT)
+        self.receiver.hello()
+
+    @rule(count=st.integers(1, 5))
+    def store(self, count):
+        for _ in range(count):
+            self.spool.append(body(self.stored))
+            self.stored += 1
+        self.spool.commit()
+
+    @rule()
+    def encoder_turn(self):
+        for frames in self.to_encoder.queue:
+            self.sender.handle([b"rx"] + frames)
+        self.to_encoder.queue.clear()
+        self.sender.pump()
+        for identity, peer in self.sender.peers.items():
+            assert peer.next_seq - peer.acked - 1 <= self.CREDIT
+
+    @rule(take=st.integers(1, 6))
+    def receiver_turn(self, take):
+        batch, self.to_receiver.queue = self.to_receiver.queue[:take], self.to_receiver.queue[take:]
+        for frames in batch:
+            action = self.receiver.handle(frames[1:])            # the ROUTER's identity frame off
+            if action is not None and action[0] == "rec":
+                self.delivered.append(action[1])
+        if batch:
+            self.position = self.receiver.delivered              # durable, then acknowledged
+            self.receiver.ack()
+
+    @precondition(lambda self: self.to_receiver.queue)
+    @rule(index=st.integers(0, 100))
+    def lose_in_transit(self, index):
+        self.to_receiver.queue.pop(index % len(self.to_receiver.queue))
+
+    @rule()
+    def receiver_silent_for_a_while(self):
+        self.receiver.heard_s -= 10
+        self.receiver.tick()
+
+    @rule()
+    def kill_receiver(self):
+        self.to_receiver.queue.clear()
+        self.to_encoder.queue.clear()
+        self._start_receiver()
+
+    @rule()
+    def kill_encoder(self):
+        self.spool.close()
+        self.to_receiver.queue.clear()
+        self.spool = Spool.open(self.folder)
+        self.sender = ReliableSender(self.to_receiver, self.spool)
+
+    @invariant()
+    def exactly_once_in_order(self):
+        assert self.delivered == [unpack_parts(body(n)) for n in range(len(self.delivered))]
+
+    def teardown(self):
+        # Let the protocol settle: everything stored arrives.
+        for _ in range(4 * self.stored + 8):
+            self.receiver_silent_for_a_while()
+            self.encoder_turn()
+            self.receiver_turn(1000)
+        assert len(self.delivered) == self.stored
+        self.spool.close()
+
+
+TestDeliveryModel = DeliveryModel.TestCase
+TestDeliveryModel.settings = settings(max_examples=60, stateful_step_count=40, deadline=None)
+
+
+# ------------------------------------------------------------------ the daemons, killed
+
+def _delivered(out):
+    path = out / "frames.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _reliable_pair(tmp_path, scanner_endpoint):
+    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
+                       "tcp://127.0.0.1:*", "--delivery", "reliable", "--spool", str(tmp_path / "spool"),
+                       "--workers", "1", "--max-inflight", "64"], tmp_path / "encoder.log")
+    endpoint = encoder.wait_for("ready", 60)["publish"]
+    return encoder, endpoint
+
+
+def _receiver(tmp_path, endpoint, log="receiver.log"):
+    receiver = _Daemon(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "rx1",
+                        "--out", str(tmp_path / "rx"), "--credit", "16"], tmp_path / log)
+    receiver.wait_for("ready", 60)
+    return receiver
+
+
+def _wait_delivered(out, count, timeout_s=60):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        lines = _delivered(out)
+        if len(lines) >= count:
+            return lines
+        time.sleep(0.05)
+    raise AssertionError(f"{len(_delivered(out))} of {count} records delivered after {timeout_s} s")
+
+
+def test_a_killed_receiver_loses_nothing_and_gets_nothing_twice(tmp_path):
+    context = zmq.Context()
+    scanner = context.socket(zmq.PUSH)
+    scanner.setsockopt(zmq.LINGER, 0)
+    scanner_endpoint = f"tcp://127.0.0.1:{scanner.bind_to_random_port('tcp://127.0.0.1')}"
+    encoder, endpoint = _reliable_pair(tmp_path, scanner_endpoint)
+    receiver = _receiver(tmp_path, endpoint)
+    try:
+        total = 90
+        for seq in range(total):
+            scanner.send_multipart(frame_parts(seq))
+            time.sleep(1 / 30)
+            if seq == 30:
+                receiver.process.send_signal(signal.SIGKILL)       # no goodbye, mid-stream
+                receiver.process.wait()
+            if seq == 60:
+                receiver = _receiver(tmp_path, endpoint, "receiver2.log")
+        lines = _wait_delivered(tmp_path / "rx", total)
+        assert [line["spool_seq"] for line in lines] == list(range(total))
+        assert [line["seq"] for line in lines] == list(range(total)) and all(line["ok"] for line in lines)
+        summary = encoder.stop()
+        assert summary["records_out"] == total and summary["spool"]["acks"] == {"rx1": total - 1}
+        assert receiver.stop()["delivery"]["out_of_order"] >= 0
+    finally:
+        for daemon in (encoder, receiver):
+            if daemon.process.poll() is None:
+                daemon.process.kill()
+        scanner.close()
+        context.term()
+
+
+def test_a_killed_encoder_resumes_from_its_spool(tmp_path):
+    context = zmq.Context()
+    scanner = context.socket(zmq.PUSH)
+    scanner.setsockopt(zmq.LINGER, 0)
+    port = scanner.bind_to_random_port("tcp://127.0.0.1")
+    scanner_endpoint = f"tcp://127.0.0.1:{port}"
+    encoder, endpoint = _reliable_pair(tmp_path, scanner_endpoint)
+    receiver = None
+    try:
+        for seq in range(20):                       # stored, nobody receiving yet
+            scanner.send_multipart(frame_parts(seq))
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            spooled = sum(f.stat().st_size for f in (tmp_path / "spool").glob("*.seg"))
+            if spooled > 20 * 1500:
+                break
+            time.sleep(0.1)
+        time.sleep(0.5)
+        os.kill(encoder.process.pid, signal.SIGKILL)
+        encoder.process.wait()
+        encoder, endpoint2 = _reliable_pair(tmp_path, scanner_endpoint)
+        receiver = _receiver(tmp_path, endpoint2)
+        for seq in range(20, 30):
+            scanner.send_multipart(frame_parts(seq))
+        lines = _wait_delivered(tmp_path / "rx", 30)
+        spool_seqs = [line["spool_seq"] for line in lines]
+        assert spool_seqs == sorted(set(spool_seqs))            # in order, nothing twice
+        assert [line["seq"] for line in lines if line["ok"]] == list(range(30))
+    finally:
+        for daemon in (encoder, receiver):
+            if daemon is not None and daemon.process.poll() is None:
+                daemon.process.kill()
+        scanner.close()
+        context.term()
+
+
+def test_hello_from_a_receiver_without_state_starts_at_the_oldest_record(tmp_path):
+    spool = Spool.open(tmp_path)
+    for n in range(3):
+        spool.append(body(n))
+    spool.commit()
+    wire = _Wire()
+    sender = ReliableSender(wire, spool)
+    sender.handle([b"new"] + pack_delivery("hello", 0, NO_SEQ, 2))
+    sender.pump()
+    sent = [unpack_delivery(frames[1:]) for frames in wire.queue]
+    assert [(m.kind, m.seq) for m in sent] == [("start", 0), ("rec", 0), ("rec", 1)]     # credit 2
