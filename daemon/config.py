@@ -113,6 +113,13 @@ ENCODER_SETTINGS = [
             "sequence gaps); reliable: spooled to --spool, acknowledged, resent, every record delivered once",
             _choice("live", "reliable")),
     Setting("spool", str, None, "reliable: the spool folder (the unit's StateDirectory)", metavar="DIR"),
+    Setting("curve-secret", str, None, "CurveZMQ: this encoder's secret key file (0600; 'credential:NAME' reads "
+            "systemd's $CREDENTIALS_DIRECTORY/NAME); makes --publish a CURVE server", metavar="FILE"),
+    Setting("curve-clients", str, None, "CurveZMQ: folder of the receivers' public keys (*.key) allowed to "
+            "connect; reread on SIGHUP, and a removed key loses its open session", metavar="DIR",
+            reloadable=True),
+    Setting("ingest-server-key", str, None, "CurveZMQ: the scanners' public key file: ingest connects as a CURVE "
+            "client (with --curve-secret)", metavar="FILE"),
     Setting("spool-max-mb", int, 1024, "reliable: spool size bound; when full, PULL ingest pushes back and SUB "
             "ingest drops frames (counted as spool_full)", _between(1, 10 ** 7), metavar="MIB"),
     Setting("spool-max-age-s", float, 86400.0, "reliable: records older than this are evicted even if not "
@@ -158,6 +165,10 @@ RECEIVER_SETTINGS = [
             "restarted receiver with the same name resumes where it was", metavar="ID"),
     Setting("credit", int, 64, "reliable: records in flight beyond the last acknowledgement", _between(1, 1024),
             metavar="N"),
+    Setting("curve-secret", str, None, "CurveZMQ: this receiver's secret key file (0600; 'credential:NAME' reads "
+            "systemd's $CREDENTIALS_DIRECTORY/NAME)", metavar="FILE"),
+    Setting("curve-server-key", str, None, "CurveZMQ: the encoder's public key file; with --curve-secret, "
+            "--connect speaks CURVE", metavar="FILE"),
     Setting("out", str, None, "folder for frames.jsonl and per-frame files", metavar="DIR"),
     Setting("save", list, [], "per-frame files to write into --out: any of npy, png, ply, obj", None,
             metavar="EXT"),

@@ -38,6 +38,7 @@ from surfpatch.codec.compact import TemporalEncoder, warm_up
 
 from .delivery import ReliableSender
 from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
+from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
 from .wire import WireError, frame_array, pack_parts, pack_record, unpack
 
@@ -194,7 +195,13 @@ class Encoder:
             raise SurfpatchError("encoder: no --ingest endpoint")
         if not s["publish"]:
             raise SurfpatchError("encoder: no --publish endpoint")
-        linger = s["linger-ms"]
+        self.curve = None
+        if s["curve-secret"] or s["curve-clients"]:
+            if not (s["curve-secret"] and s["curve-clients"]):
+                raise SurfpatchError("encoder: CURVE needs both --curve-secret and --curve-clients")
+            self.curve = CurveServer(self.context, s["curve-secret"], s["curve-clients"])   # before any bind
+        elif s["ingest-server-key"]:
+            raise SurfpatchError("encoder: --ingest-server-key needs --curve-secret (the encoder's own key)")
         self.spool = self.sender = None
         if s["delivery"] == "reliable":
             if not s["spool"]:
@@ -203,17 +210,16 @@ class Encoder:
                 self.spool = Spool.open(s["spool"], s["spool-max-mb"] * 2 ** 20, s["spool-max-age-s"])
             except SpoolError as exc:
                 raise SurfpatchError(f"encoder: {exc}") from None
-            self.publisher = network_socket(self.context, zmq.ROUTER, linger)
-            self.publisher.setsockopt(zmq.ROUTER_HANDOVER, 1)     # a restarted receiver takes its id back
-            self.publisher.setsockopt(zmq.SNDHWM, 100000)        # credit bounds what is in flight
-            self.sender = ReliableSender(self.publisher, self.spool, self._count)
-        else:
-            self.publisher = network_socket(self.context, zmq.XPUB, linger)
-            self.publisher.setsockopt(zmq.SNDHWM, 1000)
-        self.publisher.bind(s["publish"])
+            self.sender = ReliableSender(None, self.spool, self._count)
+        self._bind_publisher(s["publish"])
+        if self.curve is not None:
+            endpoint = self.publisher.getsockopt(zmq.LAST_ENDPOINT).decode()
+            self.curve.self_test(endpoint, zmq.DEALER if self.sender is not None else zmq.SUB)
         self.ingest = []
         for endpoint in s["ingest"]:
             sock = network_socket(self.context, zmq.SUB if s["ingest-mode"] == "sub" else zmq.PULL)
+            if s["ingest-server-key"]:
+                make_curve_client(sock, s["curve-secret"], s["ingest-server-key"])
             # Bounded memory: at most `queue` messages of at most max-message-mb each.
             sock.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
             sock.setsockopt(zmq.RCVHWM, s["queue"])
@@ -254,6 +260,23 @@ class Encoder:
             from prometheus_client import start_http_server
             self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"],
                                                        registry=self.metrics.registry)
+
+    def _bind_publisher(self, endpoint):
+        """The publishing socket (XPUB live, ROUTER reliable), a CURVE server when keys
+        are set, bound to ``endpoint``."""
+        zmq = self.zmq
+        if self.sender is not None:
+            sock = network_socket(self.context, zmq.ROUTER, self.settings["linger-ms"])
+            sock.setsockopt(zmq.ROUTER_HANDOVER, 1)      # a restarted receiver takes its id back
+            sock.setsockopt(zmq.SNDHWM, 100000)         # credit bounds what is in flight
+            self.sender.socket = sock
+        else:
+            sock = network_socket(self.context, zmq.XPUB, self.settings["linger-ms"])
+            sock.setsockopt(zmq.SNDHWM, 1000)
+        if self.curve is not None:
+            self.curve.apply(sock)
+        sock.bind(endpoint)
+        self.publisher = sock
 
     def _spawn_worker(self, index):
         worker = multiprocessing.get_context("spawn").Process(target=worker_main, args=self._worker_args[index],
@@ -381,11 +404,24 @@ class Encoder:
         try:
             fresh = self._reload_settings()
             config = codec_config(fresh)
+            revoked = self.curve.reload() if self.curve is not None else False
         except (ValueError, SurfpatchError) as exc:
             self.log.error(f"reload refused, keeping the running settings: {exc}")
             return
         self.config = config
         self.log.info("reloaded codec settings", extra={"fields": config})
+        if revoked:
+            # ZAP only runs at the handshake: drop every session so the revoked key
+            # has to handshake again, and fails.  Reliable receivers say hello again
+            # and are resent what they had not acknowledged.
+            endpoint = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
+            self.poller.unregister(self.publisher)
+            self.publisher.close(linger=0)
+            self._bind_publisher(endpoint)
+            self.poller.register(self.publisher, self.zmq.POLLIN)
+            self.subscribers = 0
+            self.counts["curve_sessions_reset"] += 1
+            self.log.warning("a client key was revoked: every session was reset")
 
     def _status(self):
         c = self.counts
@@ -420,7 +456,7 @@ class Encoder:
         waiting = self.settings["wait-subscribers"] > 0
         stopping_at = None
         last_status = last_trim = 0.0
-        poller = zmq.Poller()
+        poller = self.poller = zmq.Poller()
         poller.register(self.results, zmq.POLLIN)
         poller.register(self.publisher, zmq.POLLIN)
         ingest_registered = False
@@ -506,6 +542,8 @@ class Encoder:
         for sock in self.ingest + self.task_sockets + [self.tasks, self.results]:
             sock.close(linger=0)
         self.publisher.close()                  # LINGER bounds this
+        if self.curve is not None:
+            self.curve.stop()
         if self.spool is not None:
             self.spool.close()                  # commits, and keeps the receivers' acks
         if getattr(self, "metrics_server", None):

@@ -27,6 +27,7 @@ from surfpatch.codec.compact import TemporalDecoder, warm_up
 
 from .delivery import ReliableReceiver
 from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
+from .security import make_curve_client
 from .wire import WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver"]
@@ -102,12 +103,20 @@ class Receiver:
         if not s["connect"]:
             raise SurfpatchError("receiver: no --connect endpoint")
         self.sub, self.links = None, {}
+        if bool(s["curve-secret"]) != bool(s["curve-server-key"]):
+            raise SurfpatchError("receiver: CURVE needs both --curve-secret and --curve-server-key")
+
+        def secure(sock):
+            if s["curve-secret"]:
+                make_curve_client(sock, s["curve-secret"], s["curve-server-key"])
+            return sock
+
         if s["delivery"] == "reliable":
             # One DEALER per encoder, each with its own position in that encoder's spool.
             name = (s["name"] or socket.gethostname()).encode()
             positions = self._delivery_positions()
             for endpoint in s["connect"]:
-                dealer = network_socket(self.context, zmq.DEALER)
+                dealer = secure(network_socket(self.context, zmq.DEALER))
                 dealer.setsockopt(zmq.ROUTING_ID, name)
                 dealer.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
                 dealer.setsockopt(zmq.RCVHWM, s["credit"] + 16)   # credit bounds what can arrive
@@ -115,7 +124,7 @@ class Receiver:
                 epoch, seq = positions.get(endpoint, (None, None))
                 self.links[dealer] = (endpoint, ReliableReceiver(dealer, epoch, seq, s["credit"]))
         else:
-            self.sub = network_socket(self.context, zmq.SUB)
+            self.sub = secure(network_socket(self.context, zmq.SUB))
             self.sub.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
             self.sub.setsockopt(zmq.RCVHWM, s["queue"])
             self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
