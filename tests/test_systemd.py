@@ -33,12 +33,12 @@ def test_unit_verifies(tmp_path, name):
 
 
 @pytest.mark.parametrize("name", UNITS)
-def test_exposure_stays_at_1_1(tmp_path, name):
-    """The target is 2.0 or lower; the units reach 1.1, and must not slip back."""
+def test_exposure_is_1_0_or_lower(tmp_path, name):
+    """Issue 6's bar: 1.0 or lower (the units reach 0.9, and must not slip back)."""
     result = subprocess.run([ANALYZE, "security", "--offline=true", str(_local_copy(tmp_path, name))],
                             capture_output=True, text=True)
     score = float(re.search(r"Overall exposure level for \S+: (\d+\.\d+)", result.stdout).group(1))
-    assert score <= 1.1, result.stdout[-2000:]
+    assert score <= 1.0, result.stdout[-2000:]
 
 
 @pytest.mark.parametrize("name", UNITS)
@@ -47,7 +47,8 @@ def test_unit_essentials(name):
     for line in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "StartLimitIntervalSec=0", "DynamicUser=yes",
                  "ProtectSystem=strict", "StateDirectory=", "NoNewPrivileges=yes",
                  "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6", "SystemCallFilter=@system-service",
-                 "--config /etc/surfpatch/", "MemoryMax="):
+                 "--config /etc/surfpatch/", "MemoryMax=", "IPAddressDeny=any", "IPAddressAllow=localhost",
+                 "LoadCredential="):
         assert line in text, line
 
 
