@@ -37,10 +37,13 @@ from surfpatch.codec import Grid, SurfpatchError, get_codec
 from surfpatch.codec.compact import TemporalEncoder, warm_up
 
 from .delivery import ReliableSender
-from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
+from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, network_socket, open_context, recv_bounded,
+                        sd_notify, setup_logging)
 from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
-from .wire import WireError, frame_array, pack_parts, pack_record, unpack
+from .wire import MESSAGE_FRAMES, WireError, frame_array, pack_parts, pack_record, unpack
+
+DELIVERY_FRAMES = 3                 # hello / ack: the control frames only
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
 
@@ -386,9 +389,11 @@ class Encoder:
         if self.sender is not None:
             for _ in range(1000):
                 try:
-                    self.sender.handle(self.publisher.recv_multipart(self.zmq.NOBLOCK))
+                    self.sender.handle(recv_bounded(self.publisher, 1 + DELIVERY_FRAMES, self.zmq.NOBLOCK))
                 except self.zmq.Again:
                     break
+                except TooManyParts as exc:
+                    self._count("error", exc.reason, f"rejected delivery message: {exc}")
             self.subscribers = len(self.sender.peers)
             return
         while self.publisher.poll(0):
@@ -504,9 +509,13 @@ class Encoder:
                     if sock in events:
                         for _ in range(50):          # take what is queued, but let results in too
                             try:
-                                parts = sock.recv_multipart(zmq.NOBLOCK)
+                                parts = recv_bounded(sock, MESSAGE_FRAMES, zmq.NOBLOCK)
                             except zmq.Again:
                                 break
+                            except TooManyParts as exc:
+                                self.counts["frames_in"] += 1
+                                self._count("error", exc.reason, f"rejected frame: {exc}")
+                                continue
                             self._accept(parts)
                 if time.monotonic() - last_status > 5:
                     self._status()

@@ -18,7 +18,7 @@ import sys
 import time
 
 __all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging", "open_context", "network_socket",
-           "SequenceGaps"]
+           "SequenceGaps", "recv_bounded", "TooManyParts"]
 
 
 def sd_notify(message):
@@ -147,3 +147,30 @@ class SequenceGaps:
         last = self.last.get(sensor)
         self.last[sensor] = seq
         return seq - last - 1 if last is not None and seq > last + 1 else 0
+
+
+class TooManyParts(ValueError):
+    """A message with more frames than its schema has (the extra ones were dropped)."""
+
+    reason = "too_many_parts"
+
+
+def recv_bounded(sock, max_parts, flags=0):
+    """The frames (bytes) of the next message, at most ``max_parts`` of them.
+
+    MAXMSGSIZE bounds each frame and the high-water mark counts whole messages, so
+    one message of 200 frames of 1 MiB sits in ZeroMQ's queue as 200 MiB.  This
+    reads frame by frame and lets every frame past ``max_parts`` go at once instead
+    of holding a Python copy of the lot; then it raises :class:`TooManyParts`.
+    Raises zmq.Again like ``recv_multipart`` with NOBLOCK."""
+    frame = sock.recv(flags, copy=False)
+    parts, extra = [frame.bytes], 0
+    while frame.more:
+        frame = sock.recv(copy=False)
+        if len(parts) < max_parts:
+            parts.append(frame.bytes)
+        else:
+            extra += 1
+    if extra:
+        raise TooManyParts(f"message of {len(parts) + extra} frames; the schema has at most {max_parts}")
+    return parts

@@ -26,9 +26,10 @@ from surfpatch.codec import CompactCodec, SurfpatchError, densify, get_codec, sa
 from surfpatch.codec.compact import TemporalDecoder, warm_up
 
 from .delivery import ReliableReceiver
-from .lifecycle import SequenceGaps, Signals, Watchdog, network_socket, open_context, sd_notify, setup_logging
+from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, network_socket, open_context, recv_bounded,
+                        sd_notify, setup_logging)
 from .security import make_curve_client
-from .wire import WireError, pack_frame, unpack
+from .wire import MESSAGE_FRAMES, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver"]
 
@@ -282,9 +283,12 @@ class Receiver:
                 if self.sub in events and not waiting:
                     for _ in range(50):
                         try:
-                            parts = self.sub.recv_multipart(zmq.NOBLOCK)
+                            parts = recv_bounded(self.sub, MESSAGE_FRAMES, zmq.NOBLOCK)
                         except zmq.Again:
                             break
+                        except TooManyParts as exc:
+                            self._reject(exc)
+                            continue
                         self.handle(parts)
                 for dealer, (endpoint, link) in self.links.items():
                     if dealer in events and not waiting:
@@ -301,21 +305,23 @@ class Receiver:
         self.emit(self.summary())
         return 0
 
+    def _reject(self, exc):
+        self.counts[f"error:{exc.reason}"] += 1
+        self.m_errors.labels(exc.reason).inc()
+        self.log.warning(f"rejected message: {exc}", extra={"fields": {"reason": exc.reason}})
+
     def _receive_reliably(self, dealer, endpoint, link):
         """Deliver what one encoder sent, make the log durable, then acknowledge."""
         zmq = self.zmq
         delivered = False
         for _ in range(50):
             try:
-                frames = dealer.recv_multipart(zmq.NOBLOCK)
+                frames = recv_bounded(dealer, 3 + MESSAGE_FRAMES, zmq.NOBLOCK)
+                action = link.handle(frames)
             except zmq.Again:
                 break
-            try:
-                action = link.handle(frames)
-            except WireError as exc:
-                self.counts[f"error:{exc.reason}"] += 1
-                self.m_errors.labels(exc.reason).inc()
-                self.log.warning(f"rejected delivery message: {exc}", extra={"fields": {"reason": exc.reason}})
+            except (WireError, TooManyParts) as exc:
+                self._reject(exc)
                 continue
             if action is None:
                 continue

@@ -75,10 +75,11 @@ import numpy as np
 
 __all__ = ["PROTOCOL_MAJOR", "SIGNATURE", "WireError", "Message", "pack_frame", "pack_record",
            "unpack", "frame_array", "MAX_HEADER_BYTES", "MAX_SAMPLES", "DELIVERY_SIGNATURE", "Delivery",
-           "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ"]
+           "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ", "MESSAGE_FRAMES"]
 
 PROTOCOL_MAJOR = 1
 SIGNATURE = f"surfpatch/{PROTOCOL_MAJOR}".encode("ascii")
+MESSAGE_FRAMES = 4                         # every message has exactly this many frames
 MAX_HEADER_BYTES = 64 * 1024
 MAX_SAMPLES = 2 ** 24                      # 16.7 M samples: 4096 x 4096
 FRAME_DTYPES = {"<u2": np.dtype("<u2"), "<f4": np.dtype("<f4"), "<f8": np.dtype("<f8")}
@@ -162,8 +163,8 @@ def _expect(header, key, types, reason="bad_header"):
 
 def unpack(parts):
     """Validate a received multipart message and return a :class:`Message`."""
-    if len(parts) != 4:
-        raise WireError("bad_parts", f"expected 4 message frames, got {len(parts)}")
+    if len(parts) != MESSAGE_FRAMES:
+        raise WireError("bad_parts", f"expected {MESSAGE_FRAMES} message frames, got {len(parts)}")
     topic, signature, packed, payload = (bytes(p) for p in parts)
     if not signature.startswith(b"surfpatch/"):
         raise WireError("bad_signature", "not a surfpatch message (bad signature frame)")

@@ -151,6 +151,7 @@ def _bad_messages():
         ("bad_topic", [b"scan.cam0"] + good[1:]),
         ("bad_header", [b"record.cam0"] + good[1:]),              # a frame posing as a record
         ("nan_flood", pack_frame(np.zeros((48, 64), np.uint16), sensor="cam0", seq=0, capture_ns=1)),
+        ("too_many_parts", good + [b"x" * 1024] * 196),               # 200 frames: dropped as they are read
     ]
 
 
