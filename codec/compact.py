@@ -176,7 +176,11 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     mode = take("mode", str)
     if mode not in ("bound",) + TRANSFORMS:
         raise RecordError(f"header mode={mode!r} is not one of bound, {', '.join(TRANSFORMS)}", 1, source)
-    rows, cols = take("shape", lambda t: tuple(int(v) for v in t.split("x", 1)))
+    def shape(text):
+        rows, cols = (int(v) for v in text.split("x"))      # anything but two numbers: ValueError
+        return rows, cols
+
+    rows, cols = take("shape", shape)
     if rows < 1 or cols < 1:
         raise RecordError(f"header shape={rows}x{cols} is empty", 1, source)
     if rows * cols > max_samples:
@@ -196,7 +200,7 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
         if header.frame == "delta":
             header.ref = take("ref", lambda t: int(t, 16))
     else:
-        header.q = check_q(take("q", int))
+        header.q = take("q", lambda t: check_q(int(t)))
         header.precision = take("precision", int)
         if not 0 <= header.precision <= 12:
             raise RecordError(f"header precision={header.precision} is not 0..12", 1, source)
@@ -228,6 +232,9 @@ def seal_record(header, payload):
 def _split(text, source, max_samples):
     if not isinstance(text, str):
         raise RecordError("a record is text", None, source)
+    if not text.isascii():
+        bad = next(i for i, ch in enumerate(text) if ord(ch) > 127)
+        raise RecordError(f"a compact record is ASCII; character {bad + 1} is not", None, source)
     lines = text.split("\n")
     if lines and lines[-1] == "":
         lines.pop()

@@ -1,0 +1,23 @@
+"""The fuzz corpus (tests/fuzz/corpus), replayed as ordinary tests: every input the
+coverage-guided fuzzer kept, and every crash it once found (crash-*), must meet only
+the project's own errors.  The fuzzer itself runs on demand: tests/fuzz/targets.py."""
+
+from pathlib import Path
+
+import pytest
+
+from fuzz.targets import TARGETS
+
+CORPUS = Path(__file__).parent / "fuzz" / "corpus"
+
+
+@pytest.mark.parametrize("target", sorted(TARGETS))
+def test_the_corpus_meets_only_clean_errors(target):
+    inputs = sorted((CORPUS / target).iterdir())
+    assert len(inputs) >= 20, "the corpus went missing"
+    for path in inputs:
+        TARGETS[target](path.read_bytes())          # raises on anything but a clean error
+
+
+def test_the_crashes_found_are_in_the_corpus():
+    assert len(list((CORPUS / "record").glob("crash-*"))) >= 3
