@@ -78,7 +78,9 @@ def _step_layout(axis, half, rows, cols):
 # The loops below index the flattened grids with unsigned integers: numba then
 # skips its negative-index wraparound, and with one loop body for both axes (the
 # neighbours are -offset and +offset away) LLVM keeps the loop tight.  Together
-# that made the walk three to five times faster than 2-D indexing.
+# that made the walk three to five times faster than 2-D indexing.  The two walks
+# spell out the same neighbour reads rather than share a helper: a helper that takes
+# the arrays costs numba reference counting on every sample.
 
 @njit(cache=True)
 def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid_grid, delta, residual_base,

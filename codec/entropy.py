@@ -259,7 +259,7 @@ def armour(data):
 
 def dearmour(text, source="record"):
     """Bytes of :func:`armour` text; RecordError for a character outside the alphabet."""
-    from ._armour import decode85
+    from ._armour import decode85, encode85
     raw = np.frombuffer(text.encode("ascii", "replace"), np.uint8)
     if raw.size % 5 == 1:
         raise RecordError(f"payload length {raw.size} is not a base-85 length", None, source)
@@ -268,4 +268,10 @@ def dearmour(text, source="record"):
         raise RecordError(f"payload character {bad + 1} ({chr(raw[bad])!r}) is not base-85", None, source)
     if status == 2:
         raise RecordError("payload has a base-85 group above 2**32", None, source)
+    tail = raw.size % 5
+    if tail and not np.array_equal(encode85(data[data.size - tail + 1:], _ALPHABET), raw[raw.size - tail:]):
+        # A short last group has several spellings of the same bytes; only the one
+        # armour() writes is accepted, so a changed character is never let through.
+        raise RecordError("payload's last base-85 group is not the canonical one: the record was changed",
+                          None, source)
     return data.tobytes()

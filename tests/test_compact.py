@@ -114,9 +114,9 @@ def test_every_truncation_and_flipped_character_is_rejected():
     for cut in (1, 7, len(payload) // 2, len(payload) - 1):
         with pytest.raises(RecordError):
             decode_compact(header + "\n" + payload[:cut] + "\n")
-    for position in range(0, len(payload), 3):
+    for position in list(range(0, len(payload), 3)) + [len(payload) - 1]:
         changed = "0" if payload[position] != "0" else "1"
-        with pytest.raises(RecordError, match="CRC|base-85|truncated"):
+        with pytest.raises(RecordError, match="CRC|base-85|truncated|canonical"):
             decode_compact(header + "\n" + payload[:position] + changed + payload[position + 1:] + "\n")
 
 
@@ -142,7 +142,8 @@ def test_a_version_1_record_is_refused_with_the_reason():
         decode_compact(header.replace("surfpatch-compact/2", "surfpatch-compact/1") + "\n" + payload + "\n")
 
 
-@pytest.mark.parametrize("payload, message", [("00,00", "not base-85"), ("~~~~~", "above 2"), ("000000", "length")])
+@pytest.mark.parametrize("payload, message", [("00,00", "not base-85"), ("~~~~~", "above 2"), ("000000", "length"),
+                                              ("0000001", "canonical")])
 def test_bad_armour_is_named(payload, message):
     with pytest.raises(RecordError, match=message):
         dearmour(payload)
