@@ -20,6 +20,12 @@ valid sample, ``encode_failed``, ``encode_timeout`` when no result came back wit
 (and ``shutdown`` for frames still queued when the daemon stops).  With PULL ingest the loop
 stops reading instead, and the scanner sees back-pressure.
 
+With ``--delivery reliable`` the publish socket is a ROUTER and every record goes
+through the spool first (:mod:`.spool`, committed once per loop turn) and then to each
+receiver within its credit (:mod:`.delivery`); a full spool stops PULL ingest and
+makes SUB ingest count ``spool_full`` drops.  With ``--curve-secret`` the publish
+socket is a CURVE server (:mod:`.security`).
+
 :func:`encode_frame` is the pure step (frame message in, record message out); the
 workers and the tests call it directly.
 """

@@ -10,6 +10,9 @@
 Each record's header carries its codec config, so the receiver needs no out-of-band
 knowledge.  Sequence gaps are detected per sensor (PUB/SUB drops silently under load)
 and counted; a malformed record is logged and counted, and the receiver goes on.
+With ``--delivery reliable`` it connects one DEALER per encoder (:mod:`.delivery`),
+delivers each spool seq once, and keeps its position in frames.jsonl, fsynced
+before each acknowledgement, so a restart resumes where it stopped.
 :func:`reconstruct` is the pure step; the loop around it owns the sockets.
 """
 

@@ -1,0 +1,96 @@
+"""Encode and decode time of the compact profile against JPEG-LS, frame by frame.
+
+    python benchmarks/compact_speed.py [--data ../shared/data] [--rounds 40] [--out results]
+
+Timings on a shared VM swing by a factor of two from second to second (another
+tenant on the same core), so one best-of-3 says little.  This script interleaves
+the codecs: each round times one call of every (frame, codec) pair in turn, so a
+slow second slows them all alike, and reports the median and the 10th percentile
+over the rounds.  One thread, one process (numba's kernels compiled beforehand).
+Writes results/compact_speed.{json,md}.
+"""
+
+import argparse
+import json
+import platform
+import sys
+from pathlib import Path
+from time import perf_counter
+
+import numpy as np
+
+from surfpatch.codec import load_grid
+from surfpatch.codec.compact import decode_compact, encode_compact, warm_up
+
+FRAMES = ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/capture0003_depth_mm.png",
+          "kinect_pcl/person_depth_mm.png", "kinect_pcl/frame_20121214T142255.814212_depth.tiff",
+          "azure_kinect_zdepth/TestVector0_Room0.png", "azure_kinect_zdepth/TestVector1_Ceiling0.png"]
+BOUNDS_MM = (0.0, 1.0)
+
+
+def _codecs(grid, raw):
+    """(name, encode, decode) of every codec timed on one frame."""
+    import imagecodecs
+    for e in BOUNDS_MM:
+        record = encode_compact(grid, e)
+        yield f"compact e={e:g}", (lambda e=e: encode_compact(grid, e)), (lambda r=record: decode_compact(r))
+        data = imagecodecs.jpegls_encode(raw, level=int(e))
+        yield (f"jpegls e={e:g}", (lambda e=e: imagecodecs.jpegls_encode(raw, level=int(e))),
+               (lambda d=data: imagecodecs.jpegls_decode(d)))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
+    parser.add_argument("--rounds", type=int, default=40)
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results"))
+    args = parser.parse_args()
+    warm_up()
+    cases = []
+    for name in FRAMES:
+        path = Path(args.data) / name
+        if not path.is_file():
+            sys.exit(f"{path}: missing frame")
+        grid = load_grid(path)
+        raw = np.where(np.isnan(grid.z_mm), 0, grid.z_mm).astype(np.uint16)
+        for codec, encode, decode in _codecs(grid, raw):
+            cases.append({"frame": name, "shape": "x".join(map(str, grid.shape)), "codec": codec,
+                          "calls": (encode, decode), "ms": ([], [])})
+    for case in cases:                       # first calls touch caches and buffers
+        for call in case["calls"]:
+            call()
+    for round_ in range(args.rounds):
+        for case in cases:
+            for call, times in zip(case["calls"], case["ms"]):
+                started = perf_counter()
+                call()
+                times.append(1e3 * (perf_counter() - started))
+        print(f"round {round_ + 1}/{args.rounds}", file=sys.stderr, end="\r")
+    print(file=sys.stderr)
+    rows = []
+    for case in cases:
+        encode_ms, decode_ms = (np.array(t) for t in case["ms"])
+        rows.append({"frame": case["frame"], "shape": case["shape"], "codec": case["codec"],
+                     "encode_ms_median": round(float(np.median(encode_ms)), 2),
+                     "encode_ms_p10": round(float(np.percentile(encode_ms, 10)), 2),
+                     "decode_ms_median": round(float(np.median(decode_ms)), 2),
+                     "decode_ms_p10": round(float(np.percentile(decode_ms, 10)), 2)})
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"rounds": args.rounds, "machine": platform.processor() or platform.machine(),
+            "python": platform.python_version()}
+    (out / "compact_speed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
+    lines = ["# Compact profile speed against JPEG-LS", "",
+             f"`python benchmarks/compact_speed.py --rounds {args.rounds}`: {args.rounds} interleaved rounds, "
+             "one thread; ms, median (10th percentile).", "",
+             "| frame | shape | codec | encode ms | decode ms |", "|---|---|---|---|---|"]
+    for row in rows:
+        lines.append(f"| {Path(row['frame']).name} | {row['shape']} | {row['codec']} | "
+                     f"{row['encode_ms_median']:.2f} ({row['encode_ms_p10']:.2f}) | "
+                     f"{row['decode_ms_median']:.2f} ({row['decode_ms_p10']:.2f}) |")
+    (out / "compact_speed.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
