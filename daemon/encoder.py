@@ -348,6 +348,11 @@ class Encoder:
             self._count("drop", "worker_unavailable", "sensor's worker restarting: frame dropped",
                         sensor=message.sensor, seq=message.seq)
 
+    def _pull_blocked(self):
+        """PULL ingest waits (the scanner is pushed back) while the workers are full or
+        the spool is."""
+        return len(self.pending) >= self.settings["max-inflight"] or (self.spool is not None and self.spool.full())
+
     def _collect(self, reply):
         if reply == [b"hello"]:                  # a restarted worker is up
             return
@@ -487,9 +492,7 @@ class Encoder:
                     break
                 # Ingest only when running, subscribed to, and (PULL) not over the in-flight bound.
                 pull = self.settings["ingest-mode"] == "pull"
-                want_ingest = (stopping_at is None and not waiting and not (pull and (
-                    len(self.pending) >= self.settings["max-inflight"]
-                    or (self.spool is not None and self.spool.full()))))
+                want_ingest = stopping_at is None and not waiting and not (pull and self._pull_blocked())
                 if want_ingest != ingest_registered:
                     for sock in self.ingest:
                         poller.register(sock, zmq.POLLIN) if want_ingest else poller.unregister(sock)
@@ -514,6 +517,8 @@ class Encoder:
                 for sock in self.ingest:
                     if sock in events:
                         for _ in range(50):          # take what is queued, but let results in too
+                            if pull and self._pull_blocked():
+                                break                    # PULL: leave the rest queued (back-pressure)
                             try:
                                 parts = recv_bounded(sock, MESSAGE_FRAMES, zmq.NOBLOCK)
                             except zmq.Again:

@@ -4,8 +4,8 @@ every receiver has acknowledged it.
 A spool is a folder::
 
     epoch                  the spool's identity: 16 hex digits, written once (fsynced)
-    00000000000000000000.seg   segments, named by the seq of their first entry
-    00000000000000004096.seg
+    00000000000000000000.seg   segments, named by the seq of their first entry; a new one
+    00000000000000004096.seg   every 4096 entries or max_bytes / 8 (at most 64 MiB)
     acks.json              each receiver's cumulative acknowledgement (rewritten atomically)
 
 A segment is a sequence of entries, each::
@@ -96,6 +96,9 @@ class Spool:
         self._file = None
         self._uncommitted = 0
         self.next_seq = self.durable_seq = 0
+        # Segments roll over well before the byte bound: only whole segments are
+        # trimmed, so one segment must never be the whole spool.
+        self._segment_bytes = max(1, min(64 << 20, self.max_bytes // 8))
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -215,7 +218,7 @@ class Spool:
         if len(body) > MAX_ENTRY_BYTES:
             raise ValueError(f"a spool entry holds at most {MAX_ENTRY_BYTES} bytes, got {len(body)}")
         segment = self.segments[-1] if self.segments else None
-        if segment is None or len(segment.entries) >= SEGMENT_ENTRIES:
+        if segment is None or len(segment.entries) >= SEGMENT_ENTRIES or segment.size >= self._segment_bytes:
             segment = self._new_segment()
         seq = self.next_seq
         entry = _entry_bytes(self.epoch, seq, body)

@@ -18,7 +18,12 @@ from surfpatch.daemon.demo import _Daemon
 from surfpatch.daemon.spool import ENTRY_MAGIC, Spool
 from surfpatch.daemon.wire import (NO_SEQ, WireError, pack_delivery, pack_parts, unpack_delivery, unpack_parts)
 
-from test_daemons import frame_parts
+from test_daemons import frame_parts, synthetic_frame
+from surfpatch.daemon.wire import pack_frame as _pack_frame
+
+
+def big_frame(seq):
+    return _pack_frame(synthetic_frame(seq, (200, 200)), sensor="cam0", seq=seq, capture_ns=time.time_ns())
 
 
 def body(n):
@@ -99,11 +104,59 @@ def test_trimming_keeps_what_a_receiver_still_needs_and_evicts_by_age(tmp_path, 
     assert spool.counts["evicted"] == 2 and spool.next_stored(0) == 8
 
 
-def test_the_byte_bound_reports_full(tmp_path):
-    spool = Spool.open(tmp_path, max_bytes=2000)
+def test_the_byte_bound_reports_full_until_receivers_catch_up(tmp_path):
+    spool = Spool.open(tmp_path, max_bytes=20000)
     while not spool.full():
         spool.append(body(1))
-    assert spool.stored_bytes >= 2000
+    spool.commit()
+    assert spool.stored_bytes >= 20000 and len(spool.segments) >= 8      # rolled over by size
+    spool.acknowledge("rx", spool.next_seq - 1)
+    spool.trim()
+    assert not spool.full() and len(spool.segments) == 1
+
+
+def test_pull_ingest_is_pushed_back_while_the_spool_is_full(tmp_path):
+    """No receiver and a 1 MiB spool: the encoder stops reading, the scanner's sends
+    block; a receiver then drains the spool and every frame arrives."""
+    context = zmq.Context()
+    scanner = context.socket(zmq.PUSH)
+    scanner.setsockopt(zmq.LINGER, 0)
+    scanner.setsockopt(zmq.SNDHWM, 5)
+    scanner_endpoint = f"tcp://127.0.0.1:{scanner.bind_to_random_port('tcp://127.0.0.1')}"
+    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
+                       "tcp://127.0.0.1:*", "--delivery", "reliable", "--spool", str(tmp_path / "spool"),
+                       "--spool-max-mb", "1", "--workers", "1", "--queue", "5"], tmp_path / "encoder.log")
+    receiver = None
+    try:
+        endpoint = encoder.wait_for("ready", 60)["publish"]
+        sent, blocked = 0, False
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                scanner.send_multipart(big_frame(sent), zmq.NOBLOCK)
+                sent += 1
+            except zmq.Again:
+                time.sleep(0.5)
+                try:
+                    scanner.send_multipart(big_frame(sent), zmq.NOBLOCK)
+                    sent += 1
+                except zmq.Again:
+                    blocked = True
+                    break
+        assert blocked and sent < 1000                  # pushed back, nothing dropped
+        receiver = _receiver(tmp_path, endpoint)
+        while sent < 400:
+            scanner.send_multipart(big_frame(sent))       # blocks while full
+            sent += 1
+        lines = _wait_delivered(tmp_path / "rx", sent, 120)
+        assert [line["seq"] for line in lines] == list(range(sent))
+        assert not encoder.stop()["drops"]
+    finally:
+        for daemon in (encoder, receiver):
+            if daemon is not None and daemon.process.poll() is None:
+                daemon.process.kill()
+        scanner.close()
+        context.term()
 
 
 def test_parts_and_envelopes_round_trip_and_reject_damage():
@@ -187,6 +240,12 @@ class DeliveryModel(RuleBasedStateMachine):
     @rule(index=st.integers(0, 100))
     def lose_in_transit(self, index):
         self.to_receiver.queue.pop(index % len(self.to_receiver.queue))
+
+    @rule()
+    def partition(self):
+        """Everything in transit, both ways, is lost."""
+        self.to_receiver.queue.clear()
+        self.to_encoder.queue.clear()
 
     @rule()
     def receiver_silent_for_a_while(self):
