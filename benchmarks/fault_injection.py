@@ -439,8 +439,8 @@ def malformed(work, count):
     pub = context.socket(zmq.XPUB)
     pub.setsockopt(zmq.SNDHWM, 100000)
     port = pub.bind_to_random_port("tcp://127.0.0.1")
-    receiver = _Daemon(["receiver", "--connect", f"tcp://127.0.0.1:{port}", "--out", str(work["dir"] / "rx_bad"),
-                        "--queue", "100000"], work["dir"] / "receiver_bad.log")
+    receiver = _Daemon(["receiver", "--connect", f"tcp://127.0.0.1:{port}", "--out", str(work["dir"] / "rx_bad")],
+                       work["dir"] / "receiver_bad.log")
     receiver.wait_for("ready", 90)
     pub.recv()                                        # its subscription
     from surfpatch.codec import CompactCodec, Grid
@@ -453,7 +453,7 @@ def malformed(work, count):
         kind = i % 4
         record = list(good_record)
         if kind == 0:
-            record[3] = record[3][:-rng.randrange(1, 50)]
+            record[3] = record[3][:-rng.randrange(2, 50)]      # (cutting the final newline alone is no damage)
         elif kind == 1:
             text = bytearray(record[3])
             text[rng.randrange(len(text))] ^= 0x01
@@ -463,6 +463,8 @@ def malformed(work, count):
         else:
             record = record + [b"extra"] * 10
         pub.send_multipart(record)
+        if i % 50 == 0:
+            time.sleep(0.02)                          # at the receiver's pace: none dropped by the HWMs
         if i % 100 == 0:
             pub.send_multipart(pack_record(codec.encode(Grid(z)), sensor="cam0", seq=i // 100 + 1,
                                            capture_ns=time.time_ns(), shape=list(SHAPE), codec=codec.get_config()))

@@ -33,10 +33,10 @@ __all__ = ["run_demo"]
 class _Daemon:
     """A daemon process whose stdout JSON events are read by a thread."""
 
-    def __init__(self, args, log_path):
+    def __init__(self, args, log_path, prefix=(), env=None):
         self.log = open(log_path, "w")
-        self.process = subprocess.Popen([sys.executable, "-m", "surfpatch", *args], stdout=subprocess.PIPE,
-                                        stderr=self.log, text=True)
+        self.process = subprocess.Popen([*prefix, sys.executable, "-m", "surfpatch", *args], stdout=subprocess.PIPE,
+                                        stderr=self.log, text=True, env=env)
         self.events = queue.Queue()
         self.seen = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -63,7 +63,8 @@ class _Daemon:
             self.seen.append(event)
             if event.get("event") == name:
                 return event
-        raise RuntimeError(f"{self.process.args[3]} did not report {name!r} (exit status {self.process.poll()}; "
+        command = self.process.args[self.process.args.index("surfpatch") + 1]
+        raise RuntimeError(f"{command} did not report {name!r} (exit status {self.process.poll()}; "
                            f"see {self.log.name})")
 
     def stop(self, timeout_s=15):
