@@ -169,6 +169,9 @@ RECEIVER_SETTINGS = [
             "systemd's $CREDENTIALS_DIRECTORY/NAME)", metavar="FILE"),
     Setting("curve-server-key", str, None, "CurveZMQ: the encoder's public key file; with --curve-secret, "
             "--connect speaks CURVE", metavar="FILE"),
+    Setting("publish-clients", str, None, "CurveZMQ: folder of the consumers' public keys allowed on --publish "
+            "(a CURVE server with this receiver's --curve-secret); reread on SIGHUP", metavar="DIR",
+            reloadable=True),
     Setting("out", str, None, "folder for frames.jsonl and per-frame files", metavar="DIR"),
     Setting("save", list, [], "per-frame files to write into --out: any of npy, png, ply, obj", None,
             metavar="EXT"),

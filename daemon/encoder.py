@@ -43,8 +43,8 @@ from surfpatch.codec import Grid, SurfpatchError, get_codec
 from surfpatch.codec.compact import TemporalEncoder, warm_up
 
 from .delivery import ReliableSender
-from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, network_socket, open_context, recv_bounded,
-                        sd_notify, setup_logging)
+from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
+                        recv_bounded, sd_notify, setup_logging)
 from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
 from .wire import MESSAGE_FRAMES, WireError, frame_array, pack_parts, pack_record, unpack
@@ -284,7 +284,7 @@ class Encoder:
             sock.setsockopt(zmq.SNDHWM, 1000)
         if self.curve is not None:
             self.curve.apply(sock)
-        sock.bind(endpoint)
+        bind_retrying(sock, endpoint)
         self.publisher = sock
 
     def _spawn_worker(self, index):

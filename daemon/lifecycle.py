@@ -18,7 +18,7 @@ import sys
 import time
 
 __all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging", "open_context", "network_socket",
-           "SequenceGaps", "recv_bounded", "TooManyParts"]
+           "SequenceGaps", "recv_bounded", "TooManyParts", "bind_retrying"]
 
 
 def sd_notify(message):
@@ -174,3 +174,20 @@ def recv_bounded(sock, max_parts, flags=0):
     if extra:
         raise TooManyParts(f"message of {len(parts) + extra} frames; the schema has at most {max_parts}")
     return parts
+
+
+def bind_retrying(sock, endpoint, timeout_s=5.0):
+    """Bind, retrying while the address is still held: a socket closed a moment ago (a
+    re-created server socket) releases its port in ZeroMQ's I/O thread, not at once."""
+    import errno
+
+    import zmq
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            sock.bind(endpoint)
+            return
+        except zmq.ZMQError as exc:
+            if exc.errno != errno.EADDRINUSE or time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)

@@ -29,9 +29,9 @@ from surfpatch.codec import CompactCodec, SurfpatchError, densify, get_codec, sa
 from surfpatch.codec.compact import TemporalDecoder, warm_up
 
 from .delivery import ReliableReceiver
-from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, network_socket, open_context, recv_bounded,
-                        sd_notify, setup_logging)
-from .security import make_curve_client
+from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
+                        recv_bounded, sd_notify, setup_logging)
+from .security import CurveServer, make_curve_client
 from .wire import MESSAGE_FRAMES, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver"]
@@ -107,11 +107,14 @@ class Receiver:
         if not s["connect"]:
             raise SurfpatchError("receiver: no --connect endpoint")
         self.sub, self.links = None, {}
-        if bool(s["curve-secret"]) != bool(s["curve-server-key"]):
-            raise SurfpatchError("receiver: CURVE needs both --curve-secret and --curve-server-key")
+        if s["curve-server-key"] and not s["curve-secret"]:
+            raise SurfpatchError("receiver: --curve-server-key needs --curve-secret (this receiver's own key)")
+        if s["curve-secret"] and not (s["curve-server-key"] or s["publish-clients"]):
+            raise SurfpatchError("receiver: --curve-secret needs --curve-server-key (to connect with CURVE) "
+                                 "or --publish-clients (to publish with it)")
 
         def secure(sock):
-            if s["curve-secret"]:
+            if s["curve-server-key"]:
                 make_curve_client(sock, s["curve-secret"], s["curve-server-key"])
             return sock
 
@@ -134,10 +137,13 @@ class Receiver:
             self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
             for endpoint in s["connect"]:
                 self.sub.connect(endpoint)
-        self.pub = None
+        self.pub = self.curve = None
+        if s["publish-clients"]:
+            if not (s["publish"] and s["curve-secret"]):
+                raise SurfpatchError("receiver: --publish-clients needs --publish and --curve-secret")
+            self.curve = CurveServer(self.context, s["curve-secret"], s["publish-clients"])   # before the bind
         if s["publish"]:
-            self.pub = network_socket(self.context, zmq.XPUB, s["linger-ms"])
-            self.pub.bind(s["publish"])
+            self._bind_publisher(s["publish"])
         self.jsonl = None
         if s["out"]:
             Path(s["out"]).mkdir(parents=True, exist_ok=True)
@@ -145,6 +151,15 @@ class Receiver:
         if s["metrics-port"]:
             from prometheus_client import start_http_server
             self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"], registry=self.registry)
+
+    def _bind_publisher(self, endpoint):
+        import zmq
+        self.pub = network_socket(self.context, zmq.XPUB, self.settings["linger-ms"])
+        if self.curve is not None:
+            self.curve.apply(self.pub)
+        bind_retrying(self.pub, endpoint)
+        if self.curve is not None:
+            self.curve.self_test(self.pub.getsockopt(zmq.LAST_ENDPOINT).decode(), zmq.SUB)
 
     def _delivery_positions(self):
         """endpoint -> (epoch, last seq delivered), from the delivery log (frames.jsonl):
@@ -252,7 +267,7 @@ class Receiver:
         if self.pub is not None:
             ready["publish"] = self.pub.getsockopt(zmq.LAST_ENDPOINT).decode()
         self.emit(ready)
-        poller = zmq.Poller()
+        poller = self.poller = zmq.Poller()
         for sock in ([self.sub] if self.sub is not None else list(self.links)):
             poller.register(sock, zmq.POLLIN)
         for _, link in self.links.values():
@@ -355,12 +370,26 @@ class Receiver:
         for key in ("densify", "method"):
             self.settings[key] = fresh[key]
         self.log.info("reloaded", extra={"fields": {"densify": fresh["densify"], "method": fresh["method"]}})
+        try:
+            revoked = self.curve is not None and self.curve.reload()
+        except SurfpatchError as exc:
+            self.log.error(f"reload of the publish clients refused, keeping the running keys: {exc}")
+            return
+        if revoked:                              # ZAP runs at the handshake: drop every session
+            endpoint = self.pub.getsockopt(self.zmq.LAST_ENDPOINT).decode()
+            self.poller.unregister(self.pub)
+            self.pub.close(linger=0)
+            self._bind_publisher(endpoint)
+            self.poller.register(self.pub, self.zmq.POLLIN)
+            self.log.warning("a consumer key was revoked: every publish session was reset")
 
     def _close(self):
         for sock in ([self.sub] if self.sub is not None else list(self.links)):
             sock.close(linger=0)
         if self.pub is not None:
             self.pub.close()
+        if self.curve is not None:
+            self.curve.stop()
         if self.jsonl is not None:
             self.jsonl.close()
         if getattr(self, "metrics_server", None):
