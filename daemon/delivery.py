@@ -39,7 +39,6 @@ class Peer:
     acked: int                 # last seq acknowledged (-1: none)
     next_seq: int              # next seq to send
     credit: int
-    seen_s: float
     start: bool = False        # a start message is due before the next record
 
 
@@ -83,13 +82,12 @@ class ReliableSender:
         credit = max(1, min(message.extra, self.max_credit))
         if same_epoch and delivered >= self.spool.next_seq:
             self.spool.skip_to(delivered + 1)     # the receiver saw seqs this spool lost: never reuse them
-        now = time.monotonic()
         peer = self.peers.get(identity)
         if message.kind == "hello" or peer is None:
             start = self._start_for(receiver, delivered)
-            self.peers[identity] = Peer(start - 1, start, credit, now, start=delivered is None)
+            self.peers[identity] = Peer(start - 1, start, credit, start=delivered is None)
         else:
-            peer.credit, peer.seen_s = credit, now
+            peer.credit = credit
             if delivered is not None and delivered > peer.acked:
                 peer.acked = delivered
                 peer.next_seq = max(peer.next_seq, delivered + 1)
@@ -121,10 +119,6 @@ class ReliableSender:
                     peer.next_seq = seq + 1
                 sent += 1
         return sent
-
-    def in_flight(self, identity):
-        peer = self.peers[identity]
-        return peer.next_seq - peer.acked - 1
 
 
 class ReliableReceiver:

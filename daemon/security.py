@@ -36,8 +36,8 @@ from pathlib import Path
 
 from surfpatch.codec.errors import SurfpatchError
 
-__all__ = ["generate_keys", "load_secret", "load_public", "CurveServer", "make_curve_client", "ZAP_DOMAIN",
-           "KeyFileError"]
+__all__ = ["generate_keys", "load_secret", "load_public", "resolve_path", "CurveServer", "make_curve_client",
+           "ZAP_DOMAIN", "KeyFileError"]
 
 ZAP_DOMAIN = "surfpatch"
 
