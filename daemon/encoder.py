@@ -31,6 +31,7 @@ workers and the tests call it directly.
 """
 
 import multiprocessing
+import os
 import struct
 import time
 import zlib
@@ -135,10 +136,18 @@ def worker_main(task_endpoints, result_endpoint):
     results = context.socket(zmq.PUSH)
     results.setsockopt(zmq.LINGER, 2000)
     results.connect(result_endpoint)
+    parent = os.getppid()
     warm_up()                                        # the compact kernels, loaded or compiled
     results.send_multipart([b"hello"])               # imports done: ready for work
     temporal = _TemporalState()
     while True:
+        # An encoder killed outright (SIGKILL) cannot tell its workers to stop; a worker
+        # left behind would reconnect to the dead encoder's ports for ever and take
+        # frames from whatever binds them next.  So it checks that its parent lives.
+        if not tasks.poll(1000):
+            if os.getppid() != parent:
+                break
+            continue
         task = tasks.recv_multipart()
         if task[0] == b"stop":
             break

@@ -95,6 +95,7 @@ class Spool:
         self.counts = {"recovered": 0, "torn_tail_bytes": 0, "corrupt_entries": 0, "evicted": 0, "trimmed": 0}
         self._file = None
         self._uncommitted = 0
+        self._acks_changed = False
         self.next_seq = self.durable_seq = 0
         # Segments roll over well before the byte bound: only whole segments are
         # trimmed, so one segment must never be the whole spool.
@@ -301,8 +302,10 @@ class Spool:
         """Record that ``receiver`` has every entry up to ``seq``."""
         if seq > self.acks.get(receiver, -1):
             self.acks[receiver] = min(seq, self.next_seq - 1)
+            self._acks_changed = True
 
     def _save_acks(self):
+        self._acks_changed = False
         try:
             _write_atomically(self.folder / "acks.json", json.dumps(self.acks))
         except OSError:
@@ -326,6 +329,7 @@ class Spool:
             removed += 1
         if removed:
             _fsync_folder(self.folder)
+        if removed or self._acks_changed:        # so a crash forgets at most one trim interval of acks
             self._save_acks()
         return removed
 

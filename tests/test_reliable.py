@@ -74,6 +74,16 @@ def test_a_damaged_entry_becomes_a_gap_and_the_rest_survives(tmp_path):
     assert [again.read(n) for n in (0, 1, 3, 4, 5)] == [body(n) for n in (0, 1, 3, 4, 5)]
 
 
+def test_acknowledgements_are_kept_by_the_next_trim(tmp_path):
+    spool = Spool.open(tmp_path)
+    for n in range(3):
+        spool.append(body(n))
+    spool.commit()
+    spool.acknowledge("rx", 1)
+    spool.trim()                                     # nothing to delete, but the ack is saved
+    assert Spool.open(tmp_path).acks == {"rx": 1}    # as after a crash: no close()
+
+
 def test_a_deleted_segment_is_a_gap_and_seqs_are_never_reused(tmp_path, monkeypatch):
     monkeypatch.setattr("surfpatch.daemon.spool.SEGMENT_ENTRIES", 4)
     spool = Spool.open(tmp_path)
