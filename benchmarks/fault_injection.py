@@ -591,10 +591,13 @@ def render(results):
              "|---|---|---|---|---|---|---|---|", *rows, ""]
     r = results.get("encoder_kills")
     if r:
-        lines += [f"Encoder kills: {r['stored_in_spool']} records reached the spool and "
-                  f"{r['stored_not_delivered']} of them were not delivered; {r['corrupted_delivered']} corrupted "
-                  f"records were delivered. The {r['lost']} frames lost were in the killed encoder's memory "
-                  "(queued or being encoded) and never stored: a record counts as stored once fsynced.", ""]
+        stored = r["spool_counts"]["next_seq"]
+        lines += [f"Encoder kills: {stored} records reached the spool (seqs 0..{stored - 1}, no gap) and "
+                  f"{r['delivered']} distinct records were delivered, none twice; of the {r['stored_in_spool']} "
+                  f"still in the spool at the end (the rest acknowledged and trimmed) {r['stored_not_delivered']} "
+                  f"were undelivered; {r['corrupted_delivered']} corrupted records were delivered. The {r['lost']} "
+                  "frames lost were in the killed encoder's memory (queued or being encoded) and never stored: a "
+                  "record counts as stored once fsynced.", ""]
     r = results.get("spool_damage")
     if r:
         lines += ["## Spool damage (300 records, segments of 100, then delivered through the protocol)", "",
