@@ -48,9 +48,7 @@ from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retr
                         recv_bounded, sd_notify, setup_logging)
 from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
-from .wire import MESSAGE_FRAMES, WireError, frame_array, pack_parts, pack_record, unpack
-
-DELIVERY_FRAMES = 3                 # hello / ack: the control frames only
+from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, frame_array, pack_parts, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
 
@@ -409,7 +407,8 @@ class Encoder:
         if self.sender is not None:
             for _ in range(1000):
                 try:
-                    self.sender.handle(recv_bounded(self.publisher, 1 + DELIVERY_FRAMES, self.zmq.NOBLOCK))
+                    # The ROUTER adds the routing id to a hello or ack.
+                    self.sender.handle(recv_bounded(self.publisher, 1 + CONTROL_FRAMES, self.zmq.NOBLOCK))
                 except self.zmq.Again:
                     break
                 except TooManyParts as exc:

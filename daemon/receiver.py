@@ -32,7 +32,7 @@ from .delivery import ReliableReceiver
 from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
                         recv_bounded, sd_notify, setup_logging)
 from .security import CurveServer, make_curve_client
-from .wire import MESSAGE_FRAMES, WireError, pack_frame, unpack
+from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver"]
 
@@ -216,10 +216,7 @@ class Receiver:
         try:
             message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"], self.temporal)
         except (WireError, SurfpatchError) as exc:
-            reason = getattr(exc, "reason", "bad_record")
-            self.counts[f"error:{reason}"] += 1
-            self.m_errors.labels(reason).inc()
-            self.log.warning(f"rejected record: {exc}", extra={"fields": {"reason": reason}})
+            reason = self._reject(exc, "record")
             self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(parts[-1]) if parts else 0,
                            received_ns=received_ns, **delivery)
             return
@@ -268,7 +265,7 @@ class Receiver:
             ready["publish"] = self.pub.getsockopt(zmq.LAST_ENDPOINT).decode()
         self.emit(ready)
         poller = self.poller = zmq.Poller()
-        for sock in ([self.sub] if self.sub is not None else list(self.links)):
+        for sock in self._inputs():
             poller.register(sock, zmq.POLLIN)
         for _, link in self.links.values():
             link.hello()
@@ -287,7 +284,7 @@ class Receiver:
                     stopping_at = time.monotonic()
                 if stopping_at is not None:
                     # Drain what is already queued, within the drain bound, then stop.
-                    queued = any(sock.poll(0) for sock in ([self.sub] if self.sub is not None else self.links))
+                    queued = any(sock.poll(0) for sock in self._inputs())
                     if not queued or time.monotonic() - stopping_at > self.settings["drain-s"]:
                         break
                 events = dict(poller.poll(100))
@@ -323,10 +320,17 @@ class Receiver:
         self.emit(self.summary())
         return 0
 
-    def _reject(self, exc):
-        self.counts[f"error:{exc.reason}"] += 1
-        self.m_errors.labels(exc.reason).inc()
-        self.log.warning(f"rejected message: {exc}", extra={"fields": {"reason": exc.reason}})
+    def _reject(self, exc, what="message"):
+        """Count and log a rejected input under its reason; return the reason."""
+        reason = getattr(exc, "reason", "bad_record")
+        self.counts[f"error:{reason}"] += 1
+        self.m_errors.labels(reason).inc()
+        self.log.warning(f"rejected {what}: {exc}", extra={"fields": {"reason": reason}})
+        return reason
+
+    def _inputs(self):
+        """The sockets records arrive on: the SUB (live) or one DEALER per encoder (reliable)."""
+        return [self.sub] if self.sub is not None else list(self.links)
 
     def _receive_reliably(self, dealer, endpoint, link):
         """Deliver what one encoder sent, make the log durable, then acknowledge."""
@@ -334,7 +338,7 @@ class Receiver:
         delivered = False
         for _ in range(50):
             try:
-                frames = recv_bounded(dealer, 3 + MESSAGE_FRAMES, zmq.NOBLOCK)
+                frames = recv_bounded(dealer, CONTROL_FRAMES + MESSAGE_FRAMES, zmq.NOBLOCK)
                 action = link.handle(frames)
             except zmq.Again:
                 break
@@ -384,7 +388,7 @@ class Receiver:
             self.log.warning("a consumer key was revoked: every publish session was reset")
 
     def _close(self):
-        for sock in ([self.sub] if self.sub is not None else list(self.links)):
+        for sock in self._inputs():
             sock.close(linger=0)
         if self.pub is not None:
             self.pub.close()

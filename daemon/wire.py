@@ -75,7 +75,8 @@ import numpy as np
 
 __all__ = ["PROTOCOL_MAJOR", "SIGNATURE", "WireError", "Message", "pack_frame", "pack_record",
            "unpack", "frame_array", "MAX_HEADER_BYTES", "MAX_SAMPLES", "DELIVERY_SIGNATURE", "Delivery",
-           "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ", "MESSAGE_FRAMES"]
+           "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ", "MESSAGE_FRAMES",
+           "CONTROL_FRAMES"]
 
 PROTOCOL_MAJOR = 1
 SIGNATURE = f"surfpatch/{PROTOCOL_MAJOR}".encode("ascii")
@@ -229,6 +230,7 @@ def frame_array(message):
 DELIVERY_SIGNATURE = b"surfpatch-rel/1"
 DELIVERY_KINDS = (b"start", b"rec", b"gap", b"hello", b"ack")
 NO_SEQ = 2 ** 64 - 1                      # "nothing delivered yet" in hello / ack
+CONTROL_FRAMES = 3                        # an envelope's own frames; a rec adds MESSAGE_FRAMES
 _DELIVERY = struct.Struct("<QQQ")
 _COUNT = struct.Struct("<I")
 
@@ -255,9 +257,9 @@ def unpack_delivery(frames):
     kind = bytes(frames[1])
     if kind not in DELIVERY_KINDS:
         raise WireError("bad_kind", f"unknown delivery kind {kind[:16]!r}")
-    if len(frames) != (7 if kind == b"rec" else 3):
-        raise WireError("bad_parts", f"a {kind.decode()} message has {7 if kind == b'rec' else 3} frames, "
-                                     f"got {len(frames)}")
+    expected = CONTROL_FRAMES + (MESSAGE_FRAMES if kind == b"rec" else 0)
+    if len(frames) != expected:
+        raise WireError("bad_parts", f"a {kind.decode()} message has {expected} frames, got {len(frames)}")
     if len(frames[2]) != _DELIVERY.size:
         raise WireError("bad_header", f"delivery header of {len(frames[2])} bytes, expected {_DELIVERY.size}")
     epoch, seq, extra = _DELIVERY.unpack(bytes(frames[2]))
