@@ -81,21 +81,50 @@ def tokenize(values, contexts, n_contexts, symbols, raw, nbits):
 
 
 @njit(cache=True)
+def reciprocals(freq):
+    """(multiplier, shift) per entry of a flattened frequency table, so that
+    :func:`quotient` divides any state below 2**32 by the entry's frequency exactly
+    (Granlund and Montgomery, "Division by invariant integers using multiplication",
+    1994, section 4: an N + 1-bit multiplier for N = 32-bit dividends, the top bit
+    implicit).  Frequency 1 has no such multiplier; :func:`quotient` passes x through."""
+    multiplier = np.zeros(freq.size, np.uint64)
+    shift = np.zeros(freq.size, np.uint64)
+    for e in range(freq.size):
+        f = np.int64(freq[e])
+        if f > 1:
+            log = bit_length(f - 1)                     # ceil(log2 f)
+            multiplier[e] = np.uint64((((np.int64(1) << log) - f) << 32) // f + 1)
+            shift[e] = np.uint64(log - 1)
+    return multiplier, shift
+
+
+@njit(cache=True, inline="always")
+def quotient(x, f, multiplier, shift):
+    """x // f for x < 2**32, with the entry's :func:`reciprocals`: a multiply and
+    shifts instead of a division, which halved the coder's time here."""
+    if f == np.uint64(1):
+        return x
+    t = (multiplier * x) >> np.uint64(32)
+    return (t + ((x - t) >> np.uint64(1))) >> shift
+
+
+@njit(cache=True)
 def rans_encode(symbols, n, freq, cum, words):
     """Code ``symbols[:n]`` (context * MAX_TOKENS + token: an index into the
     flattened ``freq`` and ``cum`` tables) into ``words``, last word first; returns
     the number of words (read them reversed).
 
     Two interleaved states, as in Giesen's ``rans_byte`` example: symbol i goes to
-    state i % 2, so the two dependency chains (a division each) overlap.  Unsigned
-    arithmetic (its division is the cheap one): a state stays below 2**32, so every
-    product fits, and a symbol emits at most one word (its frequency is at least 1 of
-    2**12).  The loop body is written out for each state: a helper taking the arrays
-    costs numba reference counting on every call, which tripled the time."""
+    state i % 2, so the two dependency chains overlap.  Unsigned arithmetic: a
+    state stays below 2**32, so every product fits, and a symbol emits at most one
+    word (its frequency is at least 1 of 2**12).  The loop body is written out for
+    each state: a helper taking the arrays costs numba reference counting on every
+    call, which tripled the time."""
     n_words = 0
     x0 = x1 = np.uint64(LOW)
     x_max_unit = np.uint64(_X_MAX_UNIT)
     frequency, start_of = freq.ravel(), cum.ravel()
+    multiplier, shift = reciprocals(frequency)
     for i in range(n - 1, -1, -1):
         entry = np.uint64(symbols[i])
         f = np.uint64(frequency[entry])
@@ -105,14 +134,14 @@ def rans_encode(symbols, n, freq, cum, words):
                 words[n_words] = x1 & np.uint64(0xFFFF)
                 n_words += 1
                 x1 >>= np.uint64(16)
-            q = x1 // f
+            q = quotient(x1, f, multiplier[entry], shift[entry])
             x1 = (q << np.uint64(PROB_BITS)) + (x1 - q * f) + start
         else:
             if x0 >= x_max_unit * f:
                 words[n_words] = x0 & np.uint64(0xFFFF)
                 n_words += 1
                 x0 >>= np.uint64(16)
-            q = x0 // f
+            q = quotient(x0, f, multiplier[entry], shift[entry])
             x0 = (q << np.uint64(PROB_BITS)) + (x0 - q * f) + start
     for x in (x1, x0):                              # read back as x0 then x1
         words[n_words] = x & np.uint64(0xFFFF)
@@ -240,3 +269,89 @@ def pack_bits(raw, nbits, n):
     if filled > 0:
         out[pos] = np.uint8(acc & np.uint64(0xFF))
     return out
+
+
+#: Statuses of :func:`read_tables`, for the caller's error messages.
+TABLE_FAULTS = {1: "the payload ends inside its side information",
+                2: "a varint in the payload's side information is too long",
+                3: "the payload declares a context with more values than the grid holds",
+                4: "a token table in the payload is malformed",
+                5: "the payload's side information has trailing bytes"}
+
+
+@njit(cache=True)
+def read_tables(side, n_contexts, max_values, absent):
+    """(per-context value counts, (n_contexts, MAX_TOKENS) table codes, status) of a
+    section's inflated side information (layout in :mod:`.entropy`); status 0 or a
+    key of TABLE_FAULTS.  One compiled pass: the per-context loop in Python cost
+    about as much as decoding a small frame's residuals."""
+    counts = np.zeros(n_contexts, np.int64)
+    code = np.full((n_contexts, MAX_TOKENS), absent, np.uint8)
+    pos = 0
+    for c in range(n_contexts):
+        value = 0
+        shift = 0
+        while True:
+            if pos >= side.size:
+                return counts, code, 1
+            byte = np.int64(side[pos])
+            pos += 1
+            value |= (byte & 0x7F) << shift
+            shift += 7
+            if byte < 0x80:
+                break
+            if shift > 49:                  # 8 bytes, 56 bits: far above any count
+                return counts, code, 2
+        if value > max_values:
+            return counts, code, 3
+        counts[c] = value
+        if value == 0:
+            continue
+        if pos >= side.size:
+            return counts, code, 1
+        size = np.int64(side[pos])
+        pos += 1
+        if size < 2 or size > MAX_TOKENS:
+            return counts, code, 4
+        if pos + size > side.size:
+            return counts, code, 1
+        present = False
+        for k in range(size):
+            entry = side[pos + k]
+            if entry > absent:
+                return counts, code, 4
+            present |= entry != absent
+            code[c, k] = entry
+        if not present:
+            return counts, code, 4
+        pos += size
+    if pos != side.size:
+        return counts, code, 5
+    return counts, code, 0
+
+
+@njit(cache=True)
+def write_tables(histogram, code, sizes):
+    """The side information :func:`read_tables` reads: each context's count as a
+    varint, then, for a context with values, its alphabet size and table codes."""
+    n_contexts = histogram.shape[0]
+    out = np.empty(n_contexts * (10 + 1 + MAX_TOKENS), np.uint8)
+    pos = 0
+    for c in range(n_contexts):
+        count = np.int64(0)
+        for k in range(histogram.shape[1]):
+            count += histogram[c, k]
+        value = count
+        while value >= 0x80:
+            out[pos] = np.uint8((value & 0x7F) | 0x80)
+            pos += 1
+            value >>= 7
+        out[pos] = np.uint8(value)
+        pos += 1
+        if count:
+            out[pos] = np.uint8(sizes[c])
+            pos += 1
+            for k in range(sizes[c]):
+                out[pos] = code[c, k]
+                pos += 1
+    return out[:pos]

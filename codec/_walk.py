@@ -84,11 +84,14 @@ def _step_layout(axis, half, rows, cols):
 
 @njit(cache=True)
 def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid_grid, delta, residual_base,
-                temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain_flags):
+                temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain_flags, table, low):
     """Walk an index image, tokenising each valid sample's residual as it goes.
 
     ``filled_grid`` is the index image; the walk overwrites its invalid samples with
-    their predictions.  It fills the work arrays passed in: ``symbols`` (context *
+    their predictions.  With a non-empty ``table`` it holds values instead (as
+    :func:`scan` wrote them), and the walk turns each valid sample into its level
+    index, ``table[value - low]``, as it reaches it: a separate pass over the frame
+    cost a tenth of the encode time.  It fills the work arrays passed in: ``symbols`` (context *
     MAX_TOKENS + token of each valid sample, in walk order, for
     :func:`._rans.rans_encode`); ``raw`` and ``nbits`` (one entry per token that has
     raw bits, for :func:`._rans.pack_bits`); ``histogram`` (zeroed by the caller)
@@ -100,8 +103,11 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
     filled, valid = filled_grid.ravel(), valid_grid.ravel()
     ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
     counts = histogram.ravel()              # indexed by symbol
+    mapped = table.size > 0
     if not valid[0]:
         filled[0] = 0
+    elif mapped:
+        filled[0] = table[np.uint64(filled[0] - low)]
     n_res = n_raw = n_exceptions = n_certain = n_uncertain = 0
     for step in range(axes.size):
         axis, half = axes[step], halves[step]
@@ -136,7 +142,11 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                     uncertain_flags[n_uncertain] = tv != expected
                     n_uncertain += 1
                 if tv:
-                    token, k, bits = split_value(np.int64(filled[i]) - prediction)
+                    value = np.int64(filled[i])
+                    if mapped:
+                        value = np.int64(table[np.uint64(value - low)])
+                        filled[i] = value
+                    token, k, bits = split_value(value - prediction)
                     symbol = cls * MAX_TOKENS + token
                     symbols[n_res] = symbol
                     counts[np.uint64(symbol)] += 1
@@ -264,7 +274,7 @@ TABLE_SPAN = 65536
 def scan(z_grid, valid_grid, present, image_grid):
     """Fill ``valid_grid`` (not NaN), mark in ``present`` (zeroed by the caller,
     TABLE_SPAN long) every integer value in [0, TABLE_SPAN) and, while every value
-    so far is one, write it to ``image_grid`` (for :func:`assign_levels`, which then
+    so far is one, write it to ``image_grid`` (for :func:`encode_walk`, which then
     need not read z again); return (every valid value an integer below 2**44, every
     valid value marked in ``present``, min, max, count)."""
     z, valid, image = z_grid.ravel(), valid_grid.ravel(), image_grid.ravel()
@@ -301,19 +311,14 @@ def histogram_present(z, valid, low, span):
 
 
 @njit(cache=True)
-def assign_levels(z_grid, valid_grid, table, low, image_grid, in_table):
+def assign_levels(z_grid, valid_grid, table, low, image_grid):
     """Fill ``image_grid`` with each valid integer sample's entry in ``table`` (at
-    value - low), 0 elsewhere; with ``in_table``, ``image_grid`` already holds the
-    values (:func:`scan` wrote them) and z is not read."""
+    value - low), 0 elsewhere: for integer frames :func:`scan` could not write (values
+    outside the table)."""
     z, valid, image = z_grid.ravel(), valid_grid.ravel(), image_grid.ravel()
     for k in range(image.size):
         i = np.uint64(k)
-        if not valid[i]:
-            image[i] = 0
-        elif in_table:
-            image[i] = table[np.uint64(image[i] - low)]
-        else:
-            image[i] = table[np.uint64(np.int64(z[i]) - low)]
+        image[i] = table[np.uint64(np.int64(z[i]) - low)] if valid[i] else 0
 
 
 @njit(cache=True)

@@ -303,11 +303,17 @@ def _within_bound(decoded, values, max_error_mm, relative_error):
     return bool(np.all(np.abs(decoded - values) <= np.maximum(max_error_mm, relative_error * np.abs(values))))
 
 
-def _quantise(z, max_error_mm, relative_error):
-    """(unit_mm, levels, index image, valid) for a grid, with the bound checked.
+_NO_TABLE = np.zeros(0, np.int32)
 
-    The index image (int32) and mask are this thread's work arrays: they hold until
-    its next frame of the same shape."""
+
+def _quantise(z, max_error_mm, relative_error):
+    """(unit_mm, levels, image, valid, table, low) for a grid, with the bound checked.
+
+    ``image`` (int32) holds each valid sample's level index, or, when ``table`` is
+    not empty, its value: its level index is then ``table[value - low]``, which the
+    walk looks up as it reaches the sample (:func:`._walk.encode_walk`; a separate
+    pass cost a tenth of the encode).  The image and mask are this thread's work
+    arrays: they hold until its next frame of the same shape."""
     from . import _walk
     z = np.ascontiguousarray(z, np.float64)
     valid, image = _work("valid", z.shape, bool), _work("image", z.shape, np.int32)
@@ -316,7 +322,7 @@ def _quantise(z, max_error_mm, relative_error):
     integral, in_table, low, high, count = _walk.scan(z, valid, present, image)
     if count == 0:
         image[:] = 0
-        return 1.0, np.zeros(1, np.int64), image, valid
+        return 1.0, np.zeros(1, np.int64), image, valid, _NO_TABLE, 0
     if integral and high - low < 4 * count + 65536:
         # Integer-mm frames: a table over the value range instead of sorting.  A
         # sample's error is its value's, so the bound is checked once per value.
@@ -329,8 +335,10 @@ def _quantise(z, max_error_mm, relative_error):
         table = _nearest(levels, np.arange(low, low + span)).astype(np.int32)
         if not _within_bound(levels[table[distinct - low]], distinct, max_error_mm, relative_error):
             raise AssertionError("error bound could not be met; this is a bug")
-        _walk.assign_levels(z, valid, table, low, image, in_table)
-        return 1.0, levels, image, valid
+        if in_table:
+            return 1.0, levels, image, valid, table, low
+        _walk.assign_levels(z, valid, table, low, image)
+        return 1.0, levels, image, valid, _NO_TABLE, 0
     values = z[valid]
     image[:] = 0
     if integral:
@@ -350,7 +358,7 @@ def _quantise(z, max_error_mm, relative_error):
         index = _nearest(levels, units)
         if _within_bound(levels[index] * unit, values, max_error_mm, relative_error):
             image[valid] = index
-            return unit, levels, image, valid
+            return unit, levels, image, valid, _NO_TABLE, 0
         unit *= 1 - 1e-6          # floating-point rounding at a bin edge: a hair finer
     raise AssertionError("error bound could not be met; this is a bug")
 
@@ -393,12 +401,13 @@ def _reference_arrays(reference, shape):
     return np.ascontiguousarray(ref_index, np.int32), np.ascontiguousarray(ref_valid), True
 
 
-def _walk_encode(image, valid, reference=None):
-    """(residual section bytes, mask exception gaps, uncertain mask flags) of an index
-    image (int32, C order; and its reference index image and mask, if delta).
+def _walk_encode(image, valid, table, low, reference=None):
+    """(residual section bytes, mask exception gaps, uncertain mask flags) of an
+    image from :func:`_quantise` (and its reference index image and mask, if delta).
 
     The walk writes each invalid sample's prediction into ``image`` (a copy would
-    cost a pass over the frame): only the valid samples mean anything afterwards."""
+    cost a pass over the frame) and each valid sample's level index: afterwards it
+    is the index image, though only its valid samples mean anything."""
     from . import _walk
     residual_base, temporal_base, n_contexts = _layout(reference is not None)
     ref_index, ref_valid, delta = _reference_arrays(reference, image.shape)
@@ -409,7 +418,7 @@ def _walk_encode(image, valid, reference=None):
     histogram = np.zeros((n_contexts, MAX_TOKENS), np.int64)
     n_res, n_raw, n_exceptions, n_uncertain = _walk.encode_walk(
         image, valid, *_step_arrays(*image.shape), ref_index, ref_valid, delta,
-        residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain)
+        residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain, table, low)
     section = encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16))
     gaps = np.diff(exceptions[:n_exceptions], prepend=-1) - 1
     return section, gaps, uncertain[:n_uncertain]
@@ -463,11 +472,11 @@ def _levels_from_stream(stream, source):
     return np.concatenate([stream[:1], stream[0] + np.cumsum(steps)])
 
 
-def _bound_payload(image, valid, levels, reference=None):
+def _bound_payload(image, valid, levels, table, low, reference=None):
     """Payload: the head section (first sample, levels, mask streams), then the
     residual section in walk order."""
-    first = [int(valid[0, 0]), int(image[0, 0])]
-    section, gaps, uncertain = _walk_encode(image, valid, reference)
+    section, gaps, uncertain = _walk_encode(image, valid, table, low, reference)
+    first = [int(valid[0, 0]), int(image[0, 0])]          # an index now (see _walk_encode)
     head = [np.concatenate([first, _level_stream(levels)]), gaps, uncertain]
     return join_sections([pack_streams(head), section])
 
@@ -515,13 +524,13 @@ def _header_for(grid, mode, **fields):
 def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False):
     """(record text, reconstructed z or None, payload CRC) in bound mode."""
     max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
-    unit, levels, image, valid = _quantise(grid.z_mm, max_error_mm, relative_error)
+    unit, levels, image, valid, table, low = _quantise(grid.z_mm, max_error_mm, relative_error)
     header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit)
     ref = None
     if reference is not None:
         ref = _reference_index(reference, levels, unit, grid.shape, "reference")
         header.frame, header.ref = "delta", reference_crc
-    payload = _bound_payload(image, valid, levels, ref)
+    payload = _bound_payload(image, valid, levels, table, low, ref)
     z = None
     if reconstruct:
         z = np.full(grid.shape, np.nan)

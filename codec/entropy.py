@@ -143,14 +143,10 @@ def encode_section(symbols, raw, nbits, n, n_raw, histogram, words):
     least n + 4 uint16."""
     rans = _kernels()
     code, sizes = _table_codes(histogram)
-    side = bytearray()
-    for count, row, size in zip(histogram.sum(axis=1).tolist(), code, sizes.tolist()):
-        side += _varints([count])
-        if count:
-            side += bytes([size]) + row[:size].tobytes()
+    side = rans.write_tables(histogram, code, sizes)
     freq, cum = _tables(code)
     n_words = rans.rans_encode(symbols, n, freq, cum, words) if n else 0
-    side_bytes = zlib.compress(bytes(side), 9, wbits=-15)
+    side_bytes = zlib.compress(side.tobytes(), 9, wbits=-15)
     return (_varints([len(side_bytes)]) + side_bytes + _varints([n_words])
             + words[:n_words][::-1].astype("<u2").tobytes() + rans.pack_bits(raw, nbits, n_raw).tobytes())
 
@@ -200,20 +196,9 @@ def read_section(data, n_contexts, max_values, source="record"):
     n_words = reader.varint(len(data))
     words = np.frombuffer(reader.take(2 * n_words), "<u2").astype(np.uint16)
     raw = np.frombuffer(data[reader.pos:], np.uint8)
-    side_reader = _Reader(side_bytes, source)
-    counts = np.zeros(n_contexts, np.int64)
-    code = np.full((n_contexts, MAX_TOKENS), _ABSENT, np.uint8)
-    for c in range(n_contexts):
-        counts[c] = side_reader.varint(max_values)
-        if counts[c] == 0:
-            continue
-        size = side_reader.take(1)[0]
-        row = np.frombuffer(side_reader.take(size), np.uint8)
-        if size < 2 or size > MAX_TOKENS or np.all(row == _ABSENT) or np.any(row > _ABSENT):
-            raise RecordError("a token table in the payload is malformed", None, source)
-        code[c, :size] = row
-    if side_reader.pos != len(side_bytes):
-        raise RecordError("the payload's side information has trailing bytes", None, source)
+    counts, code, status = rans.read_tables(np.frombuffer(side_bytes, np.uint8), n_contexts, max_values, _ABSENT)
+    if status:
+        raise RecordError(rans.TABLE_FAULTS[status], None, source)
     if counts.sum() > max_values:
         raise RecordError(f"payload declares {counts.sum()} values, more than the grid holds", None, source)
     if counts.sum() == 0 and words.size:

@@ -196,6 +196,33 @@ def test_the_entropy_layer_and_its_kernels_agree_on_the_alphabet():
     assert entropy.MAX_TOKENS == _rans.MAX_TOKENS
 
 
+def test_the_coder_divides_by_multiplying_exactly():
+    """rANS encoding divides the state (below 2**32) by a 12-bit frequency with a
+    multiply and shifts; check it against integer division at every frequency, on
+    the states where an error would show: multiples of f, one below and one above,
+    and the ends of the range."""
+    from numba import njit
+
+    from surfpatch.codec import _rans
+
+    @njit
+    def worst(frequencies, states):
+        multiplier, shift = _rans.reciprocals(frequencies)
+        mismatches = 0
+        for e in range(frequencies.size):
+            f = np.uint64(frequencies[e])
+            for x in states:
+                for y in (x // f * f - np.uint64(1), x // f * f, x // f * f + np.uint64(1), x):
+                    if y < np.uint64(1 << 32) and _rans.quotient(y, f, multiplier[e], shift[e]) != y // f:
+                        mismatches += 1
+        return mismatches
+
+    frequencies = np.arange(1, _rans.PROB_SCALE + 1, dtype=np.int64)
+    states = np.concatenate([np.arange(2 ** 16, 2 ** 16 + 64), np.arange(2 ** 32 - 64, 2 ** 32),
+                             np.random.default_rng(2).integers(2 ** 16, 2 ** 32, 256)]).astype(np.uint64)
+    assert worst(frequencies, states) == 0
+
+
 def test_entropy_streams_and_armour_round_trip():
     rng = np.random.default_rng(1)
     streams = [rng.integers(-3, 4, 1000), np.zeros(0, np.int64), rng.integers(-2 ** 40, 2 ** 40, 50),
