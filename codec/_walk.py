@@ -78,7 +78,8 @@ def _step_layout(axis, half, rows, cols):
 # The loops below index the flattened grids with unsigned integers: numba then
 # skips its negative-index wraparound, and with one loop body for both axes (the
 # neighbours are -offset and +offset away) LLVM keeps the loop tight.  Together
-# that made the walk three to five times faster than 2-D indexing.  The two walks
+# that made the walk three to five times faster than 2-D indexing.  Counters that
+# index arrays are cast to unsigned at each use for the same reason.  The two walks
 # spell out the same neighbour reads rather than share a helper: a helper that takes
 # the arrays costs numba reference counting on every sample.
 
@@ -135,11 +136,11 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                 tv = valid[i]
                 if va == vb and va == expected:
                     if tv != expected:
-                        exceptions[n_exceptions] = n_certain
+                        exceptions[np.uint64(n_exceptions)] = n_certain
                         n_exceptions += 1
                     n_certain += 1
                 else:
-                    uncertain_flags[n_uncertain] = tv != expected
+                    uncertain_flags[np.uint64(n_uncertain)] = tv != expected
                     n_uncertain += 1
                 if tv:
                     value = np.int64(filled[i])
@@ -148,12 +149,12 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                         filled[i] = value
                     token, k, bits = split_value(value - prediction)
                     symbol = cls * MAX_TOKENS + token
-                    symbols[n_res] = symbol
+                    symbols[np.uint64(n_res)] = symbol
                     counts[np.uint64(symbol)] += 1
                     n_res += 1
                     if k:
-                        raw[n_raw] = bits
-                        nbits[n_raw] = k
+                        raw[np.uint64(n_raw)] = bits
+                        nbits[np.uint64(n_raw)] = k
                         n_raw += 1
                 else:
                     filled[i] = prediction
@@ -188,6 +189,7 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
     z[0] = levels_mm[first_value] if first_valid else np.nan
     used = np.zeros(counts.size, np.int64)
     n_exceptions = n_certain = n_uncertain = 0
+    next_exception = exceptions[0] if exceptions.size else -1
     x, x_next, pos = start_states(words)
     bit_pos = 0
     acc = np.uint64(0)
@@ -217,13 +219,15 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                 has_ref = delta and ref_valid[i]
                 prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[i] if has_ref else 0, temporal)
                 if va == vb and va == expected:
-                    surprise = n_exceptions < exceptions.size and exceptions[n_exceptions] == n_certain
-                    n_exceptions += surprise
+                    surprise = next_exception == n_certain
+                    if surprise:
+                        n_exceptions += 1
+                        next_exception = exceptions[np.uint64(n_exceptions)] if n_exceptions < exceptions.size else -1
                     n_certain += 1
                 else:
                     if n_uncertain >= uncertain_flags.size:
                         return 2
-                    surprise = uncertain_flags[n_uncertain] != 0
+                    surprise = uncertain_flags[np.uint64(n_uncertain)] != 0
                     n_uncertain += 1
                 tv = expected != surprise
                 valid[i] = tv
@@ -231,7 +235,7 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                     filled[i] = prediction
                     z[i] = np.nan
                     continue
-                used[cls] += 1                          # checked against counts at the end
+                used[np.uint64(cls)] += 1                          # checked against counts at the end
                 slot = x & slot_mask
                 token = slot_symbol[np.uint64(cls * PROB_SCALE + slot)]
                 entry = np.uint64(cls * width + token)
@@ -239,7 +243,7 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                 if x < LOW:
                     if pos >= words.size:
                         return 5
-                    x = (x << 16) | np.int64(words[pos])
+                    x = (x << 16) | np.int64(words[np.uint64(pos)])
                     pos += 1
                 x, x_next = x_next, x                   # the other state decodes the next token
                 bits = np.int64(0)
@@ -266,37 +270,61 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
     return 0
 
 
-#: Values a depth camera's uint16 frames take: ``scan`` marks which of them occur.
+#: Values a depth camera's uint16 frames take: the integer frames :func:`scan` fits.
 TABLE_SPAN = 65536
 
 
 @njit(cache=True)
-def scan(z_grid, valid_grid, present, image_grid):
-    """Fill ``valid_grid`` (not NaN), mark in ``present`` (zeroed by the caller,
-    TABLE_SPAN long) every integer value in [0, TABLE_SPAN) and, while every value
-    so far is one, write it to ``image_grid`` (for :func:`encode_walk`, which then
-    need not read z again); return (every valid value an integer below 2**44, every
-    valid value marked in ``present``, min, max, count)."""
+def scan(z_grid, valid_grid, image_grid):
+    """Fill ``valid_grid`` (not NaN) and ``image_grid`` (each valid value as an
+    integer, 0 elsewhere); return (count of valid samples, whether every valid value
+    is an integer in [0, TABLE_SPAN), their min, their max).  Min and max are only
+    meaningful when they fit; :func:`value_range` covers the other frames.
+
+    Written without branches, so LLVM vectorises it: the earlier version, which also
+    marked the values present, took three times as long."""
     z, valid, image = z_grid.ravel(), valid_grid.ravel(), image_grid.ravel()
-    integral = in_table = True
-    low, high = np.inf, -np.inf
-    count = 0
+    count = misfits = 0
+    low, high = np.int32(TABLE_SPAN - 1), np.int32(0)
     for k in range(z.size):
-        i = np.uint64(k)
-        v = z[i]
-        valid[i] = v == v
-        if v == v:
-            count += 1
+        v = z[k]
+        ok = v == v
+        valid[k] = ok
+        w = v if ok else 0.0
+        in_range = (w >= 0.0) & (w < TABLE_SPAN)
+        iv = np.int32(w) if in_range else np.int32(0)
+        misfits |= np.int32(np.float64(iv) != w) | np.int32(not in_range)
+        image[k] = iv
+        count += np.int32(ok)
+        low = min(low, iv if ok else np.int32(TABLE_SPAN - 1))
+        high = max(high, iv)
+    return count, misfits == 0, low, high
+
+
+@njit(cache=True)
+def mark_present(image_grid, valid_grid, present):
+    """Set ``present[v]`` for the value v of every valid sample of a fitted image."""
+    image, valid = image_grid.ravel(), valid_grid.ravel()
+    for k in range(image.size):
+        if valid[k]:
+            present[image[k]] = True
+
+
+@njit(cache=True)
+def value_range(z_grid, valid_grid):
+    """(every valid value an integer below 2**44, min, max) of a frame that
+    :func:`scan` could not fit."""
+    z, valid = z_grid.ravel(), valid_grid.ravel()
+    integral = True
+    low, high = np.inf, -np.inf
+    for k in range(z.size):
+        if valid[k]:
+            v = z[k]
             low = min(low, v)
             high = max(high, v)
-            if in_table and 0 <= v < TABLE_SPAN and v == np.floor(v):
-                present[np.uint64(v)] = True
-                image[i] = np.int32(v)
-                continue
-            in_table = False
             if integral and (v != np.floor(v) or abs(v) >= 2.0 ** 44):
                 integral = False
-    return integral, in_table, low, high, count
+    return integral, low, high
 
 
 @njit(cache=True)

@@ -306,6 +306,17 @@ def _within_bound(decoded, values, max_error_mm, relative_error):
 _NO_TABLE = np.zeros(0, np.int32)
 
 
+def _integer_levels(distinct, low, span, max_error_mm, relative_error):
+    """(levels, level index of every value low .. low + span - 1) of an integer
+    frame's sorted distinct values.  A sample's error is its value's, so the bound
+    is checked once per value."""
+    levels = _cover(distinct, max_error_mm, relative_error, 0.0)
+    table = _nearest(levels, np.arange(low, low + span)).astype(np.int32)
+    if not _within_bound(levels[table[distinct - low]], distinct, max_error_mm, relative_error):
+        raise AssertionError("error bound could not be met; this is a bug")
+    return levels, table
+
+
 def _quantise(z, max_error_mm, relative_error):
     """(unit_mm, levels, image, valid, table, low) for a grid, with the bound checked.
 
@@ -317,26 +328,25 @@ def _quantise(z, max_error_mm, relative_error):
     from . import _walk
     z = np.ascontiguousarray(z, np.float64)
     valid, image = _work("valid", z.shape, bool), _work("image", z.shape, np.int32)
-    present = _work("present", _walk.TABLE_SPAN, bool)
-    present[:] = False
-    integral, in_table, low, high, count = _walk.scan(z, valid, present, image)
+    count, fits, low, high = _walk.scan(z, valid, image)
     if count == 0:
         image[:] = 0
         return 1.0, np.zeros(1, np.int64), image, valid, _NO_TABLE, 0
-    if integral and high - low < 4 * count + 65536:
-        # Integer-mm frames: a table over the value range instead of sorting.  A
-        # sample's error is its value's, so the bound is checked once per value.
+    if fits:
+        # Integer-mm frames (a depth camera's): a table over the value range instead
+        # of sorting; the walk looks each sample's level up in it.
+        present = _work("present", _walk.TABLE_SPAN, bool)
+        present[low:high + 1] = False
+        _walk.mark_present(image, valid, present)
         low, span = int(low), int(high - low) + 1
-        if in_table:
-            distinct = np.flatnonzero(present[low:low + span]) + low
-        else:
-            distinct = np.flatnonzero(_walk.histogram_present(z, valid, low, span)) + low
-        levels = _cover(distinct, max_error_mm, relative_error, 0.0)
-        table = _nearest(levels, np.arange(low, low + span)).astype(np.int32)
-        if not _within_bound(levels[table[distinct - low]], distinct, max_error_mm, relative_error):
-            raise AssertionError("error bound could not be met; this is a bug")
-        if in_table:
-            return 1.0, levels, image, valid, table, low
+        levels, table = _integer_levels(np.flatnonzero(present[low:low + span]) + low, low, span,
+                                        max_error_mm, relative_error)
+        return 1.0, levels, image, valid, table, low
+    integral, low, high = _walk.value_range(z, valid)
+    if integral and high - low < 4 * count + 65536:
+        low, span = int(low), int(high - low) + 1
+        distinct = np.flatnonzero(_walk.histogram_present(z, valid, low, span)) + low
+        levels, table = _integer_levels(distinct, low, span, max_error_mm, relative_error)
         _walk.assign_levels(z, valid, table, low, image)
         return 1.0, levels, image, valid, _NO_TABLE, 0
     values = z[valid]
