@@ -79,12 +79,15 @@ def _step_layout(axis, half, rows, cols):
 # skips its negative-index wraparound, and with one loop body for both axes (the
 # neighbours are -offset and +offset away) LLVM keeps the loop tight.  Together
 # that made the walk three to five times faster than 2-D indexing.  Counters that
-# index arrays are cast to unsigned at each use for the same reason.  The two walks
+# index arrays are cast to unsigned at each use for the same reason.  A key frame
+# passes None for the reference arrays: numba then compiles a walk without the
+# reference reads (it prunes branches on a None argument), 15 % faster than one
+# that tests a flag at every sample.  The two walks
 # spell out the same neighbour reads rather than share a helper: a helper that takes
 # the arrays costs numba reference counting on every sample.
 
 @njit(cache=True)
-def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid_grid, delta, residual_base,
+def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid_grid, residual_base,
                 temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain_flags, table, low):
     """Walk an index image, tokenising each valid sample's residual as it goes.
 
@@ -102,7 +105,8 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
     Returns (valid samples, tokens with raw bits, exceptions, uncertain samples)."""
     rows, cols = filled_grid.shape
     filled, valid = filled_grid.ravel(), valid_grid.ravel()
-    ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
+    if ref_index_grid is not None:
+        ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
     counts = histogram.ravel()              # indexed by symbol
     mapped = table.size > 0
     if not valid[0]:
@@ -130,9 +134,12 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                 else:
                     b = a
                     vb = False
-                expected = ref_valid[i] if delta else (va or vb)
-                has_ref = delta and ref_valid[i]
-                prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[i] if has_ref else 0, temporal)
+                if ref_index_grid is None:
+                    expected = va or vb
+                    prediction, cls = _predict(a, va, b, vb, base, False, 0, temporal)
+                else:
+                    expected = ref_valid[i]
+                    prediction, cls = _predict(a, va, b, vb, base, expected, ref_index[i] if expected else 0, temporal)
                 tv = valid[i]
                 if va == vb and va == expected:
                     if tv != expected:
@@ -163,7 +170,7 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
 
 @njit(cache=True)
 def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncertain_flags, ref_index_grid,
-                ref_valid_grid, delta, residual_base, temporal_base, levels, unit, counts, freq, cum, symbol,
+                ref_valid_grid, residual_base, temporal_base, levels, unit, counts, freq, cum, symbol,
                 words, raw, filled_grid, valid_grid, z_grid):
     """Fill ``z_grid`` (mm, NaN = invalid) from a residual section, decoding each
     sample's token with the context the walk gives it; returns a status: 0 = every
@@ -178,7 +185,8 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
     before it is read)."""
     rows, cols = shape
     filled, valid, z = filled_grid.ravel(), valid_grid.ravel(), z_grid.ravel()
-    ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
+    if ref_index_grid is not None:
+        ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
     slot_symbol, width = symbol.ravel(), freq.shape[1]
     frequency, start = freq.ravel(), cum.ravel()
     if first_valid and not 0 <= first_value < levels.size:
@@ -215,9 +223,12 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                 else:
                     b = a
                     vb = False
-                expected = ref_valid[i] if delta else (va or vb)
-                has_ref = delta and ref_valid[i]
-                prediction, cls = _predict(a, va, b, vb, base, has_ref, ref_index[i] if has_ref else 0, temporal)
+                if ref_index_grid is None:
+                    expected = va or vb
+                    prediction, cls = _predict(a, va, b, vb, base, False, 0, temporal)
+                else:
+                    expected = ref_valid[i]
+                    prediction, cls = _predict(a, va, b, vb, base, expected, ref_index[i] if expected else 0, temporal)
                 if va == vb and va == expected:
                     surprise = next_exception == n_certain
                     if surprise:

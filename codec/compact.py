@@ -404,11 +404,12 @@ def _rank_in_context(context, n_contexts):
     return rank, counts
 
 
-def _reference_arrays(reference, shape):
+def _reference_arrays(reference):
+    """The walks' reference arguments: None and None for a key frame (see :mod:`._walk`)."""
     if reference is None:
-        return np.zeros((1, 1), np.int32), np.zeros((1, 1), bool), False
+        return None, None
     ref_index, ref_valid = reference
-    return np.ascontiguousarray(ref_index, np.int32), np.ascontiguousarray(ref_valid), True
+    return np.ascontiguousarray(ref_index, np.int32), np.ascontiguousarray(ref_valid)
 
 
 def _walk_encode(image, valid, table, low, reference=None):
@@ -420,14 +421,14 @@ def _walk_encode(image, valid, table, low, reference=None):
     is the index image, though only its valid samples mean anything."""
     from . import _walk
     residual_base, temporal_base, n_contexts = _layout(reference is not None)
-    ref_index, ref_valid, delta = _reference_arrays(reference, image.shape)
+    ref_index, ref_valid = _reference_arrays(reference)
     n = image.size
     symbols = _work("symbols", n, np.uint16)
     raw, nbits = _work("raw", n, np.int64), _work("nbits", n, np.uint8)
     exceptions, uncertain = _work("exceptions", n, np.int64), _work("uncertain", n, np.int64)
     histogram = np.zeros((n_contexts, MAX_TOKENS), np.int64)
     n_res, n_raw, n_exceptions, n_uncertain = _walk.encode_walk(
-        image, valid, *_step_arrays(*image.shape), ref_index, ref_valid, delta,
+        image, valid, *_step_arrays(*image.shape), ref_index, ref_valid,
         residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain, table, low)
     section = encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16))
     gaps = np.diff(exceptions[:n_exceptions], prepend=-1) - 1
@@ -442,11 +443,11 @@ def _walk_decode(section, gaps, bits, shape, first_value, first_valid, reference
     if gaps.size > rows * cols or bits.size > rows * cols or np.any(gaps < 0) or np.any((bits != 0) & (bits != 1)):
         raise RecordError("the payload's mask is malformed", None, source)
     exceptions = np.cumsum(gaps + 1) - 1
-    ref_index, ref_valid, delta = _reference_arrays(reference, shape)
+    ref_index, ref_valid = _reference_arrays(reference)
     z = np.empty(shape)
     status = _walk.decode_walk(
         (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), exceptions, bits,
-        ref_index, ref_valid, delta, residual_base, temporal_base, levels, float(unit), section.counts,
+        ref_index, ref_valid, residual_base, temporal_base, levels, float(unit), section.counts,
         section.freq, section.cum, section.symbol, section.words, section.raw,
         _work("filled", shape, np.int32), _work("decoded valid", shape, bool), z)
     if status:
