@@ -174,7 +174,9 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                 words, raw, filled_grid, valid_grid, z_grid):
     """Fill ``z_grid`` (mm, NaN = invalid) from a residual section, decoding each
     sample's token with the context the walk gives it; returns a status: 0 = every
-    value used exactly; 1 = a context has fewer values than the walk used; 2 = the mask flags ran out;
+    value used exactly; 1 = the section has fewer values than the walk used (its
+    per-context counts are only summed: the walk, not the counts, gives each value
+    its context); 2 = the mask flags ran out;
     3 = values or mask flags left over; 4 = a sample indexes a level that does not
     exist; 5 = the coded words ran out; 6 = the coded words are damaged (left over, or
     a wrong final state); 7 = the raw bits ran out; 8 = raw bits left over.
@@ -192,10 +194,11 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
     if first_valid and not 0 <= first_value < levels.size:
         return 4
     levels_mm = levels * unit
+    n_levels = np.uint64(levels.size)
     filled[0] = first_value
     valid[0] = first_valid
     z[0] = levels_mm[first_value] if first_valid else np.nan
-    used = np.zeros(counts.size, np.int64)
+    n_decoded = 0                  # checked against the section's count at the end
     n_exceptions = n_certain = n_uncertain = 0
     next_exception = exceptions[0] if exceptions.size else -1
     x, x_next, pos = start_states(words)
@@ -246,7 +249,7 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                     filled[i] = prediction
                     z[i] = np.nan
                     continue
-                used[np.uint64(cls)] += 1                          # checked against counts at the end
+                n_decoded += 1
                 slot = x & slot_mask
                 token = slot_symbol[np.uint64(cls * PROB_SCALE + slot)]
                 entry = np.uint64(cls * width + token)
@@ -263,17 +266,17 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                     if not ok:
                         return 7
                 index = prediction + join_value(token, bits)
-                if index < 0 or index >= levels.size:
+                if np.uint64(index) >= n_levels:       # a negative index too
                     return 4
                 filled[i] = index
                 z[i] = levels_mm[np.uint64(index)]
     if n_exceptions != exceptions.size or n_uncertain != uncertain_flags.size:
         return 3
-    for k in range(used.size):
-        if used[k] > counts[k]:
-            return 1
-        if used[k] < counts[k]:
-            return 3
+    total = counts.sum()
+    if n_decoded > total:
+        return 1
+    if n_decoded < total:
+        return 3
     if pos != words.size or x != LOW or x_next != LOW:
         return 6
     if bit_pos != raw.size or acc != np.uint64(0):
