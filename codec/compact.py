@@ -335,9 +335,9 @@ def _quantise(z, max_error_mm, relative_error):
     if fits:
         # Integer-mm frames (a depth camera's): a table over the value range instead
         # of sorting; the walk looks each sample's level up in it.
-        present = _work("present", _walk.TABLE_SPAN, bool)
+        present = _work("present", _walk.TABLE_SPAN + 1, bool)
         present[low:high + 1] = False
-        _walk.mark_present(image, valid, present)
+        _walk.mark_present(image, present)
         low, span = int(low), int(high - low) + 1
         levels, table = _integer_levels(np.flatnonzero(present[low:low + span]) + low, low, span,
                                         max_error_mm, relative_error)
