@@ -331,16 +331,25 @@ def read_tables(side, n_contexts, max_values, absent):
 
 
 @njit(cache=True)
-def write_tables(histogram, code, sizes):
-    """The side information :func:`read_tables` reads: each context's count as a
-    varint, then, for a context with values, its alphabet size and table codes."""
-    n_contexts = histogram.shape[0]
-    out = np.empty(n_contexts * (10 + 1 + MAX_TOKENS), np.uint8)
+def write_tables(histogram, absent):
+    """(table codes, side information) of each context's token histogram: the
+    side information :func:`read_tables` reads (each context's count as a varint,
+    then, for a context with values, its alphabet size and codes); a code is
+    -4 log2 of the token's frequency relative to the context's most frequent one,
+    rounded, 0 .. absent - 1, and ``absent`` for a token that does not occur."""
+    n_contexts, width = histogram.shape
+    code = np.full((n_contexts, width), absent, np.uint8)
+    out = np.empty(n_contexts * (10 + 1 + width), np.uint8)
     pos = 0
     for c in range(n_contexts):
-        count = np.int64(0)
-        for k in range(histogram.shape[1]):
-            count += histogram[c, k]
+        count = top = 0
+        last = -1
+        for k in range(width):
+            h = histogram[c, k]
+            count += h
+            if h > 0:
+                top = max(top, h)
+                last = k
         value = count
         while value >= 0x80:
             out[pos] = np.uint8((value & 0x7F) | 0x80)
@@ -348,10 +357,15 @@ def write_tables(histogram, code, sizes):
             value >>= 7
         out[pos] = np.uint8(value)
         pos += 1
-        if count:
-            out[pos] = np.uint8(sizes[c])
+        if last < 0:
+            continue
+        size = max(2, last + 1)                 # a table has two entries at least
+        out[pos] = np.uint8(size)
+        pos += 1
+        for k in range(size):
+            h = histogram[c, k]
+            if h > 0:
+                code[c, k] = np.uint8(min(max(np.rint(-4 * np.log2(h / top)), 0), absent - 1))
+            out[pos] = code[c, k]
             pos += 1
-            for k in range(sizes[c]):
-                out[pos] = code[c, k]
-                pos += 1
-    return out[:pos]
+    return code, out[:pos]

@@ -112,17 +112,6 @@ def split_sections(data, count, source="record"):
 
 # --------------------------------------------------------------------------- tables
 
-def _table_codes(histogram):
-    """(n_contexts, MAX_TOKENS) table bytes of each context's token histogram, and
-    each context's alphabet size (0 for a context with no tokens)."""
-    present = histogram > 0
-    with np.errstate(divide="ignore"):
-        level = -4 * np.log2(histogram / np.maximum(histogram.max(axis=1, keepdims=True), 1))
-    code = np.where(present, np.clip(np.rint(level), 0, _ABSENT - 1), _ABSENT).astype(np.uint8)
-    last = MAX_TOKENS - np.argmax(present[:, ::-1], axis=1)
-    return code, np.where(present.any(axis=1), np.maximum(2, last), 0)   # a table has two entries at least
-
-
 def _tables(code):
     """(freq, cum) arrays, one row per context, for the rANS kernels."""
     rans = _kernels()
@@ -142,8 +131,7 @@ def encode_section(symbols, raw, nbits, n, n_raw, histogram, words):
     (their values and bit counts, in token order); ``words`` is a work array of at
     least n + 4 uint16."""
     rans = _kernels()
-    code, sizes = _table_codes(histogram)
-    side = rans.write_tables(histogram, code, sizes)
+    code, side = rans.write_tables(histogram, _ABSENT)
     freq, cum = _tables(code)
     n_words = rans.rans_encode(symbols, n, freq, cum, words) if n else 0
     side_bytes = zlib.compress(side.tobytes(), 9, wbits=-15)
