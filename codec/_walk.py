@@ -206,6 +206,8 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
     acc = np.uint64(0)
     acc_filled = 0
     slot_mask = PROB_SCALE - 1
+    escaped = np.empty(filled.size, np.int64)     # position << 6 | token; only touched where used
+    n_escaped = 0
     for step in range(axes.size):
         axis, half = axes[step], halves[step]
         r0, dr, c0, dc, offset = _step_layout(axis, half, rows, cols)
@@ -260,16 +262,30 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                     x = (x << 16) | np.int64(words[np.uint64(pos)])
                     pos += 1
                 x, x_next = x_next, x                   # the other state decodes the next token
-                bits = np.int64(0)
                 if token >= DIRECT_TOKENS:
-                    bits, bit_pos, acc, acc_filled, ok = read_bits(raw, bit_pos, acc, acc_filled, token - 12)
-                    if not ok:
-                        return 7
-                index = prediction + join_value(token, bits)
+                    # A token with raw bits is finished after the step (no sample of
+                    # a step reads another), so the bit reader stays out of this loop.
+                    escaped[np.uint64(n_escaped)] = (np.int64(i) << 6) | token
+                    n_escaped += 1
+                    filled[i] = prediction
+                    continue
+                index = prediction + join_value(token, 0)
                 if np.uint64(index) >= n_levels:       # a negative index too
                     return 4
                 filled[i] = index
                 z[i] = levels_mm[np.uint64(index)]
+        for e in range(n_escaped):
+            i = np.uint64(escaped[e] >> 6)
+            token = escaped[e] & 63
+            bits, bit_pos, acc, acc_filled, ok = read_bits(raw, bit_pos, acc, acc_filled, token - 12)
+            if not ok:
+                return 7
+            index = np.int64(filled[i]) + join_value(token, bits)
+            if np.uint64(index) >= n_levels:
+                return 4
+            filled[i] = index
+            z[i] = levels_mm[np.uint64(index)]
+        n_escaped = 0
     if n_exceptions != exceptions.size or n_uncertain != uncertain_flags.size:
         return 3
     total = counts.sum()
