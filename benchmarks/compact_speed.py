@@ -1,13 +1,16 @@
 """Encode and decode time of the compact profile against JPEG-LS, frame by frame.
 
-    python benchmarks/compact_speed.py [--data ../shared/data] [--rounds 40] [--out results]
+    python benchmarks/compact_speed.py [--data ../shared/data] [--rounds 200] [--out results]
 
 Timings on a shared VM swing by a factor of two from second to second (another
 tenant on the same core), so one best-of-3 says little.  This script interleaves
 the codecs: each round times one call of every (frame, codec) pair in turn, so a
-slow second slows them all alike, and reports the median and the 10th percentile
-over the rounds.  One thread, one process (numba's kernels compiled beforehand).
-Writes results/compact_speed.{json,md}.
+slow second slows them all alike, and reports the median and the 10th and 90th
+percentiles over the rounds, with the ratio of compact's median to JPEG-LS's at the
+same bound in the same rounds (below 1: compact is faster).  The swings are
+contention for the core, not time taken from it: thread CPU time moves with wall
+time here.  One thread, one process (numba's kernels compiled beforehand).  Writes
+results/compact_speed.{json,md}.
 """
 
 import argparse
@@ -42,7 +45,7 @@ def _codecs(grid, raw):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
-    parser.add_argument("--rounds", type=int, default=40)
+    parser.add_argument("--rounds", type=int, default=200)
     parser.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results"))
     args = parser.parse_args()
     warm_up()
@@ -73,8 +76,16 @@ def main():
         rows.append({"frame": case["frame"], "shape": case["shape"], "codec": case["codec"],
                      "encode_ms_median": round(float(np.median(encode_ms)), 2),
                      "encode_ms_p10": round(float(np.percentile(encode_ms, 10)), 2),
+                     "encode_ms_p90": round(float(np.percentile(encode_ms, 90)), 2),
                      "decode_ms_median": round(float(np.median(decode_ms)), 2),
-                     "decode_ms_p10": round(float(np.percentile(decode_ms, 10)), 2)})
+                     "decode_ms_p10": round(float(np.percentile(decode_ms, 10)), 2),
+                     "decode_ms_p90": round(float(np.percentile(decode_ms, 90)), 2)})
+    by_case = {(row["frame"], row["codec"]): row for row in rows}
+    for row in rows:
+        peer = by_case.get((row["frame"], row["codec"].replace("compact", "jpegls")))
+        if row["codec"].startswith("compact") and peer:
+            for way in ("encode", "decode"):
+                row[f"{way}_vs_jpegls"] = round(row[f"{way}_ms_median"] / peer[f"{way}_ms_median"], 2)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"rounds": args.rounds, "machine": platform.processor() or platform.machine(),
@@ -82,12 +93,16 @@ def main():
     (out / "compact_speed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
     lines = ["# Compact profile speed against JPEG-LS", "",
              f"`python benchmarks/compact_speed.py --rounds {args.rounds}`: {args.rounds} interleaved rounds, "
-             "one thread; ms, median (10th percentile).", "",
-             "| frame | shape | codec | encode ms | decode ms |", "|---|---|---|---|---|"]
+             "one thread; ms, median (10th-90th percentile); \"/ JPEG-LS\" is compact's median over "
+             "JPEG-LS's at the same bound in the same rounds.", "",
+             "| frame | shape | codec | encode ms | / JPEG-LS | decode ms | / JPEG-LS |",
+             "|---|---|---|---|---|---|---|"]
     for row in rows:
         lines.append(f"| {Path(row['frame']).name} | {row['shape']} | {row['codec']} | "
-                     f"{row['encode_ms_median']:.2f} ({row['encode_ms_p10']:.2f}) | "
-                     f"{row['decode_ms_median']:.2f} ({row['decode_ms_p10']:.2f}) |")
+                     f"{row['encode_ms_median']:.2f} ({row['encode_ms_p10']:.2f}-{row['encode_ms_p90']:.2f}) | "
+                     f"{row.get('encode_vs_jpegls', '')} | "
+                     f"{row['decode_ms_median']:.2f} ({row['decode_ms_p10']:.2f}-{row['decode_ms_p90']:.2f}) | "
+                     f"{row.get('decode_vs_jpegls', '')} |")
     (out / "compact_speed.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
