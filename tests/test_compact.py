@@ -268,6 +268,25 @@ def test_temporal_frames_decode_within_the_bound_and_resume_after_a_loss():
         assert within_bound(decoder.decode(record).z_mm, grid.z_mm, 1.0)
 
 
+@pytest.mark.parametrize("levels", [[700], [500, 503, 509, 530, 531, 900], list(range(100, 5000, 7))])
+def test_reference_indices_by_table_equal_the_nearest_level(levels):
+    """A delta frame maps its reference to the current levels through a table; it
+    must pick exactly the level :func:`_nearest` picks (ties to the lower one),
+    inside the range, below and above it, and fall back for fractional values."""
+    from surfpatch.codec.compact import _nearest, _reference_index
+    levels = np.array(levels, np.int64)
+    rng = np.random.default_rng(3)
+    reference = rng.integers(levels[0] - 50, levels[-1] + 50, (40, 30)).astype(float)
+    reference[rng.random(reference.shape) < 0.1] = np.nan
+    infinite = reference.copy()
+    infinite[0, :2] = np.inf, -np.inf
+    for unit, ref in ((1.0, reference), (0.5, reference / 2), (1.0, reference + 0.25), (1.0, infinite)):
+        index, valid = _reference_index(ref, levels, unit, ref.shape, "test")
+        expected = _nearest(levels, np.where(valid, ref, 0.0) / unit)
+        assert np.array_equal(valid, ~np.isnan(ref))
+        assert np.array_equal(index[valid], expected[valid])
+
+
 def test_a_static_scene_costs_much_less_as_delta_frames():
     frames = [kinect_frame()] * 3
     encoder = TemporalEncoder(0.0, key_interval=10)
