@@ -7,10 +7,11 @@ tenant on the same core), so one best-of-3 says little.  This script interleaves
 the codecs: each round times one call of every (frame, codec) pair in turn, so a
 slow second slows them all alike, and reports the median and the 10th and 90th
 percentiles over the rounds, with the ratio of compact's median to JPEG-LS's at the
-same bound in the same rounds (below 1: compact is faster).  The swings are
-contention for the core, not time taken from it: thread CPU time moves with wall
-time here.  One thread, one process (numba's kernels compiled beforehand).  Writes
-results/compact_speed.{json,md}.
+same bound in the same rounds (below 1: compact is faster).  Two rows time the
+temporal coders the daemons use, on a still scene and on a live one (``STREAMS``).
+The swings are contention for the core, not time taken from it: thread CPU time
+moves with wall time here.  One thread, one process (numba's kernels compiled
+beforehand).  Writes results/compact_speed.{json,md}.
 """
 
 import argparse
@@ -23,12 +24,19 @@ from time import perf_counter
 import numpy as np
 
 from surfpatch.codec import load_grid
-from surfpatch.codec.compact import decode_compact, encode_compact, warm_up
+from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder, decode_compact, encode_compact, warm_up
 
 FRAMES = ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/capture0003_depth_mm.png",
           "kinect_pcl/person_depth_mm.png", "kinect_pcl/frame_20121214T142255.814212_depth.tiff",
           "azure_kinect_zdepth/TestVector0_Room0.png", "azure_kinect_zdepth/TestVector1_Ceiling0.png"]
 BOUNDS_MM = (0.0, 1.0)
+#: Streams for the temporal coders (the daemons' default): one frame over and over
+#: (a still scene: delta frames) and three consecutive frames in turn (a live Kinect
+#: scene: its noise makes delta frames lose, so key frames with an occasional try).
+STREAMS = {"still": ["kinect_pcl/capture0001_depth_mm.png"],
+           "live": ["kinect_pcl/frame_20121214T142255.814212_depth.tiff",
+                    "kinect_pcl/frame_20121214T142256.068683_depth.tiff",
+                    "kinect_pcl/frame_20121214T142256.332395_depth.tiff"]}
 
 
 def _codecs(grid, raw):
@@ -40,6 +48,20 @@ def _codecs(grid, raw):
         data = imagecodecs.jpegls_encode(raw, level=int(e))
         yield (f"jpegls e={e:g}", (lambda e=e: imagecodecs.jpegls_encode(raw, level=int(e))),
                (lambda d=data: imagecodecs.jpegls_decode(d)))
+
+
+def _stream(grids, name):
+    """(name, encode, decode) of a temporal encoder and decoder at 1 mm on a stream:
+    each encode codes the next frame, each decode the record just made."""
+    encoder, decoder, state = TemporalEncoder(1.0, key_interval=30), TemporalDecoder(), {"frame": 0}
+
+    def encode():
+        state["record"] = encoder.encode(grids[state["frame"] % len(grids)])
+        state["frame"] += 1
+
+    encode()
+    decoder.decode(state["record"])
+    return f"compact e=1 temporal, {name}", encode, (lambda: decoder.decode(state["record"]))
 
 
 def main():
@@ -59,6 +81,14 @@ def main():
         for codec, encode, decode in _codecs(grid, raw):
             cases.append({"frame": name, "shape": "x".join(map(str, grid.shape)), "codec": codec,
                           "calls": (encode, decode), "ms": ([], [])})
+    for stream, names in STREAMS.items():
+        missing = [name for name in names if not (Path(args.data) / name).is_file()]
+        if missing:
+            sys.exit(f"{Path(args.data) / missing[0]}: missing frame")
+        grids = [load_grid(Path(args.data) / name) for name in names]
+        codec, encode, decode = _stream(grids, stream)
+        cases.append({"frame": names[0], "shape": "x".join(map(str, grids[0].shape)), "codec": codec,
+                      "calls": (encode, decode), "ms": ([], [])})
     for case in cases:                       # first calls touch caches and buffers
         for call in case["calls"]:
             call()
@@ -82,7 +112,7 @@ def main():
                      "decode_ms_p90": round(float(np.percentile(decode_ms, 90)), 2)})
     by_case = {(row["frame"], row["codec"]): row for row in rows}
     for row in rows:
-        peer = by_case.get((row["frame"], row["codec"].replace("compact", "jpegls")))
+        peer = by_case.get((row["frame"], row["codec"].split(" temporal")[0].replace("compact", "jpegls")))
         if row["codec"].startswith("compact") and peer:
             for way in ("encode", "decode"):
                 row[f"{way}_vs_jpegls"] = round(row[f"{way}_ms_median"] / peer[f"{way}_ms_median"], 2)

@@ -412,32 +412,20 @@ def reconstruct(image_grid, valid_grid, levels, unit, z_grid):
 
 
 @njit(cache=True)
-def reference_index(reference_grid, unit, low, table, index_grid, valid_grid):
-    """Level index of every valid reference sample (``index_grid``) and the reference
-    mask (``valid_grid``), for a delta frame; returns how many valid values it could
-    not place (then the caller computes the whole frame the slow way).
+def reference_index(reference_grid, low, table, index_grid, valid_grid):
+    """Level index of every valid sample of an integer reference (``index_grid``) and
+    the reference mask (``valid_grid``), for a delta frame in 1 mm units.
 
     ``table`` is the nearest level of every integer ``low .. low + table.size - 1``,
-    the current frame's level range: a value in it is looked up, one below or above
-    takes the first or last level (the nearest, as nothing lies beyond), and a
-    fractional value inside the range is a misfit.  Invalid samples get index 0: the
-    walks read a reference index only where the reference is valid."""
+    the current frame's level range: a value in it is looked up, and one below or
+    above takes the first or last level (the nearest, as no level lies beyond).
+    Invalid samples get index 0: the walks read a reference index only where the
+    reference is valid."""
     z, index, valid = reference_grid.ravel(), index_grid.ravel(), valid_grid.ravel()
-    last = table.size - 1
-    misfits = 0
+    last = np.float64(table.size - 1)
     for k in range(z.size):
         v = z[k]
         ok = v == v
         valid[k] = ok
-        u = v / unit if ok else 0.0
-        misfits += abs(u) == np.inf             # _nearest's tie rule differs there
-        offset = u - low
-        if offset <= 0.0:
-            index[k] = table[0]
-        elif offset >= last:
-            index[k] = table[last]
-        else:
-            whole = np.int64(offset)
-            index[k] = table[np.uint64(whole)]
-            misfits += ok and np.float64(whole) != offset
-    return misfits
+        offset = min(max((v if ok else low) - low, 0.0), last)
+        index[k] = table[np.uint64(np.int64(offset))]

@@ -493,7 +493,7 @@ def _bound_payload(image, valid, levels, table, low, reference=None):
     return join_sections([pack_streams(head), section])
 
 
-def _bound_decode(header, payload, reference, source):
+def _bound_decode(header, payload, reference, source, reference_integral=False):
     delta = reference is not None
     rows, cols = header.rows, header.cols
     head_bytes, section_bytes = split_sections(payload, 2, source)
@@ -504,28 +504,30 @@ def _bound_decode(header, payload, reference, source):
     section = read_section(section_bytes, _layout(delta)[2], rows * cols, source)
     ref = None
     if delta:
-        ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source)
+        ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
     return _walk_decode(section, gaps, bits, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
                         header.unit_mm, source)
 
 
-def _reference_index(reference_z, levels, unit, shape, source):
+def _reference_index(reference_z, levels, unit, shape, source, integral=False):
     """Index of the current level nearest to each reference value (the lower one on
-    a tie), and the reference mask.  A table over the level range and a compiled pass
-    (:func:`._walk.reference_index`) give the same indices as :func:`_nearest` on
-    every sample, ten times faster; frames with fractional values in the range, or a
-    range too wide for a table, take :func:`_nearest`."""
+    a tie), and the reference mask.
+
+    ``integral`` says the reference holds integers (it is a frame decoded in 1 mm
+    units: the temporal coders know).  Then, in 1 mm units again, a table over the
+    level range and a compiled pass (:func:`._walk.reference_index`) give the same
+    indices as :func:`_nearest`, ten times faster; any other reference takes
+    :func:`_nearest`."""
     from . import _walk
     if reference_z.shape != shape:
         raise RecordError(f"the reference frame is {reference_z.shape[0]}x{reference_z.shape[1]}, "
                           f"this frame {shape[0]}x{shape[1]}", 1, source)
-    reference_z = np.ascontiguousarray(reference_z, np.float64)
     low, high = int(levels[0]), int(levels[-1])
-    if high - low < _REFERENCE_TABLE_SPAN:
+    if integral and unit == 1.0 and high - low < _REFERENCE_TABLE_SPAN:
         table = _nearest(levels, np.arange(low, high + 1)).astype(np.int32)
-        index, ref_valid = np.empty(shape, np.int32), np.empty(shape, bool)
-        if _walk.reference_index(reference_z, float(unit), float(low), table, index, ref_valid) == 0:
-            return index, ref_valid
+        index, ref_valid = _work("ref index", shape, np.int32), _work("ref valid", shape, bool)
+        _walk.reference_index(np.ascontiguousarray(reference_z, np.float64), float(low), table, index, ref_valid)
+        return index, ref_valid
     ref_valid = ~np.isnan(reference_z)
     return _nearest(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int32), ref_valid
 
@@ -545,14 +547,15 @@ def _header_for(grid, mode, **fields):
                          origin_mm=grid.origin_mm, pose=grid.pose, **fields)
 
 
-def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False):
-    """(record text, reconstructed z or None, payload CRC) in bound mode."""
+def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False,
+                  reference_integral=False):
+    """(record text, reconstructed z or None, payload CRC, unit) in bound mode."""
     max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
     unit, levels, image, valid, table, low = _quantise(grid.z_mm, max_error_mm, relative_error)
     header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit)
     ref = None
     if reference is not None:
-        ref = _reference_index(reference, levels, unit, grid.shape, "reference")
+        ref = _reference_index(reference, levels, unit, grid.shape, "reference", reference_integral)
         header.frame, header.ref = "delta", reference_crc
     payload = _bound_payload(image, valid, levels, table, low, ref)
     z = None
@@ -560,7 +563,7 @@ def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_
         from . import _walk
         z = np.empty(grid.shape)
         _walk.reconstruct(image, valid, levels, float(unit), z)
-    return seal_record(header, payload), z, zlib.crc32(payload)
+    return seal_record(header, payload), z, zlib.crc32(payload), unit
 
 
 # --------------------------------------------------------------------------- transform mode
@@ -690,11 +693,12 @@ def decode_compact(text, source="record", max_samples=MAX_SAMPLES, reference=Non
     return _decode(header, payload, reference, source)
 
 
-def _decode(header, payload, reference, source):
+def _decode(header, payload, reference, source, reference_integral=False):
     if header.mode == "bound":
         if header.frame == "delta" and reference is None:
             raise RecordError("a delta frame needs its reference frame", 1, source)
-        z = _bound_decode(header, payload, reference if header.frame == "delta" else None, source)
+        z = _bound_decode(header, payload, reference if header.frame == "delta" else None, source,
+                          reference_integral)
     else:
         z = _decode_transform(header, payload, source)
     return Grid.decoded(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose)
@@ -715,7 +719,10 @@ class TemporalEncoder:
     A key frame starts every ``key_interval`` frames, after :meth:`reset` (call it on
     a sequence gap) and whenever the shape or pitch changes.  A delta frame larger
     than the group's key frame (the scene moved) is coded as a key frame too, and the
-    smaller of the two is sent; otherwise each frame is coded once.
+    smaller of the two is sent.  After a delta frame loses that way, the next 1, then
+    2, 4, ... frames (at most ``key_interval``) are key frames without a delta try, so
+    a scene that keeps moving costs one coding per frame instead of two; a delta frame
+    that wins resets the wait to 1.
     """
 
     def __init__(self, max_error_mm=0.0, relative_error=0.0, key_interval=30):
@@ -729,28 +736,37 @@ class TemporalEncoder:
         self._reference = None
         self._since_key = 0
         self._key_bytes = 0
+        self._skip = 0              # key frames still to send before the next delta try
+        self._wait = 1              # key frames to send after the next lost delta try
 
     def encode(self, grid):
         """Record text of the next frame."""
         ref = self._reference
         usable = (ref is not None and self._since_key < self.key_interval
                   and ref[0].shape == grid.shape and ref[2] == (grid.k1_mm, grid.k2_mm))
+        if usable and self._skip:
+            self._skip -= 1
+            usable = False
         text = None
         if usable:
-            text, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error, ref[0], ref[1], True)
+            text, z, crc, unit = _encode_bound(grid, self.max_error_mm, self.relative_error, ref[0], ref[1], True,
+                                               ref[3])
             if len(text) > self._key_bytes:
                 # Bigger than the last key frame (the scene moved): see if a key frame is smaller.
                 key = _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True)
                 if len(key[0]) <= len(text):
-                    text, z, crc = key
+                    text, z, crc, unit = key
                     usable = False
+                    self._skip, self._wait = self._wait, min(2 * self._wait, self.key_interval)
+            if usable:
+                self._wait = 1
         if text is None:
-            text, z, crc = _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True)
+            text, z, crc, unit = _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True)
         if usable:
             self._since_key += 1
         else:
             self._since_key, self._key_bytes = 1, len(text)
-        self._reference = (z, crc, (grid.k1_mm, grid.k2_mm))
+        self._reference = (z, crc, (grid.k1_mm, grid.k2_mm), unit == 1.0)   # 1 mm units: integer values
         return text
 
 
@@ -771,16 +787,18 @@ class TemporalDecoder:
     def decode(self, text, source="record"):
         try:
             header, payload = _split(text, source, self.max_samples)
-            reference = None
+            reference, integral = None, False
             if header.mode == "bound" and header.frame == "delta":
                 if self._reference is None or self._reference[1] != header.ref:
                     raise RecordError(f"delta frame against reference {header.ref:08x}, which was not the last "
                                       "frame decoded (a record was lost): waiting for the next key frame",
                                       1, source)
-                reference = self._reference[0]
-            grid = _decode(header, payload, reference, source)
+                reference, integral = self._reference[0], self._reference[2]
+            grid = _decode(header, payload, reference, source, integral)
         except RecordError:
             self._reference = None
             raise
-        self._reference = (grid.z_mm, zlib.crc32(payload))
+        # A bound-mode frame in 1 mm units decodes to integers, which lets the next
+        # delta frame map its reference by table (see _reference_index).
+        self._reference = (grid.z_mm, zlib.crc32(payload), header.mode == "bound" and header.unit_mm == 1.0)
         return grid

@@ -270,28 +270,52 @@ def test_temporal_frames_decode_within_the_bound_and_resume_after_a_loss():
 
 @pytest.mark.parametrize("levels", [[700], [500, 503, 509, 530, 531, 900], list(range(100, 5000, 7))])
 def test_reference_indices_by_table_equal_the_nearest_level(levels):
-    """A delta frame maps its reference to the current levels through a table; it
-    must pick exactly the level :func:`_nearest` picks (ties to the lower one),
-    inside the range, below and above it, and fall back for fractional values."""
+    """A delta frame in 1 mm units maps an integer reference to the current levels
+    through a table; it must pick exactly the level :func:`_nearest` picks (ties to
+    the lower one), inside the level range, below and above it."""
     from surfpatch.codec.compact import _nearest, _reference_index
     levels = np.array(levels, np.int64)
     rng = np.random.default_rng(3)
     reference = rng.integers(levels[0] - 50, levels[-1] + 50, (40, 30)).astype(float)
     reference[rng.random(reference.shape) < 0.1] = np.nan
-    infinite = reference.copy()
-    infinite[0, :2] = np.inf, -np.inf
-    for unit, ref in ((1.0, reference), (0.5, reference / 2), (1.0, reference + 0.25), (1.0, infinite)):
-        index, valid = _reference_index(ref, levels, unit, ref.shape, "test")
-        expected = _nearest(levels, np.where(valid, ref, 0.0) / unit)
-        assert np.array_equal(valid, ~np.isnan(ref))
-        assert np.array_equal(index[valid], expected[valid])
+    index, valid = _reference_index(reference, levels, 1.0, reference.shape, "test", integral=True)
+    assert np.array_equal(valid, ~np.isnan(reference))
+    assert np.array_equal(index[valid], _nearest(levels, reference[valid]))
 
 
-def test_a_static_scene_costs_much_less_as_delta_frames():
-    frames = [kinect_frame()] * 3
-    encoder = TemporalEncoder(0.0, key_interval=10)
-    sizes = [parse_compact_header(encoder.encode(grid).split("\n")[0]).payload_bytes for grid in frames]
-    assert sizes[1] < sizes[0] / 50 and sizes[2] == sizes[1]
+def test_temporal_coders_know_when_their_reference_is_integral():
+    """Only a frame decoded in 1 mm units is an integer reference."""
+    frames = moving_frames(3)
+    for bound, integral in ((1.0, True), (0.5, False)):
+        encoder, decoder = TemporalEncoder(bound, key_interval=5), TemporalDecoder()
+        for grid in frames:
+            decoder.decode(encoder.encode(Grid(grid.z_mm + (0.3 if not integral else 0.0), 1.5, 1.5)))
+        assert encoder._reference[3] is integral and decoder._reference[2] is integral
+
+
+def test_a_moving_scene_is_coded_once_per_frame_and_delta_frames_return_when_it_stops(monkeypatch):
+    """Noise frames (every delta try loses) are coded once each but for tries at
+    growing intervals; once the scene holds still, delta frames come back within a
+    key interval, and the whole stream decodes within its bound."""
+    from surfpatch.codec import compact
+    rng = np.random.default_rng(4)
+    moving = [Grid(rng.integers(500, 4000, (24, 32)).astype(float)) for _ in range(40)]
+    still = [moving[-1]] * 12
+    calls = []
+    real = compact._encode_bound
+    monkeypatch.setattr(compact, "_encode_bound", lambda *args, **kw: calls.append(1) or real(*args, **kw))
+    encoder, decoder = TemporalEncoder(1.0, key_interval=8), TemporalDecoder()
+    kinds = []
+    for k, grid in enumerate(moving + still):
+        record = encoder.encode(grid)
+        kinds.append(parse_compact_header(record.split("\n")[0]).frame)
+        assert np.abs(decoder.decode(record).z_mm - grid.z_mm).max() <= 1.0
+        if k == len(moving) - 1:
+            codings_while_moving = len(calls)
+    # one coding per frame, plus a key frame beside each lost delta try: after 1, 2,
+    # 4 and then every 8 key frames, about 7 tries in 40 frames (without the wait: 39)
+    assert len(moving) <= codings_while_moving <= len(moving) + 8
+    assert "delta" in kinds[len(moving):len(moving) + 9] and kinds[-1] == "delta"
 
 
 def test_a_delta_frame_alone_is_refused():
