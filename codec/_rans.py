@@ -8,9 +8,12 @@
   byte-free 32-bit-state, 16-bit-word form of Giesen's ``rans64``/``ransword``):
   states x in [2**16, 2**32), symbol frequencies out of 2**PROB_BITS, one table per
   context, two states interleaved (even tokens on one, odd on the other).  The
-  encoder runs backwards over the symbols and the decoder forwards; the decoder
-  finds a slot's symbol in a ``slot_table``.
+  encoder runs backwards over the symbols and divides by multiplying
+  (``reciprocals``, ``quotient``); the decoder runs forwards and finds a slot's
+  symbol in a ``slot_table``.
 * ``pack_bits`` / ``read_bits``: the raw low bits, little-endian, as they are.
+* ``write_tables`` / ``read_tables``: a section's side information (per-context
+  counts and table codes, layout in :mod:`.entropy`).
 
 Work arrays are the caller's (``compact._work``): touching freshly allocated memory
 costs as much, on this kind of machine, as coding into it.

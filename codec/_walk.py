@@ -82,9 +82,9 @@ def _step_layout(axis, half, rows, cols):
 # index arrays are cast to unsigned at each use for the same reason.  A key frame
 # passes None for the reference arrays: numba then compiles a walk without the
 # reference reads (it prunes branches on a None argument), 15 % faster than one
-# that tests a flag at every sample.  The two walks
-# spell out the same neighbour reads rather than share a helper: a helper that takes
-# the arrays costs numba reference counting on every sample.
+# that tests a flag at every sample.  The two walks spell out the same neighbour
+# reads rather than share a helper: a helper that takes the arrays costs numba
+# reference counting on every sample.
 
 @njit(cache=True)
 def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid_grid, residual_base,
@@ -95,7 +95,9 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
     their predictions.  With a non-empty ``table`` it holds values instead (as
     :func:`scan` wrote them), and the walk turns each valid sample into its level
     index, ``table[value - low]``, as it reaches it: a separate pass over the frame
-    cost a tenth of the encode time.  It fills the work arrays passed in: ``symbols`` (context *
+    cost a tenth of the encode time.  ``ref_index_grid`` and ``ref_valid_grid`` are
+    the reference's level indices and mask in a delta frame, None in a key frame.
+    The walk fills the work arrays passed in: ``symbols`` (context *
     MAX_TOKENS + token of each valid sample, in walk order, for
     :func:`._rans.rans_encode`); ``raw`` and ``nbits`` (one entry per token that has
     raw bits, for :func:`._rans.pack_bits`); ``histogram`` (zeroed by the caller)
