@@ -293,6 +293,13 @@ def test_temporal_coders_know_when_their_reference_is_integral():
         assert encoder._reference[3] is integral and decoder._reference[2] is integral
 
 
+def test_a_static_scene_costs_much_less_as_delta_frames():
+    frames = [kinect_frame()] * 3
+    encoder = TemporalEncoder(0.0, key_interval=10)
+    sizes = [parse_compact_header(encoder.encode(grid).split("\n")[0]).payload_bytes for grid in frames]
+    assert sizes[1] < sizes[0] / 50 and sizes[2] == sizes[1]
+
+
 def test_a_moving_scene_is_coded_once_per_frame_and_delta_frames_return_when_it_stops(monkeypatch):
     """Noise frames (every delta try loses) are coded once each but for tries at
     growing intervals; once the scene holds still, delta frames come back within a
