@@ -18,7 +18,6 @@ import os
 import random
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -140,9 +139,8 @@ def free_port():
 
 
 def kill(daemon):
-    if daemon is not None and daemon.process.poll() is None:
-        daemon.process.send_signal(signal.SIGKILL)
-        daemon.process.wait()
+    if daemon is not None:
+        daemon.kill()
 
 
 def tally(lines, sent):

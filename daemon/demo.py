@@ -67,6 +67,14 @@ class _Daemon:
         raise RuntimeError(f"{command} did not report {name!r} (exit status {self.process.poll()}; "
                            f"see {self.log.name})")
 
+    def kill(self):
+        """SIGKILL the daemon if it still runs and reap it, then close its log: the
+        teardown of a test or a benchmark that failed, or that crashed it on purpose."""
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        self.log.close()
+
     def stop(self, timeout_s=15):
         """SIGTERM, wait (reaping with wait4 for the CPU time of the process and its
         workers), and return its summary event."""

@@ -87,9 +87,8 @@ def running_pipeline(tmp_path, *codec_args):
         yield scanner, encoder, receiver, tmp_path / "rx"
     finally:
         for daemon in (encoder, receiver):
-            if daemon is not None and daemon.process.poll() is None:
-                daemon.process.kill()
-                daemon.process.wait()
+            if daemon is not None:
+                daemon.kill()
         scanner.close()
         context.term()
 
@@ -223,8 +222,7 @@ def test_sigterm_drains_and_tells_systemd(tmp_path):
         assert summary["records_out"] == summary["frames_in"] == 10
         assert "shutdown" not in summary["drops"]
     finally:
-        if encoder.process.poll() is None:
-            encoder.process.kill()
+        encoder.kill()
         listener.close()
         scanner.close()
         context.term()
@@ -251,9 +249,7 @@ def encoder_with_records(tmp_path, *args):
         scanner.recv()
         yield scanner, encoder, records
     finally:
-        if encoder.process.poll() is None:
-            encoder.process.kill()
-            encoder.process.wait()
+        encoder.kill()
         records.close()
         scanner.close()
         context.term()

@@ -163,8 +163,8 @@ def test_pull_ingest_is_pushed_back_while_the_spool_is_full(tmp_path):
         assert not encoder.stop()["drops"]
     finally:
         for daemon in (encoder, receiver):
-            if daemon is not None and daemon.process.poll() is None:
-                daemon.process.kill()
+            if daemon is not None:
+                daemon.kill()
         scanner.close()
         context.term()
 
@@ -352,8 +352,7 @@ def test_a_killed_receiver_loses_nothing_and_gets_nothing_twice(tmp_path):
         assert receiver.stop()["delivery"]["out_of_order"] >= 0
     finally:
         for daemon in (encoder, receiver):
-            if daemon.process.poll() is None:
-                daemon.process.kill()
+            daemon.kill()
         scanner.close()
         context.term()
 
@@ -388,8 +387,8 @@ def test_a_killed_encoder_resumes_from_its_spool(tmp_path):
         assert [line["seq"] for line in lines if line["ok"]] == list(range(30))
     finally:
         for daemon in (encoder, receiver):
-            if daemon is not None and daemon.process.poll() is None:
-                daemon.process.kill()
+            if daemon is not None:
+                daemon.kill()
         scanner.close()
         context.term()
 

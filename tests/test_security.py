@@ -168,8 +168,7 @@ def test_a_good_stream_loses_nothing_under_a_junk_flood_and_strangers_get_nothin
     finally:
         stop.set()
         for daemon in (encoder, receiver, stranger):
-            if daemon.process.poll() is None:
-                daemon.process.kill()
+            daemon.kill()
         scanner.close()
         context.term()
 
@@ -195,8 +194,7 @@ def test_a_revoked_key_loses_its_open_session_on_sighup(tmp_path, keys):
         assert _count(sub, 2.0) == 0
         assert "every session was reset" in (tmp_path / "encoder.log").read_text()
     finally:
-        if encoder.process.poll() is None:
-            encoder.process.kill()
+        encoder.kill()
         sub.close()
         scanner.close()
         context.term()
@@ -251,7 +249,6 @@ def test_the_receivers_publish_socket_lets_in_only_allowed_consumers(tmp_path, k
         for sock in consumers.values():
             sock.close()
     finally:
-        if receiver.process.poll() is None:
-            receiver.process.kill()
+        receiver.kill()
         pub.close()
         context.term()

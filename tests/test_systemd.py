@@ -164,7 +164,7 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
         assert stop(receiver)["records"] == 30 and receiver.process.returncode == 0
     finally:
         for daemon in (encoder, receiver):
-            if daemon is not None and daemon.process.poll() is None:
-                daemon.process.kill()
+            if daemon is not None:
+                daemon.kill()
         scanner.close()
         context.term()
