@@ -160,6 +160,14 @@ def wait_for_count(out, count, timeout_s):
     return False
 
 
+def settled_tally(work, total, timeout_s):
+    """The tally of the receiver's delivery log once ``total`` distinct records are in
+    (or ``timeout_s`` has passed), read a second later so late duplicates count too."""
+    wait_for_count(work["dir"] / "rx", total, timeout_s)
+    time.sleep(1)
+    return tally(delivered(work["dir"] / "rx"), total)
+
+
 class Sampler:
     """Peak RSS of a process, sampled every 100 ms."""
 
@@ -197,9 +205,7 @@ def receiver_killed_5s(work, delivery):
         if wait_for_count(work["dir"] / "rx", backlog, 30 if delivery == "reliable" else 0.1):
             drained_s = round(time.monotonic() - restarted, 2)
         pacer.join()
-        wait_for_count(work["dir"] / "rx", total, 30 if delivery == "reliable" else 3)
-        time.sleep(1)
-        result = tally(delivered(work["dir"] / "rx"), total)
+        result = settled_tally(work, total, 30 if delivery == "reliable" else 3)
         result.update(injected=f"receiver SIGKILL after frame {killed_at}, down 5 s + its start-up",
                       recovery_s=drained_s, backlog_frames=backlog - killed_at,
                       encoder_rss_peak_mb=round(sampler.peak / 1024, 1))
@@ -226,9 +232,7 @@ def receiver_restarts(work, count):
             kill(receiver)
             receiver = start_receiver(work, log=f"receiver_{index % 2}.log")
         total = pacer.stop()
-        wait_for_count(work["dir"] / "rx", total, 60)
-        time.sleep(1)
-        result = tally(delivered(work["dir"] / "rx"), total)
+        result = settled_tally(work, total, 60)
         result.update(injected=f"{count} receiver SIGKILLs at random intervals (0.2-1.5 s after each start)",
                       recovery_s=None, elapsed_s=round(time.monotonic() - started, 1),
                       encoder_rss_peak_mb=round(sampler.peak / 1024, 1))

@@ -32,6 +32,14 @@ def body(n):
 
 # ------------------------------------------------------------------ the spool
 
+def filled_spool(path, count):
+    """A spool at ``path`` holding body(0) .. body(count - 1), not yet committed."""
+    spool = Spool.open(path)
+    for n in range(count):
+        spool.append(body(n))
+    return spool
+
+
 def test_entries_survive_a_reopen_with_their_seqs(tmp_path):
     spool = Spool.open(tmp_path)
     seqs = [spool.append(body(n)) for n in range(10)]
@@ -44,9 +52,7 @@ def test_entries_survive_a_reopen_with_their_seqs(tmp_path):
 
 
 def test_a_torn_tail_is_cut_off_and_its_seq_reused(tmp_path):
-    spool = Spool.open(tmp_path)
-    for n in range(5):
-        spool.append(body(n))
+    spool = filled_spool(tmp_path, 5)
     spool.close()
     segment = next(tmp_path.glob("*.seg"))
     size = segment.stat().st_size
@@ -59,9 +65,7 @@ def test_a_torn_tail_is_cut_off_and_its_seq_reused(tmp_path):
 
 
 def test_a_damaged_entry_becomes_a_gap_and_the_rest_survives(tmp_path):
-    spool = Spool.open(tmp_path)
-    for n in range(6):
-        spool.append(body(n))
+    spool = filled_spool(tmp_path, 6)
     spool.close()
     segment = next(tmp_path.glob("*.seg"))
     data = bytearray(segment.read_bytes())
@@ -75,9 +79,7 @@ def test_a_damaged_entry_becomes_a_gap_and_the_rest_survives(tmp_path):
 
 
 def test_acknowledgements_are_kept_by_the_next_trim(tmp_path):
-    spool = Spool.open(tmp_path)
-    for n in range(3):
-        spool.append(body(n))
+    spool = filled_spool(tmp_path, 3)
     spool.commit()
     spool.acknowledge("rx", 1)
     spool.trim()                                     # nothing to delete, but the ack is saved
@@ -86,9 +88,7 @@ def test_acknowledgements_are_kept_by_the_next_trim(tmp_path):
 
 def test_a_deleted_segment_is_a_gap_and_seqs_are_never_reused(tmp_path, monkeypatch):
     monkeypatch.setattr("surfpatch.daemon.spool.SEGMENT_ENTRIES", 4)
-    spool = Spool.open(tmp_path)
-    for n in range(12):
-        spool.append(body(n))
+    spool = filled_spool(tmp_path, 12)
     spool.acknowledge("rx", 11)                      # a receiver saw everything
     spool.close()
     segments = sorted(tmp_path.glob("*.seg"))
@@ -394,9 +394,7 @@ def test_a_killed_encoder_resumes_from_its_spool(tmp_path):
 
 
 def test_hello_from_a_receiver_without_state_starts_at_the_oldest_record(tmp_path):
-    spool = Spool.open(tmp_path)
-    for n in range(3):
-        spool.append(body(n))
+    spool = filled_spool(tmp_path, 3)
     spool.commit()
     wire = _Wire()
     sender = ReliableSender(wire, spool)
