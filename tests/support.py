@@ -30,3 +30,14 @@ def golden_grid():
     z[3, 10:] = np.nan        # span ends at column 10
     z[4, :] = np.nan          # an empty row: "0 0"
     return z
+
+
+def tear_down(daemons, sockets, context):
+    """The teardown of a test that starts daemons: kill the ones still running (None:
+    never started), close the sockets, end the ZeroMQ context."""
+    for daemon in daemons:
+        if daemon is not None:
+            daemon.kill()
+    for sock in sockets:
+        sock.close()
+    context.term()

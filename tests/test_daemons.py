@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import zmq
 
+from support import tear_down
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.demo import _Daemon
@@ -86,11 +87,7 @@ def running_pipeline(tmp_path, *codec_args):
         scanner.recv()
         yield scanner, encoder, receiver, tmp_path / "rx"
     finally:
-        for daemon in (encoder, receiver):
-            if daemon is not None:
-                daemon.kill()
-        scanner.close()
-        context.term()
+        tear_down((encoder, receiver), [scanner], context)
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
+from support import tear_down
 from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
 from surfpatch.daemon.demo import _Daemon
 from surfpatch.daemon.spool import ENTRY_MAGIC, Spool
@@ -162,11 +163,7 @@ def test_pull_ingest_is_pushed_back_while_the_spool_is_full(tmp_path):
         assert [line["seq"] for line in lines] == list(range(sent))
         assert not encoder.stop()["drops"]
     finally:
-        for daemon in (encoder, receiver):
-            if daemon is not None:
-                daemon.kill()
-        scanner.close()
-        context.term()
+        tear_down((encoder, receiver), [scanner], context)
 
 
 def test_parts_and_envelopes_round_trip_and_reject_damage():
@@ -351,10 +348,7 @@ def test_a_killed_receiver_loses_nothing_and_gets_nothing_twice(tmp_path):
         assert summary["records_out"] == total and summary["spool"]["acks"] == {"rx1": total - 1}
         assert receiver.stop()["delivery"]["out_of_order"] >= 0
     finally:
-        for daemon in (encoder, receiver):
-            daemon.kill()
-        scanner.close()
-        context.term()
+        tear_down((encoder, receiver), [scanner], context)
 
 
 def test_a_killed_encoder_resumes_from_its_spool(tmp_path):
@@ -386,11 +380,7 @@ def test_a_killed_encoder_resumes_from_its_spool(tmp_path):
         assert spool_seqs == sorted(set(spool_seqs))            # in order, nothing twice
         assert [line["seq"] for line in lines if line["ok"]] == list(range(30))
     finally:
-        for daemon in (encoder, receiver):
-            if daemon is not None:
-                daemon.kill()
-        scanner.close()
-        context.term()
+        tear_down((encoder, receiver), [scanner], context)
 
 
 def test_hello_from_a_receiver_without_state_starts_at_the_oldest_record(tmp_path):

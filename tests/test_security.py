@@ -14,6 +14,7 @@ import time
 import pytest
 import zmq
 
+from support import tear_down
 from surfpatch.codec import SurfpatchError
 from surfpatch.daemon.demo import _Daemon
 from surfpatch.daemon.security import (CurveServer, KeyFileError, generate_keys, load_secret, make_curve_client,
@@ -167,10 +168,7 @@ def test_a_good_stream_loses_nothing_under_a_junk_flood_and_strangers_get_nothin
         assert summary["spool"]["acks"] == {"rx1": 59}         # the stranger never got a session
     finally:
         stop.set()
-        for daemon in (encoder, receiver, stranger):
-            daemon.kill()
-        scanner.close()
-        context.term()
+        tear_down((encoder, receiver, stranger), [scanner], context)
 
 
 def test_a_revoked_key_loses_its_open_session_on_sighup(tmp_path, keys):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from support import REPO
+from support import REPO, tear_down
 
 ANALYZE = shutil.which("systemd-analyze")
 pytestmark = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze not installed (Debian package systemd)")
@@ -163,8 +163,4 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
         assert stop(encoder)["records_out"] == 30 and encoder.process.returncode == 0
         assert stop(receiver)["records"] == 30 and receiver.process.returncode == 0
     finally:
-        for daemon in (encoder, receiver):
-            if daemon is not None:
-                daemon.kill()
-        scanner.close()
-        context.term()
+        tear_down((encoder, receiver), [scanner], context)
