@@ -361,14 +361,25 @@ def value_range(z_grid, valid_grid):
 
 
 @njit(cache=True)
-def histogram_present(z, valid, low, span):
-    present = np.zeros(span, np.bool_)
+def histogram(z, valid, low, span):
+    """How many valid samples take each integer value low .. low + span - 1."""
+    counts = np.zeros(span, np.int64)
     rows, cols = z.shape
     for r in range(rows):
         for c in range(cols):
             if valid[r, c]:
-                present[np.int64(z[r, c]) - low] = True
-    return present
+                counts[np.int64(z[r, c]) - low] += 1
+    return counts
+
+
+@njit(cache=True)
+def count_values(image_grid, counts):
+    """Add one to ``counts[v]`` for the value v of every sample of an image :func:`scan`
+    fitted (TABLE_SPAN + 1 long: invalid samples count in the last entry); the lossy
+    levels are placed by these counts (:func:`cover_levels`)."""
+    image = image_grid.ravel()
+    for k in range(image.size):
+        counts[np.uint64(image[k])] += 1
 
 
 @njit(cache=True)
@@ -382,26 +393,157 @@ def assign_levels(z_grid, valid_grid, table, low, image_grid):
         image[i] = table[np.uint64(np.int64(z[i]) - low)] if valid[i] else 0
 
 
+@njit(cache=True, inline="always")
+def _level_step(value, absolute, relative_error, half):
+    """How far (in units) a level may lie from ``value``, either side, floored."""
+    return max(absolute, np.int64(np.floor(relative_error * (value - half) - half)))
+
+
 @njit(cache=True)
-def cover_levels(values, max_error_units, relative_error, half, limit):
-    """Greedy levels over sorted distinct ``values`` (see ``compact._cover``); stops
-    after ``limit`` levels."""
-    levels = np.empty(min(values.size, limit), np.int64)
-    absolute = np.int64(np.floor(max_error_units - half))
+def _cover_greedy(values, counts, absolute, relative_error, half, limit, levels):
+    """Fewest levels, greedy from the bottom; fills ``levels``, returns (how many, their
+    squared error in units**2 weighted by ``counts``).
+
+    The greedy pass fixes which values each level covers: from the lowest value not
+    yet covered, everything the highest admissible level would reach.  The level
+    itself is then placed at the rounded mean of the values it covers, weighted by
+    how many samples take each, and clipped to the range where it still covers every
+    one of them: the level of least squared error for those samples.  A level that
+    covers one value is that value (error 0), and a full run of 2e + 1 values is
+    coded as a centred uniform quantiser codes it.  Placing it at the edge of the
+    range instead (lowest value + bound) moved every sample of a sparse frame by the
+    whole bound."""
     n = start = 0
+    squared = np.float64(0.0)
     while start < values.size and n < limit:
         low = values[start]
-        step = max(absolute, np.int64(np.floor(relative_error * (low - half) - half)))
-        level = low + step
-        top = level + absolute
+        highest = low + _level_step(low, absolute, relative_error, half)
+        top = highest + absolute
         if relative_error:
-            top = max(top, np.int64(np.floor((level - half * (1 + relative_error)) / (1 - relative_error) - 1e-9)))
+            top = max(top, np.int64(np.floor((highest - half * (1 + relative_error)) / (1 - relative_error)
+                                             - 1e-9)))
+        end = start
+        while end < values.size and values[end] <= top:
+            end += 1
+        level, error = _placed_level(values, counts, start, end, absolute, relative_error, half)
         levels[n] = level
+        squared += error
         n += 1
-        start += 1
-        while start < values.size and values[start] <= top:
-            start += 1
-    return levels[:n]
+        start = end
+    return n, squared
+
+
+@njit(cache=True, inline="always")
+def _placed_level(values, counts, start, end, absolute, relative_error, half):
+    """(level, squared error) of the count-weighted level over values[start:end]."""
+    low, last = values[start], values[end - 1]
+    weight = moment = np.float64(0.0)
+    for k in range(start, end):
+        weight += counts[k]
+        moment += np.float64(counts[k]) * np.float64(values[k] - low)
+    level = low + np.int64(np.floor(moment / weight + 0.5)) if weight > 0 else low
+    lowest = max(low, last - _level_step(last, absolute, relative_error, half))
+    level = min(max(level, lowest), min(low + _level_step(low, absolute, relative_error, half), last))
+    error = np.float64(0.0)
+    for k in range(start, end):
+        d = np.float64(values[k] - level)
+        error += np.float64(counts[k]) * d * d
+    return level, error
+
+
+@njit(cache=True)
+def _cover_lagrangian(values, sums, absolute, relative_error, half, cost, levels):
+    """The partition of least (squared error + ``cost`` x levels), by dynamic
+    programming over the sorted values (a group is any run one level can cover);
+    fills ``levels`` and returns (how many, their squared error).  ``sums`` are the
+    prefix sums of the counts, and of the counts times the values (less the first)
+    and their squares, so a group's level and error cost O(1)."""
+    n = values.size
+    base = values[0]
+    total = np.zeros(n + 1)
+    best = np.zeros(n + 1, np.int64)
+    back = np.zeros(n + 1, np.int64)
+    placed = np.zeros(n + 1, np.int64)
+    squared = np.zeros(n + 1)
+    for i in range(1, n + 1):
+        last = values[i - 1]
+        lowest = last - _level_step(last, absolute, relative_error, half)
+        total[i] = np.inf
+        j = i - 1
+        while j >= 0:
+            low = values[j]
+            highest = min(low + _level_step(low, absolute, relative_error, half), last)
+            if highest < lowest:
+                break
+            weight = sums[0, i] - sums[0, j]
+            moment = sums[1, i] - sums[1, j]
+            level = base + np.int64(np.floor(moment / weight + 0.5)) if weight > 0 else low
+            level = min(max(level, max(lowest, low)), highest)
+            x = np.float64(level - base)
+            error = max(sums[2, i] - sums[2, j] - 2.0 * x * moment + x * x * weight, 0.0)
+            candidate = total[j] + error + cost
+            if candidate < total[i] or (candidate == total[i] and best[j] + 1 < best[i]):
+                total[i], best[i], back[i], placed[i] = candidate, best[j] + 1, j, level
+                squared[i] = squared[j] + error
+            j -= 1
+    count = best[n]
+    i = n
+    for k in range(count - 1, -1, -1):
+        levels[k] = placed[i]
+        i = back[i]
+    return count, squared[n]
+
+
+#: Bisection steps on the cost of a level, geometric from 1e-3 to the fewest levels'
+#: error: 10 find it within about 2 %.  Each is a pass over the distinct values.
+_COST_STEPS = 10
+
+
+@njit(cache=True)
+def cover_levels(values, counts, max_error_units, relative_error, half, limit):
+    """Levels over sorted distinct ``values`` (see ``compact._cover``): every value
+    within its bound of one, the fewest levels whose squared error is no worse than
+    a uniform quantiser's at the same bound, each placed at the count-weighted mean
+    of what it covers.  Stops after ``limit`` levels.
+
+    A uniform quantiser of 2b + 1 integer steps has a mean squared error of
+    ((2b + 1)**2 - 1) / 12 on densely spread values.  The fewest levels reach it
+    on most frames; on values spread on a lattice (a Kinect's disparity steps 2 or
+    3 mm apart) they do not, and a Lagrangian search over the cost of a level then
+    adds the levels that bring it there, as few as it can."""
+    absolute = np.int64(np.floor(max_error_units - half))
+    allowed = np.float64(0.0)
+    for k in range(values.size):
+        b = np.float64(2 * _level_step(values[k], absolute, relative_error, half) + 1)
+        allowed += np.float64(counts[k]) * (b * b - 1.0) / 12.0
+    levels = np.empty(min(values.size, limit), np.int64)
+    n, squared = _cover_greedy(values, counts, absolute, relative_error, half, limit, levels)
+    if squared <= allowed or n >= limit:
+        return levels[:n]
+    # Bisect (geometrically) on the cost of a level: near 0 a level per value (no
+    # error); at the greedy pass's whole squared error no split pays, which gives
+    # the fewest levels.
+    sums = np.zeros((3, values.size + 1))
+    for k in range(values.size):
+        c, x = np.float64(counts[k]), np.float64(values[k] - values[0])
+        sums[0, k + 1] = sums[0, k] + c
+        sums[1, k + 1] = sums[1, k] + c * x
+        sums[2, k + 1] = sums[2, k] + c * x * x
+    trial = np.empty(values.size, np.int64)
+    low_cost, high_cost = 1e-3, squared + 1.0
+    best = np.empty(0, np.int64)
+    for _ in range(_COST_STEPS):
+        cost = np.sqrt(low_cost * high_cost)
+        m, error = _cover_lagrangian(values, sums, absolute, relative_error, half, cost, trial)
+        if error <= allowed:
+            low_cost = cost
+            best = trial[:m].copy()
+        else:
+            high_cost = cost
+    if best.size == 0:
+        m, _ = _cover_lagrangian(values, sums, absolute, relative_error, half, 0.0, trial)
+        best = trial[:m].copy()
+    return best[:limit]
 
 
 @njit(cache=True)

@@ -17,8 +17,10 @@ temporal frame, ``frame=delta ref=<crc32 of the reference frame's payload>``.
 
 1. *Levels.*  The distinct input values (in integer ``unit``\\ s: 1 mm for integer-mm
    frames, ``max_error / 8`` otherwise) are covered greedily by the fewest
-   reconstruction levels that keep every value within its bound; each sample
-   becomes the index of its nearest level.  With bound 0 the levels are the distinct
+   reconstruction levels that keep every value within its bound, each at the
+   count-weighted mean of the values it covers (more levels where the fewest would
+   leave a larger RMSE than a uniform quantiser's: :func:`._walk.cover_levels`); each
+   sample becomes the index of its nearest level.  With bound 0 the levels are the distinct
    values themselves, a per-frame dictionary: a Kinect frame has a few hundred.
 2. *Walk* (:mod:`._walk`).  The index image is coded coarse to fine, like an
    integer lifting scheme without the update step: each step halves the stride along
@@ -270,21 +272,29 @@ def _work(name, shape, dtype):
 
 # --------------------------------------------------------------------------- levels
 
-def _cover(values, max_error_units, relative_error, half):
-    """Fewest levels with every value within its bound of one: greedy from the bottom.
+def _merges(max_error_units, relative_error, half, top):
+    """Whether a bound can put two distinct values (integer units, the largest
+    ``top``) on one level; when it cannot, the levels are the values themselves."""
+    return max_error_units - half >= 1 or relative_error * (float(top) - half) - half >= 1
 
-    ``values`` are sorted distinct integers.  The bound b(u) never grows faster than u,
-    so the values a level L covers above it end where u - L > b(u), at
+
+def _cover(values, counts, max_error_units, relative_error, half):
+    """Fewest levels with every value within its bound of one: greedy from the bottom,
+    each level at the count-weighted mean of the values it covers.
+
+    ``values`` are sorted distinct integers and ``counts`` how many samples take each
+    (None when the bound merges no values).  The bound b(u) never grows faster than
+    u, so the values a level L covers above it end where u - L > b(u), at
     max(L + b_min, (L - half (1 + R)) / (1 - R)) (:func:`._walk.cover_levels`).
     """
     from . import _walk
-    if max_error_units - half < 1 and relative_error * (float(values[-1]) - half) - half < 1:
+    if not _merges(max_error_units, relative_error, half, values[-1]):
         if values.size > MAX_LEVELS:
             raise InputError(f"the grid has {values.size} distinct values; a record holds at most {MAX_LEVELS} "
                              "levels: give a larger max error")
         return values.copy()
-    levels = _walk.cover_levels(np.ascontiguousarray(values, np.int64), float(max_error_units),
-                                float(relative_error), float(half), MAX_LEVELS + 1)
+    levels = _walk.cover_levels(np.ascontiguousarray(values, np.int64), np.ascontiguousarray(counts, np.int64),
+                                float(max_error_units), float(relative_error), float(half), MAX_LEVELS + 1)
     if len(levels) > MAX_LEVELS:
         raise InputError(f"the bound needs more than {MAX_LEVELS} levels over this grid's range")
     return levels
@@ -307,13 +317,15 @@ _NO_TABLE = np.zeros(0, np.int32)
 _REFERENCE_TABLE_SPAN = 1 << 20        # level ranges a delta frame's reference is mapped through by table
 
 
-def _integer_levels(distinct, low, span, max_error_mm, relative_error):
-    """(levels, level index of every value low .. low + span - 1) of an integer
-    frame's sorted distinct values.  A sample's error is its value's, so the bound
-    is checked once per value."""
-    levels = _cover(distinct, max_error_mm, relative_error, 0.0)
-    table = _nearest(levels, np.arange(low, low + span)).astype(np.int32)
-    if not _within_bound(levels[table[distinct - low]], distinct, max_error_mm, relative_error):
+def _integer_levels(counts, low, max_error_mm, relative_error):
+    """(levels, level index of every value low .. low + counts.size - 1) of an integer
+    frame, from how many samples take each value (or just whether any does: a bool
+    array, enough when the bound merges no values).  A sample's error is its value's,
+    so the bound is checked once per value."""
+    distinct = np.flatnonzero(counts)
+    levels = _cover(distinct + low, counts[distinct], max_error_mm, relative_error, 0.0)
+    table = _nearest(levels, np.arange(low, low + counts.size)).astype(np.int32)
+    if not _within_bound(levels[table[distinct]], distinct + low, max_error_mm, relative_error):
         raise AssertionError("error bound could not be met; this is a bug")
     return levels, table
 
@@ -336,18 +348,22 @@ def _quantise(z, max_error_mm, relative_error):
     if fits:
         # Integer-mm frames (a depth camera's): a table over the value range instead
         # of sorting; the walk looks each sample's level up in it.
-        present = _work("present", _walk.TABLE_SPAN + 1, bool)
-        present[low:high + 1] = False
-        _walk.mark_present(image, present)
         low, span = int(low), int(high - low) + 1
-        levels, table = _integer_levels(np.flatnonzero(present[low:low + span]) + low, low, span,
-                                        max_error_mm, relative_error)
+        if _merges(max_error_mm, relative_error, 0.0, high):
+            # The levels are placed by how many samples take each value.
+            counts = _work("counts", _walk.TABLE_SPAN + 1, np.int64)
+            counts[low:low + span] = 0
+            _walk.count_values(image, counts)
+        else:
+            counts = _work("present", _walk.TABLE_SPAN + 1, bool)
+            counts[low:low + span] = False
+            _walk.mark_present(image, counts)
+        levels, table = _integer_levels(counts[low:low + span], low, max_error_mm, relative_error)
         return 1.0, levels, image, valid, table, low
     integral, low, high = _walk.value_range(z, valid)
     if integral and high - low < 4 * count + 65536:
         low, span = int(low), int(high - low) + 1
-        distinct = np.flatnonzero(_walk.histogram_present(z, valid, low, span)) + low
-        levels, table = _integer_levels(distinct, low, span, max_error_mm, relative_error)
+        levels, table = _integer_levels(_walk.histogram(z, valid, low, span), low, max_error_mm, relative_error)
         _walk.assign_levels(z, valid, table, low, image)
         return 1.0, levels, image, valid, _NO_TABLE, 0
     values = z[valid]
@@ -365,7 +381,7 @@ def _quantise(z, max_error_mm, relative_error):
             raise InputError(f"z values up to {np.abs(values).max():.6g} mm are too large for a "
                              f"max error of {max_error_mm} mm")
         units = units.astype(np.int64)
-        levels = _cover(np.unique(units), max_error_mm / unit, relative_error, half)
+        levels = _cover(*np.unique(units, return_counts=True), max_error_mm / unit, relative_error, half)
         index = _nearest(levels, units)
         if _within_bound(levels[index] * unit, values, max_error_mm, relative_error):
             image[valid] = index

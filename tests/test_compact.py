@@ -311,12 +311,14 @@ def test_a_moving_scene_is_coded_once_per_frame_and_delta_frames_return_when_it_
     calls = []
     real = compact._encode_bound
     monkeypatch.setattr(compact, "_encode_bound", lambda *args, **kw: calls.append(1) or real(*args, **kw))
-    encoder, decoder = TemporalEncoder(1.0, key_interval=8), TemporalDecoder()
+    # Lossless: at 1 mm the noise frames' sizes wander by 2 %, so a delta try wins now
+    # and then (against a smaller key frame) and resets the wait, as it should.
+    encoder, decoder = TemporalEncoder(0.0, key_interval=8), TemporalDecoder()
     kinds = []
     for k, grid in enumerate(moving + still):
         record = encoder.encode(grid)
         kinds.append(parse_compact_header(record.split("\n")[0]).frame)
-        assert np.abs(decoder.decode(record).z_mm - grid.z_mm).max() <= 1.0
+        assert np.array_equal(decoder.decode(record).z_mm, grid.z_mm)
         if k == len(moving) - 1:
             codings_while_moving = len(calls)
     # one coding per frame, plus a key frame beside each lost delta try: after 1, 2,
@@ -363,6 +365,80 @@ def test_the_codec_object_travels_as_config():
         CompactCodec(1.0, 1.5)
 
 
+# ------------------------------------------------------------------ error statistics
+# The bound alone let every sample of a sparse frame come back +1 mm (levels at the
+# edge of their range).  These check the mean and the RMSE against what an ideal
+# quantiser reaches: a centred uniform quantiser of 2e + 1 integer steps has mean 0
+# and RMSE sqrt(((2e + 1)**2 - 1) / 12) on densely spread integers.
+
+def ideal_rmse(bound_mm):
+    return np.sqrt(((2 * np.floor(bound_mm) + 1) ** 2 - 1) / 12)
+
+
+def error_statistics(grid, max_error, relative=0.0):
+    decoded = decode_compact(encode_compact(grid, max_error, relative)).z_mm
+    assert within_bound(decoded, grid.z_mm, max_error, relative)
+    error = decoded[grid.valid] - grid.z_mm[grid.valid]
+    return error.mean(), np.sqrt(np.mean(error ** 2))
+
+
+REAL_FRAMES = [EXAMPLES / "kinect_capture0001_depth_mm.png", EXAMPLES / "azure_kinect_room0_depth_mm.png",
+               "kinect_pcl/frame_20121214T142255.814212_depth.tiff", "kinect_pcl/person_depth_mm.png",
+               "kinect_pcl/capture0003_depth_mm.png", "azure_kinect_zdepth/TestVector1_Ceiling0.png"]
+
+
+def real_frame(name):
+    from support import shared
+    return load_grid(name if isinstance(name, type(EXAMPLES)) else shared(name))
+
+
+@pytest.mark.parametrize("max_error", [1.0, 2.0, 3.0])
+@pytest.mark.parametrize("name", REAL_FRAMES, ids=lambda name: str(name).split("/")[-1])
+def test_lossy_errors_are_centred_and_no_worse_than_a_uniform_quantiser(name, max_error):
+    mean, rmse = error_statistics(real_frame(name), max_error)
+    assert abs(mean) <= 0.05 * max_error
+    assert rmse <= ideal_rmse(max_error)
+
+
+def test_a_sparse_frame_at_1_mm_comes_back_exact_not_shifted(kinect_frame):
+    """The bundled Kinect frame's values lie 3 mm or more apart: no level can cover
+    two of them at 1 mm, so every sample comes back as it was (it came back +1 mm)."""
+    decoded = decode_compact(encode_compact(kinect_frame, 1.0)).z_mm
+    assert np.array_equal(decoded, kinect_frame.z_mm, equal_nan=True)
+
+
+@pytest.mark.parametrize("name", REAL_FRAMES[1:3], ids=lambda name: str(name).split("/")[-1])
+def test_relative_bound_errors_are_centred(name):
+    grid = real_frame(name)
+    mean, rmse = error_statistics(grid, 1.0, 0.0025)
+    bound = np.maximum(1.0, 0.0025 * grid.z_mm[grid.valid])
+    assert abs(mean) <= 0.05 * bound.mean()
+    assert rmse <= np.sqrt(np.mean(ideal_rmse(bound) ** 2))
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(hnp.arrays(np.float64, st.tuples(st.integers(1, 24), st.integers(1, 24)),
+                  elements=st.one_of(st.integers(400, 1200).map(float), st.just(np.nan))),
+       st.integers(1, 6))
+def test_any_integer_grid_is_no_worse_than_a_uniform_quantiser(z, max_error):
+    grid = Grid(z)
+    if not grid.valid.any():
+        return
+    _, rmse = error_statistics(grid, float(max_error))
+    assert rmse <= ideal_rmse(max_error) + 1e-9
+
+
+def test_float_frames_errors_are_centred(azure_frame):
+    """A float grid (fractional mm) is counted in max_error / 8 units: its errors too
+    centre on zero, within the continuous uniform quantiser's RMSE, E / sqrt(3)."""
+    rng = np.random.default_rng(1)
+    grid = Grid(azure_frame.z_mm + rng.uniform(-0.5, 0.5, azure_frame.shape))
+    for max_error in (0.5, 2.0):
+        mean, rmse = error_statistics(grid, max_error)
+        assert abs(mean) <= 0.05 * max_error
+        assert rmse <= max_error / np.sqrt(3)
+
+
 # ------------------------------------------------------------------ golden records
 
 def golden_frame():
@@ -370,13 +446,19 @@ def golden_frame():
     return Grid(kinect_frame().z_mm[200:248, 300:364])
 
 
+# Records written by today's encoder: both directions byte for byte.  The lossy ones
+# are "centred" since surfpatch 0.2.1 placed each level at the weighted mean of the
+# values it covers; the format (and so the decoder) did not change.
 GOLDEN_CASES = {
-    "compact_relief_e0.05.txt": lambda: encode_compact(Grid(golden_grid()), 0.05),
+    "compact_relief_e0.05_centred.txt": lambda: encode_compact(Grid(golden_grid()), 0.05),
     "compact_kinect_e0.txt": lambda: encode_compact(golden_frame(), 0.0),
-    "compact_kinect_e2.txt": lambda: encode_compact(golden_frame(), 2.0),
-    "compact_kinect_e1_r0.0025.txt": lambda: encode_compact(golden_frame(), 1.0, 0.0025),
+    "compact_kinect_e2_centred.txt": lambda: encode_compact(golden_frame(), 2.0),
+    "compact_kinect_e1_r0.0025_centred.txt": lambda: encode_compact(golden_frame(), 1.0, 0.0025),
     "compact_relief_dct_q50.txt": lambda: encode_compact(Grid(golden_grid()), transform="dct", q=50),
 }
+# Lossy records written by surfpatch 0.2.0 (levels at the edge of their range): an
+# archive of them must still decode to exactly the grids it decoded to then.
+ARCHIVED = ["compact_relief_e0.05.txt", "compact_kinect_e2.txt", "compact_kinect_e1_r0.0025.txt"]
 
 
 @pytest.mark.parametrize("name", sorted(GOLDEN_CASES))
@@ -386,3 +468,9 @@ def test_golden_compact_records_are_byte_exact_both_ways(name):
     expected_grid = np.load(GOLDEN / name.replace(".txt", ".npy"))
     decoded = decode_compact(expected_text).z_mm
     assert decoded.tobytes() == expected_grid.tobytes()
+
+
+@pytest.mark.parametrize("name", ARCHIVED)
+def test_archived_compact_records_decode_byte_exact(name):
+    decoded = decode_compact((GOLDEN / name).read_text()).z_mm
+    assert decoded.tobytes() == np.load(GOLDEN / name.replace(".txt", ".npy")).tobytes()
