@@ -1,25 +1,6 @@
-"""Exceptions the codec raises for bad input.
+"""The exceptions the codec raises for bad input: :mod:`surfpatch.errors`'s, here
+too so that ``surfpatch.codec`` is complete on its own."""
 
-Every message is one line that names the input and what is wrong with it, so the
-command line can print it as it is and exit with status 2.
-"""
+from surfpatch.errors import InputError, RecordError, SurfpatchError
 
 __all__ = ["SurfpatchError", "InputError", "RecordError"]
-
-
-class SurfpatchError(ValueError):
-    """Base class: a problem with what the user gave us, not a bug."""
-
-
-class InputError(SurfpatchError):
-    """A file or array that cannot be turned into a grid."""
-
-
-class RecordError(SurfpatchError):
-    """A malformed record.  ``line`` is the 1-based line number, or None."""
-
-    def __init__(self, message, line=None, source="record"):
-        self.line = line
-        self.source = source
-        where = f"{source}: line {line}: " if line is not None else f"{source}: "
-        super().__init__(where + message)

@@ -15,7 +15,7 @@ import os
 import tomllib
 from dataclasses import dataclass
 
-from surfpatch.codec.errors import SurfpatchError
+from surfpatch.errors import SurfpatchError
 
 __all__ = ["Setting", "ConfigError", "ENCODER_SETTINGS", "RECEIVER_SETTINGS", "resolve", "add_arguments",
            "format_config"]
@@ -29,6 +29,7 @@ def _choice(*options):
     def check(value):
         if value not in options:
             raise ValueError(f"must be one of {', '.join(options)}")
+    check.options = options              # shown in --help as {a,b}
     return check
 
 
@@ -197,7 +198,9 @@ def add_arguments(parser, table):
     """argparse options for every setting of ``table``; unset options stay None."""
     for setting in table:
         flag = f"--{setting.name}"
-        kwargs = {"dest": setting.name.replace("-", "_"), "default": None, "metavar": setting.metavar,
+        options = getattr(setting.check, "options", None)
+        metavar = setting.metavar or ("{" + ",".join(options) + "}" if options else None)
+        kwargs = {"dest": setting.name.replace("-", "_"), "default": None, "metavar": metavar,
                   "help": f"{setting.help} (default: {format_value(setting.default)}; env {setting.env})"}
         if setting.type is list:
             parser.add_argument(flag, action="append", **kwargs)

@@ -106,7 +106,7 @@ def open_context(open_sockets, name):
     SurfpatchError naming the daemon."""
     import zmq
 
-    from surfpatch.codec.errors import SurfpatchError
+    from surfpatch.errors import SurfpatchError
     context = zmq.Context()
     try:
         open_sockets(context)

@@ -34,7 +34,7 @@ import stat
 import time
 from pathlib import Path
 
-from surfpatch.codec.errors import SurfpatchError
+from surfpatch.errors import SurfpatchError
 
 __all__ = ["generate_keys", "load_secret", "load_public", "resolve_path", "CurveServer", "make_curve_client",
            "ZAP_DOMAIN", "KeyFileError"]

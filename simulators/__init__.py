@@ -22,7 +22,7 @@ __all__ = ["build_simulator", "OrthoCamera", "PinholeCamera", "POSES", "SENSORS"
 def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light", *, size=(640, 480),
                     intrinsics=None, pitch_mm=0.5, pose="fixed", speed=None, fps=30.0, seed=0):
     """A :class:`.render.Simulator` from names and numbers (what `surfpatch simulate` takes)."""
-    from surfpatch.codec.errors import InputError
+    from surfpatch.errors import InputError
 
     from .render import Simulator
     from .scenes import make_scene

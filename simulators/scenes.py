@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.codec.errors import InputError
+from surfpatch.errors import InputError
 from surfpatch.codec.meshtext import triangles as grid_triangles
 
 __all__ = ["Scene", "BUILTIN_SCENES", "make_scene"]
