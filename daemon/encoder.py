@@ -50,7 +50,7 @@ from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, frame_array, pack_parts, pack_record, unpack
 
-__all__ = ["encode_frame", "Encoder", "codec_config", "worker_main"]
+__all__ = ["encode_frame", "Encoder", "codec_config", "check_settings", "worker_main"]
 
 _ID = struct.Struct("<Q")
 
@@ -64,6 +64,26 @@ def codec_config(settings):
         config = {"id": "surfpatch.paper.v1", "transform": settings["transform"], "q": settings["q"],
                   "precision": settings["precision"]}
     return get_codec(config).get_config()         # validated, defaults filled in
+
+
+def check_settings(settings):
+    """Refuse settings the encoder cannot start with (SurfpatchError, one line):
+    what ``--check-config`` and the start-up both check before opening anything."""
+    s = settings
+    if not s["ingest"]:
+        raise SurfpatchError("encoder: no --ingest endpoint")
+    if not s["publish"]:
+        raise SurfpatchError("encoder: no --publish endpoint")
+    if bool(s["curve-secret"]) != bool(s["curve-clients"]):
+        raise SurfpatchError("encoder: CURVE needs both --curve-secret and --curve-clients")
+    if s["ingest-server-key"] and not s["curve-secret"]:
+        raise SurfpatchError("encoder: --ingest-server-key needs --curve-secret (the encoder's own key)")
+    if s["delivery"] == "reliable" and not s["spool"]:
+        raise SurfpatchError("encoder: --delivery reliable needs --spool DIR")
+    try:
+        codec_config(s)
+    except ValueError as exc:
+        raise SurfpatchError(f"encoder: codec settings: {exc}") from None
 
 
 class _TemporalState:
@@ -207,21 +227,12 @@ class Encoder:
         import zmq
         self.context = context
         s = self.settings
-        if not s["ingest"]:
-            raise SurfpatchError("encoder: no --ingest endpoint")
-        if not s["publish"]:
-            raise SurfpatchError("encoder: no --publish endpoint")
+        check_settings(s)
         self.curve = None
-        if s["curve-secret"] or s["curve-clients"]:
-            if not (s["curve-secret"] and s["curve-clients"]):
-                raise SurfpatchError("encoder: CURVE needs both --curve-secret and --curve-clients")
+        if s["curve-secret"]:
             self.curve = CurveServer(self.context, s["curve-secret"], s["curve-clients"])   # before any bind
-        elif s["ingest-server-key"]:
-            raise SurfpatchError("encoder: --ingest-server-key needs --curve-secret (the encoder's own key)")
         self.spool = self.sender = None
         if s["delivery"] == "reliable":
-            if not s["spool"]:
-                raise SurfpatchError("encoder: --delivery reliable needs --spool DIR")
             try:
                 self.spool = Spool.open(s["spool"], s["spool-max-mb"] * 2 ** 20, s["spool-max-age-s"])
             except SpoolError as exc:

@@ -34,7 +34,7 @@ from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retr
 from .security import CurveServer, make_curve_client
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_frame, unpack
 
-__all__ = ["reconstruct", "Receiver"]
+__all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
 
 
 
@@ -69,17 +69,36 @@ def reconstruct(parts, densify_m=0, method="laplace", temporal=None):
     return message, grid
 
 
+SAVE_FORMATS = ("npy", "png", "ply", "obj")
+
+
+def check_settings(settings):
+    """Refuse settings the receiver cannot start with (SurfpatchError, one line):
+    what ``--check-config`` and the start-up both check before opening anything."""
+    s = settings
+    for ext in s["save"]:
+        if ext not in SAVE_FORMATS:
+            raise SurfpatchError(f"receiver: --save {ext}: choose {', '.join(SAVE_FORMATS)}")
+    if (s["save"] or s["save-last"]) and not s["out"]:
+        raise SurfpatchError("receiver: --save and --save-last need --out DIR")
+    if not s["connect"]:
+        raise SurfpatchError("receiver: no --connect endpoint")
+    if s["curve-server-key"] and not s["curve-secret"]:
+        raise SurfpatchError("receiver: --curve-server-key needs --curve-secret (this receiver's own key)")
+    if s["curve-secret"] and not (s["curve-server-key"] or s["publish-clients"]):
+        raise SurfpatchError("receiver: --curve-secret needs --curve-server-key (to connect with CURVE) "
+                             "or --publish-clients (to publish with it)")
+    if s["publish-clients"] and not (s["publish"] and s["curve-secret"]):
+        raise SurfpatchError("receiver: --publish-clients needs --publish and --curve-secret")
+
+
 class Receiver:
     def __init__(self, settings, reload_settings=None, emit=print):
         self.settings = settings
         self._reload_settings = reload_settings
         self.emit = emit
         self.log = setup_logging("surfpatch.receiver", settings["log-format"], settings["log-level"])
-        for ext in settings["save"]:
-            if ext not in ("npy", "png", "ply", "obj"):
-                raise SurfpatchError(f"receiver: --save {ext}: choose npy, png, ply or obj")
-        if (settings["save"] or settings["save-last"]) and not settings["out"]:
-            raise SurfpatchError("receiver: --save and --save-last need --out DIR")
+        check_settings(settings)
         from prometheus_client import CollectorRegistry, Counter as PCounter, Histogram
         self.registry = CollectorRegistry()
         r = self.registry
@@ -104,14 +123,7 @@ class Receiver:
         import zmq
         self.context = context
         s = self.settings
-        if not s["connect"]:
-            raise SurfpatchError("receiver: no --connect endpoint")
         self.sub, self.links = None, {}
-        if s["curve-server-key"] and not s["curve-secret"]:
-            raise SurfpatchError("receiver: --curve-server-key needs --curve-secret (this receiver's own key)")
-        if s["curve-secret"] and not (s["curve-server-key"] or s["publish-clients"]):
-            raise SurfpatchError("receiver: --curve-secret needs --curve-server-key (to connect with CURVE) "
-                                 "or --publish-clients (to publish with it)")
 
         def secure(sock):
             if s["curve-server-key"]:
@@ -139,8 +151,6 @@ class Receiver:
                 self.sub.connect(endpoint)
         self.pub = self.curve = None
         if s["publish-clients"]:
-            if not (s["publish"] and s["curve-secret"]):
-                raise SurfpatchError("receiver: --publish-clients needs --publish and --curve-secret")
             self.curve = CurveServer(self.context, s["curve-secret"], s["publish-clients"])   # before the bind
         if s["publish"]:
             self._bind_publisher(s["publish"])

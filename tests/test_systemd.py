@@ -67,12 +67,19 @@ def test_curve_drop_ins_hand_the_secret_over_as_a_credential(daemon, tmp_path):
     assert settings["curve-secret"] == f"credential:{credential.group(1)}"
 
 
-def test_shipped_configs_are_valid(tmp_path):
+def test_shipped_configs_are_valid_as_the_units_start_them(tmp_path):
+    """The units' ExecStart arguments with the shipped TOML: --check-config checks what
+    the daemon checks at start, so the receiver's config is valid only with the
+    unit's --out, which its `save` needs."""
+    import shlex
     for daemon in ("encoder", "receiver"):
-        result = subprocess.run([sys.executable, "-m", "surfpatch", daemon, "--config",
-                                 str(REPO / "systemd" / f"{daemon}.toml"), "--check-config"],
+        text = (REPO / "systemd" / f"surfpatch-{daemon}.service").read_text()
+        arguments = shlex.split(re.search(r"^ExecStart=\S+ (.*)$", text, re.M).group(1))
+        arguments[arguments.index("--config") + 1] = str(REPO / "systemd" / f"{daemon}.toml")
+        result = subprocess.run([sys.executable, "-m", "surfpatch", *arguments, "--check-config"],
                                 capture_output=True, text=True)
         assert result.returncode == 0, result.stderr
+        assert arguments[0] == daemon
 
 
 # ------------------------------------------------------------------ running under the units' restrictions
