@@ -12,6 +12,7 @@ resampling of :mod:`.mesh`, and only when a mesh is loaded.
 from .codecs import CompactCodec, PaperCodec, decode, encode, get_codec, register_codec
 from .densify import METHODS, densify
 from .errors import InputError, RecordError, SurfpatchError
+from .files import load_record, save_record
 from .experiment import evaluate, load_dense, sparse_rows
 from .grid import Grid
 from .loaders import load_grid, save_grid
@@ -19,6 +20,6 @@ from .metrics import compression_rate, error_stats, reference_sizes
 from .records import DEFAULT_PRECISION, TRANSFORMS, dumps, loads
 
 __all__ = ["Grid", "encode", "decode", "densify", "evaluate", "load_dense", "sparse_rows", "load_grid",
-           "save_grid", "PaperCodec", "CompactCodec", "get_codec", "register_codec", "dumps", "loads",
+           "save_grid", "load_record", "save_record", "PaperCodec", "CompactCodec", "get_codec", "register_codec", "dumps", "loads",
            "error_stats", "reference_sizes", "compression_rate", "TRANSFORMS", "METHODS",
            "DEFAULT_PRECISION", "SurfpatchError", "InputError", "RecordError"]

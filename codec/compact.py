@@ -64,7 +64,7 @@ from .entropy import (MAX_MAGNITUDE, MAX_TOKENS, armour, dearmour, encode_sectio
 from .errors import InputError, RecordError
 from .grid import Grid, fill_row_gaps, row_spans
 from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept
-from .records import MAX_SAMPLES, TRANSFORMS, resolve_precision, row_coefficients, row_samples
+from .records import MAX_SAMPLES, TRANSFORMS, record_lines, resolve_precision, row_coefficients, row_samples
 
 __all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse_compact_header", "seal_record",
            "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS", "warm_up"]
@@ -148,6 +148,9 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     if words and words[0] in _RETIRED_FORMATS:
         raise RecordError(f"{words[0]} is {_RETIRED_FORMATS[words[0]]}: re-encode the frame with this version",
                           1, source)
+    if words[0].startswith("surfpatch-compact/") and words[0] != FORMAT:
+        raise RecordError(f"{words[0][:40]} is not a compact format this version reads (it reads {FORMAT}): "
+                          "decode it with the surfpatch that wrote it", 1, source)
     if not words or words[0] != FORMAT:
         found = words[0][:40] if words and words[0] else "nothing"
         raise RecordError(f"not a compact record: expected {FORMAT!r} first, found {found!r}", 1, source)
@@ -237,12 +240,10 @@ def _split(text, source, max_samples):
     if not text.isascii():
         bad = next(i for i, ch in enumerate(text) if ord(ch) > 127)
         raise RecordError(f"a compact record is ASCII; character {bad + 1} is not", None, source)
-    lines = text.split("\n")
-    if lines and lines[-1] == "":
-        lines.pop()
+    lines = record_lines(text, source)
+    header = parse_compact_header(lines[0], source, max_samples)      # an old format's reason comes first
     if len(lines) != 2:
         raise RecordError(f"a compact record has 2 lines, this one has {len(lines)}", None, source)
-    header = parse_compact_header(lines[0], source, max_samples)
     expected = header.payload_bytes + (header.payload_bytes + 3) // 4
     if len(lines[1]) != expected:
         raise RecordError(f"payload has {len(lines[1])} characters, the header's bytes={header.payload_bytes} "

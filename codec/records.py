@@ -40,7 +40,8 @@ from .meshtext import round_for_print
 from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept, dwt_lengths
 from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
 
-__all__ = ["TRANSFORMS", "DEFAULT_PRECISION", "MAX_SAMPLES", "Header", "dumps", "loads", "resolve_precision",
+__all__ = ["TRANSFORMS", "DEFAULT_PRECISION", "MAX_SAMPLES", "Header", "dumps", "loads", "record_lines",
+           "resolve_precision",
            "row_coefficients", "row_samples",
            "parse_header"]
 
@@ -289,19 +290,29 @@ def _parse_line(tokens, transform, header, line, source):
     return v1, v2, (values,)             # a0 aN a_1..a_M b_1..b_L: row_coefficients' layout
 
 
+def record_lines(text, source="record"):
+    """The lines of a record's text, as a text channel may have changed them: CRLF or
+    LF line ends, and any number of blank lines at the end (an editor's, or an
+    ``echo``'s).  Nothing else is forgiven: within a line every byte counts."""
+    if not isinstance(text, str):
+        raise RecordError("a record is text", None, source)
+    lines = text.split("\n")
+    if any(line.endswith("\r") for line in lines):
+        lines = [line.removesuffix("\r") for line in lines]
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise RecordError("empty record", None, source)
+    return lines
+
+
 def loads(text, transform, source="record", max_samples=MAX_SAMPLES):
     """Decode record text in the paper's format for ``transform`` to a :class:`Grid`.
 
     Raises :class:`RecordError` on any malformed or inconsistent content.
     """
     _check_transform(transform)
-    if not isinstance(text, str):
-        raise RecordError("a record is text", None, source)
-    lines = text.split("\n")
-    if lines and lines[-1] == "":
-        lines.pop()
-    if not lines:
-        raise RecordError("empty record", None, source)
+    lines = record_lines(text, source)
     header = parse_header(lines[0], source, max_samples)
     if len(lines) != header.rows + 1:
         raise RecordError(f"header declares D1={header.rows} rows but the record has {len(lines) - 1} data lines",

@@ -1,0 +1,152 @@
+"""Record files: a record on disk, its JSON sidecar, and telling what a file holds.
+
+``surfpatch encode`` writes ``RECORD`` and ``RECORD.json``; ``surfpatch decode``
+reads them back.  Both go through these functions, so a Python user can do the
+same without copying the command line::
+
+    >>> save_record("scan.dct", record, codec, source="scan.png", origin_mm=grid.origin_mm, pose=grid.pose)
+    >>> grid = load_record("scan.dct")
+
+The sidecar is ``{"codec": <codec config>, "source", "origin_mm", "pose"}``.  A
+compact record says everything about itself in its first line, so it needs no
+sidecar; a paper record needs its transform from ``transform=``, the sidecar or its
+suffix (``.dft``, ``.dct``, ``.dwt``), in that order.
+
+A file that is not a record is refused with one line that says what it is instead:
+empty, binary (a PNG or TIFF frame, say), larger than :data:`MAX_RECORD_BYTES`, a
+compact record of a format this version does not read, or text that is neither kind.
+"""
+
+import json
+from pathlib import Path
+
+from .errors import RecordError
+from .records import TRANSFORMS, record_lines
+
+__all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
+           "read_record_text", "record_kind", "load_record"]
+
+#: A paper record of a 640 x 480 frame is about 2.3 MB; nothing sane is 50 times that.
+MAX_RECORD_BYTES = 128 * 2 ** 20
+#: The suffix that names a paper record's transform.
+RECORD_SUFFIXES = {f".{t}": t for t in TRANSFORMS}
+#: The suffix ``surfpatch encode`` gives compact records it names itself.
+COMPACT_SUFFIX = ".spc"
+_COMPACT_PREFIX = "surfpatch-compact/"
+_PAPER_ID = "surfpatch.paper.v1"
+_MAGIC = {b"\x89PNG": "a PNG image", b"II*\x00": "a TIFF image", b"MM\x00*": "a TIFF image",
+          b"\x93NUMPY": "a NumPy array", b"PK\x03\x04": "a zip archive (.npz?)", b"ply\n": "a PLY file",
+          b"ply\r\n": "a PLY file"}
+
+
+def sidecar_path(record_path):
+    """``RECORD.json``, the sidecar beside ``record_path``."""
+    return Path(f"{record_path}.json")
+
+
+def save_record(path, record, codec, *, source=None, origin_mm=(0.0, 0.0), pose=None):
+    """Write record text to ``path`` and its sidecar (``codec``: the codec object or
+    its config) beside it."""
+    config = codec.get_config() if hasattr(codec, "get_config") else dict(codec)
+    path = Path(path)
+    path.write_text(record)
+    sidecar = {"codec": config, "source": None if source is None else str(source),
+               "origin_mm": [float(v) for v in origin_mm],
+               "pose": None if pose is None else [[float(v) for v in row] for row in pose]}
+    sidecar_path(path).write_text(json.dumps(sidecar, indent=2) + "\n")
+
+
+def read_record_text(path):
+    """The text of a record file, refused with one line when it cannot be one."""
+    path = Path(path)
+    if path.is_dir():
+        raise RecordError("is a folder, not a record", None, str(path))
+    if not path.is_file():
+        raise RecordError("no such file" if not path.exists() else "not a regular file", None, str(path))
+    size = path.stat().st_size
+    if size > MAX_RECORD_BYTES:
+        raise RecordError(f"larger than the {MAX_RECORD_BYTES // 2 ** 20} MiB a record may be", None, str(path))
+    if size == 0:
+        raise RecordError("empty file, not a record", None, str(path))
+    data = path.read_bytes()
+    for magic, what in _MAGIC.items():
+        if data.startswith(magic):
+            raise RecordError(f"{what}, not a record (encode it first: surfpatch encode)", None, str(path))
+    try:
+        return data.decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise RecordError(f"not ASCII text (byte {exc.start}), so not a record", None, str(path)) from None
+
+
+def record_kind(text, source="record"):
+    """``"compact"`` or ``"paper"``, from the first line alone."""
+    first = record_lines(text, source)[0]
+    if first.startswith(_COMPACT_PREFIX):
+        return "compact"
+    words = first.split()
+    if len(words) == 5:
+        try:
+            [float(w) for w in words[:2]] + [int(w) for w in words[2:]]
+        except ValueError:
+            pass
+        else:
+            return "paper"
+    raise RecordError(f"not a surfpatch record: line 1 is neither a compact header ({_COMPACT_PREFIX}N ...) "
+                      f"nor a paper header (k1 k2 D1 D2 Q), it begins {first[:40]!r}", None, source)
+
+
+def _read_sidecar(record_path):
+    """(codec config, origin_mm, pose) from the sidecar, or None when there is none."""
+    path = sidecar_path(record_path)
+    if not path.is_file():
+        return None
+    try:
+        sidecar = json.loads(path.read_text())
+        config = sidecar["codec"]
+        codec_id = config["id"]
+        origin = tuple(float(v) for v in (sidecar.get("origin_mm") or (0.0, 0.0)))
+        pose = sidecar.get("pose")
+        if not isinstance(codec_id, str) or len(origin) != 2:
+            raise ValueError("codec id or origin_mm malformed")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise RecordError(f"not a surfpatch sidecar ({exc})", None, str(path)) from None
+    return config, origin, pose
+
+
+def load_record(path, transform=None, max_samples=None):
+    """The :class:`~surfpatch.codec.Grid` a record file decodes to, in the input's own
+    coordinates when its sidecar says where the patch was.
+
+    ``transform`` names a paper record's transform when neither the sidecar nor the
+    suffix does (and must agree with them when they do)."""
+    from .compact import decode_compact
+    from .records import MAX_SAMPLES, loads
+    limit = MAX_SAMPLES if max_samples is None else max_samples
+    source = str(path)
+    text = read_record_text(path)
+    kind = record_kind(text, source)
+    sidecar = _read_sidecar(path)
+    config = sidecar[0] if sidecar else None
+    if kind == "compact":
+        if transform is not None:
+            raise RecordError(f"a compact record names its own settings; --transform {transform} does not apply",
+                              None, source)
+        if config is not None and config["id"] == _PAPER_ID:
+            raise RecordError(f"its sidecar {sidecar_path(path).name} describes a paper record, but this is a "
+                              "compact one", None, source)
+        return decode_compact(text, source=source, max_samples=limit)
+    if config is not None and config["id"] != _PAPER_ID:
+        raise RecordError(f"its sidecar {sidecar_path(path).name} describes a {config['id']} record, but this is "
+                          "a paper one (k1 k2 D1 D2 Q)", None, source)
+    named = config.get("transform") if config else None
+    suffix = RECORD_SUFFIXES.get(Path(path).suffix.lower())
+    if transform is not None and named is not None and transform != named:
+        raise RecordError(f"--transform {transform} contradicts its sidecar ({named})", None, source)
+    transform = transform or named or suffix
+    if transform is None:
+        raise RecordError("a paper record, but cannot tell the transform: pass --transform, keep RECORD.json "
+                          "beside it, or name it .dft, .dct or .dwt", None, source)
+    grid, _ = loads(text, transform, source=source, max_samples=limit)
+    if sidecar is not None:
+        grid = grid.replace(origin_mm=sidecar[1], pose=grid.pose if sidecar[2] is None else sidecar[2])
+    return grid
