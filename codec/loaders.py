@@ -17,6 +17,11 @@ Inputs (by extension):
 * any other ``.ply``, ``.obj``, ``.stl``, ``.off``: a triangle mesh, resampled by
   structured planes (section 2.1, :mod:`.mesh`; needs open3d).
 
+Lengths in a mesh, a range grid or an array file are taken in the file's convention
+(millimetres, but metres for a Stanford range grid) unless ``units`` says otherwise
+(:data:`UNITS`: ``"mm"`` or ``"m"``); everything returned is in mm.  An input that
+yields no valid sample is an error that says what it saw and suggests the unit.
+
 Every failure is an :class:`InputError` whose one-line message names the file.
 Sizes are checked from headers before anything large is read.
 """
@@ -32,7 +37,10 @@ from .grid import Grid
 from .meshtext import obj_text, ply_bytes, triangles, xyz_text
 from .records import MAX_SAMPLES
 
-__all__ = ["load_grid", "save_grid", "GRID_SUFFIXES", "MESH_SUFFIXES", "OUTPUT_SUFFIXES"]
+__all__ = ["load_grid", "save_grid", "GRID_SUFFIXES", "MESH_SUFFIXES", "OUTPUT_SUFFIXES", "UNITS"]
+
+#: Millimetres per file unit, by the name ``--units`` takes.
+UNITS = {"mm": 1.0, "m": 1000.0}
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 GRID_SUFFIXES = IMAGE_SUFFIXES + (".npy", ".npz")
@@ -50,30 +58,40 @@ def is_mesh_path(path):
     return suffix in MESH_SUFFIXES and not (suffix == ".ply" and _is_range_grid(path))
 
 
-def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca"):
+def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca", units=None,
+              allow_empty=False):
     """Load ``path`` as a :class:`Grid`.
 
     ``pitch_mm`` (row, column) overrides the pitch of a depth frame or array;
     ``plane_spacing_mm``, ``sample_spacing_mm`` and ``align`` set the resampling of a
-    mesh (:func:`.mesh.resample_mesh`).
+    mesh (:func:`.mesh.resample_mesh`); ``units`` (a key of :data:`UNITS`) is the
+    length unit of a mesh, range grid or array file when it is not the file's usual one.
+    A grid with no valid sample is refused unless ``allow_empty`` (a recorded stream
+    may hold a frame with nothing in view).
     """
     path = Path(path)
     if not path.is_file():
         raise _fail(path, "no such file" if not path.exists() else "not a regular file")
+    if units is not None and units not in UNITS:
+        raise _fail(path, f"unknown units {units!r}: choose one of {', '.join(UNITS)}")
     suffix = path.suffix.lower()
+    if units not in (None, "mm") and suffix in IMAGE_SUFFIXES:
+        raise _fail(path, f"a 16-bit depth frame holds integer millimetres; --units {units} is for meshes, "
+                          "range grids and arrays")
     try:
         if suffix in IMAGE_SUFFIXES:
             grid = _load_image(path)
         elif suffix == ".npy":
-            grid = _load_npy(path)
+            grid = _scaled(_load_npy(path), UNITS[units or "mm"])
         elif suffix == ".npz":
-            grid = _load_npz(path)
+            grid = _scaled(_load_npz(path), UNITS[units or "mm"])
         elif suffix == ".ply" and _is_range_grid(path):
-            grid = _load_range_grid(path)
+            grid = _load_range_grid(path, UNITS[units or "m"])
         elif suffix in MESH_SUFFIXES:
             from .mesh import load_mesh, resample_mesh
-            return resample_mesh(load_mesh(path), plane_spacing_mm, sample_spacing_mm, align=align,
-                                 source=path)
+            vertices, tris = load_mesh(path)
+            grid = resample_mesh((vertices * UNITS[units or "mm"], tris), plane_spacing_mm, sample_spacing_mm,
+                                 align=align, source=path, units=units or "mm")
         else:
             raise _fail(path, f"unsupported file type {suffix or '(none)'}: expected one of "
                               f"{', '.join(GRID_SUFFIXES + MESH_SUFFIXES)}")
@@ -81,11 +99,32 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
         raise
     except (OSError, ValueError, SyntaxError, zipfile.BadZipFile, KeyError, EOFError) as exc:
         raise _fail(path, f"cannot read: {exc}") from None
+    if not allow_empty and not grid.valid.any():
+        raise _fail(path, f"no valid sample in its {grid.shape[0]} x {grid.shape[1]} grid"
+                          + _unit_hint(suffix, units))
     if pitch_mm is None and suffix in IMAGE_SUFFIXES + (".npy",):
         pitch_mm = _sidecar_pitch(path)
     if pitch_mm is not None:
         grid = grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
     return grid
+
+
+def _unit_hint(suffix, units):
+    """A hint for an input that came out empty: the unit, where the user can give one."""
+    if suffix in IMAGE_SUFFIXES:
+        return " (every pixel is 0, the invalid value)"
+    if units in (None, "mm") and suffix != ".ply":
+        return " (if its lengths are in metres, give --units m)"
+    return ""
+
+
+def _scaled(grid, mm_per_unit):
+    """A grid whose lengths were read in file units, in mm."""
+    if mm_per_unit == 1.0:
+        return grid
+    return grid.replace(z_mm=grid.z_mm * mm_per_unit, k1_mm=grid.k1_mm * mm_per_unit,
+                        k2_mm=grid.k2_mm * mm_per_unit,
+                        origin_mm=tuple(v * mm_per_unit for v in grid.origin_mm))
 
 
 def _sidecar_pitch(path):
@@ -125,9 +164,20 @@ def _depth_from_integers(path, array):
 
 
 def _load_image(path):
+    import warnings
+
     from PIL import Image
 
-    with Image.open(path) as image:
+    # Our own size limit (MAX_SAMPLES) is below Pillow's bomb warning and decides; a
+    # header far beyond both makes Pillow refuse to open the file at all.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        try:
+            image = Image.open(path)
+        except Image.DecompressionBombError:
+            raise _fail(path, f"its header declares more than {2 * Image.MAX_IMAGE_PIXELS} pixels, above the "
+                              f"limit of {MAX_SAMPLES} samples") from None
+    with image:
         width, height = image.size
         _check_size(path, (height, width))
         if image.mode not in ("I;16", "I;16L", "I;16B", "I;16N", "I"):
@@ -137,6 +187,9 @@ def _load_image(path):
 
 
 def _load_npy(path):
+    with open(path, "rb") as f:
+        if f.read(6) != b"\x93NUMPY":
+            raise _fail(path, "not a NumPy .npy file (no \\x93NUMPY magic)")
     array = np.load(path, mmap_mode="r", allow_pickle=False)
     _check_size(path, array.shape)
     return Grid(_array_to_z(path, np.asarray(array)))
@@ -144,7 +197,11 @@ def _load_npy(path):
 
 def _array_to_z(path, array):
     if array.dtype.kind == "f":
-        return np.array(array, dtype=np.float64)
+        z = np.array(array, dtype=np.float64)
+        infinite = np.count_nonzero(np.isinf(z))
+        if infinite:
+            raise _fail(path, f"{infinite} samples are infinite: mark invalid samples with NaN")
+        return z
     if array.dtype.kind == "u":
         return _depth_from_integers(path, array)
     raise _fail(path, f"expected float z (NaN = invalid) or unsigned depth (0 = invalid), got {array.dtype}")
@@ -202,7 +259,7 @@ def _is_range_grid(path):
     return header is not None and any(line.startswith("element range_grid") for line in header[0])
 
 
-def _load_range_grid(path):
+def _load_range_grid(path, mm_per_unit=1000.0):
     header, offset = _read_ply_header(path)
     info, elements, props = {}, [], {}
     for line in header:
@@ -245,7 +302,7 @@ def _load_range_grid(path):
     if index.max(initial=-1) >= n_vertices:
         raise _fail(path, "a range-grid cell refers to a vertex that does not exist")
     grid_xyz = np.full((n_cells, 3), np.nan)
-    grid_xyz[index >= 0] = xyz_m[index[index >= 0]] * 1000.0   # metres -> mm
+    grid_xyz[index >= 0] = xyz_m[index[index >= 0]] * mm_per_unit   # metres (the convention) -> mm
     return _regular_grid(path, grid_xyz.reshape(rows, cols, 3))
 
 

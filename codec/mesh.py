@@ -72,8 +72,10 @@ def _alignment(vertices, tris):
     return np.vstack([x_axis, y_axis, z_axis]), centre
 
 
-def resample_mesh(mesh, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca", source="mesh"):
-    """Grid of the visible surface of ``mesh`` = (vertices, triangles), in mm."""
+def resample_mesh(mesh, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca", source="mesh", units="mm"):
+    """Grid of the visible surface of ``mesh`` = (vertices, triangles), in mm
+    (``units``: what the file's lengths were read as, for the error of a mesh too
+    small to cut)."""
     vertices, tris = mesh
     for name, value in (("plane spacing", plane_spacing_mm), ("sample spacing", sample_spacing_mm)):
         if not (np.isfinite(value) and value > 0):
@@ -86,6 +88,12 @@ def resample_mesh(mesh, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca
         raise InputError(f"unknown alignment {align!r}: choose one of {', '.join(ALIGNMENTS)}")
     local = (vertices - centre) @ rotation.T
     low, high = local.min(axis=0), local.max(axis=0)
+    extent = high - low
+    if extent[1] < plane_spacing_mm or extent[0] < sample_spacing_mm:
+        hint = "; if its lengths are in metres, give --units m" if units == "mm" else ""
+        raise InputError(f"{source}: the mesh spans {extent[0]:.3g} x {extent[1]:.3g} x {extent[2]:.3g} mm "
+                         f"(read as {units}), less than one plane spacing ({plane_spacing_mm:g} mm) or "
+                         f"sample spacing ({sample_spacing_mm:g} mm){hint}")
     cols = int(np.floor((high[0] - low[0]) / sample_spacing_mm)) + 1
     rows = int(np.floor((high[1] - low[1]) / plane_spacing_mm)) + 1
     from .records import MAX_SAMPLES

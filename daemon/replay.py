@@ -61,7 +61,9 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
     finally:
         socket.close()
     return {"frames_sent": sent, "frames_late": late, "worst_late_ms": round(worst_late_ms, 1),
-            "elapsed_s": round(elapsed, 3), "achieved_fps": round(sent / elapsed, 2) if elapsed > 0 else None}
+            "elapsed_s": round(elapsed, 3),
+            # N frames span N - 1 frame periods, from the first send to the last.
+            "achieved_fps": round((sent - 1) / elapsed, 2) if sent > 1 and elapsed > 0 else None}
 
 
 def replay_frames(paths):
@@ -69,7 +71,7 @@ def replay_frames(paths):
     float32 otherwise; the pitch from the file or its sidecar."""
     from surfpatch.codec import load_grid
     for path in paths:
-        grid = load_grid(path)
+        grid = load_grid(path, allow_empty=True)         # a frame with nothing in view is still a frame
         z = grid.z_mm
         valid = ~np.isnan(z)
         if np.all(np.abs(z[valid] - np.rint(z[valid])) < 1e-9) and np.all((z[valid] >= 1) & (z[valid] <= 65535)):
