@@ -101,6 +101,41 @@ def _progress(text):
     print(text, file=sys.stderr, flush=True)
 
 
+def demo_verdict(summary):
+    """(exit status, one line saying why it failed or None, warnings) of a summary."""
+    warnings = []
+    period_ms = 1e3 / summary["fps"]
+    receiver_ms = summary.get("receiver_cpu_ms_per_frame")
+    if receiver_ms and receiver_ms > period_ms:
+        warnings.append(f"the receiver needs {receiver_ms:g} ms of CPU a frame, more than the {period_ms:.3g} ms "
+                        f"between frames at {summary['fps']:g} fps: it cannot keep up, and latency grows "
+                        f"(p99 {summary['latency_p99_ms']:g} ms)" + (" (--densify costs most of it)"
+                                                                     if summary["settings"]["densify"] else ""))
+    encoder_ms = summary.get("encoder_cpu_ms_per_frame")
+    workers = summary["settings"]["workers"]
+    if encoder_ms and encoder_ms > period_ms * (workers + 1):
+        warnings.append(f"the encoder needs {encoder_ms:g} ms of CPU a frame, more than {workers} workers have "
+                        f"at {summary['fps']:g} fps: it cannot keep up")
+    if summary["rmse_mm"] is None and summary["frames_reconstructed"]:
+        warnings.append("no reconstructed frame could be compared with the ground truth, so rmse_mm is null")
+    problems = []
+    if summary["frames_dropped"]:
+        parts = [f"{summary[key]} {label}" for key, label in (
+            ("dropped_before_encoder", "before the encoder"), ("dropped_by_encoder", "by the encoder"),
+            ("dropped_after_encoder", "after it")) if summary[key]]
+        problems.append(f"{summary['frames_dropped']} of {summary['frames_sent']} frames lost "
+                        f"({', '.join(parts)}" + (f"; encoder drops {summary['encoder_drops']}"
+                                                 if summary["encoder_drops"] else "") + ")")
+    if summary["errors"]:
+        problems.append(f"{summary['errors']} errors (see the daemons' logs in {summary['output']})")
+    bad_exits = {name: code for name, code in summary["exit_status"].items() if code not in (0, None)}
+    if bad_exits:
+        problems.append(f"exit status {bad_exits}")
+    if problems:
+        return 1, "demo failed: " + "; ".join(problems), warnings
+    return 0, None, warnings
+
+
 def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="structured-light", size=(640, 480),
              pose="fixed", transform="dct", q=20, workers=2, densify=0, method="laplace", seed=0,
              out_dir="demo-output", progress=True, profile="compact", max_error=1.0, relative_error=0.0,
@@ -170,6 +205,8 @@ def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="s
                 quiet_until = None
                 z = frame_array(message)
                 reference = truth[message.seq] if pose != "fixed" else truth[0]
+                if densify and z.shape != reference.shape:
+                    z = z[::densify + 1]            # the decoded planes; the rows between are new
                 if z.shape == reference.shape:
                     # Over what the scanner delivered: filling its holes is not the codec's job.
                     both = ~np.isnan(z) & ~np.isnan(reference) & (depth[message.seq] > 0)
@@ -197,11 +234,21 @@ def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="s
     bytes_per_frame = float(np.mean(list(sizes.values()))) if sizes else float("nan")
     ratios = [obj / sizes[seq] for seq, obj in obj_ratios if seq in sizes]
     errors = (sum(encoder_summary.get("errors", {}).values()) + sum(receiver_summary.get("errors", {}).values()))
+    sent, encoded = result.get("frames_sent", 0), encoder_summary.get("records_out", 0)
+    reconstructed = receiver_summary.get("records", 0)
+    encoder_dropped = sum(encoder_summary.get("drops", {}).values())
     return {
-        "frames_sent": result.get("frames_sent", 0),
-        "frames_encoded": encoder_summary.get("records_out", 0),
-        "frames_reconstructed": receiver_summary.get("records", 0),
-        "frames_dropped": result.get("frames_sent", 0) - receiver_summary.get("records", 0),
+        "frames_sent": sent,
+        "frames_encoded": encoded,
+        "frames_reconstructed": reconstructed,
+        # Where the frames_dropped went: never reached the encoder, dropped by it (by
+        # reason in encoder_drops), or lost after it.  sequence_gaps counts only the
+        # records missing *between* two the receiver got, so a loss at the end of the
+        # stream is a drop but not a gap.
+        "frames_dropped": sent - reconstructed,
+        "dropped_before_encoder": sent - encoded - encoder_dropped,
+        "dropped_by_encoder": encoder_dropped,
+        "dropped_after_encoder": encoded - reconstructed,
         "errors": errors,
         "encoder_drops": encoder_summary.get("drops", {}),
         "sequence_gaps": receiver_summary.get("sequence_gaps", 0),
@@ -212,7 +259,8 @@ def run_demo(frames=150, fps=30.0, scene="tabletop", camera="pinhole", sensor="s
         "latency_p50_ms": round(float(np.percentile(latencies, 50)), 2),
         "latency_p99_ms": round(float(np.percentile(latencies, 99)), 2),
         "fps": fps, "achieved_fps": result.get("achieved_fps"), "frames_late": result.get("frames_late"),
-        "encode_ms_mean": encoder_summary.get("encode_ms_mean"),
+        "encode_ms_mean": (round(encoder_summary["encode_ms_mean"], 2)
+                           if encoder_summary.get("encode_ms_mean") is not None else None),
         "encoder_cpu_ms_per_frame": round(1e3 * encoder.cpu_s / max(1, encoder_summary.get("records_out", 0)), 2),
         "receiver_cpu_ms_per_frame": round(1e3 * receiver.cpu_s / max(1, receiver_summary.get("records", 0)), 2)
         if receiver else None,

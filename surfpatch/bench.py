@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from surfpatch.codec import CompactCodec, PaperCodec, load_grid
+from surfpatch.errors import SurfpatchError
 from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder
 
 __all__ = ["run_bench", "bar_table", "plot_bench", "PEERS"]
@@ -132,7 +133,13 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
     rows = []
     sequence = []          # (path, grid) of frames for the temporal run, in order
     for index, path in enumerate(files):
-        grid, raw = _frame(path)
+        try:
+            grid, raw = _frame(path)
+        except SurfpatchError as error:          # reported on its row; the other files go on
+            rows.append({"file": str(path), "codec": "-", "setting": "-", "error": str(error)})
+            if progress:
+                progress(f"bench: {index + 1}/{len(files)} {path}: skipped: {error}")
+            continue
         z = grid.z_mm
         samples = z.size
         bounds = [(float(e), 0.0) for e in max_errors]
@@ -140,9 +147,13 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
             bounds.append(ZDEPTH_BOUND)
         for e, r in bounds:
             codec = CompactCodec(e, r)
-            text, enc = _timed(codec.encode, grid)
-            back, dec = _timed(codec.decode, text)
             setting = f"e={e:g}" + (f" R={r:g}" if r else "")
+            try:
+                text, enc = _timed(codec.encode, grid)
+            except SurfpatchError as error:      # lossless on a fractional grid, say
+                rows.append({"file": str(path), "codec": "compact", "setting": setting, "error": str(error)})
+                continue
+            back, dec = _timed(codec.decode, text)
             rows.append(_row(path, "compact", setting, len(text), _measure(z, back.z_mm), enc, dec, e, samples,
                              relative_error=r))
         for q in paper_q:
@@ -194,7 +205,12 @@ def _temporal_rows(sequence, max_errors):
             encoder, decoder = TemporalEncoder(e, r, key_interval=len(members)), TemporalDecoder()
             for path, grid in members:
                 started = time.perf_counter()
-                text = encoder.encode(grid)
+                try:
+                    text = encoder.encode(grid)
+                except SurfpatchError as error:   # lossless on fractional frames: this bound is skipped
+                    rows.append({"file": str(path), "codec": "compact-temporal", "setting": f"e={e:g}",
+                                 "error": str(error)})
+                    break
                 enc = 1e3 * (time.perf_counter() - started)
                 started = time.perf_counter()
                 back = decoder.decode(text)

@@ -13,9 +13,16 @@ from pathlib import Path
 
 from surfpatch import __version__
 
-RECORD_SUFFIXES = {".dft": "dft", ".dct": "dct", ".dwt": "dwt"}
-# A paper record of a 640 x 480 frame is about 2.3 MB; nothing sane is 50 times that.
-MAX_RECORD_BYTES = 128 * 2 ** 20
+# The choices below are spelled here, not imported from the codec, so that `surfpatch
+# --help` loads no numerics; tests/test_cli.py checks that they match the codec's.
+TRANSFORM_CHOICES = ("dft", "dct", "dwt")
+METHOD_CHOICES = ("laplace", "cubic")
+UNIT_CHOICES = ("mm", "m")
+PROFILE_CHOICES = ("paper", "compact")
+OUTPUT_FORMATS = ("npy", "npz", "png", "ply", "obj", "xyz")
+# What `encode` takes from a folder, and `decode`.
+INPUT_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".npz", ".ply", ".obj", ".stl", ".off")
+RECORD_FILE_SUFFIXES = (".spc", ".dft", ".dct", ".dwt")
 
 
 class UsageError(Exception):
@@ -83,14 +90,18 @@ def _add_input_options(parser):
     group.add_argument("--pitch", type=_pitch, default=None, metavar="MM[,MM]",
                        help="depth frames and arrays: row and column pitch in mm (default: from the "
                             "file, else 1)")
+    group.add_argument("--units", choices=UNIT_CHOICES, default=None,
+                       help="length unit of a mesh, range grid or .npy/.npz grid (default: mm, but m for a "
+                            "Stanford range grid); depth frames are uint16 mm")
 
 
 def _add_codec_options(parser, compact=False):
     group = parser.add_argument_group("codec (paper profile)")
-    group.add_argument("--transform", choices=("dft", "dct", "dwt"), default=None if compact else "dct",
-                       help="row transform (default dct; with --profile compact, codes that transform's "
-                            "coefficients instead of bounding the error)")
-    group.add_argument("--q", type=_int_in(1, 100, "Q"), default=100,
+    group.add_argument("--transform", choices=TRANSFORM_CHOICES, default=None if compact else "dct",
+                       help="row transform (default dct" + ("; with --profile compact, codes that transform's "
+                                                           "coefficients instead of bounding the error)"
+                                                           if compact else ")"))
+    group.add_argument("--q", type=_int_in(1, 100, "Q"), default=None if compact else 100,
                        help="quality: percentage of coefficients kept, 1..100 (default 100)")
     group.add_argument("--precision", type=_int_in(0, 12, "precision"), default=None, metavar="N",
                        help="decimal places of the coefficients (default: 5 for dft, 4 for dct and dwt, "
@@ -101,7 +112,7 @@ def _add_densify_options(parser):
     group = parser.add_argument_group("densification (section 2.5)")
     group.add_argument("--densify", type=_int_in(0, 64, "--densify"), default=0, metavar="M",
                        help="insert M new rows between adjacent planes (default 0: none; the paper uses 3)")
-    group.add_argument("--method", choices=("laplace", "cubic"), default="laplace",
+    group.add_argument("--method", choices=METHOD_CHOICES, default="laplace",
                        help="laplace: the paper's Laplace fill; cubic: its proposed 4-plane cubic "
                             "(default laplace)")
 
@@ -116,38 +127,49 @@ def build_parser():
     commands.required = True
 
     encode = commands.add_parser(
-        "encode", help="encode a depth frame, scan or mesh to an ASCII record",
-        description="Encode INPUT to a paper-profile ASCII record (Tables 1-3). Writes RECORD and "
-                    "RECORD.json, the sidecar with the codec settings and the patch's pose.")
-    encode.add_argument("input", metavar="INPUT",
+        "encode", help="encode depth frames, scans or meshes to ASCII records",
+        description="Encode each INPUT to a record: the paper profile's ASCII text (Tables 1-3) or, with "
+                    "--profile compact, an error-bounded compact record. Writes RECORD and RECORD.json, the "
+                    "sidecar with the codec settings and the patch's pose. With several inputs or a folder, "
+                    "-o is a folder and each record is named after its input (.dft/.dct/.dwt, or .spc for "
+                    "compact); an input that fails is reported and the others are still encoded.")
+    encode.add_argument("inputs", nargs="+", metavar="INPUT",
                         help="depth frame (.png/.tif, uint16 mm), grid (.npy/.npz), range-grid .ply, "
-                             "or mesh (.obj/.ply/.stl/.off)")
+                             "mesh (.obj/.ply/.stl/.off), or a folder of them")
     encode.add_argument("-o", "--output", required=True, metavar="RECORD",
-                        help="record file to write (suggested suffix: .dft, .dct or .dwt)")
-    encode.add_argument("--profile", choices=("paper", "compact"), default="paper",
+                        help="record file to write (suggested suffix: .dft, .dct, .dwt, or .spc for compact); "
+                             "a folder with several inputs")
+    encode.add_argument("--profile", choices=PROFILE_CHOICES, default="paper",
                         help="paper: the paper's Tables 1-3 text (default); compact: an error-bounded, "
                              "entropy-coded record that is still ASCII (two lines: settings, base-85 payload)")
     _add_codec_options(encode, compact=True)
     group = encode.add_argument_group("compact profile")
-    group.add_argument("--max-error", type=_non_negative_mm, default=0.0, metavar="MM",
+    group.add_argument("--max-error", type=_non_negative_mm, default=None, metavar="MM",
                        help="every valid sample decodes within MM of the input (default 0: lossless, "
-                            "for integer-mm frames)")
-    group.add_argument("--relative-error", type=_fraction, default=0.0, metavar="R",
+                            "for integer-mm frames); the errors are centred on 0")
+    group.add_argument("--relative-error", type=_fraction, default=None, metavar="R",
                        help="...or within R * depth where that is larger: max(MM, R * z), the bound "
                             "time-of-flight and structured-light noise calls for (default 0)")
     _add_input_options(encode)
     encode.set_defaults(func=cmd_encode)
 
     decode = commands.add_parser(
-        "decode", help="decode a record, optionally densify, and write a grid or mesh",
-        description="Decode RECORD and write OUTPUT by its extension: .npy (z in mm, NaN = invalid), "
+        "decode", help="decode records, optionally densify, and write grids or meshes",
+        description="Decode each RECORD and write OUTPUT by its extension: .npy (z in mm, NaN = invalid), "
                     ".npz (grid with spacing and pose), .png (uint16 mm, 0 = invalid), .ply/.obj "
                     "(mesh, two triangles per valid cell) or .xyz (points), in the input's own "
-                    "coordinates when RECORD.json is present.")
-    decode.add_argument("record", metavar="RECORD")
-    decode.add_argument("-o", "--output", required=True, metavar="OUTPUT")
-    decode.add_argument("--transform", choices=("dft", "dct", "dwt"), default=None,
-                        help="the record's transform (default: from RECORD.json, else the suffix)")
+                    "coordinates when RECORD.json is present. With several records or a folder, -o is a "
+                    "folder and --format names the output type.")
+    decode.add_argument("records", nargs="+", metavar="RECORD",
+                        help="a compact record, a paper record (.dft/.dct/.dwt or with its RECORD.json), "
+                             "or a folder of them")
+    decode.add_argument("-o", "--output", required=True, metavar="OUTPUT",
+                        help="file to write, its type by extension (.npy .npz .png .ply .obj .xyz); "
+                             "a folder with several records")
+    decode.add_argument("--format", choices=OUTPUT_FORMATS, default="npz",
+                        help="output type when -o is a folder (default npz)")
+    decode.add_argument("--transform", choices=TRANSFORM_CHOICES, default=None,
+                        help="a paper record's transform (default: from RECORD.json, else the suffix)")
     decode.add_argument("--precision", type=_int_in(0, 12, "precision"), default=4, metavar="N",
                         help="decimal places for .obj/.xyz output (default 4)")
     _add_densify_options(decode)
@@ -159,7 +181,8 @@ def build_parser():
                     "plane-spacing/(M+1) mm); the sparse grid is every (M+1)-th row of it. Encode "
                     "the sparse grid, decode it, and with M > 0 densify it back; print bytes, errors "
                     "(mm), compression rates against OBJ and xyz text, and timings.")
-    evaluate.add_argument("input", metavar="INPUT")
+    evaluate.add_argument("input", metavar="INPUT",
+                          help="depth frame (.png/.tif, uint16 mm), grid (.npy/.npz), range-grid .ply or mesh")
     _add_codec_options(evaluate)
     _add_densify_options(evaluate)
     _add_input_options(evaluate)
@@ -183,7 +206,8 @@ def _add_bench_parser(commands):
                     "the paper profile and compact DCT at Q = 100, 50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), JPEG-LS, "
                     "LERC, SZ3, zfp, PNG and zstd at the same bounds. Every error is measured by decoding. "
                     "Prints one line per run, then the compact-vs-best-peer table.")
-    bench.add_argument("files", nargs="+", metavar="FILES")
+    bench.add_argument("files", nargs="+", metavar="FILES",
+                       help="depth frames or grids; one that cannot be read is reported and skipped")
     bench.add_argument("--max-error", type=_list_of(float, what="max error"), default=[0.0, 1.0, 2.0],
                        metavar="MM,MM,...", help="bounds to run at (default 0,1,2)")
     bench.add_argument("--json", action="store_true", help="print one JSON object (runs and the bar table)")
@@ -195,9 +219,6 @@ def _add_bench_parser(commands):
 
 def cmd_bench(args):
     from surfpatch.bench import bar_table, plot_bench, run_bench
-    for path in args.files:
-        if not Path(path).is_file():
-            raise UsageError(f"{path}: no such file")
     if any(e < 0 for e in args.max_error):
         raise UsageError("--max-error: bounds must be >= 0 mm")
     if args.plot and any(Path(args.plot).resolve() == Path(path).resolve() for path in args.files):
@@ -206,12 +227,14 @@ def cmd_bench(args):
     rows = run_bench(args.files, args.max_error, temporal=not args.no_temporal, peers=not args.no_peers,
                      progress=progress or (lambda text: print(text, file=sys.stderr)))
     table = bar_table(rows, args.max_error)
+    unread = [r for r in rows if r["codec"] == "-"]
     if args.plot:
         plot_bench(rows, args.plot)
         print(f"wrote {args.plot}", file=sys.stderr)
+    status = 2 if len(unread) == len(args.files) else 0       # as the report: 2 when nothing could be read
     if args.json:
         print(json.dumps({"runs": rows, "bar": table}, indent=1))
-        return 0
+        return status
     print(f"{'file':<34} {'codec':<17} {'setting':<14} {'bytes':>9} {'ratio':>7} {'max mm':>8} {'rmse mm':>8} "
           f"{'mask':>5} {'enc ms':>7} {'dec ms':>7}")
     for r in rows:
@@ -228,7 +251,9 @@ def cmd_bench(args):
         peer = f"{t['peer_ratio']:>8.2f}" if t["peer_ratio"] else f"{'-':>8}"
         print(f"{Path(t['file']).name[:34]:<34} {t['max_error_mm']:>5g} {t['compact_ratio']:>8.2f} "
               f"{(t['best_peer'] or '-'):<12} {peer}  {'yes' if t['compact_wins'] else 'NO'}")
-    return 0
+    for r in unread:
+        print(f"surfpatch: error: {r['error']}", file=sys.stderr)
+    return status
 
 
 def _list_of(parse, choices=None, what="value"):
@@ -253,16 +278,17 @@ def _add_report_parser(commands):
                     "error_<input>_<transform>_q<Q>.png at Q = 100 and 50, rate_distortion.png for the inputs that "
                     "are depth frames (the runs of `surfpatch bench`), results.json and index.html. "
                     "An input that cannot be read is reported and skipped.")
-    report.add_argument("inputs", nargs="+", metavar="INPUTS")
-    report.add_argument("--out", required=True, metavar="DIR")
+    report.add_argument("inputs", nargs="+", metavar="INPUTS", help="depth frames, grids, range grids or meshes")
+    report.add_argument("--out", required=True, metavar="DIR", help="folder for the figures, results.json and "
+                                                                     "index.html (made if missing)")
     report.add_argument("--q", type=_list_of(_int_in(1, 100, "Q"), what="Q"),
                         default=[5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100], metavar="Q,Q,...",
                         help="qualities (default 5,10,20,...,100)")
-    report.add_argument("--transforms", type=_list_of(str, ("dft", "dct", "dwt"), "transform"),
+    report.add_argument("--transforms", type=_list_of(str, TRANSFORM_CHOICES, "transform"),
                         default=["dft", "dct", "dwt"], metavar="T,T,...", help="default dft,dct,dwt")
     report.add_argument("--densify", type=_int_in(0, 64, "--densify"), default=3, metavar="M",
                         help="new rows between planes for the densified runs (default 3; 0: none)")
-    report.add_argument("--method", type=_list_of(str, ("laplace", "cubic"), "method"), default=["laplace", "cubic"],
+    report.add_argument("--method", type=_list_of(str, METHOD_CHOICES, "method"), default=["laplace", "cubic"],
                         metavar="M,M", help="densification methods (default laplace,cubic)")
     report.add_argument("--plane-spacing", type=_positive_mm, default=3.0, metavar="MM",
                         help="meshes: distance between encoded planes (default 3)")
@@ -292,13 +318,17 @@ def _add_demo_parsers(commands):
     demo.add_argument("--fps", type=_positive_float("--fps"), default=30.0, metavar="F", help="rate (default 30)")
     demo.add_argument("--scene", default="tabletop", metavar="{face,tabletop,terrain,FILE}",
                       help="simulator scene (default tabletop)")
-    demo.add_argument("--camera", choices=("ortho", "pinhole"), default="pinhole")
-    demo.add_argument("--sensor", choices=("ideal", "tof", "structured-light"), default="structured-light")
-    demo.add_argument("--size", type=_size, default=(640, 480), metavar="WxH")
-    demo.add_argument("--pose", choices=("fixed", "orbit", "scan", "rotate"), default="fixed")
-    demo.add_argument("--profile", choices=("paper", "compact"), default="compact",
+    demo.add_argument("--camera", choices=("ortho", "pinhole"), default="pinhole",
+                      help="pinhole (z-depth per pixel) or ortho (a regular x-y grid in mm); default pinhole")
+    demo.add_argument("--sensor", choices=("ideal", "tof", "structured-light"), default="structured-light",
+                      help="sensor noise model (default structured-light, Kinect-like)")
+    demo.add_argument("--size", type=_size, default=(640, 480), metavar="WxH", help="frame size (default 640x480)")
+    demo.add_argument("--pose", choices=("fixed", "orbit", "scan", "rotate"), default="fixed",
+                      help="camera/object motion over time (default fixed)")
+    demo.add_argument("--profile", choices=PROFILE_CHOICES, default="compact",
                       help="codec profile (default compact, as the encoder daemon)")
-    demo.add_argument("--transform", choices=("dft", "dct", "dwt"), default="dct", help="paper profile transform")
+    demo.add_argument("--transform", choices=TRANSFORM_CHOICES, default="dct",
+                      help="paper profile transform (default dct)")
     demo.add_argument("--q", type=_int_in(1, 100, "Q"), default=20, help="paper profile quality (default 20)")
     demo.add_argument("--max-error", type=_non_negative_mm, default=1.0, metavar="MM",
                       help="compact profile bound (default 1)")
@@ -306,9 +336,11 @@ def _add_demo_parsers(commands):
                       help="compact profile depth-proportional bound (default 0)")
     demo.add_argument("--key-interval", type=_int_in(1, 100000, "--key-interval"), default=1, metavar="N",
                       help="compact profile: key frame every N, delta frames between (default 1)")
-    demo.add_argument("--workers", type=_int_in(1, 64, "--workers"), default=2, help="encoder workers (default 2)")
+    demo.add_argument("--workers", type=_int_in(1, 64, "--workers"), default=2, metavar="N",
+                      help="encoder worker processes (default 2)")
     _add_densify_options(demo)
-    demo.add_argument("--seed", type=_int_in(0, 2 ** 63 - 1, "--seed"), default=0)
+    demo.add_argument("--seed", type=_int_in(0, 2 ** 63 - 1, "--seed"), default=0, metavar="S",
+                      help="simulator noise seed: the same seed gives the same frames (default 0)")
     demo.add_argument("--out", default="demo-output", metavar="DIR", help="output folder (default demo-output)")
     demo.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     demo.set_defaults(func=cmd_demo)
@@ -317,9 +349,11 @@ def _add_demo_parsers(commands):
         "replay", help="publish recorded depth frames (PNG/TIFF/npz) to encoders",
         description="Bind ENDPOINT (XPUB), wait until a subscriber is present, publish FILES in order as "
                     "frame.<sensor> messages at --fps, and exit when all are sent.")
-    replay.add_argument("files", nargs="+", metavar="FILES")
+    replay.add_argument("files", nargs="+", metavar="FILES", help="depth frames (.png/.tif uint16 mm, .npy, .npz), "
+                                                                  "sent in the order given")
     replay.add_argument("--endpoint", required=True, metavar="E", help="endpoint to bind, e.g. tcp://127.0.0.1:5555")
-    replay.add_argument("--fps", type=_positive_float("--fps"), default=30.0, metavar="F")
+    replay.add_argument("--fps", type=_positive_float("--fps"), default=30.0, metavar="F",
+                        help="frames per second to publish at (default 30)")
     replay.add_argument("--sensor", default="replay", metavar="NAME", help="sensor id (default replay)")
     replay.add_argument("--wait", type=_positive_float("--wait"), default=30.0, metavar="S",
                         help="seconds to wait for a subscriber (default 30)")
@@ -327,7 +361,7 @@ def _add_demo_parsers(commands):
 
 
 def cmd_demo(args):
-    from surfpatch.daemon.demo import run_demo
+    from surfpatch.daemon.demo import demo_verdict, run_demo
     summary = run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
                        size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
                        densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,
@@ -340,14 +374,19 @@ def cmd_demo(args):
         width = max(map(len, summary))
         for key, value in summary.items():
             print(f"{key:<{width}}  {value}")
-    return 0 if summary["frames_dropped"] == 0 and summary["errors"] == 0 else 1
+    status, failure, warnings = demo_verdict(summary)
+    for warning in warnings:
+        print(f"surfpatch: warning: {warning}", file=sys.stderr)
+    if failure:
+        print(f"surfpatch: {failure}", file=sys.stderr)
+    return status
 
 
 def cmd_replay(args):
     from surfpatch.codec import load_grid
     from surfpatch.daemon.replay import publish_stream, replay_frames
     for path in args.files:                      # every file must load before anything is sent
-        load_grid(path)
+        load_grid(path, allow_empty=True)
     _publish_to(args.endpoint, lambda socket: publish_stream(socket, replay_frames(args.files), args.fps,
                                                             args.sensor, args.wait, len(args.files)))
     return 0
@@ -509,96 +548,129 @@ def cmd_simulate(args):
 
 # ------------------------------------------------------------------- subcommands
 
-def _load_input(args, m=0):
+def _load_input(args, path=None, m=0):
     from surfpatch.codec import load_dense
-    return load_dense(args.input, m, args.plane_spacing, args.sample_spacing, pitch_mm=args.pitch, align=args.align)
+    return load_dense(path or args.input, m, args.plane_spacing, args.sample_spacing, pitch_mm=args.pitch,
+                      align=args.align, units=args.units)
 
 
-def _sidecar_path(record_path):
-    return Path(str(record_path) + ".json")
+def _expand(paths, suffixes, what):
+    """The files ``paths`` name, a folder standing for its files with ``suffixes``
+    (sorted; not recursive); and whether the user named more than one file."""
+    files, several = [], len(paths) > 1
+    for path in map(Path, paths):
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+            if not found:
+                raise UsageError(f"{path}: a folder with no {what} ({', '.join(suffixes)})")
+            files.extend(found)
+            several = True
+        else:
+            files.append(path)
+    return files, several
+
+
+def _targets(files, several, output, name_of):
+    """(input, output path) pairs: ``output`` itself for one input, else a file in the
+    folder ``output`` named by ``name_of(input)``.  Refuses to write over an input."""
+    output = Path(output)
+    if several or output.is_dir():
+        if output.exists() and not output.is_dir():
+            raise UsageError(f"-o {output}: several inputs need a folder, and this is a file")
+        output.mkdir(parents=True, exist_ok=True)
+        pairs = [(path, output / name_of(path)) for path in files]
+    else:
+        pairs = [(files[0], output)]
+    inputs = {p.resolve() for p in files}
+    for _, target in pairs:
+        if target.resolve() in inputs or Path(f"{target}.json").resolve() in inputs:
+            raise UsageError(f"-o {target}: that is one of the inputs; it would be overwritten")
+    names = [target.resolve() for _, target in pairs]
+    if len(set(names)) != len(names):
+        raise UsageError(f"-o {output}: two inputs have the same name, so their outputs would collide")
+    return pairs
+
+
+def _each(pairs, work):
+    """Run ``work(input, output)`` on every pair.  One pair: its error stops the
+    command (status 2).  Several: a failure is reported on its line and the rest
+    go on; the status is 2 when any failed."""
+    from surfpatch.errors import SurfpatchError
+    if len(pairs) == 1:
+        work(*pairs[0])
+        return 0
+    failed = 0
+    for source, target in pairs:
+        try:
+            work(source, target)
+        except (SurfpatchError, UsageError) as exc:
+            failed += 1
+            print(f"surfpatch: error: {exc}", file=sys.stderr)
+    if failed:
+        print(f"surfpatch: {failed} of {len(pairs)} inputs failed", file=sys.stderr)
+    return 2 if failed else 0
+
+
+def _encoder_codec(args):
+    """(codec, description) of the encode options, refusing options that would be
+    silently ignored."""
+    from surfpatch.codec import CompactCodec, PaperCodec
+    bounded = args.max_error is not None or args.relative_error is not None
+    if args.profile == "compact":
+        if args.transform is None and (args.q is not None or args.precision is not None):
+            raise UsageError("--q and --precision go with --transform: a compact record without one is "
+                             "bounded by --max-error instead")
+        if args.transform is not None and bounded:
+            raise UsageError("--max-error and --relative-error do not apply with --transform: a compact "
+                             "transform record keeps the paper's Q rule instead of a bound")
+        max_error, relative = args.max_error or 0.0, args.relative_error or 0.0
+        q = 100 if args.q is None else args.q
+        codec = CompactCodec(max_error, relative, args.transform, q, args.precision)
+        settings = (f"compact {args.transform} Q={q}" if args.transform else
+                    f"compact max error {max_error:g} mm" + (f", relative {relative:g}" if relative else ""))
+        return codec, settings
+    if bounded:
+        raise UsageError("--max-error and --relative-error need --profile compact")
+    transform, q = args.transform or "dct", 100 if args.q is None else args.q
+    return PaperCodec(transform, q, args.precision), f"{transform} Q={q}"
 
 
 def cmd_encode(args):
-    from surfpatch.codec import CompactCodec, PaperCodec
-    grid = _load_input(args)
-    if args.profile == "compact":
-        codec = CompactCodec(args.max_error, args.relative_error, args.transform, args.q, args.precision)
-        settings = (f"compact {args.transform} Q={args.q}" if args.transform else
-                    f"compact max error {args.max_error:g} mm" +
-                    (f", relative {args.relative_error:g}" if args.relative_error else ""))
-    else:
-        if args.max_error or args.relative_error:
-            raise UsageError("--max-error and --relative-error need --profile compact")
-        args.transform = args.transform or "dct"
-        codec = PaperCodec(args.transform, args.q, args.precision)
-        settings = f"{args.transform} Q={args.q}"
-    record = codec.encode(grid)
-    output = Path(args.output)
-    output.write_text(record)
-    sidecar = {"codec": codec.get_config(), "source": str(args.input),
-               "origin_mm": list(grid.origin_mm), "pose": grid.pose.tolist()}
-    _sidecar_path(output).write_text(json.dumps(sidecar, indent=2) + "\n")
-    rows, cols = grid.shape
-    print(f"{output}: {len(record)} bytes, {rows} planes x {cols} samples, {settings}", file=sys.stderr)
-    return 0
+    from surfpatch.codec import save_record
+    codec, settings = _encoder_codec(args)
+    suffix = ".spc" if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
+    files, several = _expand(args.inputs, INPUT_SUFFIXES, "inputs")
 
+    def encode_one(source, target):
+        grid = _load_input(args, source)
+        record = codec.encode(grid)
+        save_record(target, record, codec, source=source, origin_mm=grid.origin_mm, pose=grid.pose)
+        rows, cols = grid.shape
+        print(f"{target}: {len(record)} bytes, {rows} planes x {cols} samples, {settings}", file=sys.stderr)
 
-def _read_record(path):
-    from surfpatch.codec import RecordError
-    path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"{path}: no such file")
-    if path.stat().st_size > MAX_RECORD_BYTES:
-        raise RecordError(f"larger than the {MAX_RECORD_BYTES // 2 ** 20} MiB a record may be", None, str(path))
-    data = path.read_bytes()
-    try:
-        return data.decode("ascii")
-    except UnicodeDecodeError as exc:
-        raise RecordError(f"not ASCII text (byte {exc.start})", None, str(path)) from None
-
-
-def _read_sidecar(record_path):
-    path = _sidecar_path(record_path)
-    if not path.is_file():
-        return None
-    try:
-        sidecar = json.loads(path.read_text())
-        config = sidecar["codec"]
-        return {"transform": config.get("transform") if config["id"] == "surfpatch.paper.v1" else None, "origin_mm": tuple(sidecar.get("origin_mm", (0.0, 0.0))),
-                "pose": sidecar.get("pose")}
-    except (ValueError, KeyError, TypeError) as exc:
-        raise UsageError(f"{path}: not a surfpatch sidecar ({exc})") from None
+    return _each(_targets(files, several, args.output, lambda path: path.stem + suffix), encode_one)
 
 
 def cmd_decode(args):
-    from surfpatch.codec import decode
-    from surfpatch.codec.compact import FORMAT, decode_compact
-    text = _read_record(args.record)
-    if text.startswith(FORMAT + " "):
-        # A compact record says everything about itself in its first line.
-        grid = decode_compact(text, source=str(args.record))
-        return _write_decoded(grid, args)
-    sidecar = _read_sidecar(args.record) or {}
-    transform = args.transform or sidecar.get("transform") or RECORD_SUFFIXES.get(Path(args.record).suffix.lower())
-    if transform is None:
-        raise UsageError(f"{args.record}: cannot tell the transform: pass --transform, keep RECORD.json "
-                         "beside it, or name it .dft, .dct or .dwt")
-    if sidecar and args.transform and args.transform != sidecar["transform"]:
-        raise UsageError(f"{args.record}: --transform {args.transform} contradicts its sidecar "
-                         f"({sidecar['transform']})")
-    grid = decode(text, transform, origin_mm=sidecar.get("origin_mm", (0.0, 0.0)),
-                  pose=sidecar.get("pose"), source=str(args.record))
-    return _write_decoded(grid, args)
+    from surfpatch.codec import load_record
+    files, several = _expand(args.records, RECORD_FILE_SUFFIXES, "records")
+
+    def decode_one(source, target):
+        _write_decoded(load_record(source, args.transform), target, args)
+
+    # k.spc and k.dct in one folder: name the outputs k.spc.npz and k.dct.npz instead.
+    clash = len({path.stem for path in files}) < len(files)
+    return _each(_targets(files, several, args.output,
+                          lambda path: f"{path.name if clash else path.stem}.{args.format}"), decode_one)
 
 
-def _write_decoded(grid, args):
+def _write_decoded(grid, target, args):
     from surfpatch.codec import densify, save_grid
     if args.densify:
         grid = densify(grid, args.densify, args.method)
-    save_grid(grid, args.output, precision=args.precision)
+    save_grid(grid, target, precision=args.precision)
     rows, cols = grid.shape
-    print(f"{args.output}: {rows} x {cols} grid, {int(grid.valid.sum())} valid samples", file=sys.stderr)
-    return 0
+    print(f"{target}: {rows} x {cols} grid, {int(grid.valid.sum())} valid samples", file=sys.stderr)
 
 
 def _json_safe(figures):
@@ -616,7 +688,7 @@ def cmd_eval(args):
     else:
         width = max(map(len, result))
         for key, value in result.items():
-            shown = f"{value:.6g}" if isinstance(value, float) else value
+            shown = f"{value:.6g}" if isinstance(value, float) else "-" if value is None else value
             print(f"{key:<{width}}  {shown}")
     return 0
 
@@ -632,13 +704,16 @@ def cmd_daemon(args):
     if args.print_config:
         print(format_config(args.table, settings), end="")
         return 0
-    if args.check_config:
-        print(f"{args.daemon} configuration is valid", file=sys.stderr)
-        return 0
     if args.daemon == "encoder":
         from surfpatch.daemon.encoder import Encoder as Daemon
+        from surfpatch.daemon.encoder import check_settings
     else:
         from surfpatch.daemon.receiver import Receiver as Daemon
+        from surfpatch.daemon.receiver import check_settings
+    if args.check_config:
+        check_settings(settings)                 # what the daemon checks before it opens anything
+        print(f"{args.daemon} configuration is valid", file=sys.stderr)
+        return 0
     return Daemon(settings, reload_settings=lambda: resolve(args.table, cli), emit=_emit).run()
 
 
@@ -647,7 +722,7 @@ def cmd_daemon(args):
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
-    from surfpatch.codec import SurfpatchError
+    from surfpatch.errors import SurfpatchError
     try:
         return args.func(args)
     except (SurfpatchError, UsageError) as exc:

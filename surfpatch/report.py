@@ -102,7 +102,7 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
         except (SurfpatchError, OSError) as exc:
             failures.append({"input": str(path), "error": str(exc)})
             print(f"report: skipped: {exc}", file=sys.stderr)
-            bar.done += runs_per_input
+            bar.total -= runs_per_input          # the count says what runs, not what was planned
             continue
         described.append({"name": name, "input": str(path), "shape": list(sparse_source.shape),
                           "valid_points": int(sparse_source.valid.sum()), "depth_frame": _is_depth_frame(path)})

@@ -221,7 +221,11 @@ def test_replay_refuses_an_unreadable_file_before_sending(tmp_path):
 
 
 def test_eval_of_a_grid_without_valid_samples_is_valid_json(tmp_path):
-    np.save(tmp_path / "empty.npy", np.full((3, 4), np.nan))
+    """Only row 1 is valid, and --densify 1 encodes rows 0 and 2: nothing to measure,
+    so the figures are null, never NaN in the JSON."""
+    z = np.full((3, 4), np.nan)
+    z[1] = 500.0
+    np.save(tmp_path / "empty.npy", z)
     result = surfpatch("eval", tmp_path / "empty.npy", "--densify", "1", "--json")
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout, parse_constant=lambda name: pytest.fail(f"{name} in JSON"))

@@ -121,7 +121,8 @@ def test_every_truncation_and_flipped_character_is_rejected():
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda h: h.replace("surfpatch-compact/2", "surfpatch-compact/3"), "not a compact record"),
+    (lambda h: h.replace("surfpatch-compact/2", "surfpatch-compact/3"), "not a compact format this version reads"),
+    (lambda h: h.replace("surfpatch-compact/2", "surfpatch-kompakt/2"), "not a compact record"),
     (lambda h: h.replace("shape=6x13", "shape=13x6"), "CRC"),
     (lambda h: h.replace("max_error=0.05", "max_error=0.5"), "CRC"),
     (lambda h: h.replace("shape=6x13", "shape=99999x99999"), "limit"),

@@ -1,0 +1,353 @@
+"""Correct by default (issue 18): units, hostile headers, records the decoder cannot
+identify, batch conversion, conflicting options, the demo's verdict and the help.
+
+Most of these call ``surfpatch.cli.main`` in this process (the console script is
+that function; tests/test_cli.py runs it as a subprocess), so they cost milliseconds.
+"""
+
+import argparse
+import json
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from support import EXAMPLES, REPO
+from surfpatch.cli import build_parser, main
+from surfpatch.codec import Grid, dumps, load_grid, load_record, save_record
+from surfpatch.codec.compact import decode_compact, encode_compact
+
+KINECT = EXAMPLES / "kinect_capture0001_depth_mm.png"
+AZURE = EXAMPLES / "azure_kinect_room0_depth_mm.png"
+
+
+def run(capsys, *args):
+    """(exit status, stderr lines) of ``surfpatch ARGS`` run in this process."""
+    status = main([str(a) for a in args])
+    return status, capsys.readouterr().err.strip().splitlines()
+
+
+def one_error(capsys, *args, expect):
+    status, lines = run(capsys, *args)
+    assert status == 2, lines
+    assert len(lines) == 1 and lines[0].startswith("surfpatch: error: "), lines
+    for fragment in ([expect] if isinstance(expect, str) else expect):
+        assert fragment in lines[0], lines[0]
+    return lines[0]
+
+
+# ------------------------------------------------------------------ units
+
+def write_plane_obj(path, size, z=0.0):
+    """A square of ``size`` (in the file's unit) split into 8 x 8 x 2 triangles."""
+    n = 9
+    xs = np.linspace(0, size, n)
+    vertices = [f"v {x:.6f} {y:.6f} {z + 0.01 * size * np.sin(x / size * 3):.6f}" for y in xs for x in xs]
+    faces = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            a = r * n + c + 1
+            faces += [f"f {a} {a + 1} {a + n}", f"f {a + 1} {a + n + 1} {a + n}"]
+    path.write_text("\n".join(vertices + faces) + "\n")
+
+
+def test_a_mesh_in_metres_is_refused_with_the_unit_suggested_and_encodes_with_units_m(tmp_path, capsys):
+    mesh = tmp_path / "face_in_metres.obj"
+    write_plane_obj(mesh, 0.2)                     # 20 cm across, written in metres
+    one_error(capsys, "encode", mesh, "-o", tmp_path / "f.dct",
+              expect=["face_in_metres.obj", "less than one plane spacing", "--units m"])
+    assert not (tmp_path / "f.dct").exists()
+    status, _ = run(capsys, "encode", mesh, "-o", tmp_path / "f.dct", "--units", "m")
+    assert status == 0
+    grid = load_record(tmp_path / "f.dct")
+    assert grid.valid.sum() > 3000               # a 200 mm square at 3 x 0.25 mm
+
+
+def test_an_array_in_metres_becomes_mm_with_units_m(tmp_path):
+    z_m = load_grid(AZURE).z_mm / 1000.0
+    np.save(tmp_path / "metres.npy", z_m)
+    np.savez(tmp_path / "metres.npz", z_mm=z_m, k1_mm=0.002, k2_mm=0.002, origin_mm=[0.1, 0.2])
+    assert np.allclose(load_grid(tmp_path / "metres.npy", units="m").z_mm, load_grid(AZURE).z_mm, equal_nan=True)
+    grid = load_grid(tmp_path / "metres.npz", units="m")
+    assert (grid.k1_mm, grid.k2_mm) == pytest.approx((2.0, 2.0))
+    assert grid.origin_mm == pytest.approx((100.0, 200.0))
+    assert np.allclose(grid.z_mm, load_grid(AZURE).z_mm, equal_nan=True)
+
+
+def test_an_input_with_no_valid_sample_is_an_error_that_says_what_it_saw(tmp_path, capsys):
+    np.save(tmp_path / "empty.npy", np.full((4, 5), np.nan))
+    one_error(capsys, "encode", tmp_path / "empty.npy", "-o", tmp_path / "e.dct",
+              expect=["empty.npy", "no valid sample in its 4 x 5 grid", "--units m"])
+    from PIL import Image
+    Image.fromarray(np.zeros((6, 7), np.uint16)).save(tmp_path / "black.png")
+    one_error(capsys, "encode", tmp_path / "black.png", "-o", tmp_path / "b.spc", "--profile", "compact",
+              expect=["black.png", "every pixel is 0"])
+    one_error(capsys, "encode", KINECT, "-o", tmp_path / "k.dct", "--units", "m", expect="integer millimetres")
+
+
+def test_infinite_samples_in_a_float_array_are_an_error(tmp_path, capsys):
+    z = np.full((3, 3), 500.0)
+    z[1, 1] = np.inf
+    np.save(tmp_path / "inf.npy", z)
+    one_error(capsys, "encode", tmp_path / "inf.npy", "-o", tmp_path / "i.dct",
+              expect=["inf.npy", "1 samples are infinite", "NaN"])
+
+
+# ------------------------------------------------------------------ hostile image headers
+
+def png_header_only(path, width, height):
+    """A PNG whose IHDR declares width x height (16-bit grey) and holds no pixels."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    ihdr = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("side, expect", [(100000, "more than"), (10000, "10000 x 10000 exceeds the limit")])
+def test_a_png_header_declaring_a_huge_frame_is_one_line(tmp_path, capsys, side, expect):
+    png_header_only(tmp_path / "bomb.png", side, side)
+    line = one_error(capsys, "encode", tmp_path / "bomb.png", "-o", tmp_path / "b.dct", expect=["bomb.png", expect])
+    assert "site-packages" not in line
+
+
+# ------------------------------------------------------------------ records decode cannot identify
+
+def test_decode_says_what_a_file_is_when_it_is_not_a_record(tmp_path, capsys):
+    retired = "surfpatch-compact/1 mode=bound shape=1x1 k1=1.0 k2=1.0 bytes=0 crc32=00000000\n\n"
+    (tmp_path / "old.spc").write_text(retired)
+    one_error(capsys, "decode", tmp_path / "old.spc", "-o", tmp_path / "o.npz",
+              expect=["old.spc", "surfpatch-compact/1 is the format of surfpatch 0.1", "re-encode"])
+    (tmp_path / "new.spc").write_text(retired.replace("/1", "/7"))
+    one_error(capsys, "decode", tmp_path / "new.spc", "-o", tmp_path / "o.npz",
+              expect="surfpatch-compact/7 is not a compact format this version reads")
+    (tmp_path / "empty.spc").write_text("")
+    one_error(capsys, "decode", tmp_path / "empty.spc", "-o", tmp_path / "o.npz", expect="empty file, not a record")
+    (tmp_path / "notes.png").write_text("hello\n")
+    one_error(capsys, "decode", tmp_path / "notes.png", "-o", tmp_path / "o.npz",
+              expect=["notes.png", "not a surfpatch record", "'hello'"])
+    one_error(capsys, "decode", KINECT, "-o", tmp_path / "o.npz", expect="a PNG image, not a record")
+
+
+def test_decode_checks_the_sidecar_against_the_record(tmp_path, capsys):
+    grid = load_grid(AZURE)
+    from surfpatch.codec import CompactCodec, PaperCodec
+    save_record(tmp_path / "c.spc", encode_compact(grid, 1.0), CompactCodec(1.0))
+    one_error(capsys, "decode", tmp_path / "c.spc", "-o", tmp_path / "o.npz", "--transform", "dct",
+              expect="a compact record names its own settings")
+    save_record(tmp_path / "p.rec", dumps(grid, "dwt", 50), CompactCodec(1.0))
+    one_error(capsys, "decode", tmp_path / "p.rec", "-o", tmp_path / "o.npz",
+              expect="describes a surfpatch.compact.v2 record, but this is a paper one")
+    save_record(tmp_path / "p.rec", dumps(grid, "dwt", 50), PaperCodec("dwt", 50))
+    one_error(capsys, "decode", tmp_path / "p.rec", "-o", tmp_path / "o.npz", "--transform", "dct",
+              expect="--transform dct contradicts its sidecar (dwt)")
+    assert run(capsys, "decode", tmp_path / "p.rec", "-o", tmp_path / "o.npz")[0] == 0
+
+
+def test_save_record_and_load_record_round_trip_with_the_pose(tmp_path):
+    from surfpatch.codec import PaperCodec
+    pose = np.eye(4)
+    pose[:3, 3] = (1.0, 2.0, 3.0)
+    grid = Grid(load_grid(AZURE).z_mm, 1.5, 2.5, (10.0, -4.0), pose)
+    codec = PaperCodec("dct", 100)
+    save_record(tmp_path / "x.anything", codec.encode(grid), codec, origin_mm=grid.origin_mm, pose=grid.pose)
+    back = load_record(tmp_path / "x.anything")
+    assert back.origin_mm == (10.0, -4.0) and np.array_equal(back.pose, pose)
+    assert np.nanmax(np.abs(back.z_mm - grid.z_mm)[grid.valid]) < 1e-3
+
+
+# ------------------------------------------------------------------ text channels
+
+def test_compact_records_survive_crlf_and_trailing_blank_lines():
+    grid = load_grid(AZURE)
+    text = encode_compact(grid, 1.0)
+    expected = decode_compact(text).z_mm
+    for changed in (text + "\n", text + "\n\n  \n", text.replace("\n", "\r\n"), text.rstrip("\n")):
+        assert np.array_equal(decode_compact(changed).z_mm, expected, equal_nan=True)
+    with pytest.raises(Exception, match="truncated or padded"):       # within a line every byte counts
+        decode_compact(text.rstrip("\n")[:-1] + "\r\n")
+
+
+def test_paper_records_survive_a_trailing_blank_line_and_crlf():
+    from surfpatch.codec import loads
+    text = dumps(load_grid(AZURE), "dct", 30)
+    expected, _ = loads(text, "dct")
+    for changed in (text + "\n", text.replace("\n", "\r\n") + "\r\n"):
+        assert np.array_equal(loads(changed, "dct")[0].z_mm, expected.z_mm, equal_nan=True)
+
+
+# ------------------------------------------------------------------ batches and overwrites
+
+def test_encode_refuses_to_overwrite_its_input(tmp_path, capsys):
+    frame = tmp_path / "mine.png"
+    frame.write_bytes(KINECT.read_bytes())
+    one_error(capsys, "encode", frame, "-o", frame, expect=["mine.png", "one of the inputs"])
+    one_error(capsys, "decode", frame, "-o", frame, expect="one of the inputs")
+    assert frame.read_bytes() == KINECT.read_bytes()
+
+
+def test_encode_and_decode_a_folder_in_one_call_reporting_the_bad_file(tmp_path, capsys):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for name in ("a.png", "b.png"):
+        (frames / name).write_bytes(AZURE.read_bytes())
+    (frames / "bad.npy").write_text("not an array")
+    status, lines = run(capsys, "encode", frames, "-o", tmp_path / "records", "--profile", "compact",
+                        "--max-error", "1")
+    assert status == 2
+    assert [line for line in lines if line.startswith("surfpatch: error")] == [
+        f"surfpatch: error: {frames / 'bad.npy'}: not a NumPy .npy file (no \\x93NUMPY magic)"]
+    assert lines[-1] == "surfpatch: 1 of 3 inputs failed"
+    assert sorted(p.name for p in (tmp_path / "records").iterdir()) == ["a.spc", "a.spc.json", "b.spc", "b.spc.json"]
+    status, lines = run(capsys, "decode", tmp_path / "records", "-o", tmp_path / "out", "--format", "png")
+    assert status == 0 and len(lines) == 2
+    original = load_grid(AZURE)
+    for name in ("a.png", "b.png"):
+        decoded = load_grid(tmp_path / "out" / name)
+        assert np.array_equal(decoded.valid, original.valid)
+        assert np.abs(decoded.z_mm - original.z_mm)[original.valid].max() <= 1
+
+
+def test_several_inputs_need_a_folder_output(tmp_path, capsys):
+    (tmp_path / "file.txt").write_text("x")
+    one_error(capsys, "encode", KINECT, AZURE, "-o", tmp_path / "file.txt", expect="need a folder")
+
+
+# ------------------------------------------------------------------ conflicting options
+
+@pytest.mark.parametrize("options, expect", [
+    (["--profile", "compact", "--q", "50"], "--q and --precision go with --transform"),
+    (["--profile", "compact", "--transform", "dwt", "--max-error", "2"], "do not apply with --transform"),
+    (["--max-error", "1"], "need --profile compact"),
+    (["--relative-error", "0.01"], "need --profile compact"),
+])
+def test_conflicting_options_are_refused_not_ignored(tmp_path, capsys, options, expect):
+    one_error(capsys, "encode", AZURE, "-o", tmp_path / "x.rec", *options, expect=expect)
+    assert not (tmp_path / "x.rec").exists()
+
+
+def test_compact_transform_mode_still_takes_q(tmp_path, capsys):
+    assert run(capsys, "encode", AZURE, "-o", tmp_path / "x.spc", "--profile", "compact", "--transform", "dct",
+               "--q", "50")[0] == 0
+    assert {"mode=dct", "q=50"} <= set((tmp_path / "x.spc").read_text().split("\n")[0].split())
+
+
+# ------------------------------------------------------------------ bench, daemons' config
+
+def test_bench_keeps_the_depth_frames_when_another_input_fails(tmp_path, capsys):
+    np.save(tmp_path / "fractional.npy", load_grid(AZURE).z_mm + 0.25)
+    status = main(["bench", str(AZURE), str(tmp_path / "fractional.npy"), str(tmp_path / "missing.npy"),
+                   "--no-peers", "--no-temporal", "--max-error", "0,1", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert status == 0
+    failed = [r for r in out["runs"] if "error" in r]
+    assert {(Path(r["file"]).name, r["codec"], r["setting"]) for r in failed} == {
+        ("fractional.npy", "compact", "e=0"), ("missing.npy", "-", "-")}
+    assert "missing.npy: no such file" in next(r["error"] for r in failed if r["codec"] == "-")
+    assert [t["file"] for t in out["bar"]] == [str(AZURE)] * 2 + [str(tmp_path / "fractional.npy")]
+
+
+@pytest.mark.parametrize("daemon, options, expect", [
+    ("encoder", [], "no --ingest endpoint"),
+    ("encoder", ["--ingest", "tcp://127.0.0.1:1"], "no --publish endpoint"),
+    ("encoder", ["--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2", "--delivery", "reliable"],
+     "needs --spool"),
+    ("receiver", ["--connect", "tcp://127.0.0.1:1", "--save", "bmp", "--out", "x"], "--save bmp"),
+    ("receiver", [], "no --connect endpoint"),
+])
+def test_check_config_refuses_what_the_daemon_would_refuse(capsys, daemon, options, expect):
+    one_error(capsys, daemon, *options, "--check-config", expect=expect)
+
+
+def test_check_config_accepts_a_startable_configuration(capsys):
+    status, lines = run(capsys, "encoder", "--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2",
+                        "--check-config")
+    assert status == 0 and lines == ["encoder configuration is valid"]
+
+
+# ------------------------------------------------------------------ the demo's verdict
+
+def summary(**changes):
+    base = {"fps": 30.0, "frames_sent": 150, "frames_reconstructed": 150, "frames_dropped": 0,
+            "dropped_before_encoder": 0, "dropped_by_encoder": 0, "dropped_after_encoder": 0, "encoder_drops": {},
+            "errors": 0, "rmse_mm": 0.5, "latency_p99_ms": 40.0, "receiver_cpu_ms_per_frame": 12.0,
+            "encoder_cpu_ms_per_frame": 20.0, "exit_status": {"encoder": 0, "receiver": 0},
+            "settings": {"densify": 0, "workers": 2}, "output": "demo-output"}
+    return {**base, **changes}
+
+
+def test_a_clean_demo_passes_quietly():
+    from surfpatch.daemon.demo import demo_verdict
+    assert demo_verdict(summary()) == (0, None, [])
+
+
+def test_a_demo_that_lost_frames_says_where():
+    from surfpatch.daemon.demo import demo_verdict
+    status, line, _ = demo_verdict(summary(frames_reconstructed=145, frames_dropped=5, dropped_by_encoder=3,
+                                           dropped_after_encoder=2, encoder_drops={"behind": 3}))
+    assert status == 1
+    assert line == "demo failed: 5 of 150 frames lost (3 by the encoder, 2 after it; encoder drops {'behind': 3})"
+
+
+def test_a_receiver_that_cannot_keep_up_is_warned_about():
+    from surfpatch.daemon.demo import demo_verdict
+    status, line, warnings = demo_verdict(summary(receiver_cpu_ms_per_frame=178.0, latency_p99_ms=4000.0,
+                                                  rmse_mm=None, settings={"densify": 3, "workers": 2}))
+    assert status == 0 and line is None
+    assert warnings[0].startswith("the receiver needs 178 ms of CPU a frame, more than the 33.3 ms")
+    assert "--densify" in warnings[0] and "rmse_mm is null" in warnings[1]
+
+
+# ------------------------------------------------------------------ help
+
+def _subparsers(parser):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield name, sub
+                yield from ((f"{name} {n}", s) for n, s in _subparsers(sub))
+
+
+def test_every_option_and_positional_has_help():
+    missing = [f"{name}: {'/'.join(action.option_strings) or action.dest}"
+               for name, sub in _subparsers(build_parser()) for action in sub._actions
+               if not isinstance(action, (argparse._HelpAction, argparse._SubParsersAction)) and not action.help]
+    assert missing == []
+
+
+def test_eval_help_has_no_compact_options():
+    help_text = dict(_subparsers(build_parser()))["eval"].format_help()
+    assert "--profile" not in help_text and "--max-error" not in help_text
+
+
+def test_the_clis_choices_match_the_codecs():
+    from surfpatch import cli
+    from surfpatch.codec import METHODS, TRANSFORMS
+    from surfpatch.codec.loaders import GRID_SUFFIXES, MESH_SUFFIXES, OUTPUT_SUFFIXES, UNITS
+    assert cli.TRANSFORM_CHOICES == tuple(TRANSFORMS) and cli.METHOD_CHOICES == tuple(METHODS)
+    assert cli.UNIT_CHOICES == tuple(UNITS) and set(cli.INPUT_SUFFIXES) == set(GRID_SUFFIXES + MESH_SUFFIXES)
+    assert cli.OUTPUT_FORMATS == tuple(s[1:] for s in OUTPUT_SUFFIXES)
+
+
+def test_daemon_choices_show_in_help():
+    subs = dict(_subparsers(build_parser()))
+    assert "{live,reliable}" in subs["encoder"].format_help()
+    assert "{debug,info,warning,error}" in subs["receiver"].format_help()
+
+
+@pytest.mark.parametrize("flag", ["--help", "--version"])
+def test_help_and_version_import_nothing_heavy(flag):
+    code = ("import sys\nfrom surfpatch.cli import main\ntry:\n    main([%r])\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in ('numpy', 'scipy', 'zmq', 'numba', 'open3d', 'matplotlib') if m in sys.modules))"
+            % flag)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+
+
+def test_run_without_arguments_prints_only_its_usage():
+    result = subprocess.run(["bash", str(REPO / "run")], capture_output=True, text=True)
+    assert result.returncode == 2
+    assert result.stdout.startswith("Set-up and entry points") and "set -euo" not in result.stdout
