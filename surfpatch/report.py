@@ -259,7 +259,8 @@ def _finish(fig, axes, ylabel, title, path, legend_size=8):
         ax.set_xlabel("quality Q (% of coefficients kept)")
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=legend_size)
+        if ax.get_legend_handles_labels()[0]:        # a panel with no line (no densified runs) has no legend
+            ax.legend(fontsize=legend_size)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)

@@ -7,6 +7,7 @@ that function; tests/test_cli.py runs it as a subprocess), so they cost millisec
 
 import argparse
 import json
+import re
 import struct
 import subprocess
 import sys
@@ -351,3 +352,28 @@ def test_run_without_arguments_prints_only_its_usage():
     result = subprocess.run(["bash", str(REPO / "run")], capture_output=True, text=True)
     assert result.returncode == 2
     assert result.stdout.startswith("Set-up and entry points") and "set -euo" not in result.stdout
+
+
+def test_replay_reports_the_rate_it_achieved_over_n_minus_1_intervals():
+    """5 frames at 20 fps span 4 periods (0.2 s): 20 fps, not 5 / 0.2 = 25."""
+    import zmq
+    from surfpatch.daemon.replay import open_publisher, publish_stream
+    context = zmq.Context()
+    try:
+        publisher = open_publisher(context, "tcp://127.0.0.1:*")
+        subscriber = context.socket(zmq.SUB)
+        subscriber.setsockopt(zmq.SUBSCRIBE, b"")
+        subscriber.connect(publisher.getsockopt(zmq.LAST_ENDPOINT).decode())
+        frames = [(np.full((4, 5), 500, np.uint16), {"pitch_mm": (1.0, 1.0)})] * 5
+        result = publish_stream(publisher, frames, 20.0, wait_s=10, progress=False)
+        subscriber.close(linger=0)
+    finally:
+        context.term()
+    assert result["frames_sent"] == 5 and 17.0 < result["achieved_fps"] <= 20.0
+
+
+def test_eval_shows_a_dash_where_a_figure_does_not_apply(capsys):
+    status = main(["eval", str(AZURE), "--q", "50"])
+    out = capsys.readouterr().out
+    assert status == 0 and "None" not in out
+    assert re.search(r"^method +-$", out, re.M)

@@ -97,3 +97,11 @@ def test_rate_distortion_runs_are_the_bench_runs(report):
             assert r["bytes"] == again[(r["codec"], r["setting"])]
     compact = [r for r in runs if r["codec"] == "compact"]
     assert all(r["max_error_mm"] <= max(r["bound_mm"], r["relative_error"] * 16000) for r in compact)
+
+
+def test_progress_counts_the_runs_that_ran_not_those_of_skipped_inputs(tmp_path, capsys):
+    from surfpatch.report import run_report
+    results = run_report([tmp_path / "missing.png", FRAME], tmp_path / "out", qualities=(50, 100),
+                         transforms=("dct",), densify_m=0, methods=("laplace",), bench=False)
+    counts = re.findall(r"report: (\d+)/(\d+) runs", capsys.readouterr().err)
+    assert counts[-1] == (str(len(results["rows"])), str(len(results["rows"]))) == ("2", "2")
