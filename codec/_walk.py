@@ -452,12 +452,13 @@ def _placed_level(values, counts, start, end, absolute, relative_error, half):
 
 
 @njit(cache=True)
-def _cover_lagrangian(values, sums, absolute, relative_error, half, cost, levels):
+def _cover_lagrangian(values, steps, sums, cost, levels):
     """The partition of least (squared error + ``cost`` x levels), by dynamic
     programming over the sorted values (a group is any run one level can cover);
-    fills ``levels`` and returns (how many, their squared error).  ``sums`` are the
-    prefix sums of the counts, and of the counts times the values (less the first)
-    and their squares, so a group's level and error cost O(1)."""
+    fills ``levels`` and returns (how many, their squared error).  ``steps`` is each
+    value's :func:`_level_step`; ``sums`` are the prefix sums of the counts, and of
+    the counts times the values (less the first) and their squares, so a group's
+    level and error cost O(1)."""
     n = values.size
     base = values[0]
     total = np.zeros(n + 1)
@@ -467,12 +468,12 @@ def _cover_lagrangian(values, sums, absolute, relative_error, half, cost, levels
     squared = np.zeros(n + 1)
     for i in range(1, n + 1):
         last = values[i - 1]
-        lowest = last - _level_step(last, absolute, relative_error, half)
+        lowest = last - steps[i - 1]
         total[i] = np.inf
         j = i - 1
         while j >= 0:
             low = values[j]
-            highest = min(low + _level_step(low, absolute, relative_error, half), last)
+            highest = min(low + steps[j], last)
             if highest < lowest:
                 break
             weight = sums[0, i] - sums[0, j]
@@ -523,25 +524,31 @@ def cover_levels(values, counts, max_error_units, relative_error, half, limit):
     # Bisect (geometrically) on the cost of a level: near 0 a level per value (no
     # error); at the greedy pass's whole squared error no split pays, which gives
     # the fewest levels.
+    steps = np.empty(values.size, np.int64)
     sums = np.zeros((3, values.size + 1))
     for k in range(values.size):
+        steps[k] = _level_step(values[k], absolute, relative_error, half)
         c, x = np.float64(counts[k]), np.float64(values[k] - values[0])
         sums[0, k + 1] = sums[0, k] + c
         sums[1, k + 1] = sums[1, k] + c * x
         sums[2, k + 1] = sums[2, k] + c * x * x
     trial = np.empty(values.size, np.int64)
     low_cost, high_cost = 1e-3, squared + 1.0
+    fewest = n                      # levels of the best partition known to miss the target
     best = np.empty(0, np.int64)
     for _ in range(_COST_STEPS):
         cost = np.sqrt(low_cost * high_cost)
-        m, error = _cover_lagrangian(values, sums, absolute, relative_error, half, cost, trial)
+        m, error = _cover_lagrangian(values, steps, sums, cost, trial)
         if error <= allowed:
             low_cost = cost
             best = trial[:m].copy()
+            if m <= fewest + 1:
+                break               # one level more than a partition that misses: none fewer meets it
         else:
             high_cost = cost
+            fewest = max(fewest, m)
     if best.size == 0:
-        m, _ = _cover_lagrangian(values, sums, absolute, relative_error, half, 0.0, trial)
+        m, _ = _cover_lagrangian(values, steps, sums, 0.0, trial)
         best = trial[:m].copy()
     return best[:limit]
 
