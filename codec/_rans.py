@@ -15,7 +15,7 @@
 * ``write_tables`` / ``read_tables``: a section's side information (per-context
   counts and table codes, layout in :mod:`.entropy`).
 
-Work arrays are the caller's (``compact._work``): touching freshly allocated memory
+Work arrays are the caller's (``compact.levels._work``): touching freshly allocated memory
 costs as much, on this kind of machine, as coding into it.
 """
 

@@ -1,7 +1,7 @@
 """The compact profile's coarse-to-fine walk, compiled with numba.
 
 Both directions visit the same samples in the same order: step by step (see
-``compact._step_arrays``: each step halves the stride along one axis), and within a step
+``compact.bound._step_arrays``: each step halves the stride along one axis), and within a step
 the new samples in row-major order.  For each new sample, from its two neighbours
 ``a`` and ``b`` on the coarser lattice (``b`` may be outside the grid):
 
@@ -23,7 +23,7 @@ the new samples in row-major order.  For each new sample, from its two neighbour
 One loop per direction instead of a few dozen numpy passes per step: the walk is
 sequential in nature (each step reads the one before), and a compiled loop keeps a
 640 x 480 frame in a few milliseconds.  Work arrays come from the caller
-(``compact._work``) and are reused frame after frame: on this kind of machine the
+(``compact.levels._work``) and are reused frame after frame: on this kind of machine the
 first touch of freshly allocated memory cost as much as the walk itself.
 """
 
@@ -32,11 +32,22 @@ from numba import njit
 
 from ._rans import (DIRECT_TOKENS, LOW, MAX_TOKENS, PROB_BITS, PROB_SCALE, bit_length, join_value, read_bits,
                     split_value, start_states)
-from .compact import _NO_NEIGHBOUR as NO_NEIGHBOUR
-from .compact import _ONE_SIDED as ONE_SIDED
-from .compact import _SPATIAL as SPATIAL
-from .compact import _SPREAD as SPREAD
-from .compact import _TEMPORAL as TEMPORAL
+
+# Context layout of a bound-mode payload's residual section.  Stride classes: 0 =
+# neighbours 1 sample away, 1 = 2 samples, 2 = further.  The walks decide each
+# sample's context, so the layout lives here; the record format depends on it.
+STRIDES = 3
+SPREAD = 11                    # residual classes by bit length of |a - b|, 0..10
+ONE_SIDED = SPREAD             # only one neighbour valid
+NO_NEIGHBOUR = SPREAD + 1
+SPATIAL = SPREAD + 2           # residual contexts per stride class
+TEMPORAL = 11                  # temporal classes by bit length of |reference - spatial|
+
+
+def layout(delta):
+    """(first spatial, first temporal context, number of contexts) of the residual section."""
+    temporal = SPATIAL * STRIDES
+    return 0, temporal, temporal + (TEMPORAL * STRIDES if delta else 0)
 
 
 @njit(cache=True, inline="always")
@@ -502,7 +513,7 @@ _COST_STEPS = 10
 
 @njit(cache=True)
 def cover_levels(values, counts, max_error_units, relative_error, half, limit):
-    """Levels over sorted distinct ``values`` (see ``compact._cover``): every value
+    """Levels over sorted distinct ``values`` (see ``compact.levels._cover``): every value
     within its bound of one, the fewest levels whose squared error is no worse than
     a uniform quantiser's at the same bound, each placed at the count-weighted mean
     of what it covers.  Stops after ``limit`` levels.

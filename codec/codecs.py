@@ -72,7 +72,7 @@ class CompactCodec:
     codec_id = "surfpatch.compact.v2"
 
     def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None, key_interval=1):
-        from .compact import _check_bound
+        from .compact.bound import _check_bound
         self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
         # For streams (TemporalEncoder): the codec itself codes every frame alone.
         self.key_interval = int(key_interval)

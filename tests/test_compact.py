@@ -274,7 +274,8 @@ def test_reference_indices_by_table_equal_the_nearest_level(levels):
     """A delta frame in 1 mm units maps an integer reference to the current levels
     through a table; it must pick exactly the level :func:`_nearest` picks (ties to
     the lower one), inside the level range, below and above it."""
-    from surfpatch.codec.compact import _nearest, _reference_index
+    from surfpatch.codec.compact.bound import _reference_index
+    from surfpatch.codec.compact.levels import _nearest
     levels = np.array(levels, np.int64)
     rng = np.random.default_rng(3)
     reference = rng.integers(levels[0] - 50, levels[-1] + 50, (40, 30)).astype(float)
@@ -305,13 +306,13 @@ def test_a_moving_scene_is_coded_once_per_frame_and_delta_frames_return_when_it_
     """Noise frames (every delta try loses) are coded once each but for tries at
     growing intervals; once the scene holds still, delta frames come back within a
     key interval, and the whole stream decodes within its bound."""
-    from surfpatch.codec import compact
+    from surfpatch.codec.compact import streams
     rng = np.random.default_rng(4)
     moving = [Grid(rng.integers(500, 4000, (24, 32)).astype(float)) for _ in range(40)]
     still = [moving[-1]] * 12
     calls = []
-    real = compact._encode_bound
-    monkeypatch.setattr(compact, "_encode_bound", lambda *args, **kw: calls.append(1) or real(*args, **kw))
+    real = streams._encode_bound
+    monkeypatch.setattr(streams, "_encode_bound", lambda *args, **kw: calls.append(1) or real(*args, **kw))
     # Lossless: at 1 mm the noise frames' sizes wander by 2 %, so a delta try wins now
     # and then (against a smaller key frame) and resets the wait, as it should.
     encoder, decoder = TemporalEncoder(0.0, key_interval=8), TemporalDecoder()

@@ -23,7 +23,7 @@ def _imports(path):
 
 
 def test_codec_never_imports_the_wire_and_keeps_open3d_and_numba_in_their_modules():
-    for path in sorted((REPO / "codec").glob("*.py")):
+    for path in sorted((REPO / "codec").rglob("*.py")):
         found = set(_imports(path)) & NUMERIC_ONLY
         allowed = ALLOWED.get(path.name, set())
         assert found <= allowed, f"{path.name} imports {sorted(found - allowed)}"

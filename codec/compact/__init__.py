@@ -1,0 +1,73 @@
+"""The compact profile: error-bounded, entropy-coded records that stay ASCII.
+
+A compact record is two lines of text::
+
+    surfpatch-compact/2 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0 frame=key bytes=35382 crc32=939c9678
+    <payload: the binary payload in RFC 1924 base 85>
+
+The first line names the format and version and every codec setting; ``bytes`` is
+the length of the binary payload and ``crc32`` the CRC-32 of the header line before
+it followed by the payload, so a truncated or corrupted record (settings included)
+is rejected, never decoded to a wrong grid.  Optional header words
+are ``origin=x,y`` and ``pose=<16 numbers>`` (only when not the defaults) and, for a
+temporal frame, ``frame=delta ref=<crc32 of the reference frame's payload>``.
+
+**Error-bounded mode** (``mode=bound``).  Every valid sample decodes within
+``max(max_error, relative_error * |z|)`` millimetres of the input, by construction:
+
+1. *Levels.*  The distinct input values (in integer ``unit``\\ s: 1 mm for integer-mm
+   frames, ``max_error / 8`` otherwise) are covered greedily by the fewest
+   reconstruction levels that keep every value within its bound, each at the
+   count-weighted mean of the values it covers (more levels where the fewest would
+   leave a larger RMSE than a uniform quantiser's: :func:`._walk.cover_levels`); each
+   sample becomes the index of its nearest level.  With bound 0 the levels are the distinct
+   values themselves, a per-frame dictionary: a Kinect frame has a few hundred.
+2. *Walk* (:mod:`._walk`).  The index image is coded coarse to fine, like an
+   integer lifting scheme without the update step: each step halves the stride along
+   one axis, and each new sample is predicted from its two neighbours on the coarser
+   lattice (their mean when both are valid, the valid one otherwise).  The mask is
+   coded in the same walk, before the value: a sample's validity against what its
+   neighbours foretell (exceptions where they agree are sent as gaps, the rest bit
+   by bit).  Residuals are coded in contexts of how much the two neighbours differ
+   and of the stride, so a flat wall and a depth edge get different models.  Every
+   context depends only on the coarser lattice, so the decoder knows each sample's
+   context when the walk reaches it and decodes its token there.
+3. *Entropy coding* (:mod:`.entropy`).  The payload is two sections: the *head*
+   (first sample and levels, mask exception gaps, the other mask flags), coded
+   stream by stream, then the residuals in walk order.
+
+Invalid samples stay invalid: the mask round-trips exactly.
+
+**Temporal frames** (``frame=delta``): the same walk, but a sample that was valid in
+the reference frame (the previous decoded frame of the same sensor) is predicted
+from the reference value instead, in contexts of how far the reference is from the
+spatial prediction; a sample's expected validity is the reference's.  A key frame
+is sent every ``key_interval`` frames and whenever the stream cannot vouch for the
+reference, so a lost record costs at most one group.
+
+**Transform mode** (``mode=dft|dct|dwt``): the paper's per-row transforms, kept
+coefficients and Q rule (:mod:`.quality`), with every coefficient quantised to the
+same decimal the paper record prints (``precision``) and entropy-coded in contexts
+of its frequency instead of written as text.  It decodes to exactly the grid the
+paper record decodes to, at a fraction of the size.
+"""
+
+import numpy as np
+
+from ..grid import Grid
+from .frames import decode_compact, encode_compact
+from .header import FORMAT, CompactHeader, parse_compact_header, seal_record
+from .levels import MAX_LEVELS
+from .streams import TemporalDecoder, TemporalEncoder
+
+__all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse_compact_header", "seal_record",
+           "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS", "warm_up"]
+
+
+def warm_up():
+    """Load (or, the first time, compile: several seconds) the compiled kernels, so
+    the first real frame is not the slow one.  The daemons call it before READY."""
+    grid = Grid(np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]]))
+    encoder, decoder = TemporalEncoder(1.0, key_interval=2), TemporalDecoder()
+    for _ in range(2):
+        decoder.decode(encoder.encode(grid))

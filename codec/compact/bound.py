@@ -1,0 +1,204 @@
+"""Error-bounded mode (``mode=bound``): the coarse-to-fine walk over level indices.
+
+The index image is coded coarse to fine (:mod:`.._walk`); the payload is the head
+section (first sample, levels, mask streams) and then the residual section in walk
+order (:mod:`..entropy`).  A delta frame predicts from its reference frame.
+"""
+
+import functools
+import zlib
+
+import numpy as np
+
+from .. import _walk
+from ..entropy import (MAX_TOKENS, encode_section, join_sections, pack_streams, read_section, split_sections,
+                       unpack_streams)
+from ..errors import RecordError
+from .header import _header_for, seal_record
+from .levels import _REFERENCE_TABLE_SPAN, MAX_LEVELS, _nearest, _quantise, _work
+
+# The head section's streams.
+_CTX_LEVELS = 0               # first sample and levels
+_CTX_SURPRISES = 1            # gaps between mask exceptions where both neighbours agreed
+_CTX_UNCERTAIN = 2            # the same exception flags, bit by bit, where they did not
+_HEAD_CONTEXTS = 3
+
+
+@functools.lru_cache(maxsize=32)
+def _step_arrays(rows, cols):
+    """(axis, half stride) of each step of the walk, coarse to fine: each step halves
+    the stride along columns (axis 1), then along rows (axis 0)."""
+    axes, halves = [], []
+    stride = 1
+    while stride < max(rows, cols):
+        stride *= 2
+    while stride >= 2:
+        half = stride // 2
+        if half < cols:
+            axes.append(1)
+            halves.append(half)
+        if half < rows:
+            axes.append(0)
+            halves.append(half)
+        stride = half
+    return np.array(axes, np.int64), np.array(halves, np.int64)
+
+
+def _rank_in_context(context, n_contexts):
+    """Position of each element among the earlier elements of its own context."""
+    counts = np.bincount(context, minlength=n_contexts)
+    order = np.argsort(context.astype(np.uint16), kind="stable")     # a radix sort for 16-bit keys
+    rank = np.empty_like(order)
+    rank[order] = np.arange(context.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    return rank, counts
+
+
+def _reference_arrays(reference):
+    """The walks' reference arguments: None and None for a key frame (see :mod:`._walk`)."""
+    if reference is None:
+        return None, None
+    ref_index, ref_valid = reference
+    return np.ascontiguousarray(ref_index, np.int32), np.ascontiguousarray(ref_valid)
+
+
+def _walk_encode(image, valid, table, low, reference=None):
+    """(residual section bytes, mask exception gaps, uncertain mask flags) of an
+    image from :func:`_quantise` (and its reference index image and mask, if delta).
+
+    The walk writes each invalid sample's prediction into ``image`` (a copy would
+    cost a pass over the frame) and each valid sample's level index: afterwards it
+    is the index image, though only its valid samples mean anything."""
+    residual_base, temporal_base, n_contexts = _walk.layout(reference is not None)
+    ref_index, ref_valid = _reference_arrays(reference)
+    n = image.size
+    symbols = _work("symbols", n, np.uint16)
+    raw, nbits = _work("raw", n, np.int64), _work("nbits", n, np.uint8)
+    exceptions, uncertain = _work("exceptions", n, np.int64), _work("uncertain", n, np.int64)
+    histogram = np.zeros((n_contexts, MAX_TOKENS), np.int64)
+    n_res, n_raw, n_exceptions, n_uncertain = _walk.encode_walk(
+        image, valid, *_step_arrays(*image.shape), ref_index, ref_valid,
+        residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain, table, low)
+    section = encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16))
+    gaps = np.diff(exceptions[:n_exceptions], prepend=-1) - 1
+    return section, gaps, uncertain[:n_uncertain]
+
+
+def _walk_decode(section, gaps, bits, shape, first_value, first_valid, reference, levels, unit, source):
+    """z in mm (NaN = invalid) of a residual section and the head's mask streams."""
+    residual_base, temporal_base, n_contexts = _walk.layout(reference is not None)
+    rows, cols = shape
+    if gaps.size > rows * cols or bits.size > rows * cols or np.any(gaps < 0) or np.any((bits != 0) & (bits != 1)):
+        raise RecordError("the payload's mask is malformed", None, source)
+    exceptions = np.cumsum(gaps + 1) - 1
+    ref_index, ref_valid = _reference_arrays(reference)
+    z = np.empty(shape)
+    status = _walk.decode_walk(
+        (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), exceptions, bits,
+        ref_index, ref_valid, residual_base, temporal_base, levels, float(unit), section.counts,
+        section.freq, section.cum, section.symbol, section.words, section.raw,
+        _work("filled", shape, np.int32), _work("decoded valid", shape, bool), z)
+    if status:
+        raise RecordError(_DECODE_FAULTS[status], None, source)
+    return z
+
+
+_DECODE_FAULTS = {1: "the payload has fewer residuals than its mask needs",
+                  2: "the payload's mask ends before the grid does",
+                  3: "the payload has values left over after the last sample",
+                  4: "the payload indexes a level it does not have",
+                  5: "the payload's coded part is cut short",
+                  6: "the payload's coded part is damaged",
+                  7: "the payload's raw bits are cut short",
+                  8: "the payload's raw bits are too long"}
+
+
+def _level_stream(levels):
+    steps = np.diff(levels)
+    return np.concatenate([levels[:1], steps[:1], np.diff(steps)]) if levels.size > 1 else levels.copy()
+
+
+def _levels_from_stream(stream, source):
+    if stream.size == 0:
+        raise RecordError("the payload has no levels", None, source)
+    if stream.size == 1:
+        return stream.copy()
+    steps = np.cumsum(np.concatenate([stream[1:2], stream[2:]]))
+    if np.any(steps <= 0):
+        raise RecordError("the payload's levels are not increasing", None, source)
+    return np.concatenate([stream[:1], stream[0] + np.cumsum(steps)])
+
+
+def _bound_payload(image, valid, levels, table, low, reference=None):
+    """Payload: the head section (first sample, levels, mask streams), then the
+    residual section in walk order."""
+    section, gaps, uncertain = _walk_encode(image, valid, table, low, reference)
+    first = [int(valid[0, 0]), int(image[0, 0])]          # an index now (see _walk_encode)
+    head = [np.concatenate([first, _level_stream(levels)]), gaps, uncertain]
+    return join_sections([pack_streams(head), section])
+
+
+def _bound_decode(header, payload, reference, source, reference_integral=False):
+    delta = reference is not None
+    rows, cols = header.rows, header.cols
+    head_bytes, section_bytes = split_sections(payload, 2, source)
+    head, gaps, bits = unpack_streams(head_bytes, _HEAD_CONTEXTS, 2 * rows * cols + MAX_LEVELS + 2, source)
+    if head.size < 3 or head[0] not in (0, 1):
+        raise RecordError("the payload's first sample is malformed", None, source)
+    levels = _levels_from_stream(head[2:], source)
+    section = read_section(section_bytes, _walk.layout(delta)[2], rows * cols, source)
+    ref = None
+    if delta:
+        ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
+    return _walk_decode(section, gaps, bits, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
+                        header.unit_mm, source)
+
+
+def _reference_index(reference_z, levels, unit, shape, source, integral=False):
+    """Index of the current level nearest to each reference value (the lower one on
+    a tie), and the reference mask.
+
+    ``integral`` says the reference holds integers (it is a frame decoded in 1 mm
+    units: the temporal coders know).  Then, in 1 mm units again, a table over the
+    level range and a compiled pass (:func:`._walk.reference_index`) give the same
+    indices as :func:`_nearest`, ten times faster; any other reference takes
+    :func:`_nearest`."""
+    if reference_z.shape != shape:
+        raise RecordError(f"the reference frame is {reference_z.shape[0]}x{reference_z.shape[1]}, "
+                          f"this frame {shape[0]}x{shape[1]}", 1, source)
+    low, high = int(levels[0]), int(levels[-1])
+    if integral and unit == 1.0 and high - low < _REFERENCE_TABLE_SPAN:
+        table = _nearest(levels, np.arange(low, high + 1)).astype(np.int32)
+        index, ref_valid = _work("ref index", shape, np.int32), _work("ref valid", shape, bool)
+        _walk.reference_index(np.ascontiguousarray(reference_z, np.float64), float(low), table, index, ref_valid)
+        return index, ref_valid
+    ref_valid = ~np.isnan(reference_z)
+    return _nearest(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int32), ref_valid
+
+
+def _check_bound(max_error_mm, relative_error):
+    max_error_mm = float(max_error_mm)
+    relative_error = float(relative_error)
+    if not (np.isfinite(max_error_mm) and max_error_mm >= 0):
+        raise ValueError(f"max error must be a number of millimetres >= 0, got {max_error_mm}")
+    if not 0 <= relative_error < 1:
+        raise ValueError(f"relative error must be in [0, 1), got {relative_error}")
+    return max_error_mm, relative_error
+
+
+
+def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False,
+                  reference_integral=False):
+    """(record text, reconstructed z or None, payload CRC, unit) in bound mode."""
+    max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
+    unit, levels, image, valid, table, low = _quantise(grid.z_mm, max_error_mm, relative_error)
+    header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit)
+    ref = None
+    if reference is not None:
+        ref = _reference_index(reference, levels, unit, grid.shape, "reference", reference_integral)
+        header.frame, header.ref = "delta", reference_crc
+    payload = _bound_payload(image, valid, levels, table, low, ref)
+    z = None
+    if reconstruct:
+        z = np.empty(grid.shape)
+        _walk.reconstruct(image, valid, levels, float(unit), z)
+    return seal_record(header, payload), z, zlib.crc32(payload), unit

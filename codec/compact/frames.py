@@ -1,0 +1,41 @@
+"""One compact frame: :func:`encode_compact` and :func:`decode_compact`."""
+
+from ..errors import RecordError
+from ..grid import Grid
+from ..records import MAX_SAMPLES, TRANSFORMS
+from .bound import _bound_decode, _encode_bound
+from .header import _split
+from .transform import _decode_transform, _encode_transform
+
+__all__ = ["encode_compact", "decode_compact"]
+
+
+def encode_compact(grid, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None):
+    """Compact record text of ``grid``: error-bounded, or with ``transform`` the
+    paper's transform with entropy-coded coefficients."""
+    if transform is None:
+        return _encode_bound(grid, max_error_mm, relative_error)[0]
+    if transform not in TRANSFORMS:
+        raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
+    return _encode_transform(grid, transform, q, precision)
+
+
+def decode_compact(text, source="record", max_samples=MAX_SAMPLES, reference=None):
+    """Grid of a compact record; RecordError for anything malformed.
+
+    A ``frame=delta`` record needs ``reference``, the previous decoded z array
+    (use :class:`TemporalDecoder` for a stream, which keeps it for you).
+    """
+    header, payload = _split(text, source, max_samples)
+    return _decode(header, payload, reference, source)
+
+
+def _decode(header, payload, reference, source, reference_integral=False):
+    if header.mode == "bound":
+        if header.frame == "delta" and reference is None:
+            raise RecordError("a delta frame needs its reference frame", 1, source)
+        z = _bound_decode(header, payload, reference if header.frame == "delta" else None, source,
+                          reference_integral)
+    else:
+        z = _decode_transform(header, payload, source)
+    return Grid.decoded(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose)

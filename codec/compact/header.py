@@ -1,0 +1,186 @@
+"""The compact record's text: its header line, its checksum and its two lines.
+
+See :mod:`surfpatch.codec.compact` for the layout.  A record is refused with one
+line (:class:`RecordError`) for anything that does not add up: an unknown or retired
+format, a header word that is not ``key=value``, a value out of range, a payload whose
+length or CRC-32 disagrees with the header.
+"""
+
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..entropy import armour, dearmour
+from ..errors import RecordError
+from ..quality import check_q
+from ..records import MAX_SAMPLES, TRANSFORMS, record_lines
+
+__all__ = ["FORMAT", "CompactHeader", "parse_compact_header", "seal_record"]
+
+FORMAT = "surfpatch-compact/2"
+#: Earlier compact formats, and why this version does not read them.
+_RETIRED_FORMATS = {"surfpatch-compact/1": "the format of surfpatch 0.1 (residuals grouped by context, one rANS "
+                                           "state), which this version no longer reads"}
+
+
+@dataclass
+class CompactHeader:
+    mode: str
+    rows: int
+    cols: int
+    k1_mm: float
+    k2_mm: float
+    payload_bytes: int
+    crc32: int
+    max_error_mm: float = 0.0
+    relative_error: float = 0.0
+    unit_mm: float = 1.0
+    frame: str = "key"
+    ref: int = None
+    q: int = None
+    precision: int = None
+    origin_mm: tuple = (0.0, 0.0)
+    pose: np.ndarray = None
+
+    def dumps(self):
+        words = [FORMAT, f"mode={self.mode}", f"shape={self.rows}x{self.cols}",
+                 f"k1={self.k1_mm!r}", f"k2={self.k2_mm!r}"]
+        if self.mode == "bound":
+            words += [f"max_error={self.max_error_mm!r}", f"relative_error={self.relative_error!r}",
+                      f"unit={self.unit_mm!r}", f"frame={self.frame}"]
+            if self.frame == "delta":
+                words.append(f"ref={self.ref:08x}")
+        else:
+            words += [f"q={self.q}", f"precision={self.precision}"]
+        if tuple(self.origin_mm) != (0.0, 0.0):
+            words.append("origin=" + ",".join(repr(float(v)) for v in self.origin_mm))
+        if self.pose is not None and not np.array_equal(self.pose, np.eye(4)):
+            words.append("pose=" + ",".join(repr(float(v)) for v in np.ravel(self.pose)))
+        words += [f"bytes={self.payload_bytes}", f"crc32={self.crc32:08x}"]
+        return " ".join(words)
+
+
+def _positive(value, name, source):
+    if not (np.isfinite(value) and value > 0):
+        raise RecordError(f"header {name}={value!r} is not a positive number", 1, source)
+    return value
+
+
+def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
+    """The :class:`CompactHeader` of a compact record's first line."""
+    words = line.split(" ")
+    if words and words[0] in _RETIRED_FORMATS:
+        raise RecordError(f"{words[0]} is {_RETIRED_FORMATS[words[0]]}: re-encode the frame with this version",
+                          1, source)
+    if words[0].startswith("surfpatch-compact/") and words[0] != FORMAT:
+        raise RecordError(f"{words[0][:40]} is not a compact format this version reads (it reads {FORMAT}): "
+                          "decode it with the surfpatch that wrote it", 1, source)
+    if not words or words[0] != FORMAT:
+        found = words[0][:40] if words and words[0] else "nothing"
+        raise RecordError(f"not a compact record: expected {FORMAT!r} first, found {found!r}", 1, source)
+    fields = {}
+    for word in words[1:]:
+        key, sep, value = word.partition("=")
+        if not sep or not value or key in fields:
+            raise RecordError(f"header word {word[:40]!r} is not a single key=value", 1, source)
+        fields[key] = value
+
+    def take(key, parse, default=None):
+        if key not in fields:
+            if default is not None:
+                return default
+            raise RecordError(f"header has no {key}=", 1, source)
+        text = fields.pop(key)
+        try:
+            return parse(text)
+        except (ValueError, OverflowError):
+            raise RecordError(f"header {key}={text[:40]!r} is not valid", 1, source) from None
+
+    def floats(text, count):
+        values = tuple(float(v) for v in text.split(","))
+        if len(values) != count or not all(np.isfinite(values)):
+            raise ValueError(text)
+        return values
+
+    mode = take("mode", str)
+    if mode not in ("bound",) + TRANSFORMS:
+        raise RecordError(f"header mode={mode!r} is not one of bound, {', '.join(TRANSFORMS)}", 1, source)
+    def shape(text):
+        rows, cols = (int(v) for v in text.split("x"))      # anything but two numbers: ValueError
+        return rows, cols
+
+    rows, cols = take("shape", shape)
+    if rows < 1 or cols < 1:
+        raise RecordError(f"header shape={rows}x{cols} is empty", 1, source)
+    if rows * cols > max_samples:
+        raise RecordError(f"header shape={rows}x{cols} exceeds the {max_samples}-sample limit", 1, source)
+    header = CompactHeader(mode, rows, cols, _positive(take("k1", float), "k1", source),
+                           _positive(take("k2", float), "k2", source), 0, 0)
+    if mode == "bound":
+        header.max_error_mm = take("max_error", float)
+        header.relative_error = take("relative_error", float)
+        header.unit_mm = _positive(take("unit", float), "unit", source)
+        if not (np.isfinite(header.max_error_mm) and header.max_error_mm >= 0
+                and 0 <= header.relative_error < 1):
+            raise RecordError("header max_error / relative_error out of range", 1, source)
+        header.frame = take("frame", str)
+        if header.frame not in ("key", "delta"):
+            raise RecordError(f"header frame={header.frame!r} is not key or delta", 1, source)
+        if header.frame == "delta":
+            header.ref = take("ref", lambda t: int(t, 16))
+    else:
+        header.q = take("q", lambda t: check_q(int(t)))
+        header.precision = take("precision", int)
+        if not 0 <= header.precision <= 12:
+            raise RecordError(f"header precision={header.precision} is not 0..12", 1, source)
+    header.origin_mm = take("origin", lambda t: floats(t, 2), (0.0, 0.0))
+    header.pose = take("pose", lambda t: np.array(floats(t, 16)).reshape(4, 4), np.eye(4))
+    header.payload_bytes = take("bytes", int)
+    header.crc32 = take("crc32", lambda t: int(t, 16))
+    if fields:
+        raise RecordError(f"header has unknown words: {', '.join(sorted(fields))}", 1, source)
+    if not 0 < header.payload_bytes <= 16 * rows * cols + 4096:
+        raise RecordError(f"header bytes={header.payload_bytes} is impossible for {rows}x{cols}", 1, source)
+    return header
+
+
+def _checksum(header_text, payload):
+    """CRC-32 of the header line before its crc32 word, then the binary payload:
+    a changed setting is caught as surely as a changed payload byte."""
+    return zlib.crc32(payload, zlib.crc32(header_text.rsplit(" crc32=", 1)[0].encode("ascii")))
+
+
+def seal_record(header, payload):
+    """Record text of a header and its binary payload, with length and checksum set."""
+    header.payload_bytes = len(payload)
+    header.crc32 = 0
+    header.crc32 = _checksum(header.dumps(), payload)
+    return header.dumps() + "\n" + armour(payload) + "\n"
+
+
+def _split(text, source, max_samples):
+    if not isinstance(text, str):
+        raise RecordError("a record is text", None, source)
+    if not text.isascii():
+        bad = next(i for i, ch in enumerate(text) if ord(ch) > 127)
+        raise RecordError(f"a compact record is ASCII; character {bad + 1} is not", None, source)
+    lines = record_lines(text, source)
+    header = parse_compact_header(lines[0], source, max_samples)      # an old format's reason comes first
+    if len(lines) != 2:
+        raise RecordError(f"a compact record has 2 lines, this one has {len(lines)}", None, source)
+    expected = header.payload_bytes + (header.payload_bytes + 3) // 4
+    if len(lines[1]) != expected:
+        raise RecordError(f"payload has {len(lines[1])} characters, the header's bytes={header.payload_bytes} "
+                          f"needs {expected}: the record is truncated or padded", 2, source)
+    payload = dearmour(lines[1], source)
+    checksum = _checksum(lines[0], payload)
+    if checksum != header.crc32:
+        raise RecordError(f"record CRC-32 is {checksum:08x}, the header says {header.crc32:08x}: "
+                          "the record is corrupted", None, source)
+    return header, payload
+
+
+def _header_for(grid, mode, **fields):
+    return CompactHeader(mode, grid.shape[0], grid.shape[1], grid.k1_mm, grid.k2_mm, 0, 0,
+                         origin_mm=grid.origin_mm, pose=grid.pose, **fields)
