@@ -1,25 +1,50 @@
-"""surfpatch.codec: the paper's structured-plane surface codec.
+"""surfpatch.codec: the paper's structured-plane surface codec, and the compact profile.
 
-Pure numerics (numpy, scipy, PyWavelets); open3d is imported only by the mesh
-resampling of :mod:`.mesh`, and only when a mesh is loaded.
+Pure numerics (numpy, scipy, PyWavelets; numba for the compact profile's kernels);
+open3d is imported only by the mesh resampling of :mod:`.mesh`, and only when a mesh
+is loaded.
 
     >>> from surfpatch.codec import Grid, encode, decode, densify
     >>> record = encode(grid, "dct", q=50)          # ASCII text, Table 2
     >>> sparse = decode(record, "dct")              # Grid, NaN = invalid
     >>> dense = densify(sparse, 3, "laplace")       # 3 new rows per gap
+
+Names load on first use (PEP 562), so ``import surfpatch.codec`` and its
+:mod:`.names` and :mod:`.errors` cost nothing until a function is called: the
+command line's ``--help`` stays instant.
 """
 
-from .codecs import CompactCodec, PaperCodec, decode, encode, get_codec, register_codec
-from .densify import METHODS, densify
-from .errors import InputError, RecordError, SurfpatchError
-from .files import load_record, save_record
-from .experiment import evaluate, load_dense, sparse_rows
-from .grid import Grid
-from .loaders import load_grid, save_grid
-from .metrics import compression_rate, error_stats, reference_sizes
-from .records import DEFAULT_PRECISION, TRANSFORMS, dumps, loads
+import importlib
 
-__all__ = ["Grid", "encode", "decode", "densify", "evaluate", "load_dense", "sparse_rows", "load_grid",
-           "save_grid", "load_record", "save_record", "PaperCodec", "CompactCodec", "get_codec", "register_codec", "dumps", "loads",
-           "error_stats", "reference_sizes", "compression_rate", "TRANSFORMS", "METHODS",
-           "DEFAULT_PRECISION", "SurfpatchError", "InputError", "RecordError"]
+from .errors import InputError, RecordError, SurfpatchError
+from .names import METHODS, TRANSFORMS
+
+#: public name -> the module that defines it
+_EXPORTS = {
+    "Grid": ".grid",
+    "encode": ".codecs", "decode": ".codecs", "PaperCodec": ".codecs", "CompactCodec": ".codecs",
+    "get_codec": ".codecs", "register_codec": ".codecs", "registered_codecs": ".codecs",
+    "profile_codec": ".codecs", "PROFILES": ".codecs",
+    "densify": ".densify",
+    "evaluate": ".experiment", "load_dense": ".experiment", "sparse_rows": ".experiment",
+    "load_record": ".files", "save_record": ".files",
+    "load_grid": ".loaders", "save_grid": ".loaders",
+    "compression_rate": ".metrics", "error_stats": ".metrics", "reference_sizes": ".metrics",
+    "DEFAULT_PRECISION": ".records", "dumps": ".records", "loads": ".records",
+    "warm_up": ".compact",
+}
+
+__all__ = sorted([*_EXPORTS, "TRANSFORMS", "METHODS", "SurfpatchError", "InputError", "RecordError"])
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

@@ -1,5 +1,14 @@
 """Codec objects: an id and a JSON-safe config that travels with the data.
 
+Every codec also gives its own stream coders, for a sensor's frames in order:
+``codec.stream_encoder(key_interval=1)`` (``.encode(grid, seq)``, ``.reset()``,
+``.stateful``) and ``codec.stream_decoder()`` (``.decode(text, source)``,
+``.reset()``).  A frame codec's streams are stateless, each frame alone; the compact
+profile's keep the previous frame and code delta frames against it.  Stream settings
+(the key interval) belong to the stream, not to the codec config: a decoder needs no
+knob to follow a stream.  The daemons see codecs only through this interface and the
+registry (:func:`get_codec`, :func:`profile_codec`).
+
 A codec rebuilds from its config alone (``get_codec(codec.get_config())``), so a
 record's sidecar or a wire header says everything a decoder needs.  When an encoded
 format changes, its id changes, so old data never decodes with the wrong algorithm.
@@ -10,7 +19,8 @@ from .grid import Grid
 from .quality import check_q
 from .records import TRANSFORMS, dumps, loads, resolve_precision
 
-__all__ = ["PaperCodec", "CompactCodec", "get_codec", "register_codec", "encode", "decode"]
+__all__ = ["PaperCodec", "CompactCodec", "get_codec", "register_codec", "registered_codecs", "profile_codec",
+           "PROFILES", "FrameStreamEncoder", "FrameStreamDecoder", "encode", "decode"]
 
 _REGISTRY = {}
 
@@ -18,6 +28,45 @@ _REGISTRY = {}
 def register_codec(cls):
     _REGISTRY[cls.codec_id] = cls
     return cls
+
+
+def registered_codecs():
+    """The registered codec classes, by id."""
+    return dict(_REGISTRY)
+
+
+class FrameStreamEncoder:
+    """The stream encoder of a frame codec: every frame coded alone."""
+
+    stateful = False
+
+    def __init__(self, codec):
+        self.codec = codec
+
+    def encode(self, grid, seq=None):
+        return self.codec.encode(grid)
+
+    def reset(self):
+        pass
+
+
+class FrameStreamDecoder:
+    """The stream decoder of a frame codec: every record decoded alone."""
+
+    def __init__(self, codec):
+        self.codec = codec
+
+    def decode(self, text, source="record"):
+        return self.codec.decode(text, source=source)
+
+    def reset(self):
+        pass
+
+
+def _frame_stream(codec, key_interval):
+    if int(key_interval) != 1:
+        raise ValueError(f"{codec.codec_id} codes every frame alone: the key interval must be 1, got {key_interval}")
+    return FrameStreamEncoder(codec)
 
 
 def get_codec(config):
@@ -53,6 +102,12 @@ class PaperCodec:
             raise RecordError(f"header has Q={header.q} but the codec says Q={self.q}", 1, source)
         return grid.replace(origin_mm=origin_mm, pose=grid.pose if pose is None else pose)
 
+    def stream_encoder(self, key_interval=1):
+        return _frame_stream(self, key_interval)
+
+    def stream_decoder(self):
+        return FrameStreamDecoder(self)
+
     def get_config(self):
         return {"id": self.codec_id, "transform": self.transform, "q": self.q, "precision": self.precision}
 
@@ -71,13 +126,9 @@ class CompactCodec:
 
     codec_id = "surfpatch.compact.v2"
 
-    def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None, key_interval=1):
+    def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None):
         from .compact.bound import _check_bound
         self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
-        # For streams (TemporalEncoder): the codec itself codes every frame alone.
-        self.key_interval = int(key_interval)
-        if self.key_interval < 1:
-            raise ValueError(f"key interval must be at least 1 frame, got {key_interval}")
         if transform is not None and transform not in TRANSFORMS:
             raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
         self.transform = transform
@@ -102,16 +153,30 @@ class CompactCodec:
             changes["pose"] = pose
         return grid.replace(**changes) if changes else grid
 
+    def stream_encoder(self, key_interval=1):
+        """Bound-mode frames against the previous one, a key frame every
+        ``key_interval`` (:class:`.compact.TemporalEncoder`); with 1, or in transform
+        mode, every frame alone."""
+        if self.transform is None and int(key_interval) > 1:
+            from .compact import TemporalEncoder
+            return TemporalEncoder(self.max_error_mm, self.relative_error, key_interval)
+        return _frame_stream(self, key_interval)
+
+    def stream_decoder(self):
+        """Follows any compact stream: key frames, delta frames, transform mode."""
+        from .compact import TemporalDecoder
+        return TemporalDecoder()
+
     def get_config(self):
         config = {"id": self.codec_id, "max_error_mm": self.max_error_mm, "relative_error": self.relative_error}
-        if self.key_interval != 1:
-            config["key_interval"] = self.key_interval
         if self.transform is not None:
             config.update(transform=self.transform, q=self.q, precision=self.precision)
         return config
 
     @classmethod
     def from_config(cls, config):
+        config = dict(config)
+        config.pop("key_interval", None)      # 0.2.0 put this stream setting in the codec config
         return cls(**config)
 
     def __repr__(self):
@@ -129,3 +194,17 @@ def decode(text, transform, origin_mm=(0.0, 0.0), pose=None, source="record"):
     """Decode paper-profile record text (any Q: it is read from the header)."""
     grid, _ = loads(text, transform, source=source)
     return grid.replace(origin_mm=origin_mm, pose=grid.pose if pose is None else pose)
+
+
+#: The profiles a user picks by name (``--profile``), and the codec class of each.
+PROFILES = {"paper": PaperCodec, "compact": CompactCodec}
+
+
+def profile_codec(profile, *, transform="dct", q=100, precision=None, max_error_mm=0.0, relative_error=0.0):
+    """The codec of a named profile: the paper's with ``transform``, ``q`` and
+    ``precision``; the compact bound mode with ``max_error_mm`` and ``relative_error``."""
+    if profile == "paper":
+        return PaperCodec(transform, q, precision)
+    if profile == "compact":
+        return CompactCodec(max_error_mm, relative_error)
+    raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")

@@ -28,10 +28,10 @@ import numpy as np
 from scipy.linalg import solveh_banded
 
 from .grid import fill_row_gaps, row_spans
+from .names import METHODS
 
 __all__ = ["METHODS", "densify", "laplace_strips"]
 
-METHODS = ("laplace", "cubic")
 
 
 def densify(grid, m, method="laplace"):

@@ -8,8 +8,8 @@ and with M > 0 densified back and compared with the dense grid.
 import time
 
 from .codecs import PaperCodec
-from .loaders import load_grid
 from .densify import densify
+from .loaders import load_grid
 from .metrics import compression_rate, error_stats, reference_sizes
 
 __all__ = ["load_dense", "sparse_rows", "evaluate"]

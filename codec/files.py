@@ -21,17 +21,14 @@ import json
 from pathlib import Path
 
 from .errors import RecordError
-from .records import TRANSFORMS, record_lines
+from .names import COMPACT_SUFFIX, RECORD_SUFFIXES
+from .records import record_lines
 
 __all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
            "read_record_text", "record_kind", "load_record"]
 
 #: A paper record of a 640 x 480 frame is about 2.3 MB; nothing sane is 50 times that.
 MAX_RECORD_BYTES = 128 * 2 ** 20
-#: The suffix that names a paper record's transform.
-RECORD_SUFFIXES = {f".{t}": t for t in TRANSFORMS}
-#: The suffix ``surfpatch encode`` gives compact records it names itself.
-COMPACT_SUFFIX = ".spc"
 _COMPACT_PREFIX = "surfpatch-compact/"
 _PAPER_ID = "surfpatch.paper.v1"
 _MAGIC = {b"\x89PNG": "a PNG image", b"II*\x00": "a TIFF image", b"MM\x00*": "a TIFF image",

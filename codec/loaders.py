@@ -35,17 +35,11 @@ import numpy as np
 from .errors import InputError
 from .grid import Grid
 from .meshtext import obj_text, ply_bytes, triangles, xyz_text
+from .names import GRID_SUFFIXES, IMAGE_SUFFIXES, MESH_SUFFIXES, OUTPUT_SUFFIXES, UNITS
 from .records import MAX_SAMPLES
 
 __all__ = ["load_grid", "save_grid", "GRID_SUFFIXES", "MESH_SUFFIXES", "OUTPUT_SUFFIXES", "UNITS"]
 
-#: Millimetres per file unit, by the name ``--units`` takes.
-UNITS = {"mm": 1.0, "m": 1000.0}
-
-IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
-GRID_SUFFIXES = IMAGE_SUFFIXES + (".npy", ".npz")
-MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
-OUTPUT_SUFFIXES = (".npy", ".npz", ".png", ".ply", ".obj", ".xyz")
 
 
 def _fail(path, reason):

@@ -22,10 +22,10 @@ import numpy as np
 
 from .errors import InputError
 from .grid import Grid
+from .names import ALIGNMENTS
 
 __all__ = ["load_mesh", "resample_mesh", "ALIGNMENTS"]
 
-ALIGNMENTS = ("pca", "none")
 
 
 def _open3d():

@@ -37,6 +37,7 @@ import numpy as np
 from .errors import RecordError
 from .grid import Grid, fill_row_gaps, row_spans
 from .meshtext import round_for_print
+from .names import TRANSFORMS
 from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept, dwt_lengths
 from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
 
@@ -45,7 +46,6 @@ __all__ = ["TRANSFORMS", "DEFAULT_PRECISION", "MAX_SAMPLES", "Header", "dumps", 
            "row_coefficients", "row_samples",
            "parse_header"]
 
-TRANSFORMS = ("dft", "dct", "dwt")
 
 # Decimal places that keep the Q = 100 round trip within 0.001 mm on real frames.  The
 # DFT needs one more: its a_n, b_n are amplitudes in mm, so the rounding errors of all

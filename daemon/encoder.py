@@ -40,8 +40,7 @@ from collections import Counter
 import msgpack
 import numpy as np
 
-from surfpatch.codec import Grid, SurfpatchError, get_codec
-from surfpatch.codec.compact import TemporalEncoder, warm_up
+from surfpatch.codec import Grid, SurfpatchError, get_codec, profile_codec, warm_up
 
 from .delivery import ReliableSender
 from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
@@ -50,20 +49,23 @@ from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, frame_array, pack_parts, pack_record, unpack
 
-__all__ = ["encode_frame", "Encoder", "codec_config", "check_settings", "worker_main"]
+__all__ = ["encode_frame", "Encoder", "codec_config", "stream_settings", "check_settings", "StreamTable",
+           "worker_main"]
 
 _ID = struct.Struct("<Q")
 
 
 def codec_config(settings):
     """The codec config the settings describe (what travels in every record header)."""
-    if settings["profile"] == "compact":
-        config = {"id": "surfpatch.compact.v2", "max_error_mm": settings["max-error"],
-                  "relative_error": settings["relative-error"], "key_interval": settings["key-interval"]}
-    else:
-        config = {"id": "surfpatch.paper.v1", "transform": settings["transform"], "q": settings["q"],
-                  "precision": settings["precision"]}
-    return get_codec(config).get_config()         # validated, defaults filled in
+    return profile_codec(settings["profile"], transform=settings["transform"], q=settings["q"],
+                         precision=settings["precision"], max_error_mm=settings["max-error"],
+                         relative_error=settings["relative-error"]).get_config()
+
+
+def stream_settings(settings):
+    """The stream settings (how a sensor's frames are coded in order), apart from the
+    codec config: a decoder needs none of them."""
+    return {"key_interval": settings["key-interval"]}
 
 
 def check_settings(settings):
@@ -81,29 +83,30 @@ def check_settings(settings):
     if s["delivery"] == "reliable" and not s["spool"]:
         raise SurfpatchError("encoder: --delivery reliable needs --spool DIR")
     try:
-        codec_config(s)
+        get_codec(codec_config(s)).stream_encoder(**stream_settings(s))
     except ValueError as exc:
         raise SurfpatchError(f"encoder: codec settings: {exc}") from None
 
 
-class _TemporalState:
-    """A worker's temporal encoders, one per sensor: all of a sensor's frames go to
-    the same worker, so the reference is always the frame this worker coded last."""
+class StreamTable:
+    """A worker's stream encoders, one per sensor and settings: all of a sensor's
+    frames go to the same worker when its stream is stateful, so the reference is
+    always the frame this worker coded last.  At most ``limit`` streams are kept (the
+    least recently used goes), so a flood of sensor names cannot grow it."""
 
-    def __init__(self):
-        self.encoders = {}
-        self.last_seq = {}
+    def __init__(self, limit=256):
+        self.limit = limit
+        self._streams = {}
 
-    def encode(self, grid, config, sensor, seq):
-        key = (sensor, tuple(sorted(config.items())))
-        encoder = self.encoders.get(key)
-        if encoder is None:
-            encoder = self.encoders[key] = TemporalEncoder(config["max_error_mm"], config["relative_error"],
-                                                           config["key_interval"])
-        if self.last_seq.get(sensor) != seq - 1:
-            encoder.reset()                          # a gap: the receiver's reference may differ
-        self.last_seq[sensor] = seq
-        return encoder.encode(grid)
+    def get(self, sensor, config, stream):
+        key = (sensor, repr(sorted(config.items())), repr(sorted(stream.items())))
+        coder = self._streams.pop(key, None)
+        if coder is None:
+            coder = get_codec(config).stream_encoder(**stream)
+            if len(self._streams) >= self.limit:
+                del self._streams[next(iter(self._streams))]
+        self._streams[key] = coder                    # most recently used last
+        return coder
 
 
 def frame_grid(message):
@@ -117,10 +120,11 @@ def frame_grid(message):
     return Grid(z, pitch[0], pitch[1])
 
 
-def encode_frame(parts, config, temporal=None):
+def encode_frame(parts, config, streams=None, stream=None):
     """Encode one frame message; return (record parts, figures).  Raises WireError
-    (reason = the failed check) or SurfpatchError.  ``temporal`` (a worker's
-    _TemporalState) codes compact frames against the sensor's previous frame."""
+    (reason = the failed check) or SurfpatchError.  ``streams`` (a worker's
+    :class:`StreamTable`) and ``stream`` (its settings) code the frame in its
+    sensor's stream; without them it is coded alone."""
     message = unpack(parts)
     if message.kind != "frame":
         raise WireError("bad_topic", "the encoder takes frame messages")
@@ -128,8 +132,8 @@ def encode_frame(parts, config, temporal=None):
     if not grid.valid.any():
         raise WireError("nan_flood", "frame has no valid sample")
     started = time.perf_counter()
-    if temporal is not None and config.get("key_interval", 1) > 1:
-        record = temporal.encode(grid, config, message.sensor, message.seq)
+    if streams is not None:
+        record = streams.get(message.sensor, config, stream or {}).encode(grid, message.seq)
     else:
         record = get_codec(config).encode(grid)
     encode_ms = 1e3 * (time.perf_counter() - started)
@@ -157,7 +161,7 @@ def worker_main(task_endpoints, result_endpoint):
     parent = os.getppid()
     warm_up()                                        # the compact kernels, loaded or compiled
     results.send_multipart([b"hello"])               # imports done: ready for work
-    temporal = _TemporalState()
+    streams = StreamTable()
     while True:
         # An encoder killed outright (SIGKILL) cannot tell its workers to stop; a worker
         # left behind would reconnect to the dead encoder's ports for ever and take
@@ -169,9 +173,9 @@ def worker_main(task_endpoints, result_endpoint):
         task = tasks.recv_multipart()
         if task[0] == b"stop":
             break
-        task_id, config = task[0], msgpack.unpackb(task[1])
+        task_id, spec = task[0], msgpack.unpackb(task[1])
         try:
-            record_parts, figures = encode_frame(task[2:], config, temporal)
+            record_parts, figures = encode_frame(task[2:], spec["codec"], streams, spec["stream"])
             results.send_multipart([task_id, b"ok", msgpack.packb(figures)] + record_parts)
         except WireError as exc:
             results.send_multipart([task_id, b"error", exc.reason.encode(), str(exc).encode()[:500]])
@@ -212,10 +216,16 @@ class Encoder:
         self._reload_settings = reload_settings
         self.emit = emit                         # machine-readable events (JSON lines on stdout)
         self.log = setup_logging("surfpatch.encoder", settings["log-format"], settings["log-level"])
-        self.config = codec_config(settings)
+        self._set_codec(codec_config(settings), stream_settings(settings))
         self.metrics = _Metrics()
         self.counts = Counter()                  # plain mirror of the metrics, for the summary
         self.sequences = SequenceGaps()
+
+    def _set_codec(self, config, stream):
+        self.config, self.stream = config, stream
+        self._task_spec = msgpack.packb({"codec": config, "stream": stream})
+        # A stateful stream keeps each sensor on one worker (its reference is there).
+        self._pinned = get_codec(config).stream_encoder(**stream).stateful
 
     # ------------------------------------------------------------------ set-up
     def _open(self):
@@ -352,8 +362,8 @@ class Encoder:
         self.next_task += 1
         self.pending[task_id] = None
         self.dispatched_at[task_id] = time.monotonic()
-        task = [_ID.pack(task_id), msgpack.packb(self.config)] + list(parts)
-        if self.config.get("key_interval", 1) == 1:
+        task = [_ID.pack(task_id), self._task_spec] + list(parts)
+        if not self._pinned:
             self.tasks.send_multipart(task, copy=False)
             return
         # Temporal: the sensor's own worker, or a counted drop while it restarts.
@@ -438,13 +448,14 @@ class Encoder:
             return
         try:
             fresh = self._reload_settings()
-            config = codec_config(fresh)
+            config, stream = codec_config(fresh), stream_settings(fresh)
+            get_codec(config).stream_encoder(**stream)       # refused here, not in the workers
             revoked = self.curve.reload() if self.curve is not None else False
         except (ValueError, SurfpatchError) as exc:
             self.log.error(f"reload refused, keeping the running settings: {exc}")
             return
-        self.config = config
-        self.log.info("reloaded codec settings", extra={"fields": config})
+        self._set_codec(config, stream)
+        self.log.info("reloaded codec settings", extra={"fields": {**config, **stream}})
         if revoked:
             # ZAP only runs at the handshake: drop every session so the revoked key
             # has to handshake again, and fails.  Reliable receivers say hello again

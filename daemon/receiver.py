@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.codec import CompactCodec, SurfpatchError, densify, get_codec, save_grid
-from surfpatch.codec.compact import TemporalDecoder, warm_up
+from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid, warm_up
 
 from .delivery import ReliableReceiver
 from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
@@ -38,12 +37,13 @@ __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
 
 
 
-def reconstruct(parts, densify_m=0, method="laplace", temporal=None):
+def reconstruct(parts, densify_m=0, method="laplace", streams=None):
     """Decode (and densify) one record message; return (message, grid).
 
-    ``temporal`` (a dict, sensor -> TemporalDecoder, that the caller keeps) lets
-    compact records coded against the sensor's previous frame decode; without it they
-    are refused.  Raises WireError (reason = the failed check) or SurfpatchError
+    ``streams`` (a dict the caller keeps) holds each sensor's stream decoder
+    (``codec.stream_decoder()``), so records coded against the sensor's previous
+    frame decode; without it every record is decoded alone, and such records are
+    refused.  Raises WireError (reason = the failed check) or SurfpatchError
     (``bad_record``)."""
     message = unpack(parts)
     if message.kind != "record":
@@ -57,8 +57,11 @@ def reconstruct(parts, densify_m=0, method="laplace", temporal=None):
     except UnicodeDecodeError:
         raise WireError("bad_record", "record payload is not ASCII") from None
     source = f"record {message.sensor}#{message.seq}"
-    if temporal is not None and message.header["codec"].get("id") == CompactCodec.codec_id:
-        decoder = temporal.setdefault(message.sensor, TemporalDecoder())
+    if streams is not None:
+        key = (message.sensor, repr(sorted(message.header["codec"].items())))
+        decoder = streams.get(key)
+        if decoder is None:
+            decoder = streams[key] = codec.stream_decoder()
         grid = decoder.decode(text, source=source)
     else:
         grid = codec.decode(text, source=source)
@@ -109,7 +112,7 @@ class Receiver:
         self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
         self.counts = Counter()
-        self.temporal = {}                       # sensor -> TemporalDecoder (compact delta frames)
+        self.streams = {}                        # (sensor, codec config) -> its stream decoder
         self.sequences = SequenceGaps()
         self.saved = {}
         self.last_grid = {}
@@ -224,7 +227,7 @@ class Receiver:
         self.counts["messages_in"] += 1
         self.m_bytes.inc(sum(len(p) for p in parts))
         try:
-            message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"], self.temporal)
+            message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"], self.streams)
         except (WireError, SurfpatchError) as exc:
             reason = self._reject(exc, "record")
             self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(parts[-1]) if parts else 0,

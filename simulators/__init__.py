@@ -10,13 +10,24 @@ files or a live ZeroMQ stream (:mod:`.output`).  open3d is imported when a simul
 built, not when this package is imported.
 """
 
-from .cameras import POSES, OrthoCamera, PinholeCamera
-from .output import frame_pitch_mm, publish_frames, write_frame
-from .sensors import SENSORS
-from .stats import frame_stats
+import importlib
 
-__all__ = ["build_simulator", "OrthoCamera", "PinholeCamera", "POSES", "SENSORS", "frame_stats",
-           "frame_pitch_mm", "write_frame", "publish_frames"]
+#: public name -> the module that defines it (loaded on first use, PEP 562, so that
+#: :mod:`.names` costs nothing: the command line builds its options from it)
+_EXPORTS = {"OrthoCamera": ".cameras", "PinholeCamera": ".cameras", "POSES": ".cameras", "SENSORS": ".sensors",
+            "frame_stats": ".stats", "frame_pitch_mm": ".output", "write_frame": ".output",
+            "publish_frames": ".output"}
+
+__all__ = ["build_simulator", *_EXPORTS]
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
 
 
 def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light", *, size=(640, 480),
@@ -24,8 +35,10 @@ def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light
     """A :class:`.render.Simulator` from names and numbers (what `surfpatch simulate` takes)."""
     from surfpatch.errors import InputError
 
+    from .cameras import POSES, OrthoCamera, PinholeCamera
     from .render import Simulator
     from .scenes import make_scene
+    from .sensors import SENSORS
 
     width, height = size
     if width < 1 or height < 1:

@@ -22,9 +22,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .names import POSE_SPEEDS
+
 __all__ = ["OrthoCamera", "PinholeCamera", "POSES", "pose_at"]
 
-POSES = {"fixed": 0.0, "orbit": 10.0, "scan": 50.0, "rotate": 5.0}   # default speeds
+POSES = POSE_SPEEDS                # name -> default speed (names.py)
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.errors import InputError
 from surfpatch.codec.meshtext import triangles as grid_triangles
+from surfpatch.errors import InputError
+
+from .names import SCENE_NAMES
 
 __all__ = ["Scene", "BUILTIN_SCENES", "make_scene"]
 
@@ -127,7 +129,7 @@ def _terrain(seed=0):
     return Scene("terrain", vertices, tris, np.array([0.0, 0.0, 1500.0]))
 
 
-BUILTIN_SCENES = {"face": _face, "tabletop": _tabletop, "terrain": _terrain}
+BUILTIN_SCENES = dict(zip(SCENE_NAMES, (_face, _tabletop, _terrain)))
 
 
 def make_scene(name):

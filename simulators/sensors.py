@@ -27,6 +27,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .names import SENSOR_NAMES
+
 __all__ = ["IdealSensor", "ToFSensor", "StructuredLightSensor", "SENSORS", "depth_edges"]
 
 
@@ -141,4 +143,4 @@ class StructuredLightSensor:
                 "step_mm_at": {f"{d} mm": round(float(self.step_mm(d)), 2) for d in (500, 1000, 2000, 3000)}}
 
 
-SENSORS = {"ideal": IdealSensor, "tof": ToFSensor, "structured-light": StructuredLightSensor}
+SENSORS = dict(zip(SENSOR_NAMES, (IdealSensor, ToFSensor, StructuredLightSensor)))

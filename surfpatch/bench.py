@@ -137,8 +137,6 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
             grid, raw = _frame(path)
         except SurfpatchError as error:          # reported on its row; the other files go on
             rows.append({"file": str(path), "codec": "-", "setting": "-", "error": str(error)})
-            if progress:
-                progress(f"bench: {index + 1}/{len(files)} {path}: skipped: {error}")
             continue
         z = grid.z_mm
         samples = z.size

@@ -16,7 +16,7 @@ from support import tear_down
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.demo import _Daemon
-from surfpatch.daemon.encoder import codec_config, encode_frame
+from surfpatch.daemon.encoder import codec_config, encode_frame, stream_settings
 from surfpatch.daemon.lifecycle import sd_notify
 from surfpatch.daemon.receiver import Receiver, reconstruct
 from surfpatch.daemon.wire import SIGNATURE, pack_frame
@@ -425,37 +425,38 @@ def test_compact_settings_make_the_compact_codec():
     assert codec_config(default) == {"id": "surfpatch.compact.v2", "max_error_mm": 1.0, "relative_error": 0.0}
     settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "compact", "max-error": "2", "key-interval": "5"},
                            environ={})
-    assert codec_config(settings) == {"id": "surfpatch.compact.v2", "max_error_mm": 2.0, "relative_error": 0.0,
-                                      "key_interval": 5}
+    # The key interval is the stream's, not the codec's: it never travels in a record.
+    assert codec_config(settings) == {"id": "surfpatch.compact.v2", "max_error_mm": 2.0, "relative_error": 0.0}
+    assert stream_settings(settings) == {"key_interval": 5}
     with pytest.raises(cfg.ConfigError, match="relative-error"):
         cfg.resolve(cfg.ENCODER_SETTINGS, {"relative-error": "1.5"}, environ={})
 
 
 def test_compact_temporal_records_decode_per_sensor_and_recover_from_a_loss():
-    from surfpatch.daemon.encoder import _TemporalState
-    config = {**COMPACT, "key_interval": 4}
-    state, decoders = _TemporalState(), {}
+    from surfpatch.daemon.encoder import StreamTable
+    state, decoders = StreamTable(), {}
 
     def still_frame(seq):                  # a still scene: delta frames pay
         z = synthetic_frame(0)
         return np.where(z > 0, z + seq % 3, 0).astype(np.uint16)
 
     records = [encode_frame(pack_frame(still_frame(seq), sensor="cam0", seq=seq, capture_ns=time.time_ns(),
-                                       pitch_mm=(1.5, 1.5)), config, state)[0] for seq in range(8)]
+                                       pitch_mm=(1.5, 1.5)), COMPACT, state, {"key_interval": 4})[0]
+               for seq in range(8)]
     kinds = [b" frame=delta " in r[3].split(b"\n", 1)[0] for r in records]
     assert kinds == [False, True, True, True, False, True, True, True]
     for seq, parts in enumerate(records):
-        _, grid = reconstruct(parts, temporal=decoders)
+        _, grid = reconstruct(parts, streams=decoders)
         z = still_frame(seq).astype(float)
         valid = z > 0
         assert np.array_equal(~np.isnan(grid.z_mm), valid)
         assert np.abs(grid.z_mm[valid] - z[valid]).max() <= 1.0
     decoders = {}
-    reconstruct(records[0], temporal=decoders)
+    reconstruct(records[0], streams=decoders)
     with pytest.raises(SurfpatchError, match="next key frame"):
-        reconstruct(records[2], temporal=decoders)                # record 1 was lost
-    reconstruct(records[4], temporal=decoders)                    # the next key frame
-    reconstruct(records[5], temporal=decoders)
+        reconstruct(records[2], streams=decoders)                # record 1 was lost
+    reconstruct(records[4], streams=decoders)                    # the next key frame
+    reconstruct(records[5], streams=decoders)
 
 
 def test_compact_frames_flow_over_real_sockets(tmp_path):

@@ -324,13 +324,25 @@ def test_eval_help_has_no_compact_options():
     assert "--profile" not in help_text and "--max-error" not in help_text
 
 
-def test_the_clis_choices_match_the_codecs():
-    from surfpatch import cli
-    from surfpatch.codec import METHODS, TRANSFORMS
-    from surfpatch.codec.loaders import GRID_SUFFIXES, MESH_SUFFIXES, OUTPUT_SUFFIXES, UNITS
-    assert cli.TRANSFORM_CHOICES == tuple(TRANSFORMS) and cli.METHOD_CHOICES == tuple(METHODS)
-    assert cli.UNIT_CHOICES == tuple(UNITS) and set(cli.INPUT_SUFFIXES) == set(GRID_SUFFIXES + MESH_SUFFIXES)
-    assert cli.OUTPUT_FORMATS == tuple(s[1:] for s in OUTPUT_SUFFIXES)
+def _choices(command, option):
+    sub = dict(_subparsers(build_parser()))[command]
+    return next(tuple(a.choices) for a in sub._actions if option in a.option_strings)
+
+
+def test_the_clis_choices_are_the_implementations_names():
+    """The options are built from codec/names.py and simulators/names.py (so that
+    --help loads no numerics); the code that implements each choice has the same."""
+    from surfpatch.codec import METHODS, PROFILES, TRANSFORMS
+    from surfpatch.codec.loaders import OUTPUT_SUFFIXES, UNITS
+    from surfpatch.codec.mesh import ALIGNMENTS
+    from surfpatch.simulators import POSES, SENSORS
+    from surfpatch.simulators.scenes import BUILTIN_SCENES
+    assert _choices("encode", "--transform") == TRANSFORMS and _choices("eval", "--method") == METHODS
+    assert _choices("encode", "--profile") == tuple(PROFILES) and _choices("encode", "--units") == tuple(UNITS)
+    assert _choices("encode", "--align") == ALIGNMENTS
+    assert _choices("decode", "--format") == tuple(s[1:] for s in OUTPUT_SUFFIXES)
+    assert _choices("simulate", "--pose") == tuple(POSES) and _choices("demo", "--sensor") == tuple(SENSORS)
+    assert "{" + ",".join(BUILTIN_SCENES) + ",FILE}" in dict(_subparsers(build_parser()))["simulate"].format_help()
 
 
 def test_daemon_choices_show_in_help():

@@ -12,8 +12,8 @@ import threading
 import numpy as np
 
 from .. import _walk
-from ..errors import InputError
 from ..entropy import MAX_MAGNITUDE
+from ..errors import InputError
 
 __all__ = ["MAX_LEVELS"]
 

@@ -32,13 +32,22 @@ class TemporalEncoder:
 
     def reset(self):
         self._reference = None
+        self._last_seq = None
         self._since_key = 0
         self._key_bytes = 0
         self._skip = 0              # key frames still to send before the next delta try
         self._wait = 1              # key frames to send after the next lost delta try
 
-    def encode(self, grid):
-        """Record text of the next frame."""
+    stateful = True
+
+    def encode(self, grid, seq=None):
+        """Record text of the next frame.  ``seq`` (the frame's sequence number, when
+        known): a gap since the last one starts a key frame, as the receiver's
+        reference may differ."""
+        if seq is not None:
+            if self._last_seq is not None and seq != self._last_seq + 1:
+                self.reset()
+            self._last_seq = seq
         ref = self._reference
         usable = (ref is not None and self._since_key < self.key_interval
                   and ref[0].shape == grid.shape and ref[2] == (grid.k1_mm, grid.k2_mm))

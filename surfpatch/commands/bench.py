@@ -1,0 +1,66 @@
+"""`surfpatch bench`: the compact profile against the paper profile and the depth codecs."""
+
+import json
+import sys
+from pathlib import Path
+
+from .common import UsageError, list_of
+
+
+def register(commands):
+    bench = commands.add_parser(
+        "bench", help="compare the compact profile with the paper profile and other depth codecs",
+        description="On each FILE (depth frames: uint16 mm PNG/TIFF, or any grid): the compact profile at each "
+                    "--max-error (and at 1 mm + 0.25 % of depth, Zdepth's bound), temporal compact over "
+                    "consecutive frames of one scene (same folder and shape, names differing only in digits), "
+                    "the paper profile and compact DCT at Q = 100, 50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), JPEG-LS, "
+                    "LERC, SZ3, zfp, PNG and zstd at the same bounds. Every error is measured by decoding. "
+                    "Prints one line per run, then the compact-vs-best-peer table.")
+    bench.add_argument("files", nargs="+", metavar="FILES",
+                       help="depth frames or grids; one that cannot be read is reported and skipped")
+    bench.add_argument("--max-error", type=list_of(float, what="max error"), default=[0.0, 1.0, 2.0],
+                       metavar="MM,MM,...", help="bounds to run at (default 0,1,2)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object (runs and the bar table)")
+    bench.add_argument("--plot", metavar="PNG", help="draw ratio against measured max error per codec")
+    bench.add_argument("--no-peers", action="store_true", help="only surfpatch's own profiles")
+    bench.add_argument("--no-temporal", action="store_true", help="skip the temporal runs")
+    bench.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args):
+    from surfpatch.bench import bar_table, plot_bench, run_bench
+    if any(e < 0 for e in args.max_error):
+        raise UsageError("--max-error: bounds must be >= 0 mm")
+    if args.plot and any(Path(args.plot).resolve() == Path(path).resolve() for path in args.files):
+        raise UsageError(f"--plot {args.plot}: that is one of the input frames")
+    progress = (lambda text: print(text, file=sys.stderr)) if not args.json or sys.stderr.isatty() else None
+    rows = run_bench(args.files, args.max_error, temporal=not args.no_temporal, peers=not args.no_peers,
+                     progress=progress or (lambda text: print(text, file=sys.stderr)))
+    table = bar_table(rows, args.max_error)
+    unread = [r for r in rows if r["codec"] == "-"]
+    if args.plot:
+        plot_bench(rows, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    status = 2 if len(unread) == len(args.files) else 0       # as the report: 2 when nothing could be read
+    if args.json:
+        print(json.dumps({"runs": rows, "bar": table}, indent=1))
+        return status
+    print(f"{'file':<34} {'codec':<17} {'setting':<14} {'bytes':>9} {'ratio':>7} {'max mm':>8} {'rmse mm':>8} "
+          f"{'mask':>5} {'enc ms':>7} {'dec ms':>7}")
+    for r in rows:
+        name = Path(r["file"]).name[:34]
+        if "error" in r:
+            print(f"{name:<34} {r['codec']:<17} {r['setting']:<14} failed: {r['error']}")
+            continue
+        print(f"{name:<34} {r['codec']:<17} {r['setting']:<14} {r['bytes']:>9} {r['ratio']:>7.2f} "
+              f"{r['max_error_mm']:>8.3g} {r['rmse_mm']:>8.3g} {'yes' if r['mask_exact'] else 'no':>5} "
+              f"{r['encode_ms']:>7.1f} {r['decode_ms']:>7.1f}")
+    print()
+    print(f"{'file':<34} {'e mm':>5} {'compact':>8} {'best peer':<12} {'peer':>8}  compact no larger")
+    for t in table:
+        peer = f"{t['peer_ratio']:>8.2f}" if t["peer_ratio"] else f"{'-':>8}"
+        print(f"{Path(t['file']).name[:34]:<34} {t['max_error_mm']:>5g} {t['compact_ratio']:>8.2f} "
+              f"{(t['best_peer'] or '-'):<12} {peer}  {'yes' if t['compact_wins'] else 'NO'}")
+    for r in unread:
+        print(f"surfpatch: error: {r['error']}", file=sys.stderr)
+    return status

@@ -1,0 +1,221 @@
+"""What the subcommands share: argument types, option groups, and running a command
+over several inputs.  Nothing here imports the numerics at import time."""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from surfpatch.codec.names import ALIGNMENTS, METHODS, TRANSFORMS, UNITS
+
+
+class UsageError(Exception):
+    """Bad input found by the command line itself (exit status 2)."""
+
+
+def int_in(low, high, what):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{what} must be {low}..{high}, got {value}")
+        return value
+    return parse
+
+
+def float_in(what, low, high, low_open=True, high_open=True):
+    """A parser for a number in an interval, with a one-line error naming it."""
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
+        above = value > low if low_open else value >= low
+        below = value < high if high_open else value <= high
+        if not (above and below):
+            bounds = f"{'>' if low_open else '>='} {low:g}" + (f" and {'<' if high_open else '<='} {high:g}"
+                                                               if high != float("inf") else "")
+            raise argparse.ArgumentTypeError(f"{what} must be {bounds}, got {text}")
+        return value
+    return parse
+
+
+def positive_float(what):
+    return float_in(what, 0, float("inf"))
+
+
+positive_mm = positive_float("a length in mm")
+non_negative_mm = float_in("a max error in mm", 0, float("inf"), low_open=False)
+fraction = float_in("a relative error", 0, 1, low_open=False)
+
+
+def pitch(text):
+    parts = text.split(",")
+    if len(parts) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"expected MM or ROW_MM,COL_MM, got {text!r}")
+    values = [positive_mm(p) for p in parts]
+    return (values[0], values[-1])
+
+
+def list_of(parse, choices=None, what="value"):
+    def parse_list(text):
+        items = [item.strip() for item in text.split(",") if item.strip()]
+        if not items:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}s")
+        if choices is not None:
+            bad = [item for item in items if item not in choices]
+            if bad:
+                raise argparse.ArgumentTypeError(f"unknown {what} {bad[0]!r}: choose from {', '.join(choices)}")
+            return items
+        return [parse(item) for item in items]
+    return parse_list
+
+
+def frame_size(text):
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    if not (0 < width <= 8192 and 0 < height <= 8192):
+        raise argparse.ArgumentTypeError(f"frame size must be 1..8192 pixels a side, got {text}")
+    return width, height
+
+
+def intrinsics(text):
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY in pixels, got {text!r}") from None
+    if len(values) != 4 or values[0] <= 0 or values[1] <= 0:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY with FX, FY > 0, got {text!r}")
+    return values
+
+
+def add_input_options(parser):
+    group = parser.add_argument_group("input geometry")
+    group.add_argument("--plane-spacing", type=positive_mm, default=3.0, metavar="MM",
+                       help="meshes: distance between the structured planes (rows) that are encoded "
+                            "(default 3, the paper's face setting)")
+    group.add_argument("--sample-spacing", type=positive_mm, default=0.25, metavar="MM",
+                       help="meshes: distance between samples along a plane (default 0.25)")
+    group.add_argument("--align", choices=ALIGNMENTS, default="pca",
+                       help="meshes: rotate so the smallest extent is z (pca, default) or keep the "
+                            "mesh's own axes (none)")
+    group.add_argument("--pitch", type=pitch, default=None, metavar="MM[,MM]",
+                       help="depth frames and arrays: row and column pitch in mm (default: from the "
+                            "file, else 1)")
+    group.add_argument("--units", choices=tuple(UNITS), default=None,
+                       help="length unit of a mesh, range grid or .npy/.npz grid (default: mm, but m for a "
+                            "Stanford range grid); depth frames are uint16 mm")
+
+
+def add_codec_options(parser, compact=False):
+    group = parser.add_argument_group("codec (paper profile)")
+    group.add_argument("--transform", choices=TRANSFORMS, default=None if compact else "dct",
+                       help="row transform (default dct" + ("; with --profile compact, codes that transform's "
+                                                           "coefficients instead of bounding the error)"
+                                                           if compact else ")"))
+    group.add_argument("--q", type=int_in(1, 100, "Q"), default=None if compact else 100,
+                       help="quality: percentage of coefficients kept, 1..100 (default 100)")
+    group.add_argument("--precision", type=int_in(0, 12, "precision"), default=None, metavar="N",
+                       help="decimal places of the coefficients (default: 5 for dft, 4 for dct and dwt, "
+                            "which keep Q=100 within 0.001 mm)")
+
+
+def add_densify_options(parser):
+    group = parser.add_argument_group("densification (section 2.5)")
+    group.add_argument("--densify", type=int_in(0, 64, "--densify"), default=0, metavar="M",
+                       help="insert M new rows between adjacent planes (default 0: none; the paper uses 3)")
+    group.add_argument("--method", choices=METHODS, default="laplace",
+                       help="laplace: the paper's Laplace fill; cubic: its proposed 4-plane cubic "
+                            "(default laplace)")
+
+
+def json_safe(figures):
+    """NaN (no valid sample to measure) becomes null: JSON has no NaN."""
+    return {k: None if isinstance(v, float) and v != v else v for k, v in figures.items()}
+
+
+def expand(paths, suffixes, what):
+    """The files ``paths`` name, a folder standing for its files with ``suffixes``
+    (sorted; not recursive); and whether the user named more than one file."""
+    files, several = [], len(paths) > 1
+    for path in map(Path, paths):
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+            if not found:
+                raise UsageError(f"{path}: a folder with no {what} ({', '.join(suffixes)})")
+            files.extend(found)
+            several = True
+        else:
+            files.append(path)
+    return files, several
+
+
+def targets(files, several, output, name_of):
+    """(input, output path) pairs: ``output`` itself for one input, else a file in the
+    folder ``output`` named by ``name_of(input)``.  Refuses to write over an input."""
+    output = Path(output)
+    if several or output.is_dir():
+        if output.exists() and not output.is_dir():
+            raise UsageError(f"-o {output}: several inputs need a folder, and this is a file")
+        output.mkdir(parents=True, exist_ok=True)
+        pairs = [(path, output / name_of(path)) for path in files]
+    else:
+        pairs = [(files[0], output)]
+    inputs = {p.resolve() for p in files}
+    for _, target in pairs:
+        if target.resolve() in inputs or Path(f"{target}.json").resolve() in inputs:
+            raise UsageError(f"-o {target}: that is one of the inputs; it would be overwritten")
+    names = [target.resolve() for _, target in pairs]
+    if len(set(names)) != len(names):
+        raise UsageError(f"-o {output}: two inputs have the same name, so their outputs would collide")
+    return pairs
+
+
+def each(pairs, work):
+    """Run ``work(input, output)`` on every pair.  One pair: its error stops the
+    command (status 2).  Several: a failure is reported on its line and the rest
+    go on; the status is 2 when any failed."""
+    from surfpatch.errors import SurfpatchError
+    if len(pairs) == 1:
+        work(*pairs[0])
+        return 0
+    failed = 0
+    for source, target in pairs:
+        try:
+            work(source, target)
+        except (SurfpatchError, UsageError) as exc:
+            failed += 1
+            print(f"surfpatch: error: {exc}", file=sys.stderr)
+    if failed:
+        print(f"surfpatch: {failed} of {len(pairs)} inputs failed", file=sys.stderr)
+    return 2 if failed else 0
+
+
+def load_input(args, path=None, m=0):
+    from surfpatch.codec import load_dense
+    return load_dense(path or args.input, m, args.plane_spacing, args.sample_spacing, pitch_mm=args.pitch,
+                      align=args.align, units=args.units)
+
+
+def publish_to(endpoint, send):
+    """Bind an XPUB socket on ``endpoint``, run ``send(socket)``, print its summary."""
+    import zmq
+
+    from surfpatch.codec import InputError
+    from surfpatch.daemon.replay import open_publisher
+    context = zmq.Context()
+    try:
+        socket = open_publisher(context, endpoint)
+        print(f"publishing on {socket.last_endpoint.decode()}, waiting for a subscriber", file=sys.stderr)
+        summary = send(socket)
+    except zmq.ZMQError as exc:
+        raise InputError(f"{endpoint}: {exc}") from None
+    except TimeoutError as exc:
+        raise InputError(str(exc)) from None
+    finally:
+        context.term()
+    print(json.dumps(summary))

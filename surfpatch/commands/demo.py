@@ -1,0 +1,98 @@
+"""`surfpatch demo` (simulator, encoder and receiver on loopback) and `surfpatch replay`."""
+
+import json
+import sys
+
+from surfpatch.codec.names import PROFILE_NAMES, TRANSFORMS
+from surfpatch.simulators.names import CAMERA_NAMES, POSE_SPEEDS, SCENE_NAMES, SENSOR_NAMES
+
+from .common import (add_densify_options, fraction, frame_size, int_in, json_safe, non_negative_mm, positive_float,
+                     publish_to)
+
+SCENE_METAVAR = "{" + ",".join(SCENE_NAMES) + ",FILE}"
+
+
+def register(commands):
+    demo = commands.add_parser(
+        "demo", help="simulator -> encoder -> receiver on loopback, with a measured summary",
+        description="Render frames with the simulator, start the encoder and receiver daemons on "
+                    "tcp://127.0.0.1, stream the frames at --fps, compare every reconstruction with the "
+                    "simulator's ground truth, shut everything down with SIGTERM and print a summary. The last "
+                    "reconstructed mesh, frames.jsonl and the daemons' logs stay in --out.")
+    demo.add_argument("--frames", type=int_in(1, 100000, "--frames"), default=150, metavar="N",
+                      help="frames to stream (default 150)")
+    demo.add_argument("--fps", type=positive_float("--fps"), default=30.0, metavar="F", help="rate (default 30)")
+    demo.add_argument("--scene", default="tabletop", metavar=SCENE_METAVAR,
+                      help="simulator scene (default tabletop)")
+    demo.add_argument("--camera", choices=CAMERA_NAMES, default="pinhole",
+                      help="pinhole (z-depth per pixel) or ortho (a regular x-y grid in mm); default pinhole")
+    demo.add_argument("--sensor", choices=SENSOR_NAMES, default="structured-light",
+                      help="sensor noise model (default structured-light, Kinect-like)")
+    demo.add_argument("--size", type=frame_size, default=(640, 480), metavar="WxH", help="frame size (default 640x480)")
+    demo.add_argument("--pose", choices=tuple(POSE_SPEEDS), default="fixed",
+                      help="camera/object motion over time (default fixed)")
+    demo.add_argument("--profile", choices=PROFILE_NAMES, default="compact",
+                      help="codec profile (default compact, as the encoder daemon)")
+    demo.add_argument("--transform", choices=TRANSFORMS, default="dct",
+                      help="paper profile transform (default dct)")
+    demo.add_argument("--q", type=int_in(1, 100, "Q"), default=20, help="paper profile quality (default 20)")
+    demo.add_argument("--max-error", type=non_negative_mm, default=1.0, metavar="MM",
+                      help="compact profile bound (default 1)")
+    demo.add_argument("--relative-error", type=fraction, default=0.0, metavar="R",
+                      help="compact profile depth-proportional bound (default 0)")
+    demo.add_argument("--key-interval", type=int_in(1, 100000, "--key-interval"), default=1, metavar="N",
+                      help="compact profile: key frame every N, delta frames between (default 1)")
+    demo.add_argument("--workers", type=int_in(1, 64, "--workers"), default=2, metavar="N",
+                      help="encoder worker processes (default 2)")
+    add_densify_options(demo)
+    demo.add_argument("--seed", type=int_in(0, 2 ** 63 - 1, "--seed"), default=0, metavar="S",
+                      help="simulator noise seed: the same seed gives the same frames (default 0)")
+    demo.add_argument("--out", default="demo-output", metavar="DIR", help="output folder (default demo-output)")
+    demo.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    demo.set_defaults(func=cmd_demo)
+
+    replay = commands.add_parser(
+        "replay", help="publish recorded depth frames (PNG/TIFF/npz) to encoders",
+        description="Bind ENDPOINT (XPUB), wait until a subscriber is present, publish FILES in order as "
+                    "frame.<sensor> messages at --fps, and exit when all are sent.")
+    replay.add_argument("files", nargs="+", metavar="FILES", help="depth frames (.png/.tif uint16 mm, .npy, .npz), "
+                                                                  "sent in the order given")
+    replay.add_argument("--endpoint", required=True, metavar="E", help="endpoint to bind, e.g. tcp://127.0.0.1:5555")
+    replay.add_argument("--fps", type=positive_float("--fps"), default=30.0, metavar="F",
+                        help="frames per second to publish at (default 30)")
+    replay.add_argument("--sensor", default="replay", metavar="NAME", help="sensor id (default replay)")
+    replay.add_argument("--wait", type=positive_float("--wait"), default=30.0, metavar="S",
+                        help="seconds to wait for a subscriber (default 30)")
+    replay.set_defaults(func=cmd_replay)
+
+
+def cmd_demo(args):
+    from surfpatch.daemon.demo import demo_verdict, run_demo
+    summary = run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
+                       size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
+                       densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,
+                       profile=args.profile, max_error=args.max_error, relative_error=args.relative_error,
+                       key_interval=args.key_interval)
+    summary = json_safe(summary)
+    if args.json:
+        print(json.dumps(summary, allow_nan=False))
+    else:
+        width = max(map(len, summary))
+        for key, value in summary.items():
+            print(f"{key:<{width}}  {value}")
+    status, failure, warnings = demo_verdict(summary)
+    for warning in warnings:
+        print(f"surfpatch: warning: {warning}", file=sys.stderr)
+    if failure:
+        print(f"surfpatch: {failure}", file=sys.stderr)
+    return status
+
+
+def cmd_replay(args):
+    from surfpatch.codec import load_grid
+    from surfpatch.daemon.replay import publish_stream, replay_frames
+    for path in args.files:                      # every file must load before anything is sent
+        load_grid(path, allow_empty=True)
+    publish_to(args.endpoint, lambda socket: publish_stream(socket, replay_frames(args.files), args.fps,
+                                                            args.sensor, args.wait, len(args.files)))
+    return 0

@@ -1,0 +1,77 @@
+"""`surfpatch encode`: inputs to records."""
+
+import sys
+
+from surfpatch.codec.names import COMPACT_SUFFIX, INPUT_SUFFIXES, PROFILE_NAMES
+
+from .common import (UsageError, add_codec_options, add_input_options, each, expand, fraction, load_input,
+                     non_negative_mm, targets)
+
+
+def register(commands):
+    encode = commands.add_parser(
+        "encode", help="encode depth frames, scans or meshes to ASCII records",
+        description="Encode each INPUT to a record: the paper profile's ASCII text (Tables 1-3) or, with "
+                    "--profile compact, an error-bounded compact record. Writes RECORD and RECORD.json, the "
+                    "sidecar with the codec settings and the patch's pose. With several inputs or a folder, "
+                    "-o is a folder and each record is named after its input (.dft/.dct/.dwt, or .spc for "
+                    "compact); an input that fails is reported and the others are still encoded.")
+    encode.add_argument("inputs", nargs="+", metavar="INPUT",
+                        help="depth frame (.png/.tif, uint16 mm), grid (.npy/.npz), range-grid .ply, "
+                             "mesh (.obj/.ply/.stl/.off), or a folder of them")
+    encode.add_argument("-o", "--output", required=True, metavar="RECORD",
+                        help="record file to write (suggested suffix: .dft, .dct, .dwt, or .spc for compact); "
+                             "a folder with several inputs")
+    encode.add_argument("--profile", choices=PROFILE_NAMES, default="paper",
+                        help="paper: the paper's Tables 1-3 text (default); compact: an error-bounded, "
+                             "entropy-coded record that is still ASCII (two lines: settings, base-85 payload)")
+    add_codec_options(encode, compact=True)
+    group = encode.add_argument_group("compact profile")
+    group.add_argument("--max-error", type=non_negative_mm, default=None, metavar="MM",
+                       help="every valid sample decodes within MM of the input (default 0: lossless, "
+                            "for integer-mm frames); the errors are centred on 0")
+    group.add_argument("--relative-error", type=fraction, default=None, metavar="R",
+                       help="...or within R * depth where that is larger: max(MM, R * z), the bound "
+                            "time-of-flight and structured-light noise calls for (default 0)")
+    add_input_options(encode)
+    encode.set_defaults(func=cmd_encode)
+
+
+def _encoder_codec(args):
+    """(codec, description) of the encode options, refusing options that would be
+    silently ignored."""
+    from surfpatch.codec import CompactCodec, PaperCodec
+    bounded = args.max_error is not None or args.relative_error is not None
+    if args.profile == "compact":
+        if args.transform is None and (args.q is not None or args.precision is not None):
+            raise UsageError("--q and --precision go with --transform: a compact record without one is "
+                             "bounded by --max-error instead")
+        if args.transform is not None and bounded:
+            raise UsageError("--max-error and --relative-error do not apply with --transform: a compact "
+                             "transform record keeps the paper's Q rule instead of a bound")
+        max_error, relative = args.max_error or 0.0, args.relative_error or 0.0
+        q = 100 if args.q is None else args.q
+        codec = CompactCodec(max_error, relative, args.transform, q, args.precision)
+        settings = (f"compact {args.transform} Q={q}" if args.transform else
+                    f"compact max error {max_error:g} mm" + (f", relative {relative:g}" if relative else ""))
+        return codec, settings
+    if bounded:
+        raise UsageError("--max-error and --relative-error need --profile compact")
+    transform, q = args.transform or "dct", 100 if args.q is None else args.q
+    return PaperCodec(transform, q, args.precision), f"{transform} Q={q}"
+
+
+def cmd_encode(args):
+    from surfpatch.codec import save_record
+    codec, settings = _encoder_codec(args)
+    suffix = COMPACT_SUFFIX if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
+    files, several = expand(args.inputs, INPUT_SUFFIXES, "inputs")
+
+    def encode_one(source, target):
+        grid = load_input(args, source)
+        record = codec.encode(grid)
+        save_record(target, record, codec, source=source, origin_mm=grid.origin_mm, pose=grid.pose)
+        rows, cols = grid.shape
+        print(f"{target}: {len(record)} bytes, {rows} planes x {cols} samples, {settings}", file=sys.stderr)
+
+    return each(targets(files, several, args.output, lambda path: path.stem + suffix), encode_one)
