@@ -20,7 +20,7 @@ from pathlib import Path
 
 import zmq
 
-from surfpatch.daemon.demo import _Daemon
+from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.replay import open_publisher, publish_stream
 from surfpatch.simulators import build_simulator, frame_pitch_mm
 
@@ -28,7 +28,7 @@ from surfpatch.simulators import build_simulator, frame_pitch_mm
 def run_rate(frames, fields, rate, codec_args, workers, log_dir):
     context = zmq.Context()
     source = open_publisher(context, "tcp://127.0.0.1:*")
-    encoder = _Daemon(["encoder", "--ingest", source.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
+    encoder = DaemonProcess(["encoder", "--ingest", source.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
                        "tcp://127.0.0.1:*", *codec_args, "--workers", str(workers),
                        "--wait-subscribers", "1", "--max-inflight", str(4 * workers), "--log-format", "json"],
                       log_dir / f"encoder_{rate}.log")

@@ -30,7 +30,7 @@ import numpy as np
 import zmq
 
 from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
-from surfpatch.daemon.demo import _Daemon
+from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.spool import ENTRY_MAGIC, Spool
 from surfpatch.daemon.wire import SIGNATURE, WireError, pack_frame, pack_parts, pack_record, unpack, unpack_parts
 
@@ -119,7 +119,7 @@ def start_encoder(work, scanner, delivery="reliable", extra=(), log="encoder.log
             *extra]
     if delivery == "reliable":
         args += ["--spool", str(work["dir"] / "spool")]
-    encoder = _Daemon(args, work["dir"] / log)
+    encoder = DaemonProcess(args, work["dir"] / log)
     encoder.wait_for("ready", 90)
     return encoder
 
@@ -127,7 +127,7 @@ def start_encoder(work, scanner, delivery="reliable", extra=(), log="encoder.log
 def start_receiver(work, delivery="reliable", log="receiver.log", name="rx1", extra=()):
     args = ["receiver", "--connect", f"tcp://127.0.0.1:{work['port']}", "--delivery", delivery, "--name", name,
             "--out", str(work["dir"] / "rx"), "--credit", "64", *extra]
-    receiver = _Daemon(args, work["dir"] / log)
+    receiver = DaemonProcess(args, work["dir"] / log)
     receiver.wait_for("ready", 90)
     return receiver
 
@@ -441,7 +441,7 @@ def malformed(work, count):
     pub = context.socket(zmq.XPUB)
     pub.setsockopt(zmq.SNDHWM, 100000)
     port = pub.bind_to_random_port("tcp://127.0.0.1")
-    receiver = _Daemon(["receiver", "--connect", f"tcp://127.0.0.1:{port}", "--out", str(work["dir"] / "rx_bad")],
+    receiver = DaemonProcess(["receiver", "--connect", f"tcp://127.0.0.1:{port}", "--out", str(work["dir"] / "rx_bad")],
                        work["dir"] / "receiver_bad.log")
     receiver.wait_for("ready", 90)
     pub.recv()                                        # its subscription
@@ -510,10 +510,10 @@ def curve_scenarios(work):
     encoder = start_encoder(work, scanner, "reliable", extra=curve)
     client = ["--curve-server-key", str(keys / "server/encoder.key")]
     receiver = start_receiver(work, extra=["--curve-secret", str(keys / "clients/rx1.key_secret"), *client])
-    stranger = _Daemon(["receiver", "--connect", f"tcp://127.0.0.1:{work['port']}", "--delivery", "reliable",
+    stranger = DaemonProcess(["receiver", "--connect", f"tcp://127.0.0.1:{work['port']}", "--delivery", "reliable",
                         "--name", "intruder", "--out", str(work["dir"] / "stranger"), "--curve-secret",
                         str(keys / "strangers/intruder.key_secret"), *client], work["dir"] / "stranger.log")
-    null = _Daemon(["receiver", "--connect", f"tcp://127.0.0.1:{work['port']}", "--delivery", "reliable",
+    null = DaemonProcess(["receiver", "--connect", f"tcp://127.0.0.1:{work['port']}", "--delivery", "reliable",
                     "--name", "null", "--out", str(work["dir"] / "null")], work["dir"] / "null.log")
     stranger.wait_for("ready", 90)
     null.wait_for("ready", 90)

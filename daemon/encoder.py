@@ -38,16 +38,16 @@ import zlib
 from collections import Counter
 
 import msgpack
-import numpy as np
 
-from surfpatch.codec import Grid, SurfpatchError, get_codec, profile_codec, warm_up
+from surfpatch.codec import SurfpatchError, get_codec, profile_codec, warm_up
 
 from .delivery import ReliableSender
 from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
                         recv_bounded, sd_notify, setup_logging)
 from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
-from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, frame_array, pack_parts, pack_record, unpack
+from .frames import frame_grid
+from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_parts, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "stream_settings", "check_settings", "StreamTable",
            "worker_main"]
@@ -107,17 +107,6 @@ class StreamTable:
                 del self._streams[next(iter(self._streams))]
         self._streams[key] = coder                    # most recently used last
         return coder
-
-
-def frame_grid(message):
-    """The Grid of a validated frame message: invalid = 0 (uint16) or NaN (float)."""
-    z = frame_array(message).astype(np.float64)
-    if message.header["dtype"] == "<u2":
-        z[z == 0] = np.nan
-    pitch = message.header.get("pitch_mm", (1.0, 1.0))
-    if not all(np.isfinite(pitch)) or min(pitch) <= 0:
-        raise WireError("bad_header", f"pitch_mm must be positive, got {pitch}")
-    return Grid(z, pitch[0], pitch[1])
 
 
 def encode_frame(parts, config, streams=None, stream=None):

@@ -23,7 +23,6 @@ import time
 from collections import Counter, deque
 from pathlib import Path
 
-import numpy as np
 
 from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid, warm_up
 
@@ -31,6 +30,7 @@ from .delivery import ReliableReceiver
 from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
                         recv_bounded, sd_notify, setup_logging)
 from .security import CurveServer, make_curve_client
+from .frames import grid_frame
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
@@ -244,9 +244,9 @@ class Receiver:
         if self.settings["save"]:
             self._save(message, grid)
         if self.pub is not None:
-            self.pub.send_multipart(pack_frame(grid.z_mm.astype(np.float32), sensor=message.sensor, seq=message.seq,
-                                               capture_ns=message.capture_ns, pitch_mm=(grid.k1_mm, grid.k2_mm)),
-                                    copy=False)
+            depth, fields = grid_frame(grid, floats=True)
+            self.pub.send_multipart(pack_frame(depth, sensor=message.sensor, seq=message.seq,
+                                               capture_ns=message.capture_ns, **fields), copy=False)
         latency_ms = (time.time_ns() - message.capture_ns) / 1e6
         self.counts["records"] += 1
         self.m_records.inc()

@@ -11,8 +11,8 @@ after their slot are counted as late.
 import sys
 import time
 
-import numpy as np
 
+from .frames import grid_frame
 from .wire import pack_frame
 
 __all__ = ["open_publisher", "publish_stream", "replay_frames"]
@@ -71,11 +71,5 @@ def replay_frames(paths):
     float32 otherwise; the pitch from the file or its sidecar."""
     from surfpatch.codec import load_grid
     for path in paths:
-        grid = load_grid(path, allow_empty=True)         # a frame with nothing in view is still a frame
-        z = grid.z_mm
-        valid = ~np.isnan(z)
-        if np.all(np.abs(z[valid] - np.rint(z[valid])) < 1e-9) and np.all((z[valid] >= 1) & (z[valid] <= 65535)):
-            depth = np.where(valid, z, 0).astype(np.uint16)
-        else:
-            depth = z.astype(np.float32)
-        yield depth, {"pitch_mm": (grid.k1_mm, grid.k2_mm)}
+        # A frame with nothing in view is still a frame.
+        yield grid_frame(load_grid(path, allow_empty=True))

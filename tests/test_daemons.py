@@ -15,7 +15,7 @@ import zmq
 from support import tear_down
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
-from surfpatch.daemon.demo import _Daemon
+from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.encoder import codec_config, encode_frame, stream_settings
 from surfpatch.daemon.lifecycle import sd_notify
 from surfpatch.daemon.receiver import Receiver, reconstruct
@@ -73,13 +73,13 @@ def running_pipeline(tmp_path, *codec_args):
     scanner.setsockopt(zmq.LINGER, 0)
     scanner.bind("tcp://127.0.0.1:*")
     scanner_endpoint = scanner.getsockopt(zmq.LAST_ENDPOINT).decode()
-    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*", *codec_args,
+    encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*", *codec_args,
                        "--workers", "2", "--wait-subscribers", "1", "--max-inflight", "1000"],
                       tmp_path / "encoder.log")
     receiver = None
     try:
         encoder_endpoint = encoder.wait_for("ready", 60)["publish"]
-        receiver = _Daemon(["receiver", "--connect", encoder_endpoint, "--out", str(tmp_path / "rx"),
+        receiver = DaemonProcess(["receiver", "--connect", encoder_endpoint, "--out", str(tmp_path / "rx"),
                             "--save", "npy"], tmp_path / "receiver.log")
         receiver.wait_for("ready", 60)
         encoder.wait_for("ingesting", 30)
@@ -190,7 +190,7 @@ def test_sigterm_drains_and_tells_systemd(tmp_path):
     scanner.bind("tcp://127.0.0.1:*")
     os.environ["NOTIFY_SOCKET"] = str(notify_path)
     try:
-        encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(),
+        encoder = DaemonProcess(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(),
                            "--publish", "tcp://127.0.0.1:*", "--workers", "1", "--max-inflight", "100"],
                           tmp_path / "encoder.log")
     finally:
@@ -233,7 +233,7 @@ def encoder_with_records(tmp_path, *args):
     scanner = context.socket(zmq.XPUB)
     scanner.setsockopt(zmq.LINGER, 0)
     scanner.bind("tcp://127.0.0.1:*")
-    encoder = _Daemon(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
+    encoder = DaemonProcess(["encoder", "--ingest", scanner.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish",
                        "tcp://127.0.0.1:*", "--wait-subscribers", "1", "--profile", "paper", *args],
                       tmp_path / "encoder.log")
     records = context.socket(zmq.SUB)

@@ -281,12 +281,12 @@ def summary(**changes):
 
 
 def test_a_clean_demo_passes_quietly():
-    from surfpatch.daemon.demo import demo_verdict
+    from surfpatch.demo import demo_verdict
     assert demo_verdict(summary()) == (0, None, [])
 
 
 def test_a_demo_that_lost_frames_says_where():
-    from surfpatch.daemon.demo import demo_verdict
+    from surfpatch.demo import demo_verdict
     status, line, _ = demo_verdict(summary(frames_reconstructed=145, frames_dropped=5, dropped_by_encoder=3,
                                            dropped_after_encoder=2, encoder_drops={"behind": 3}))
     assert status == 1
@@ -294,7 +294,7 @@ def test_a_demo_that_lost_frames_says_where():
 
 
 def test_a_receiver_that_cannot_keep_up_is_warned_about():
-    from surfpatch.daemon.demo import demo_verdict
+    from surfpatch.demo import demo_verdict
     status, line, warnings = demo_verdict(summary(receiver_cpu_ms_per_frame=178.0, latency_p99_ms=4000.0,
                                                   rmse_mm=None, settings={"densify": 3, "workers": 2}))
     assert status == 0 and line is None

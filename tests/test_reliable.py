@@ -15,7 +15,7 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, 
 
 from support import tear_down
 from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
-from surfpatch.daemon.demo import _Daemon
+from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.spool import ENTRY_MAGIC, Spool
 from surfpatch.daemon.wire import (NO_SEQ, WireError, pack_delivery, pack_parts, unpack_delivery, unpack_parts)
 
@@ -134,7 +134,7 @@ def test_pull_ingest_is_pushed_back_while_the_spool_is_full(tmp_path):
     scanner.setsockopt(zmq.LINGER, 0)
     scanner.setsockopt(zmq.SNDHWM, 5)
     scanner_endpoint = f"tcp://127.0.0.1:{scanner.bind_to_random_port('tcp://127.0.0.1')}"
-    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
+    encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
                        "tcp://127.0.0.1:*", "--delivery", "reliable", "--spool", str(tmp_path / "spool"),
                        "--spool-max-mb", "1", "--workers", "1", "--queue", "5"], tmp_path / "encoder.log")
     receiver = None
@@ -300,7 +300,7 @@ def _delivered(out):
 
 
 def _reliable_pair(tmp_path, scanner_endpoint):
-    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
+    encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
                        "tcp://127.0.0.1:*", "--delivery", "reliable", "--spool", str(tmp_path / "spool"),
                        "--workers", "1", "--max-inflight", "64"], tmp_path / "encoder.log")
     endpoint = encoder.wait_for("ready", 60)["publish"]
@@ -308,7 +308,7 @@ def _reliable_pair(tmp_path, scanner_endpoint):
 
 
 def _receiver(tmp_path, endpoint, log="receiver.log"):
-    receiver = _Daemon(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "rx1",
+    receiver = DaemonProcess(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "rx1",
                         "--out", str(tmp_path / "rx"), "--credit", "16"], tmp_path / log)
     receiver.wait_for("ready", 60)
     return receiver

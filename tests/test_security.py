@@ -16,7 +16,7 @@ import zmq
 
 from support import tear_down
 from surfpatch.codec import SurfpatchError
-from surfpatch.daemon.demo import _Daemon
+from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.security import (CurveServer, KeyFileError, generate_keys, load_secret, make_curve_client,
                                        resolve_path)
 
@@ -110,7 +110,7 @@ def _curve_encoder(tmp_path, keys, scanner_endpoint, reliable=True):
             "--curve-clients", str(keys / "clients")]
     if reliable:
         args += ["--delivery", "reliable", "--spool", str(tmp_path / "spool"), "--task-timeout-s", "60"]
-    encoder = _Daemon(args, tmp_path / "encoder.log")
+    encoder = DaemonProcess(args, tmp_path / "encoder.log")
     return encoder, encoder.wait_for("ready", 60)["publish"]
 
 
@@ -125,10 +125,10 @@ def _scanner():
 def test_a_good_stream_loses_nothing_under_a_junk_flood_and_strangers_get_nothing(tmp_path, keys):
     context, scanner, scanner_endpoint = _scanner()
     encoder, endpoint = _curve_encoder(tmp_path, keys, scanner_endpoint)
-    receiver = _Daemon(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "rx1",
+    receiver = DaemonProcess(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "rx1",
                         "--out", str(tmp_path / "rx"), "--curve-secret", str(keys / "clients/rx1.key_secret"),
                         "--curve-server-key", str(keys / "server/encoder.key")], tmp_path / "receiver.log")
-    stranger = _Daemon(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "intruder",
+    stranger = DaemonProcess(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "intruder",
                         "--out", str(tmp_path / "stranger"), "--curve-secret",
                         str(keys / "strangers/intruder.key_secret"), "--curve-server-key",
                         str(keys / "server/encoder.key")], tmp_path / "stranger.log")
@@ -219,7 +219,7 @@ def test_the_receivers_publish_socket_lets_in_only_allowed_consumers(tmp_path, k
     pub = context.socket(zmq.XPUB)
     pub.setsockopt(zmq.LINGER, 0)
     port = pub.bind_to_random_port("tcp://127.0.0.1")
-    receiver = _Daemon(["receiver", "--connect", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
+    receiver = DaemonProcess(["receiver", "--connect", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
                         "--curve-secret", str(keys / "clients/rx1.key_secret"), "--publish-clients",
                         str(tmp_path / "consumers")], tmp_path / "receiver.log")
     try:

@@ -116,7 +116,7 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
     spool's files are private."""
     import zmq
 
-    from surfpatch.daemon.demo import _Daemon
+    from surfpatch.daemon.process import DaemonProcess
     from surfpatch.daemon.security import generate_keys
 
     from test_daemons import frame_parts
@@ -147,7 +147,7 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
     scanner.setsockopt(zmq.LINGER, 0)
     scanner_endpoint = f"tcp://127.0.0.1:{scanner.bind_to_random_port('tcp://127.0.0.1')}"
     keys = tmp_path / "keys"
-    encoder = _Daemon(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
+    encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
                        "tcp://127.0.0.1:*", "--workers", "1", "--delivery", "reliable",
                        "--spool", str(tmp_path / "encoder-state" / "spool"),
                        "--curve-secret", str(keys / "server/encoder.key_secret"),
@@ -155,7 +155,7 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
     receiver = None
     try:
         endpoint = encoder.wait_for("ready", 120)["publish"]
-        receiver = _Daemon(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "rx1",
+        receiver = DaemonProcess(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "rx1",
                             "--out", str(tmp_path / "receiver-state"),
                             "--curve-secret", str(keys / "clients/rx1.key_secret"),
                             "--curve-server-key", str(keys / "server/encoder.key")],

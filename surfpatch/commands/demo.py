@@ -67,7 +67,7 @@ def register(commands):
 
 
 def cmd_demo(args):
-    from surfpatch.daemon.demo import demo_verdict, run_demo
+    from surfpatch.demo import demo_verdict, run_demo
     summary = run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
                        size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
                        densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,

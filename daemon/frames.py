@@ -1,0 +1,40 @@
+"""Frames and grids: a wire frame message to a codec :class:`Grid`, and back.
+
+A frame on the wire is a depth array (uint16 mm with 0 = invalid, or float mm with
+NaN = invalid) and header fields (``pitch_mm``); the codec works on a ``Grid`` of
+float mm with NaN = invalid.  Both directions live here, so the encoder, the
+receiver's republished grids and replay agree on the conventions.
+"""
+
+import numpy as np
+
+from surfpatch.codec import Grid
+
+from .wire import WireError, frame_array
+
+__all__ = ["frame_grid", "grid_frame"]
+
+
+def frame_grid(message):
+    """The Grid of a validated frame message: invalid = 0 (uint16) or NaN (float)."""
+    z = frame_array(message).astype(np.float64)
+    if message.header["dtype"] == "<u2":
+        z[z == 0] = np.nan
+    pitch = message.header.get("pitch_mm", (1.0, 1.0))
+    if not all(np.isfinite(pitch)) or min(pitch) <= 0:
+        raise WireError("bad_header", f"pitch_mm must be positive, got {pitch}")
+    return Grid(z, pitch[0], pitch[1])
+
+
+def grid_frame(grid, floats=False):
+    """(depth array, header fields) of a grid for :func:`.wire.pack_frame`: uint16 mm
+    where every valid value is an integer in 1..65535 (what a depth camera sends),
+    float32 mm with NaN otherwise, or always with ``floats``."""
+    z = grid.z_mm
+    valid = ~np.isnan(z)
+    values = z[valid]
+    if not floats and np.all(values == np.rint(values)) and np.all((values >= 1) & (values <= 65535)):
+        depth = np.where(valid, z, 0).astype(np.uint16)
+    else:
+        depth = z.astype(np.float32)
+    return depth, {"pitch_mm": (grid.k1_mm, grid.k2_mm)}

@@ -1,0 +1,99 @@
+"""A daemon as a child process, for tests, benchmarks and the demo.
+
+:class:`DaemonProcess` starts ``python -m surfpatch <args>`` (an encoder or a
+receiver), reads the JSON events it prints on stdout (``ready``, ``ingesting``,
+``publishing``, ``summary``) on a thread, and stops it the way systemd does::
+
+    >>> encoder = DaemonProcess(["encoder", "--ingest", endpoint, "--publish", "tcp://127.0.0.1:*"],
+    ...                         "encoder.log")
+    >>> publish = encoder.wait_for("ready", 60)["publish"]
+    >>> ...
+    >>> summary = encoder.stop()           # SIGTERM, drained; summary event
+    >>> encoder.cpu_s                       # CPU time of the process and its workers
+
+Its stderr (the daemon's log) goes to ``log_path``.  :meth:`kill` is the teardown of a
+test that failed, or that crashed the daemon on purpose.
+"""
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+__all__ = ["DaemonProcess"]
+
+
+class DaemonProcess:
+    """A surfpatch daemon process whose stdout JSON events are read by a thread.
+
+    ``prefix`` goes before the interpreter (a sandbox wrapper, say) and ``env``
+    replaces the environment."""
+
+    def __init__(self, args, log_path, prefix=(), env=None):
+        self.log = open(log_path, "w")
+        self.process = subprocess.Popen([*prefix, sys.executable, "-m", "surfpatch", *args], stdout=subprocess.PIPE,
+                                        stderr=self.log, text=True, env=env)
+        self.events = queue.Queue()
+        self.seen = []
+        self.cpu_s = None
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.process.stdout:
+            try:
+                self.events.put(json.loads(line))
+            except ValueError:
+                pass
+
+    def wait_for(self, name, timeout_s):
+        """The first event called ``name`` (waiting at most ``timeout_s``); RuntimeError
+        naming the log when the daemon exits or the time runs out first."""
+        deadline = time.monotonic() + timeout_s
+        for event in self.seen:
+            if event.get("event") == name:
+                return event
+        while time.monotonic() < deadline:
+            try:
+                event = self.events.get(timeout=0.1)
+            except queue.Empty:
+                if self.process.poll() is not None:
+                    break
+                continue
+            self.seen.append(event)
+            if event.get("event") == name:
+                return event
+        command = self.process.args[self.process.args.index("surfpatch") + 1]
+        raise RuntimeError(f"{command} did not report {name!r} (exit status {self.process.poll()}; "
+                           f"see {self.log.name})")
+
+    def kill(self):
+        """SIGKILL the daemon if it still runs and reap it, then close its log."""
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        self.log.close()
+
+    def stop(self, timeout_s=15):
+        """SIGTERM, wait (reaping with wait4 for the CPU time of the process and its
+        workers: :attr:`cpu_s`), and return its summary event."""
+        self.process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            pid, status, usage = os.wait4(self.process.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.monotonic() > deadline:
+                self.process.kill()
+                pid, status, usage = os.wait4(self.process.pid, 0)
+                break
+            time.sleep(0.05)
+        self.process.returncode = os.waitstatus_to_exitcode(status)
+        self.cpu_s = usage.ru_utime + usage.ru_stime   # includes its reaped worker processes
+        try:
+            return self.wait_for("summary", 5)
+        finally:
+            self.log.close()

@@ -1,0 +1,316 @@
+"""`surfpatch demo`: simulator -> encoder -> receiver on loopback, measured.
+
+The demo runs in phases, each a function:
+
+1. :func:`render_frames`: the simulator renders every frame first (its ray casting is
+   slower than 30 fps on a small machine, and a live scanner is not, so rendering
+   must not throttle the pipeline), keeping the ground truth (the ideal depth);
+2. :func:`start_pipeline`: the real daemons start as processes (`surfpatch encoder`,
+   `surfpatch receiver`, :class:`~surfpatch.daemon.process.DaemonProcess`) on
+   ``tcp://127.0.0.1`` ports they pick themselves, chained with subscription waits so
+   no frame is lost to slow joiners;
+3. :func:`stream_and_measure`: the frames go out at ``fps`` while every reconstructed
+   grid is compared with the ground truth over the pixels the scanner delivered;
+4. both daemons are stopped with SIGTERM, which drains them;
+5. :func:`summarise` and :func:`demo_verdict`: the figures, and whether it passed.
+
+The last reconstructed mesh stays in the output folder.  It sits beside the command
+line because it drives every wing: the simulator, both daemons and the codec.
+"""
+
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from surfpatch.codec import Grid, reference_sizes
+from surfpatch.daemon.process import DaemonProcess
+from surfpatch.daemon.replay import open_publisher, publish_stream
+from surfpatch.daemon.wire import frame_array, unpack
+
+__all__ = ["DemoSettings", "run_demo", "demo_verdict", "render_frames", "start_pipeline", "stream_and_measure",
+           "summarise"]
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """What `surfpatch demo` takes (its options, with the same defaults)."""
+    frames: int = 150
+    fps: float = 30.0
+    scene: str = "tabletop"
+    camera: str = "pinhole"
+    sensor: str = "structured-light"
+    size: tuple = (640, 480)
+    pose: str = "fixed"
+    profile: str = "compact"
+    transform: str = "dct"
+    q: int = 20
+    max_error: float = 1.0
+    relative_error: float = 0.0
+    key_interval: int = 1
+    workers: int = 2
+    densify: int = 0
+    method: str = "laplace"
+    seed: int = 0
+    out_dir: str = "demo-output"
+
+    def codec_args(self):
+        return ["--profile", self.profile, "--transform", self.transform, "--q", str(self.q), "--max-error",
+                str(self.max_error), "--relative-error", str(self.relative_error), "--key-interval",
+                str(self.key_interval)]
+
+    def describe(self):
+        if self.profile == "paper":
+            return f"{self.transform} Q={self.q}"
+        return (f"compact max error {self.max_error:g} mm"
+                + (f" + {self.relative_error:g} z" if self.relative_error else "")
+                + (f", key frame every {self.key_interval}" if self.key_interval > 1 else ""))
+
+    def summary_settings(self):
+        codec = ({"transform": self.transform, "q": self.q} if self.profile == "paper" else
+                 {"max_error_mm": self.max_error, "relative_error": self.relative_error,
+                  "key_interval": self.key_interval})
+        return {"scene": self.scene, "camera": self.camera, "sensor": self.sensor, "size": list(self.size),
+                "pose": self.pose, "profile": self.profile, **codec, "workers": self.workers,
+                "densify": self.densify, "method": self.method}
+
+
+@dataclass
+class Rendered:
+    depth: list          # uint16 frames, as the scanner sends them
+    fields: list         # their header fields
+    truth: dict          # seq -> ideal depth (float32); one entry for a fixed pose
+    render_ms: float
+
+    def reference(self, seq):
+        return self.truth[seq] if seq in self.truth else self.truth[0]
+
+
+@dataclass
+class Measured:
+    stream: dict         # publish_stream's summary
+    received: int = 0
+    squared: float = 0.0
+    compared: int = 0
+    obj_sizes: list = None   # (seq, OBJ bytes of the reconstruction), every 10th frame
+
+
+def _progress(text):
+    print(text, file=sys.stderr, flush=True)
+
+
+def render_frames(settings, say):
+    from surfpatch.simulators import build_simulator, frame_pitch_mm
+    simulator = build_simulator(settings.scene, settings.camera, settings.sensor, size=settings.size,
+                                pose=settings.pose, fps=settings.fps, seed=settings.seed)
+    say(f"rendering {settings.frames} frames ({settings.scene}, {settings.camera} {settings.size[0]}x"
+        f"{settings.size[1]}, {settings.sensor})")
+    depth, fields, truth = [], [], {}
+    started = time.perf_counter()
+    for index in range(settings.frames):
+        frame = simulator.render(index)
+        depth.append(frame.depth_uint16())
+        fields.append({"pitch_mm": frame_pitch_mm(frame, simulator.camera), "pose": np.asarray(frame.meta["pose"])})
+        # With a fixed pose every frame has the same ground truth: keep one copy.
+        if settings.pose != "fixed" or not truth:
+            truth[index] = frame.ideal_mm.astype(np.float32)
+        if (index + 1) % max(1, settings.frames // 5) == 0:
+            say(f"  rendered {index + 1}/{settings.frames}")
+    return Rendered(depth, fields, truth, 1e3 * (time.perf_counter() - started) / settings.frames)
+
+
+def start_pipeline(settings, context, sim_endpoint, out):
+    """(encoder, receiver, subscriber to the receiver's grids), all running and
+    subscribed; on a failure whatever had started is killed before it raises."""
+    import zmq
+    encoder = DaemonProcess(["encoder", "--ingest", sim_endpoint, "--publish", "tcp://127.0.0.1:*",
+                             *settings.codec_args(), "--workers", str(settings.workers), "--wait-subscribers", "1",
+                             "--max-inflight", str(4 * settings.workers), "--log-format", "json"],
+                            out / "encoder.log")
+    receiver = None
+    subscriber = context.socket(zmq.SUB)
+    subscriber.setsockopt(zmq.LINGER, 0)
+    subscriber.setsockopt(zmq.RCVHWM, 10000)
+    subscriber.setsockopt(zmq.SUBSCRIBE, b"frame.")
+    try:
+        encoder_endpoint = encoder.wait_for("ready", 60)["publish"]
+        receiver = DaemonProcess(["receiver", "--connect", encoder_endpoint, "--publish", "tcp://127.0.0.1:*",
+                                  "--wait-subscribers", "1", "--out", str(out), "--save-last", "--densify",
+                                  str(settings.densify), "--method", settings.method, "--log-format", "json"],
+                                 out / "receiver.log")
+        subscriber.connect(receiver.wait_for("ready", 60)["publish"])
+        receiver.wait_for("publishing", 30)
+        encoder.wait_for("ingesting", 30)
+    except BaseException:
+        for daemon in (encoder, receiver):
+            if daemon is not None:
+                daemon.kill()
+        subscriber.close()
+        raise
+    return encoder, receiver, subscriber
+
+
+def _compare(measured, rendered, settings, message):
+    """Add one reconstructed frame to the error sums (and every 10th to the OBJ sizes)."""
+    z = frame_array(message)
+    reference = rendered.reference(message.seq)
+    if settings.densify and z.shape != reference.shape:
+        z = z[::settings.densify + 1]            # the decoded planes; the rows between are new
+    if z.shape == reference.shape:
+        # Over what the scanner delivered: filling its holes is not the codec's job.
+        both = ~np.isnan(z) & ~np.isnan(reference) & (rendered.depth[message.seq] > 0)
+        diff = z[both].astype(np.float64) - reference[both]
+        measured.squared += float(diff @ diff)
+        measured.compared += int(both.sum())
+    if message.seq % 10 == 0:
+        grid = Grid(z, *message.header["pitch_mm"])
+        measured.obj_sizes.append((message.seq, reference_sizes(grid, 4)["obj_bytes"]))
+
+
+def stream_and_measure(settings, rendered, sim_socket, subscriber, progress):
+    """Publish the frames at the demo's rate on a thread and measure what comes back,
+    until every frame is back or nothing more has come for 10 s after the last one
+    went out."""
+    measured = Measured(stream={}, obj_sizes=[])
+    streamer = threading.Thread(target=lambda: measured.stream.update(publish_stream(
+        sim_socket, zip(rendered.depth, rendered.fields), settings.fps, "sim0", 30, settings.frames, progress)))
+    streamer.start()
+    quiet_until = None
+    while measured.received < settings.frames:
+        if subscriber.poll(200):
+            measured.received += 1
+            quiet_until = None
+            _compare(measured, rendered, settings, unpack(subscriber.recv_multipart()))
+        elif not streamer.is_alive():
+            quiet_until = quiet_until or time.monotonic() + 10
+            if time.monotonic() > quiet_until:
+                break                       # nothing more is coming: the rest was lost
+    streamer.join()
+    return measured
+
+
+def _per_frame_cpu_ms(daemon, frames):
+    return round(1e3 * daemon.cpu_s / max(1, frames), 2) if daemon is not None and daemon.cpu_s is not None else None
+
+
+def summarise(settings, rendered, measured, encoder, receiver, encoder_summary, receiver_summary, out):
+    """The demo's summary dict (the keys `surfpatch demo --json` prints)."""
+    lines = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    ok = [line for line in lines if line["ok"]]
+    sizes = {line["seq"]: line["record_bytes"] for line in ok}
+    latencies = np.array([line["latency_ms"] for line in ok]) if ok else np.array([np.nan])
+    bytes_per_frame = float(np.mean(list(sizes.values()))) if sizes else float("nan")
+    ratios = [obj / sizes[seq] for seq, obj in measured.obj_sizes if seq in sizes]
+    errors = sum(encoder_summary.get("errors", {}).values()) + sum(receiver_summary.get("errors", {}).values())
+    sent, encoded = measured.stream.get("frames_sent", 0), encoder_summary.get("records_out", 0)
+    reconstructed = receiver_summary.get("records", 0)
+    encoder_dropped = sum(encoder_summary.get("drops", {}).values())
+    encode_ms = encoder_summary.get("encode_ms_mean")
+    return {
+        "frames_sent": sent,
+        "frames_encoded": encoded,
+        "frames_reconstructed": reconstructed,
+        # Where the frames_dropped went: never reached the encoder, dropped by it (by
+        # reason in encoder_drops), or lost after it.  sequence_gaps counts only the
+        # records missing *between* two the receiver got, so a loss at the end of the
+        # stream is a drop but not a gap.
+        "frames_dropped": sent - reconstructed,
+        "dropped_before_encoder": sent - encoded - encoder_dropped,
+        "dropped_by_encoder": encoder_dropped,
+        "dropped_after_encoder": encoded - reconstructed,
+        "errors": errors,
+        "encoder_drops": encoder_summary.get("drops", {}),
+        "sequence_gaps": receiver_summary.get("sequence_gaps", 0),
+        "bytes_per_frame": round(bytes_per_frame, 1),
+        "ratio_vs_raw": round(rendered.depth[0].nbytes / bytes_per_frame, 4),
+        "ratio_vs_obj": round(float(np.mean(ratios)), 3) if ratios else None,
+        "rmse_mm": round(float(np.sqrt(measured.squared / measured.compared)), 4) if measured.compared else None,
+        "latency_p50_ms": round(float(np.percentile(latencies, 50)), 2),
+        "latency_p99_ms": round(float(np.percentile(latencies, 99)), 2),
+        "fps": settings.fps, "achieved_fps": measured.stream.get("achieved_fps"),
+        "frames_late": measured.stream.get("frames_late"),
+        "encode_ms_mean": round(encode_ms, 2) if encode_ms is not None else None,
+        "encoder_cpu_ms_per_frame": _per_frame_cpu_ms(encoder, encoded),
+        "receiver_cpu_ms_per_frame": _per_frame_cpu_ms(receiver, reconstructed),
+        "exit_status": {"encoder": encoder.process.returncode,
+                        "receiver": receiver.process.returncode if receiver else None},
+        "render_ms_mean": round(rendered.render_ms, 1),
+        "settings": settings.summary_settings(),
+        "output": str(out),
+    }
+
+
+def run_demo(progress=True, **options):
+    """Run the pipeline once (``options``: the fields of :class:`DemoSettings`);
+    return the summary dict."""
+    import zmq
+    settings = DemoSettings(**options)
+    say = _progress if progress else (lambda text: None)
+    out = Path(settings.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "frames.jsonl").unlink(missing_ok=True)
+    rendered = render_frames(settings, say)
+    context = zmq.Context()
+    sim_socket = open_publisher(context, "tcp://127.0.0.1:*")
+    try:
+        encoder, receiver, subscriber = start_pipeline(settings, context,
+                                                       sim_socket.getsockopt(zmq.LAST_ENDPOINT).decode(), out)
+        try:
+            say(f"streaming {settings.frames} frames at {settings.fps:g} fps: {settings.describe()}, "
+                f"{settings.workers} workers")
+            measured = stream_and_measure(settings, rendered, sim_socket, subscriber, progress)
+        finally:
+            encoder_summary, receiver_summary = encoder.stop(), receiver.stop()
+            subscriber.close()
+    finally:
+        sim_socket.close(linger=0)
+        context.term()
+    return summarise(settings, rendered, measured, encoder, receiver, encoder_summary, receiver_summary, out)
+
+
+def demo_verdict(summary):
+    """(exit status, one line saying why it failed or None, warnings) of a summary."""
+    return (*_failure(summary), _warnings(summary))
+
+
+def _warnings(summary):
+    warnings = []
+    period_ms = 1e3 / summary["fps"]
+    receiver_ms = summary.get("receiver_cpu_ms_per_frame")
+    if receiver_ms and receiver_ms > period_ms:
+        warnings.append(f"the receiver needs {receiver_ms:g} ms of CPU a frame, more than the {period_ms:.3g} ms "
+                        f"between frames at {summary['fps']:g} fps: it cannot keep up, and latency grows "
+                        f"(p99 {summary['latency_p99_ms']:g} ms)" + (" (--densify costs most of it)"
+                                                                     if summary["settings"]["densify"] else ""))
+    encoder_ms = summary.get("encoder_cpu_ms_per_frame")
+    workers = summary["settings"]["workers"]
+    if encoder_ms and encoder_ms > period_ms * (workers + 1):
+        warnings.append(f"the encoder needs {encoder_ms:g} ms of CPU a frame, more than {workers} workers have "
+                        f"at {summary['fps']:g} fps: it cannot keep up")
+    if summary["rmse_mm"] is None and summary["frames_reconstructed"]:
+        warnings.append("no reconstructed frame could be compared with the ground truth, so rmse_mm is null")
+    return warnings
+
+
+def _failure(summary):
+    problems = []
+    if summary["frames_dropped"]:
+        parts = [f"{summary[key]} {label}" for key, label in (
+            ("dropped_before_encoder", "before the encoder"), ("dropped_by_encoder", "by the encoder"),
+            ("dropped_after_encoder", "after it")) if summary[key]]
+        problems.append(f"{summary['frames_dropped']} of {summary['frames_sent']} frames lost "
+                        f"({', '.join(parts)}" + (f"; encoder drops {summary['encoder_drops']}"
+                                                 if summary["encoder_drops"] else "") + ")")
+    if summary["errors"]:
+        problems.append(f"{summary['errors']} errors (see the daemons' logs in {summary['output']})")
+    bad_exits = {name: code for name, code in summary["exit_status"].items() if code not in (0, None)}
+    if bad_exits:
+        problems.append(f"exit status {bad_exits}")
+    if problems:
+        return 1, "demo failed: " + "; ".join(problems)
+    return 0, None
+
