@@ -8,8 +8,9 @@
 
 The main process owns every external socket.  It validates each frame's header (no
 array is built there), counts it, and hands it with the current codec config to a pool
-of worker processes over ZeroMQ PUSH/PULL (so the same design spreads over machines by
-pointing workers at another host).  Results come back tagged with their dispatch
+of worker processes over ZeroMQ PUSH/PULL (:mod:`.pool`; the same design spreads over
+machines by pointing workers at another host).  The loop, reload and shutdown are the
+daemons' common skeleton (:mod:`.base`).  Results come back tagged with their dispatch
 number and leave in dispatch order, hence in sequence order per sensor.
 
 Every frame that enters is accounted for: it becomes a record, or is counted (and
@@ -30,29 +31,25 @@ socket is a CURVE server (:mod:`.security`).
 workers and the tests call it directly.
 """
 
-import multiprocessing
 import os
-import struct
 import time
-import zlib
-from collections import Counter
 
 import msgpack
 
 from surfpatch.codec import SurfpatchError, get_codec, profile_codec, warm_up
 
+from .base import Daemon
 from .delivery import ReliableSender
-from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
-                        recv_bounded, sd_notify, setup_logging)
+from .frames import frame_grid
+from .lifecycle import TooManyParts, network_socket, recv_bounded
+from .pool import PoolError, WorkerPool
 from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
-from .frames import frame_grid
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_parts, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "stream_settings", "check_settings", "StreamTable",
            "worker_main"]
 
-_ID = struct.Struct("<Q")
 
 
 def codec_config(settings):
@@ -197,18 +194,22 @@ class _Metrics:
                                  registry=r)
 
 
-class Encoder:
+class Encoder(Daemon):
     """The encoder daemon.  ``settings`` is a resolved dict (:mod:`.config`)."""
 
+    name = "encoder"
+
     def __init__(self, settings, reload_settings=None, emit=print):
-        self.settings = settings
-        self._reload_settings = reload_settings
-        self.emit = emit                         # machine-readable events (JSON lines on stdout)
-        self.log = setup_logging("surfpatch.encoder", settings["log-format"], settings["log-level"])
+        super().__init__(settings, reload_settings, emit)
         self._set_codec(codec_config(settings), stream_settings(settings))
         self.metrics = _Metrics()
-        self.counts = Counter()                  # plain mirror of the metrics, for the summary
-        self.sequences = SequenceGaps()
+        self.registry = self.metrics.registry
+        self.spool = self.sender = self.pool = None
+        self.ingest = []
+        self.subscribers = 0
+        self._waiting = settings["wait-subscribers"] > 0
+        self._ingest_registered = False
+        self._last_trim = 0.0
 
     def _set_codec(self, config, stream):
         self.config, self.stream = config, stream
@@ -217,33 +218,25 @@ class Encoder:
         self._pinned = get_codec(config).stream_encoder(**stream).stateful
 
     # ------------------------------------------------------------------ set-up
-    def _open(self):
-        import zmq
-        self.zmq = zmq
-        self.context = open_context(self._open_sockets, "encoder")
-
     def _open_sockets(self, context):
         import zmq
-        self.context = context
         s = self.settings
         check_settings(s)
-        self.curve = None
         if s["curve-secret"]:
-            self.curve = CurveServer(self.context, s["curve-secret"], s["curve-clients"])   # before any bind
-        self.spool = self.sender = None
+            self.curve = CurveServer(context, s["curve-secret"], s["curve-clients"])   # before any bind
         if s["delivery"] == "reliable":
             try:
                 self.spool = Spool.open(s["spool"], s["spool-max-mb"] * 2 ** 20, s["spool-max-age-s"])
             except SpoolError as exc:
                 raise SurfpatchError(f"encoder: {exc}") from None
             self.sender = ReliableSender(None, self.spool, self._count)
-        self._bind_publisher(s["publish"])
+            self.poll_ms = 20                    # the spool's group commit is once a turn
+        self._rebind_publisher(s["publish"])
         if self.curve is not None:
             endpoint = self.publisher.getsockopt(zmq.LAST_ENDPOINT).decode()
             self.curve.self_test(endpoint, zmq.DEALER if self.sender is not None else zmq.SUB)
-        self.ingest = []
         for endpoint in s["ingest"]:
-            sock = network_socket(self.context, zmq.SUB if s["ingest-mode"] == "sub" else zmq.PULL)
+            sock = network_socket(context, zmq.SUB if s["ingest-mode"] == "sub" else zmq.PULL)
             if s["ingest-server-key"]:
                 make_curve_client(sock, s["curve-secret"], s["ingest-server-key"])
             # Bounded memory: at most `queue` messages of at most max-message-mb each.
@@ -253,69 +246,31 @@ class Encoder:
                 sock.setsockopt(zmq.SUBSCRIBE, b"")    # every topic: bad topics are counted, not ignored
             sock.connect(endpoint)
             self.ingest.append(sock)
-        # Workers PULL from a shared PUSH socket (frames go to whichever worker is free,
-        # and a dead worker is skipped) and from one PUSH socket of their own (with
-        # temporal coding a sensor's frames always go to the same worker, which keeps
-        # the reference); results come back on one PULL.  All over loopback TCP.
-        self.results = self.context.socket(zmq.PULL)
-        self.results.setsockopt(zmq.LINGER, 0)
-        result_port = self.results.bind_to_random_port("tcp://127.0.0.1")
-        self.tasks = self.context.socket(zmq.PUSH)
-        self.tasks.setsockopt(zmq.LINGER, 0)
-        shared = f"tcp://127.0.0.1:{self.tasks.bind_to_random_port('tcp://127.0.0.1')}"
-        self.task_sockets, self._worker_args = [], []
-        for _ in range(s["workers"]):
-            sock = self.context.socket(zmq.PUSH)
-            sock.setsockopt(zmq.LINGER, 0)
-            port = sock.bind_to_random_port("tcp://127.0.0.1")
-            self.task_sockets.append(sock)
-            self._worker_args.append(([shared, f"tcp://127.0.0.1:{port}"], f"tcp://127.0.0.1:{result_port}"))
-        self.workers = [self._spawn_worker(index) for index in range(s["workers"])]
-        # READY only when every worker has imported the codec and said hello: frames that
-        # arrive earlier would wait in the pool's queue and be counted as "behind".
-        waiting_for = len(self.workers)
-        deadline = time.monotonic() + 60
-        while waiting_for and time.monotonic() < deadline:
-            if self.results.poll(200) and self.results.recv_multipart() == [b"hello"]:
-                waiting_for -= 1
-            if any(w.exitcode is not None for w in self.workers):
-                raise SurfpatchError("encoder: a worker process died while starting")
-        if waiting_for:
-            raise SurfpatchError("encoder: workers did not start within 60 s")
-        if s["metrics-port"]:
-            from prometheus_client import start_http_server
-            self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"],
-                                                       registry=self.metrics.registry)
+        # READY only when every worker has imported the codec and said hello.
+        try:
+            self.pool = WorkerPool(context, s["workers"], worker_main)
+        except PoolError as exc:
+            raise SurfpatchError(f"encoder: {exc}") from None
 
-    def _bind_publisher(self, endpoint):
-        """The publishing socket (XPUB live, ROUTER reliable), a CURVE server when keys
-        are set, bound to ``endpoint``."""
+    def _rebind_publisher(self, endpoint):
+        """The publishing socket: XPUB live, ROUTER reliable (a restarted receiver
+        takes its id back; credit bounds what is in flight)."""
         zmq = self.zmq
         if self.sender is not None:
-            sock = network_socket(self.context, zmq.ROUTER, self.settings["linger-ms"])
-            sock.setsockopt(zmq.ROUTER_HANDOVER, 1)      # a restarted receiver takes its id back
-            sock.setsockopt(zmq.SNDHWM, 100000)         # credit bounds what is in flight
-            self.sender.socket = sock
+            def configure(sock):
+                sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+                sock.setsockopt(zmq.SNDHWM, 100000)
+            self.sender.socket = self._bind_publisher(zmq.ROUTER, endpoint, configure)
         else:
-            sock = network_socket(self.context, zmq.XPUB, self.settings["linger-ms"])
-            sock.setsockopt(zmq.SNDHWM, 1000)
-        if self.curve is not None:
-            self.curve.apply(sock)
-        bind_retrying(sock, endpoint)
-        self.publisher = sock
+            self._bind_publisher(zmq.XPUB, endpoint, lambda sock: sock.setsockopt(zmq.SNDHWM, 1000))
+        self.subscribers = 0
 
-    def _spawn_worker(self, index):
-        worker = multiprocessing.get_context("spawn").Process(target=worker_main, args=self._worker_args[index],
-                                                               daemon=True)
-        worker.start()
-        return worker
+    def _polled_sockets(self):
+        return [self.pool.results]
 
-    def _check_workers(self):
-        """Restart a worker that died; its frame in flight will time out and be counted."""
-        for index, worker in enumerate(self.workers):
-            if worker.exitcode is not None:
-                self._count("error", "worker_died", f"worker {worker.pid} exited with {worker.exitcode}; restarting")
-                self.workers[index] = self._spawn_worker(index)
+    def _ready_event(self):
+        endpoint = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
+        return {"event": "ready", "publish": endpoint, "workers": len(self.pool.processes), "codec": self.config}
 
     # --------------------------------------------------------------- the loop
     def _count(self, kind, reason, message=None, **fields):
@@ -323,6 +278,57 @@ class Encoder:
         (self.metrics.errors if kind == "error" else self.metrics.drops).labels(reason).inc()
         if message:
             self.log.warning(message, extra={"fields": {"reason": reason, **fields}})
+
+    def _pull_blocked(self):
+        """PULL ingest waits (the scanner is pushed back) while the workers are full or
+        the spool is."""
+        return (self.pool.inflight >= self.settings["max-inflight"]
+                or (self.spool is not None and self.spool.full()))
+
+    def _poll(self, stopping):
+        # Ingest only when running, subscribed to, and (PULL) not over the in-flight bound.
+        pull = self.settings["ingest-mode"] == "pull"
+        want = not stopping and not self._waiting and not (pull and self._pull_blocked())
+        if want != self._ingest_registered:
+            for sock in self.ingest:
+                self.poller.register(sock, self.zmq.POLLIN) if want else self.poller.unregister(sock)
+            self._ingest_registered = want
+        return super()._poll(stopping)
+
+    def _turn(self, events, stopping):
+        if self.publisher in events:
+            self._drain_subscriptions()
+        self.pool.collect()
+        self._release_ready()
+        if self.spool is not None:
+            self.spool.commit()                  # group commit: this turn's records are now stored
+            self.sender.pump()
+            if time.monotonic() - self._last_trim > 1.0:
+                self.spool.trim()
+                self._last_trim = time.monotonic()
+        if not stopping:
+            for pid, code in self.pool.restart_dead():
+                self._count("error", "worker_died", f"worker {pid} exited with {code}; restarting")
+        for sock in self.ingest:
+            if sock in events:
+                self._ingest_from(sock)
+
+    def _ingest_from(self, sock):
+        """Take what is queued on one ingest socket (at most 50, to let results in)."""
+        zmq = self.zmq
+        pull = self.settings["ingest-mode"] == "pull"
+        for _ in range(50):
+            if pull and self._pull_blocked():
+                break                            # PULL: leave the rest queued (back-pressure)
+            try:
+                parts = recv_bounded(sock, MESSAGE_FRAMES, zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            except TooManyParts as exc:
+                self.counts["frames_in"] += 1
+                self._count("error", exc.reason, f"rejected frame: {exc}")
+                continue
+            self._accept(parts)
 
     def _accept(self, parts):
         """Validate one ingested message; dispatch it or count why not."""
@@ -340,77 +346,38 @@ class Encoder:
         if missing:
             self.counts["sequence_gaps"] += missing
             self.metrics.gaps.inc(missing)
-        if len(self.pending) >= self.settings["max-inflight"]:
-            self._count("drop", "behind", "encoder behind: frame dropped", sensor=message.sensor, seq=message.seq)
-            return
-        if self.spool is not None and self.spool.full():
-            self._count("drop", "spool_full", "spool full (receivers behind): frame dropped", sensor=message.sensor,
-                        seq=message.seq)
-            return
-        task_id = self.next_task
-        self.next_task += 1
-        self.pending[task_id] = None
-        self.dispatched_at[task_id] = time.monotonic()
-        task = [_ID.pack(task_id), self._task_spec] + list(parts)
-        if not self._pinned:
-            self.tasks.send_multipart(task, copy=False)
-            return
-        # Temporal: the sensor's own worker, or a counted drop while it restarts.
-        worker = zlib.crc32(message.sensor.encode()) % len(self.task_sockets)
-        try:
-            self.task_sockets[worker].send_multipart(task, self.zmq.NOBLOCK, copy=False)
-        except self.zmq.Again:
-            del self.pending[task_id], self.dispatched_at[task_id]
-            self.next_task -= 1
-            self._count("drop", "worker_unavailable", "sensor's worker restarting: frame dropped",
-                        sensor=message.sensor, seq=message.seq)
-
-    def _pull_blocked(self):
-        """PULL ingest waits (the scanner is pushed back) while the workers are full or
-        the spool is."""
-        return len(self.pending) >= self.settings["max-inflight"] or (self.spool is not None and self.spool.full())
-
-    def _collect(self, reply):
-        if reply == [b"hello"]:                  # a restarted worker is up
-            return
-        task_id = _ID.unpack(reply[0])[0]
-        if task_id in self.pending:
-            self.pending[task_id] = reply
-        self._release_ready()
+        where = {"sensor": message.sensor, "seq": message.seq}
+        if self.pool.inflight >= self.settings["max-inflight"]:
+            self._count("drop", "behind", "encoder behind: frame dropped", **where)
+        elif self.spool is not None and self.spool.full():
+            self._count("drop", "spool_full", "spool full (receivers behind): frame dropped", **where)
+        elif not self.pool.submit([self._task_spec, *parts], pin=message.sensor if self._pinned else None):
+            # A stateful stream: the sensor's own worker is restarting.
+            self._count("drop", "worker_unavailable", "sensor's worker restarting: frame dropped", **where)
 
     def _release_ready(self):
-        """Publish, in dispatch order, every result at the head of the queue; a head that
-        has waited longer than ``task-timeout-s`` is given up as ``encode_timeout``."""
-        now = time.monotonic()
-        timeout_s = self.settings["task-timeout-s"]
-        while self.next_release in self.pending:
-            if self.pending[self.next_release] is None:
-                if now - self.dispatched_at[self.next_release] <= timeout_s:
-                    break
-                self.pending[self.next_release] = [b"", b"error", b"encode_timeout",
-                                                   f"no result within {timeout_s:g} s".encode()]
-            self._release(self.pending.pop(self.next_release))
-            del self.dispatched_at[self.next_release]
-            self.next_release += 1
-        self.metrics.inflight.set(len(self.pending))
+        """Publish, in dispatch order, every result at the head of the queue."""
+        for reply in self.pool.released(self.settings["task-timeout-s"]):
+            self._release(reply)
+        self.metrics.inflight.set(self.pool.inflight)
 
     def _release(self, reply):
-        if reply[1] == b"ok":
-            figures = msgpack.unpackb(reply[2])
-            record = reply[3:]
-            if self.spool is not None:
-                self.spool.append(pack_parts(record))    # sent once committed (run: every turn)
-            else:
-                self.publisher.send_multipart(record, copy=False)
-            self.counts["records_out"] += 1
-            self.metrics.records_out.inc()
-            self.metrics.bytes_out.inc(len(record[3]))
-            self.metrics.latency.observe(figures["encode_ms"] / 1e3)
-            self.metrics.ratio.set(figures["frame_bytes"] / max(1, figures["record_bytes"]))
-            self.counts["record_bytes"] += figures["record_bytes"]
-            self.counts["encode_ms"] += figures["encode_ms"]
-        else:
+        if reply[1] != b"ok":
             self._count("error", reply[2].decode(), f"frame not encoded: {reply[3].decode(errors='replace')}")
+            return
+        figures = msgpack.unpackb(reply[2])
+        record = reply[3:]
+        if self.spool is not None:
+            self.spool.append(pack_parts(record))    # sent once committed (a turn: every turn)
+        else:
+            self.publisher.send_multipart(record, copy=False)
+        self.counts["records_out"] += 1
+        self.metrics.records_out.inc()
+        self.metrics.bytes_out.inc(len(record[3]))
+        self.metrics.latency.observe(figures["encode_ms"] / 1e3)
+        self.metrics.ratio.set(figures["frame_bytes"] / max(1, figures["record_bytes"]))
+        self.counts["record_bytes"] += figures["record_bytes"]
+        self.counts["encode_ms"] += figures["encode_ms"]
 
     def _drain_subscriptions(self):
         """Subscription events (live) or receivers' hello/ack messages (reliable)."""
@@ -424,46 +391,32 @@ class Encoder:
                 except TooManyParts as exc:
                     self._count("error", exc.reason, f"rejected delivery message: {exc}")
             self.subscribers = len(self.sender.peers)
-            return
-        while self.publisher.poll(0):
-            event = self.publisher.recv()
-            if event[:1] == b"\x01":
-                self.subscribers += 1
-            elif event[:1] == b"\x00":
-                self.subscribers = max(0, self.subscribers - 1)
+        else:
+            while self.publisher.poll(0):
+                event = self.publisher.recv()
+                if event[:1] == b"\x01":
+                    self.subscribers += 1
+                elif event[:1] == b"\x00":
+                    self.subscribers = max(0, self.subscribers - 1)
+        if self._waiting and self.subscribers >= self.settings["wait-subscribers"]:
+            self._waiting = False
+            self.emit({"event": "ingesting", "subscribers": self.subscribers})
 
-    def _reload(self):
-        if self._reload_settings is None:
-            return
-        try:
-            fresh = self._reload_settings()
-            config, stream = codec_config(fresh), stream_settings(fresh)
-            get_codec(config).stream_encoder(**stream)       # refused here, not in the workers
-            revoked = self.curve.reload() if self.curve is not None else False
-        except (ValueError, SurfpatchError) as exc:
-            self.log.error(f"reload refused, keeping the running settings: {exc}")
-            return
+    def _apply_reload(self, fresh):
+        config, stream = codec_config(fresh), stream_settings(fresh)
+        get_codec(config).stream_encoder(**stream)       # refused here, not in the workers
         self._set_codec(config, stream)
         self.log.info("reloaded codec settings", extra={"fields": {**config, **stream}})
-        if revoked:
-            # ZAP only runs at the handshake: drop every session so the revoked key
-            # has to handshake again, and fails.  Reliable receivers say hello again
-            # and are resent what they had not acknowledged.
-            endpoint = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
-            self.poller.unregister(self.publisher)
-            self.publisher.close(linger=0)
-            self._bind_publisher(endpoint)
-            self.poller.register(self.publisher, self.zmq.POLLIN)
-            self.subscribers = 0
-            self.counts["curve_sessions_reset"] += 1
-            self.log.warning("a client key was revoked: every session was reset")
+
+    def _drained(self, stopping_for_s):
+        return not self.pool.inflight or stopping_for_s > self.settings["drain-s"]
 
     def _status(self):
         c = self.counts
         errors = sum(v for k, v in c.items() if k.startswith("error:"))
         drops = sum(v for k, v in c.items() if k.startswith("drop:"))
-        sd_notify(f"STATUS=frames in {c['frames_in']}, records out {c['records_out']}, errors {errors}, "
-                  f"dropped {drops}, in flight {len(self.pending)}")
+        return (f"frames in {c['frames_in']}, records out {c['records_out']}, errors {errors}, "
+                f"dropped {drops}, in flight {self.pool.inflight}")
 
     def summary(self):
         c = self.counts
@@ -476,115 +429,23 @@ class Encoder:
                 **({"spool": {**self.spool.counts, "next_seq": self.spool.next_seq, "bytes": self.spool.stored_bytes,
                               "acks": dict(self.spool.acks)}} if self.spool is not None else {})}
 
-    def run(self, signals=None):
-        """Serve until SIGTERM/SIGINT; return the exit status."""
-        signals = signals or Signals().install()
-        self._open()
-        zmq = self.zmq
-        self.pending, self.dispatched_at = {}, {}
-        self.next_task, self.next_release, self.subscribers = 0, 0, 0
-        watchdog = Watchdog()
-        endpoint = self.publisher.getsockopt(zmq.LAST_ENDPOINT).decode()
-        sd_notify("READY=1")
-        self.emit({"event": "ready", "publish": endpoint, "workers": len(self.workers), "codec": self.config})
-        self.log.info("ready", extra={"fields": {"publish": endpoint, "workers": len(self.workers)}})
-        waiting = self.settings["wait-subscribers"] > 0
-        stopping_at = None
-        last_status = last_trim = 0.0
-        poller = self.poller = zmq.Poller()
-        poller.register(self.results, zmq.POLLIN)
-        poller.register(self.publisher, zmq.POLLIN)
-        ingest_registered = False
-        started = time.monotonic()
-        try:
-            while True:
-                watchdog.tick()
-                if signals.reload:
-                    signals.reload = False
-                    self._reload()
-                if signals.stop and stopping_at is None:
-                    sd_notify("STOPPING=1")
-                    self.log.info("stopping: draining frames in flight", extra={"fields": {"inflight": len(self.pending)}})
-                    stopping_at = time.monotonic()
-                if stopping_at is not None and (not self.pending
-                                                or time.monotonic() - stopping_at > self.settings["drain-s"]):
-                    break
-                # Ingest only when running, subscribed to, and (PULL) not over the in-flight bound.
-                pull = self.settings["ingest-mode"] == "pull"
-                want_ingest = stopping_at is None and not waiting and not (pull and self._pull_blocked())
-                if want_ingest != ingest_registered:
-                    for sock in self.ingest:
-                        poller.register(sock, zmq.POLLIN) if want_ingest else poller.unregister(sock)
-                    ingest_registered = want_ingest
-                events = dict(poller.poll(20 if self.spool is not None else 100))
-                if self.publisher in events:
-                    self._drain_subscriptions()
-                    if waiting and self.subscribers >= self.settings["wait-subscribers"]:
-                        waiting = False
-                        self.emit({"event": "ingesting", "subscribers": self.subscribers})
-                while self.results.poll(0):
-                    self._collect(self.results.recv_multipart())
-                self._release_ready()
-                if self.spool is not None:
-                    self.spool.commit()                  # group commit: this turn's records are now stored
-                    self.sender.pump()
-                    if time.monotonic() - last_trim > 1.0:
-                        self.spool.trim()
-                        last_trim = time.monotonic()
-                if stopping_at is None:
-                    self._check_workers()
-                for sock in self.ingest:
-                    if sock in events:
-                        for _ in range(50):          # take what is queued, but let results in too
-                            if pull and self._pull_blocked():
-                                break                    # PULL: leave the rest queued (back-pressure)
-                            try:
-                                parts = recv_bounded(sock, MESSAGE_FRAMES, zmq.NOBLOCK)
-                            except zmq.Again:
-                                break
-                            except TooManyParts as exc:
-                                self.counts["frames_in"] += 1
-                                self._count("error", exc.reason, f"rejected frame: {exc}")
-                                continue
-                            self._accept(parts)
-                if time.monotonic() - last_status > 5:
-                    self._status()
-                    last_status = time.monotonic()
-        finally:
-            lost = len(self.pending)
-            for sock in self.ingest:                  # queued but never read: counted too
-                while sock.poll(0):
-                    sock.recv_multipart()
-                    self.counts["frames_in"] += 1
-                    lost += 1
-            if lost:
-                self.counts["drop:shutdown"] += lost
-                self.metrics.drops.labels("shutdown").inc(lost)
-                self.log.warning(f"{lost} frames not encoded at shutdown", extra={"fields": {"reason": "shutdown"}})
-            self._close()
-        summary = self.summary()
-        summary["elapsed_s"] = round(time.monotonic() - started, 3)
-        self.emit(summary)
-        self.log.info("stopped", extra={"fields": {"records_out": self.counts["records_out"]}})
-        return 0
+    def _finish(self):
+        """Frames still in the workers, and queued but never read, are counted."""
+        lost = self.pool.inflight if self.pool is not None else 0
+        for sock in self.ingest:
+            while sock.poll(0):
+                sock.recv_multipart()
+                self.counts["frames_in"] += 1
+                lost += 1
+        if lost:
+            self.counts["drop:shutdown"] += lost
+            self.metrics.drops.labels("shutdown").inc(lost)
+            self.log.warning(f"{lost} frames not encoded at shutdown", extra={"fields": {"reason": "shutdown"}})
 
-    def _close(self):
-        for sock in self.task_sockets:          # every worker has one: each gets its stop
-            try:
-                sock.send_multipart([b"stop"], self.zmq.NOBLOCK)
-            except self.zmq.Again:
-                pass
-        for worker in self.workers:
-            worker.join(timeout=2)
-            if worker.is_alive():
-                worker.terminate()
-        for sock in self.ingest + self.task_sockets + [self.tasks, self.results]:
+    def _close_sockets(self):
+        if self.pool is not None:
+            self.pool.close()
+        for sock in self.ingest:
             sock.close(linger=0)
-        self.publisher.close()                  # LINGER bounds this
-        if self.curve is not None:
-            self.curve.stop()
         if self.spool is not None:
             self.spool.close()                  # commits, and keeps the receivers' acks
-        if getattr(self, "metrics_server", None):
-            self.metrics_server.shutdown()
-        self.context.term()

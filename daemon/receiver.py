@@ -20,15 +20,15 @@ import json
 import os
 import socket
 import time
-from collections import Counter, deque
+from collections import deque
 from pathlib import Path
 
 
 from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid, warm_up
 
 from .delivery import ReliableReceiver
-from .lifecycle import (SequenceGaps, Signals, TooManyParts, Watchdog, bind_retrying, network_socket, open_context,
-                        recv_bounded, sd_notify, setup_logging)
+from .base import Daemon
+from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .security import CurveServer, make_curve_client
 from .frames import grid_frame
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_frame, unpack
@@ -95,12 +95,13 @@ def check_settings(settings):
         raise SurfpatchError("receiver: --publish-clients needs --publish and --curve-secret")
 
 
-class Receiver:
+class Receiver(Daemon):
+    """The receiver daemon.  ``settings`` is a resolved dict (:mod:`.config`)."""
+
+    name = "receiver"
+
     def __init__(self, settings, reload_settings=None, emit=print):
-        self.settings = settings
-        self._reload_settings = reload_settings
-        self.emit = emit
-        self.log = setup_logging("surfpatch.receiver", settings["log-format"], settings["log-level"])
+        super().__init__(settings, reload_settings, emit)
         check_settings(settings)
         from prometheus_client import CollectorRegistry, Counter as PCounter, Histogram
         self.registry = CollectorRegistry()
@@ -111,22 +112,19 @@ class Receiver:
         self.m_gaps = PCounter("surfpatch_receiver_sequence_gaps", "records missing per sensor", registry=r)
         self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
-        self.counts = Counter()
         self.streams = {}                        # (sensor, codec config) -> its stream decoder
-        self.sequences = SequenceGaps()
         self.saved = {}
         self.last_grid = {}
+        self.sub, self.links, self.jsonl = None, {}, None
+        self.subscribers = 0
+        self._waiting = settings.get("wait-subscribers", 0) > 0
 
-    def _open(self):
-        import zmq
-        self.zmq = zmq
-        self.context = open_context(self._open_sockets, "receiver")
+    def _prepare(self):
+        warm_up()                        # the compact kernels: the first record is not the slow one
 
     def _open_sockets(self, context):
         import zmq
-        self.context = context
         s = self.settings
-        self.sub, self.links = None, {}
 
         def secure(sock):
             if s["curve-server-key"]:
@@ -138,7 +136,7 @@ class Receiver:
             name = (s["name"] or socket.gethostname()).encode()
             positions = self._delivery_positions()
             for endpoint in s["connect"]:
-                dealer = secure(network_socket(self.context, zmq.DEALER))
+                dealer = secure(network_socket(context, zmq.DEALER))
                 dealer.setsockopt(zmq.ROUTING_ID, name)
                 dealer.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
                 dealer.setsockopt(zmq.RCVHWM, s["credit"] + 16)   # credit bounds what can arrive
@@ -146,33 +144,36 @@ class Receiver:
                 epoch, seq = positions.get(endpoint, (None, None))
                 self.links[dealer] = (endpoint, ReliableReceiver(dealer, epoch, seq, s["credit"]))
         else:
-            self.sub = secure(network_socket(self.context, zmq.SUB))
+            self.sub = secure(network_socket(context, zmq.SUB))
             self.sub.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
             self.sub.setsockopt(zmq.RCVHWM, s["queue"])
             self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
             for endpoint in s["connect"]:
                 self.sub.connect(endpoint)
-        self.pub = self.curve = None
         if s["publish-clients"]:
-            self.curve = CurveServer(self.context, s["curve-secret"], s["publish-clients"])   # before the bind
+            self.curve = CurveServer(context, s["curve-secret"], s["publish-clients"])   # before the bind
         if s["publish"]:
-            self._bind_publisher(s["publish"])
-        self.jsonl = None
+            self._rebind_publisher(s["publish"])
         if s["out"]:
             Path(s["out"]).mkdir(parents=True, exist_ok=True)
             self.jsonl = open(Path(s["out"]) / "frames.jsonl", "a", buffering=1)
-        if s["metrics-port"]:
-            from prometheus_client import start_http_server
-            self.metrics_server, _ = start_http_server(s["metrics-port"], s["metrics-host"], registry=self.registry)
 
-    def _bind_publisher(self, endpoint):
-        import zmq
-        self.pub = network_socket(self.context, zmq.XPUB, self.settings["linger-ms"])
+    def _rebind_publisher(self, endpoint):
+        zmq = self.zmq
+        self._bind_publisher(zmq.XPUB, endpoint)
         if self.curve is not None:
-            self.curve.apply(self.pub)
-        bind_retrying(self.pub, endpoint)
-        if self.curve is not None:
-            self.curve.self_test(self.pub.getsockopt(zmq.LAST_ENDPOINT).decode(), zmq.SUB)
+            self.curve.self_test(self.publisher.getsockopt(zmq.LAST_ENDPOINT).decode(), zmq.SUB)
+
+    def _polled_sockets(self):
+        return self._inputs()
+
+    def _ready_event(self):
+        for _, link in self.links.values():
+            link.hello()
+        ready = {"event": "ready"}
+        if self.publisher is not None:
+            ready["publish"] = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
+        return ready
 
     def _delivery_positions(self):
         """endpoint -> (epoch, last seq delivered), from the delivery log (frames.jsonl):
@@ -243,9 +244,9 @@ class Receiver:
             self.last_grid[message.sensor] = (message, grid)
         if self.settings["save"]:
             self._save(message, grid)
-        if self.pub is not None:
+        if self.publisher is not None:
             depth, fields = grid_frame(grid, floats=True)
-            self.pub.send_multipart(pack_frame(depth, sensor=message.sensor, seq=message.seq,
+            self.publisher.send_multipart(pack_frame(depth, sensor=message.sensor, seq=message.seq,
                                                capture_ns=message.capture_ns, **fields), copy=False)
         latency_ms = (time.time_ns() - message.capture_ns) / 1e6
         self.counts["records"] += 1
@@ -265,80 +266,50 @@ class Receiver:
                                       for k in ("duplicates", "out_of_order", "gap_seqs", "hellos")}}
         return summary
 
-    def run(self, signals=None):
-        signals = signals or Signals().install()
-        warm_up()                        # the compact kernels: the first record is not the slow one
-        self._open()
+    def _turn(self, events, stopping):
+        if self.publisher is not None and self.publisher in events:
+            while self.publisher.poll(0):
+                event = self.publisher.recv()
+                self.subscribers += 1 if event[:1] == b"\x01" else -1 if event[:1] == b"\x00" else 0
+            if self._waiting and self.subscribers >= self.settings["wait-subscribers"]:
+                self._waiting = False
+                self.emit({"event": "publishing", "subscribers": self.subscribers})
+        if self.sub in events and not self._waiting:
+            self._receive_live()
+        for dealer, (endpoint, link) in self.links.items():
+            if dealer in events and not self._waiting:
+                self._receive_reliably(dealer, endpoint, link)
+            link.tick()
+
+    def _drained(self, stopping_for_s):
+        """Drain what is already queued, within the drain bound, then stop."""
+        queued = any(sock.poll(0) for sock in self._inputs())
+        return not queued or stopping_for_s > self.settings["drain-s"]
+
+    def _status(self):
+        errors = sum(v for k, v in self.counts.items() if k.startswith("error:"))
+        return f"records {self.counts['records']}, gaps {self.counts['sequence_gaps']}, errors {errors}"
+
+    def _finish(self):
+        for message, grid in self.last_grid.values():
+            self._save(message, grid, self.settings["save"] or ["ply"])
+
+    def _receive_live(self):
         zmq = self.zmq
-        watchdog = Watchdog()
-        subscribers, waiting = 0, self.settings.get("wait-subscribers", 0) > 0
-        sd_notify("READY=1")
-        ready = {"event": "ready"}
-        if self.pub is not None:
-            ready["publish"] = self.pub.getsockopt(zmq.LAST_ENDPOINT).decode()
-        self.emit(ready)
-        poller = self.poller = zmq.Poller()
-        for sock in self._inputs():
-            poller.register(sock, zmq.POLLIN)
-        for _, link in self.links.values():
-            link.hello()
-        if self.pub is not None:
-            poller.register(self.pub, zmq.POLLIN)
-        last_status = 0.0
-        stopping_at = None
-        try:
-            while True:
-                watchdog.tick()
-                if signals.reload:
-                    signals.reload = False
-                    self._reload()
-                if signals.stop and stopping_at is None:
-                    sd_notify("STOPPING=1")
-                    stopping_at = time.monotonic()
-                if stopping_at is not None:
-                    # Drain what is already queued, within the drain bound, then stop.
-                    queued = any(sock.poll(0) for sock in self._inputs())
-                    if not queued or time.monotonic() - stopping_at > self.settings["drain-s"]:
-                        break
-                events = dict(poller.poll(100))
-                if self.pub is not None and self.pub in events:
-                    while self.pub.poll(0):
-                        event = self.pub.recv()
-                        subscribers += 1 if event[:1] == b"\x01" else -1 if event[:1] == b"\x00" else 0
-                    if waiting and subscribers >= self.settings["wait-subscribers"]:
-                        waiting = False
-                        self.emit({"event": "publishing", "subscribers": subscribers})
-                if self.sub in events and not waiting:
-                    for _ in range(50):
-                        try:
-                            parts = recv_bounded(self.sub, MESSAGE_FRAMES, zmq.NOBLOCK)
-                        except zmq.Again:
-                            break
-                        except TooManyParts as exc:
-                            self._reject(exc)
-                            continue
-                        self.handle(parts)
-                for dealer, (endpoint, link) in self.links.items():
-                    if dealer in events and not waiting:
-                        self._receive_reliably(dealer, endpoint, link)
-                    link.tick()
-                if time.monotonic() - last_status > 5:
-                    sd_notify(f"STATUS=records {self.counts['records']}, gaps {self.counts['sequence_gaps']}, "
-                              f"errors {sum(v for k, v in self.counts.items() if k.startswith('error:'))}")
-                    last_status = time.monotonic()
-        finally:
-            for message, grid in self.last_grid.values():
-                self._save(message, grid, self.settings["save"] or ["ply"])
-            self._close()
-        self.emit(self.summary())
-        return 0
+        for _ in range(50):
+            try:
+                parts = recv_bounded(self.sub, MESSAGE_FRAMES, zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            except TooManyParts as exc:
+                self._reject(exc)
+                continue
+            self.handle(parts)
 
     def _reject(self, exc, what="message"):
         """Count and log a rejected input under its reason; return the reason."""
         reason = getattr(exc, "reason", "bad_record")
-        self.counts[f"error:{reason}"] += 1
-        self.m_errors.labels(reason).inc()
-        self.log.warning(f"rejected {what}: {exc}", extra={"fields": {"reason": reason}})
+        self._count_error(reason, f"rejected {what}: {exc}", self.m_errors)
         return reason
 
     def _inputs(self):
@@ -376,39 +347,13 @@ class Receiver:
                 os.fsync(self.jsonl.fileno())
             link.ack()
 
-    def _reload(self):
-        if self._reload_settings is None:
-            return
-        try:
-            fresh = self._reload_settings()
-        except ValueError as exc:
-            self.log.error(f"reload refused, keeping the running settings: {exc}")
-            return
+    def _apply_reload(self, fresh):
         for key in ("densify", "method"):
             self.settings[key] = fresh[key]
         self.log.info("reloaded", extra={"fields": {"densify": fresh["densify"], "method": fresh["method"]}})
-        try:
-            revoked = self.curve is not None and self.curve.reload()
-        except SurfpatchError as exc:
-            self.log.error(f"reload of the publish clients refused, keeping the running keys: {exc}")
-            return
-        if revoked:                              # ZAP runs at the handshake: drop every session
-            endpoint = self.pub.getsockopt(self.zmq.LAST_ENDPOINT).decode()
-            self.poller.unregister(self.pub)
-            self.pub.close(linger=0)
-            self._bind_publisher(endpoint)
-            self.poller.register(self.pub, self.zmq.POLLIN)
-            self.log.warning("a consumer key was revoked: every publish session was reset")
 
-    def _close(self):
+    def _close_sockets(self):
         for sock in self._inputs():
             sock.close(linger=0)
-        if self.pub is not None:
-            self.pub.close()
-        if self.curve is not None:
-            self.curve.stop()
         if self.jsonl is not None:
             self.jsonl.close()
-        if getattr(self, "metrics_server", None):
-            self.metrics_server.shutdown()
-        self.context.term()

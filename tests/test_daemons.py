@@ -279,7 +279,7 @@ def _receiver(tmp_path, **changes):
                                                    **changes}, environ={})
     receiver = Receiver(settings, emit=lambda event: None)
     receiver.jsonl = open(tmp_path / "frames.jsonl", "a", buffering=1)
-    receiver.pub = None
+    receiver.publisher = None
     return receiver
 
 

@@ -1,0 +1,190 @@
+"""The skeleton both daemons share: lifecycle, the loop, reload, metrics, shutdown.
+
+:class:`Daemon` runs the part every surfpatch daemon has in common, and calls its
+subclass at fixed points::
+
+    run()
+      _prepare()                         before the sockets (warm the kernels)
+      open_context(_open_sockets)        the sockets; a failure is one line, exit 2
+      READY=1, the "ready" event         (_ready_event)
+      loop until SIGTERM/SIGINT, then drained (_drained, at most --drain-s):
+        WATCHDOG=1
+        SIGHUP -> reload()               _apply_reload(fresh settings), then the CURVE keys
+        _turn(poll events, stopping)     the daemon's own work
+        STATUS= every 5 s                (_status)
+      _finish(), _close()                what is left is counted; every socket closed
+      the "summary" event                (summary)
+
+Signal handlers only set flags (:class:`.lifecycle.Signals`); the loop acts on them.
+"""
+
+import time
+from collections import Counter
+
+from surfpatch.errors import SurfpatchError
+
+from .lifecycle import SequenceGaps, Signals, Watchdog, bind_retrying, network_socket, open_context, sd_notify, \
+    setup_logging
+
+__all__ = ["Daemon"]
+
+
+class Daemon:
+    """A daemon over resolved ``settings`` (:mod:`.config`); ``emit`` takes its
+    machine-readable events (JSON lines on stdout from the command line)."""
+
+    name = "daemon"                      # the subclass's: "encoder", "receiver"
+    poll_ms = 100
+
+    def __init__(self, settings, reload_settings=None, emit=print):
+        self.settings = settings
+        self._reload_settings = reload_settings
+        self.emit = emit
+        self.log = setup_logging(f"surfpatch.{self.name}", settings["log-format"], settings["log-level"])
+        self.counts = Counter()          # plain mirror of the metrics, for the summary
+        self.sequences = SequenceGaps()
+        self.curve = self.publisher = self.metrics_server = self.poller = None
+
+    # ----------------------------------------------------------- the subclass's part
+    def _prepare(self):
+        """Before the sockets open."""
+
+    def _open_sockets(self, context):
+        raise NotImplementedError
+
+    def _polled_sockets(self):
+        """Sockets the loop always waits on, besides the publisher."""
+        return []
+
+    def _ready_event(self):
+        return {"event": "ready"}
+
+    def _turn(self, events, stopping):
+        """One turn of the loop: ``events`` from the poller, ``stopping`` once a stop
+        signal came."""
+        raise NotImplementedError
+
+    def _drained(self, stopping_for_s):
+        """Whether the daemon may stop now (``stopping_for_s`` after the signal)."""
+        return True
+
+    def _apply_reload(self, fresh):
+        """Take what reloads from ``fresh`` settings; raise ValueError or
+        SurfpatchError to refuse them (the running settings stay)."""
+
+    def _status(self):
+        return ""
+
+    def _finish(self):
+        """After the loop, before the sockets close."""
+
+    def _close_sockets(self):
+        """Close the daemon's own sockets (the publisher is closed by :meth:`_close`)."""
+
+    def summary(self):
+        raise NotImplementedError
+
+    # --------------------------------------------------------------------- shared
+    def run(self, signals=None):
+        """Serve until SIGTERM/SIGINT; return the exit status."""
+        import zmq
+        self.zmq = zmq
+        signals = signals or Signals().install()
+        self._prepare()
+        self.context = open_context(self._open, self.name)
+        self.poller = zmq.Poller()
+        for sock in ([self.publisher] if self.publisher is not None else []) + self._polled_sockets():
+            self.poller.register(sock, zmq.POLLIN)
+        watchdog = Watchdog()
+        sd_notify("READY=1")
+        ready = self._ready_event()
+        self.emit(ready)
+        self.log.info("ready", extra={"fields": {k: v for k, v in ready.items() if k != "event"}})
+        started, stopping_at, last_status = time.monotonic(), None, 0.0
+        try:
+            while True:
+                watchdog.tick()
+                if signals.reload:
+                    signals.reload = False
+                    self.reload()
+                if signals.stop and stopping_at is None:
+                    sd_notify("STOPPING=1")
+                    self.log.info("stopping")
+                    stopping_at = time.monotonic()
+                if stopping_at is not None and self._drained(time.monotonic() - stopping_at):
+                    break
+                self._turn(self._poll(stopping_at is not None), stopping_at is not None)
+                if time.monotonic() - last_status > 5:
+                    sd_notify(f"STATUS={self._status()}")
+                    last_status = time.monotonic()
+        finally:
+            self._finish()
+            self._close()
+        summary = self.summary()
+        summary["elapsed_s"] = round(time.monotonic() - started, 3)
+        self.emit(summary)
+        self.log.info("stopped")
+        return 0
+
+    def _poll(self, stopping):
+        return dict(self.poller.poll(self.poll_ms))
+
+    def _open(self, context):
+        self.context = context
+        self._open_sockets(context)
+        if self.settings["metrics-port"]:
+            from prometheus_client import start_http_server
+            self.metrics_server, _ = start_http_server(self.settings["metrics-port"], self.settings["metrics-host"],
+                                                       registry=self.registry)
+
+    def _bind_publisher(self, kind, endpoint, configure=None):
+        """The publishing socket of ``kind`` (a CURVE server when keys are set), bound
+        to ``endpoint`` with retries while a restarted daemon's old port is released."""
+        sock = network_socket(self.context, kind, self.settings["linger-ms"])
+        if configure is not None:
+            configure(sock)
+        if self.curve is not None:
+            self.curve.apply(sock)
+        bind_retrying(sock, endpoint)
+        self.publisher = sock
+        return sock
+
+    def reload(self):
+        """SIGHUP: the settings that reload, then the CURVE client keys.  A refused
+        reload keeps everything that runs and is logged; a revoked key resets every
+        session, since ZAP only runs at the handshake."""
+        if self._reload_settings is None:
+            return
+        try:
+            self._apply_reload(self._reload_settings())
+            revoked = self.curve.reload() if self.curve is not None else False
+        except (ValueError, SurfpatchError) as exc:
+            self.log.error(f"reload refused, keeping the running settings: {exc}")
+            return
+        if revoked:
+            endpoint = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
+            self.poller.unregister(self.publisher)
+            self.publisher.close(linger=0)
+            self._rebind_publisher(endpoint)
+            self.poller.register(self.publisher, self.zmq.POLLIN)
+            self.counts["curve_sessions_reset"] += 1
+            self.log.warning("a client key was revoked: every session was reset")
+
+    def _rebind_publisher(self, endpoint):
+        raise NotImplementedError
+
+    def _count_error(self, reason, message, metric):
+        """Count a rejected input under ``reason`` (counts and ``metric``) and log it."""
+        self.counts[f"error:{reason}"] += 1
+        metric.labels(reason).inc()
+        self.log.warning(message, extra={"fields": {"reason": reason}})
+
+    def _close(self):
+        self._close_sockets()
+        if self.publisher is not None:
+            self.publisher.close()          # LINGER bounds this
+        if self.curve is not None:
+            self.curve.stop()
+        if self.metrics_server is not None:
+            self.metrics_server.shutdown()
+        self.context.term()
