@@ -1,5 +1,7 @@
 """Paths and data the tests share.  Tests that read ../shared/data skip cleanly without it."""
 
+import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -41,3 +43,38 @@ def tear_down(daemons, sockets, context):
     for sock in sockets:
         sock.close()
     context.term()
+
+
+def synthetic_frame(seq, shape=(48, 64)):
+    """A uint16 depth frame in mm with a hole and a depth edge, different per seq."""
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    z = 1200 + 80 * np.sin(cols / 9.0 + seq / 5.0) + 3 * rows
+    z[10:20, 30:40] = 700                   # an object in front
+    z[25:28, 5:15] = 0                      # no return
+    return np.rint(z).astype(np.uint16)
+
+
+def frame_parts(seq, sensor="cam0", **fields):
+    """The wire message of :func:`synthetic_frame` ``seq`` from ``sensor``."""
+    from surfpatch.daemon.wire import pack_frame
+    return pack_frame(synthetic_frame(seq), sensor=sensor, seq=seq, capture_ns=time.time_ns(),
+                      pitch_mm=(1.5, 1.5), **fields)
+
+
+def delivered(out):
+    """The lines of a receiver's frames.jsonl in ``out`` (none yet: [])."""
+    path = out / "frames.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def wait_delivered(out, count, timeout_s=60):
+    """The first ``count`` or more lines of ``out``/frames.jsonl, waiting for them."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        lines = delivered(out)
+        if len(lines) >= count:
+            return lines
+        time.sleep(0.05)
+    raise AssertionError(f"{len(delivered(out))} of {count} records delivered after {timeout_s} s")

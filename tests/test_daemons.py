@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zmq
 
-from support import tear_down
+from support import frame_parts, synthetic_frame, tear_down
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.process import DaemonProcess
@@ -20,20 +20,6 @@ from surfpatch.daemon.encoder import codec_config, encode_frame, stream_settings
 from surfpatch.daemon.lifecycle import sd_notify
 from surfpatch.daemon.receiver import Receiver, reconstruct
 from surfpatch.daemon.wire import SIGNATURE, pack_frame
-
-
-def synthetic_frame(seq, shape=(48, 64)):
-    """A uint16 depth frame in mm with a hole and a depth edge, different per seq."""
-    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
-    z = 1200 + 80 * np.sin(cols / 9.0 + seq / 5.0) + 3 * rows
-    z[10:20, 30:40] = 700                   # an object in front
-    z[25:28, 5:15] = 0                      # no return
-    return np.rint(z).astype(np.uint16)
-
-
-def frame_parts(seq, sensor="cam0", **fields):
-    return pack_frame(synthetic_frame(seq), sensor=sensor, seq=seq, capture_ns=time.time_ns(),
-                      pitch_mm=(1.5, 1.5), **fields)
 
 
 def offline(z, transform="dct", q=50):

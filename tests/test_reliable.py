@@ -2,7 +2,6 @@
 bounds), the delivery protocol against a model, and the daemons over real sockets
 with the receiver and the encoder killed."""
 
-import json
 import os
 import signal
 import time
@@ -13,13 +12,12 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
-from support import tear_down
+from support import frame_parts, synthetic_frame, tear_down, wait_delivered
 from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.spool import ENTRY_MAGIC, Spool
 from surfpatch.daemon.wire import (NO_SEQ, WireError, pack_delivery, pack_parts, unpack_delivery, unpack_parts)
 
-from test_daemons import frame_parts, synthetic_frame
 from surfpatch.daemon.wire import pack_frame as _pack_frame
 
 
@@ -159,7 +157,7 @@ def test_pull_ingest_is_pushed_back_while_the_spool_is_full(tmp_path):
         while sent < 400:
             scanner.send_multipart(big_frame(sent))       # blocks while full
             sent += 1
-        lines = _wait_delivered(tmp_path / "rx", sent, 120)
+        lines = wait_delivered(tmp_path / "rx", sent, 120)
         assert [line["seq"] for line in lines] == list(range(sent))
         assert not encoder.stop()["drops"]
     finally:
@@ -292,13 +290,6 @@ TestDeliveryModel.settings = settings(max_examples=60, stateful_step_count=40, d
 
 # ------------------------------------------------------------------ the daemons, killed
 
-def _delivered(out):
-    path = out / "frames.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
 def _reliable_pair(tmp_path, scanner_endpoint):
     encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
                        "tcp://127.0.0.1:*", "--delivery", "reliable", "--spool", str(tmp_path / "spool"),
@@ -312,16 +303,6 @@ def _receiver(tmp_path, endpoint, log="receiver.log"):
                         "--out", str(tmp_path / "rx"), "--credit", "16"], tmp_path / log)
     receiver.wait_for("ready", 60)
     return receiver
-
-
-def _wait_delivered(out, count, timeout_s=60):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        lines = _delivered(out)
-        if len(lines) >= count:
-            return lines
-        time.sleep(0.05)
-    raise AssertionError(f"{len(_delivered(out))} of {count} records delivered after {timeout_s} s")
 
 
 def test_a_killed_receiver_loses_nothing_and_gets_nothing_twice(tmp_path):
@@ -341,12 +322,14 @@ def test_a_killed_receiver_loses_nothing_and_gets_nothing_twice(tmp_path):
                 receiver.process.wait()
             if seq == 60:
                 receiver = _receiver(tmp_path, endpoint, "receiver2.log")
-        lines = _wait_delivered(tmp_path / "rx", total)
+        lines = wait_delivered(tmp_path / "rx", total)
         assert [line["spool_seq"] for line in lines] == list(range(total))
         assert [line["seq"] for line in lines] == list(range(total)) and all(line["ok"] for line in lines)
         summary = encoder.stop()
         assert summary["records_out"] == total and summary["spool"]["acks"] == {"rx1": total - 1}
-        assert receiver.stop()["delivery"]["out_of_order"] >= 0
+        # The restarted receiver is resent what it had not logged, in order: no record
+        # arrives out of order, and the log above holds each one once.
+        assert receiver.stop()["delivery"]["out_of_order"] == 0
     finally:
         tear_down((encoder, receiver), [scanner], context)
 
@@ -375,7 +358,7 @@ def test_a_killed_encoder_resumes_from_its_spool(tmp_path):
         receiver = _receiver(tmp_path, endpoint2)
         for seq in range(20, 30):
             scanner.send_multipart(frame_parts(seq))
-        lines = _wait_delivered(tmp_path / "rx", 30)
+        lines = wait_delivered(tmp_path / "rx", 30)
         spool_seqs = [line["spool_seq"] for line in lines]
         assert spool_seqs == sorted(set(spool_seqs))            # in order, nothing twice
         assert [line["seq"] for line in lines if line["ok"]] == list(range(30))

@@ -14,14 +14,12 @@ import time
 import pytest
 import zmq
 
-from support import tear_down
+from support import frame_parts, tear_down, wait_delivered
 from surfpatch.codec import SurfpatchError
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.security import (CurveServer, KeyFileError, generate_keys, load_secret, make_curve_client,
                                        resolve_path)
 
-from test_daemons import frame_parts
-from test_reliable import _wait_delivered
 
 
 @pytest.fixture
@@ -159,7 +157,7 @@ def test_a_good_stream_loses_nothing_under_a_junk_flood_and_strangers_get_nothin
         for seq in range(60):
             scanner.send_multipart(frame_parts(seq))
             time.sleep(1 / 30)
-        lines = _wait_delivered(tmp_path / "rx", 60)
+        lines = wait_delivered(tmp_path / "rx", 60)
         stop.set()
         assert [line["seq"] for line in lines] == list(range(60)) and flooded[0] > 20
         assert not (tmp_path / "stranger" / "frames.jsonl").exists() or not (
