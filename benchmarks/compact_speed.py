@@ -64,16 +64,11 @@ def _stream(grids, name):
     return f"compact e=1 temporal, {name}", encode, (lambda: decoder.decode(state["record"]))
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
-    parser.add_argument("--rounds", type=int, default=200)
-    parser.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results"))
-    args = parser.parse_args()
-    warm_up()
+def _cases(data):
+    """One case a (frame, codec) pair and a temporal stream, with its two calls."""
     cases = []
     for name in FRAMES:
-        path = Path(args.data) / name
+        path = Path(data) / name
         if not path.is_file():
             sys.exit(f"{path}: missing frame")
         grid = load_grid(path)
@@ -82,47 +77,56 @@ def main():
             cases.append({"frame": name, "shape": "x".join(map(str, grid.shape)), "codec": codec,
                           "calls": (encode, decode), "ms": ([], [])})
     for stream, names in STREAMS.items():
-        missing = [name for name in names if not (Path(args.data) / name).is_file()]
+        missing = [name for name in names if not (Path(data) / name).is_file()]
         if missing:
-            sys.exit(f"{Path(args.data) / missing[0]}: missing frame")
-        grids = [load_grid(Path(args.data) / name) for name in names]
+            sys.exit(f"{Path(data) / missing[0]}: missing frame")
+        grids = [load_grid(Path(data) / name) for name in names]
         codec, encode, decode = _stream(grids, stream)
         cases.append({"frame": names[0], "shape": "x".join(map(str, grids[0].shape)), "codec": codec,
                       "calls": (encode, decode), "ms": ([], [])})
+    return cases
+
+
+def _measure(cases, rounds):
+    """Time every call of every case, interleaved: each round runs every case once."""
     for case in cases:                       # first calls touch caches and buffers
         for call in case["calls"]:
             call()
-    for round_ in range(args.rounds):
+    for round_ in range(rounds):
         for case in cases:
             for call, times in zip(case["calls"], case["ms"]):
                 started = perf_counter()
                 call()
                 times.append(1e3 * (perf_counter() - started))
-        print(f"round {round_ + 1}/{args.rounds}", file=sys.stderr, end="\r")
+        print(f"round {round_ + 1}/{rounds}", file=sys.stderr, end="\r")
     print(file=sys.stderr)
+
+
+def _rows(cases):
+    """Median and 10th-90th percentiles per case, and compact's ratio to JPEG-LS."""
     rows = []
     for case in cases:
-        encode_ms, decode_ms = (np.array(t) for t in case["ms"])
-        rows.append({"frame": case["frame"], "shape": case["shape"], "codec": case["codec"],
-                     "encode_ms_median": round(float(np.median(encode_ms)), 2),
-                     "encode_ms_p10": round(float(np.percentile(encode_ms, 10)), 2),
-                     "encode_ms_p90": round(float(np.percentile(encode_ms, 90)), 2),
-                     "decode_ms_median": round(float(np.median(decode_ms)), 2),
-                     "decode_ms_p10": round(float(np.percentile(decode_ms, 10)), 2),
-                     "decode_ms_p90": round(float(np.percentile(decode_ms, 90)), 2)})
+        row = {"frame": case["frame"], "shape": case["shape"], "codec": case["codec"]}
+        for way, times in zip(("encode", "decode"), case["ms"]):
+            for label, q in (("median", 50), ("p10", 10), ("p90", 90)):
+                row[f"{way}_ms_{label}"] = round(float(np.percentile(np.array(times), q)), 2)
+        rows.append(row)
     by_case = {(row["frame"], row["codec"]): row for row in rows}
     for row in rows:
         peer = by_case.get((row["frame"], row["codec"].split(" temporal")[0].replace("compact", "jpegls")))
         if row["codec"].startswith("compact") and peer:
             for way in ("encode", "decode"):
                 row[f"{way}_vs_jpegls"] = round(row[f"{way}_ms_median"] / peer[f"{way}_ms_median"], 2)
-    out = Path(args.out)
+    return rows
+
+
+def _write(rows, rounds, out):
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"rounds": args.rounds, "machine": platform.processor() or platform.machine(),
+    meta = {"rounds": rounds, "machine": platform.processor() or platform.machine(),
             "python": platform.python_version()}
     (out / "compact_speed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
     lines = ["# Compact profile speed against JPEG-LS", "",
-             f"`python benchmarks/compact_speed.py --rounds {args.rounds}`: {args.rounds} interleaved rounds, "
+             f"`python benchmarks/compact_speed.py --rounds {rounds}`: {rounds} interleaved rounds, "
              "one thread; ms, median (10th-90th percentile); \"/ JPEG-LS\" is compact's median over "
              "JPEG-LS's at the same bound in the same rounds.", "",
              "| frame | shape | codec | encode ms | / JPEG-LS | decode ms | / JPEG-LS |",
@@ -134,7 +138,19 @@ def main():
                      f"{row['decode_ms_median']:.2f} ({row['decode_ms_p10']:.2f}-{row['decode_ms_p90']:.2f}) | "
                      f"{row.get('decode_vs_jpegls', '')} |")
     (out / "compact_speed.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    return lines
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
+    parser.add_argument("--rounds", type=int, default=200)
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results"))
+    args = parser.parse_args()
+    warm_up()
+    cases = _cases(args.data)
+    _measure(cases, args.rounds)
+    print("\n".join(_write(_rows(cases), args.rounds, Path(args.out))))
 
 
 if __name__ == "__main__":

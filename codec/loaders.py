@@ -73,22 +73,7 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
         raise _fail(path, f"a 16-bit depth frame holds integer millimetres; --units {units} is for meshes, "
                           "range grids and arrays")
     try:
-        if suffix in IMAGE_SUFFIXES:
-            grid = _load_image(path)
-        elif suffix == ".npy":
-            grid = _scaled(_load_npy(path), UNITS[units or "mm"])
-        elif suffix == ".npz":
-            grid = _scaled(_load_npz(path), UNITS[units or "mm"])
-        elif suffix == ".ply" and _is_range_grid(path):
-            grid = _load_range_grid(path, UNITS[units or "m"])
-        elif suffix in MESH_SUFFIXES:
-            from .mesh import load_mesh, resample_mesh
-            vertices, tris = load_mesh(path)
-            grid = resample_mesh((vertices * UNITS[units or "mm"], tris), plane_spacing_mm, sample_spacing_mm,
-                                 align=align, source=path, units=units or "mm")
-        else:
-            raise _fail(path, f"unsupported file type {suffix or '(none)'}: expected one of "
-                              f"{', '.join(GRID_SUFFIXES + MESH_SUFFIXES)}")
+        grid = _read(path, suffix, units, plane_spacing_mm, sample_spacing_mm, align)
     except InputError:
         raise
     except (OSError, ValueError, SyntaxError, zipfile.BadZipFile, KeyError, EOFError) as exc:
@@ -101,6 +86,25 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
     if pitch_mm is not None:
         grid = grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
     return grid
+
+
+def _read(path, suffix, units, plane_spacing_mm, sample_spacing_mm, align):
+    """The grid in a file, by its suffix, in mm (``units``: see :func:`load_grid`)."""
+    if suffix in IMAGE_SUFFIXES:
+        return _load_image(path)
+    if suffix == ".npy":
+        return _scaled(_load_npy(path), UNITS[units or "mm"])
+    if suffix == ".npz":
+        return _scaled(_load_npz(path), UNITS[units or "mm"])
+    if suffix == ".ply" and _is_range_grid(path):
+        return _load_range_grid(path, UNITS[units or "m"])
+    if suffix in MESH_SUFFIXES:
+        from .mesh import load_mesh, resample_mesh
+        vertices, tris = load_mesh(path)
+        return resample_mesh((vertices * UNITS[units or "mm"], tris), plane_spacing_mm, sample_spacing_mm,
+                             align=align, source=path, units=units or "mm")
+    raise _fail(path, f"unsupported file type {suffix or '(none)'}: expected one of "
+                      f"{', '.join(GRID_SUFFIXES + MESH_SUFFIXES)}")
 
 
 def _unit_hint(suffix, units):

@@ -217,6 +217,33 @@ def format_value(value):
     return "none" if value is None else str(value)
 
 
+def _file_layer(config_path, by_name):
+    """The settings of a TOML file, converted; unknown names are an error."""
+    try:
+        with open(config_path, "rb") as f:
+            data = tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"config {config_path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config {config_path}: not valid TOML ({exc})") from None
+    values = {}
+    for name, value in data.items():
+        if name not in by_name or name == "config":
+            raise ConfigError(f"config {config_path}: unknown setting {name!r}")
+        values[name] = by_name[name].convert(value, config_path)
+    return values
+
+
+def _cli_layer(cli, by_name):
+    values = {}
+    for name, value in cli.items():
+        if value is not None and name in by_name:
+            if by_name[name].type is list:
+                value = [v.strip() for item in value for v in item.split(",") if v.strip()]
+            values[name] = by_name[name].convert(value, f"--{name}")
+    return values
+
+
 def resolve(table, cli=None, environ=None):
     """Settings as a dict: defaults < TOML file < environment < command line."""
     cli = cli or {}
@@ -225,25 +252,10 @@ def resolve(table, cli=None, environ=None):
     values = {s.name: s.default for s in table}
     config_path = cli.get("config") or environ.get("SURFPATCH_CONFIG")
     if config_path:
-        try:
-            with open(config_path, "rb") as f:
-                data = tomllib.load(f)
-        except OSError as exc:
-            raise ConfigError(f"config {config_path}: {exc.strerror or exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config {config_path}: not valid TOML ({exc})") from None
-        for name, value in data.items():
-            if name not in by_name or name == "config":
-                raise ConfigError(f"config {config_path}: unknown setting {name!r}")
-            values[name] = by_name[name].convert(value, config_path)
-    for setting in table:
-        if setting.env in environ and setting.name != "config":
-            values[setting.name] = setting.convert(environ[setting.env], setting.env)
-    for name, value in cli.items():
-        if value is not None and name in by_name:
-            if by_name[name].type is list:
-                value = [v.strip() for item in value for v in item.split(",") if v.strip()]
-            values[name] = by_name[name].convert(value, f"--{name}")
+        values.update(_file_layer(config_path, by_name))
+    values.update({s.name: s.convert(environ[s.env], s.env) for s in table
+                   if s.env in environ and s.name != "config"})
+    values.update(_cli_layer(cli, by_name))
     values["config"] = config_path
     return values
 

@@ -162,8 +162,8 @@ def _expect(header, key, types, reason="bad_header"):
     return value
 
 
-def unpack(parts):
-    """Validate a received multipart message and return a :class:`Message`."""
+def _envelope(parts):
+    """(kind, sensor, packed header, payload) of a message's frames, its signature checked."""
     if len(parts) != MESSAGE_FRAMES:
         raise WireError("bad_parts", f"expected {MESSAGE_FRAMES} message frames, got {len(parts)}")
     topic, signature, packed, payload = (bytes(p) for p in parts)
@@ -177,6 +177,11 @@ def unpack(parts):
         raise WireError("bad_topic", f"unknown topic {topic[:40]!r}")
     if len(packed) > MAX_HEADER_BYTES:
         raise WireError("header_too_large", f"header of {len(packed)} bytes exceeds {MAX_HEADER_BYTES}")
+    return kind, sensor, packed, payload
+
+
+def _header(packed, sensor):
+    """The header map, within the limits, with its sensor, seq, capture time and shape checked."""
     try:
         header = msgpack.unpackb(packed, raw=False, strict_map_key=True, **_UNPACK_LIMITS)
     except Exception as exc:   # msgpack raises several types for malformed or oversize input
@@ -193,7 +198,11 @@ def unpack(parts):
         raise WireError("bad_shape", f"shape must be two positive integers, got {shape!r}")
     if shape[0] * shape[1] > MAX_SAMPLES:
         raise WireError("oversize", f"shape {shape[0]} x {shape[1]} exceeds {MAX_SAMPLES} samples")
-    dtype = _expect(header, "dtype", str)
+    return header
+
+
+def _check_payload(kind, header, payload):
+    shape, dtype = header["shape"], _expect(header, "dtype", str)
     if kind == "frame":
         if dtype not in FRAME_DTYPES:
             raise WireError("bad_dtype", f"dtype {dtype[:16]!r} is not one of {', '.join(FRAME_DTYPES)}")
@@ -201,9 +210,12 @@ def unpack(parts):
         if len(payload) != expected:
             raise WireError("size_mismatch", f"payload of {len(payload)} bytes, shape {shape[0]} x {shape[1]} "
                                              f"{dtype} needs {expected}")
-    else:
-        if dtype != "ascii" or not isinstance(header.get("codec"), dict):
-            raise WireError("bad_header", "a record header needs dtype 'ascii' and a codec map")
+    elif dtype != "ascii" or not isinstance(header.get("codec"), dict):
+        raise WireError("bad_header", "a record header needs dtype 'ascii' and a codec map")
+
+
+def _check_geometry(header):
+    """The optional pitch, pose and intrinsics fields, when present, are numbers."""
     for key, length in (("pitch_mm", 2), ("pose", 16)):
         if key in header:
             value = header[key]
@@ -214,6 +226,14 @@ def unpack(parts):
         value = header["intrinsics"]
         if not (isinstance(value, dict) and all(isinstance(value.get(k), (int, float)) for k in ("fx", "fy", "cx", "cy"))):
             raise WireError("bad_header", "header field 'intrinsics' needs numbers fx, fy, cx, cy")
+
+
+def unpack(parts):
+    """Validate a received multipart message and return a :class:`Message`."""
+    kind, sensor, packed, payload = _envelope(parts)
+    header = _header(packed, sensor)
+    _check_payload(kind, header, payload)
+    _check_geometry(header)
     return Message(kind, sensor, header, payload)
 
 

@@ -106,13 +106,7 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
             continue
         described.append({"name": name, "input": str(path), "shape": list(sparse_source.shape),
                           "valid_points": int(sparse_source.valid.sum()), "depth_frame": _is_depth_frame(path)})
-        for transform in transforms:
-            for q in qualities:
-                rows.append({"input": name, **evaluate(sparse_source, transform, q, 0)})
-                bar.step(f"{name} {transform} Q={q}")
-                for method in methods if densify_m else ():
-                    rows.append({"input": name, **evaluate(dense_source, transform, q, densify_m, method)})
-                    bar.step(f"{name} {transform} Q={q} M={densify_m} {method}")
+        rows += _sweep(name, sparse_source, dense_source, settings, bar)
         for q in ERROR_QUALITIES:
             if q in qualities:
                 for transform in transforms:
@@ -141,6 +135,19 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
     return results
 
 
+def _sweep(name, sparse_source, dense_source, settings, bar):
+    """The rows of one input: every transform at every Q, sparse and densified."""
+    rows, densify_m = [], settings["densify"]
+    for transform in settings["transforms"]:
+        for q in settings["qualities"]:
+            rows.append({"input": name, **evaluate(sparse_source, transform, q, 0)})
+            bar.step(f"{name} {transform} Q={q}")
+            for method in settings["methods"] if densify_m else ():
+                rows.append({"input": name, **evaluate(dense_source, transform, q, densify_m, method)})
+                bar.step(f"{name} {transform} Q={q} M={densify_m} {method}")
+    return rows
+
+
 def _is_depth_frame(path):
     """A 16-bit depth image (integer mm): the kind of input the depth codecs take."""
     return Path(path).suffix.lower() in (".png", ".tif", ".tiff")
@@ -158,16 +165,9 @@ def _rate_distortion_figure(results, path):
     frames = sorted({r["file"] for r in runs})
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     for codec in dict.fromkeys(r["codec"] for r in runs):
-        points = []
-        for setting in dict.fromkeys(r["setting"] for r in runs if r["codec"] == codec):
-            group = [r for r in runs if r["codec"] == codec and r["setting"] == setting]
-            if len(group) != len(frames):
-                continue                            # a setting a peer could not run on every frame
-            points.append((max(r["max_error_mm"] for r in group), float(np.mean([r["rmse_mm"] for r in group])),
-                           sum(r["bytes"] for r in group)))
+        points = _codec_points(runs, codec, len(frames))
         if not points:
             continue
-        points.sort()
         style = dict(marker="o", ms=4, lw=2.4 if codec == "compact" else 1.2, color=RD_COLOURS.get(codec),
                      label=codec)
         floor = 0.02                                # lossless (and near-lossless) runs sit at 0.02 mm on the log axis
@@ -186,6 +186,18 @@ def _rate_distortion_figure(results, path):
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path.name
+
+
+def _codec_points(runs, codec, n_frames):
+    """(worst max error, mean RMSE, total bytes) of each of a codec's settings that ran
+    on every frame (a peer cannot run some settings on some frames), sorted."""
+    points = []
+    for setting in dict.fromkeys(r["setting"] for r in runs if r["codec"] == codec):
+        group = [r for r in runs if r["codec"] == codec and r["setting"] == setting]
+        if len(group) == n_frames:
+            points.append((max(r["max_error_mm"] for r in group), float(np.mean([r["rmse_mm"] for r in group])),
+                           sum(r["bytes"] for r in group)))
+    return sorted(points)
 
 
 def _finite(value):
@@ -338,7 +350,8 @@ def _range_text(values):
     return f"{100 * min(values):.1f}-{100 * max(values):.1f} %" if values else "-"
 
 
-def _index_html(results, out):
+def _paper_table(results):
+    """Rows (mesh, figure, transform, this run, paper) of this run's ranges beside the paper's."""
     settings = results["settings"]
     rows = results["rows"]
     m = settings["densify"]
@@ -347,39 +360,56 @@ def _index_html(results, out):
     for (kind, reference), by_transform in PAPER_RANGES.items():
         if kind == "dense" and not m:
             continue
+        wanted = (lambda r: r["densify"] == 0) if kind == "sparse" else (
+            lambda r: r["densify"] == m and r["method"] == method)
         for transform in settings["transforms"]:
-            pick = [r for r in rows if r["transform"] == transform
-                    and (r["densify"] == 0 if kind == "sparse" else (r["densify"] == m and r["method"] == method))]
+            pick = [r for r in rows if r["transform"] == transform and wanted(r)]
             low, high = by_transform[transform]
             table.append((f"{'sparse mesh' if kind == 'sparse' else f'densified (M = {m}, {method})'}",
                           f"vs {'OBJ' if reference == 'obj' else 'xyz text'}", transform.upper(),
                           _range_text([r[f"rate_vs_{reference}"] for r in pick]),
                           f"{100 * low:.1f}-{100 * high:.1f} %"))
+    return table + _rmse_rows(results)
+
+
+def _rmse_rows(results):
+    """The mean-RMSE rows of the comparison table: the paper says about 0.5 mm for Q >= 20."""
+    settings, table = results["settings"], []
     rmse_q = [q for q in settings["qualities"] if q >= 20]
     for transform in settings["transforms"]:
         values = [results["means"][f"{transform}/q{q}"]["rmse_mm"] for q in rmse_q]
         values = [v for v in values if v is not None]
         table.append(("sparse mesh", "mean RMSE for Q >= 20", transform.upper(),
                       f"{min(values):.3g}-{max(values):.3g} mm" if values else "-", "about 0.5 mm"))
+    return table
+
+
+#: (image, title, paragraph) of each figure the page shows when it exists.
+_SECTIONS = [
+    ("rmse_vs_q.png", "RMSE against Q",
+     "Mean RMSE over the inputs, in mm (log scale). Left: the decoded sparse planes against the planes that "
+     "were encoded, the codec's own error. Right: the densified grid against the dense input, which adds the "
+     "error of filling the rows between planes; solid lines are the Laplace fill (paper, section 2.5), dashed "
+     "the 4-plane cubic the paper proposes as its improvement. Paper, Fig. 13."),
+    ("rate_vs_q.png", "Compression rate against Q",
+     "Mean compression rate 1 - record bytes / reference bytes, against a Wavefront OBJ of the reconstructed "
+     "mesh (solid) and a plain x y z list of its vertices (dashed), both printed with the record's decimals. "
+     "Right: the references are the densified mesh the receiver ends up with. Paper, Fig. 14."),
+    ("rate_distortion.png", "Rate against distortion, beside the depth codecs",
+     "On the inputs that are depth frames: the bytes of every codec's output, all frames together, against "
+     "the worst max error (left) and the mean RMSE (right) measured by decoding, over the valid samples. "
+     "compact is this project's error-bounded profile at max error 0, 1 and 2 mm (base-85 armour "
+     "included); paper-dct the paper's records at Q = 100, 50, 20; compact-dct the paper's DCT with "
+     "entropy-coded coefficients; the others are what `surfpatch bench` runs (JPEG-LS near-lossless, LERC, "
+     "SZ3, zfp, PNG and zstd on quantised values). Lower and further left is better."),
+]
+
+
+def _index_html(results, out):
+    settings = results["settings"]
+    m = settings["densify"]
+    table = _paper_table(results)
     errors = sorted(p.name for p in out.glob("error_*.png"))
-    sections = [
-        ("rmse_vs_q.png", "RMSE against Q",
-         "Mean RMSE over the inputs, in mm (log scale). Left: the decoded sparse planes against the planes that "
-         "were encoded, the codec's own error. Right: the densified grid against the dense input, which adds the "
-         "error of filling the rows between planes; solid lines are the Laplace fill (paper, section 2.5), dashed "
-         "the 4-plane cubic the paper proposes as its improvement. Paper, Fig. 13."),
-        ("rate_vs_q.png", "Compression rate against Q",
-         "Mean compression rate 1 - record bytes / reference bytes, against a Wavefront OBJ of the reconstructed "
-         "mesh (solid) and a plain x y z list of its vertices (dashed), both printed with the record's decimals. "
-         "Right: the references are the densified mesh the receiver ends up with. Paper, Fig. 14."),
-        ("rate_distortion.png", "Rate against distortion, beside the depth codecs",
-         "On the inputs that are depth frames: the bytes of every codec's output, all frames together, against "
-         "the worst max error (left) and the mean RMSE (right) measured by decoding, over the valid samples. "
-         "compact is this project's error-bounded profile at max error 0, 1 and 2 mm (base-85 armour "
-         "included); paper-dct the paper's records at Q = 100, 50, 20; compact-dct the paper's DCT with "
-         "entropy-coded coefficients; the others are what `surfpatch bench` runs (JPEG-LS near-lossless, LERC, "
-         "SZ3, zfp, PNG and zstd on quantised values). Lower and further left is better."),
-    ]
     parts = ["<!doctype html><html><head><meta charset='utf-8'><title>surfpatch report</title>"
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
              "img{max-width:100%;border:1px solid #ccc}table{border-collapse:collapse}"
@@ -392,7 +422,7 @@ def _index_html(results, out):
     if results["failures"]:
         parts.append("<p><b>Inputs that could not be read:</b></p><ul>" + "".join(
             f"<li>{html.escape(f['input'])}: {html.escape(f['error'])}</li>" for f in results["failures"]) + "</ul>")
-    for image, title, text in sections:
+    for image, title, text in _SECTIONS:
         if (out / image).is_file():
             parts.append(f"<h2>{title}</h2><p>{text}</p><img src='{image}' alt='{title}'>")
     parts.append("<h2>This run beside the paper</h2><p>Ranges over all inputs and Q of this run, next to the "

@@ -54,3 +54,127 @@ def test_project_modules_are_our_own_and_daemon_is_not_shadowed(tmp_path):
     assert Path(lines[1]) == REPO / "codec" / "__init__.py"
     assert Path(lines[2]) == REPO / "simulators" / "__init__.py"
     assert lines[3] == "True" and lines[4] == "True"
+
+
+# ------------------------------------------------------------------ the house: imports, sizes, complexity
+
+#: Where each installed package lives in the repo (pyproject's package-dir).
+PACKAGE_DIRS = {"surfpatch": REPO / "surfpatch", "surfpatch.codec": REPO / "codec",
+                "surfpatch.daemon": REPO / "daemon", "surfpatch.simulators": REPO / "simulators"}
+#: Numba kernels: sequential loops over every sample, long and branchy on purpose.
+KERNELS = {REPO / "codec" / "_walk.py", REPO / "codec" / "_rans.py", REPO / "codec" / "_armour.py"}
+PRODUCT_AND_BENCHMARKS = [REPO / "codec", REPO / "daemon", REPO / "simulators", REPO / "surfpatch",
+                          REPO / "benchmarks"]
+
+
+def _modules():
+    """module name -> path, for every module the project installs."""
+    modules = {}
+    for package, folder in PACKAGE_DIRS.items():
+        for path in folder.rglob("*.py"):
+            parts = path.relative_to(folder).with_suffix("").parts
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            name = ".".join((package, *parts))
+            if not any(name.startswith(other + ".") or name == other for other in PACKAGE_DIRS
+                       if other != package and other.startswith(package + ".")):
+                modules[name] = path
+    return modules
+
+
+def _top_level_imports(name, path):
+    """The surfpatch modules ``name`` imports at its top level (imports inside a
+    function run later, when called, and cannot make a loop at import time)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = package
+            for _ in range(node.level - 1):
+                base = base.rpartition(".")[0]
+            module = (f"{base}.{node.module}" if node.module else base) if node.level else node.module
+            found.add(module)
+            found |= {f"{module}.{alias.name}" for alias in node.names}
+    return {m for m in found if m.startswith("surfpatch")}
+
+
+def _wing(module):
+    for wing in ("surfpatch.errors", "surfpatch.codec", "surfpatch.daemon", "surfpatch.simulators"):
+        if module == wing or module.startswith(wing + "."):
+            return wing.rpartition(".")[2]
+    return "app"                     # the command line, the demo, the bench, the report
+
+
+def _cycle(graph):
+    """A cycle of ``graph`` (node -> set of nodes) as a list, or None."""
+    state, stack = {}, []
+
+    def visit(node):
+        state[node] = "open"
+        stack.append(node)
+        for other in sorted(graph.get(node, ())):
+            if state.get(other) == "open":
+                return stack[stack.index(other):] + [other]
+            if other not in state:
+                found = visit(other)
+                if found:
+                    return found
+        state[node] = "done"
+        stack.pop()
+        return None
+
+    for node in sorted(graph):
+        if node not in state:
+            found = visit(node)
+            if found:
+                return found
+    return None
+
+
+def test_no_import_loop_between_modules_or_wings():
+    modules = _modules()
+    graph = {name: {m for m in _top_level_imports(name, path) if m in modules and m != name}
+             for name, path in modules.items()}
+    assert _cycle(graph) is None, f"modules import each other in a loop: {' -> '.join(_cycle(graph))}"
+    wings = {}
+    for name, imported in graph.items():
+        wings.setdefault(_wing(name), set()).update(_wing(m) for m in imported if _wing(m) != _wing(name))
+    assert _cycle(wings) is None, f"wings import each other in a loop: {' -> '.join(_cycle(wings))}"
+    assert wings.get("codec", set()) <= {"errors"}       # the codec needs only its numerics
+    assert "app" not in set().union(*wings.values())     # nothing but the app imports the app
+
+
+def test_the_loop_detector_finds_a_loop():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+def _python_files():
+    return sorted(p for folder in PRODUCT_AND_BENCHMARKS for p in folder.rglob("*.py"))
+
+
+def test_no_module_above_500_lines_outside_the_kernels():
+    long = {str(p.relative_to(REPO)): n for p in _python_files() if p not in KERNELS
+            and (n := len(p.read_text().splitlines())) > 500}
+    assert long == {}
+
+
+def test_no_function_above_complexity_20_outside_the_kernels():
+    from radon.complexity import cc_visit
+    complex_ = [f"{p.relative_to(REPO)}:{block.lineno} {block.name} ({block.complexity})"
+                for p in _python_files() if p not in KERNELS
+                for block in cc_visit(p.read_text()) if block.complexity > 20]
+    assert complex_ == []
+
+
+def test_tests_that_start_processes_are_marked():
+    """The processes marker comes from the source (tests/conftest.py): every console
+    script test is marked, and a pure codec test is not."""
+    import conftest
+    import test_cli
+    import test_streams
+    tests = {name for name in vars(test_cli) if name.startswith("test_")}
+    assert tests <= conftest._starters_in(test_cli)
+    assert not {name for name in vars(test_streams) if name.startswith("test_")} & conftest._starters_in(test_streams)

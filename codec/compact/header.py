@@ -67,79 +67,99 @@ def _positive(value, name, source):
     return value
 
 
-def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
-    """The :class:`CompactHeader` of a compact record's first line."""
-    words = line.split(" ")
-    if words and words[0] in _RETIRED_FORMATS:
-        raise RecordError(f"{words[0]} is {_RETIRED_FORMATS[words[0]]}: re-encode the frame with this version",
-                          1, source)
-    if words[0].startswith("surfpatch-compact/") and words[0] != FORMAT:
-        raise RecordError(f"{words[0][:40]} is not a compact format this version reads (it reads {FORMAT}): "
-                          "decode it with the surfpatch that wrote it", 1, source)
-    if not words or words[0] != FORMAT:
-        found = words[0][:40] if words and words[0] else "nothing"
-        raise RecordError(f"not a compact record: expected {FORMAT!r} first, found {found!r}", 1, source)
-    fields = {}
-    for word in words[1:]:
-        key, sep, value = word.partition("=")
-        if not sep or not value or key in fields:
-            raise RecordError(f"header word {word[:40]!r} is not a single key=value", 1, source)
-        fields[key] = value
+class _Words:
+    """A header line's ``key=value`` words, taken one by one and parsed; what is left
+    at the end is unknown."""
 
-    def take(key, parse, default=None):
-        if key not in fields:
+    def __init__(self, words, source):
+        self.source = source
+        self.fields = {}
+        for word in words:
+            key, sep, value = word.partition("=")
+            if not sep or not value or key in self.fields:
+                raise RecordError(f"header word {word[:40]!r} is not a single key=value", 1, source)
+            self.fields[key] = value
+
+    def take(self, key, parse, default=None):
+        if key not in self.fields:
             if default is not None:
                 return default
-            raise RecordError(f"header has no {key}=", 1, source)
-        text = fields.pop(key)
+            raise RecordError(f"header has no {key}=", 1, self.source)
+        text = self.fields.pop(key)
         try:
             return parse(text)
         except (ValueError, OverflowError):
-            raise RecordError(f"header {key}={text[:40]!r} is not valid", 1, source) from None
+            raise RecordError(f"header {key}={text[:40]!r} is not valid", 1, self.source) from None
 
-    def floats(text, count):
+
+def _floats(count):
+    def parse(text):
         values = tuple(float(v) for v in text.split(","))
         if len(values) != count or not all(np.isfinite(values)):
             raise ValueError(text)
         return values
+    return parse
 
-    mode = take("mode", str)
+
+def _shape(text):
+    rows, cols = (int(v) for v in text.split("x"))      # anything but two numbers: ValueError
+    return rows, cols
+
+
+def _check_format(first, source):
+    """Refuse a first word that is not this version's format, saying which it is."""
+    if first in _RETIRED_FORMATS:
+        raise RecordError(f"{first} is {_RETIRED_FORMATS[first]}: re-encode the frame with this version", 1, source)
+    if first.startswith("surfpatch-compact/") and first != FORMAT:
+        raise RecordError(f"{first[:40]} is not a compact format this version reads (it reads {FORMAT}): "
+                          "decode it with the surfpatch that wrote it", 1, source)
+    if first != FORMAT:
+        raise RecordError(f"not a compact record: expected {FORMAT!r} first, found {first[:40] or 'nothing'!r}",
+                          1, source)
+
+
+def _take_bound(header, words, source):
+    header.max_error_mm = words.take("max_error", float)
+    header.relative_error = words.take("relative_error", float)
+    header.unit_mm = _positive(words.take("unit", float), "unit", source)
+    if not (np.isfinite(header.max_error_mm) and header.max_error_mm >= 0 and 0 <= header.relative_error < 1):
+        raise RecordError("header max_error / relative_error out of range", 1, source)
+    header.frame = words.take("frame", str)
+    if header.frame not in ("key", "delta"):
+        raise RecordError(f"header frame={header.frame!r} is not key or delta", 1, source)
+    if header.frame == "delta":
+        header.ref = words.take("ref", lambda t: int(t, 16))
+
+
+def _take_transform(header, words, source):
+    header.q = words.take("q", lambda t: check_q(int(t)))
+    header.precision = words.take("precision", int)
+    if not 0 <= header.precision <= 12:
+        raise RecordError(f"header precision={header.precision} is not 0..12", 1, source)
+
+
+def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
+    """The :class:`CompactHeader` of a compact record's first line."""
+    first, *rest = line.split(" ")
+    _check_format(first, source)
+    words = _Words(rest, source)
+    mode = words.take("mode", str)
     if mode not in ("bound",) + TRANSFORMS:
         raise RecordError(f"header mode={mode!r} is not one of bound, {', '.join(TRANSFORMS)}", 1, source)
-    def shape(text):
-        rows, cols = (int(v) for v in text.split("x"))      # anything but two numbers: ValueError
-        return rows, cols
-
-    rows, cols = take("shape", shape)
+    rows, cols = words.take("shape", _shape)
     if rows < 1 or cols < 1:
         raise RecordError(f"header shape={rows}x{cols} is empty", 1, source)
     if rows * cols > max_samples:
         raise RecordError(f"header shape={rows}x{cols} exceeds the {max_samples}-sample limit", 1, source)
-    header = CompactHeader(mode, rows, cols, _positive(take("k1", float), "k1", source),
-                           _positive(take("k2", float), "k2", source), 0, 0)
-    if mode == "bound":
-        header.max_error_mm = take("max_error", float)
-        header.relative_error = take("relative_error", float)
-        header.unit_mm = _positive(take("unit", float), "unit", source)
-        if not (np.isfinite(header.max_error_mm) and header.max_error_mm >= 0
-                and 0 <= header.relative_error < 1):
-            raise RecordError("header max_error / relative_error out of range", 1, source)
-        header.frame = take("frame", str)
-        if header.frame not in ("key", "delta"):
-            raise RecordError(f"header frame={header.frame!r} is not key or delta", 1, source)
-        if header.frame == "delta":
-            header.ref = take("ref", lambda t: int(t, 16))
-    else:
-        header.q = take("q", lambda t: check_q(int(t)))
-        header.precision = take("precision", int)
-        if not 0 <= header.precision <= 12:
-            raise RecordError(f"header precision={header.precision} is not 0..12", 1, source)
-    header.origin_mm = take("origin", lambda t: floats(t, 2), (0.0, 0.0))
-    header.pose = take("pose", lambda t: np.array(floats(t, 16)).reshape(4, 4), np.eye(4))
-    header.payload_bytes = take("bytes", int)
-    header.crc32 = take("crc32", lambda t: int(t, 16))
-    if fields:
-        raise RecordError(f"header has unknown words: {', '.join(sorted(fields))}", 1, source)
+    header = CompactHeader(mode, rows, cols, _positive(words.take("k1", float), "k1", source),
+                           _positive(words.take("k2", float), "k2", source), 0, 0)
+    (_take_bound if mode == "bound" else _take_transform)(header, words, source)
+    header.origin_mm = words.take("origin", _floats(2), (0.0, 0.0))
+    header.pose = words.take("pose", lambda t: np.array(_floats(16)(t)).reshape(4, 4), np.eye(4))
+    header.payload_bytes = words.take("bytes", int)
+    header.crc32 = words.take("crc32", lambda t: int(t, 16))
+    if words.fields:
+        raise RecordError(f"header has unknown words: {', '.join(sorted(words.fields))}", 1, source)
     if not 0 < header.payload_bytes <= 16 * rows * cols + 4096:
         raise RecordError(f"header bytes={header.payload_bytes} is impossible for {rows}x{cols}", 1, source)
     return header

@@ -33,18 +33,25 @@ def cmd_bench(args):
         raise UsageError("--max-error: bounds must be >= 0 mm")
     if args.plot and any(Path(args.plot).resolve() == Path(path).resolve() for path in args.files):
         raise UsageError(f"--plot {args.plot}: that is one of the input frames")
-    progress = (lambda text: print(text, file=sys.stderr)) if not args.json or sys.stderr.isatty() else None
     rows = run_bench(args.files, args.max_error, temporal=not args.no_temporal, peers=not args.no_peers,
-                     progress=progress or (lambda text: print(text, file=sys.stderr)))
+                     progress=lambda text: print(text, file=sys.stderr))
     table = bar_table(rows, args.max_error)
     unread = [r for r in rows if r["codec"] == "-"]
     if args.plot:
         plot_bench(rows, args.plot)
         print(f"wrote {args.plot}", file=sys.stderr)
-    status = 2 if len(unread) == len(args.files) else 0       # as the report: 2 when nothing could be read
     if args.json:
         print(json.dumps({"runs": rows, "bar": table}, indent=1))
-        return status
+    else:
+        _print_runs(rows)
+        print()
+        _print_bar(table)
+    for r in unread:
+        print(f"surfpatch: error: {r['error']}", file=sys.stderr)
+    return 2 if len(unread) == len(args.files) else 0       # as the report: 2 when nothing could be read
+
+
+def _print_runs(rows):
     print(f"{'file':<34} {'codec':<17} {'setting':<14} {'bytes':>9} {'ratio':>7} {'max mm':>8} {'rmse mm':>8} "
           f"{'mask':>5} {'enc ms':>7} {'dec ms':>7}")
     for r in rows:
@@ -55,12 +62,11 @@ def cmd_bench(args):
         print(f"{name:<34} {r['codec']:<17} {r['setting']:<14} {r['bytes']:>9} {r['ratio']:>7.2f} "
               f"{r['max_error_mm']:>8.3g} {r['rmse_mm']:>8.3g} {'yes' if r['mask_exact'] else 'no':>5} "
               f"{r['encode_ms']:>7.1f} {r['decode_ms']:>7.1f}")
-    print()
+
+
+def _print_bar(table):
     print(f"{'file':<34} {'e mm':>5} {'compact':>8} {'best peer':<12} {'peer':>8}  compact no larger")
     for t in table:
         peer = f"{t['peer_ratio']:>8.2f}" if t["peer_ratio"] else f"{'-':>8}"
         print(f"{Path(t['file']).name[:34]:<34} {t['max_error_mm']:>5g} {t['compact_ratio']:>8.2f} "
               f"{(t['best_peer'] or '-'):<12} {peer}  {'yes' if t['compact_wins'] else 'NO'}")
-    for r in unread:
-        print(f"surfpatch: error: {r['error']}", file=sys.stderr)
-    return status
