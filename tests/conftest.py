@@ -20,10 +20,11 @@ PROCESS_STARTERS = ("DaemonProcess", "subprocess", "Popen", "surfpatch(", "runni
 
 
 @functools.lru_cache(maxsize=None)
-def _starters_in(module):
-    """Names of the module-level functions of ``module`` that start a process,
-    directly or through each other."""
-    source = inspect.getsource(module)
+def starters_in(path):
+    """Names of the module-level functions of the test module at ``path`` that start a
+    process, directly or through each other."""
+    with open(path) as f:
+        source = f.read()
     bodies = {node.name: ast.get_source_segment(source, node) for node in ast.parse(source).body
               if isinstance(node, ast.FunctionDef)}
     starters = {name for name, body in bodies.items() if any(token in body for token in PROCESS_STARTERS)}
@@ -39,8 +40,7 @@ def pytest_collection_modifyitems(config, items):
         function = getattr(item, "function", None)
         if function is None or item.get_closest_marker("processes"):
             continue
-        module = inspect.getmodule(function)
-        if function.__name__ in _starters_in(module):
+        if function.__name__ in starters_in(inspect.getsourcefile(function)):
             item.add_marker(pytest.mark.processes)
 
 

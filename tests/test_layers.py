@@ -172,9 +172,12 @@ def test_no_function_above_complexity_20_outside_the_kernels():
 def test_tests_that_start_processes_are_marked():
     """The processes marker comes from the source (tests/conftest.py): every console
     script test is marked, and a pure codec test is not."""
-    import conftest
-    import test_cli
-    import test_streams
-    tests = {name for name in vars(test_cli) if name.startswith("test_")}
-    assert tests <= conftest._starters_in(test_cli)
-    assert not {name for name in vars(test_streams) if name.startswith("test_")} & conftest._starters_in(test_streams)
+    from conftest import starters_in
+
+    def tests_in(path):
+        return {node.name for node in ast.parse(path.read_text()).body
+                if isinstance(node, ast.FunctionDef) and node.name.startswith("test_")}
+
+    here = Path(__file__).parent
+    assert tests_in(here / "test_cli.py") <= starters_in(str(here / "test_cli.py"))
+    assert not tests_in(here / "test_streams.py") & starters_in(str(here / "test_streams.py"))

@@ -22,10 +22,10 @@ def register(commands):
                         default=[5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100], metavar="Q,Q,...",
                         help="qualities (default 5,10,20,...,100)")
     report.add_argument("--transforms", type=list_of(str, TRANSFORMS, "transform"),
-                        default=["dft", "dct", "dwt"], metavar="T,T,...", help="default dft,dct,dwt")
+                        default=list(TRANSFORMS), metavar="T,T,...", help="default " + ",".join(TRANSFORMS))
     report.add_argument("--densify", type=int_in(0, 64, "--densify"), default=3, metavar="M",
                         help="new rows between planes for the densified runs (default 3; 0: none)")
-    report.add_argument("--method", type=list_of(str, METHODS, "method"), default=["laplace", "cubic"],
+    report.add_argument("--method", type=list_of(str, METHODS, "method"), default=list(METHODS),
                         metavar="M,M", help="densification methods (default laplace,cubic)")
     report.add_argument("--plane-spacing", type=positive_mm, default=3.0, metavar="MM",
                         help="meshes: distance between encoded planes (default 3)")
