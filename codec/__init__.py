@@ -14,10 +14,10 @@ Names load on first use (PEP 562), so ``import surfpatch.codec`` and its
 command line's ``--help`` stays instant.
 """
 
-import importlib
+from surfpatch.lazy import lazy_exports
 
-from .errors import InputError, RecordError, SurfpatchError
-from .names import METHODS, TRANSFORMS
+from .errors import InputError, RecordError, SurfpatchError  # noqa: F401  (public, in __all__)
+from .names import METHODS, TRANSFORMS  # noqa: F401  (public, in __all__)
 
 #: public name -> the module that defines it
 _EXPORTS = {
@@ -35,16 +35,4 @@ _EXPORTS = {
 }
 
 __all__ = sorted([*_EXPORTS, "TRANSFORMS", "METHODS", "SurfpatchError", "InputError", "RecordError"])
-
-
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module, __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

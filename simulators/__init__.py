@@ -10,7 +10,7 @@ files or a live ZeroMQ stream (:mod:`.output`).  open3d is imported when a simul
 built, not when this package is imported.
 """
 
-import importlib
+from surfpatch.lazy import lazy_exports
 
 #: public name -> the module that defines it (loaded on first use, PEP 562, so that
 #: :mod:`.names` costs nothing: the command line builds its options from it)
@@ -19,15 +19,7 @@ _EXPORTS = {"OrthoCamera": ".cameras", "PinholeCamera": ".cameras", "POSES": ".c
             "publish_frames": ".output"}
 
 __all__ = ["build_simulator", *_EXPORTS]
-
-
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module, __name__), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
 def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light", *, size=(640, 480),

@@ -101,7 +101,9 @@ def _top_level_imports(name, path):
 
 
 def _wing(module):
-    for wing in ("surfpatch.errors", "surfpatch.codec", "surfpatch.daemon", "surfpatch.simulators"):
+    if module in ("surfpatch.errors", "surfpatch.lazy"):
+        return "errors"              # the base: imports nothing of ours
+    for wing in ("surfpatch.codec", "surfpatch.daemon", "surfpatch.simulators"):
         if module == wing or module.startswith(wing + "."):
             return wing.rpartition(".")[2]
     return "app"                     # the command line, the demo, the bench, the report

@@ -1,0 +1,27 @@
+"""Names of a package loaded on first use (PEP 562), so that importing the package,
+and its small modules of names and errors, costs nothing until a function is used."""
+
+import importlib
+import sys
+
+__all__ = ["lazy_exports"]
+
+
+def lazy_exports(package, exports):
+    """(``__getattr__``, ``__dir__``) for ``package`` whose public names are the keys of
+    ``exports`` (name -> the relative module that defines it), plus what it already has.
+    Call it from the package's ``__init__``, which is in ``sys.modules`` by then."""
+    namespace = vars(sys.modules[package])
+
+    def __getattr__(name):
+        module = exports.get(name)
+        if module is None:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        value = getattr(importlib.import_module(module, package), name)
+        namespace[name] = value          # the next look-up is a plain attribute
+        return value
+
+    def __dir__():
+        return sorted(set(namespace.get("__all__", ())) | set(exports))
+
+    return __getattr__, __dir__
