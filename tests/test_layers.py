@@ -183,3 +183,13 @@ def test_tests_that_start_processes_are_marked():
     here = Path(__file__).parent
     assert tests_in(here / "test_cli.py") <= starters_in(str(here / "test_cli.py"))
     assert not tests_in(here / "test_streams.py") & starters_in(str(here / "test_streams.py"))
+
+
+def test_test_modules_share_helpers_through_support_not_each_other():
+    imports = []
+    for path in sorted((REPO / "tests").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
+            imports += [f"{path.name}: {name}" for name in names if name.split(".")[0].startswith("test_")]
+    assert imports == []

@@ -119,8 +119,7 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
     from surfpatch.daemon.process import DaemonProcess
     from surfpatch.daemon.security import generate_keys
 
-    from test_daemons import frame_parts
-    from test_reliable import _wait_delivered
+    from support import frame_parts, wait_delivered
 
     for name in ("encoder-state", "encoder-cache", "receiver-state", "receiver-cache", "keys"):
         (tmp_path / name).mkdir()
@@ -163,7 +162,7 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
         receiver.wait_for("ready", 120)
         for seq in range(30):
             scanner.send_multipart(frame_parts(seq))
-        lines = _wait_delivered(tmp_path / "receiver-state", 30, 60)
+        lines = wait_delivered(tmp_path / "receiver-state", 30, 60)
         assert [line["seq"] for line in lines] == list(range(30))
         spooled = list((tmp_path / "encoder-state" / "spool").iterdir())
         assert spooled and all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in spooled if p.is_file())
