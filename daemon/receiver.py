@@ -23,14 +23,13 @@ import time
 from collections import deque
 from pathlib import Path
 
-
 from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid, warm_up
 
-from .delivery import ReliableReceiver
 from .base import Daemon
+from .delivery import ReliableReceiver
+from .frames import grid_frame
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .security import CurveServer, make_curve_client
-from .frames import grid_frame
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]

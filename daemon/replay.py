@@ -11,7 +11,6 @@ after their slot are counted as late.
 import sys
 import time
 
-
 from .frames import grid_frame
 from .wire import pack_frame
 

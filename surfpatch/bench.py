@@ -15,8 +15,8 @@ import time
 import numpy as np
 
 from surfpatch.codec import CompactCodec, PaperCodec, load_grid
-from surfpatch.errors import SurfpatchError
 from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder
+from surfpatch.errors import SurfpatchError
 
 __all__ = ["run_bench", "bar_table", "plot_bench", "PEERS"]
 
