@@ -461,3 +461,20 @@ def test_compact_frames_flow_over_real_sockets(tmp_path):
         summary = encoder.stop()
         assert summary["records_out"] == 12 and not summary["errors"]
         assert receiver.stop()["records"] == 12
+
+
+def test_frame_grid_and_grid_frame_agree_on_the_conventions():
+    """uint16: 0 is invalid; float: NaN and infinities are; and back to the wire."""
+    from surfpatch.daemon.frames import frame_grid, grid_frame
+    from surfpatch.daemon.wire import unpack
+    depth = synthetic_frame(3)
+    grid = frame_grid(unpack(pack_frame(depth, sensor="cam0", seq=0, capture_ns=1, pitch_mm=(1.5, 2.0))))
+    assert np.array_equal(np.isnan(grid.z_mm), depth == 0) and (grid.k1_mm, grid.k2_mm) == (1.5, 2.0)
+    assert np.array_equal(grid.z_mm[depth > 0], depth[depth > 0])
+    back, fields = grid_frame(grid)
+    assert back.dtype == np.uint16 and np.array_equal(back, depth) and fields == {"pitch_mm": (1.5, 2.0)}
+    floats = depth.astype(np.float32)
+    floats[0, :3] = (np.inf, -np.inf, np.nan)
+    grid = frame_grid(unpack(pack_frame(floats, sensor="cam0", seq=0, capture_ns=1)))
+    assert np.isnan(grid.z_mm[0, :3]).all() and grid.z_mm.dtype == np.float64
+    assert grid_frame(grid, floats=True)[0].dtype == np.float32
