@@ -169,7 +169,7 @@ def encoder_alone(frames, fields, rate, workers, logs):
 def whole_pipeline(frames, fields, rate, workers, logs):
     context = zmq.Context()
     source = open_publisher(context, "tcp://127.0.0.1:*")
-    out = logs / f"rx_{rate:g}"
+    out = Path(tempfile.mkdtemp(prefix=f"rx_{rate:g}_", dir=logs))       # a fresh frames.jsonl each run
     encoder, ready, encoder_startup = _start(
         ["encoder", "--ingest", source.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish", "tcp://127.0.0.1:*",
          *CODEC_ARGS, "--workers", str(workers), "--wait-subscribers", "1", "--max-inflight", str(4 * workers)],
@@ -208,6 +208,42 @@ def _median_rows(runs, keys):
             if all(run.get(key) is not None for run in runs)}
 
 
+def render_md(result):
+    """results/pipeline.md from the JSON (``--render JSON`` rewrites it alone)."""
+    p = result["in_process"]
+    lines = ["# The pipeline in steady state", "",
+             f"`python benchmarks/pipeline.py --frames {result['frames']}`: 640 x 480 structured-light frames, "
+             f"compact 1 mm, {result['workers']} workers, {result['cpus']} cores; medians of "
+             f"{len(next(iter(result['encoder'].values()))['runs'])} runs per rate. CPU per frame is read from "
+             "/proc after READY and before the stop (start-up excluded), for the daemon and its workers.", "",
+             "## In process (the same frames)", "",
+             "| step | CPU ms per frame |", "|---|---:|"]
+    for key, label in (("frame_grid_cpu_ms", "frame message to grid"), ("codec_encode_cpu_ms", "codec encode"),
+                       ("encode_frame_cpu_ms", "the workers' step (unpack, grid, encode, pack)"),
+                       ("codec_decode_cpu_ms", "codec decode"), ("reconstruct_cpu_ms", "the receiver's step")):
+        lines.append(f"| {label} | {p[key]} |")
+    lines += ["", "## The encoder alone", "",
+              "| rate fps | records of frames | drops | CPU ms per frame (main) | x in-process step | "
+              "latency p50 / p99 ms | start-up s (CPU s) |", "|---:|---|---|---:|---:|---|---|"]
+    for rate, entry in result["encoder"].items():
+        m, runs = entry["median"], entry["runs"]
+        drops = sum(sum(run["drops"].values()) for run in runs)
+        lines.append(f"| {rate} | {int(m['records'])} of {result['frames']} | {drops} in {len(runs)} runs | "
+                     f"{m['encoder_cpu_ms_per_frame']:.2f} ({m['main_process_cpu_ms_per_frame']:.2f}) | "
+                     f"{m['cpu_vs_in_process']} | {m['latency_p50_ms']} / {m['latency_p99_ms']} | "
+                     f"{m['startup_s']:.2f} ({m['startup_cpu_s']:.2f}) |")
+    lines += ["", "## Encoder and receiver", "",
+              "| rate fps | reconstructed | lost | encoder CPU ms (x step) | receiver CPU ms (x step) | "
+              "latency p50 / p99 ms |", "|---:|---|---|---|---|---|"]
+    for rate, entry in result["pipeline"].items():
+        m = entry["median"]
+        lines.append(f"| {rate} | {int(m['reconstructed'])} | {int(m['lost'])} | "
+                     f"{m['encoder_cpu_ms_per_frame']:.2f} ({m['encoder_cpu_vs_in_process']}) | "
+                     f"{m['receiver_cpu_ms_per_frame']:.2f} ({m['receiver_cpu_vs_in_process']}) | "
+                     f"{m['latency_p50_ms']} / {m['latency_p99_ms']} |")
+    return "\n".join(lines) + "\n"
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=1800)
@@ -216,7 +252,11 @@ def main():
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--pipeline-rates", default="30")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "results" / "pipeline.json")
+    parser.add_argument("--render", type=Path, metavar="JSON", help="only rewrite the .md beside JSON")
     args = parser.parse_args()
+    if args.render:
+        args.render.with_suffix(".md").write_text(render_md(json.loads(args.render.read_text())))
+        return
     frames, fields = render(args.frames)
     config = profile_codec("compact", max_error_mm=1.0).get_config()
     from surfpatch.codec import warm_up
@@ -248,6 +288,7 @@ def main():
         entry["median"]["receiver_cpu_vs_in_process"] = round(entry["median"]["receiver_cpu_ms_per_frame"] / decode_ms, 2)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
+    args.out.with_suffix(".md").write_text(render_md(result))
     print(json.dumps({"in_process": result["in_process"],
                       "encoder": {r: e["median"] for r, e in result["encoder"].items()},
                       "pipeline": {r: e["median"] for r, e in result["pipeline"].items()}}, indent=1))
