@@ -33,7 +33,6 @@ from .names import METHODS
 __all__ = ["METHODS", "densify", "laplace_strips"]
 
 
-
 def densify(grid, m, method="laplace"):
     """Insert ``m`` rows between adjacent planes of ``grid``; returns a new Grid."""
     if method not in METHODS:

@@ -41,7 +41,6 @@ from .records import MAX_SAMPLES
 __all__ = ["load_grid", "save_grid", "GRID_SUFFIXES", "MESH_SUFFIXES", "OUTPUT_SUFFIXES", "UNITS"]
 
 
-
 def _fail(path, reason):
     return InputError(f"{path}: {reason}")
 
@@ -72,8 +71,9 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
     if units not in (None, "mm") and suffix in IMAGE_SUFFIXES:
         raise _fail(path, f"a 16-bit depth frame holds integer millimetres; --units {units} is for meshes, "
                           "range grids and arrays")
+    mesh = is_mesh_path(path)
     try:
-        grid = _read(path, suffix, units, plane_spacing_mm, sample_spacing_mm, align)
+        grid = _read(path, suffix, mesh, units, plane_spacing_mm, sample_spacing_mm, align)
     except InputError:
         raise
     except (OSError, ValueError, SyntaxError, zipfile.BadZipFile, KeyError, EOFError) as exc:
@@ -83,22 +83,23 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
                           + _unit_hint(suffix, units))
     if pitch_mm is None and suffix in IMAGE_SUFFIXES + (".npy",):
         pitch_mm = _sidecar_pitch(path)
-    if pitch_mm is not None:
+    if pitch_mm is not None and not mesh:       # a mesh's pitch is its plane and sample spacing
         grid = grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
     return grid
 
 
-def _read(path, suffix, units, plane_spacing_mm, sample_spacing_mm, align):
-    """The grid in a file, by its suffix, in mm (``units``: see :func:`load_grid`)."""
+def _read(path, suffix, mesh, units, plane_spacing_mm, sample_spacing_mm, align):
+    """The grid in a file, by its suffix (``mesh``: :func:`is_mesh_path`), in mm
+    (``units``: see :func:`load_grid`)."""
     if suffix in IMAGE_SUFFIXES:
         return _load_image(path)
     if suffix == ".npy":
         return _scaled(_load_npy(path), UNITS[units or "mm"])
     if suffix == ".npz":
         return _scaled(_load_npz(path), UNITS[units or "mm"])
-    if suffix == ".ply" and _is_range_grid(path):
+    if suffix == ".ply" and not mesh:
         return _load_range_grid(path, UNITS[units or "m"])
-    if suffix in MESH_SUFFIXES:
+    if mesh:
         from .mesh import load_mesh, resample_mesh
         vertices, tris = load_mesh(path)
         return resample_mesh((vertices * UNITS[units or "mm"], tris), plane_spacing_mm, sample_spacing_mm,

@@ -27,7 +27,6 @@ from .names import ALIGNMENTS
 __all__ = ["load_mesh", "resample_mesh", "ALIGNMENTS"]
 
 
-
 def _open3d():
     try:
         import open3d

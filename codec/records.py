@@ -42,9 +42,7 @@ from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept, dwt_lengt
 from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
 
 __all__ = ["TRANSFORMS", "DEFAULT_PRECISION", "MAX_SAMPLES", "Header", "dumps", "loads", "record_lines",
-           "resolve_precision",
-           "row_coefficients", "row_samples",
-           "parse_header"]
+           "resolve_precision", "row_coefficients", "row_samples", "parse_header"]
 
 
 # Decimal places that keep the Q = 100 round trip within 0.001 mm on real frames.  The

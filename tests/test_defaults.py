@@ -389,3 +389,13 @@ def test_eval_shows_a_dash_where_a_figure_does_not_apply(capsys):
     out = capsys.readouterr().out
     assert status == 0 and "None" not in out
     assert re.search(r"^method +-$", out, re.M)
+
+
+def test_pitch_applies_to_frames_and_arrays_not_to_a_meshs_planes(tmp_path):
+    """A mesh's row and column pitch are its plane and sample spacing: --pitch, an
+    option for depth frames and arrays, must not relabel them."""
+    mesh = tmp_path / "plane.obj"
+    write_plane_obj(mesh, 200)
+    grid = load_grid(mesh, pitch_mm=(5.0, 5.0), plane_spacing_mm=3.0, sample_spacing_mm=0.25)
+    assert (grid.k1_mm, grid.k2_mm) == (3.0, 0.25)
+    assert (load_grid(AZURE, pitch_mm=(5.0, 4.0)).k1_mm, load_grid(AZURE, pitch_mm=(5.0, 4.0)).k2_mm) == (5.0, 4.0)
