@@ -21,7 +21,8 @@ import json
 from pathlib import Path
 
 from .errors import RecordError
-from .names import COMPACT_SUFFIX, RECORD_SUFFIXES
+from .codecs import PaperCodec
+from .names import COMPACT_FORMAT_PREFIX, COMPACT_SUFFIX, RECORD_SUFFIXES
 from .records import record_lines
 
 __all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
@@ -29,8 +30,6 @@ __all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_pat
 
 #: A paper record of a 640 x 480 frame is about 2.3 MB; nothing sane is 50 times that.
 MAX_RECORD_BYTES = 128 * 2 ** 20
-_COMPACT_PREFIX = "surfpatch-compact/"
-_PAPER_ID = "surfpatch.paper.v1"
 _MAGIC = {b"\x89PNG": "a PNG image", b"II*\x00": "a TIFF image", b"MM\x00*": "a TIFF image",
           b"\x93NUMPY": "a NumPy array", b"PK\x03\x04": "a zip archive (.npz?)", b"ply\n": "a PLY file",
           b"ply\r\n": "a PLY file"}
@@ -78,7 +77,7 @@ def read_record_text(path):
 def record_kind(text, source="record"):
     """``"compact"`` or ``"paper"``, from the first line alone."""
     first = record_lines(text, source)[0]
-    if first.startswith(_COMPACT_PREFIX):
+    if first.startswith(COMPACT_FORMAT_PREFIX):
         return "compact"
     words = first.split()
     if len(words) == 5:
@@ -88,7 +87,7 @@ def record_kind(text, source="record"):
             pass
         else:
             return "paper"
-    raise RecordError(f"not a surfpatch record: line 1 is neither a compact header ({_COMPACT_PREFIX}N ...) "
+    raise RecordError(f"not a surfpatch record: line 1 is neither a compact header ({COMPACT_FORMAT_PREFIX}N ...) "
                       f"nor a paper header (k1 k2 D1 D2 Q), it begins {first[:40]!r}", None, source)
 
 
@@ -128,11 +127,11 @@ def load_record(path, transform=None, max_samples=None):
         if transform is not None:
             raise RecordError(f"a compact record names its own settings; --transform {transform} does not apply",
                               None, source)
-        if config is not None and config["id"] == _PAPER_ID:
+        if config is not None and config["id"] == PaperCodec.codec_id:
             raise RecordError(f"its sidecar {sidecar_path(path).name} describes a paper record, but this is a "
                               "compact one", None, source)
         return decode_compact(text, source=source, max_samples=limit)
-    if config is not None and config["id"] != _PAPER_ID:
+    if config is not None and config["id"] != PaperCodec.codec_id:
         raise RecordError(f"its sidecar {sidecar_path(path).name} describes a {config['id']} record, but this is "
                           "a paper one (k1 k2 D1 D2 Q)", None, source)
     named = config.get("transform") if config else None

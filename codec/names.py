@@ -6,7 +6,8 @@ there is one list of each.
 """
 
 __all__ = ["TRANSFORMS", "METHODS", "ALIGNMENTS", "PROFILE_NAMES", "UNITS", "IMAGE_SUFFIXES", "GRID_SUFFIXES",
-           "MESH_SUFFIXES", "INPUT_SUFFIXES", "OUTPUT_SUFFIXES", "RECORD_SUFFIXES", "COMPACT_SUFFIX"]
+           "MESH_SUFFIXES", "INPUT_SUFFIXES", "OUTPUT_SUFFIXES", "RECORD_SUFFIXES", "COMPACT_SUFFIX",
+           "COMPACT_FORMAT_PREFIX"]
 
 #: The paper's row transforms (Tables 1-3).
 TRANSFORMS = ("dft", "dct", "dwt")
@@ -29,3 +30,6 @@ OUTPUT_SUFFIXES = (".npy", ".npz", ".png", ".ply", ".obj", ".xyz")
 RECORD_SUFFIXES = {f".{t}": t for t in TRANSFORMS}
 #: The suffix ``surfpatch encode`` gives compact records it names itself.
 COMPACT_SUFFIX = ".spc"
+#: How every compact record's first line begins, whatever its version
+#: (``surfpatch-compact/2``): how a file is known for one.
+COMPACT_FORMAT_PREFIX = "surfpatch-compact/"

@@ -13,12 +13,13 @@ import numpy as np
 
 from ..entropy import armour, dearmour
 from ..errors import RecordError
+from ..names import COMPACT_FORMAT_PREFIX
 from ..quality import check_q
 from ..records import MAX_SAMPLES, TRANSFORMS, record_lines
 
 __all__ = ["FORMAT", "CompactHeader", "parse_compact_header", "seal_record"]
 
-FORMAT = "surfpatch-compact/2"
+FORMAT = COMPACT_FORMAT_PREFIX + "2"
 #: Earlier compact formats, and why this version does not read them.
 _RETIRED_FORMATS = {"surfpatch-compact/1": "the format of surfpatch 0.1 (residuals grouped by context, one rANS "
                                            "state), which this version no longer reads"}
@@ -110,7 +111,7 @@ def _check_format(first, source):
     """Refuse a first word that is not this version's format, saying which it is."""
     if first in _RETIRED_FORMATS:
         raise RecordError(f"{first} is {_RETIRED_FORMATS[first]}: re-encode the frame with this version", 1, source)
-    if first.startswith("surfpatch-compact/") and first != FORMAT:
+    if first.startswith(COMPACT_FORMAT_PREFIX) and first != FORMAT:
         raise RecordError(f"{first[:40]} is not a compact format this version reads (it reads {FORMAT}): "
                           "decode it with the surfpatch that wrote it", 1, source)
     if first != FORMAT:
