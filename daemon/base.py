@@ -42,7 +42,10 @@ class Daemon:
         self.emit = emit
         self.log = setup_logging(f"surfpatch.{self.name}", settings["log-format"], settings["log-level"])
         self.counts = Counter()          # plain mirror of the metrics, for the summary
+        self.reason_metrics = {}         # "error" / "drop" -> its labelled Prometheus counter
         self.sequences = SequenceGaps()
+        self.subscribers = 0
+        self._waiting = settings.get("wait-subscribers", 0) > 0
         self.curve = self.publisher = self.metrics_server = self.poller = None
 
     # ----------------------------------------------------------- the subclass's part
@@ -173,11 +176,29 @@ class Daemon:
     def _rebind_publisher(self, endpoint):
         raise NotImplementedError
 
-    def _count_error(self, reason, message, metric):
-        """Count a rejected input under ``reason`` (counts and ``metric``) and log it."""
-        self.counts[f"error:{reason}"] += 1
-        metric.labels(reason).inc()
-        self.log.warning(message, extra={"fields": {"reason": reason}})
+    def _count(self, kind, reason, message=None, **fields):
+        """Count an ``error`` or ``drop`` under its ``reason`` (the summary's counts and
+        the metric in :attr:`reason_metrics`), and log ``message`` when given."""
+        self.counts[f"{kind}:{reason}"] += 1
+        self.reason_metrics[kind].labels(reason).inc()
+        if message:
+            self.log.warning(message, extra={"fields": {"reason": reason, **fields}})
+
+    def _tally_subscriptions(self, ready_event):
+        """Count the XPUB publisher's (un)subscription events; once ``wait-subscribers``
+        are there, stop waiting and emit ``ready_event`` (the loop starts its work)."""
+        while self.publisher.poll(0):
+            event = self.publisher.recv()
+            if event[:1] == b"\x01":
+                self.subscribers += 1
+            elif event[:1] == b"\x00":
+                self.subscribers = max(0, self.subscribers - 1)
+        self._stop_waiting(ready_event)
+
+    def _stop_waiting(self, ready_event):
+        if self._waiting and self.subscribers >= self.settings["wait-subscribers"]:
+            self._waiting = False
+            self.emit({"event": ready_event, "subscribers": self.subscribers})
 
     def _close(self):
         self._close_sockets()

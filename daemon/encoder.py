@@ -204,10 +204,9 @@ class Encoder(Daemon):
         self._set_codec(codec_config(settings), stream_settings(settings))
         self.metrics = _Metrics()
         self.registry = self.metrics.registry
+        self.reason_metrics = {"error": self.metrics.errors, "drop": self.metrics.drops}
         self.spool = self.sender = self.pool = None
         self.ingest = []
-        self.subscribers = 0
-        self._waiting = settings["wait-subscribers"] > 0
         self._ingest_registered = False
         self._last_trim = 0.0
 
@@ -273,12 +272,6 @@ class Encoder(Daemon):
         return {"event": "ready", "publish": endpoint, "workers": len(self.pool.processes), "codec": self.config}
 
     # --------------------------------------------------------------- the loop
-    def _count(self, kind, reason, message=None, **fields):
-        self.counts[f"{kind}:{reason}"] += 1
-        (self.metrics.errors if kind == "error" else self.metrics.drops).labels(reason).inc()
-        if message:
-            self.log.warning(message, extra={"fields": {"reason": reason, **fields}})
-
     def _pull_blocked(self):
         """PULL ingest waits (the scanner is pushed back) while the workers are full or
         the spool is."""
@@ -391,16 +384,9 @@ class Encoder(Daemon):
                 except TooManyParts as exc:
                     self._count("error", exc.reason, f"rejected delivery message: {exc}")
             self.subscribers = len(self.sender.peers)
+            self._stop_waiting("ingesting")
         else:
-            while self.publisher.poll(0):
-                event = self.publisher.recv()
-                if event[:1] == b"\x01":
-                    self.subscribers += 1
-                elif event[:1] == b"\x00":
-                    self.subscribers = max(0, self.subscribers - 1)
-        if self._waiting and self.subscribers >= self.settings["wait-subscribers"]:
-            self._waiting = False
-            self.emit({"event": "ingesting", "subscribers": self.subscribers})
+            self._tally_subscriptions("ingesting")
 
     def _apply_reload(self, fresh):
         config, stream = codec_config(fresh), stream_settings(fresh)

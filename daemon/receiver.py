@@ -115,8 +115,7 @@ class Receiver(Daemon):
         self.saved = {}
         self.last_grid = {}
         self.sub, self.links, self.jsonl = None, {}, None
-        self.subscribers = 0
-        self._waiting = settings.get("wait-subscribers", 0) > 0
+        self.reason_metrics = {"error": self.m_errors}
 
     def _prepare(self):
         warm_up()                        # the compact kernels: the first record is not the slow one
@@ -267,12 +266,7 @@ class Receiver(Daemon):
 
     def _turn(self, events, stopping):
         if self.publisher is not None and self.publisher in events:
-            while self.publisher.poll(0):
-                event = self.publisher.recv()
-                self.subscribers += 1 if event[:1] == b"\x01" else -1 if event[:1] == b"\x00" else 0
-            if self._waiting and self.subscribers >= self.settings["wait-subscribers"]:
-                self._waiting = False
-                self.emit({"event": "publishing", "subscribers": self.subscribers})
+            self._tally_subscriptions("publishing")
         if self.sub in events and not self._waiting:
             self._receive_live()
         for dealer, (endpoint, link) in self.links.items():
@@ -308,7 +302,7 @@ class Receiver(Daemon):
     def _reject(self, exc, what="message"):
         """Count and log a rejected input under its reason; return the reason."""
         reason = getattr(exc, "reason", "bad_record")
-        self._count_error(reason, f"rejected {what}: {exc}", self.m_errors)
+        self._count("error", reason, f"rejected {what}: {exc}")
         return reason
 
     def _inputs(self):
