@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from surfpatch.codec.names import ALIGNMENTS, METHODS, TRANSFORMS, UNITS
+from surfpatch.simulators.names import CAMERA_NAMES, POSE_SPEEDS, SCENE_NAMES, SENSOR_NAMES
 
 
 class UsageError(Exception):
@@ -122,6 +123,24 @@ def add_codec_options(parser, compact=False):
     group.add_argument("--precision", type=int_in(0, 12, "precision"), default=None, metavar="N",
                        help="decimal places of the coefficients (default: 5 for dft, 4 for dct and dwt, "
                             "which keep Q=100 within 0.001 mm)")
+
+
+def add_scanner_options(parser):
+    """The simulated scanner's options (`surfpatch simulate` and `surfpatch demo`)."""
+    group = parser.add_argument_group("simulated scanner")
+    group.add_argument("--scene", default="tabletop", metavar="{" + ",".join(SCENE_NAMES) + ",FILE}",
+                       help="built-in scene or a mesh file (OBJ, PLY, STL, OFF); default tabletop")
+    group.add_argument("--camera", choices=CAMERA_NAMES, default="pinhole",
+                       help="pinhole (z-depth per pixel) or ortho (a regular x-y grid in mm); default pinhole")
+    group.add_argument("--size", type=frame_size, default=(640, 480), metavar="WxH",
+                       help="frame size (default 640x480)")
+    group.add_argument("--pose", choices=tuple(POSE_SPEEDS), default="fixed",
+                       help="camera/object motion over time (default fixed)")
+    group.add_argument("--sensor", choices=SENSOR_NAMES, default="structured-light",
+                       help="sensor noise model (default structured-light, Kinect-like)")
+    group.add_argument("--seed", type=int_in(0, 2 ** 63 - 1, "--seed"), default=0, metavar="S",
+                       help="noise seed: the same seed gives the same frames (default 0)")
+    return group
 
 
 def add_densify_options(parser):

@@ -4,12 +4,9 @@ import json
 import sys
 
 from surfpatch.codec.names import PROFILE_NAMES, TRANSFORMS
-from surfpatch.simulators.names import CAMERA_NAMES, POSE_SPEEDS, SCENE_NAMES, SENSOR_NAMES
 
-from .common import (add_densify_options, fraction, frame_size, int_in, json_safe, non_negative_mm, positive_float,
-                     publish_to)
-
-SCENE_METAVAR = "{" + ",".join(SCENE_NAMES) + ",FILE}"
+from .common import (add_densify_options, add_scanner_options, fraction, int_in, json_safe, non_negative_mm,
+                     positive_float, publish_to)
 
 
 def register(commands):
@@ -22,15 +19,7 @@ def register(commands):
     demo.add_argument("--frames", type=int_in(1, 100000, "--frames"), default=150, metavar="N",
                       help="frames to stream (default 150)")
     demo.add_argument("--fps", type=positive_float("--fps"), default=30.0, metavar="F", help="rate (default 30)")
-    demo.add_argument("--scene", default="tabletop", metavar=SCENE_METAVAR,
-                      help="simulator scene (default tabletop)")
-    demo.add_argument("--camera", choices=CAMERA_NAMES, default="pinhole",
-                      help="pinhole (z-depth per pixel) or ortho (a regular x-y grid in mm); default pinhole")
-    demo.add_argument("--sensor", choices=SENSOR_NAMES, default="structured-light",
-                      help="sensor noise model (default structured-light, Kinect-like)")
-    demo.add_argument("--size", type=frame_size, default=(640, 480), metavar="WxH", help="frame size (default 640x480)")
-    demo.add_argument("--pose", choices=tuple(POSE_SPEEDS), default="fixed",
-                      help="camera/object motion over time (default fixed)")
+    add_scanner_options(demo)
     demo.add_argument("--profile", choices=PROFILE_NAMES, default="compact",
                       help="codec profile (default compact, as the encoder daemon)")
     demo.add_argument("--transform", choices=TRANSFORMS, default="dct",
@@ -45,8 +34,6 @@ def register(commands):
     demo.add_argument("--workers", type=int_in(1, 64, "--workers"), default=2, metavar="N",
                       help="encoder worker processes (default 2)")
     add_densify_options(demo)
-    demo.add_argument("--seed", type=int_in(0, 2 ** 63 - 1, "--seed"), default=0, metavar="S",
-                      help="simulator noise seed: the same seed gives the same frames (default 0)")
     demo.add_argument("--out", default="demo-output", metavar="DIR", help="output folder (default demo-output)")
     demo.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     demo.set_defaults(func=cmd_demo)

@@ -4,11 +4,9 @@ import json
 import sys
 from pathlib import Path
 
-from surfpatch.simulators.names import CAMERA_NAMES, FRAME_FORMATS, POSE_SPEEDS, SCENE_NAMES, SENSOR_NAMES
+from surfpatch.simulators.names import FRAME_FORMATS
 
-from .common import UsageError, frame_size, int_in, intrinsics, positive_float, publish_to
-
-SCENE_METAVAR = "{" + ",".join(SCENE_NAMES) + ",FILE}"
+from .common import UsageError, add_scanner_options, int_in, intrinsics, positive_float, publish_to
 
 
 def register(commands):
@@ -17,27 +15,17 @@ def register(commands):
         description="A simulated scanner: render a scene with a camera and a sensor model, and write the "
                     "frames to DIR (PNG uint16 mm or float .npz, each with a JSON sidecar) or publish them "
                     "live on a ZeroMQ endpoint in the daemon's wire format, paced at --fps.")
-    simulate.add_argument("--scene", default="tabletop", metavar=SCENE_METAVAR,
-                          help="built-in scene or a mesh file (OBJ, PLY, STL, OFF); default tabletop")
-    simulate.add_argument("--camera", choices=CAMERA_NAMES, default="pinhole",
-                          help="pinhole (z-depth per pixel) or ortho (a regular x-y grid in mm); default pinhole")
-    simulate.add_argument("--size", type=frame_size, default=(640, 480), metavar="WxH", help="frame size (default 640x480)")
-    simulate.add_argument("--intrinsics", type=intrinsics, default=None, metavar="FX,FY,CX,CY",
-                          help="pinhole intrinsics in pixels (default 525,525 and the image centre, Kinect-like)")
-    simulate.add_argument("--pitch", type=positive_float("--pitch"), default=0.5, metavar="MM",
-                          help="ortho camera pixel pitch in mm (default 0.5)")
-    simulate.add_argument("--pose", choices=tuple(POSE_SPEEDS), default="fixed",
-                          help="camera/object motion over time (default fixed)")
-    simulate.add_argument("--speed", type=float, default=None,
-                          help="motion speed: deg/s for orbit (10) and rotate (5), mm/s for scan (50)")
-    simulate.add_argument("--sensor", choices=SENSOR_NAMES, default="structured-light",
-                          help="sensor model (default structured-light, Kinect-like)")
+    scanner = add_scanner_options(simulate)
+    scanner.add_argument("--intrinsics", type=intrinsics, default=None, metavar="FX,FY,CX,CY",
+                         help="pinhole intrinsics in pixels (default 525,525 and the image centre, Kinect-like)")
+    scanner.add_argument("--pitch", type=positive_float("--pitch"), default=0.5, metavar="MM",
+                         help="ortho camera pixel pitch in mm (default 0.5)")
+    scanner.add_argument("--speed", type=float, default=None, metavar="V",
+                         help="motion speed: deg/s for orbit (10) and rotate (5), mm/s for scan (50)")
     simulate.add_argument("--frames", type=int_in(1, 10 ** 7, "--frames"), default=10, metavar="N",
                           help="number of frames (default 10)")
     simulate.add_argument("--fps", type=positive_float("--fps"), default=30.0, metavar="F",
                           help="frame rate: capture times and live pacing (default 30)")
-    simulate.add_argument("--seed", type=int_in(0, 2 ** 63 - 1, "--seed"), default=0, metavar="S",
-                          help="noise seed: the same seed gives the same frames (default 0)")
     target = simulate.add_mutually_exclusive_group()
     target.add_argument("--out", metavar="DIR", help="write frames into DIR (created if missing)")
     target.add_argument("--publish", metavar="ENDPOINT", help="bind ENDPOINT (e.g. tcp://127.0.0.1:5555) and publish")
