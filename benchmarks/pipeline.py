@@ -80,12 +80,17 @@ def render(count):
     return frames, fields
 
 
+def _frame_messages(frames, fields, count):
+    return [pack_frame(depth, sensor="bench", seq=seq, capture_ns=time.time_ns(), **extra)
+            for seq, (depth, extra) in enumerate(zip(frames[:count], fields[:count]))]
+
+
 def in_process(frames, fields, config):
-    """Median CPU ms per frame of the workers' step, the receiver's, and the bare codec."""
+    """Median CPU ms per frame of the workers' step, the receiver's, and the bare codec,
+    each frame straight after the last (caches warm)."""
     codec = get_codec(config)
     times = {"encode_frame": [], "reconstruct": [], "codec_encode": [], "codec_decode": [], "frame_grid": []}
-    for seq, (depth, extra) in enumerate(zip(frames[:60], fields[:60])):
-        parts = pack_frame(depth, sensor="bench", seq=seq, capture_ns=time.time_ns(), **extra)
+    for parts in _frame_messages(frames, fields, 60):
         for name, call in (("frame_grid", lambda: frame_grid(unpack(parts))),
                            ("encode_frame", lambda: encode_frame(parts, config))):
             started = time.process_time()
@@ -105,6 +110,43 @@ def in_process(frames, fields, config):
     return {f"{name}_cpu_ms": round(1e3 * float(np.median(values[5:])), 2) for name, values in times.items()}
 
 
+def _paced(step, items, rate, threads):
+    """Mean thread CPU ms of ``step(item)`` when ``threads`` threads take every
+    ``threads``-th item of a stream at ``rate`` (each idle in between), as a pool does."""
+    period_s = 1.0 / rate
+    cpu_s = [[] for _ in range(threads)]
+
+    def run(index):
+        start = time.monotonic()
+        for n in range(index, len(items), threads):
+            time.sleep(max(0.0, start + n * period_s - time.monotonic()))
+            started = time.thread_time()
+            step(items[n])
+            cpu_s[index].append(time.thread_time() - started)
+
+    import threading
+    pool = [threading.Thread(target=run, args=(index,)) for index in range(threads)]
+    for thread in pool:
+        thread.start()
+    for thread in pool:
+        thread.join()
+    return round(1e3 * float(np.mean(sum(cpu_s, []))), 2)
+
+
+def in_process_paced(frames, fields, config, rates, workers, count=300):
+    """The same steps at the stream's pace, without a daemon: a frame that arrives
+    after an idle gap finds the caches cold, and costs more than one straight after
+    another (measured: 1.4 x for the encode step at 30 fps)."""
+    messages = _frame_messages(frames, fields, count)
+    records = [encode_frame(parts, config)[0] for parts in messages]
+    out = {}
+    for rate in rates:
+        out[f"{rate:g}"] = {
+            "encode_frame_cpu_ms": _paced(lambda parts: encode_frame(parts, config), messages, rate, workers),
+            "reconstruct_cpu_ms": _paced(reconstruct, records, rate, 1)}
+    return out
+
+
 def _start(args, log):
     started = time.monotonic()
     daemon = DaemonProcess(args, log)
@@ -121,13 +163,16 @@ def _percentiles(latencies_ms):
             "latency_p99_ms": round(float(np.percentile(values, 99)), 1)}
 
 
-def encoder_alone(frames, fields, rate, workers, logs):
+def _encoder_args(source, workers, kind):
+    return ["encoder", "--ingest", source.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish", "tcp://127.0.0.1:*",
+            *CODEC_ARGS, "--workers", str(workers), "--worker-kind", kind, "--wait-subscribers", "1",
+            "--max-inflight", str(4 * workers)]
+
+
+def encoder_alone(frames, fields, rate, workers, kind, logs):
     context = zmq.Context()
     source = open_publisher(context, "tcp://127.0.0.1:*")
-    encoder, ready, startup = _start(["encoder", "--ingest", source.getsockopt(zmq.LAST_ENDPOINT).decode(),
-                                      "--publish", "tcp://127.0.0.1:*", *CODEC_ARGS, "--workers", str(workers),
-                                      "--wait-subscribers", "1", "--max-inflight", str(4 * workers)],
-                                     logs / f"encoder_{rate:g}.log")
+    encoder, ready, startup = _start(_encoder_args(source, workers, kind), logs / f"encoder_{kind}_{rate:g}.log")
     counter = context.socket(zmq.SUB)
     counter.setsockopt(zmq.LINGER, 0)
     counter.setsockopt(zmq.RCVHWM, 100000)
@@ -166,14 +211,12 @@ def encoder_alone(frames, fields, rate, workers, logs):
             **_percentiles(latencies), **startup}
 
 
-def whole_pipeline(frames, fields, rate, workers, logs):
+def whole_pipeline(frames, fields, rate, workers, kind, logs):
     context = zmq.Context()
     source = open_publisher(context, "tcp://127.0.0.1:*")
     out = Path(tempfile.mkdtemp(prefix=f"rx_{rate:g}_", dir=logs))       # a fresh frames.jsonl each run
-    encoder, ready, encoder_startup = _start(
-        ["encoder", "--ingest", source.getsockopt(zmq.LAST_ENDPOINT).decode(), "--publish", "tcp://127.0.0.1:*",
-         *CODEC_ARGS, "--workers", str(workers), "--wait-subscribers", "1", "--max-inflight", str(4 * workers)],
-        logs / f"pipeline_encoder_{rate:g}.log")
+    encoder, ready, encoder_startup = _start(_encoder_args(source, workers, kind),
+                                             logs / f"pipeline_encoder_{kind}_{rate:g}.log")
     receiver = None
     try:
         receiver, _, receiver_startup = _start(["receiver", "--connect", ready["publish"], "--out", str(out)],

@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def encode85(data, alphabet):
     """Base-85 characters (uint8) of ``data``: 5 per 4-byte big-endian group, the
     last group zero-padded and cut to its length + 1 characters."""
@@ -26,7 +26,7 @@ def encode85(data, alphabet):
     return out[:out.size - (-n % 4)]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def decode85(text, digit_of):
     """(bytes of base-85 ``text`` (uint8), status): 0 = fine; 1 = a character outside
     the alphabet, its index in ``bad``; 2 = a group above 2**32.  Returns

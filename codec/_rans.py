@@ -62,7 +62,7 @@ def join_value(token, raw):
     return (u >> 1) ^ -(u & 1)                      # unzigzag
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def tokenize(values, contexts, n_contexts, symbols, raw, nbits):
     """Fill ``symbols`` (context * MAX_TOKENS + token), ``raw`` and ``nbits`` for
     ``values`` (context ``contexts[i]``); return each context's token histogram and
@@ -83,7 +83,7 @@ def tokenize(values, contexts, n_contexts, symbols, raw, nbits):
     return histogram, largest
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def reciprocals(freq):
     """(multiplier, shift) per entry of a flattened frequency table, so that
     :func:`quotient` divides any state below 2**32 by the entry's frequency exactly
@@ -111,7 +111,7 @@ def quotient(x, f, multiplier, shift):
     return (t + ((x - t) >> np.uint64(1))) >> shift
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rans_encode(symbols, n, freq, cum, words):
     """Code ``symbols[:n]`` (context * MAX_TOKENS + token: an index into the
     flattened ``freq`` and ``cum`` tables) into ``words``, last word first; returns
@@ -161,7 +161,7 @@ def start_states(words):
     return ((np.int64(words[0]) << 16) | np.int64(words[1]), (np.int64(words[2]) << 16) | np.int64(words[3]), 4)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def slot_table(freq, cum):
     """The symbol of every slot 0 .. 2**PROB_BITS - 1 of every context (0 where a
     context has no table: the decoder never reads a context with no values)."""
@@ -174,7 +174,7 @@ def slot_table(freq, cum):
     return symbol
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rans_decode(words, contexts, freq, cum, symbol):
     """Tokens of symbols coded with ``contexts[i]``'s table, i = 0, 1, ...
 
@@ -222,7 +222,7 @@ def read_bits(data, pos, acc, filled, k):
     return np.int64(v), pos, acc, filled, True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def decode_values(tokens, data):
     """Signed values of decoded tokens, reading their raw bits from ``data``; and a
     status: 1 when ``data`` is too short, 2 when it has bytes (or bits) left over."""
@@ -243,7 +243,7 @@ def decode_values(tokens, data):
     return values, 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pack_bits(raw, nbits, n):
     """The low ``nbits[i]`` bits of ``raw[i]``, i < n, little-endian bit order."""
     total = 0
@@ -282,7 +282,7 @@ TABLE_FAULTS = {1: "the payload ends inside its side information",
                 5: "the payload's side information has trailing bytes"}
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def read_tables(side, n_contexts, max_values, absent):
     """(per-context value counts, (n_contexts, MAX_TOKENS) table codes, status) of a
     section's inflated side information (layout in :mod:`.entropy`); status 0 or a
@@ -333,7 +333,7 @@ def read_tables(side, n_contexts, max_values, absent):
     return counts, code, 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def write_tables(histogram, absent):
     """(table codes, side information) of each context's token histogram: the
     side information :func:`read_tables` reads (each context's count as a varint,

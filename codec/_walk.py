@@ -97,7 +97,7 @@ def _step_layout(axis, half, rows, cols):
 # reads rather than share a helper: a helper that takes the arrays costs numba
 # reference counting on every sample.
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid_grid, residual_base,
                 temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain_flags, table, low):
     """Walk an index image, tokenising each valid sample's residual as it goes.
@@ -181,7 +181,7 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
     return n_res, n_raw, n_exceptions, n_uncertain
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncertain_flags, ref_index_grid,
                 ref_valid_grid, residual_base, temporal_base, levels, unit, counts, freq, cum, symbol,
                 words, raw, filled_grid, valid_grid, z_grid):
@@ -317,7 +317,7 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
 TABLE_SPAN = 65536
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def scan(z_grid, valid_grid, image_grid):
     """Fill ``valid_grid`` (not NaN) and ``image_grid`` (each valid value as an
     integer, TABLE_SPAN for an invalid sample); return (count of valid samples, whether every valid value
@@ -344,7 +344,26 @@ def scan(z_grid, valid_grid, image_grid):
     return count, misfits == 0, low, high
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
+def scan_depth(depth_grid, valid_grid, image_grid):
+    """:func:`scan` of a uint16 depth frame (0 = invalid): every value fits, so it
+    returns (count, low, high), and it reads 2 bytes a sample where a float64 frame
+    takes 8 and its conversion another pass."""
+    depth, valid, image = depth_grid.ravel(), valid_grid.ravel(), image_grid.ravel()
+    count = 0
+    low, high = np.int32(TABLE_SPAN - 1), np.int32(0)
+    for k in range(depth.size):
+        v = np.int32(depth[k])
+        ok = v != 0
+        valid[k] = ok
+        image[k] = v if ok else np.int32(TABLE_SPAN)
+        count += np.int32(ok)
+        low = min(low, v if ok else np.int32(TABLE_SPAN - 1))
+        high = max(high, v)
+    return count, low, high
+
+
+@njit(cache=True, nogil=True)
 def mark_present(image_grid, present):
     """Set ``present[v]`` for the value v of every sample of an image :func:`scan`
     fitted (TABLE_SPAN + 1 long: invalid samples mark the last entry).  No branch
@@ -354,7 +373,7 @@ def mark_present(image_grid, present):
         present[np.uint64(image[k])] = True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def value_range(z_grid, valid_grid):
     """(every valid value an integer below 2**44, min, max) of a frame that
     :func:`scan` could not fit."""
@@ -371,7 +390,7 @@ def value_range(z_grid, valid_grid):
     return integral, low, high
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def histogram(z, valid, low, span):
     """How many valid samples take each integer value low .. low + span - 1."""
     counts = np.zeros(span, np.int64)
@@ -383,7 +402,7 @@ def histogram(z, valid, low, span):
     return counts
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def count_values(image_grid, counts):
     """Add one to ``counts[v]`` for the value v of every sample of an image :func:`scan`
     fitted (TABLE_SPAN + 1 long: invalid samples count in the last entry); the lossy
@@ -393,7 +412,7 @@ def count_values(image_grid, counts):
         counts[np.uint64(image[k])] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def assign_levels(z_grid, valid_grid, table, low, image_grid):
     """Fill ``image_grid`` with each valid integer sample's entry in ``table`` (at
     value - low), 0 elsewhere: for integer frames :func:`scan` could not write (values
@@ -410,7 +429,7 @@ def _level_step(value, absolute, relative_error, half):
     return max(absolute, np.int64(np.floor(relative_error * (value - half) - half)))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cover_greedy(values, counts, absolute, relative_error, half, limit, levels):
     """Fewest levels, greedy from the bottom; fills ``levels``, returns (how many, their
     squared error in units**2 weighted by ``counts``).
@@ -462,7 +481,7 @@ def _placed_level(values, counts, start, end, absolute, relative_error, half):
     return level, error
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cover_lagrangian(values, steps, sums, cost, levels):
     """The partition of least (squared error + ``cost`` x levels), by dynamic
     programming over the sorted values (a group is any run one level can cover);
@@ -511,7 +530,7 @@ def _cover_lagrangian(values, steps, sums, cost, levels):
 _COST_STEPS = 10
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cover_levels(values, counts, max_error_units, relative_error, half, limit):
     """Levels over sorted distinct ``values`` (see ``compact.levels._cover``): every value
     within its bound of one, the fewest levels whose squared error is no worse than
@@ -564,7 +583,7 @@ def cover_levels(values, counts, max_error_units, relative_error, half, limit):
     return best[:limit]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def reconstruct(image_grid, valid_grid, levels, unit, z_grid):
     """Fill ``z_grid`` with each valid sample's level (``levels[index] * unit`` mm,
     the decoder's value), NaN elsewhere: the encoder's copy of the decoded frame."""
@@ -573,7 +592,7 @@ def reconstruct(image_grid, valid_grid, levels, unit, z_grid):
         z[k] = np.float64(levels[np.uint64(image[k])]) * unit if valid[k] else np.nan
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def reference_index(reference_grid, low, table, index_grid, valid_grid):
     """Level index of every valid sample of an integer reference (``index_grid``) and
     the reference mask (``valid_grid``), for a delta frame in 1 mm units.

@@ -61,6 +61,25 @@ class Grid:
         grid.origin_mm, grid.pose = tuple(float(v) for v in origin_mm), np.asarray(pose, dtype=np.float64)
         return grid
 
+    @classmethod
+    def of_depth(cls, depth_mm, k1_mm, k2_mm, origin_mm=(0.0, 0.0), pose=None):
+        """A grid of a depth camera's frame as it came: uint16 mm, 0 = invalid.
+
+        The codecs that can take the integers as they are (compact) read
+        ``depth_mm``; ``z_mm`` is made on first use, so a frame that never needs it
+        costs no float64 copy (a tenth of a compact encode, profiled)."""
+        depth = np.asarray(depth_mm)
+        if depth.dtype != np.uint16 or depth.ndim != 2:
+            raise InputError(f"a depth frame is a 2-D uint16 array, got {depth.dtype} of shape {depth.shape}")
+        grid = _DepthGrid.__new__(_DepthGrid)
+        grid.depth_mm, grid._z = depth, None
+        grid.k1_mm, grid.k2_mm = float(k1_mm), float(k2_mm)
+        grid.origin_mm = tuple(float(v) for v in origin_mm)
+        grid.pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
+        return grid
+
+    depth_mm = None             # uint16 mm, 0 = invalid, for a grid made by of_depth
+
     @property
     def shape(self):
         return self.z_mm.shape
@@ -93,6 +112,24 @@ class Grid:
         if np.array_equal(self.pose, np.eye(4)):
             return local
         return local @ self.pose[:3, :3].T + self.pose[:3, 3]
+
+
+class _DepthGrid(Grid):
+    """A :meth:`Grid.of_depth` grid: ``z_mm`` comes from ``depth_mm`` when first read."""
+
+    @property
+    def z_mm(self):
+        if self._z is None:
+            self._z = np.where(self.depth_mm == 0, np.nan, self.depth_mm)      # uint16 -> float64, 0 -> NaN
+        return self._z
+
+    @property
+    def shape(self):
+        return self.depth_mm.shape
+
+    @property
+    def valid(self):
+        return self.depth_mm != 0
 
 
 def row_spans(valid):

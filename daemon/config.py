@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 from surfpatch.errors import SurfpatchError
 
+from .pool import WORKER_KINDS
+
 __all__ = ["Setting", "ConfigError", "ENCODER_SETTINGS", "RECEIVER_SETTINGS", "resolve", "add_arguments",
            "format_config"]
 
@@ -144,7 +146,13 @@ ENCODER_SETTINGS = [
     Setting("q", int, 20, "paper: quality, percentage of coefficients kept", _between(1, 100), reloadable=True),
     Setting("precision", int, None, "paper: decimal places (default: per transform)", _between(0, 12),
             reloadable=True),
-    Setting("workers", int, 2, "encoder worker processes", _between(1, 64), metavar="N"),
+    Setting("workers", int, 2, "encoders working at once (threads or processes, see worker-kind)", _between(1, 64),
+            metavar="N"),
+    # Threads by default: a frame is handed over by reference and the kernels release
+    # the GIL (results/pipeline.md compares the two kinds on the same frames).
+    Setting("worker-kind", str, "threads", "threads: in this process, frames passed by reference; processes: "
+            "each worker a process of its own (a native crash takes down only that worker)",
+            _choice(*WORKER_KINDS)),
     Setting("max-inflight", int, 8, "frames in the workers at once; beyond it SUB ingest drops (counted) "
             "and PULL ingest pushes back", _between(1, 10000), metavar="N"),
     Setting("wait-subscribers", int, 0, "start ingesting only when N receivers have subscribed", _between(0, 1000),

@@ -31,7 +31,6 @@ socket is a CURVE server (:mod:`.security`).
 workers and the tests call it directly.
 """
 
-import os
 import time
 
 import msgpack
@@ -42,13 +41,13 @@ from .base import Daemon
 from .delivery import ReliableSender
 from .frames import frame_grid
 from .lifecycle import TooManyParts, network_socket, recv_bounded
-from .pool import PoolError, WorkerPool
+from .pool import TASK_ID, PoolError, WorkerPool
 from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_parts, pack_record, unpack
 
 __all__ = ["encode_frame", "Encoder", "codec_config", "stream_settings", "check_settings", "StreamTable",
-           "worker_main"]
+           "worker_loop"]
 
 
 
@@ -131,37 +130,33 @@ def encode_frame(parts, config, streams=None, stream=None):
     return out, {"encode_ms": encode_ms, "record_bytes": len(record), "frame_bytes": len(message.payload)}
 
 
-def worker_main(task_endpoints, result_endpoint):
-    """A worker process: PULL tasks, encode, PUSH results, until told to stop."""
-    import signal
-
+def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
+    """A worker (:mod:`.pool`, a thread or a process): PULL tasks, encode, PUSH
+    results, until told to stop or until ``alive()`` is false.  A thread's frames are
+    in ``handoff`` (by task id), a process's on the socket after the spec."""
     import zmq
-    signal.signal(signal.SIGINT, signal.SIG_IGN)     # the main process decides when we stop
-    context = zmq.Context()
     tasks = context.socket(zmq.PULL)
+    tasks.setsockopt(zmq.LINGER, 0)
     for endpoint in task_endpoints:                  # the shared queue and this worker's own
         tasks.connect(endpoint)
     results = context.socket(zmq.PUSH)
     results.setsockopt(zmq.LINGER, 2000)
     results.connect(result_endpoint)
-    parent = os.getppid()
     warm_up()                                        # the compact kernels, loaded or compiled
     results.send_multipart([b"hello"])               # imports done: ready for work
     streams = StreamTable()
     while True:
-        # An encoder killed outright (SIGKILL) cannot tell its workers to stop; a worker
-        # left behind would reconnect to the dead encoder's ports for ever and take
-        # frames from whatever binds them next.  So it checks that its parent lives.
         if not tasks.poll(1000):
-            if os.getppid() != parent:
+            if not alive():
                 break
             continue
         task = tasks.recv_multipart()
         if task[0] == b"stop":
             break
         task_id, spec = task[0], msgpack.unpackb(task[1])
+        parts = task[2:] if handoff is None else handoff.pop(TASK_ID.unpack(task_id)[0])
         try:
-            record_parts, figures = encode_frame(task[2:], spec["codec"], streams, spec["stream"])
+            record_parts, figures = encode_frame(parts, spec["codec"], streams, spec["stream"])
             results.send_multipart([task_id, b"ok", msgpack.packb(figures)] + record_parts)
         except WireError as exc:
             results.send_multipart([task_id, b"error", exc.reason.encode(), str(exc).encode()[:500]])
@@ -169,7 +164,6 @@ def worker_main(task_endpoints, result_endpoint):
             results.send_multipart([task_id, b"error", b"encode_failed", str(exc).encode()[:500]])
     tasks.close(linger=0)
     results.close()
-    context.term()
 
 
 class _Metrics:
@@ -247,7 +241,7 @@ class Encoder(Daemon):
             self.ingest.append(sock)
         # READY only when every worker has imported the codec and said hello.
         try:
-            self.pool = WorkerPool(context, s["workers"], worker_main)
+            self.pool = WorkerPool(context, s["workers"], worker_loop, kind=s["worker-kind"])
         except PoolError as exc:
             raise SurfpatchError(f"encoder: {exc}") from None
 
@@ -269,7 +263,7 @@ class Encoder(Daemon):
 
     def _ready_event(self):
         endpoint = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
-        return {"event": "ready", "publish": endpoint, "workers": len(self.pool.processes), "codec": self.config}
+        return {"event": "ready", "publish": endpoint, "workers": len(self.pool.workers), "worker_kind": self.pool.kind, "codec": self.config}
 
     # --------------------------------------------------------------- the loop
     def _pull_blocked(self):
@@ -300,8 +294,8 @@ class Encoder(Daemon):
                 self.spool.trim()
                 self._last_trim = time.monotonic()
         if not stopping:
-            for pid, code in self.pool.restart_dead():
-                self._count("error", "worker_died", f"worker {pid} exited with {code}; restarting")
+            for description in self.pool.restart_dead():
+                self._count("error", "worker_died", f"{description}; restarting")
         for sock in self.ingest:
             if sock in events:
                 self._ingest_from(sock)
@@ -344,7 +338,7 @@ class Encoder(Daemon):
             self._count("drop", "behind", "encoder behind: frame dropped", **where)
         elif self.spool is not None and self.spool.full():
             self._count("drop", "spool_full", "spool full (receivers behind): frame dropped", **where)
-        elif not self.pool.submit([self._task_spec, *parts], pin=message.sensor if self._pinned else None):
+        elif not self.pool.submit(self._task_spec, parts, pin=message.sensor if self._pinned else None):
             # A stateful stream: the sensor's own worker is restarting.
             self._count("drop", "worker_unavailable", "sensor's worker restarting: frame dropped", **where)
 

@@ -1,10 +1,10 @@
-"""The encoder's worker pool: processes that encode frames, results back in order.
+"""The encoder's worker pool: threads (or processes) that encode frames, results back in order.
 
 ::
 
-    pool = WorkerPool(context, 2, worker_main)     # spawned; returns once every worker said hello
-    pool.submit(parts)                             # any free worker
-    pool.submit(parts, pin="cam0")                 # always the same worker for this key
+    pool = WorkerPool(context, 2, worker_loop)     # returns once every worker said hello
+    pool.submit(spec, parts)                       # any free worker
+    pool.submit(spec, parts, pin="cam0")           # always the same worker for this key
     pool.collect()                                 # take the replies that have arrived
     for reply in pool.released(timeout_s=5):       # in submission order, timeouts included
         ...
@@ -14,72 +14,149 @@
 Workers PULL from a shared PUSH socket (a frame goes to whichever worker is free, and
 a dead worker is skipped) and from one PUSH socket of their own (a pinned key, such
 as a sensor whose stream keeps its previous frame, always goes to the same worker);
-results come back on one PULL.  All over loopback TCP, so the same design spreads
-over machines by pointing workers at another host.
+results come back on one PULL.  ``target(context, task_endpoints, result_endpoint,
+alive, handoff)`` is the worker's loop; it runs until told ``stop`` or until ``alive()``
+is false.  A task is ``[task id, spec, frames...]``; a thread worker's frames are not on
+the socket but in ``handoff[task id]`` (a dict the threads share), which it pops.
+
+Two kinds of worker, one protocol:
+
+* ``kind="threads"`` (the default): threads of this process over ``inproc://``
+  sockets.  A frame is handed over by reference (``handoff``), and the compact
+  kernels release the GIL (``nogil``), so two threads encode on two cores.  Measured
+  in ``results/pipeline-threads.md``: it costs 1.1-1.2 times the in-process step
+  where processes cost 1.5-2.1 times.
+* ``kind="processes"``: spawned processes over loopback TCP.  Each 600 KB frame
+  crosses a socket a second time, but a worker that crashes (a segfault in a native
+  library) takes only itself down, and the same design spreads over machines by
+  pointing workers at another host.
 
 A reply is ``[task id, b"ok", figures, record frames...]`` or ``[task id, b"error",
 reason, message]``; a task with no reply within ``timeout_s`` is released as the
 error ``encode_timeout`` (its worker may have died: :meth:`restart_dead` restarts it).
 """
 
+import itertools
 import multiprocessing
+import os
 import struct
+import threading
 import time
 import zlib
 
-__all__ = ["WorkerPool", "PoolError"]
+__all__ = ["WorkerPool", "PoolError", "WORKER_KINDS", "TASK_ID"]
 
-_ID = struct.Struct("<Q")
+WORKER_KINDS = ("threads", "processes")
+TASK_ID = struct.Struct("<Q")               # a task's first frame
 _HELLO = [b"hello"]
+_pools = itertools.count()               # inproc names are per context: one prefix per pool
 
 
 class PoolError(RuntimeError):
     """The pool could not start."""
 
 
-class WorkerPool:
-    """``workers`` processes running ``target(task_endpoints, result_endpoint)``."""
+def _process_main(target, task_endpoints, result_endpoint):
+    """A worker process: its own context, and it stops when its parent is gone.
 
-    def __init__(self, context, workers, target, start_timeout_s=60.0):
+    An encoder killed outright (SIGKILL) cannot tell its workers to stop; a worker left
+    behind would reconnect to the dead encoder's ports for ever and take frames from
+    whatever binds them next.  So ``alive`` checks that the parent lives."""
+    import signal
+
+    import zmq
+    signal.signal(signal.SIGINT, signal.SIG_IGN)     # the main process decides when we stop
+    parent = os.getppid()
+    context = zmq.Context()
+    target(context, task_endpoints, result_endpoint, lambda: os.getppid() == parent, None)
+    context.term()
+
+
+class _ThreadWorker:
+    """A worker thread, with the liveness calls of a multiprocessing.Process."""
+
+    def __init__(self, target, context, task_endpoints, result_endpoint, handoff, name):
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=target, name=name, daemon=True,
+                                       args=(context, task_endpoints, result_endpoint, lambda: not self._stop.is_set(),
+                                             handoff))
+        self.thread.start()
+
+    @property
+    def exitcode(self):
+        return None if self.thread.is_alive() else 1
+
+    def describe(self):
+        return f"worker thread {self.thread.name} stopped"
+
+    def join(self, timeout):
+        self._stop.set()
+        self.thread.join(timeout)
+
+    def is_alive(self):
+        return self.thread.is_alive()
+
+    def terminate(self):
+        """A thread cannot be killed: it is a daemon thread and dies with the process."""
+
+
+class WorkerPool:
+    """``workers`` threads or processes (``kind``) running ``target``."""
+
+    def __init__(self, context, workers, target, kind="threads", start_timeout_s=60.0):
         import zmq
+        if kind not in WORKER_KINDS:
+            raise ValueError(f"worker kind {kind!r}: expected one of {', '.join(WORKER_KINDS)}")
         self._zmq = zmq
-        self._target = target
-        self.results = context.socket(zmq.PULL)
-        self.results.setsockopt(zmq.LINGER, 0)
-        result_endpoint = f"tcp://127.0.0.1:{self.results.bind_to_random_port('tcp://127.0.0.1')}"
-        self._shared = context.socket(zmq.PUSH)
-        self._shared.setsockopt(zmq.LINGER, 0)
-        shared = f"tcp://127.0.0.1:{self._shared.bind_to_random_port('tcp://127.0.0.1')}"
-        self._own, self._args = [], []
-        for _ in range(workers):
-            sock = context.socket(zmq.PUSH)
-            sock.setsockopt(zmq.LINGER, 0)
-            port = sock.bind_to_random_port("tcp://127.0.0.1")
-            self._own.append(sock)
-            self._args.append(([shared, f"tcp://127.0.0.1:{port}"], result_endpoint))
-        self.processes = [self._spawn(index) for index in range(workers)]
+        self._context, self._target, self.kind = context, target, kind
+        self._prefix = f"inproc://surfpatch-pool-{os.getpid()}-{next(_pools)}"
+        self.results = self._bound(zmq.PULL, "results")
+        result_endpoint = self._endpoint(self.results)
+        self._shared = self._bound(zmq.PUSH, "shared")
+        shared = self._endpoint(self._shared)
+        self._own = [self._bound(zmq.PUSH, f"own-{index}") for index in range(workers)]
+        self._args = [([shared, self._endpoint(sock)], result_endpoint) for sock in self._own]
+        self.handoff = {}              # threads: task id -> its frames, taken by the worker
+        self.workers = [self._spawn(index) for index in range(workers)]
         self._pending = {}             # task id -> reply, or None while it is being encoded
         self._submitted_at = {}
         self._next_id = self._next_release = 0
         self._wait_for_hellos(start_timeout_s)
 
+    def _bound(self, socket_type, name):
+        sock = self._context.socket(socket_type)
+        sock.setsockopt(self._zmq.LINGER, 0)
+        if self.kind == "threads":
+            sock.bind(f"{self._prefix}-{name}")
+        else:
+            sock.bind_to_random_port("tcp://127.0.0.1")
+        return sock
+
+    def _endpoint(self, sock):
+        return sock.getsockopt(self._zmq.LAST_ENDPOINT).decode()
+
     def _spawn(self, index):
-        worker = multiprocessing.get_context("spawn").Process(target=self._target, args=self._args[index],
-                                                               daemon=True)
+        task_endpoints, result_endpoint = self._args[index]
+        if self.kind == "threads":
+            return _ThreadWorker(self._target, self._context, task_endpoints, result_endpoint, self.handoff,
+                                 f"encode-{index}")
+        worker = multiprocessing.get_context("spawn").Process(
+            target=_process_main, args=(self._target, task_endpoints, result_endpoint), daemon=True)
         worker.start()
+        worker.describe = lambda: f"worker process {worker.pid} exited with {worker.exitcode}"
         return worker
 
     def _wait_for_hellos(self, timeout_s):
         """Return when every worker has imported the codec and said hello: a frame
         submitted earlier would wait in the queue and could time out."""
-        waiting_for = len(self.processes)
+        waiting_for = len(self.workers)
         deadline = time.monotonic() + timeout_s
         while waiting_for and time.monotonic() < deadline:
             if self.results.poll(200) and self.results.recv_multipart() == _HELLO:
                 waiting_for -= 1
-            if any(worker.exitcode is not None for worker in self.processes):
+            if any(worker.exitcode is not None for worker in self.workers):
                 self.close()
-                raise PoolError("a worker process died while starting")
+                raise PoolError("a worker died while starting")
         if waiting_for:
             self.close()
             raise PoolError(f"workers did not start within {timeout_s:g} s")
@@ -89,20 +166,25 @@ class WorkerPool:
         """Tasks submitted and not yet released."""
         return len(self._pending)
 
-    def submit(self, parts, pin=None):
-        """Queue a task (its frames after the task id); ``pin`` sends it to the worker
-        that key always goes to.  False when that worker cannot take it now (it is
-        restarting): nothing was queued."""
+    def submit(self, spec, parts, pin=None):
+        """Queue a task: ``spec`` (bytes) and the frames ``parts``; ``pin`` sends it to
+        the worker that key always goes to.  False when that worker cannot take it now
+        (it is restarting): nothing was queued."""
         task_id = self._next_id
-        task = [_ID.pack(task_id), *parts]
-        if pin is None:
-            self._shared.send_multipart(task, copy=False)
+        if self.kind == "threads":
+            # The frames go by reference (the socket carries the id): a zero-copy send
+            # of 600 KB costs pyzmq a message to its garbage-collector thread per frame,
+            # more than the main thread's whole share of the work (profiled).
+            self.handoff[task_id] = parts
+            task = [TASK_ID.pack(task_id), spec]
         else:
-            worker = zlib.crc32(pin.encode()) % len(self._own)
-            try:
-                self._own[worker].send_multipart(task, self._zmq.NOBLOCK, copy=False)
-            except self._zmq.Again:
-                return False
+            task = [TASK_ID.pack(task_id), spec, *parts]
+        sock = self._shared if pin is None else self._own[zlib.crc32(pin.encode()) % len(self._own)]
+        try:
+            sock.send_multipart(task, 0 if pin is None else self._zmq.NOBLOCK)
+        except self._zmq.Again:
+            self.handoff.pop(task_id, None)
+            return False
         self._next_id += 1
         self._pending[task_id] = None
         self._submitted_at[task_id] = time.monotonic()
@@ -114,7 +196,7 @@ class WorkerPool:
             reply = self.results.recv_multipart()
             if reply == _HELLO:                      # a restarted worker is up
                 continue
-            task_id = _ID.unpack(reply[0])[0]
+            task_id = TASK_ID.unpack(reply[0])[0]
             if task_id in self._pending:
                 self._pending[task_id] = reply
 
@@ -128,17 +210,18 @@ class WorkerPool:
                 if now - self._submitted_at[self._next_release] <= timeout_s:
                     return
                 reply = [b"", b"error", b"encode_timeout", f"no result within {timeout_s:g} s".encode()]
+                self.handoff.pop(self._next_release, None)       # a dead thread's frame is not kept
             del self._pending[self._next_release], self._submitted_at[self._next_release]
             self._next_release += 1
             yield reply
 
     def restart_dead(self):
-        """Start again every worker that died; return (pid, exit code) of each."""
+        """Start again every worker that died; return what each one was."""
         dead = []
-        for index, worker in enumerate(self.processes):
+        for index, worker in enumerate(self.workers):
             if worker.exitcode is not None:
-                dead.append((worker.pid, worker.exitcode))
-                self.processes[index] = self._spawn(index)
+                dead.append(worker.describe())
+                self.workers[index] = self._spawn(index)
         return dead
 
     def close(self):
@@ -149,7 +232,7 @@ class WorkerPool:
                 sock.send_multipart([b"stop"], self._zmq.NOBLOCK)
             except self._zmq.Again:
                 pass
-        for worker in self.processes:
+        for worker in self.workers:
             worker.join(timeout=2)
             if worker.is_alive():
                 worker.terminate()

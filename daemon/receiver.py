@@ -52,7 +52,7 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None):
     except (TypeError, ValueError) as exc:
         raise WireError("bad_codec", f"record codec config: {exc}") from None
     try:
-        text = message.payload.decode("ascii")
+        text = bytes(message.payload).decode("ascii")
     except UnicodeDecodeError:
         raise WireError("bad_record", "record payload is not ASCII") from None
     source = f"record {message.sensor}#{message.seq}"

@@ -166,7 +166,10 @@ def _envelope(parts):
     """(kind, sensor, packed header, payload) of a message's frames, its signature checked."""
     if len(parts) != MESSAGE_FRAMES:
         raise WireError("bad_parts", f"expected {MESSAGE_FRAMES} message frames, got {len(parts)}")
-    topic, signature, packed, payload = (bytes(p) for p in parts)
+    topic, signature, packed = (bytes(p) for p in parts[:3])
+    # A frame's payload stays the buffer it came in (a worker thread's is the main
+    # thread's bytes): 600 KB copied once per frame is a tenth of an encode.
+    payload = parts[3] if isinstance(parts[3], bytes) else memoryview(parts[3]).cast("B")
     if not signature.startswith(b"surfpatch/"):
         raise WireError("bad_signature", "not a surfpatch message (bad signature frame)")
     if signature != SIGNATURE:

@@ -16,7 +16,8 @@ import pytest
 from support import EXAMPLES
 
 #: What in a test's source (or its module's helpers') starts a process.
-PROCESS_STARTERS = ("DaemonProcess", "subprocess", "Popen", "surfpatch(", "running_pipeline", "multiprocessing")
+PROCESS_STARTERS = ("DaemonProcess", "subprocess", "Popen", "surfpatch(", "running_pipeline", "multiprocessing",
+                    "\"processes\"")          # a worker pool of processes
 
 
 @functools.lru_cache(maxsize=None)

@@ -61,6 +61,43 @@ def test_degenerate_grids_round_trip(z):
         assert within_bound(decoded, z, max_error)
 
 
+depth_frames = hnp.arrays(np.uint16, st.tuples(st.integers(1, 24), st.integers(1, 24)),
+                         elements=st.one_of(st.just(0), st.integers(1, 65535), st.integers(700, 720)))
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(depth_frames, st.sampled_from([(0.0, 0.0), (1.0, 0.0), (3.0, 0.0), (1.0, 0.0025)]))
+def test_a_depth_frame_as_integers_codes_exactly_as_its_float_grid(depth, bound):
+    """Grid.of_depth (the daemon's uint16 frames, no float64 copy) gives the same
+    record, byte for byte, as the float grid with NaN for 0, in every profile."""
+    integers = Grid.of_depth(depth, 1.5, 2.0)
+    floats = Grid(np.where(depth == 0, np.nan, depth.astype(float)), 1.5, 2.0)
+    assert integers.shape == depth.shape and np.array_equal(integers.valid, depth != 0)
+    assert np.array_equal(integers.z_mm, floats.z_mm, equal_nan=True)
+    if depth.any():
+        assert encode_compact(Grid.of_depth(depth, 1.5, 2.0), *bound) == encode_compact(floats, *bound)
+        assert PaperCodec(q=50).encode(Grid.of_depth(depth, 1.5, 2.0)) == PaperCodec(q=50).encode(floats)
+        encoders = [TemporalEncoder(bound[0], bound[1], key_interval=3) for _ in range(2)]
+        for seq in range(3):            # the second and third are delta frames against the first
+            assert (encoders[0].encode(Grid.of_depth(depth, 1.5, 2.0), seq)
+                    == encoders[1].encode(Grid(floats.z_mm, 1.5, 2.0), seq))
+
+
+def test_a_real_depth_frame_as_integers_codes_exactly_as_its_float_grid():
+    frame = kinect_frame()
+    depth = np.where(frame.valid, frame.z_mm, 0).astype(np.uint16)
+    for max_error in (0.0, 1.0, 2.0):
+        record = encode_compact(Grid.of_depth(depth, frame.k1_mm, frame.k2_mm), max_error)
+        assert record == encode_compact(frame, max_error)
+
+
+@pytest.mark.parametrize("array, message", [(np.zeros((4, 4), np.float32), "float32"),
+                                            (np.zeros(4, np.uint16), "shape"), (np.zeros((2, 2), np.int32), "int32")])
+def test_a_depth_frame_must_be_two_dimensional_uint16(array, message):
+    with pytest.raises(InputError, match=message):
+        Grid.of_depth(array, 1.0, 1.0)
+
+
 def test_lossless_is_bit_exact_on_a_real_frame_and_much_smaller_than_raw():
     grid = kinect_frame()
     text = encode_compact(grid, 0.0)

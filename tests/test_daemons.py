@@ -335,8 +335,8 @@ def test_sd_notify_is_a_no_op_outside_systemd(monkeypatch, tmp_path):
     assert sd_notify("READY=1") is False          # never raises
 
 
-def test_a_dead_worker_is_replaced_and_its_frame_counted(tmp_path):
-    with encoder_with_records(tmp_path, "--workers", "2", "--max-inflight", "100", "--task-timeout-s", "2") as (
+def test_a_dead_worker_process_is_replaced_and_its_frame_counted(tmp_path):
+    with encoder_with_records(tmp_path, "--worker-kind", "processes", "--workers", "2", "--max-inflight", "100", "--task-timeout-s", "2") as (
             scanner, encoder, records):
         children = open(f"/proc/{encoder.process.pid}/task/{encoder.process.pid}/children").read().split()
         workers = [pid for pid in children if b"spawn_main" in open(f"/proc/{pid}/cmdline", "rb").read()]
@@ -468,7 +468,10 @@ def test_frame_grid_and_grid_frame_agree_on_the_conventions():
     from surfpatch.daemon.frames import frame_grid, grid_frame
     from surfpatch.daemon.wire import unpack
     depth = synthetic_frame(3)
-    grid = frame_grid(unpack(pack_frame(depth, sensor="cam0", seq=0, capture_ns=1, pitch_mm=(1.5, 2.0))))
+    message = unpack(pack_frame(depth, sensor="cam0", seq=0, capture_ns=1, pitch_mm=(1.5, 2.0)))
+    grid = frame_grid(message)
+    # The integers as they came: the codec reads the message's own buffer, no float copy.
+    assert grid.depth_mm.dtype == np.uint16 and np.shares_memory(grid.depth_mm, np.frombuffer(message.payload, np.uint8))
     assert np.array_equal(np.isnan(grid.z_mm), depth == 0) and (grid.k1_mm, grid.k2_mm) == (1.5, 2.0)
     assert np.array_equal(grid.z_mm[depth > 0], depth[depth > 0])
     back, fields = grid_frame(grid)

@@ -190,7 +190,7 @@ def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_
                   reference_integral=False):
     """(record text, reconstructed z or None, payload CRC, unit) in bound mode."""
     max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
-    unit, levels, image, valid, table, low = _quantise(grid.z_mm, max_error_mm, relative_error)
+    unit, levels, image, valid, table, low = _quantise(grid, max_error_mm, relative_error)
     header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit)
     ref = None
     if reference is not None:

@@ -92,7 +92,7 @@ def _integer_levels(counts, low, max_error_mm, relative_error):
     return levels, table
 
 
-def _quantise(z, max_error_mm, relative_error):
+def _quantise(grid, max_error_mm, relative_error):
     """(unit_mm, levels, image, valid, table, low) for a grid, with the bound checked.
 
     ``image`` (int32) holds each valid sample's level index, or, when ``table`` is
@@ -100,9 +100,13 @@ def _quantise(z, max_error_mm, relative_error):
     walk looks up as it reaches the sample (:func:`._walk.encode_walk`; a separate
     pass cost a tenth of the encode).  The image and mask are this thread's work
     arrays: they hold until its next frame of the same shape."""
-    z = np.ascontiguousarray(z, np.float64)
-    valid, image = _work("valid", z.shape, bool), _work("image", z.shape, np.int32)
-    count, fits, low, high = _walk.scan(z, valid, image)
+    valid, image = _work("valid", grid.shape, bool), _work("image", grid.shape, np.int32)
+    if grid.depth_mm is not None:                      # a depth camera's integers, as they came
+        count, low, high = _walk.scan_depth(np.ascontiguousarray(grid.depth_mm), valid, image)
+        fits = True
+    else:
+        z = np.ascontiguousarray(grid.z_mm, np.float64)
+        count, fits, low, high = _walk.scan(z, valid, image)
     if count == 0:
         image[:] = 0
         return 1.0, np.zeros(1, np.int64), image, valid, _NO_TABLE, 0
