@@ -22,8 +22,9 @@ inverse exact.
 import warnings
 
 import numpy as np
-import pywt
-import scipy.fft
+
+# scipy.fft and pywt are imported where used: they cost an encoder that never runs the
+# paper profile 0.4 s of start-up.
 
 from .quality import DWT_LEVELS, DWT_MODE, DWT_WAVELET, dft_terms, dwt_lengths
 
@@ -32,6 +33,7 @@ __all__ = ["dft_rows", "idft_rows", "dct_rows", "idct_rows", "dwt_rows", "idwt_r
 
 def dft_rows(z, axis=-1):
     """Real Fourier series of each row: (a0, aN, a, b), a and b of length M."""
+    import scipy.fft
     z = np.moveaxis(np.asarray(z, dtype=np.float64), axis, -1)
     n = z.shape[-1]
     m = dft_terms(n)
@@ -51,6 +53,7 @@ def idft_rows(a0, a_nyquist, a, b, n, axis=-1):
 
     ``b`` may be shorter than ``a``: the missing b_n are taken as zero.
     """
+    import scipy.fft
     a = np.moveaxis(np.asarray(a, dtype=np.float64), axis, -1)
     b = np.moveaxis(np.asarray(b, dtype=np.float64), axis, -1)
     m = dft_terms(n)
@@ -69,17 +72,20 @@ def idft_rows(a0, a_nyquist, a, b, n, axis=-1):
 
 def dct_rows(z, axis=-1):
     """Unitary DCT-II along ``axis`` (MATLAB ``dct``)."""
+    import scipy.fft
     return scipy.fft.dct(np.asarray(z, dtype=np.float64), type=2, norm="ortho", axis=axis)
 
 
 def idct_rows(c, n=None, axis=-1):
     """Inverse of :func:`dct_rows`; a shorter ``c`` is zero-padded to ``n``."""
+    import scipy.fft
     c = np.asarray(c, dtype=np.float64)
     return scipy.fft.idct(c, type=2, n=n, norm="ortho", axis=axis)
 
 
 def dwt_rows(z, axis=-1):
     """3-level db4 decomposition of each row, flattened as C = [A3 D3 D2 D1]."""
+    import pywt
     z = np.moveaxis(np.asarray(z, dtype=np.float64), axis, -1)
     with warnings.catch_warnings():
         # Short rows: pywt warns that all coefficients see boundary effects.  The
@@ -94,6 +100,7 @@ def idwt_rows(c, n, axis=-1):
 
     A shorter ``c`` is zero-padded: the missing detail coefficients are zero.
     """
+    import pywt
     c = np.moveaxis(np.asarray(c, dtype=np.float64), axis, -1)
     lengths = dwt_lengths(n)
     total = sum(lengths)

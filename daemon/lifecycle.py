@@ -155,8 +155,14 @@ class TooManyParts(ValueError):
     reason = "too_many_parts"
 
 
+def _contents(frame):
+    return frame.buffer if len(frame) > 65536 else frame.bytes
+
+
 def recv_bounded(sock, max_parts, flags=0):
-    """The frames (bytes) of the next message, at most ``max_parts`` of them.
+    """The frames of the next message, at most ``max_parts`` of them: bytes, or for
+    a frame over 64 KiB (a depth frame) a memoryview of ZeroMQ's own buffer, which
+    spares the main thread a copy of every frame.
 
     MAXMSGSIZE bounds each frame and the high-water mark counts whole messages, so
     one message of 200 frames of 1 MiB sits in ZeroMQ's queue as 200 MiB.  This
@@ -164,11 +170,11 @@ def recv_bounded(sock, max_parts, flags=0):
     of holding a Python copy of the lot; then it raises :class:`TooManyParts`.
     Raises zmq.Again like ``recv_multipart`` with NOBLOCK."""
     frame = sock.recv(flags, copy=False)
-    parts, extra = [frame.bytes], 0
+    parts, extra = [_contents(frame)], 0
     while frame.more:
         frame = sock.recv(copy=False)
         if len(parts) < max_parts:
-            parts.append(frame.bytes)
+            parts.append(_contents(frame))
         else:
             extra += 1
     if extra:

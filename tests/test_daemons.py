@@ -335,6 +335,22 @@ def test_sd_notify_is_a_no_op_outside_systemd(monkeypatch, tmp_path):
     assert sd_notify("READY=1") is False          # never raises
 
 
+def test_an_encoder_is_one_process_that_loads_no_mesh_or_plot_library(tmp_path):
+    """Worker threads by default (no child process encodes), and after a compact frame
+    the process has mapped neither open3d nor matplotlib: they are a second or more of
+    start-up and hundreds of MB for nothing."""
+    with encoder_with_records(tmp_path, "--profile", "compact", "--workers", "2") as (scanner, encoder, records):
+        scanner.send_multipart(frame_parts(0))
+        assert next_header(records)["seq"] == 0
+        pid = encoder.process.pid
+        children = open(f"/proc/{pid}/task/{pid}/children").read().split()
+        assert not [child for child in children if b"spawn_main" in open(f"/proc/{child}/cmdline", "rb").read()]
+        mapped = open(f"/proc/{pid}/maps").read()
+        assert "open3d" not in mapped and "matplotlib" not in mapped and "numba" in mapped   # (the kernels' library)
+        summary = encoder.stop()
+    assert summary["records_out"] == 1
+
+
 def test_a_dead_worker_process_is_replaced_and_its_frame_counted(tmp_path):
     with encoder_with_records(tmp_path, "--worker-kind", "processes", "--workers", "2", "--max-inflight", "100", "--task-timeout-s", "2") as (
             scanner, encoder, records):
