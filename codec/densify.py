@@ -59,7 +59,8 @@ def densify(grid, m, method="laplace"):
     dense = np.concatenate([dense.reshape(gaps * (m + 1), cols), planes[-1:]], axis=0)
     # Plane rows keep the input's own validity (densification fills no hole in a plane).
     dense[::m + 1][np.isnan(grid.z_mm)] = np.nan
-    return grid.replace(z_mm=dense, k1_mm=grid.k1_mm / (m + 1))
+    camera = None if grid.camera is None else grid.camera.rows_scaled(m + 1, dense.shape[0])
+    return grid.replace(z_mm=dense, k1_mm=grid.k1_mm / (m + 1), camera=camera)
 
 
 def _linear_new_rows(top, bottom, m):

@@ -5,6 +5,7 @@ the sparse grid is every (M+1)-th row of it; the sparse grid is encoded and deco
 and with M > 0 densified back and compared with the dense grid.
 """
 
+import dataclasses
 import time
 
 from .codecs import PaperCodec
@@ -25,7 +26,9 @@ def load_dense(path, m=0, plane_spacing_mm=3.0, sample_spacing_mm=0.25, **option
 
 def sparse_rows(dense, m):
     """Every (m+1)-th row of ``dense``: the planes that get encoded."""
-    return dense.replace(z_mm=dense.z_mm[::m + 1], k1_mm=dense.k1_mm * (m + 1))
+    z = dense.z_mm[::m + 1]
+    camera = None if dense.camera is None else dense.camera.rows_scaled(1 / (m + 1), z.shape[0])
+    return dense.replace(z_mm=z, k1_mm=dense.k1_mm * (m + 1), camera=camera)
 
 
 def evaluate(dense, transform="dct", q=100, m=0, method="laplace", precision=None):
@@ -55,7 +58,9 @@ def evaluate(dense, transform="dct", q=100, m=0, method="laplace", precision=Non
         start = time.perf_counter()
         receiver_mesh = densify(decoded, m, method)
         result["densify_ms"] = 1e3 * (time.perf_counter() - start)
-        reference = dense.replace(z_mm=dense.z_mm[:receiver_mesh.shape[0]])
+        rows = receiver_mesh.shape[0]
+        reference = dense.replace(z_mm=dense.z_mm[:rows], camera=None if dense.camera is None else
+                                  dataclasses.replace(dense.camera, height=rows))
         dense_err = error_stats(reference, receiver_mesh)
         result.update(dense_rows=receiver_mesh.shape[0], dense_valid_points=dense_err["valid_points"],
                       dense_missing_points=dense_err["missing_points"],

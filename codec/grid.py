@@ -11,12 +11,19 @@ sits at::
 ``pose`` is the 4 x 4 rigid transform from the patch frame to the coordinates of the
 input it came from (identity for a depth frame; the inverse of the alignment for a
 resampled mesh), so decoded output can be put back where it was.
+
+A pinhole depth frame also has a ``camera`` (:class:`.camera.Camera`): then ``[r, c]``
+is pixel (u, v) = (c, r), z is its depth, and the scene is the back-projection
+(:meth:`Grid.points_mm`), not the relief above; the pitch is only a summary.  Grids
+with no camera (meshes resampled by structured planes, range grids, orthographic
+frames) keep x and y from the pitch.
 """
 
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .camera import MM_PER_M, Camera
 from .errors import InputError
 
 __all__ = ["Grid", "row_spans", "fill_row_gaps"]
@@ -29,6 +36,7 @@ class Grid:
     k2_mm: float = 1.0
     origin_mm: tuple = (0.0, 0.0)
     pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+    camera: Camera = None
 
     def __post_init__(self):
         z = np.asarray(self.z_mm, dtype=np.float64)
@@ -50,19 +58,22 @@ class Grid:
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise InputError("pose must be a finite 4 x 4 matrix")
         self.pose = pose
+        _check_camera(self.camera, z.shape)
 
     @classmethod
-    def decoded(cls, z_mm, k1_mm, k2_mm, origin_mm, pose):
+    def decoded(cls, z_mm, k1_mm, k2_mm, origin_mm, pose, camera=None):
         """A grid of a decoder's fresh float64 array (NaN = invalid, no infinities)
         and a placement its record's parser has checked: no copy, no second pass
         over the samples (which cost a decoder a tenth of its time)."""
         grid = cls.__new__(cls)
         grid.z_mm, grid.k1_mm, grid.k2_mm = z_mm, float(k1_mm), float(k2_mm)
         grid.origin_mm, grid.pose = tuple(float(v) for v in origin_mm), np.asarray(pose, dtype=np.float64)
+        _check_camera(camera, z_mm.shape)
+        grid.camera = camera
         return grid
 
     @classmethod
-    def of_depth(cls, depth_mm, k1_mm, k2_mm, origin_mm=(0.0, 0.0), pose=None):
+    def of_depth(cls, depth_mm, k1_mm, k2_mm, origin_mm=(0.0, 0.0), pose=None, camera=None):
         """A grid of a depth camera's frame as it came: uint16 mm, 0 = invalid.
 
         The codecs that can take the integers as they are (compact) read
@@ -76,6 +87,8 @@ class Grid:
         grid.k1_mm, grid.k2_mm = float(k1_mm), float(k2_mm)
         grid.origin_mm = tuple(float(v) for v in origin_mm)
         grid.pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
+        _check_camera(camera, depth.shape)
+        grid.camera = camera
         return grid
 
     depth_mm = None             # uint16 mm, 0 = invalid, for a grid made by of_depth
@@ -92,7 +105,7 @@ class Grid:
     def replace(self, z_mm=None, **changes):
         """A grid with the same placement and some fields changed."""
         fields = dict(z_mm=self.z_mm if z_mm is None else z_mm, k1_mm=self.k1_mm,
-                      k2_mm=self.k2_mm, origin_mm=self.origin_mm, pose=self.pose)
+                      k2_mm=self.k2_mm, origin_mm=self.origin_mm, pose=self.pose, camera=self.camera)
         fields.update(changes)
         return Grid(**fields)
 
@@ -105,13 +118,39 @@ class Grid:
 
     def points_mm(self):
         """The valid samples as an (n, 3) array in the input's own coordinates,
-        in row-major order."""
-        x, y = self.xy_mm()
-        rows, cols = np.nonzero(self.valid)
-        local = np.column_stack([x[cols], y[rows], self.z_mm[rows, cols]])
+        in row-major order: back-projected through the camera when there is one
+        (the optical frame, in mm), else x and y from the pitch."""
+        if self.camera is not None:
+            local = self.camera.points_m(self.z_mm)[self.valid] * MM_PER_M
+        else:
+            x, y = self.xy_mm()
+            rows, cols = np.nonzero(self.valid)
+            local = np.column_stack([x[cols], y[rows], self.z_mm[rows, cols]])
         if np.array_equal(self.pose, np.eye(4)):
             return local
         return local @ self.pose[:3, :3].T + self.pose[:3, 3]
+
+    def organised_points_m(self):
+        """(rows, cols, 3) points in metres, NaN where invalid: a PCD's organised
+        cloud.  Back-projected through the camera, or from the pitch without one."""
+        if self.camera is not None:
+            points = self.camera.points_m(self.z_mm)
+        else:
+            x, y = self.xy_mm()
+            cols, rows = np.meshgrid(x, y)
+            points = np.stack([cols, rows, self.z_mm], axis=-1) / MM_PER_M
+            points[~self.valid] = np.nan
+        if not np.array_equal(self.pose, np.eye(4)):
+            points = points @ self.pose[:3, :3].T + self.pose[:3, 3] / MM_PER_M
+        return points
+
+
+def _check_camera(camera, shape):
+    if camera is None:
+        return
+    if not isinstance(camera, Camera):
+        raise InputError(f"a grid's camera is a Camera, got {type(camera).__name__}")
+    camera.check_shape(shape)
 
 
 class _DepthGrid(Grid):

@@ -38,4 +38,4 @@ def _decode(header, payload, reference, source, reference_integral=False):
                           reference_integral)
     else:
         z = _decode_transform(header, payload, source)
-    return Grid.decoded(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose)
+    return Grid.decoded(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose, header.camera)

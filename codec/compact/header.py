@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..camera import Camera
 from ..entropy import armour, dearmour
-from ..errors import RecordError
+from ..errors import InputError, RecordError
 from ..names import COMPACT_FORMAT_PREFIX
 from ..quality import check_q
 from ..records import MAX_SAMPLES, TRANSFORMS, record_lines
@@ -43,6 +44,7 @@ class CompactHeader:
     precision: int = None
     origin_mm: tuple = (0.0, 0.0)
     pose: np.ndarray = None
+    camera: Camera = None
 
     def dumps(self):
         words = [FORMAT, f"mode={self.mode}", f"shape={self.rows}x{self.cols}",
@@ -58,8 +60,39 @@ class CompactHeader:
             words.append("origin=" + ",".join(repr(float(v)) for v in self.origin_mm))
         if self.pose is not None and not np.array_equal(self.pose, np.eye(4)):
             words.append("pose=" + ",".join(repr(float(v)) for v in np.ravel(self.pose)))
+        words += _camera_words(self.camera)
         words += [f"bytes={self.payload_bytes}", f"crc32={self.crc32:08x}"]
         return " ".join(words)
+
+
+def _camera_words(camera):
+    """The header words of a camera (none without one).  Floats as Python's repr, so
+    they read back exactly; the image size is the record's shape."""
+    if camera is None:
+        return []
+    words = ["camera=" + ",".join(repr(v) for v in (camera.fx, camera.fy, camera.cx, camera.cy))]
+    if camera.distortion:
+        words.append("distortion=" + ",".join(repr(v) for v in camera.distortion))
+    if camera.depth_scale != 1000.0:
+        words.append(f"depth_scale={camera.depth_scale!r}")
+    if camera.frame_id:
+        words.append(f"frame_id={camera.frame_id}")
+    return words
+
+
+def _take_camera(header, words, source):
+    intrinsics = words.take("camera", _floats(4), ())
+    distortion = words.take("distortion", _floats(5), ())
+    depth_scale = words.take("depth_scale", float, 1000.0)
+    frame_id = words.take("frame_id", str, "")
+    if not intrinsics:
+        if distortion or depth_scale != 1000.0 or frame_id:
+            raise RecordError("header has distortion, depth_scale or frame_id without camera=", 1, source)
+        return None
+    try:
+        return Camera(*intrinsics, header.cols, header.rows, distortion, frame_id, depth_scale)
+    except InputError as exc:
+        raise RecordError(f"header {exc}", 1, source) from None
 
 
 def _positive(value, name, source):
@@ -157,6 +190,7 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     (_take_bound if mode == "bound" else _take_transform)(header, words, source)
     header.origin_mm = words.take("origin", _floats(2), (0.0, 0.0))
     header.pose = words.take("pose", lambda t: np.array(_floats(16)(t)).reshape(4, 4), np.eye(4))
+    header.camera = _take_camera(header, words, source)
     header.payload_bytes = words.take("bytes", int)
     header.crc32 = words.take("crc32", lambda t: int(t, 16))
     if words.fields:
@@ -204,4 +238,4 @@ def _split(text, source, max_samples):
 
 def _header_for(grid, mode, **fields):
     return CompactHeader(mode, grid.shape[0], grid.shape[1], grid.k1_mm, grid.k2_mm, 0, 0,
-                         origin_mm=grid.origin_mm, pose=grid.pose, **fields)
+                         origin_mm=grid.origin_mm, pose=grid.pose, camera=grid.camera, **fields)

@@ -1,0 +1,178 @@
+"""The pinhole camera of a depth frame, and back-projection to metric points.
+
+A :class:`Camera` is what ROS's ``sensor_msgs/CameraInfo`` and Open3D's
+``PinholeCameraIntrinsic`` hold for a depth image: focal lengths and principal point
+in pixels, the image size, optional ``plumb_bob`` (Brown-Conrady) distortion
+``k1 k2 p1 p2 k3``, the optical ``frame_id``, and the depth scale of the source in
+units per metre (Open3D's convention: 1000 for millimetres, 5000 for TUM, 10000 for
+a RealSense D405).  Inside the codec z stays in millimetres; the scale says how the
+source counted, so a frame can be written back in its own units.
+
+Back-projection follows the optical frame (x right, y down, z forward)::
+
+    (x_d, y_d) = ((u - cx) / fx, (v - cy) / fy)          distorted, normalised
+    (x, y)     = undistort(x_d, y_d)                     plumb_bob inverted (iterated)
+    point_m    = (x z, y z, z),  z = z_mm / 1000
+
+With no distortion that is exactly Open3D's ``PointCloud.create_from_depth_image``.
+"""
+
+import math
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["Camera", "distort", "undistort", "MM_PER_M"]
+
+MM_PER_M = 1000.0
+_FRAME_ID = re.compile(r"[A-Za-z0-9_./-]{1,128}")
+_UNDISTORT_ITERATIONS = 50
+_UNDISTORT_TOLERANCE = 1e-12          # normalised units: well under 1e-6 px for any real focal length
+
+
+def _finite(values):
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole depth camera (pixels), its distortion, frame and depth scale."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion: tuple = ()        # () or plumb_bob (k1, k2, p1, p2, k3)
+    frame_id: str = ""
+    depth_scale: float = 1000.0   # source units per metre
+
+    def __post_init__(self):
+        for name in ("fx", "fy", "cx", "cy", "depth_scale"):
+            object.__setattr__(self, name, _number(getattr(self, name), name))
+        if not (self.fx > 0 and self.fy > 0):
+            raise InputError(f"camera intrinsics fx={self.fx:g}, fy={self.fy:g}: focal lengths must be positive")
+        if not self.depth_scale > 0:
+            raise InputError(f"depth scale {self.depth_scale:g}: it is units per metre, and must be positive")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise InputError(f"camera {name} {value!r} must be a positive whole number of pixels")
+            object.__setattr__(self, name, int(value))
+        distortion = tuple(_number(v, "distortion") for v in self.distortion)
+        if any(distortion) and len(distortion) != 5:
+            raise InputError(f"camera distortion has {len(distortion)} coefficients; plumb_bob has 5 "
+                             "(k1 k2 p1 p2 k3)")
+        object.__setattr__(self, "distortion", distortion if any(distortion) else ())
+        if self.frame_id and not _FRAME_ID.fullmatch(self.frame_id):
+            raise InputError(f"camera frame_id {self.frame_id[:40]!r} must match [A-Za-z0-9_./-]{{1,128}}")
+
+    # ------------------------------------------------------------- config
+    def get_config(self):
+        """A plain dict (JSON and msgpack safe) that :meth:`from_config` reads back."""
+        config = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width,
+                  "height": self.height, "depth_scale": self.depth_scale}
+        if self.distortion:
+            config["distortion"] = list(self.distortion)
+        if self.frame_id:
+            config["frame_id"] = self.frame_id
+        return config
+
+    @classmethod
+    def from_config(cls, config):
+        """The camera of :meth:`get_config`'s dict; InputError names what is wrong."""
+        if not isinstance(config, dict):
+            raise InputError("a camera is a map of fx, fy, cx, cy, width, height")
+        unknown = set(config) - {"fx", "fy", "cx", "cy", "width", "height", "depth_scale", "distortion", "frame_id"}
+        if unknown:
+            raise InputError(f"camera has unknown fields: {', '.join(sorted(map(str, unknown)))}")
+        missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in config]
+        if missing:
+            raise InputError(f"camera needs {', '.join(missing)}")
+        distortion = config.get("distortion", ())
+        if not isinstance(distortion, (list, tuple)):
+            raise InputError("camera distortion is a list of numbers")
+        frame_id = config.get("frame_id", "")
+        if not isinstance(frame_id, str):
+            raise InputError("camera frame_id is text")
+        return cls(config["fx"], config["fy"], config["cx"], config["cy"], config["width"], config["height"],
+                   tuple(distortion), frame_id, config.get("depth_scale", 1000.0))
+
+    # ---------------------------------------------------------- geometry
+    def check_shape(self, shape):
+        """InputError unless a frame of ``shape`` (rows, cols) is this camera's image."""
+        if tuple(shape) != (self.height, self.width):
+            raise InputError(f"the camera is {self.width} x {self.height} pixels, the frame "
+                             f"{shape[1]} x {shape[0]}")
+
+    def rows_scaled(self, factor, height):
+        """The camera of the same image with its rows ``factor`` times as dense and
+        ``height`` of them (densification inserts rows between planes): row r'
+        looks where row r' / factor did."""
+        return Camera(self.fx, self.fy * factor, self.cx, self.cy * factor, self.width, height, self.distortion,
+                      self.frame_id, self.depth_scale)
+
+    def rays(self):
+        """(x, y) of every pixel's ray at z = 1, each (height, width), distortion removed."""
+        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
+        return undistort((u - self.cx) / self.fx, (v - self.cy) / self.fy, self.distortion)
+
+    def points_m(self, z_mm):
+        """The organised point cloud of a depth grid: (height, width, 3) in metres in
+        the optical frame, NaN where the depth is invalid (NaN)."""
+        z_mm = np.asarray(z_mm, dtype=np.float64)
+        self.check_shape(z_mm.shape)
+        x, y = self.rays()
+        z_m = z_mm / MM_PER_M
+        return np.stack([x * z_m, y * z_m, z_m], axis=-1)
+
+    def project(self, points_m):
+        """Pixel (u, v) of points (..., 3) in the optical frame, distortion applied."""
+        points_m = np.asarray(points_m, dtype=np.float64)
+        x, y = distort(points_m[..., 0] / points_m[..., 2], points_m[..., 1] / points_m[..., 2], self.distortion)
+        return self.fx * x + self.cx, self.fy * y + self.cy
+
+
+def _number(value, name):
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(value):
+        raise InputError(f"camera {name} {value!r} is not a finite number")
+    return float(value)
+
+
+def distort(x, y, distortion):
+    """Normalised image coordinates with plumb_bob distortion applied (OpenCV's model)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if not distortion:
+        return x, y
+    k1, k2, p1, p2, k3 = distortion
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    return (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+            y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+
+
+def undistort(x_d, y_d, distortion):
+    """Invert :func:`distort` (the normalised coordinates whose distortion gives
+    ``x_d, y_d``) by fixed-point iteration, as OpenCV's ``undistortPoints`` does,
+    but to convergence: to 1e-12 of a normalised unit, where OpenCV stops after five
+    rounds.  Vectorised over any shape."""
+    x_d, y_d = np.asarray(x_d, dtype=np.float64), np.asarray(y_d, dtype=np.float64)
+    if not distortion:
+        return x_d.copy(), y_d.copy()
+    k1, k2, p1, p2, k3 = distortion
+    x, y = x_d.copy(), y_d.copy()
+    for _ in range(_UNDISTORT_ITERATIONS):
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        x_next = (x_d - (2 * p1 * x * y + p2 * (r2 + 2 * x * x))) / radial
+        y_next = (y_d - (p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)) / radial
+        step = max(float(np.nanmax(np.abs(x_next - x), initial=0)), float(np.nanmax(np.abs(y_next - y), initial=0)))
+        x, y = x_next, y_next
+        if step < _UNDISTORT_TOLERANCE:
+            break
+    return x, y
