@@ -123,7 +123,9 @@ def encode_frame(parts, config, streams=None, stream=None):
         record = get_codec(config).encode(grid)
     encode_ms = 1e3 * (time.perf_counter() - started)
     header = message.header
-    extra = {k: header[k] for k in ("intrinsics", "pose") if k in header}
+    extra = {k: header[k] for k in ("pose",) if k in header}
+    if grid.camera is not None:
+        extra["camera"] = grid.camera.get_config()       # a paper record cannot hold it; the header can
     out = pack_record(record, sensor=message.sensor, seq=message.seq, capture_ns=message.capture_ns,
                       shape=header["shape"], codec=config, encode_ms=round(encode_ms, 3),
                       frame_bytes=len(message.payload), **extra)

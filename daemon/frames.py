@@ -1,8 +1,8 @@
 """Frames and grids: a wire frame message to a codec :class:`Grid`, and back.
 
 A frame on the wire is a depth array (uint16 mm with 0 = invalid, or float mm with
-NaN = invalid) and header fields (``pitch_mm``); the codec works on a ``Grid`` of
-float mm with NaN = invalid.  Both directions live here, so the encoder, the
+NaN = invalid) and header fields (``pitch_mm``, ``camera``); the codec works on a
+``Grid`` of float mm with NaN = invalid, and its camera.  Both directions live here, so the encoder, the
 receiver's republished grids and replay agree on the conventions.
 """
 
@@ -10,7 +10,7 @@ import numpy as np
 
 from surfpatch.codec import Grid
 
-from .wire import WireError, frame_array
+from .wire import WireError, frame_array, header_camera
 
 __all__ = ["frame_grid", "grid_frame"]
 
@@ -27,11 +27,12 @@ def frame_grid(message):
     pitch = message.header.get("pitch_mm", (1.0, 1.0))
     if not all(np.isfinite(pitch)) or min(pitch) <= 0:
         raise WireError("bad_header", f"pitch_mm must be positive, got {pitch}")
+    camera = header_camera(message.header)
     if message.header["dtype"] == "<u2":
-        return Grid.of_depth(depth, pitch[0], pitch[1])
+        return Grid.of_depth(depth, pitch[0], pitch[1], camera=camera)
     z = depth.astype(np.float64)
     z[~np.isfinite(z)] = np.nan                             # infinities are as invalid as NaN
-    return Grid.decoded(z, pitch[0], pitch[1], (0.0, 0.0), np.eye(4))
+    return Grid.decoded(z, pitch[0], pitch[1], (0.0, 0.0), np.eye(4), camera)
 
 
 def grid_frame(grid, floats=False):
@@ -45,4 +46,7 @@ def grid_frame(grid, floats=False):
         depth = np.where(valid, z, 0).astype(np.uint16)
     else:
         depth = z.astype(np.float32)
-    return depth, {"pitch_mm": (grid.k1_mm, grid.k2_mm)}
+    fields = {"pitch_mm": (grid.k1_mm, grid.k2_mm)}
+    if grid.camera is not None:
+        fields["camera"] = grid.camera
+    return depth, fields

@@ -28,7 +28,13 @@ dtype            str       frames: ``<u2`` (mm, 0 = invalid), ``<f4``, ``<f8`` (
                            invalid); records: ``ascii``
 units            str       ``mm``
 pitch_mm         [f, f]    optional: row and column pitch of a regular grid
-intrinsics       map       optional: fx, fy, cx, cy (pixels) of a pinhole camera
+camera           map       optional: the pinhole camera of a depth frame, as
+                           ``Camera.get_config()``: fx, fy, cx, cy (pixels), width
+                           and height (= shape), and optionally distortion
+                           (plumb_bob k1 k2 p1 p2 k3), frame_id, depth_scale
+                           (source units per metre)
+intrinsics       map       optional, older senders: fx, fy, cx, cy; read as a
+                           camera of the frame's size
 pose             [16 f]    optional: camera-to-world 4 x 4, row-major
 codec            map       records: the codec config (``get_codec`` rebuilds it)
 ===============  ========  =====================================================
@@ -73,7 +79,7 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-__all__ = ["PROTOCOL_MAJOR", "SIGNATURE", "WireError", "Message", "pack_frame", "pack_record",
+__all__ = ["PROTOCOL_MAJOR", "SIGNATURE", "WireError", "Message", "pack_frame", "pack_record", "header_camera",
            "unpack", "frame_array", "MAX_HEADER_BYTES", "MAX_SAMPLES", "DELIVERY_SIGNATURE", "Delivery",
            "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ", "MESSAGE_FRAMES",
            "CONTROL_FRAMES"]
@@ -130,8 +136,9 @@ def _pack(kind, header, payload):
     return [f"{kind}.{sensor}".encode("ascii"), SIGNATURE, packed, payload]
 
 
-def pack_frame(z, *, sensor, seq, capture_ns, pitch_mm=None, intrinsics=None, pose=None, **extra):
-    """Multipart frames of a depth frame ``z`` (uint16 mm, or float32/float64 mm)."""
+def pack_frame(z, *, sensor, seq, capture_ns, pitch_mm=None, camera=None, pose=None, **extra):
+    """Multipart frames of a depth frame ``z`` (uint16 mm, or float32/float64 mm);
+    ``camera`` a :class:`~surfpatch.codec.Camera` or its config."""
     z = np.asarray(z)
     key = _DTYPE_KEYS.get(z.dtype.type)       # any byte order: converted to little-endian below
     if key is None or z.ndim != 2:
@@ -140,8 +147,8 @@ def pack_frame(z, *, sensor, seq, capture_ns, pitch_mm=None, intrinsics=None, po
               "dtype": key, "units": "mm", **extra}
     if pitch_mm is not None:
         header["pitch_mm"] = [float(v) for v in pitch_mm]
-    if intrinsics is not None:
-        header["intrinsics"] = {k: float(intrinsics[k]) for k in ("fx", "fy", "cx", "cy")}
+    if camera is not None:
+        header["camera"] = camera if isinstance(camera, dict) else camera.get_config()
     if pose is not None:
         header["pose"] = [float(v) for v in np.asarray(pose, dtype=float).ravel()]
     return _pack("frame", header, np.ascontiguousarray(z, dtype=FRAME_DTYPES[key]).tobytes())
@@ -218,7 +225,8 @@ def _check_payload(kind, header, payload):
 
 
 def _check_geometry(header):
-    """The optional pitch, pose and intrinsics fields, when present, are numbers."""
+    """The optional pitch, pose and intrinsics fields, when present, are numbers, and
+    a camera is one of the frame's size."""
     for key, length in (("pitch_mm", 2), ("pose", 16)):
         if key in header:
             value = header[key]
@@ -229,6 +237,27 @@ def _check_geometry(header):
         value = header["intrinsics"]
         if not (isinstance(value, dict) and all(isinstance(value.get(k), (int, float)) for k in ("fx", "fy", "cx", "cy"))):
             raise WireError("bad_header", "header field 'intrinsics' needs numbers fx, fy, cx, cy")
+    if "camera" in header or "intrinsics" in header:
+        header_camera(header)
+
+
+def header_camera(header):
+    """The :class:`~surfpatch.codec.Camera` of a validated header, or None: its
+    ``camera``, or an older sender's ``intrinsics`` at the frame's size.  A camera
+    that is not one (not finite, not positive, another size) is ``bad_camera``."""
+    from surfpatch.codec import Camera, InputError
+    rows, cols = header["shape"]
+    config = header.get("camera")
+    if config is None and "intrinsics" not in header:
+        return None
+    if config is None:
+        config = {**{k: header["intrinsics"][k] for k in ("fx", "fy", "cx", "cy")}, "width": cols, "height": rows}
+    try:
+        camera = Camera.from_config(config)
+        camera.check_shape((rows, cols))
+    except InputError as exc:
+        raise WireError("bad_camera", str(exc)) from None
+    return camera
 
 
 def unpack(parts):

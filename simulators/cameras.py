@@ -39,6 +39,11 @@ class PinholeCamera:
     cy: float = 239.5
     kind = "pinhole"
 
+    def codec_camera(self):
+        """The codec's :class:`~surfpatch.codec.Camera` of this camera (mm depth)."""
+        from surfpatch.codec import Camera
+        return Camera(self.fx, self.fy, self.cx, self.cy, self.width, self.height, frame_id="sim_optical_frame")
+
     def rays(self):
         """(H, W, 3) origins and directions in the camera frame."""
         c, r = np.meshgrid(np.arange(self.width), np.arange(self.height))

@@ -34,6 +34,8 @@ def _sidecar(frame, camera, capture_ns):
     meta["capture_ns"] = capture_ns
     meta["pitch_mm"] = list(frame_pitch_mm(frame, camera))
     meta["units"] = "mm"
+    if camera.kind == "pinhole":
+        meta["camera"] = camera.codec_camera().get_config()
     return meta
 
 
@@ -60,8 +62,7 @@ def publish_frames(simulator, frames, socket, sensor_id="sim0", wait_s=10.0, pro
 
     render_ms = []
     camera = simulator.camera
-    extra = ({"intrinsics": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy}}
-             if camera.kind == "pinhole" else {})
+    extra = {"camera": camera.codec_camera()} if camera.kind == "pinhole" else {}
 
     def rendered():
         for index in range(frames):

@@ -6,14 +6,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from surfpatch.daemon.wire import (MAX_HEADER_BYTES, SIGNATURE, WireError, frame_array, pack_frame,
+from surfpatch.codec import Camera
+from surfpatch.daemon.wire import (MAX_HEADER_BYTES, SIGNATURE, WireError, frame_array, header_camera, pack_frame,
                                    pack_record, unpack)
 
 
 def _frame(**changes):
     z = np.arange(12, dtype=np.uint16).reshape(3, 4)
     return pack_frame(z, sensor="cam-1", seq=7, capture_ns=123, pitch_mm=(1.0, 1.5),
-                      intrinsics={"fx": 525, "fy": 525, "cx": 1.5, "cy": 1.0}, pose=np.eye(4), **changes)
+                      camera=Camera(525, 525, 1.5, 1.0, 4, 3, frame_id="cam"), pose=np.eye(4), **changes)
 
 
 def _with_header(parts, **header_changes):
@@ -78,7 +79,26 @@ REJECTIONS = [
     ("bad_header", lambda p: _with_header(p, pose=[1.0] * 15)),
     ("bad_header", lambda p: _with_header(p, pitch_mm=["a", "b"])),
     ("bad_header", lambda p: _with_header(p, intrinsics={"fx": 1})),
+    ("bad_camera", lambda p: _with_header(p, camera={"fx": 525, "fy": 525, "cx": 1.5, "cy": 1.0})),
+    ("bad_camera", lambda p: _with_header(p, camera={**Camera(525, 525, 1.5, 1.0, 8, 6).get_config()})),
+    ("bad_camera", lambda p: _with_header(p, camera={**Camera(525, 525, 1.5, 1.0, 4, 3).get_config(), "fx": -1})),
+    ("bad_camera", lambda p: _with_header(p, camera={**Camera(525, 525, 1.5, 1.0, 4, 3).get_config(),
+                                                     "depth_scale": 0})),
+    ("bad_camera", lambda p: _with_header(p, camera="kinect")),
+    ("bad_camera", lambda p: _with_header(p, camera=None, intrinsics={"fx": 0, "fy": 525, "cx": 1, "cy": 1})),
 ]
+
+
+def test_the_camera_travels_and_an_older_senders_intrinsics_are_read_at_the_frames_size():
+    message = unpack(_frame())
+    assert header_camera(message.header) == Camera(525, 525, 1.5, 1.0, 4, 3, frame_id="cam")
+    old = _with_header(_frame(), intrinsics={"fx": 500, "fy": 501, "cx": 1.5, "cy": 1.0})
+    header = msgpack.unpackb(old[2])
+    del header["camera"]
+    message = unpack([old[0], old[1], msgpack.packb(header), old[3]])
+    assert header_camera(message.header) == Camera(500, 501, 1.5, 1.0, 4, 3)
+    assert header_camera(unpack(pack_frame(np.zeros((3, 4), np.uint16), sensor="s", seq=0, capture_ns=0)).header) \
+        is None
 
 
 @pytest.mark.parametrize("reason, mutate", REJECTIONS)
