@@ -325,13 +325,13 @@ def render_md(result):
              "Back to back, each frame straight after the last; paced, at the stream's rate with the pool's "
              f"{result['workers']} threads taking turns, so each frame comes after an idle gap and finds the caches "
              "cold.", "",
-             "| step | back to back CPU ms | " + " | ".join(f"paced {rate} fps" for rate in paced) + " |",
+             "| " + " | ".join(["step", "back to back CPU ms", *(f"paced {rate} fps" for rate in paced)]) + " |",
              "|---|---:|" + "---:|" * len(paced)]
     for key, label in (("frame_grid_cpu_ms", "frame message to grid"), ("codec_encode_cpu_ms", "codec encode"),
                        ("encode_frame_cpu_ms", "the workers' step (unpack, grid, encode, pack)"),
                        ("codec_decode_cpu_ms", "codec decode"), ("reconstruct_cpu_ms", "the receiver's step")):
-        cells = [f"{paced[rate][key]}" if key in paced[rate] else "" for rate in paced]
-        lines.append(f"| {label} | {p[key]} | " + " | ".join(cells) + " |")
+        cells = [label, f"{p[key]}", *(f"{paced[rate].get(key, '')}" for rate in paced)]
+        lines.append("| " + " | ".join(cells) + " |")
     for kind in (kind for kind in kinds if result["encoder"][kind]):
         lines += ["", f"## The encoder alone, worker {kind}", "",
                   "| rate fps | records of frames | drops | CPU ms per frame (main thread) | x back to back | x paced | "

@@ -24,8 +24,8 @@ Two kinds of worker, one protocol:
 * ``kind="threads"`` (the default): threads of this process over ``inproc://``
   sockets.  A frame is handed over by reference (``handoff``), and the compact
   kernels release the GIL (``nogil``), so two threads encode on two cores.  Measured
-  in ``results/pipeline-threads.md``: it costs 1.1-1.2 times the in-process step
-  where processes cost 1.5-2.1 times.
+  in ``results/pipeline.md``: 5.8-7.0 ms of CPU a frame at 30-90 fps against
+  6.5-8.1 ms with processes, and READY in 0.9 s against 1.2-1.4 s.
 * ``kind="processes"``: spawned processes over loopback TCP.  Each 600 KB frame
   crosses a socket a second time, but a worker that crashes (a segfault in a native
   library) takes only itself down, and the same design spreads over machines by
