@@ -17,6 +17,7 @@ Back-projection follows the optical frame (x right, y down, z forward)::
 With no distortion that is exactly Open3D's ``PointCloud.create_from_depth_image``.
 """
 
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -117,9 +118,9 @@ class Camera:
                       self.frame_id, self.depth_scale)
 
     def rays(self):
-        """(x, y) of every pixel's ray at z = 1, each (height, width), distortion removed."""
-        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
-        return undistort((u - self.cx) / self.fx, (v - self.cy) / self.fy, self.distortion)
+        """(x, y) of every pixel's ray at z = 1, each (height, width), distortion removed
+        (read-only: kept for the next frame of the same camera)."""
+        return _rays(self)
 
     def points_m(self, z_mm):
         """The organised point cloud of a depth grid: (height, width, 3) in metres in
@@ -135,6 +136,16 @@ class Camera:
         points_m = np.asarray(points_m, dtype=np.float64)
         x, y = distort(points_m[..., 0] / points_m[..., 2], points_m[..., 1] / points_m[..., 2], self.distortion)
         return self.fx * x + self.cx, self.fy * y + self.cy
+
+
+@functools.lru_cache(maxsize=8)
+def _rays(camera):
+    """A stream's frames share a camera: its rays are worked out once (an undistortion
+    iterates over every pixel)."""
+    v, u = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64)
+    x, y = undistort((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, camera.distortion)
+    x.flags.writeable = y.flags.writeable = False
+    return x, y
 
 
 def _number(value, name):

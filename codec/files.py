@@ -7,7 +7,9 @@ same without copying the command line::
     >>> save_record("scan.dct", record, codec, source="scan.png", origin_mm=grid.origin_mm, pose=grid.pose)
     >>> grid = load_record("scan.dct")
 
-The sidecar is ``{"codec": <codec config>, "source", "origin_mm", "pose"}``.  A
+The sidecar is ``{"codec": <codec config>, "source", "origin_mm", "pose"}``, and
+``"camera"`` for a pinhole frame (a paper record cannot hold it; a compact one also
+carries it in its header).  A
 compact record says everything about itself in its first line, so it needs no
 sidecar; a paper record needs its transform from ``transform=``, the sidecar or its
 suffix (``.dft``, ``.dct``, ``.dwt``), in that order.
@@ -20,8 +22,9 @@ compact record of a format this version does not read, or text that is neither k
 import json
 from pathlib import Path
 
-from .errors import RecordError
+from .camera import Camera
 from .codecs import PaperCodec
+from .errors import InputError, RecordError
 from .names import COMPACT_FORMAT_PREFIX, COMPACT_SUFFIX, RECORD_SUFFIXES
 from .records import record_lines
 
@@ -40,7 +43,7 @@ def sidecar_path(record_path):
     return Path(f"{record_path}.json")
 
 
-def save_record(path, record, codec, *, source=None, origin_mm=(0.0, 0.0), pose=None):
+def save_record(path, record, codec, *, source=None, origin_mm=(0.0, 0.0), pose=None, camera=None):
     """Write record text to ``path`` and its sidecar (``codec``: the codec object or
     its config) beside it."""
     config = codec.get_config() if hasattr(codec, "get_config") else dict(codec)
@@ -49,6 +52,8 @@ def save_record(path, record, codec, *, source=None, origin_mm=(0.0, 0.0), pose=
     sidecar = {"codec": config, "source": None if source is None else str(source),
                "origin_mm": [float(v) for v in origin_mm],
                "pose": None if pose is None else [[float(v) for v in row] for row in pose]}
+    if camera is not None:
+        sidecar["camera"] = camera.get_config()       # a paper record cannot hold it
     sidecar_path(path).write_text(json.dumps(sidecar, indent=2) + "\n")
 
 
@@ -92,7 +97,7 @@ def record_kind(text, source="record"):
 
 
 def _read_sidecar(record_path):
-    """(codec config, origin_mm, pose) from the sidecar, or None when there is none."""
+    """(codec config, origin_mm, pose, camera) from the sidecar, or None when there is none."""
     path = sidecar_path(record_path)
     if not path.is_file():
         return None
@@ -104,9 +109,10 @@ def _read_sidecar(record_path):
         pose = sidecar.get("pose")
         if not isinstance(codec_id, str) or len(origin) != 2:
             raise ValueError("codec id or origin_mm malformed")
-    except (ValueError, KeyError, TypeError) as exc:
+        camera = None if sidecar.get("camera") is None else Camera.from_config(sidecar["camera"])
+    except (ValueError, KeyError, TypeError, InputError) as exc:
         raise RecordError(f"not a surfpatch sidecar ({exc})", None, str(path)) from None
-    return config, origin, pose
+    return config, origin, pose, camera
 
 
 def load_record(path, transform=None, max_samples=None):
@@ -144,5 +150,6 @@ def load_record(path, transform=None, max_samples=None):
                           "beside it, or name it .dft, .dct or .dwt", None, source)
     grid, _ = loads(text, transform, source=source, max_samples=limit)
     if sidecar is not None:
-        grid = grid.replace(origin_mm=sidecar[1], pose=grid.pose if sidecar[2] is None else sidecar[2])
+        grid = grid.replace(origin_mm=sidecar[1], pose=grid.pose if sidecar[2] is None else sidecar[2],
+                            camera=sidecar[3])
     return grid

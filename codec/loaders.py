@@ -34,7 +34,8 @@ import numpy as np
 
 from .errors import InputError
 from .grid import Grid
-from .meshtext import obj_text, ply_bytes, triangles, xyz_text
+from .camera import MM_PER_M
+from .meshtext import EDGE_FOOTPRINTS, obj_text, ply_bytes, short_triangles, triangles, xyz_text
 from .names import GRID_SUFFIXES, IMAGE_SUFFIXES, MESH_SUFFIXES, OUTPUT_SUFFIXES, UNITS
 from .records import MAX_SAMPLES
 
@@ -52,7 +53,7 @@ def is_mesh_path(path):
 
 
 def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca", units=None,
-              allow_empty=False):
+              allow_empty=False, camera=None, depth_scale=None):
     """Load ``path`` as a :class:`Grid`.
 
     ``pitch_mm`` (row, column) overrides the pitch of a depth frame or array;
@@ -61,6 +62,14 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
     length unit of a mesh, range grid or array file when it is not the file's usual one.
     A grid with no valid sample is refused unless ``allow_empty`` (a recorded stream
     may hold a frame with nothing in view).
+
+    A depth image's camera is ``camera`` (a :class:`.camera.Camera` config, its size
+    the frame's when it has none), else its sidecar's ``intrinsics`` (the simulator
+    writes them); ``depth_scale`` is
+    the image's units per metre (default: the camera's, else 1000, millimetres), so
+    a TUM frame (5000) or a RealSense D405 frame (10000) comes in at its true depth.
+    Without a pitch, a frame with a camera takes the pixel footprint at its median
+    depth (z / f), as the simulator does.
     """
     path = Path(path)
     if not path.is_file():
@@ -81,11 +90,42 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
     if not allow_empty and not grid.valid.any():
         raise _fail(path, f"no valid sample in its {grid.shape[0]} x {grid.shape[1]} grid"
                           + _unit_hint(suffix, units))
-    if pitch_mm is None and suffix in IMAGE_SUFFIXES + (".npy",):
-        pitch_mm = _sidecar_pitch(path)
-    if pitch_mm is not None and not mesh:       # a mesh's pitch is its plane and sample spacing
-        grid = grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
-    return grid
+    if suffix in IMAGE_SUFFIXES:
+        grid = _with_camera(path, grid, camera or _sidecar(path, "intrinsics"), depth_scale)
+    elif camera is not None or depth_scale is not None:
+        raise _fail(path, "--intrinsics and --depth-scale are for 16-bit depth images (.png, .tif)")
+    if mesh:                                    # a mesh's pitch is its plane and sample spacing
+        return grid
+    return _with_pitch(grid, pitch_mm if pitch_mm is not None else _sidecar_pitch(path)
+                       if suffix in IMAGE_SUFFIXES + (".npy",) else None)
+
+
+def _with_pitch(grid, pitch_mm):
+    """The grid with ``pitch_mm``; without one, a frame with a camera takes the pixel
+    footprint at its median depth, and any other keeps its own."""
+    if pitch_mm is None and grid.camera is not None and grid.valid.any():
+        depth = float(np.median(grid.z_mm[grid.valid]))
+        pitch_mm = (depth / grid.camera.fy, depth / grid.camera.fx)
+    return grid if pitch_mm is None else grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
+
+
+def _with_camera(path, grid, config, depth_scale):
+    """A depth image's grid in mm by its depth scale, with its camera (if any)."""
+    from .camera import Camera
+    scale = float(depth_scale if depth_scale is not None else (config or {}).get("depth_scale", 1000.0))
+    if not (np.isfinite(scale) and scale > 0):
+        raise _fail(path, f"depth scale {scale:g}: it is units per metre, and must be positive")
+    if scale != 1000.0:
+        grid = grid.replace(z_mm=grid.z_mm * (MM_PER_M / scale))
+    if config is None:
+        return grid
+    rows, cols = grid.shape
+    try:
+        camera = Camera.from_config({"width": cols, "height": rows, **config, "depth_scale": scale})
+        camera.check_shape(grid.shape)
+    except InputError as exc:
+        raise _fail(path, str(exc)) from None
+    return grid.replace(camera=camera)
 
 
 def _read(path, suffix, mesh, units, plane_spacing_mm, sample_spacing_mm, align):
@@ -124,6 +164,16 @@ def _scaled(grid, mm_per_unit):
     return grid.replace(z_mm=grid.z_mm * mm_per_unit, k1_mm=grid.k1_mm * mm_per_unit,
                         k2_mm=grid.k2_mm * mm_per_unit,
                         origin_mm=tuple(v * mm_per_unit for v in grid.origin_mm))
+
+
+def _sidecar(path, key):
+    """Field ``key`` of the ``<file>.json`` beside a frame, or None."""
+    sidecar = Path(f"{path}.json")
+    try:
+        meta = json.loads(sidecar.read_text()) if sidecar.is_file() else None
+    except ValueError as exc:
+        raise _fail(sidecar, f"sidecar is not JSON ({exc})") from None
+    return meta.get(key) if isinstance(meta, dict) else None
 
 
 def _sidecar_pitch(path):
@@ -325,10 +375,17 @@ def _regular_grid(path, xyz):
 
 # ----------------------------------------------------------------------- writers
 
-def save_grid(grid, path, precision=4):
-    """Write a grid by extension: .npy, .npz, .png (uint16 mm), .ply, .obj, .xyz.
+def save_grid(grid, path, precision=4, points=False, max_edge_mm=None):
+    """Write a grid by extension: .npy, .npz, .png (uint16 mm), .ply, .obj, .xyz (mm),
+    .pcd (an organised point cloud in metres, NaN where invalid).
 
-    Meshes and point lists are written in the input's own coordinates (``grid.pose``).
+    Meshes and point lists are written in the input's own coordinates (``grid.pose``);
+    a pinhole frame's (a grid with a camera) are its back-projection, in the camera's
+    optical frame.  ``points`` writes a .ply as a point cloud in metres instead of a
+    mesh.  A mesh leaves out triangles with an edge longer than ``max_edge_mm``; for a
+    pinhole frame the default is :data:`.meshtext.EDGE_FOOTPRINTS` pixel footprints at
+    the triangle's depth, so no triangle spans a depth edge; other grids keep every
+    triangle unless it is given.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -342,14 +399,37 @@ def save_grid(grid, path, precision=4):
                             origin_mm=np.array(grid.origin_mm), pose=grid.pose)
     elif suffix == ".png":
         _save_png(grid, path)
+    elif suffix == ".pcd":
+        _save_pcd(grid, path)
+    elif points and suffix == ".ply":
+        path.write_bytes(ply_bytes(grid.points_mm() / MM_PER_M, np.zeros((0, 3), np.int64), units="m"))
     else:
-        points = grid.points_mm()
+        vertices = grid.points_mm()
         if suffix == ".xyz":
-            path.write_text(xyz_text(points, precision))
-        elif suffix == ".obj":
-            path.write_text(obj_text(points, triangles(grid.valid), precision))
+            path.write_text(xyz_text(vertices, precision))
+            return
+        tris = _mesh_triangles(grid, vertices, max_edge_mm)
+        if suffix == ".obj":
+            path.write_text(obj_text(vertices, tris, precision))
         else:
-            path.write_bytes(ply_bytes(points, triangles(grid.valid)))
+            path.write_bytes(ply_bytes(vertices, tris))
+
+
+def _mesh_triangles(grid, vertices, max_edge_mm):
+    tris = triangles(grid.valid)
+    if max_edge_mm is None and grid.camera is not None:
+        depth = grid.z_mm[grid.valid][tris].mean(axis=1)
+        max_edge_mm = EDGE_FOOTPRINTS * depth / min(grid.camera.fx, grid.camera.fy)
+    return tris if max_edge_mm is None else short_triangles(tris, vertices, max_edge_mm)
+
+
+def _save_pcd(grid, path):
+    """An organised PCD (width x height, x y z float32 in metres, NaN = invalid), as
+    PCL writes a depth camera's cloud; written by pypcd4."""
+    from pypcd4 import Encoding, PointCloud
+    rows, cols = grid.shape
+    cloud = PointCloud.from_xyz_points(grid.organised_points_m().reshape(-1, 3).astype(np.float32))
+    PointCloud(cloud.metadata.derive(width=cols, height=rows), cloud.pc_data).save(path, encoding=Encoding.BINARY)
 
 
 def _save_png(grid, path):

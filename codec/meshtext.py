@@ -37,6 +37,21 @@ def triangles(valid):
     return tris
 
 
+#: A pinhole frame's triangle is a depth edge, and dropped, when an edge is longer than
+#: this many pixel footprints (z / f) at its depth: a surface tilted up to 87 degrees
+#: keeps its triangles, the step from an object to the wall behind it does not.
+EDGE_FOOTPRINTS = 20.0
+
+
+def short_triangles(tris, points, max_edge_mm):
+    """The triangles whose every edge is at most ``max_edge_mm`` (a number, or one
+    per triangle) long."""
+    a, b, c = (points[tris[:, k]] for k in range(3))
+    longest = np.maximum(np.maximum(np.linalg.norm(a - b, axis=1), np.linalg.norm(b - c, axis=1)),
+                         np.linalg.norm(c - a, axis=1))
+    return tris[longest <= max_edge_mm]
+
+
 def round_for_print(values, precision):
     """Values rounded to ``precision`` decimals, ready for ``%.{precision}f``.
 
@@ -84,9 +99,10 @@ def obj_size(points, tris, precision):
     return (_fixed_chars(points, precision) + 5 * len(points)) + (face_chars + 5 * len(tris))
 
 
-def ply_bytes(points, tris):
-    """Binary little-endian PLY: float64 vertices, int32 triangle lists."""
-    header = ("ply\nformat binary_little_endian 1.0\ncomment surfpatch reconstruction (mm)\n"
+def ply_bytes(points, tris, units="mm"):
+    """Binary little-endian PLY: float64 vertices, int32 triangle lists (none: a
+    point cloud), the unit in a comment."""
+    header = (f"ply\nformat binary_little_endian 1.0\ncomment surfpatch reconstruction ({units})\n"
               f"element vertex {len(points)}\nproperty double x\nproperty double y\nproperty double z\n"
               f"element face {len(tris)}\nproperty list uchar int vertex_indices\nend_header\n")
     faces = np.zeros(len(tris), dtype=[("n", "u1"), ("v", "<i4", (3,))])

@@ -25,7 +25,7 @@ MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
 #: Everything :func:`surfpatch.codec.load_grid` reads.
 INPUT_SUFFIXES = GRID_SUFFIXES + MESH_SUFFIXES
 #: Everything :func:`surfpatch.codec.save_grid` writes.
-OUTPUT_SUFFIXES = (".npy", ".npz", ".png", ".ply", ".obj", ".xyz")
+OUTPUT_SUFFIXES = (".npy", ".npz", ".png", ".ply", ".obj", ".xyz", ".pcd")
 #: The suffix that names a paper record's transform.
 RECORD_SUFFIXES = {f".{t}": t for t in TRANSFORMS}
 #: The suffix ``surfpatch encode`` gives compact records it names itself.

@@ -17,28 +17,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support import EXAMPLES, REPO
+from support import EXAMPLES, REPO, one_error, run
 from surfpatch.cli import build_parser, main
 from surfpatch.codec import Grid, dumps, load_grid, load_record, save_record
 from surfpatch.codec.compact import decode_compact, encode_compact
 
 KINECT = EXAMPLES / "kinect_capture0001_depth_mm.png"
 AZURE = EXAMPLES / "azure_kinect_room0_depth_mm.png"
-
-
-def run(capsys, *args):
-    """(exit status, stderr lines) of ``surfpatch ARGS`` run in this process."""
-    status = main([str(a) for a in args])
-    return status, capsys.readouterr().err.strip().splitlines()
-
-
-def one_error(capsys, *args, expect):
-    status, lines = run(capsys, *args)
-    assert status == 2, lines
-    assert len(lines) == 1 and lines[0].startswith("surfpatch: error: "), lines
-    for fragment in ([expect] if isinstance(expect, str) else expect):
-        assert fragment in lines[0], lines[0]
-    return lines[0]
 
 
 # ------------------------------------------------------------------ units

@@ -1,10 +1,11 @@
 """`surfpatch decode`: records to grids, meshes and points."""
 
 import sys
+from pathlib import Path
 
 from surfpatch.codec.names import COMPACT_SUFFIX, OUTPUT_SUFFIXES, RECORD_SUFFIXES, TRANSFORMS
 
-from .common import add_densify_options, each, expand, int_in, targets
+from .common import UsageError, add_densify_options, each, expand, int_in, positive_mm, targets
 
 OUTPUT_FORMATS = tuple(suffix[1:] for suffix in OUTPUT_SUFFIXES)
 RECORD_FILE_SUFFIXES = (COMPACT_SUFFIX, *RECORD_SUFFIXES)
@@ -15,9 +16,13 @@ def register(commands):
         "decode", help="decode records, optionally densify, and write grids or meshes",
         description="Decode each RECORD and write OUTPUT by its extension: .npy (z in mm, NaN = invalid), "
                     ".npz (grid with spacing and pose), .png (uint16 mm, 0 = invalid), .ply/.obj "
-                    "(mesh, two triangles per valid cell) or .xyz (points), in the input's own "
-                    "coordinates when RECORD.json is present. With several records or a folder, -o is a "
-                    "folder and --format names the output type.")
+                    "(mesh in mm, two triangles per valid cell) or .xyz (points in mm), in the input's own "
+                    "coordinates when RECORD.json is present; .pcd (an organised point cloud in metres, "
+                    "width x height, NaN = invalid), or .ply with --points (a point cloud in metres). A "
+                    "pinhole frame (a record with a camera) is back-projected: its points and meshes are the "
+                    "scene in the camera's optical frame (x right, y down, z forward), and its meshes leave "
+                    "out triangles across depth edges. With several records or a folder, -o is a folder and "
+                    "--format names the output type.")
     decode.add_argument("records", nargs="+", metavar="RECORD",
                         help="a compact record, a paper record (.dft/.dct/.dwt or with its RECORD.json), "
                              "or a folder of them")
@@ -30,12 +35,21 @@ def register(commands):
                         help="a paper record's transform (default: from RECORD.json, else the suffix)")
     decode.add_argument("--precision", type=int_in(0, 12, "precision"), default=4, metavar="N",
                         help="decimal places for .obj/.xyz output (default 4)")
+    decode.add_argument("--points", action="store_true",
+                        help=".ply: write the valid samples as a point cloud in metres, not a mesh")
+    decode.add_argument("--max-edge-mm", type=positive_mm, default=None, metavar="MM",
+                        help="meshes: leave out triangles with an edge longer than MM (default, for a pinhole "
+                             "frame: 20 pixel footprints at the triangle's depth, 20 z / f, so no triangle spans "
+                             "a depth edge; other grids keep every triangle)")
     add_densify_options(decode)
     decode.set_defaults(func=cmd_decode)
 
 
 def cmd_decode(args):
     from surfpatch.codec import load_record
+    output_type = args.format if Path(args.output).suffix == "" else Path(args.output).suffix.lower()[1:]
+    if args.points and output_type != "ply":
+        raise UsageError(f"--points writes a .ply point cloud; the output here is .{output_type}")
     files, several = expand(args.records, RECORD_FILE_SUFFIXES, "records")
 
     def decode_one(source, target):
@@ -51,6 +65,6 @@ def _write_decoded(grid, target, args):
     from surfpatch.codec import densify, save_grid
     if args.densify:
         grid = densify(grid, args.densify, args.method)
-    save_grid(grid, target, precision=args.precision)
+    save_grid(grid, target, precision=args.precision, points=args.points, max_edge_mm=args.max_edge_mm)
     rows, cols = grid.shape
     print(f"{target}: {rows} x {cols} grid, {int(grid.valid.sum())} valid samples", file=sys.stderr)
