@@ -129,8 +129,8 @@ ENCODER_SETTINGS = [
             "acknowledged (counted; receivers get a gap)", _between(1, 10 ** 9), metavar="S"),
     # Default compact at 1 mm: on the demo's frames its records are 11x smaller than the
     # paper profile's at Q = 20, every sample within 1 mm (the paper profile's RMSE is
-    # 14 mm) with the mask exact, at the same sustained rate (results/compact_bench.md,
-    # results/daemon.md).
+    # 14 mm) with the mask exact, and the encoder sustains 240 fps against the paper
+    # profile's 50 (results/compact_bench.md, results/pipeline.md, results/daemon.md).
     Setting("profile", str, "compact", "codec profile: compact (error-bounded, entropy-coded, still ASCII) or "
             "paper (the paper's Tables 1-3 text, with --transform and --q)", _choice("paper", "compact"),
             reloadable=True),
@@ -142,7 +142,8 @@ ENCODER_SETTINGS = [
             "frame every N (1: every frame stands alone)", _between(1, 100000), reloadable=True, metavar="N"),
     Setting("transform", str, "dct", "paper: row transform", _choice("dft", "dct", "dwt"), reloadable=True),
     # Default 20: the highest paper-profile Q that sustains 30 fps of 640 x 480 frames on two
-    # cores with headroom (results/daemon.md: 40 fps at Q = 20, 20-30 fps at Q = 50).
+    # cores with headroom (results/pipeline_paper_q*.md: 50 fps at Q = 20, 30 at Q = 50 with
+    # none to spare, 25 at Q = 100).
     Setting("q", int, 20, "paper: quality, percentage of coefficients kept", _between(1, 100), reloadable=True),
     Setting("precision", int, None, "paper: decimal places (default: per transform)", _between(0, 12),
             reloadable=True),
@@ -182,8 +183,14 @@ RECEIVER_SETTINGS = [
             "(a CURVE server with this receiver's --curve-secret); reread on SIGHUP", metavar="DIR",
             reloadable=True),
     Setting("out", str, None, "folder for frames.jsonl and per-frame files", metavar="DIR"),
-    Setting("save", list, [], "per-frame files to write into --out: any of npy, png, ply, obj", None,
+    Setting("save", list, [], "per-frame files to write into --out: any of npy, png, ply, obj (meshes in mm), "
+            "pcd (organised cloud in metres), points (a .ply point cloud in metres)", None,
             metavar="EXT"),
+    Setting("record", str, None, "write the reconstructed frames into this new MCAP file (sensor_msgs Image, "
+            "CameraInfo, optionally PointCloud2, ROS 2): Foxglove, ros2 bag and rosbags open it", metavar="FILE"),
+    Setting("record-encoding", str, "32FC1", "--record images: 32FC1 (metres, NaN invalid) or 16UC1 (mm, 0 invalid)",
+            _choice("32FC1", "16UC1")),
+    Setting("record-points", bool, False, "--record also a PointCloud2 of each frame (x y z metres, organised)"),
     Setting("save-last", bool, False, "at shutdown, write each sensor's last reconstruction into --out "
             "(as every --save type, or ply)"),
     Setting("keep-last", int, 0, "keep only the files of the last N frames per sensor (0: keep all)",

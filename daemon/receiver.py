@@ -75,7 +75,8 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None):
     return message, grid
 
 
-SAVE_FORMATS = ("npy", "png", "ply", "obj")
+#: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
+SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
 
 
 def check_settings(settings):
@@ -87,6 +88,10 @@ def check_settings(settings):
             raise SurfpatchError(f"receiver: --save {ext}: choose {', '.join(SAVE_FORMATS)}")
     if (s["save"] or s["save-last"]) and not s["out"]:
         raise SurfpatchError("receiver: --save and --save-last need --out DIR")
+    if s["record"] and Path(s["record"]).exists():
+        raise SurfpatchError(f"receiver: --record {s['record']} exists already; it is never overwritten")
+    if s["record"] and not Path(s["record"]).resolve().parent.is_dir():
+        raise SurfpatchError(f"receiver: --record {s['record']}: its folder does not exist")
     if not s["connect"]:
         raise SurfpatchError("receiver: no --connect endpoint")
     if s["curve-server-key"] and not s["curve-secret"]:
@@ -118,7 +123,7 @@ class Receiver(Daemon):
         self.streams = {}                        # (sensor, codec config) -> its stream decoder
         self.saved = {}
         self.last_grid = {}
-        self.sub, self.links, self.jsonl = None, {}, None
+        self.sub, self.links, self.jsonl, self.recorder = None, {}, None, None
         self.reason_metrics = {"error": self.m_errors}
 
     def _prepare(self):
@@ -159,6 +164,12 @@ class Receiver(Daemon):
         if s["out"]:
             Path(s["out"]).mkdir(parents=True, exist_ok=True)
             self.jsonl = open(Path(s["out"]) / "frames.jsonl", "a", buffering=1)
+        if s["record"]:
+            from .recorder import McapRecorder
+            try:
+                self.recorder = McapRecorder(s["record"], s["record-encoding"], s["record-points"])
+            except OSError as exc:
+                raise SurfpatchError(f"receiver: --record {s['record']}: {exc.strerror}") from None
 
     def _rebind_publisher(self, endpoint):
         zmq = self.zmq
@@ -212,8 +223,9 @@ class Receiver(Daemon):
         keep = s["keep-last"]
         paths = []
         for ext in types or s["save"]:
-            path = Path(s["out"]) / f"{message.sensor}_{message.seq:08d}.{ext}"
-            save_grid(grid, path)
+            name = f"{message.sensor}_{message.seq:08d}" + ("_points.ply" if ext == "points" else f".{ext}")
+            path = Path(s["out"]) / name
+            save_grid(grid, path, points=ext == "points")
             paths.append(path)
         if keep:
             history = self.saved.setdefault(message.sensor, deque())
@@ -246,6 +258,12 @@ class Receiver(Daemon):
             self.last_grid[message.sensor] = (message, grid)
         if self.settings["save"]:
             self._save(message, grid)
+        if self.recorder is not None:
+            try:
+                self.recorder.write(message.sensor, message.seq, message.capture_ns, grid)
+            except OSError as exc:               # a full disk: counted, and the frame still goes on
+                self._count("error", "record_failed", f"--record: {exc.strerror}", sensor=message.sensor,
+                            seq=message.seq)
         if self.publisher is not None:
             depth, fields = grid_frame(grid, floats=True)
             self.publisher.send_multipart(pack_frame(depth, sensor=message.sensor, seq=message.seq,
@@ -354,3 +372,5 @@ class Receiver(Daemon):
             sock.close(linger=0)
         if self.jsonl is not None:
             self.jsonl.close()
+        if self.recorder is not None:
+            self.recorder.close()                # the MCAP summary and index

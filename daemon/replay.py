@@ -32,9 +32,13 @@ def open_publisher(context, endpoint):
     return socket
 
 
-def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=None, progress=True):
+def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=None, progress=True, realtime=False):
     """Publish ``frames``, an iterable of (depth array, header fields), at ``fps`` on a
-    bound XPUB ``socket`` (closed at the end); return a summary dict."""
+    bound XPUB ``socket`` (closed at the end); return a summary dict.
+
+    A frame whose fields hold ``capture_ns`` (a recording's stamp) keeps it; the others
+    are stamped when sent.  With ``realtime`` the frames keep their recorded spacing
+    (their ``capture_ns``) instead of ``fps``."""
     import zmq
     try:
         if socket.poll(int(wait_s * 1000), zmq.POLLIN) == 0:
@@ -42,17 +46,24 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
         socket.recv()                             # the subscription message
         period_s = 1.0 / fps
         start = time.monotonic()
-        sent, late, worst_late_ms = 0, 0, 0.0
+        sent, late, worst_late_ms, first_ns = 0, 0, 0.0, None
         for index, (depth, fields) in enumerate(frames):
-            due = start + index * period_s
+            fields = dict(fields)
+            capture_ns = fields.pop("capture_ns", None)
+            if realtime and capture_ns is not None:
+                first_ns = capture_ns if first_ns is None else first_ns
+                due = start + max(0, capture_ns - first_ns) / 1e9
+            else:
+                due = start + index * period_s
             now = time.monotonic()
             if now < due:
                 time.sleep(due - now)
             elif now - due > period_s / 2:        # more than half a frame behind its slot
                 late += 1
                 worst_late_ms = max(worst_late_ms, 1e3 * (now - due))
-            socket.send_multipart(pack_frame(depth, sensor=sensor_id, seq=index, capture_ns=time.time_ns(),
-                                             **fields), copy=False)
+            stamp_ns = time.time_ns() if capture_ns is None else capture_ns
+            socket.send_multipart(pack_frame(depth, sensor=sensor_id, seq=index, capture_ns=stamp_ns, **fields),
+                                  copy=False)
             sent += 1
             if progress and total and (sent % max(1, total // 10) == 0 or sent == total):
                 print(f"sent {sent}/{total} frames", file=sys.stderr)
@@ -65,10 +76,10 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
             "achieved_fps": round((sent - 1) / elapsed, 2) if sent > 1 and elapsed > 0 else None}
 
 
-def replay_frames(paths):
+def replay_frames(paths, depth_scale=None):
     """(depth, header fields) of recorded frames: uint16 mm where the values allow,
-    float32 otherwise; the pitch from the file or its sidecar."""
+    float32 otherwise; the pitch and camera from the file or its sidecar."""
     from surfpatch.codec import load_grid
     for path in paths:
         # A frame with nothing in view is still a frame.
-        yield grid_frame(load_grid(path, allow_empty=True))
+        yield grid_frame(load_grid(path, allow_empty=True, depth_scale=depth_scale))

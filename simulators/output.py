@@ -3,8 +3,9 @@
 Files: ``frame_NNNNNN.png`` (uint16 mm, 0 = invalid) or ``frame_NNNNNN.npz`` (float
 ``z_mm``, NaN = invalid, with the pitch), each with ``<file>.json`` beside it: camera
 (intrinsics or grid pitch), pose, timestamp, sensor model and parameters, seed, and
-``pitch_mm``, which the codec's loader reads (for a pinhole camera it is the pixel
-footprint at the frame's median depth).
+``pitch_mm`` and, for a pinhole camera, ``intrinsics`` (the codec's ``Camera``
+config), which the codec's loader reads (the pitch of a pinhole frame is the pixel
+footprint at its median depth).
 
 Live: rendered frames go to :func:`surfpatch.daemon.replay.publish_stream`, which
 publishes ``frame.<sensor>`` messages in the wire format on an XPUB socket, waits for a
@@ -35,7 +36,7 @@ def _sidecar(frame, camera, capture_ns):
     meta["pitch_mm"] = list(frame_pitch_mm(frame, camera))
     meta["units"] = "mm"
     if camera.kind == "pinhole":
-        meta["camera"] = camera.codec_camera().get_config()
+        meta["intrinsics"] = camera.codec_camera().get_config()      # the codec's Camera, for load_grid
     return meta
 
 

@@ -112,7 +112,9 @@ def _imagecodecs():
 # --------------------------------------------------------------------------- the run
 
 def _frame(path):
-    grid = load_grid(path)
+    """(grid, uint16 frame for the peers or None) of a file, or of a recording's frame
+    (a ``(name, grid)`` pair)."""
+    grid = path[1] if isinstance(path, tuple) else load_grid(path)
     z = grid.z_mm
     values = z[~np.isnan(z)]
     integral = values.size and np.all(values == np.rint(values)) and values.min() >= 1 and values.max() < 65536
@@ -135,6 +137,7 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
     for index, path in enumerate(files):
         try:
             grid, raw = _frame(path)
+            path = path[0] if isinstance(path, tuple) else path
         except SurfpatchError as error:          # reported on its row; the other files go on
             rows.append({"file": str(path), "codec": "-", "setting": "-", "error": str(error)})
             continue

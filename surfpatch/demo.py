@@ -30,7 +30,7 @@ import numpy as np
 from surfpatch.codec import Grid, reference_sizes
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.replay import open_publisher, publish_stream
-from surfpatch.daemon.wire import frame_array, unpack
+from surfpatch.daemon.wire import frame_array, header_camera, unpack
 
 __all__ = ["DemoSettings", "run_demo", "demo_verdict", "render_frames", "start_pipeline", "stream_and_measure",
            "summarise"]
@@ -85,6 +85,7 @@ class Rendered:
     fields: list         # their header fields
     truth: dict          # seq -> ideal depth (float32); one entry for a fixed pose
     render_ms: float
+    camera: object = None    # the simulator's pinhole camera (codec Camera), or None (ortho)
 
     def reference(self, seq):
         return self.truth[seq] if seq in self.truth else self.truth[0]
@@ -96,6 +97,9 @@ class Measured:
     received: int = 0
     squared: float = 0.0
     compared: int = 0
+    squared_m: float = 0.0   # metric: the receiver's back-projected points against the truth's
+    compared_m: int = 0
+    camera_lost: int = 0     # reconstructions whose camera was not the simulator's
     obj_sizes: list = None   # (seq, OBJ bytes of the reconstruction), every 10th frame
 
 
@@ -110,17 +114,19 @@ def render_frames(settings, say):
     say(f"rendering {settings.frames} frames ({settings.scene}, {settings.camera} {settings.size[0]}x"
         f"{settings.size[1]}, {settings.sensor})")
     depth, fields, truth = [], [], {}
+    camera = simulator.camera.codec_camera() if simulator.camera.kind == "pinhole" else None
     started = time.perf_counter()
     for index in range(settings.frames):
         frame = simulator.render(index)
         depth.append(frame.depth_uint16())
-        fields.append({"pitch_mm": frame_pitch_mm(frame, simulator.camera), "pose": np.asarray(frame.meta["pose"])})
+        fields.append({"pitch_mm": frame_pitch_mm(frame, simulator.camera), "pose": np.asarray(frame.meta["pose"]),
+                       **({"camera": camera} if camera is not None else {})})
         # With a fixed pose every frame has the same ground truth: keep one copy.
         if settings.pose != "fixed" or not truth:
             truth[index] = frame.ideal_mm.astype(np.float32)
         if (index + 1) % max(1, settings.frames // 5) == 0:
             say(f"  rendered {index + 1}/{settings.frames}")
-    return Rendered(depth, fields, truth, 1e3 * (time.perf_counter() - started) / settings.frames)
+    return Rendered(depth, fields, truth, 1e3 * (time.perf_counter() - started) / settings.frames, camera)
 
 
 def start_pipeline(settings, context, sim_endpoint, out):
@@ -166,9 +172,38 @@ def _compare(measured, rendered, settings, message):
         diff = z[both].astype(np.float64) - reference[both]
         measured.squared += float(diff @ diff)
         measured.compared += int(both.sum())
+        if rendered.camera is not None:
+            _compare_metric(measured, rendered, settings, message, reference, both)
     if message.seq % 10 == 0:
         grid = Grid(z, *message.header["pitch_mm"])
         measured.obj_sizes.append((message.seq, reference_sizes(grid, 4)["obj_bytes"]))
+
+
+def _compare_metric(measured, rendered, settings, message, reference, both):
+    """The scene as the receiver has it against the ray-cast truth, in metres: its
+    points back-projected through the camera it republished, the truth's through the
+    simulator's, so a camera lost or changed on the way shows here."""
+    camera = header_camera(message.header)
+    if camera is not None and settings.densify:
+        camera = camera.rows_scaled(1 / (settings.densify + 1), reference.shape[0])
+    if not _same_camera(camera, rendered.camera):
+        measured.camera_lost += 1
+        return
+    z = frame_array(message)[::settings.densify + 1] if settings.densify else frame_array(message)
+    points = camera.points_m(z)[both]
+    truth = rendered.camera.points_m(reference)[both]
+    difference = (points - truth).ravel()
+    measured.squared_m += float(difference @ difference)
+    measured.compared_m += int(both.sum())
+
+
+def _same_camera(seen, sent):
+    """Equal, but for the last bits of a focal length scaled for densified rows and back."""
+    if seen is None:
+        return False
+    a, b = seen.get_config(), sent.get_config()
+    return a.keys() == b.keys() and all(np.allclose(a[k], b[k], rtol=1e-12, atol=0) if k != "frame_id" else
+                                        a[k] == b[k] for k in a)
 
 
 def stream_and_measure(settings, rendered, sim_socket, subscriber, progress):
@@ -229,6 +264,9 @@ def summarise(settings, rendered, measured, encoder, receiver, encoder_summary, 
         "ratio_vs_raw": round(rendered.depth[0].nbytes / bytes_per_frame, 4),
         "ratio_vs_obj": round(float(np.mean(ratios)), 3) if ratios else None,
         "rmse_mm": round(float(np.sqrt(measured.squared / measured.compared)), 4) if measured.compared else None,
+        # The same error as 3-D points in metres (pinhole frames; None for ortho ones).
+        "rmse_m": round(float(np.sqrt(measured.squared_m / measured.compared_m)), 7) if measured.compared_m else None,
+        "frames_without_their_camera": measured.camera_lost,
         "latency_p50_ms": round(float(np.percentile(latencies, 50)), 2),
         "latency_p99_ms": round(float(np.percentile(latencies, 99)), 2),
         "fps": settings.fps, "achieved_fps": measured.stream.get("achieved_fps"),
@@ -291,6 +329,9 @@ def _warnings(summary):
     if encoder_ms and encoder_ms > period_ms * (workers + 1):
         warnings.append(f"the encoder needs {encoder_ms:g} ms of CPU a frame, more than {workers} workers have "
                         f"at {summary['fps']:g} fps: it cannot keep up")
+    if summary.get("frames_without_their_camera"):
+        warnings.append(f"{summary['frames_without_their_camera']} reconstructions came back without the "
+                        "simulator's camera: their points are not the scene")
     if summary["rmse_mm"] is None and summary["frames_reconstructed"]:
         warnings.append("no reconstructed frame could be compared with the ground truth, so rmse_mm is null")
     return warnings

@@ -78,3 +78,109 @@ def wait_delivered(out, count, timeout_s=60):
             return lines
         time.sleep(0.05)
     raise AssertionError(f"{len(delivered(out))} of {count} records delivered after {timeout_s} s")
+
+
+def run(capsys, *args):
+    """(exit status, stderr lines) of ``surfpatch ARGS`` run in this process."""
+    from surfpatch.cli import main
+    status = main([str(a) for a in args])
+    return status, capsys.readouterr().err.strip().splitlines()
+
+
+def one_error(capsys, *args, expect):
+    """``surfpatch ARGS`` fails with exit status 2 and one line holding ``expect``; the line."""
+    status, lines = run(capsys, *args)
+    assert status == 2, lines
+    assert len(lines) == 1 and lines[0].startswith("surfpatch: error: "), lines
+    for fragment in ([expect] if isinstance(expect, str) else expect):
+        assert fragment in lines[0], lines[0]
+    return lines[0]
+
+
+# ------------------------------------------------------------------ recordings
+
+#: The PCL / TUM Kinect intrinsics of the Kinect frames.
+KINECT_INTRINSICS = dict(fx=525.0, fy=525.0, cx=319.5, cy=239.5)
+
+
+def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encoding="16UC1", compressed=False,
+                    camera_size=None, start_ns=1_700_000_000_000_000_000, period_ns=33_333_333, corrupt=(),
+                    info_topic=None):
+    """A recording of depth ``frames`` (uint16 mm arrays) with rosbags: ``kind`` is
+    ``ros1`` (a .bag), ``sqlite3`` or ``mcap`` (ROS 2 bag folders), with a CameraInfo
+    beside the image topic.  ``encoding`` 32FC1 writes metres; ``compressed`` a
+    compressedDepth PNG topic (``<topic>/compressedDepth``); ``corrupt`` the indices
+    of frames written as garbage bytes; ``info_topic`` the CameraInfo topic (default:
+    beside the image topic)."""
+    import io
+    import struct
+
+    from PIL import Image as PILImage
+    from rosbags.typesys import Stores, get_typestore
+    ros1 = kind == "ros1"
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    types = store.types
+    Time, Header = types["builtin_interfaces/msg/Time"], types["std_msgs/msg/Header"]
+
+    def header(stamp_ns):
+        fields = dict(stamp=Time(sec=stamp_ns // 10 ** 9, nanosec=stamp_ns % 10 ** 9), frame_id="camera_depth_optical_frame")
+        return Header(seq=0, **fields) if ros1 else Header(**fields)
+
+    def image(depth, stamp_ns):
+        if compressed:
+            png = io.BytesIO()
+            PILImage.fromarray(depth).save(png, format="PNG")
+            data = struct.pack("<iff", 0, 0.0, 0.0) + png.getvalue()
+            return "sensor_msgs/msg/CompressedImage", types["sensor_msgs/msg/CompressedImage"](
+                header=header(stamp_ns), format="16UC1; compressedDepth png", data=np.frombuffer(data, np.uint8))
+        if encoding == "32FC1":
+            pixels = np.where(depth == 0, np.nan, depth / 1000.0).astype("<f4")
+        else:
+            pixels = depth.astype("<u2")
+        rows, cols = depth.shape
+        return "sensor_msgs/msg/Image", types["sensor_msgs/msg/Image"](
+            header=header(stamp_ns), height=rows, width=cols, encoding=encoding, is_bigendian=0,
+            step=cols * pixels.itemsize, data=np.frombuffer(pixels.tobytes(), np.uint8))
+
+    def camera_info(stamp_ns, rows, cols):
+        k = np.array([KINECT_INTRINSICS["fx"], 0, KINECT_INTRINSICS["cx"], 0, KINECT_INTRINSICS["fy"],
+                      KINECT_INTRINSICS["cy"], 0, 0, 1], np.float64)
+        p = np.array([k[0], 0, k[2], 0, 0, k[4], k[5], 0, 0, 0, 1, 0], np.float64)
+        roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        matrices = dict(D=np.zeros(5), K=k, R=np.eye(3).ravel(), P=p) if ros1 else \
+            dict(d=np.zeros(5), k=k, r=np.eye(3).ravel(), p=p)
+        return types["sensor_msgs/msg/CameraInfo"](header=header(stamp_ns), height=rows, width=cols,
+                                                   distortion_model="plumb_bob", binning_x=0, binning_y=0, roi=roi,
+                                                   **matrices)
+
+    if ros1:
+        from rosbags.rosbag1 import Writer
+        writer, serialize = Writer(path), store.serialize_ros1
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
+        writer, serialize = Writer(path, version=9, storage_plugin=plugin), store.serialize_cdr
+    image_topic = f"{topic}/compressedDepth" if compressed else topic
+    with writer:
+        rows, cols = camera_size or frames[0].shape
+        msgtype = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+        images = writer.add_connection(image_topic, msgtype, typestore=store)
+        infos = writer.add_connection(info_topic or topic.rsplit("/", 1)[0] + "/camera_info",
+                                      "sensor_msgs/msg/CameraInfo", typestore=store)
+        for index, depth in enumerate(frames):
+            stamp_ns = start_ns + index * period_ns
+            writer.write(infos, stamp_ns, serialize(camera_info(stamp_ns, rows, cols), "sensor_msgs/msg/CameraInfo"))
+            msgtype, message = image(depth, stamp_ns)
+            data = b"\x07" * 40 if index in corrupt else serialize(message, msgtype)
+            writer.write(images, stamp_ns, data)
+    return path
+
+
+def usage_error(capsys, *args, expect):
+    """``surfpatch ARGS`` is refused by its argument parser: exit status 2, usage, and
+    one error line holding ``expect``."""
+    from surfpatch.cli import main
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and "error:" in lines[-1] and expect in lines[-1], lines

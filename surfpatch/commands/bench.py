@@ -4,7 +4,7 @@ import json
 import sys
 from pathlib import Path
 
-from .common import UsageError, list_of
+from .common import UsageError, add_recording_options, int_in, list_of, open_recording
 
 
 def register(commands):
@@ -24,6 +24,9 @@ def register(commands):
     bench.add_argument("--plot", metavar="PNG", help="draw ratio against measured max error per codec")
     bench.add_argument("--no-peers", action="store_true", help="only surfpatch's own profiles")
     bench.add_argument("--no-temporal", action="store_true", help="skip the temporal runs")
+    group = add_recording_options(bench)
+    group.add_argument("--recording-frames", type=int_in(1, 100000, "--recording-frames"), default=30, metavar="N",
+                       help="a recording: bench its first N frames (default 30), as consecutive frames of one scene")
     bench.set_defaults(func=cmd_bench)
 
 
@@ -33,7 +36,7 @@ def cmd_bench(args):
         raise UsageError("--max-error: bounds must be >= 0 mm")
     if args.plot and any(Path(args.plot).resolve() == Path(path).resolve() for path in args.files):
         raise UsageError(f"--plot {args.plot}: that is one of the input frames")
-    rows = run_bench(args.files, args.max_error, temporal=not args.no_temporal, peers=not args.no_peers,
+    rows = run_bench(_inputs(args), args.max_error, temporal=not args.no_temporal, peers=not args.no_peers,
                      progress=lambda text: print(text, file=sys.stderr))
     table = bar_table(rows, args.max_error)
     unread = [r for r in rows if r["codec"] == "-"]
@@ -49,6 +52,23 @@ def cmd_bench(args):
     for r in unread:
         print(f"surfpatch: error: {r['error']}", file=sys.stderr)
     return 2 if len(unread) == len(args.files) else 0       # as the report: 2 when nothing could be read
+
+
+def _inputs(args):
+    """The files, with each recording in them replaced by its first frames as
+    ``("RECORDING#NNNNNN", grid)`` pairs."""
+    from surfpatch.bags import is_recording
+    inputs = []
+    for path in args.files:
+        if not is_recording(path):
+            inputs.append(path)
+            continue
+        with open_recording(args, path) as recording:
+            for index, frame in enumerate(recording.frames()):
+                if index == args.recording_frames:
+                    break
+                inputs.append((f"{path}#{index:06d}", frame.grid()))
+    return inputs
 
 
 def _print_runs(rows):

@@ -110,6 +110,29 @@ def add_input_options(parser):
     group.add_argument("--units", choices=tuple(UNITS), default=None,
                        help="length unit of a mesh, range grid or .npy/.npz grid (default: mm, but m for a "
                             "Stanford range grid); depth frames are uint16 mm")
+    group.add_argument("--intrinsics", default=None, metavar="FX,FY,CX,CY|FILE",
+                       help="depth images: the pinhole camera, in pixels or as a file (Open3D "
+                            "PinholeCameraIntrinsic .json, ROS camera_info .yaml); default: the frame's "
+                            "sidecar, else none (a height field)")
+    group.add_argument("--depth-scale", type=positive_float("a depth scale (units per metre)"), default=None,
+                       metavar="S", help="depth images: units per metre (default 1000, mm; TUM 5000, RealSense "
+                                         "D405 10000)")
+
+
+def add_recording_options(parser):
+    """Which topics of a recording (a ROS bag, a ROS 2 bag folder, an .mcap file)."""
+    group = parser.add_argument_group("recordings (ROS 1/2 bags, MCAP)")
+    group.add_argument("--topic", default=None, metavar="TOPIC",
+                       help="the depth image topic (default: the recording's only depth topic)")
+    group.add_argument("--camera-info-topic", default=None, metavar="TOPIC",
+                       help="the CameraInfo topic (default: camera_info beside the image topic)")
+    return group
+
+
+def open_recording(args, path):
+    """The :class:`~surfpatch.bags.DepthRecording` of ``path`` with the options' topics."""
+    from surfpatch.bags import DepthRecording
+    return DepthRecording(path, args.topic, args.camera_info_topic, getattr(args, "depth_scale", None))
 
 
 def add_codec_options(parser, compact=False):
@@ -215,9 +238,11 @@ def each(pairs, work):
 
 
 def load_input(args, path=None, m=0):
+    from surfpatch.camera_files import read_intrinsics
     from surfpatch.codec import load_dense
+    camera = read_intrinsics(args.intrinsics) if getattr(args, "intrinsics", None) else None
     return load_dense(path or args.input, m, args.plane_spacing, args.sample_spacing, pitch_mm=args.pitch,
-                      align=args.align, units=args.units)
+                      align=args.align, units=args.units, camera=camera, depth_scale=getattr(args, "depth_scale", None))
 
 
 def publish_to(endpoint, send):

@@ -5,8 +5,8 @@ import sys
 
 from surfpatch.codec.names import PROFILE_NAMES, TRANSFORMS
 
-from .common import (add_densify_options, add_scanner_options, fraction, int_in, json_safe, non_negative_mm,
-                     positive_float, publish_to)
+from .common import (UsageError, add_densify_options, add_recording_options, add_scanner_options, fraction, int_in,
+                     json_safe, non_negative_mm, open_recording, positive_float, publish_to)
 
 
 def register(commands):
@@ -39,11 +39,22 @@ def register(commands):
     demo.set_defaults(func=cmd_demo)
 
     replay = commands.add_parser(
-        "replay", help="publish recorded depth frames (PNG/TIFF/npz) to encoders",
+        "replay", help="publish recorded depth frames (a ROS bag or MCAP, or PNG/TIFF/npz files) to encoders",
         description="Bind ENDPOINT (XPUB), wait until a subscriber is present, publish FILES in order as "
-                    "frame.<sensor> messages at --fps, and exit when all are sent.")
-    replay.add_argument("files", nargs="+", metavar="FILES", help="depth frames (.png/.tif uint16 mm, .npy, .npz), "
-                                                                  "sent in the order given")
+                    "frame.<sensor> messages at --fps (or, for a recording, with --realtime at its recorded "
+                    "timing), and exit when all are sent. A recording is a ROS 1 bag (RealSense .bag files too), "
+                    "a ROS 2 bag folder (sqlite3 or MCAP) or an .mcap file: its depth topic (sensor_msgs/Image "
+                    "16UC1, mono16 or 32FC1, or a compressedDepth PNG CompressedImage) with the CameraInfo beside "
+                    "it; each frame keeps its header stamp as its capture time. A message that cannot be read is "
+                    "counted, reported and skipped.")
+    replay.add_argument("files", nargs="+", metavar="FILES",
+                        help="one recording, or depth frames (.png/.tif uint16 mm, .npy, .npz) sent in the order "
+                             "given")
+    group = add_recording_options(replay)
+    group.add_argument("--depth-scale", type=positive_float("a depth scale (units per metre)"), default=None,
+                       metavar="S", help="16UC1/mono16: units per metre (default 1000, mm)")
+    group.add_argument("--realtime", action="store_true",
+                       help="keep the recorded spacing of the frames instead of --fps")
     replay.add_argument("--endpoint", required=True, metavar="E", help="endpoint to bind, e.g. tcp://127.0.0.1:5555")
     replay.add_argument("--fps", type=positive_float("--fps"), default=30.0, metavar="F",
                         help="frames per second to publish at (default 30)")
@@ -76,10 +87,34 @@ def cmd_demo(args):
 
 
 def cmd_replay(args):
+    from surfpatch.bags import is_recording
+    if any(is_recording(path) for path in args.files):
+        return _replay_recording(args)
+    if args.topic or args.camera_info_topic or args.realtime:
+        raise UsageError("--topic, --camera-info-topic and --realtime are for a recording (a ROS bag or MCAP)")
     from surfpatch.codec import load_grid
     from surfpatch.daemon.replay import publish_stream, replay_frames
     for path in args.files:                      # every file must load before anything is sent
-        load_grid(path, allow_empty=True)
-    publish_to(args.endpoint, lambda socket: publish_stream(socket, replay_frames(args.files), args.fps,
-                                                            args.sensor, args.wait, len(args.files)))
+        load_grid(path, allow_empty=True, depth_scale=args.depth_scale)
+    publish_to(args.endpoint, lambda socket: publish_stream(socket, replay_frames(args.files, args.depth_scale),
+                                                            args.fps, args.sensor, args.wait, len(args.files)))
+    return 0
+
+
+def _replay_recording(args):
+    from surfpatch.daemon.replay import publish_stream
+    if len(args.files) != 1:
+        raise UsageError("replay takes one recording at a time (a ROS bag, a ROS 2 bag folder or an .mcap file)")
+    recording = open_recording(args, args.files[0])
+    with recording:                              # opened (topics found) before anything is bound or sent
+        print(f"{args.files[0]}: {recording.topic}, camera from {recording.camera_topic or 'nowhere (none)'}",
+              file=sys.stderr)
+        frames = ((frame.depth_mm, frame.wire_fields()) for frame in recording.frames())
+        publish_to(args.endpoint, lambda socket: {
+            **publish_stream(socket, frames, args.fps, args.sensor, args.wait, None, realtime=args.realtime),
+            "messages_skipped": recording.skipped.reasons})
+    if recording.skipped.count:
+        reasons = ", ".join(f"{count} {reason}" for reason, count in sorted(recording.skipped.reasons.items()))
+        print(f"surfpatch: warning: {args.files[0]}: {recording.skipped.count} messages skipped ({reasons})",
+              file=sys.stderr)
     return 0

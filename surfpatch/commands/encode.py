@@ -4,8 +4,8 @@ import sys
 
 from surfpatch.codec.names import COMPACT_SUFFIX, INPUT_SUFFIXES, PROFILE_NAMES
 
-from .common import (UsageError, add_codec_options, add_input_options, each, expand, fraction, load_input,
-                     non_negative_mm, targets)
+from .common import (UsageError, add_codec_options, add_input_options, add_recording_options, each, expand, fraction,
+                     load_input, non_negative_mm, open_recording, targets)
 
 
 def register(commands):
@@ -34,6 +34,7 @@ def register(commands):
                        help="...or within R * depth where that is larger: max(MM, R * z), the bound "
                             "time-of-flight and structured-light noise calls for (default 0)")
     add_input_options(encode)
+    add_recording_options(encode)
     encode.set_defaults(func=cmd_encode)
 
 
@@ -62,16 +63,49 @@ def _encoder_codec(args):
 
 
 def cmd_encode(args):
+    from surfpatch.bags import is_recording
     from surfpatch.codec import save_record
     codec, settings = _encoder_codec(args)
+    if any(is_recording(path) for path in args.inputs):
+        return _encode_recording(args, codec, settings)
     suffix = COMPACT_SUFFIX if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
     files, several = expand(args.inputs, INPUT_SUFFIXES, "inputs")
 
     def encode_one(source, target):
         grid = load_input(args, source)
         record = codec.encode(grid)
-        save_record(target, record, codec, source=source, origin_mm=grid.origin_mm, pose=grid.pose)
+        save_record(target, record, codec, source=source, origin_mm=grid.origin_mm, pose=grid.pose,
+                    camera=grid.camera)
         rows, cols = grid.shape
         print(f"{target}: {len(record)} bytes, {rows} planes x {cols} samples, {settings}", file=sys.stderr)
 
     return each(targets(files, several, args.output, lambda path: path.stem + suffix), encode_one)
+
+
+def _encode_recording(args, codec, settings):
+    """Each frame of one recording to ``OUTPUT/<stem>_<index>.<suffix>``, in order."""
+    from pathlib import Path
+
+    from surfpatch.codec import save_record
+    if len(args.inputs) != 1:
+        raise UsageError("encode takes one recording at a time (a ROS bag, a ROS 2 bag folder or an .mcap file)")
+    if args.intrinsics:
+        raise UsageError("a recording's camera is its CameraInfo; --intrinsics is for depth images")
+    source, out = Path(args.inputs[0]), Path(args.output)
+    suffix = COMPACT_SUFFIX if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
+    with open_recording(args, source) as recording:
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"{out}: a recording's frames go into a folder, and this is a file")
+        out.mkdir(parents=True, exist_ok=True)
+        count = 0
+        for index, frame in enumerate(recording.frames()):
+            grid = frame.grid(args.pitch)
+            target = out / f"{source.stem}_{index:06d}{suffix}"
+            save_record(target, codec.encode(grid), codec, source=f"{source}#{recording.topic}@{frame.capture_ns}",
+                        camera=grid.camera)
+            count += 1
+        skipped = recording.skipped
+    print(f"{out}: {count} records of {recording.topic}, {settings}"
+          + (f"; {skipped.count} messages skipped ({', '.join(sorted(skipped.reasons))})" if skipped.count else ""),
+          file=sys.stderr)
+    return 0

@@ -1,0 +1,107 @@
+"""The receiver's ``--record OUT.mcap``: reconstructed frames as ROS 2 messages.
+
+Per sensor ``S`` (``-`` becomes ``_``, as ROS names need), three topics:
+
+==========================  ===========================  ==============================
+topic                       type                         what
+==========================  ===========================  ==============================
+``/S/depth/image``          ``sensor_msgs/msg/Image``    ``32FC1`` metres, NaN invalid
+                                                         (or ``16UC1`` mm, 0 invalid)
+``/S/depth/camera_info``    ``sensor_msgs/msg/CameraInfo``  the frame's camera (pinhole
+                                                         frames only)
+``/S/depth/points``         ``sensor_msgs/msg/PointCloud2``  with ``points``: the organised
+                                                         cloud, x y z float32 metres
+==========================  ===========================  ==============================
+
+Messages are serialised to CDR by ``rosbags`` and written by ``mcap``'s writer with
+their ``ros2msg`` schemas, so Foxglove, ``ros2 bag`` (rosbag2's MCAP plugin),
+``rosbags`` and ``mcap`` read the file.  Each message's log time and header stamp are
+the frame's capture time.  :meth:`McapRecorder.close` writes the summary; a file cut
+short by a crash still holds every chunk written before it.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["McapRecorder", "RECORD_ENCODINGS"]
+
+RECORD_ENCODINGS = ("32FC1", "16UC1")
+_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/PointCloud2")
+
+
+class McapRecorder:
+    """An MCAP file of reconstructed frames (see the module docstring)."""
+
+    def __init__(self, path, encoding="32FC1", points=False):
+        from mcap.writer import CompressionType, Writer
+        from rosbags.typesys import Stores, get_typestore
+        if encoding not in RECORD_ENCODINGS:
+            raise ValueError(f"record encoding {encoding!r}: choose {', '.join(RECORD_ENCODINGS)}")
+        self.path, self.encoding, self.points = Path(path), encoding, points
+        self.store = get_typestore(Stores.ROS2_HUMBLE)
+        self._file = open(self.path, "xb")                 # never over a file that is there
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer.start(profile="ros2", library="surfpatch")
+        self._schemas = {name: self._writer.register_schema(
+            name, "ros2msg", self.store.generate_msgdef(name, ros_version=2)[0].encode()) for name in _TYPES}
+        self._channels = {}
+        self.frames = 0
+
+    def _channel(self, topic, msgtype):
+        if topic not in self._channels:
+            self._channels[topic] = self._writer.register_channel(topic, "cdr", self._schemas[msgtype])
+        return self._channels[topic]
+
+    def _write(self, topic, msgtype, message, stamp_ns, seq):
+        self._writer.add_message(self._channel(topic, msgtype), log_time=stamp_ns, publish_time=stamp_ns,
+                                 data=bytes(self.store.serialize_cdr(message, msgtype)), sequence=seq)
+
+    def write(self, sensor, seq, capture_ns, grid):
+        """Record one reconstructed frame (a :class:`~surfpatch.codec.Grid`)."""
+        types = self.store.types
+        prefix = "/" + sensor.replace("-", "_") + "/depth"
+        camera = grid.camera
+        header = types["std_msgs/msg/Header"](
+            stamp=types["builtin_interfaces/msg/Time"](sec=capture_ns // 10 ** 9, nanosec=capture_ns % 10 ** 9),
+            frame_id=camera.frame_id if camera is not None and camera.frame_id else sensor)
+        rows, cols = grid.shape
+        if self.encoding == "32FC1":
+            pixels = (grid.z_mm / 1000.0).astype("<f4")
+        else:
+            pixels = np.where(grid.valid, np.clip(np.rint(grid.z_mm), 1, 65535), 0).astype("<u2")
+        image = types["sensor_msgs/msg/Image"](header=header, height=rows, width=cols, encoding=self.encoding,
+                                               is_bigendian=0, step=cols * pixels.itemsize,
+                                               data=np.frombuffer(pixels.tobytes(), np.uint8))
+        self._write(prefix + "/image", "sensor_msgs/msg/Image", image, capture_ns, seq)
+        if camera is not None:
+            self._write(prefix + "/camera_info", "sensor_msgs/msg/CameraInfo", _camera_info(types, header, camera),
+                        capture_ns, seq)
+        if self.points:
+            self._write(prefix + "/points", "sensor_msgs/msg/PointCloud2",
+                        _point_cloud(types, header, grid.organised_points_m()), capture_ns, seq)
+        self.frames += 1
+
+    def close(self):
+        self._writer.finish()
+        self._file.close()
+
+
+def _camera_info(types, header, camera):
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
+    k = np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], np.float64)
+    roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    return types["sensor_msgs/msg/CameraInfo"](
+        header=header, height=camera.height, width=camera.width, distortion_model="plumb_bob",
+        d=np.array(camera.distortion or (0.0,) * 5, np.float64), k=k, r=np.eye(3).ravel(),
+        p=np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0], np.float64), binning_x=0, binning_y=0, roi=roi)
+
+
+def _point_cloud(types, header, points_m):
+    rows, cols = points_m.shape[:2]
+    field = types["sensor_msgs/msg/PointField"]
+    fields = [field(name=name, offset=4 * index, datatype=7, count=1) for index, name in enumerate("xyz")]  # FLOAT32
+    data = np.ascontiguousarray(points_m, dtype="<f4")
+    return types["sensor_msgs/msg/PointCloud2"](
+        header=header, height=rows, width=cols, fields=fields, is_bigendian=False, point_step=12, row_step=12 * cols,
+        data=np.frombuffer(data.tobytes(), np.uint8), is_dense=bool(np.isfinite(data).all()))

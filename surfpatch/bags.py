@@ -1,0 +1,304 @@
+"""Depth frames out of recordings: ROS 1 bags, ROS 2 bags (sqlite3 or MCAP), ``.mcap``
+files and RealSense ``.bag`` files (ROS 1 format), read with ``rosbags`` (pure Python,
+no ROS install).
+
+::
+
+    with DepthRecording("scan.mcap", topic="/camera/depth/image_raw") as recording:
+        recording.camera_topic, recording.skipped        # the CameraInfo topic used, bad messages
+        for frame in recording.frames():                  # BagFrame(depth, camera, capture_ns)
+            ...
+
+Depth messages are ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage``:
+
+===============================  ===============================================
+encoding                          depth
+===============================  ===============================================
+``16UC1``, ``mono16``             integers in the source's units (``depth_scale``
+                                  per metre; default 1000: mm); 0 = invalid
+``32FC1``                         metres, float; NaN, inf and 0 = invalid
+``compressedDepth`` PNG           image_transport's ``compressed_depth_image_transport``:
+                                  a 12-byte header (format, two depth parameters),
+                                  then a 16-bit PNG (``16UC1``) or a PNG of quantised
+                                  inverse depth (``32FC1``: z = a / (q - b))
+===============================  ===============================================
+
+The frame's camera comes from the ``sensor_msgs/CameraInfo`` beside the image topic
+(``<namespace>/camera_info``; a RealSense ``.bag``'s ``.../info/camera_info``; else a
+recording's only CameraInfo topic) or ``camera_info_topic``: the latest one recorded at
+or before the frame, else the first.  Its header stamp is the frame's ``capture_ns``.
+A message that cannot be read (corrupt, another size than its camera, an encoding
+we do not read) is counted in ``skipped`` and left out; a recording that is not one,
+or a topic it does not have, is a :class:`BagError` (one line).
+"""
+
+import io
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from surfpatch.errors import SurfpatchError
+
+__all__ = ["BagError", "BagFrame", "DepthRecording", "RECORDING_SUFFIXES", "is_recording"]
+
+RECORDING_SUFFIXES = (".bag", ".mcap", ".db3")
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+INTEGER_ENCODINGS = ("16UC1", "mono16")
+_COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")      # format, depthParam[0], depthParam[1]
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+class BagError(SurfpatchError):
+    """A recording that cannot be read as a depth stream."""
+
+
+@dataclass
+class BagFrame:
+    """A depth frame in mm (uint16, 0 = invalid, when the source counts mm; float32
+    with NaN otherwise), its camera, and its header stamp."""
+    depth_mm: np.ndarray
+    camera: object
+    capture_ns: int
+
+    def wire_fields(self):
+        """Header fields of its frame message (``daemon.wire.pack_frame``): the camera,
+        the stamp, and the pitch as the pixel footprint at the median depth."""
+        fields = {"capture_ns": self.capture_ns}
+        if self.camera is not None:
+            depth = self.depth_mm[self.depth_mm > 0] if self.depth_mm.dtype == np.uint16 else \
+                self.depth_mm[np.isfinite(self.depth_mm)]
+            median_mm = float(np.median(depth)) if depth.size else 1000.0
+            fields.update(camera=self.camera, pitch_mm=(median_mm / self.camera.fy, median_mm / self.camera.fx))
+        return fields
+
+    def grid(self, pitch_mm=None):
+        """The codec :class:`~surfpatch.codec.Grid` of the frame."""
+        from surfpatch.codec import Grid
+        k1, k2 = pitch_mm or self.wire_fields().get("pitch_mm", (1.0, 1.0))
+        if self.depth_mm.dtype == np.uint16:
+            return Grid.of_depth(self.depth_mm, k1, k2, camera=self.camera)
+        return Grid(self.depth_mm, k1, k2, camera=self.camera)
+
+
+@dataclass
+class _Skipped:
+    count: int = 0
+    reasons: dict = field(default_factory=dict)
+
+    def add(self, reason):
+        self.count += 1
+        self.reasons[reason] = self.reasons.get(reason, 0) + 1
+
+
+def is_recording(path):
+    """Whether ``path`` is a recording :class:`DepthRecording` reads: a ROS 1 bag, an
+    ``.mcap`` file or a ROS 2 bag folder (one with metadata.yaml)."""
+    path = Path(path)
+    return path.suffix.lower() in RECORDING_SUFFIXES or (path.is_dir() and (path / "metadata.yaml").is_file())
+
+
+class DepthRecording:
+    """One depth topic of a recording, as :class:`BagFrame` s."""
+
+    def __init__(self, path, topic=None, camera_info_topic=None, depth_scale=None):
+        self.path = Path(path)
+        self._topic, self._camera_info_topic, self.depth_scale = topic, camera_info_topic, depth_scale
+        self.skipped = _Skipped()
+        self._reader = None
+
+    # ------------------------------------------------------------ opening
+    def __enter__(self):
+        from rosbags.highlevel import AnyReader, AnyReaderError
+        if not self.path.exists():
+            raise BagError(f"{self.path}: no such recording")
+        reader = AnyReader([self.path])
+        try:
+            reader.open()
+        except (AnyReaderError, Exception) as exc:       # rosbags raises several kinds for a non-bag
+            raise BagError(f"{self.path}: not a ROS bag or MCAP recording ({_first_line(exc)})") from None
+        self._reader = reader
+        try:
+            self.topic, self.connection = self._depth_connection()
+            self.camera_topic, self._cameras = self._camera_infos()
+        except BaseException:
+            reader.close()
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        self._reader.close()
+
+    def _depth_connection(self):
+        connections = self._reader.connections
+        images = [c for c in connections if c.msgtype in IMAGE_TYPES]
+        if self._topic is not None:
+            named = [c for c in connections if c.topic == self._topic]
+            if not named:
+                listing = ", ".join(f"{c.topic} ({c.msgtype.rsplit('/', 1)[-1]})" for c in connections) or "none"
+                raise BagError(f"{self.path}: no topic {self._topic}; it has {listing}")
+            if named[0].msgtype not in IMAGE_TYPES:
+                raise BagError(f"{self.path}: topic {self._topic} holds {named[0].msgtype}, not depth images")
+            return self._topic, named[0]
+        depth = [c for c in images if "depth" in c.topic.lower()] or images
+        if len({c.topic for c in depth}) != 1:
+            listing = ", ".join(sorted({c.topic for c in images})) or "none"
+            raise BagError(f"{self.path}: {'several' if depth else 'no'} image topics ({listing}): pick one "
+                           "with --topic")
+        return depth[0].topic, depth[0]
+
+    def _camera_infos(self):
+        """(topic, [(stamp ns, CameraInfo message)] in stamp order) of the frame's camera."""
+        infos = [c for c in self._reader.connections if c.msgtype == CAMERA_INFO_TYPE]
+        if self._camera_info_topic is not None:
+            chosen = [c for c in infos if c.topic == self._camera_info_topic]
+            if not chosen:
+                raise BagError(f"{self.path}: no CameraInfo topic {self._camera_info_topic}; it has "
+                               f"{', '.join(c.topic for c in infos) or 'none'}")
+        else:
+            base = self.topic
+            if base.endswith(("/compressedDepth", "/compressed")):
+                base = base.rsplit("/", 1)[0]
+            namespace = base.rsplit("/", 1)[0]
+            # ROS: <ns>/camera_info beside <ns>/image_raw; RealSense .bag files:
+            # .../Depth_0/info/camera_info beside .../Depth_0/image/data; else the only one.
+            beside = (f"{namespace}/camera_info", f"{namespace.rsplit('/', 1)[0]}/info/camera_info")
+            chosen = [c for name in beside for c in infos if c.topic == name] or (infos if len(infos) == 1 else [])
+        if not chosen:
+            return None, []
+        messages = []
+        for connection, _, raw in self._reader.messages(connections=chosen[:1]):
+            try:
+                message = self._reader.deserialize(raw, connection.msgtype)
+            except Exception:                           # a corrupt CameraInfo is left out, like a frame
+                self.skipped.add("bad_camera_info")
+                continue
+            messages.append((_stamp_ns(message.header), message))
+        messages.sort(key=lambda pair: pair[0])
+        return chosen[0].topic, messages
+
+    # ------------------------------------------------------------- frames
+    def frames(self):
+        """The depth frames, in recorded order; bad messages counted in ``skipped``."""
+        for connection, _, raw in self._reader.messages(connections=[self.connection]):
+            try:
+                message = self._reader.deserialize(raw, connection.msgtype)
+                capture_ns = _stamp_ns(message.header)
+                depth_mm, scale = self._depth(message, connection.msgtype)
+                camera = self._camera(capture_ns, depth_mm.shape, message.header.frame_id, scale)
+            except _BadMessage as exc:
+                self.skipped.add(exc.reason)
+                continue
+            except BagError:
+                raise
+            except Exception:      # a corrupt message: rosbags' and numpy's errors alike
+                self.skipped.add("bad_message")
+                continue
+            yield BagFrame(depth_mm, camera, capture_ns)
+
+    def _depth(self, message, msgtype):
+        """(depth in mm, the source's units per metre) of an image message."""
+        if msgtype == "sensor_msgs/msg/CompressedImage":
+            return _compressed_depth(message, self.depth_scale)
+        encoding = message.encoding
+        rows, cols, step = int(message.height), int(message.width), int(message.step)
+        data = np.asarray(message.data, dtype=np.uint8)
+        if encoding in INTEGER_ENCODINGS:
+            dtype, itemsize = (">u2" if message.is_bigendian else "<u2"), 2
+        elif encoding == "32FC1":
+            dtype, itemsize = (">f4" if message.is_bigendian else "<f4"), 4
+        else:
+            raise _BadMessage("unsupported_encoding")
+        if rows < 1 or cols < 1 or step < cols * itemsize or data.size != rows * step:
+            raise _BadMessage("bad_image")
+        image = data.reshape(rows, step)[:, :cols * itemsize].copy().view(dtype).reshape(rows, cols)
+        if encoding == "32FC1":
+            return _metres_to_mm(image), 1000.0
+        return _integers_to_mm(image, self.depth_scale or 1000.0), self.depth_scale or 1000.0
+
+    def _camera(self, capture_ns, shape, frame_id, depth_scale):
+        """The camera of a frame: the latest CameraInfo at or before it, else the first."""
+        from surfpatch.codec import Camera, InputError
+        if not self._cameras:
+            return None
+        earlier = [message for stamp, message in self._cameras if stamp <= capture_ns]
+        info = earlier[-1] if earlier else self._cameras[0][1]
+        k = _field(info, "k", "K")
+        distortion = [float(v) for v in _field(info, "d", "D")]
+        model = info.distortion_model
+        if (int(info.height), int(info.width)) != tuple(shape):
+            # Every frame would disagree: the recording is wrong, not one message.
+            raise BagError(f"{self.path}: the CameraInfo on {self.camera_topic} is {info.width} x {info.height}, "
+                           f"the images on {self.topic} {shape[1]} x {shape[0]}")
+        try:
+            if any(distortion) and (model not in ("plumb_bob", "rational_polynomial") or any(distortion[5:])):
+                raise InputError(f"distortion model {model} is not plumb_bob")
+            return Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(info.width), int(info.height),
+                          tuple(distortion[:5]), frame_id.lstrip("/") or info.header.frame_id.lstrip("/"), depth_scale)
+        except InputError:
+            raise _BadMessage("bad_camera_info") from None
+
+
+class _BadMessage(Exception):
+    def __init__(self, reason):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def _first_line(exc):
+    return (str(exc).splitlines() or [type(exc).__name__])[0][:160]
+
+
+def _field(message, ros2_name, ros1_name):
+    return getattr(message, ros2_name) if hasattr(message, ros2_name) else getattr(message, ros1_name)
+
+
+def _stamp_ns(header):
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _integers_to_mm(image, depth_scale):
+    """uint16 mm as they are when the source counts mm, float32 mm (NaN = invalid)
+    otherwise."""
+    if depth_scale == 1000.0:
+        return image.astype(np.uint16, copy=False)
+    return np.where(image == 0, np.nan, image * (1000.0 / depth_scale)).astype(np.float32)
+
+
+def _metres_to_mm(image):
+    """float32 mm (NaN = invalid) of depth in metres; whole mm when every value is
+    whole mm to within a micrometre (an mm camera's driver wrote it: float32 metres
+    cannot hold 2.967 exactly, and the codec's lossless mode needs the integers)."""
+    depth = image.astype(np.float64) * 1000.0
+    depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    whole = np.rint(depth)
+    if np.nanmax(np.abs(depth - whole), initial=0.0) < 1e-3 and np.nanmax(whole, initial=0.0) <= 65535:
+        return np.where(np.isnan(whole), 0, whole).astype(np.uint16)
+    return depth.astype(np.float32)
+
+
+def _compressed_depth(message, depth_scale):
+    """(depth in mm, units per metre) of a ``compressedDepth`` CompressedImage."""
+    from PIL import Image
+    fmt = message.format
+    if "compressedDepth" not in fmt:
+        raise _BadMessage("unsupported_encoding")
+    if "rvl" in fmt.lower():
+        raise _BadMessage("unsupported_encoding")      # RVL: not read yet (the PNG flavour is)
+    data = bytes(np.asarray(message.data, dtype=np.uint8))
+    if len(data) < _COMPRESSED_DEPTH_HEADER.size or data[_COMPRESSED_DEPTH_HEADER.size:][:8] != _PNG_MAGIC:
+        raise _BadMessage("bad_image")
+    _, depth_a, depth_b = _COMPRESSED_DEPTH_HEADER.unpack_from(data)
+    with Image.open(io.BytesIO(data[_COMPRESSED_DEPTH_HEADER.size:])) as png:
+        quantised = np.asarray(png)
+    if quantised.ndim != 2:
+        raise _BadMessage("bad_image")
+    if fmt.split(";")[0].strip() == "32FC1":
+        # Inverse depth quantised: z_m = a / (q - b), q = 0 invalid (compressed_depth_image_transport).
+        q = quantised.astype(np.float32)
+        with np.errstate(divide="ignore"):
+            depth_m = np.where(q == 0, np.nan, depth_a / (q - depth_b))
+        return _metres_to_mm(depth_m), 1000.0
+    return _integers_to_mm(quantised.astype(np.uint16), depth_scale or 1000.0), depth_scale or 1000.0

@@ -1,0 +1,224 @@
+"""Recorded streams in and out: ROS 1 bags, ROS 2 bags (sqlite3, MCAP) and .mcap files
+built here with rosbags from the real Kinect frames, replayed through a real encoder
+and receiver, and the receiver's MCAP read back with rosbags and mcap."""
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from support import (EXAMPLES, KINECT_INTRINSICS, SHARED_DATA, delivered, one_error, run, usage_error, wait_delivered,
+                     write_depth_bag)
+from surfpatch.bags import BagError, DepthRecording
+from surfpatch.codec import Camera
+from surfpatch.daemon.process import DaemonProcess
+
+pytest.importorskip("rosbags")
+
+KINECT_CAMERA = Camera(**KINECT_INTRINSICS, width=640, height=480, frame_id="camera_depth_optical_frame")
+
+
+def kinect_frames():
+    """The Kinect sweep from ../shared/data when it is there, else the bundled frame
+    and two shifted copies of it (a user's clone)."""
+    sweep = sorted((SHARED_DATA / "kinect_pcl").glob("capture000*_depth_mm.png"))
+    if sweep:
+        return [np.asarray(Image.open(path)) for path in sweep[:5]]
+    frame = np.asarray(Image.open(EXAMPLES / "kinect_capture0001_depth_mm.png"))
+    return [frame, np.roll(frame, 3, axis=1), np.roll(frame, -2, axis=0)]
+
+
+def bag_path(tmp_path, kind):
+    return tmp_path / ("depth.bag" if kind == "ros1" else f"depth_{kind}")
+
+
+@pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
+@pytest.mark.parametrize("encoding, compressed", [("16UC1", False), ("32FC1", False), ("16UC1", True)])
+def test_every_kind_of_recording_gives_the_frames_their_camera_and_stamps(tmp_path, kind, encoding, compressed):
+    frames = kinect_frames()
+    path = write_depth_bag(bag_path(tmp_path, kind), kind, frames, encoding=encoding, compressed=compressed)
+    with DepthRecording(path) as recording:
+        read = list(recording.frames())
+        assert recording.camera_topic == "/camera/depth/camera_info" and recording.skipped.count == 0
+    assert len(read) == len(frames)
+    for index, (frame, original) in enumerate(zip(read, frames)):
+        # 32FC1 metres of whole millimetres come back as the integers (float32 cannot hold 2.967 m).
+        assert frame.depth_mm.dtype == np.uint16 and np.array_equal(frame.depth_mm, original)
+        assert frame.camera == KINECT_CAMERA
+        assert frame.capture_ns == 1_700_000_000_000_000_000 + index * 33_333_333
+
+
+def test_a_bare_mcap_file_and_a_depth_scale(tmp_path):
+    frames = [frame // 2 for frame in kinect_frames()]                # as a source counting 2 mm units
+    folder = write_depth_bag(tmp_path / "half", "mcap", frames)
+    mcap = next(folder.glob("*.mcap"))
+    with DepthRecording(mcap, depth_scale=500.0) as recording:
+        read = list(recording.frames())
+    assert read[0].depth_mm.dtype == np.float32 and read[0].camera.depth_scale == 500.0
+    assert np.array_equal(np.nan_to_num(read[0].depth_mm), frames[0] * 2.0)
+
+
+def test_a_realsense_bag_finds_its_camera_under_info(tmp_path):
+    """realsense-ros / the RealSense Viewer: .../Depth_0/image/data and .../Depth_0/info/camera_info."""
+    frames = kinect_frames()[:2]
+    path = write_depth_bag(tmp_path / "realsense.bag", "ros1", frames, topic="/device_0/sensor_0/Depth_0/image/data",
+                           info_topic="/device_0/sensor_0/Depth_0/info/camera_info")
+    with DepthRecording(path) as recording:
+        assert recording.topic == "/device_0/sensor_0/Depth_0/image/data"
+        assert recording.camera_topic == "/device_0/sensor_0/Depth_0/info/camera_info"
+        assert [frame.camera.fx for frame in recording.frames()] == [525.0, 525.0]
+
+
+def test_corrupt_and_unreadable_messages_are_counted_and_skipped(tmp_path):
+    frames = kinect_frames()
+    path = write_depth_bag(tmp_path / "bad.bag", "ros1", frames, corrupt=(1,))
+    with DepthRecording(path) as recording:
+        read = list(recording.frames())
+        assert recording.skipped.reasons == {"bad_message": 1}
+    assert [frame.capture_ns for frame in read] == [1_700_000_000_000_000_000 + i * 33_333_333
+                                                    for i in range(len(frames)) if i != 1]
+    rgb = write_depth_bag(tmp_path / "rgb.bag", "ros1", frames[:2], encoding="rgb8")
+    with DepthRecording(rgb) as recording:
+        assert list(recording.frames()) == [] and recording.skipped.reasons == {"unsupported_encoding": 2}
+
+
+def test_bad_recordings_are_one_line_that_says_what_is_there(tmp_path):
+    frames = kinect_frames()[:1]
+    path = write_depth_bag(tmp_path / "d.bag", "ros1", frames)
+    with pytest.raises(BagError, match=r"no topic /nope; it has /camera/depth/image_raw \(Image\), "
+                                       r"/camera/depth/camera_info \(CameraInfo\)"):
+        DepthRecording(path, topic="/nope").__enter__()
+    with pytest.raises(BagError, match="holds sensor_msgs/msg/CameraInfo, not depth images"):
+        DepthRecording(path, topic="/camera/depth/camera_info").__enter__()
+    (tmp_path / "not.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 64)
+    with pytest.raises(BagError, match="not.bag: not a ROS bag or MCAP recording"):
+        DepthRecording(tmp_path / "not.bag").__enter__()
+    small = write_depth_bag(tmp_path / "small.bag", "ros1", frames, camera_size=(240, 320))
+    with pytest.raises(BagError, match="CameraInfo on /camera/depth/camera_info is 320 x 240, the images on "
+                                       "/camera/depth/image_raw 640 x 480"):
+        with DepthRecording(small) as recording:
+            list(recording.frames())
+
+
+def test_the_command_line_refuses_bad_recordings_in_one_line(tmp_path, capsys):
+    path = write_depth_bag(tmp_path / "d.bag", "ros1", kinect_frames()[:1])
+    one_error(capsys, "encode", path, "-o", tmp_path / "out", "--topic", "/nope", expect="no topic /nope; it has")
+    one_error(capsys, "replay", path, "--endpoint", "tcp://127.0.0.1:1", "--topic", "/nope", expect="no topic /nope")
+    (tmp_path / "not.mcap").write_bytes(b"hello")
+    one_error(capsys, "encode", tmp_path / "not.mcap", "-o", tmp_path / "out", expect="not a ROS bag or MCAP")
+    usage_error(capsys, "replay", path, "--endpoint", "tcp://127.0.0.1:1", "--depth-scale", "-5",
+                expect="must be > 0, got -5")
+    assert not (tmp_path / "out").exists()
+
+
+def test_encode_takes_a_recording_frame_by_frame_with_its_camera(tmp_path, capsys):
+    from surfpatch.codec import load_record
+    frames = kinect_frames()
+    path = write_depth_bag(tmp_path / "d_mcap", "mcap", frames)
+    status, lines = run(capsys, "encode", path, "-o", tmp_path / "records", "--profile", "compact")
+    assert status == 0 and f"{len(frames)} records of /camera/depth/image_raw" in lines[-1]
+    records = sorted((tmp_path / "records").glob("*.spc"))
+    assert len(records) == len(frames)
+    for record, original in zip(records, frames):
+        grid = load_record(record)
+        assert grid.camera == KINECT_CAMERA
+        assert np.array_equal(np.nan_to_num(grid.z_mm), original)           # lossless
+
+
+def test_bench_takes_a_recording_as_consecutive_frames(tmp_path, capsys):
+    import json
+    from surfpatch.cli import main
+    frames = kinect_frames()
+    path = write_depth_bag(tmp_path / "d.bag", "ros1", frames)
+    assert main(["bench", str(path), "--no-peers", "--max-error", "1", "--recording-frames", "2", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["runs"]
+    compact = [row for row in rows if row["codec"] == "compact" and row["setting"] == "e=1"]
+    assert [row["file"] for row in compact] == [f"{path}#000000", f"{path}#000001"]
+    assert all(row["max_error_mm"] <= 1 for row in compact)
+    assert len([row for row in rows if row["codec"] == "compact-temporal" and row["setting"] == "e=1"]) == 2
+
+
+def _free_port():
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def open3d_cloud(depth):
+    o3d = pytest.importorskip("open3d")
+    intrinsic = o3d.camera.PinholeCameraIntrinsic(640, 480, 525.0, 525.0, 319.5, 239.5)
+    return np.asarray(o3d.geometry.PointCloud.create_from_depth_image(
+        o3d.geometry.Image(depth), intrinsic, depth_scale=1000.0, depth_trunc=1e9).points)
+
+
+@pytest.mark.parametrize("kind, encoding, compressed, max_error", [
+    ("ros1", "16UC1", False, "0"), ("sqlite3", "32FC1", False, "1"), ("mcap", "16UC1", True, "1")])
+def test_a_replayed_recording_comes_out_as_open3ds_clouds_and_an_mcap(tmp_path, kind, encoding, compressed,
+                                                                     max_error):
+    from pypcd4 import PointCloud
+    from rosbags.highlevel import AnyReader
+    frames = kinect_frames()
+    bag = write_depth_bag(bag_path(tmp_path, kind), kind, frames, encoding=encoding, compressed=compressed)
+    port = _free_port()
+    encoder = DaemonProcess(["encoder", "--ingest", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
+                             "--max-error", max_error, "--wait-subscribers", "1"], tmp_path / "encoder.log")
+    receiver = None
+    try:
+        endpoint = encoder.wait_for("ready", 60)["publish"]
+        receiver = DaemonProcess(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx"), "--save", "pcd",
+                                  "--record", str(tmp_path / "out.mcap"), "--record-points"], tmp_path / "rx.log")
+        receiver.wait_for("ready", 60)
+        encoder.wait_for("ingesting", 30)
+        replay = subprocess.run([sys.executable, "-m", "surfpatch", "replay", str(bag), "--endpoint",
+                                 f"tcp://127.0.0.1:{port}", "--fps", "30"], capture_output=True, text=True, timeout=120)
+        assert replay.returncode == 0, replay.stderr
+        lines = wait_delivered(tmp_path / "rx", len(frames))
+        assert all(line["ok"] for line in lines) and len(delivered(tmp_path / "rx")) == len(frames)
+        assert receiver.stop()["records"] == len(frames)
+        receiver = None
+    finally:
+        encoder.kill()
+        if receiver is not None:
+            receiver.kill()
+    bound_m = float(max_error) / 1000
+    for seq, depth in enumerate(frames):
+        cloud = PointCloud.from_path(tmp_path / "rx" / f"replay_{seq:08d}.pcd")
+        points = cloud.numpy()
+        assert (cloud.metadata.width, cloud.metadata.height) == (640, 480)
+        valid = depth.ravel() > 0
+        assert np.array_equal(~np.isnan(points[:, 2]), valid)                 # the invalid set, exactly
+        reference = open3d_cloud(depth)
+        ray = np.linalg.norm(reference / reference[:, 2:], axis=1)
+        assert np.all(np.linalg.norm(points[valid] - reference, axis=1) <= bound_m * ray + 1e-6)
+    # The receiver's MCAP: the same frames, read by rosbags and by mcap.
+    with AnyReader([tmp_path / "out.mcap"]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        images = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
+                  if c.topic == "/replay/depth/image"]
+    assert counts == {"/replay/depth/image": len(frames), "/replay/depth/camera_info": len(frames),
+                      "/replay/depth/points": len(frames)}
+    for message, depth in zip(images, frames):
+        z_m = np.frombuffer(message.data.tobytes(), "<f4").reshape(480, 640)
+        assert message.encoding == "32FC1" and message.header.frame_id == "camera_depth_optical_frame"
+        assert np.array_equal(np.isnan(z_m), depth == 0)
+        assert np.nanmax(np.abs(z_m * 1000 - depth)) <= float(max_error) + 1e-3
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    with open(tmp_path / "out.mcap", "rb") as stream:
+        infos = [message for _, channel, _, message in
+                 make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+                 if channel.topic.endswith("info")]
+    assert len(infos) == len(frames) and list(infos[0].k) == [525.0, 0.0, 319.5, 0.0, 525.0, 239.5, 0.0, 0.0, 1.0]
+
+
+def test_the_receiver_never_records_over_a_file(tmp_path):
+    (tmp_path / "out.mcap").write_bytes(b"keep me")
+    result = subprocess.run([sys.executable, "-m", "surfpatch", "receiver", "--connect", "tcp://127.0.0.1:1",
+                             "--record", str(tmp_path / "out.mcap")], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "exists already; it is never overwritten" in result.stderr
+    assert "Traceback" not in result.stderr and (tmp_path / "out.mcap").read_bytes() == b"keep me"
+    assert Path(tmp_path / "out.mcap").stat().st_size == 7
