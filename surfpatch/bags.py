@@ -181,7 +181,10 @@ class DepthRecording:
 
     # ------------------------------------------------------------- frames
     def frames(self):
-        """The depth frames, in recorded order; bad messages counted in ``skipped``."""
+        """The depth frames, in recorded order; bad messages counted in ``skipped``.
+        A topic whose first readable message is in an encoding we do not read (an
+        ``rgb8`` camera, say) is a :class:`BagError`: it is not a depth stream."""
+        yielded = False
         for connection, _, raw in self._reader.messages(connections=[self.connection]):
             try:
                 message = self._reader.deserialize(raw, connection.msgtype)
@@ -189,6 +192,10 @@ class DepthRecording:
                 depth_mm, scale = self._depth(message, connection.msgtype)
                 camera = self._camera(capture_ns, depth_mm.shape, message.header.frame_id, scale)
             except _BadMessage as exc:
+                if exc.reason == "unsupported_encoding" and not yielded:
+                    encoding = getattr(message, "encoding", None) or getattr(message, "format", "?")
+                    raise BagError(f"{self.path}: {self.topic} holds {encoding} images; surfpatch reads "
+                                   f"{', '.join(INTEGER_ENCODINGS)}, 32FC1 and compressedDepth PNG") from None
                 self.skipped.add(exc.reason)
                 continue
             except BagError:
@@ -196,6 +203,7 @@ class DepthRecording:
             except Exception:      # a corrupt message: rosbags' and numpy's errors alike
                 self.skipped.add("bad_message")
                 continue
+            yielded = True
             yield BagFrame(depth_mm, camera, capture_ns)
 
     def _depth(self, message, msgtype):

@@ -128,11 +128,18 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
 
     def image(depth, stamp_ns):
         if compressed:
+            params = (0.0, 0.0)
+            if encoding == "32FC1":
+                # compressed_depth_image_transport's inverse depth: q = A / z + B, 0 = invalid
+                # (depth_quantization 100, depth_max 10 m).
+                params = (100.0 * 101.0, 1.0 - 100.0 * 101.0 / 10.0)
+                depth = np.where(depth == 0, 0, np.rint(params[0] / np.maximum(depth, 1) * 1000 + params[1]))
+                depth = depth.astype(np.uint16)
             png = io.BytesIO()
             PILImage.fromarray(depth).save(png, format="PNG")
-            data = struct.pack("<iff", 0, 0.0, 0.0) + png.getvalue()
+            data = struct.pack("<iff", 0, *params) + png.getvalue()
             return "sensor_msgs/msg/CompressedImage", types["sensor_msgs/msg/CompressedImage"](
-                header=header(stamp_ns), format="16UC1; compressedDepth png", data=np.frombuffer(data, np.uint8))
+                header=header(stamp_ns), format=f"{encoding}; compressedDepth png", data=np.frombuffer(data, np.uint8))
         if encoding == "32FC1":
             pixels = np.where(depth == 0, np.nan, depth / 1000.0).astype("<f4")
         else:

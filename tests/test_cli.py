@@ -199,6 +199,10 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     assert summary["frames_dropped"] == 0 and summary["errors"] == 0
     assert summary["exit_status"] == {"encoder": 0, "receiver": 0}
     assert 0 < summary["rmse_mm"] < 100 and summary["ratio_vs_obj"] > 1
+    # The camera came back with every grid, and the points err about as the depths do
+    # (each ray is at most 1.3 times its depth here, off axis).
+    assert summary["frames_without_their_camera"] == 0
+    assert summary["rmse_mm"] / 1000 <= summary["rmse_m"] <= 1.3 * summary["rmse_mm"] / 1000
     assert (tmp_path / "demo" / "sim0_00000011.ply").is_file()
 
 

@@ -81,9 +81,35 @@ def test_corrupt_and_unreadable_messages_are_counted_and_skipped(tmp_path):
         assert recording.skipped.reasons == {"bad_message": 1}
     assert [frame.capture_ns for frame in read] == [1_700_000_000_000_000_000 + i * 33_333_333
                                                     for i in range(len(frames)) if i != 1]
-    rgb = write_depth_bag(tmp_path / "rgb.bag", "ros1", frames[:2], encoding="rgb8")
-    with DepthRecording(rgb) as recording:
-        assert list(recording.frames()) == [] and recording.skipped.reasons == {"unsupported_encoding": 2}
+
+
+
+def test_mono16_is_millimetres_and_compressed_32fc1_inverse_depth_is_within_its_quantisation(tmp_path):
+    frames = kinect_frames()[:2]
+    with DepthRecording(write_depth_bag(tmp_path / "mono.bag", "ros1", frames, encoding="mono16")) as recording:
+        assert [np.array_equal(f.depth_mm, original) for f, original in zip(recording.frames(), frames)] == [True] * 2
+    path = write_depth_bag(tmp_path / "inverse.bag", "ros1", frames, encoding="32FC1", compressed=True)
+    with DepthRecording(path) as recording:
+        read = list(recording.frames())
+    for frame, original in zip(read, frames):
+        valid = original > 0
+        assert np.array_equal(np.isfinite(frame.depth_mm), valid)
+        # One quantisation step of inverse depth is z^2 / A: 0.9 mm at 3 m.
+        step_mm = (original[valid] / 1000.0) ** 2 / 10100.0 * 1000
+        assert np.all(np.abs(frame.depth_mm[valid] - original[valid]) <= step_mm / 2 + 1e-3)
+
+
+def test_a_topic_of_colour_images_is_one_line(tmp_path, capsys):
+    rgb = write_depth_bag(tmp_path / "rgb.bag", "ros1", kinect_frames()[:2], encoding="rgb8")
+    with pytest.raises(BagError, match="/camera/depth/image_raw holds rgb8 images; surfpatch reads 16UC1, mono16, "
+                                       "32FC1 and compressedDepth PNG"):
+        with DepthRecording(rgb) as recording:
+            list(recording.frames())
+    one_error(capsys, "encode", rgb, "-o", tmp_path / "out", expect="holds rgb8 images")
+    small = write_depth_bag(tmp_path / "small.bag", "ros1", kinect_frames()[:1], camera_size=(240, 320))
+    one_error(capsys, "encode", small, "-o", tmp_path / "out", expect="CameraInfo on /camera/depth/camera_info is "
+                                                                     "320 x 240")
+    assert not (tmp_path / "out").exists()
 
 
 def test_bad_recordings_are_one_line_that_says_what_is_there(tmp_path):
@@ -222,3 +248,43 @@ def test_the_receiver_never_records_over_a_file(tmp_path):
     assert result.returncode == 2 and "exists already; it is never overwritten" in result.stderr
     assert "Traceback" not in result.stderr and (tmp_path / "out.mcap").read_bytes() == b"keep me"
     assert Path(tmp_path / "out.mcap").stat().st_size == 7
+
+
+def test_realtime_replay_keeps_the_recorded_spacing_and_stamps():
+    import time
+
+    import zmq
+
+    from surfpatch.daemon.replay import open_publisher, publish_stream
+    from surfpatch.daemon.wire import unpack
+    context = zmq.Context()
+    publisher = open_publisher(context, "tcp://127.0.0.1:*")
+    subscriber = context.socket(zmq.SUB)
+    subscriber.setsockopt(zmq.SUBSCRIBE, b"")
+    subscriber.connect(publisher.getsockopt(zmq.LAST_ENDPOINT).decode())
+    stamps = [5_000_000_000 + k * 150_000_000 for k in range(3)]          # 150 ms apart
+    frames = [(np.full((4, 4), 1000, np.uint16), {"capture_ns": stamp}) for stamp in stamps]
+    started = time.monotonic()
+    summary = publish_stream(publisher, frames, fps=1000.0, realtime=True, progress=False)
+    elapsed_s = time.monotonic() - started
+    received = [unpack(subscriber.recv_multipart()) for _ in range(3)]
+    subscriber.close()
+    context.term()
+    assert summary["frames_sent"] == 3 and 0.29 <= elapsed_s < 1.0          # 2 x 150 ms, not 2 ms at --fps 1000
+    assert [message.capture_ns for message in received] == stamps
+
+
+def test_the_record_encoding_16uc1_writes_millimetres(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    from surfpatch.codec import Grid
+    from surfpatch.daemon.recorder import McapRecorder
+    depth = kinect_frames()[0]
+    recorder = McapRecorder(tmp_path / "mm.mcap", encoding="16UC1")
+    recorder.write("cam-0", 0, 1_000, Grid.of_depth(depth, 1.0, 1.0, camera=KINECT_CAMERA))
+    recorder.close()
+    with AnyReader([tmp_path / "mm.mcap"]) as reader:
+        (connection, _, raw), = [m for m in reader.messages() if m[0].msgtype == "sensor_msgs/msg/Image"]
+        message = reader.deserialize(raw, connection.msgtype)
+    assert connection.topic == "/cam_0/depth/image" and message.encoding == "16UC1"
+    assert np.array_equal(np.frombuffer(message.data.tobytes(), "<u2").reshape(480, 640), depth)

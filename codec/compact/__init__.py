@@ -9,8 +9,12 @@ The first line names the format and version and every codec setting; ``bytes`` i
 the length of the binary payload and ``crc32`` the CRC-32 of the header line before
 it followed by the payload, so a truncated or corrupted record (settings included)
 is rejected, never decoded to a wrong grid.  Optional header words
-are ``origin=x,y`` and ``pose=<16 numbers>`` (only when not the defaults) and, for a
-temporal frame, ``frame=delta ref=<crc32 of the reference frame's payload>``.
+are ``origin=x,y`` and ``pose=<16 numbers>`` (only when not the defaults), for a
+temporal frame ``frame=delta ref=<crc32 of the reference frame's payload>``, and for a
+pinhole depth frame its camera: ``camera=fx,fy,cx,cy`` (pixels; the image size is the
+shape), then ``distortion=k1,k2,p1,p2,k3`` (plumb_bob), ``depth_scale=S`` (the source's
+units per metre, when not 1000) and ``frame_id=NAME`` when it has them.  Numbers are
+Python's shortest round-trip repr, so a camera reads back exactly.
 
 **Error-bounded mode** (``mode=bound``).  Every valid sample decodes within
 ``max(max_error, relative_error * |z|)`` millimetres of the input, by construction:

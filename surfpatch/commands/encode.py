@@ -96,10 +96,10 @@ def _encode_recording(args, codec, settings):
     with open_recording(args, source) as recording:
         if out.exists() and not out.is_dir():
             raise UsageError(f"{out}: a recording's frames go into a folder, and this is a file")
-        out.mkdir(parents=True, exist_ok=True)
         count = 0
         for index, frame in enumerate(recording.frames()):
             grid = frame.grid(args.pitch)
+            out.mkdir(parents=True, exist_ok=True)          # once a frame has been read: nothing half-made
             target = out / f"{source.stem}_{index:06d}{suffix}"
             save_record(target, codec.encode(grid), codec, source=f"{source}#{recording.topic}@{frame.capture_ns}",
                         camera=grid.camera)
