@@ -17,10 +17,12 @@ encoding                          depth
 ``16UC1``, ``mono16``             integers in the source's units (``depth_scale``
                                   per metre; default 1000: mm); 0 = invalid
 ``32FC1``                         metres, float; NaN, inf and 0 = invalid
-``compressedDepth`` PNG           image_transport's ``compressed_depth_image_transport``:
+``compressedDepth`` PNG or RVL    image_transport's ``compressed_depth_image_transport``:
                                   a 12-byte header (format, two depth parameters),
-                                  then a 16-bit PNG (``16UC1``) or a PNG of quantised
-                                  inverse depth (``32FC1``: z = a / (q - b))
+                                  then a 16-bit PNG, or RVL (width, height as u32,
+                                  then Wilson's run-length and variable-length
+                                  nibble code), of the depth (``16UC1``) or of its
+                                  quantised inverse (``32FC1``: z = a / (q - b))
 ===============================  ===============================================
 
 The frame's camera comes from the ``sensor_msgs/CameraInfo`` beside the image topic
@@ -195,7 +197,7 @@ class DepthRecording:
                 if exc.reason == "unsupported_encoding" and not yielded:
                     encoding = getattr(message, "encoding", None) or getattr(message, "format", "?")
                     raise BagError(f"{self.path}: {self.topic} holds {encoding} images; surfpatch reads "
-                                   f"{', '.join(INTEGER_ENCODINGS)}, 32FC1 and compressedDepth PNG") from None
+                                   f"{', '.join(INTEGER_ENCODINGS)}, 32FC1 and compressedDepth (PNG, RVL)") from None
                 self.skipped.add(exc.reason)
                 continue
             except BagError:
@@ -293,14 +295,18 @@ def _compressed_depth(message, depth_scale):
     fmt = message.format
     if "compressedDepth" not in fmt:
         raise _BadMessage("unsupported_encoding")
-    if "rvl" in fmt.lower():
-        raise _BadMessage("unsupported_encoding")      # RVL: not read yet (the PNG flavour is)
     data = bytes(np.asarray(message.data, dtype=np.uint8))
-    if len(data) < _COMPRESSED_DEPTH_HEADER.size or data[_COMPRESSED_DEPTH_HEADER.size:][:8] != _PNG_MAGIC:
+    if len(data) < _COMPRESSED_DEPTH_HEADER.size + 8:
         raise _BadMessage("bad_image")
     _, depth_a, depth_b = _COMPRESSED_DEPTH_HEADER.unpack_from(data)
-    with Image.open(io.BytesIO(data[_COMPRESSED_DEPTH_HEADER.size:])) as png:
-        quantised = np.asarray(png)
+    body = data[_COMPRESSED_DEPTH_HEADER.size:]
+    if "compressedDepth rvl" in fmt:
+        quantised = _rvl_image(body)
+    else:
+        if body[:8] != _PNG_MAGIC:
+            raise _BadMessage("bad_image")
+        with Image.open(io.BytesIO(body)) as png:
+            quantised = np.asarray(png)
     if quantised.ndim != 2:
         raise _BadMessage("bad_image")
     if fmt.split(";")[0].strip() == "32FC1":
@@ -310,3 +316,26 @@ def _compressed_depth(message, depth_scale):
             depth_m = np.where(q == 0, np.nan, depth_a / (q - depth_b))
         return _metres_to_mm(depth_m), 1000.0
     return _integers_to_mm(quantised.astype(np.uint16), depth_scale or 1000.0), depth_scale or 1000.0
+
+
+_RVL_FAULTS = {1: "its RVL code runs past the end of the message", 2: "its RVL runs overflow the image"}
+
+
+def _rvl_image(body):
+    """The uint16 image of an RVL body: width, height (u32 little-endian), then the
+    code.  The size may be at most 5 pixels a byte of the message, the limit
+    compressed_depth_image_transport's own decoder sets, so a header cannot make us
+    allocate more than the message justifies."""
+    cols, rows = struct.unpack_from("<II", body)
+    words = np.frombuffer(body[8:len(body) - (len(body) - 8) % 4], dtype="<u4")
+    if cols == 0 or rows == 0 or rows * cols > 5 * (len(body) + _COMPRESSED_DEPTH_HEADER.size):
+        raise _BadMessage("bad_image")
+    image = np.empty(rows * cols, np.uint16)
+    if _rvl_decode(words.astype(np.uint32), image):
+        raise _BadMessage("bad_image")
+    return image.reshape(rows, cols)
+
+
+def _rvl_decode(words, out):
+    from surfpatch._rvl import rvl_decode
+    return rvl_decode(words, out)

@@ -109,7 +109,7 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
     """A recording of depth ``frames`` (uint16 mm arrays) with rosbags: ``kind`` is
     ``ros1`` (a .bag), ``sqlite3`` or ``mcap`` (ROS 2 bag folders), with a CameraInfo
     beside the image topic.  ``encoding`` 32FC1 writes metres; ``compressed`` a
-    compressedDepth PNG topic (``<topic>/compressedDepth``); ``corrupt`` the indices
+    compressedDepth topic (``<topic>/compressedDepth``), PNG (True) or ``"rvl"``; ``corrupt`` the indices
     of frames written as garbage bytes; ``info_topic`` the CameraInfo topic (default:
     beside the image topic)."""
     import io
@@ -135,11 +135,17 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
                 params = (100.0 * 101.0, 1.0 - 100.0 * 101.0 / 10.0)
                 depth = np.where(depth == 0, 0, np.rint(params[0] / np.maximum(depth, 1) * 1000 + params[1]))
                 depth = depth.astype(np.uint16)
-            png = io.BytesIO()
-            PILImage.fromarray(depth).save(png, format="PNG")
-            data = struct.pack("<iff", 0, *params) + png.getvalue()
+            if compressed == "rvl":
+                from surfpatch._rvl import rvl_encode
+                body = struct.pack("<II", depth.shape[1], depth.shape[0]) + rvl_encode(depth.ravel()).tobytes()
+            else:
+                png = io.BytesIO()
+                PILImage.fromarray(depth).save(png, format="PNG")
+                body = png.getvalue()
+            data = struct.pack("<iff", 0, *params) + body
             return "sensor_msgs/msg/CompressedImage", types["sensor_msgs/msg/CompressedImage"](
-                header=header(stamp_ns), format=f"{encoding}; compressedDepth png", data=np.frombuffer(data, np.uint8))
+                header=header(stamp_ns), format=f"{encoding}; compressedDepth {'rvl' if compressed == 'rvl' else 'png'}",
+                data=np.frombuffer(data, np.uint8))
         if encoding == "32FC1":
             pixels = np.where(depth == 0, np.nan, depth / 1000.0).astype("<f4")
         else:

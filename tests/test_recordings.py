@@ -37,7 +37,8 @@ def bag_path(tmp_path, kind):
 
 
 @pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
-@pytest.mark.parametrize("encoding, compressed", [("16UC1", False), ("32FC1", False), ("16UC1", True)])
+@pytest.mark.parametrize("encoding, compressed", [("16UC1", False), ("32FC1", False), ("16UC1", True),
+                                                  ("16UC1", "rvl")])
 def test_every_kind_of_recording_gives_the_frames_their_camera_and_stamps(tmp_path, kind, encoding, compressed):
     frames = kinect_frames()
     path = write_depth_bag(bag_path(tmp_path, kind), kind, frames, encoding=encoding, compressed=compressed)
@@ -99,10 +100,21 @@ def test_mono16_is_millimetres_and_compressed_32fc1_inverse_depth_is_within_its_
         assert np.all(np.abs(frame.depth_mm[valid] - original[valid]) <= step_mm / 2 + 1e-3)
 
 
+def test_rvl_round_trips_and_a_damaged_code_is_a_status_not_a_crash():
+    from surfpatch._rvl import rvl_decode, rvl_encode
+    for image in [*kinect_frames()[:2], np.zeros(640 * 480, np.uint16), np.arange(1, 5000, dtype=np.uint16)]:
+        image = image.ravel()
+        out = np.empty_like(image)
+        words = rvl_encode(image)
+        assert rvl_decode(words, out) == 0 and np.array_equal(out, image)
+        assert rvl_decode(words[:len(words) // 2], out) in (1, 2)           # cut short
+    assert rvl_decode(np.full(4, 0xFFFFFFFF, np.uint32), np.empty(100, np.uint16)) in (1, 2)
+
+
 def test_a_topic_of_colour_images_is_one_line(tmp_path, capsys):
     rgb = write_depth_bag(tmp_path / "rgb.bag", "ros1", kinect_frames()[:2], encoding="rgb8")
     with pytest.raises(BagError, match="/camera/depth/image_raw holds rgb8 images; surfpatch reads 16UC1, mono16, "
-                                       "32FC1 and compressedDepth PNG"):
+                                       "32FC1 and compressedDepth \\(PNG, RVL\\)"):
         with DepthRecording(rgb) as recording:
             list(recording.frames())
     one_error(capsys, "encode", rgb, "-o", tmp_path / "out", expect="holds rgb8 images")

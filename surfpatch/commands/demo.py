@@ -44,7 +44,7 @@ def register(commands):
                     "frame.<sensor> messages at --fps (or, for a recording, with --realtime at its recorded "
                     "timing), and exit when all are sent. A recording is a ROS 1 bag (RealSense .bag files too), "
                     "a ROS 2 bag folder (sqlite3 or MCAP) or an .mcap file: its depth topic (sensor_msgs/Image "
-                    "16UC1, mono16 or 32FC1, or a compressedDepth PNG CompressedImage) with the CameraInfo beside "
+                    "16UC1, mono16 or 32FC1, or a compressedDepth PNG or RVL CompressedImage) with the CameraInfo beside "
                     "it; each frame keeps its header stamp as its capture time. A message that cannot be read is "
                     "counted, reported and skipped.")
     replay.add_argument("files", nargs="+", metavar="FILES",
