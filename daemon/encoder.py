@@ -2,14 +2,14 @@
 
 ::
 
-    scanner(s) --SUB/PULL--> [main loop] --PUSH--> worker 1..N --PUSH--> [main loop] --XPUB--> receivers
+    scanner(s) --SUB/PULL--> [main loop] --task--> worker 1..N --PUSH--> [main loop] --XPUB--> receivers
                               validate,                encode            reorder,
                               count, dispatch                            publish in order
 
-The main process owns every external socket.  It validates each frame's header (no
+The main thread owns every external socket.  It validates each frame's header (no
 array is built there), counts it, and hands it with the current codec config to a pool
-of worker processes over ZeroMQ PUSH/PULL (:mod:`.pool`; the same design spreads over
-machines by pointing workers at another host).  The loop, reload and shutdown are the
+of workers (:mod:`.pool`): threads of this process by default, each frame passed by
+reference, or processes over loopback ZeroMQ PUSH/PULL (``--worker-kind processes``).  The loop, reload and shutdown are the
 daemons' common skeleton (:mod:`.base`).  Results come back tagged with their dispatch
 number and leave in dispatch order, hence in sequence order per sensor.
 
@@ -156,7 +156,9 @@ def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
         if task[0] == b"stop":
             break
         task_id, spec = task[0], msgpack.unpackb(task[1])
-        parts = task[2:] if handoff is None else handoff.pop(TASK_ID.unpack(task_id)[0])
+        parts = task[2:] if handoff is None else handoff.pop(TASK_ID.unpack(task_id)[0], None)
+        if parts is None:
+            continue                                 # given up as encode_timeout meanwhile
         try:
             record_parts, figures = encode_frame(parts, spec["codec"], streams, spec["stream"])
             results.send_multipart([task_id, b"ok", msgpack.packb(figures)] + record_parts)

@@ -74,6 +74,17 @@ def test_a_realsense_bag_finds_its_camera_under_info(tmp_path):
         assert [frame.camera.fx for frame in recording.frames()] == [525.0, 525.0]
 
 
+def test_the_camera_info_topic_can_be_named_and_a_wrong_name_lists_the_real_ones(tmp_path):
+    frames = kinect_frames()[:1]
+    path = write_depth_bag(tmp_path / "odd.bag", "ros1", frames, info_topic="/calibration/depth_info")
+    with DepthRecording(path) as recording:                       # the only CameraInfo: taken
+        assert recording.camera_topic == "/calibration/depth_info"
+    with DepthRecording(path, camera_info_topic="/calibration/depth_info") as recording:
+        assert next(recording.frames()).camera == KINECT_CAMERA
+    with pytest.raises(BagError, match="no CameraInfo topic /camera/info; it has /calibration/depth_info"):
+        DepthRecording(path, camera_info_topic="/camera/info").__enter__()
+
+
 def test_corrupt_and_unreadable_messages_are_counted_and_skipped(tmp_path):
     frames = kinect_frames()
     path = write_depth_bag(tmp_path / "bad.bag", "ros1", frames, corrupt=(1,))
