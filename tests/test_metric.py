@@ -193,3 +193,19 @@ def test_a_simulated_frame_file_carries_the_simulators_camera(tmp_path):
     grid = load_grid(path)
     assert grid.camera == Camera(52.5, 52.5, 31.5, 23.5, 64, 48, frame_id="sim_optical_frame")
     assert json.loads(path.with_name(path.name + ".json").read_text())["camera"]["type"] == "pinhole"
+
+
+@pytest.mark.parametrize("profile", ["paper", "compact"])
+def test_the_camera_survives_the_daemons_step_in_either_profile(profile):
+    """A paper record cannot hold the camera, so the record message's header carries
+    it; a compact record carries it itself. The receiver's grid has it either way."""
+    from surfpatch.codec import profile_codec
+    from surfpatch.daemon.encoder import encode_frame
+    from surfpatch.daemon.receiver import reconstruct
+    from surfpatch.daemon.wire import pack_frame
+    camera = Camera(525.0, 525.0, 319.5, 239.5, 640, 480, (0.1, -0.2, 0.0, 0.001, 0.0), "kinect_optical", 1000.0)
+    depth = np.asarray(Image.open(KINECT))
+    parts = pack_frame(depth, sensor="cam0", seq=0, capture_ns=1, pitch_mm=(5.0, 5.0), camera=camera)
+    record, _ = encode_frame(parts, profile_codec(profile, q=20).get_config())
+    _, grid = reconstruct(record)
+    assert grid.camera == camera
