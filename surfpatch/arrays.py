@@ -1,0 +1,85 @@
+"""The compact profile as an array codec, in imagecodecs' style: arrays in, bytes out.
+
+::
+
+    >>> data = compact_encode(depth_uint16, max_error=1.0)     # bytes: the ASCII record
+    >>> compact_check(data)
+    True
+    >>> z = compact_decode(data)                               # float64 mm, NaN = invalid
+    >>> compact_decode(data, out=np.empty_like(depth_uint16))  # uint16 mm, 0 = invalid
+
+An array is one depth frame: (H, W), or (1, H, W) (a chunk of a stack of frames).
+``uint16`` counts mm with 0 invalid, as a depth camera sends it, and is coded as the
+integers it is; a float array counts mm with NaN (or an infinity) invalid.  Every valid
+sample decodes within ``max(max_error, relative_error * z)`` of its value and the
+invalid set comes back exactly.  Decoding into a uint16 ``out`` writes whole mm and 0
+for invalid samples: an integer frame's levels are whole mm, so that costs no error.
+The numcodecs and zarr codecs (:mod:`surfpatch.storage`) are built on these three.
+"""
+
+import numpy as np
+
+__all__ = ["compact_encode", "compact_decode", "compact_check", "frame_of"]
+
+
+def frame_of(array):
+    """The (H, W) frame of an (H, W) or (1, H, W) array; ValueError for any other shape."""
+    array = np.asarray(array)
+    if array.ndim == 3 and array.shape[0] == 1:
+        array = array[0]
+    if array.ndim != 2:
+        raise ValueError(f"a compact record holds one depth frame, (H, W) or (1, H, W); got shape {array.shape}: "
+                         "chunk a stack of frames one frame deep")
+    return array
+
+
+def compact_encode(array, max_error=0.0, relative_error=0.0, pitch_mm=(1.0, 1.0), camera=None):
+    """The compact record (ASCII bytes) of one depth frame."""
+    from surfpatch.codec import Grid
+    from surfpatch.codec.compact import encode_compact
+    frame = frame_of(array)
+    if frame.dtype == np.uint16:
+        grid = Grid.of_depth(np.ascontiguousarray(frame), *pitch_mm, camera=camera)
+    elif frame.dtype.kind == "f":
+        grid = Grid(frame, *pitch_mm, camera=camera)
+    else:
+        raise ValueError(f"a depth frame is uint16 mm (0 = invalid) or float mm (NaN = invalid), got {frame.dtype}")
+    return encode_compact(grid, max_error, relative_error).encode("ascii")
+
+
+def compact_decode(data, out=None, dtype=None):
+    """The frame of a compact record: float64 mm with NaN; or of ``dtype``; or written
+    into ``out`` (uint16: 0 = invalid; float: NaN) of the frame's size, which is
+    returned."""
+    from surfpatch.codec import RecordError
+    from surfpatch.codec.compact import decode_compact
+    try:
+        text = bytes(data).decode("ascii")
+    except UnicodeDecodeError:
+        raise RecordError("a compact record is ASCII; these bytes are not", None, "array") from None
+    z = decode_compact(text, source="array").z_mm
+    if out is None and dtype is None:
+        return z
+    if out is None:
+        out = np.empty(z.shape, dtype)
+    target = np.asarray(out)
+    if target.size != z.size:
+        raise ValueError(f"out holds {target.size} samples, the record {z.shape[0]} x {z.shape[1]}")
+    view = target.reshape(z.shape)
+    if target.dtype == np.uint16:
+        valid = ~np.isnan(z)
+        if np.any(valid & ((z < 1) | (z > 65535))):
+            raise ValueError("the record has depths outside 1..65535 mm: decode into a float array")
+        view[...] = np.where(valid, np.rint(z), 0)
+    elif target.dtype.kind == "f":
+        view[...] = z
+    else:
+        raise ValueError(f"out must be uint16 or float, got {target.dtype}")
+    return out
+
+
+def compact_check(data):
+    """Whether ``data`` begins as a compact record does (its format word)."""
+    from surfpatch.codec.names import COMPACT_FORMAT_PREFIX
+    head = bytes(memoryview(data)[:len(COMPACT_FORMAT_PREFIX) + 8])
+    return head.startswith(COMPACT_FORMAT_PREFIX.encode("ascii"))
