@@ -15,6 +15,8 @@ import os
 import tomllib
 from dataclasses import dataclass
 
+import tomli_w
+
 from surfpatch.errors import SurfpatchError
 
 from .pool import WORKER_KINDS
@@ -282,14 +284,10 @@ def format_config(table, values):
         value = values[setting.name]
         if setting.name == "config" or value is None:
             lines.append(f"# {setting.name} = (unset)  # {setting.help}")
-        elif isinstance(value, list):
-            lines.append(f"{setting.name} = [{', '.join(repr(v).replace(chr(39), chr(34)) for v in value)}]")
-        elif isinstance(value, str):
-            lines.append(f'{setting.name} = "{value}"')
-        elif isinstance(value, bool):
-            lines.append(f"{setting.name} = {str(value).lower()}")
         else:
-            lines.append(f"{setting.name} = {value}")
+            # tomli-w quotes and escapes (a Windows path, a quote in a name): the output
+            # always reads back with tomllib as the same value.
+            lines.append(tomli_w.dumps({setting.name: value}).rstrip("\n"))
     return "\n".join(lines) + "\n"
 
 

@@ -49,7 +49,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import crc32c
+import google_crc32c
 
 __all__ = ["Spool", "SpoolError", "ENTRY_MAGIC", "MAX_ENTRY_BYTES"]
 
@@ -79,7 +79,7 @@ class _Segment:
 
 def _entry_bytes(epoch, seq, body):
     name = _NAME.pack(epoch, seq)
-    crc = crc32c.crc32c(body, crc32c.crc32c(name))
+    crc = google_crc32c.extend(google_crc32c.value(name), body)
     return _HEAD.pack(ENTRY_MAGIC, len(body), crc) + name + body
 
 
@@ -185,7 +185,7 @@ class Spool:
         if magic != ENTRY_MAGIC or size > MAX_ENTRY_BYTES or end_head + size > len(data):
             return None
         name = data[offset + _HEAD.size:end_head]
-        if crc32c.crc32c(data[end_head:end_head + size], crc32c.crc32c(name)) != crc:
+        if google_crc32c.extend(google_crc32c.value(name), data[end_head:end_head + size]) != crc:
             return None
         epoch, seq = _NAME.unpack(name)
         return epoch, seq, size

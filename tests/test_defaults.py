@@ -384,3 +384,28 @@ def test_pitch_applies_to_frames_and_arrays_not_to_a_meshs_planes(tmp_path):
     grid = load_grid(mesh, pitch_mm=(5.0, 5.0), plane_spacing_mm=3.0, sample_spacing_mm=0.25)
     assert (grid.k1_mm, grid.k2_mm) == (3.0, 0.25)
     assert (load_grid(AZURE, pitch_mm=(5.0, 4.0)).k1_mm, load_grid(AZURE, pitch_mm=(5.0, 4.0)).k2_mm) == (5.0, 4.0)
+
+
+# ------------------------------------------------------------------ config as TOML
+
+@pytest.mark.parametrize("hostile", ['C:\\spool "main"', "a\\b", 'quote " inside', "tab\tand\nnewline", "ünïcode"])
+def test_print_config_is_toml_that_reads_back_as_the_same_settings(tmp_path, hostile):
+    import tomllib
+
+    from surfpatch.daemon.config import ENCODER_SETTINGS, format_config, resolve
+    endpoint = f"ipc:///tmp/{hostile}"                   # a list of strings, quoted the same way
+    values = resolve(ENCODER_SETTINGS, {"spool": hostile, "ingest": ["tcp://127.0.0.1:5555", endpoint]}, environ={})
+    text = format_config(ENCODER_SETTINGS, values)
+    parsed = tomllib.loads(text)
+    assert parsed["spool"] == hostile and parsed["ingest"] == ["tcp://127.0.0.1:5555", endpoint]
+    (tmp_path / "encoder.toml").write_text(text)
+    again = resolve(ENCODER_SETTINGS, {"config": str(tmp_path / "encoder.toml")}, environ={})
+    assert {k: v for k, v in again.items() if k != "config"} == {k: v for k, v in values.items() if k != "config"}
+
+
+def test_the_spool_checksum_is_crc32c_as_before():
+    """google-crc32c gives the crc32c package's values (the standard check value, and
+    chaining), so a spool written by 0.2 reads."""
+    import google_crc32c
+    assert google_crc32c.value(b"123456789") == 0xE3069283
+    assert google_crc32c.extend(google_crc32c.value(b"name"), b"body") == google_crc32c.value(b"namebody")
