@@ -158,12 +158,18 @@ class Daemon:
         session, since ZAP only runs at the handshake."""
         if self._reload_settings is None:
             return
+        # systemd's reload protocol (Type=notify-reload, and what `systemctl reload` waits
+        # for): RELOADING=1 with the monotonic time, then READY=1 once it is done.
+        sd_notify(f"RELOADING=1\nMONOTONIC_USEC={time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000}")
         try:
             self._apply_reload(self._reload_settings())
             revoked = self.curve.reload() if self.curve is not None else False
         except (ValueError, SurfpatchError) as exc:
             self.log.error(f"reload refused, keeping the running settings: {exc}")
+            self.counts["reloads_refused"] += 1
+            sd_notify(f"STATUS=reload refused, running settings kept: {str(exc)[:200]}\nREADY=1")
             return
+        sd_notify("READY=1")
         if revoked:
             endpoint = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
             self.poller.unregister(self.publisher)

@@ -88,11 +88,41 @@ class _PlainFormatter(logging.Formatter):
             f" {fields}" if fields else "")
 
 
+#: syslog priorities of the log levels, for journald's "<N>" line prefix.
+_PRIORITIES = {logging.CRITICAL: 2, logging.ERROR: 3, logging.WARNING: 4, logging.INFO: 6, logging.DEBUG: 7}
+
+
+class _JournalPrefix(logging.Formatter):
+    """A line prefixed with its syslog priority, which journald reads from a stream
+    (so ``journalctl -p warning`` filters) and strips."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner = inner
+
+    def format(self, record):
+        return f"<{_PRIORITIES.get(record.levelno, 6)}>{self.inner.format(record)}"
+
+
+def stderr_is_journal(environ=None, stream=None):
+    """Whether stderr is journald's stream: ``JOURNAL_STREAM`` names its device and
+    inode (systemd sets it, and a redirected stderr no longer matches it)."""
+    environ = os.environ if environ is None else environ
+    stream = sys.stderr if stream is None else stream
+    try:
+        device, inode = (int(v) for v in environ["JOURNAL_STREAM"].split(":"))
+        status = os.fstat(stream.fileno())
+    except (KeyError, ValueError, OSError, AttributeError):
+        return False
+    return (status.st_dev, status.st_ino) == (device, inode)
+
+
 def setup_logging(name, log_format="plain", level="info"):
     """A logger writing to stderr in plain text or JSON lines; ``extra={"fields": {...}}``
-    adds structured fields."""
+    adds structured fields.  Under journald each line carries its priority."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(_JsonFormatter() if log_format == "json" else _PlainFormatter())
+    formatter = _JsonFormatter() if log_format == "json" else _PlainFormatter()
+    handler.setFormatter(_JournalPrefix(formatter) if stderr_is_journal() else formatter)
     logger = logging.getLogger(name)
     logger.handlers[:] = [handler]
     logger.setLevel(level.upper())

@@ -258,6 +258,78 @@ def test_sighup_reloads_codec_settings(tmp_path):
         encoder.stop()
 
 
+def test_a_reload_tells_systemd_it_began_and_ended_and_a_refused_one_says_why(tmp_path):
+    """RELOADING=1 with MONOTONIC_USEC, then READY=1 (what `systemctl reload` waits
+    for); a refused reload still ends with READY=1, after a STATUS naming the problem."""
+    notify_path = tmp_path / "notify.sock"
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    listener.bind(str(notify_path))
+    listener.settimeout(30)
+    config_file = tmp_path / "encoder.toml"
+    config_file.write_text("q = 20\n")
+    os.environ["NOTIFY_SOCKET"] = str(notify_path)
+    try:
+        encoder = DaemonProcess(["encoder", "--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:*",
+                                 "--config", str(config_file), "--workers", "1"], tmp_path / "encoder.log")
+    finally:
+        del os.environ["NOTIFY_SOCKET"]
+    try:
+        assert listener.recv(4096) == b"READY=1"
+        encoder.wait_for("ready", 30)
+
+        def next_message():
+            while True:                                  # past the periodic STATUS and WATCHDOG lines
+                message = listener.recv(4096).decode()
+                if "reload" in message or not message.startswith(("STATUS=", "WATCHDOG=")):
+                    return message
+
+        def reload_messages():
+            before_us = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
+            encoder.process.send_signal(signal.SIGHUP)
+            first, second = next_message(), next_message()
+            reloading, monotonic = first.split("\n")
+            assert reloading == "RELOADING=1" and int(monotonic.split("=")[1]) >= before_us
+            return second
+
+        config_file.write_text("q = 70\n")
+        assert reload_messages() == "READY=1"
+        config_file.write_text("q = 700\n")                 # out of range: refused
+        status, ready = reload_messages().split("\n")
+        assert status.startswith("STATUS=reload refused, running settings kept: q") and ready == "READY=1"
+        encoder.stop()
+        assert encoder.process.returncode == 0
+    finally:
+        encoder.kill()
+        listener.close()
+
+
+def test_under_journald_each_log_line_carries_its_priority(tmp_path):
+    import logging
+
+    from surfpatch.daemon.lifecycle import setup_logging, stderr_is_journal
+    with open(tmp_path / "journal", "w") as stream:
+        status = os.fstat(stream.fileno())
+        journal = {"JOURNAL_STREAM": f"{status.st_dev}:{status.st_ino}"}
+        assert stderr_is_journal(journal, stream) and not stderr_is_journal({}, stream)
+        assert not stderr_is_journal({"JOURNAL_STREAM": "1:2"}, stream)        # stderr redirected elsewhere
+    import sys
+    original = sys.stderr
+    with open(tmp_path / "journal", "w") as stream:
+        sys.stderr = stream
+        os.environ["JOURNAL_STREAM"] = journal["JOURNAL_STREAM"]
+        try:
+            log = setup_logging("surfpatch-journal-test")
+            log.warning("spool filling up")
+            log.error("receiver gone")
+            log.info("ready")
+        finally:
+            sys.stderr = original
+            del os.environ["JOURNAL_STREAM"]
+            logging.getLogger("surfpatch-journal-test").handlers[:] = []
+    lines = (tmp_path / "journal").read_text().splitlines()
+    assert [line[:3] for line in lines] == ["<4>", "<3>", "<6>"] and lines[0].endswith("spool filling up")
+
+
 # ------------------------------------------------------------- receiver alone
 
 def _receiver(tmp_path, **changes):

@@ -22,7 +22,7 @@ def _local_copy(tmp_path, name):
     """The unit as shipped, with ExecStart pointed at this checkout's console script
     (verify checks that the executable exists)."""
     script = Path(sys.executable).parent / "surfpatch"
-    text = (REPO / "systemd" / name).read_text().replace("/usr/local/bin/surfpatch", str(script))
+    text = (REPO / "systemd" / name).read_text().replace("/opt/surfpatch/bin/surfpatch", str(script))
     path = tmp_path / name
     path.write_text(text)
     return path
