@@ -41,6 +41,7 @@ from .base import Daemon
 from .delivery import ReliableSender
 from .frames import frame_grid
 from .lifecycle import TooManyParts, network_socket, recv_bounded
+from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
 from .pool import TASK_ID, PoolError, WorkerPool
 from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
@@ -170,26 +171,34 @@ def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
     results.close()
 
 
-class _Metrics:
-    """Prometheus metrics in a registry of this daemon's own."""
+#: What the encoder counts a frame or message under, besides the wire's reasons.
+ERROR_REASONS = (*WIRE_REASONS, "nan_flood", "encode_failed", "encode_timeout", "worker_died", "bad_kind")
+DROP_REASONS = ("behind", "spool_full", "worker_unavailable", "shutdown", "spool_gap")
 
-    def __init__(self):
-        from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
-        self.registry = CollectorRegistry()
-        r = self.registry
-        self.frames_in = Counter("surfpatch_encoder_frames_in", "frames received", registry=r)
-        self.bytes_in = Counter("surfpatch_encoder_bytes_in", "bytes of frames received", registry=r)
-        self.records_out = Counter("surfpatch_encoder_records_out", "records published", registry=r)
-        self.bytes_out = Counter("surfpatch_encoder_bytes_out", "bytes of records published", registry=r)
-        self.errors = Counter("surfpatch_encoder_errors", "frames rejected, by reason", ["reason"], registry=r)
-        self.drops = Counter("surfpatch_encoder_drops", "frames dropped, by reason", ["reason"], registry=r)
+
+class _Metrics:
+    """Prometheus metrics in a registry of this daemon's own (:mod:`.metrics`)."""
+
+    def __init__(self, codec_id):
+        from prometheus_client import Counter, Gauge, Histogram
+        self.registry = r = new_registry("encoder", codec_id)
+        self.sensor = SensorLabels()
+        self.frames_in = Counter("surfpatch_encoder_frames_received", "frames received", registry=r)
+        self.bytes_in = Counter("surfpatch_encoder_received_bytes", "bytes of frames received", registry=r)
+        self.records_out = Counter("surfpatch_encoder_records_published", "records published, by sensor", ["sensor"],
+                                   registry=r)
+        self.bytes_out = Counter("surfpatch_encoder_published_bytes", "bytes of records published", registry=r)
+        self.errors = reason_counter("surfpatch_encoder_errors", "frames rejected, by reason", ERROR_REASONS, r)
+        self.drops = reason_counter("surfpatch_encoder_drops", "frames dropped, by reason", DROP_REASONS, r)
         self.gaps = Counter("surfpatch_encoder_sequence_gaps", "frames missing in a sensor's sequence", registry=r)
         self.ratio = Gauge("surfpatch_encoder_compression_ratio", "raw frame bytes / record bytes, last record",
                            registry=r)
         self.inflight = Gauge("surfpatch_encoder_inflight", "frames in the workers", registry=r)
         self.latency = Histogram("surfpatch_encoder_encode_seconds", "encode time per frame in a worker",
-                                 buckets=(0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0),
-                                 registry=r)
+                                 buckets=(0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0,
+                                          2.0), registry=r)
+        self.record_size = Histogram("surfpatch_encoder_record_size_bytes", "record payload bytes",
+                                     buckets=tuple(2 ** k for k in range(10, 25)), registry=r)
 
 
 class Encoder(Daemon):
@@ -200,7 +209,7 @@ class Encoder(Daemon):
     def __init__(self, settings, reload_settings=None, emit=print):
         super().__init__(settings, reload_settings, emit)
         self._set_codec(codec_config(settings), stream_settings(settings))
-        self.metrics = _Metrics()
+        self.metrics = _Metrics(self.config["id"])
         self.registry = self.metrics.registry
         self.reason_metrics = {"error": self.metrics.errors, "drop": self.metrics.drops}
         self.spool = self.sender = self.pool = None
@@ -363,8 +372,9 @@ class Encoder(Daemon):
         else:
             self.publisher.send_multipart(record, copy=False)
         self.counts["records_out"] += 1
-        self.metrics.records_out.inc()
+        self.metrics.records_out.labels(self.metrics.sensor(bytes(record[0])[7:].decode("ascii", "replace"))).inc()
         self.metrics.bytes_out.inc(len(record[3]))
+        self.metrics.record_size.observe(figures["record_bytes"])
         self.metrics.latency.observe(figures["encode_ms"] / 1e3)
         self.metrics.ratio.set(figures["frame_bytes"] / max(1, figures["record_bytes"]))
         self.counts["record_bytes"] += figures["record_bytes"]

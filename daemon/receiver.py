@@ -29,6 +29,7 @@ from .base import Daemon
 from .delivery import ReliableReceiver
 from .frames import grid_frame
 from .lifecycle import TooManyParts, network_socket, recv_bounded
+from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
 from .security import CurveServer, make_curve_client
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, header_camera, pack_frame, unpack
 
@@ -36,8 +37,9 @@ __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
 
 
 
-def reconstruct(parts, densify_m=0, method="laplace", streams=None):
-    """Decode (and densify) one record message; return (message, grid).
+def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None):
+    """Decode (and densify) one record message; return (message, grid).  ``timings``
+    (a dict) gets ``decode_s`` and ``densify_s``.
 
     ``streams`` (a dict the caller keeps) holds each sensor's stream decoder
     (``codec.stream_decoder()``), so records coded against the sensor's previous
@@ -56,6 +58,7 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None):
     except UnicodeDecodeError:
         raise WireError("bad_record", "record payload is not ASCII") from None
     source = f"record {message.sensor}#{message.seq}"
+    started = time.perf_counter()
     if streams is not None:
         key = (message.sensor, repr(sorted(message.header["codec"].items())))
         decoder = streams.get(key)
@@ -70,13 +73,18 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None):
         camera = header_camera(message.header)
         if camera is not None:
             grid = grid.replace(camera=camera)
+    decoded = time.perf_counter()
     if densify_m:
         grid = densify(grid, densify_m, method)
+    if timings is not None:
+        timings.update(decode_s=decoded - started, densify_s=time.perf_counter() - decoded)
     return message, grid
 
 
 #: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
 SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
+#: What the receiver counts a record or message under, besides the wire's reasons.
+ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "bad_kind")
 
 
 def check_settings(settings):
@@ -111,13 +119,19 @@ class Receiver(Daemon):
     def __init__(self, settings, reload_settings=None, emit=print):
         super().__init__(settings, reload_settings, emit)
         check_settings(settings)
-        from prometheus_client import CollectorRegistry, Counter as PCounter, Histogram
-        self.registry = CollectorRegistry()
-        r = self.registry
-        self.m_records = PCounter("surfpatch_receiver_records", "records reconstructed", registry=r)
-        self.m_bytes = PCounter("surfpatch_receiver_bytes_in", "bytes of records received", registry=r)
-        self.m_errors = PCounter("surfpatch_receiver_errors", "records rejected, by reason", ["reason"], registry=r)
+        from prometheus_client import Counter as PCounter, Histogram
+        self.registry = r = new_registry("receiver")
+        self.m_sensor = SensorLabels()
+        self.m_records = PCounter("surfpatch_receiver_records_reconstructed", "records reconstructed, by sensor",
+                                  ["sensor"], registry=r)
+        self.m_bytes = PCounter("surfpatch_receiver_received_bytes", "bytes of records received", registry=r)
+        self.m_errors = reason_counter("surfpatch_receiver_errors", "records rejected, by reason", ERROR_REASONS, r)
         self.m_gaps = PCounter("surfpatch_receiver_sequence_gaps", "records missing per sensor", registry=r)
+        steps = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
+        self.m_decode = Histogram("surfpatch_receiver_decode_seconds", "decode time per record", buckets=steps,
+                                  registry=r)
+        self.m_densify = Histogram("surfpatch_receiver_densify_seconds", "densification time per record (with "
+                                   "--densify)", buckets=steps, registry=r)
         self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
         self.streams = {}                        # (sensor, codec config) -> its stream decoder
@@ -242,7 +256,9 @@ class Receiver(Daemon):
         self.counts["messages_in"] += 1
         self.m_bytes.inc(sum(len(p) for p in parts))
         try:
-            message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"], self.streams)
+            timings = {}
+            message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"], self.streams,
+                                        timings)
         except (WireError, SurfpatchError) as exc:
             reason = self._reject(exc, "record")
             self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(parts[-1]) if parts else 0,
@@ -270,8 +286,11 @@ class Receiver(Daemon):
                                                capture_ns=message.capture_ns, **fields), copy=False)
         latency_ms = (time.time_ns() - message.capture_ns) / 1e6
         self.counts["records"] += 1
-        self.m_records.inc()
+        self.m_records.labels(self.m_sensor(message.sensor)).inc()
         self.m_latency.observe(latency_ms / 1e3)
+        self.m_decode.observe(timings["decode_s"])
+        if self.settings["densify"]:
+            self.m_densify.observe(timings["densify_s"])
         self._log_line(sensor=message.sensor, seq=message.seq, ok=True, error=None, record_bytes=len(message.payload),
                        latency_ms=round(latency_ms, 3), shape=list(grid.shape), gap_before=gap, **delivery)
 

@@ -358,6 +358,25 @@ def test_receiver_counts_gaps_and_bad_records(tmp_path):
     assert sum(not line["ok"] for line in lines) == 3
 
 
+def test_receiver_metrics_time_decode_and_densify_and_bound_the_sensor_label(tmp_path):
+    from prometheus_client import generate_latest
+    from prometheus_client.parser import text_string_to_metric_families
+    receiver = _receiver(tmp_path, densify=1)
+    for index in range(40):                                     # more sensors than the label keeps
+        parts, _ = encode_frame(frame_parts(0, sensor=f"cam{index}"), CONFIG)
+        receiver.handle(parts)
+    receiver.jsonl.close()
+    samples = {(sample.name, tuple(sorted(sample.labels.items()))): sample.value
+               for family in text_string_to_metric_families(generate_latest(receiver.registry).decode())
+               for sample in family.samples}
+    records = {labels: value for (name, labels), value in samples.items()
+               if name == "surfpatch_receiver_records_reconstructed_total"}
+    assert len(records) == 33 and records[(("sensor", "other"),)] == 8 and sum(records.values()) == 40
+    assert samples[("surfpatch_receiver_decode_seconds_count", ())] == 40
+    assert samples[("surfpatch_receiver_densify_seconds_count", ())] == 40
+    assert samples[("surfpatch_receiver_errors_total", (("reason", "bad_record"),))] == 0
+
+
 # ----------------------------------------------------------------------- config
 
 def test_config_precedence(tmp_path):
@@ -469,11 +488,28 @@ def test_metrics_endpoint_counts_frames_errors_and_latency(tmp_path):
                 break
             time.sleep(0.1)
         encoder.stop()
-    assert "surfpatch_encoder_frames_in_total 4.0" in text
-    assert "surfpatch_encoder_records_out_total 3.0" in text
-    assert 'surfpatch_encoder_errors_total{reason="bad_parts"} 1.0' in text
-    assert "surfpatch_encoder_encode_seconds_count 3.0" in text
-    assert "surfpatch_encoder_compression_ratio" in text and "surfpatch_encoder_sequence_gaps_total 0.0" in text
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from surfpatch import __version__
+    from surfpatch.daemon.encoder import DROP_REASONS, ERROR_REASONS
+    families = {family.name: family for family in text_string_to_metric_families(text)}
+    samples = {(sample.name, tuple(sorted(sample.labels.items()))): sample.value
+               for family in families.values() for sample in family.samples}
+    assert samples[("surfpatch_encoder_frames_received_total", ())] == 4
+    assert samples[("surfpatch_encoder_records_published_total", (("sensor", "cam0"),))] == 3
+    assert samples[("surfpatch_encoder_errors_total", (("reason", "bad_parts"),))] == 1
+    # Every known reason is there from the start, at 0 until it happens.
+    assert {labels[0][1] for name, labels in samples if name == "surfpatch_encoder_drops_total"} == set(DROP_REASONS)
+    assert {labels[0][1] for name, labels in samples if name == "surfpatch_encoder_errors_total"} == set(ERROR_REASONS)
+    assert samples[("surfpatch_encoder_drops_total", (("reason", "behind"),))] == 0
+    assert samples[("surfpatch_encoder_encode_seconds_count", ())] == 3
+    assert samples[("surfpatch_encoder_record_size_bytes_count", ())] == 3
+    assert families["surfpatch_encoder_received_bytes"].type == "counter"          # the unit before _total
+    assert samples[("surfpatch_build_info", (("codec_id", "surfpatch.paper.v1"), ("daemon", "encoder"),
+                                             ("version", __version__)))] == 1
+    assert samples[("process_resident_memory_bytes", ())] > 0 and "python_info" in families
+    assert not any(name.endswith("_created") for name, _ in samples)
+    assert samples[("surfpatch_encoder_sequence_gaps_total", ())] == 0
 
 
 def test_network_sockets_have_heartbeats_and_bounded_linger():
