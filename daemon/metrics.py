@@ -10,7 +10,7 @@
   ``surfpatch_build_info{daemon, version, codec_id}``; no ``_created`` series.
 """
 
-from surfpatch import __version__
+from importlib import metadata
 
 __all__ = ["new_registry", "reason_counter", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS"]
 
@@ -31,7 +31,11 @@ def new_registry(daemon, codec_id=""):
     PlatformCollector(registry=registry)
     build = Gauge("surfpatch_build_info", "the surfpatch daemon running, its version and codec",
                   ["daemon", "version", "codec_id"], registry=registry)
-    build.labels(daemon, __version__, codec_id).set(1)
+    try:
+        version = metadata.version("surfpatch")       # the installed distribution's (the app's own __version__)
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    build.labels(daemon, version, codec_id).set(1)
     return registry
 
 
