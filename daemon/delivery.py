@@ -51,6 +51,7 @@ class ReliableSender:
         self.count = count
         self.max_credit = max_credit
         self.peers = {}
+        self.resent = 0               # records sent again after a hello moved a receiver back
 
     def _start_for(self, receiver, delivered):
         """The first seq a receiver needs: after what it says it has, or what the spool
@@ -85,6 +86,8 @@ class ReliableSender:
         peer = self.peers.get(identity)
         if message.kind == "hello" or peer is None:
             start = self._start_for(receiver, delivered)
+            if peer is not None and start < peer.next_seq:
+                self.resent += peer.next_seq - start      # sent once already: a receiver that came back
             self.peers[identity] = Peer(start - 1, start, credit, start=delivered is None)
         else:
             peer.credit = credit

@@ -41,7 +41,7 @@ from .base import Daemon
 from .delivery import ReliableSender
 from .frames import frame_grid
 from .lifecycle import TooManyParts, network_socket, recv_bounded
-from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
+from .metrics import WIRE_REASONS, SensorLabels, SpoolCollector, new_registry, reason_counter
 from .pool import TASK_ID, PoolError, WorkerPool
 from .security import CurveServer, make_curve_client
 from .spool import Spool, SpoolError
@@ -236,6 +236,7 @@ class Encoder(Daemon):
             except SpoolError as exc:
                 raise SurfpatchError(f"encoder: {exc}") from None
             self.sender = ReliableSender(None, self.spool, self._count)
+            self.registry.register(SpoolCollector(self.spool, self.sender))
             self.poll_ms = 20                    # the spool's group commit is once a turn
         self._rebind_publisher(s["publish"])
         if self.curve is not None:

@@ -12,7 +12,7 @@
 
 from importlib import metadata
 
-__all__ = ["new_registry", "reason_counter", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS"]
+__all__ = ["new_registry", "reason_counter", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS", "SpoolCollector"]
 
 MAX_SENSORS = 32
 
@@ -63,3 +63,51 @@ class SensorLabels:
             self._known.add(sensor)
             return sensor
         return "other"
+
+
+class SpoolCollector:
+    """The reliable encoder's spool and receivers, read at each scrape (the main loop
+    owns them; these reads are of sizes and copies, safe from the metrics thread):
+
+    * ``surfpatch_encoder_spool_bytes`` and ``..._spool_entries``: what is stored;
+    * ``..._spool_unacked_age_seconds``: since the segment holding the oldest
+      unacknowledged record was last written (a lower bound of that record's age;
+      0 when every receiver is up to date);
+    * ``..._receiver_lag_records{receiver}``: records stored beyond each receiver's
+      acknowledgement (the first :data:`MAX_SENSORS` receivers by name, the rest as
+      ``other``, their largest lag);
+    * ``..._spool_evicted_total`` (unacknowledged records removed for age) and
+      ``..._resent_total`` (records sent again to a receiver that came back).
+    Gaps the receivers are told of are ``surfpatch_encoder_drops_total{reason="spool_gap"}``."""
+
+    def __init__(self, spool, sender, clock=None):
+        import time
+        self.spool, self.sender, self.clock = spool, sender, clock or time.time
+
+    def collect(self):
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+        spool = self.spool
+        segments = list(spool.segments)
+        acks = dict(spool.acks)
+        last = spool.durable_seq - 1
+        yield GaugeMetricFamily("surfpatch_encoder_spool_bytes", "bytes in the spool",
+                                value=sum(segment.size for segment in segments))
+        yield GaugeMetricFamily("surfpatch_encoder_spool_entries", "records in the spool",
+                                value=sum(len(segment.entries) for segment in segments))
+        acked_by_all = min(acks.values()) if acks else last
+        behind = [segment for segment in segments if segment.last_seq > acked_by_all]
+        yield GaugeMetricFamily("surfpatch_encoder_spool_unacked_age_seconds",
+                                "since the segment of the oldest unacknowledged record was written",
+                                value=max(0.0, self.clock() - behind[0].written_s) if behind else 0.0)
+        lag = GaugeMetricFamily("surfpatch_encoder_receiver_lag_records", "records beyond a receiver's "
+                                "acknowledgement", labels=["receiver"])
+        names = sorted(acks)
+        for name in names[:MAX_SENSORS]:
+            lag.add_metric([name], max(0, last - acks[name]))
+        if len(names) > MAX_SENSORS:
+            lag.add_metric(["other"], max(max(0, last - acks[name]) for name in names[MAX_SENSORS:]))
+        yield lag
+        yield CounterMetricFamily("surfpatch_encoder_spool_evicted", "unacknowledged records removed for age",
+                                  value=spool.counts["evicted"])
+        yield CounterMetricFamily("surfpatch_encoder_resent", "records sent again to a receiver that came back",
+                                  value=self.sender.resent)

@@ -375,3 +375,30 @@ def test_hello_from_a_receiver_without_state_starts_at_the_oldest_record(tmp_pat
     sender.pump()
     sent = [unpack_delivery(frames[1:]) for frames in wire.queue]
     assert [(m.kind, m.seq) for m in sent] == [("start", 0), ("rec", 0), ("rec", 1)]     # credit 2
+
+
+def test_the_spool_metrics_say_what_is_stored_and_how_far_behind_each_receiver_is(tmp_path):
+    from types import SimpleNamespace
+
+    from prometheus_client import CollectorRegistry, generate_latest
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from surfpatch.daemon.metrics import SpoolCollector
+    spool = Spool.open(tmp_path / "spool")
+    for seq in range(10):
+        spool.append(b"record %d" % seq)
+    spool.commit()
+    spool.acknowledge("rx-a", 4)
+    spool.acknowledge("rx-b", 9)
+    registry = CollectorRegistry()
+    registry.register(SpoolCollector(spool, SimpleNamespace(resent=3), clock=lambda: spool.segments[0].written_s + 2.5))
+    samples = {(s.name, tuple(s.labels.items())): s.value
+               for family in text_string_to_metric_families(generate_latest(registry).decode()) for s in family.samples}
+    spool.close()
+    assert samples[("surfpatch_encoder_spool_entries", ())] == 10
+    assert samples[("surfpatch_encoder_spool_bytes", ())] > 10 * len(b"record 0")
+    assert samples[("surfpatch_encoder_receiver_lag_records", (("receiver", "rx-a"),))] == 5
+    assert samples[("surfpatch_encoder_receiver_lag_records", (("receiver", "rx-b"),))] == 0
+    assert samples[("surfpatch_encoder_spool_unacked_age_seconds", ())] == 2.5
+    assert samples[("surfpatch_encoder_resent_total", ())] == 3
+    assert samples[("surfpatch_encoder_spool_evicted_total", ())] == 0
