@@ -20,6 +20,8 @@ coordinates, so decoded output can be written where the mesh was.
 
 import numpy as np
 
+from surfpatch.errors import import_extra
+
 from .errors import InputError
 from .grid import Grid
 from .names import ALIGNMENTS
@@ -28,10 +30,7 @@ __all__ = ["load_mesh", "resample_mesh", "ALIGNMENTS"]
 
 
 def _open3d():
-    try:
-        import open3d
-    except ImportError as exc:  # missing wheel or a missing system library (libusb)
-        raise InputError(f"meshes need open3d, which cannot be imported here: {exc}") from None
+    open3d = import_extra("open3d", "mesh", "reading a mesh")
     # Failures come back to us as values; keep open3d's own console chatter quiet.
     open3d.utility.set_verbosity_level(open3d.utility.VerbosityLevel.Error)
     return open3d

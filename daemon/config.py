@@ -12,8 +12,12 @@ Unknown names in a file are an error, so a typo is never silently ignored.
 """
 
 import os
-import tomllib
 from dataclasses import dataclass
+
+try:
+    import tomllib
+except ModuleNotFoundError:           # Python 3.10: the same parser as a package
+    import tomli as tomllib
 
 import tomli_w
 

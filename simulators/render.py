@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfpatch.errors import import_extra
+
 from .cameras import pose_at
 
 __all__ = ["Render", "Frame", "Simulator"]
@@ -48,7 +50,7 @@ class Frame:
 
 class Simulator:
     def __init__(self, scene, camera, sensor, pose="fixed", speed=None, fps=30.0, seed=0):
-        import open3d as o3d
+        o3d = import_extra("open3d", "mesh", "the simulator")
         self._o3d = o3d
         self.scene, self.camera, self.sensor = scene, camera, sensor
         self.pose, self.speed, self.fps, self.seed = pose, speed, float(fps), int(seed)

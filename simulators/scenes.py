@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from surfpatch.codec.meshtext import triangles as grid_triangles
-from surfpatch.errors import InputError
+from surfpatch.errors import InputError, import_extra
 
 from .names import SCENE_NAMES
 
@@ -82,7 +82,7 @@ def _o3d_mesh(mesh):
 
 
 def _tabletop():
-    import open3d as o3d
+    o3d = import_extra("open3d", "mesh", "the simulator")
     g = o3d.geometry.TriangleMesh
     parts = []
 

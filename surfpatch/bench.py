@@ -16,7 +16,7 @@ import numpy as np
 
 from surfpatch.codec import CompactCodec, PaperCodec, load_grid
 from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder
-from surfpatch.errors import SurfpatchError
+from surfpatch.errors import SurfpatchError, import_extra
 
 __all__ = ["run_bench", "bar_table", "plot_bench", "PEERS"]
 
@@ -247,7 +247,7 @@ def bar_table(rows, max_errors=(0, 1, 2)):
 
 def plot_bench(rows, out_path):
     """Ratio against measured max error, one panel per frame, one line per codec."""
-    import matplotlib
+    matplotlib = import_extra("matplotlib", "report", "bench --plot", SurfpatchError)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from pathlib import Path

@@ -6,7 +6,7 @@ and log it and go on.  This module imports nothing, so ``surfpatch --help`` and 
 daemons' settings can use it without loading the numerics.
 """
 
-__all__ = ["SurfpatchError", "InputError", "RecordError"]
+__all__ = ["SurfpatchError", "InputError", "RecordError", "import_extra"]
 
 
 class SurfpatchError(ValueError):
@@ -25,3 +25,15 @@ class RecordError(SurfpatchError):
         self.source = source
         where = f"{source}: line {line}: " if line is not None else f"{source}: "
         super().__init__(where + message)
+
+
+def import_extra(module, extra, purpose, error=InputError):
+    """``module``, imported; if it is not installed, one line naming the extra that
+    brings it (``pip install 'surfpatch[EXTRA]'``).  The core install leaves open3d
+    (``mesh``) and matplotlib (``report``) out."""
+    import importlib
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:       # not installed, or a system library it needs is missing (libusb)
+        raise error(f"{purpose} needs {module.split('.')[0]}, which cannot be imported here ({exc}): "
+                    f"pip install 'surfpatch[{extra}]'") from None

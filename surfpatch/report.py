@@ -32,6 +32,7 @@ import numpy as np
 
 from surfpatch.codec import PaperCodec, SurfpatchError, evaluate, load_dense
 from surfpatch.codec.loaders import is_mesh_path
+from surfpatch.errors import import_extra
 
 __all__ = ["run_report", "PAPER_RANGES"]
 
@@ -83,7 +84,7 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
                transforms=("dft", "dct", "dwt"), densify_m=3, methods=("laplace", "cubic"),
                plane_spacing_mm=3.0, sample_spacing_mm=0.25, progress=True, bench=True):
     """Run the sweep and write the report into ``out_dir``; return results.json's content."""
-    import matplotlib
+    matplotlib = import_extra("matplotlib", "report", "the report", SurfpatchError)
     matplotlib.use("Agg")
 
     out = Path(out_dir)
