@@ -42,6 +42,11 @@ class Peer:
     start: bool = False        # a start message is due before the next record
 
 
+#: How far past the spool's next seq a receiver may say it has been (16.7 M records,
+#: six days at 30 fps): a spool that lost its tail is believed up to this.
+MAX_SEQ_AHEAD = 1 << 24
+
+
 class ReliableSender:
     """The encoder's side: a ROUTER socket and the spool."""
 
@@ -79,6 +84,12 @@ class ReliableSender:
             self.count("error", "bad_kind", f"receiver {receiver!r} sent {message.kind}")
             return
         same_epoch = message.epoch == self.spool.epoch and message.seq != NO_SEQ
+        if same_epoch and message.seq >= self.spool.next_seq + MAX_SEQ_AHEAD:
+            # More than a spool could have lost: a hostile or broken peer.  Believing it
+            # would tell every other receiver that those seqs were lost (or overflow).
+            self.count("error", "bad_seq", f"receiver {receiver!r} claims seq {message.seq}, "
+                                           f"{message.seq - self.spool.next_seq} past the spool's next")
+            return
         delivered = message.seq if same_epoch else None
         credit = max(1, min(message.extra, self.max_credit))
         if same_epoch and delivered >= self.spool.next_seq:

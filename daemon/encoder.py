@@ -172,7 +172,7 @@ def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
 
 
 #: What the encoder counts a frame or message under, besides the wire's reasons.
-ERROR_REASONS = (*WIRE_REASONS, "nan_flood", "encode_failed", "encode_timeout", "worker_died", "bad_kind")
+ERROR_REASONS = (*WIRE_REASONS, "nan_flood", "encode_failed", "encode_timeout", "worker_died", "bad_kind", "bad_seq")
 DROP_REASONS = ("behind", "spool_full", "worker_unavailable", "shutdown", "spool_gap")
 
 
@@ -327,6 +327,7 @@ class Encoder(Daemon):
                 break
             except TooManyParts as exc:
                 self.counts["frames_in"] += 1
+                self.metrics.frames_in.inc()          # a message refused for its parts still came in
                 self._count("error", exc.reason, f"rejected frame: {exc}")
                 continue
             self._accept(parts)

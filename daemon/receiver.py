@@ -84,7 +84,7 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None
 #: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
 SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
 #: What the receiver counts a record or message under, besides the wire's reasons.
-ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "bad_kind")
+ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "save_failed", "bad_kind")
 
 
 def check_settings(settings):
@@ -239,7 +239,14 @@ class Receiver(Daemon):
         for ext in types or s["save"]:
             name = f"{message.sensor}_{message.seq:08d}" + ("_points.ply" if ext == "points" else f".{ext}")
             path = Path(s["out"]) / name
-            save_grid(grid, path, points=ext == "points")
+            try:
+                save_grid(grid, path, points=ext == "points")
+            except (SurfpatchError, OSError) as exc:
+                # A frame a file type cannot hold (a PNG of negative depths) or a full disk:
+                # counted, and the other types and the stream go on. Exiting would
+                # crash-loop a reliable receiver on the same record for ever.
+                self._count("error", "save_failed", f"--save {ext}: {exc}", sensor=message.sensor, seq=message.seq)
+                continue
             paths.append(path)
         if keep:
             history = self.saved.setdefault(message.sensor, deque())

@@ -165,13 +165,25 @@ def test_every_truncation_and_flipped_character_is_rejected():
     (lambda h: h.replace("shape=6x13", "shape=99999x99999"), "limit"),
     (lambda h: h.replace("max_error=0.05", "max_error=-1"), "out of range"),
     (lambda h: h.replace("frame=key", "frame=maybe"), "key or delta"),
-    (lambda h: h + " colour=blue", "unknown words"),
+    (lambda h: h.replace(" bytes=", " colour=blue bytes="), "unknown words"),
+    (lambda h: h + " colour=blue", "words after crc32="),
     (lambda h: h.replace("k1=1.0", "k1=0"), "positive"),
 ])
 def test_a_tampered_header_is_rejected_by_name(change, message):
     header, payload = encode_compact(Grid(golden_grid()), 0.05).rstrip("\n").split("\n")
     with pytest.raises(RecordError, match=message):
         decode_compact(change(header) + "\n" + payload + "\n")
+
+
+@pytest.mark.parametrize("word", ["origin=5.0,7.0", "pose=" + ",".join(["1.0", "0.0", "0.0", "0.0"] * 4),
+                                  "camera=525.0,525.0,319.5,239.5"])
+def test_a_word_after_the_crc_is_refused_not_believed(word):
+    """The checksum covers the header up to crc32=: a placement appended after it would
+    move or rotate the patch unchecked (the red team's 5,028 silent mutants)."""
+    record = encode_compact(Grid(golden_grid()), 1.0)
+    header, payload = record.split("\n", 1)
+    with pytest.raises(RecordError, match="words after crc32="):
+        decode_compact(header + " " + word + "\n" + payload)
 
 
 def test_a_version_1_record_is_refused_with_the_reason():

@@ -358,6 +358,20 @@ def test_receiver_counts_gaps_and_bad_records(tmp_path):
     assert sum(not line["ok"] for line in lines) == 3
 
 
+def test_a_record_its_save_type_cannot_hold_is_counted_and_the_stream_goes_on(tmp_path):
+    """A PNG holds 1..65535 mm; a float frame with negative depths is a valid record.
+    The red team's receiver exited 2 on it, and a reliable one then crash-looped."""
+    receiver = _receiver(tmp_path, save=["png", "npy"])
+    negative = synthetic_frame(0).astype(np.float32) - 1500.0            # depths from -800 to -100 mm
+    for seq, depth in enumerate((negative, synthetic_frame(1))):
+        parts, _ = encode_frame(pack_frame(depth, sensor="cam0", seq=seq, capture_ns=1), CONFIG)
+        receiver.handle(parts)
+    receiver.jsonl.close()
+    assert receiver.counts["records"] == 2 and receiver.counts["error:save_failed"] == 1
+    assert (tmp_path / "cam0_00000000.npy").is_file() and (tmp_path / "cam0_00000001.png").is_file()
+    assert not (tmp_path / "cam0_00000000.png").exists()
+
+
 def test_receiver_metrics_time_decode_and_densify_and_bound_the_sensor_label(tmp_path):
     from prometheus_client import generate_latest
     from prometheus_client.parser import text_string_to_metric_families

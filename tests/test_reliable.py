@@ -377,6 +377,23 @@ def test_hello_from_a_receiver_without_state_starts_at_the_oldest_record(tmp_pat
     assert [(m.kind, m.seq) for m in sent] == [("start", 0), ("rec", 0), ("rec", 1)]     # credit 2
 
 
+@pytest.mark.parametrize("claimed", [2 ** 64 - 2, 10 ** 9])
+def test_a_hello_claiming_seqs_no_spool_could_have_lost_is_refused_and_changes_nothing(tmp_path, claimed):
+    """The red team's overflow (2^64 - 2 crashed the encoder, on every restart) and skip
+    (10^9 ahead told every other receiver that 10^9 seqs were lost)."""
+    spool = filled_spool(tmp_path, 3)
+    spool.commit()
+    counted = []
+    sender = ReliableSender(_Wire(), spool, lambda kind, reason, message=None, **fields: counted.append(reason))
+    sender.handle([b"ghost"] + pack_delivery("hello", spool.epoch, claimed, 2))
+    assert counted == ["bad_seq"] and spool.next_seq == 3 and "ghost" not in sender.peers
+    wire = _Wire()
+    sender.socket = wire
+    sender.handle([b"r1"] + pack_delivery("hello", spool.epoch, NO_SEQ, 8))
+    sender.pump()
+    assert [unpack_delivery(frames[1:]).kind for frames in wire.queue] == ["start", "rec", "rec", "rec"]   # no gap
+
+
 def test_the_spool_metrics_say_what_is_stored_and_how_far_behind_each_receiver_is(tmp_path):
     from types import SimpleNamespace
 

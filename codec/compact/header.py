@@ -176,6 +176,9 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     """The :class:`CompactHeader` of a compact record's first line."""
     first, *rest = line.split(" ")
     _check_format(first, source)
+    if rest and not rest[-1].startswith("crc32=") and any(word.startswith("crc32=") for word in rest):
+        # The checksum covers the line up to " crc32=": a word after it would be believed unchecked.
+        raise RecordError("header has words after crc32=, which its checksum does not cover", 1, source)
     words = _Words(rest, source)
     mode = words.take("mode", str)
     if mode not in ("bound",) + TRANSFORMS:
