@@ -29,7 +29,7 @@ from .names import COMPACT_FORMAT_PREFIX, COMPACT_SUFFIX, RECORD_SUFFIXES
 from .records import record_lines
 
 __all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
-           "read_record_text", "record_kind", "load_record"]
+           "declared_shape", "read_record_text", "record_kind", "load_record"]
 
 #: A paper record of a 640 x 480 frame is about 2.3 MB; nothing sane is 50 times that.
 MAX_RECORD_BYTES = 128 * 2 ** 20
@@ -94,6 +94,20 @@ def record_kind(text, source="record"):
             return "paper"
     raise RecordError(f"not a surfpatch record: line 1 is neither a compact header ({COMPACT_FORMAT_PREFIX}N ...) "
                       f"nor a paper header (k1 k2 D1 D2 Q), it begins {first[:40]!r}", None, source)
+
+
+def declared_shape(text, source="record"):
+    """(rows, cols) a record says it decodes to, from its first line alone, so a
+    receiver can hold it to what the message promised before decoding allocates for
+    it (a 16 KB paper record can declare 8192 x 8192 empty rows)."""
+    first = text.split("\n", 1)[0].rstrip("\r")
+    if first.startswith(COMPACT_FORMAT_PREFIX):
+        from .compact.header import parse_compact_header
+        header = parse_compact_header(first, source)
+        return header.rows, header.cols
+    if record_kind(first, source) == "paper":
+        words = first.split()
+        return int(words[2]), int(words[3])
 
 
 def _read_sidecar(record_path):

@@ -24,6 +24,7 @@ from collections import deque
 from pathlib import Path
 
 from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid, warm_up
+from surfpatch.codec.files import declared_shape
 
 from .base import Daemon
 from .delivery import ReliableReceiver
@@ -58,6 +59,11 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None
     except UnicodeDecodeError:
         raise WireError("bad_record", "record payload is not ASCII") from None
     source = f"record {message.sensor}#{message.seq}"
+    declared = declared_shape(text, source)
+    if list(declared) != list(message.header["shape"]):
+        # Before decoding: what a record declares is what it allocates.
+        raise WireError("bad_record", f"record declares {declared[0]} x {declared[1]}, its header "
+                                      f"{message.header['shape'][0]} x {message.header['shape'][1]}")
     started = time.perf_counter()
     if streams is not None:
         key = (message.sensor, repr(sorted(message.header["codec"].items())))

@@ -358,6 +358,18 @@ def test_receiver_counts_gaps_and_bad_records(tmp_path):
     assert sum(not line["ok"] for line in lines) == 3
 
 
+def test_a_record_declaring_more_than_its_header_is_refused_before_it_is_decoded(tmp_path):
+    """The red team's 16-33 KB paper records of 4096-8192 square grids took a receiver
+    to 1.9 GB while the wire header said 1 x 1."""
+    from surfpatch.daemon.wire import pack_record
+    bomb = "1.0 1.0 8192 8192 20\n" + "0 0\n" * 8192
+    receiver = _receiver(tmp_path)
+    receiver.handle(pack_record(bomb, sensor="cam0", seq=0, capture_ns=1, shape=(1, 1), codec=CONFIG))
+    receiver.jsonl.close()
+    assert receiver.counts["error:bad_record"] == 1 and receiver.counts["records"] == 0
+    assert "declares 8192 x 8192, its header 1 x 1" in (tmp_path / "frames.jsonl").read_text()
+
+
 def test_a_record_its_save_type_cannot_hold_is_counted_and_the_stream_goes_on(tmp_path):
     """A PNG holds 1..65535 mm; a float frame with negative depths is a valid record.
     The red team's receiver exited 2 on it, and a reliable one then crash-looped."""
