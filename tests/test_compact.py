@@ -525,3 +525,15 @@ def test_golden_compact_records_are_byte_exact_both_ways(name):
 def test_archived_compact_records_decode_byte_exact(name):
     decoded = decode_compact((GOLDEN / name).read_text()).z_mm
     assert decoded.tobytes() == np.load(GOLDEN / name.replace(".txt", ".npy")).tobytes()
+
+
+def test_warm_up_compiles_every_kernel_a_depth_cameras_stream_uses():
+    """READY comes after warm_up: a kernel it leaves out is compiled on the first real
+    frame instead (several seconds on a cold cache: the red team's 418 drops)."""
+    import subprocess
+    import sys
+    code = ("from surfpatch.codec import _walk, warm_up\nwarm_up()\n"      # a fresh interpreter: nothing else ran
+            "print(sorted(n for n in ('scan', 'scan_depth', 'count_values', 'mark_present', 'cover_levels', "
+            "'encode_walk', 'decode_walk', 'reference_index', 'reconstruct') if not getattr(_walk, n).signatures))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", f"compiled only on the first real frame: {out.strip()}"

@@ -71,7 +71,12 @@ __all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse
 def warm_up():
     """Load (or, the first time, compile: several seconds) the compiled kernels, so
     the first real frame is not the slow one.  The daemons call it before READY."""
-    grid = Grid(np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]]))
-    encoder, decoder = TemporalEncoder(1.0, key_interval=2), TemporalDecoder()
-    for _ in range(2):
-        decoder.decode(encoder.encode(grid))
+    z = np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]])
+    # Float and uint16 frames (a depth camera's take their own scan), lossless and
+    # bounded (each places its levels with other kernels), key and delta frames.
+    grids = (Grid(z), Grid.of_depth(np.nan_to_num(z).astype(np.uint16), 1.0, 1.0))
+    for grid in grids:
+        for max_error_mm in (0.0, 1.0):
+            encoder, decoder = TemporalEncoder(max_error_mm, key_interval=2), TemporalDecoder()
+            for _ in range(2):
+                decoder.decode(encoder.encode(grid))
