@@ -43,7 +43,7 @@ from .frames import frame_grid
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, SpoolCollector, new_registry, reason_counter
 from .pool import TASK_ID, PoolError, WorkerPool
-from .security import CurveServer, make_curve_client
+from .security import CurveServer, check_keys, make_curve_client
 from .spool import Spool, SpoolError
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_parts, pack_record, unpack
 
@@ -79,6 +79,7 @@ def check_settings(settings):
         raise SurfpatchError("encoder: --ingest-server-key needs --curve-secret (the encoder's own key)")
     if s["delivery"] == "reliable" and not s["spool"]:
         raise SurfpatchError("encoder: --delivery reliable needs --spool DIR")
+    check_keys(s, "encoder", ("ingest-server-key",))
     try:
         get_codec(codec_config(s)).stream_encoder(**stream_settings(s))
     except ValueError as exc:
@@ -277,7 +278,8 @@ class Encoder(Daemon):
 
     def _ready_event(self):
         endpoint = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
-        return {"event": "ready", "publish": endpoint, "workers": len(self.pool.workers), "worker_kind": self.pool.kind, "codec": self.config}
+        return {"event": "ready", "publish": endpoint, "workers": len(self.pool.workers), "worker_kind": self.pool.kind,
+                "codec": self.config}
 
     # --------------------------------------------------------------- the loop
     def _pull_blocked(self):

@@ -31,7 +31,7 @@ from .delivery import ReliableReceiver
 from .frames import grid_frame
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
-from .security import CurveServer, make_curve_client
+from .security import CurveServer, check_keys, make_curve_client
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, header_camera, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
@@ -115,6 +115,7 @@ def check_settings(settings):
                              "or --publish-clients (to publish with it)")
     if s["publish-clients"] and not (s["publish"] and s["curve-secret"]):
         raise SurfpatchError("receiver: --publish-clients needs --publish and --curve-secret")
+    check_keys(s, "receiver", ("curve-server-key",))
 
 
 class Receiver(Daemon):

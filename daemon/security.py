@@ -37,7 +37,7 @@ from pathlib import Path
 from surfpatch.errors import SurfpatchError
 
 __all__ = ["generate_keys", "load_secret", "load_public", "resolve_path", "CurveServer", "make_curve_client",
-           "ZAP_DOMAIN", "KeyFileError"]
+           "check_keys", "ZAP_DOMAIN", "KeyFileError"]
 
 ZAP_DOMAIN = "surfpatch"
 
@@ -189,3 +189,16 @@ class CurveServer:
 
     def stop(self):
         self.auth.stop()
+
+
+def check_keys(settings, daemon, public_keys):
+    """The key files the settings name are readable keys, and the secret one is not
+    readable by group or others: --check-config says so, not the first start."""
+    try:
+        if settings["curve-secret"]:
+            load_secret(settings["curve-secret"])
+        for name in public_keys:
+            if settings[name]:
+                load_public(settings[name])
+    except KeyFileError as exc:
+        raise SurfpatchError(f"{daemon}: {exc}") from None

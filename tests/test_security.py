@@ -248,3 +248,26 @@ def test_the_receivers_publish_socket_lets_in_only_allowed_consumers(tmp_path, k
         receiver.kill()
         pub.close()
         context.term()
+
+
+def test_check_config_refuses_a_secret_key_others_can_read(tmp_path):
+    """--check-config runs the start-up's checks, key files included: a 0644 secret is
+    refused there, not at the first start."""
+    import subprocess
+    import sys
+
+    from surfpatch.daemon.security import generate_keys
+    generate_keys(tmp_path, "encoder")
+    secret = next(tmp_path.glob("*.key_secret"))
+    (tmp_path / "clients").mkdir()
+    secret.chmod(0o644)
+    result = subprocess.run([sys.executable, "-m", "surfpatch", "encoder", "--check-config", "--ingest",
+                             "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2", "--curve-secret", str(secret),
+                             "--curve-clients", str(tmp_path / "clients")], capture_output=True, text=True)
+    assert result.returncode == 2 and "group or others can read this secret key" in result.stderr
+    assert "Traceback" not in result.stderr
+    secret.chmod(0o600)
+    result = subprocess.run([sys.executable, "-m", "surfpatch", "encoder", "--check-config", "--ingest",
+                             "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2", "--curve-secret", str(secret),
+                             "--curve-clients", str(tmp_path / "clients")], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
