@@ -170,3 +170,11 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
         assert stop(receiver)["records"] == 30 and receiver.process.returncode == 0
     finally:
         tear_down((encoder, receiver), [scanner], context)
+
+
+@pytest.mark.parametrize("name", UNITS)
+def test_the_units_allow_enough_file_descriptors_for_many_peers(name):
+    """systemd's default LimitNOFILE=1024 fell to about 1,000 idle connections."""
+    import re
+    text = (REPO / "systemd" / name).read_text()
+    assert int(re.search(r"^LimitNOFILE=(\d+)$", text, re.M).group(1)) >= 16384
