@@ -34,6 +34,7 @@ we do not read) is counted in ``skipped`` and left out; a recording that is not 
 or a topic it does not have, is a :class:`BagError` (one line).
 """
 
+import bisect
 import io
 import struct
 from dataclasses import dataclass, field
@@ -125,6 +126,7 @@ class DepthRecording:
         try:
             self.topic, self.connection = self._depth_connection()
             self.camera_topic, self._cameras = self._camera_infos()
+            self._camera_stamps = [stamp for stamp, _ in self._cameras]
         except BaseException:
             reader.close()
             raise
@@ -233,8 +235,9 @@ class DepthRecording:
         from surfpatch.codec import Camera, InputError
         if not self._cameras:
             return None
-        earlier = [message for stamp, message in self._cameras if stamp <= capture_ns]
-        info = earlier[-1] if earlier else self._cameras[0][1]
+        # The stamps are sorted: a binary search, as a long recording has one per frame.
+        index = bisect.bisect_right(self._camera_stamps, capture_ns)
+        info = self._cameras[index - 1 if index else 0][1]
         k = _field(info, "k", "K")
         distortion = [float(v) for v in _field(info, "d", "D")]
         model = info.distortion_model

@@ -16,8 +16,6 @@ chunk is written, with the shape to use.  ``uint16`` chunks count mm with 0 inva
 chunk decodes within the bound, the invalid set exactly (:mod:`surfpatch.arrays`).
 """
 
-from dataclasses import dataclass
-
 import numpy as np
 from numcodecs.abc import Codec
 
