@@ -10,7 +10,7 @@ import numpy as np
 
 from surfpatch.codec import Grid
 
-from .wire import WireError, frame_array, header_camera
+from .wire import WireError, frame_array
 
 __all__ = ["frame_grid", "grid_frame"]
 
@@ -27,7 +27,7 @@ def frame_grid(message):
     pitch = message.header.get("pitch_mm", (1.0, 1.0))
     if not all(np.isfinite(pitch)) or min(pitch) <= 0:
         raise WireError("bad_header", f"pitch_mm must be positive, got {pitch}")
-    camera = header_camera(message.header)
+    camera = message.camera
     if message.header["dtype"] == "<u2":
         return Grid.of_depth(depth, pitch[0], pitch[1], camera=camera)
     z = depth.astype(np.float64)

@@ -32,7 +32,7 @@ from .frames import grid_frame
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
 from .security import CurveServer, check_keys, make_curve_client
-from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, header_camera, pack_frame, unpack
+from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
 
@@ -75,10 +75,8 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None
         grid = codec.decode(text, source=source)
     if list(grid.shape) != list(message.header["shape"]):
         raise WireError("bad_record", f"record decodes to {grid.shape}, header says {message.header['shape']}")
-    if grid.camera is None:                  # a paper record's camera travels in the wire header
-        camera = header_camera(message.header)
-        if camera is not None:
-            grid = grid.replace(camera=camera)
+    if grid.camera is None and message.camera is not None:    # a paper record's travels in the wire header
+        grid = grid.replace(camera=message.camera)
     decoded = time.perf_counter()
     if densify_m:
         grid = densify(grid, densify_m, method)

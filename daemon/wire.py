@@ -112,6 +112,7 @@ class Message:
     sensor: str
     header: dict
     payload: bytes = field(repr=False)
+    camera: object = None      # the header's Camera, parsed once by unpack (None: no camera)
 
     @property
     def seq(self):
@@ -226,7 +227,7 @@ def _check_payload(kind, header, payload):
 
 def _check_geometry(header):
     """The optional pitch, pose and intrinsics fields, when present, are numbers, and
-    a camera is one of the frame's size."""
+    a camera is one of the frame's size; return that camera (or None)."""
     for key, length in (("pitch_mm", 2), ("pose", 16)):
         if key in header:
             value = header[key]
@@ -237,8 +238,7 @@ def _check_geometry(header):
         value = header["intrinsics"]
         if not (isinstance(value, dict) and all(isinstance(value.get(k), (int, float)) for k in ("fx", "fy", "cx", "cy"))):
             raise WireError("bad_header", "header field 'intrinsics' needs numbers fx, fy, cx, cy")
-    if "camera" in header or "intrinsics" in header:
-        header_camera(header)
+    return header_camera(header)
 
 
 def header_camera(header):
@@ -265,8 +265,7 @@ def unpack(parts):
     kind, sensor, packed, payload = _envelope(parts)
     header = _header(packed, sensor)
     _check_payload(kind, header, payload)
-    _check_geometry(header)
-    return Message(kind, sensor, header, payload)
+    return Message(kind, sensor, header, payload, _check_geometry(header))
 
 
 def frame_array(message):

@@ -30,7 +30,7 @@ import numpy as np
 from surfpatch.codec import Grid, reference_sizes
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.replay import open_publisher, publish_stream
-from surfpatch.daemon.wire import frame_array, header_camera, unpack
+from surfpatch.daemon.wire import frame_array, unpack
 
 __all__ = ["DemoSettings", "run_demo", "demo_verdict", "render_frames", "start_pipeline", "stream_and_measure",
            "summarise"]
@@ -183,7 +183,7 @@ def _compare_metric(measured, rendered, settings, message, reference, both):
     """The scene as the receiver has it against the ray-cast truth, in metres: its
     points back-projected through the camera it republished, the truth's through the
     simulator's, so a camera lost or changed on the way shows here."""
-    camera = header_camera(message.header)
+    camera = message.camera
     if camera is not None and settings.densify:
         camera = camera.rows_scaled(1 / (settings.densify + 1), reference.shape[0])
     if not _same_camera(camera, rendered.camera):
