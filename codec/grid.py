@@ -45,11 +45,7 @@ class Grid:
         # Infinite values are as invalid as missing ones.
         z = np.where(np.isfinite(z), z, np.nan)
         self.z_mm = z
-        for name in ("k1_mm", "k2_mm"):
-            value = float(getattr(self, name))
-            if not (np.isfinite(value) and value > 0):
-                raise InputError(f"{name} must be a positive number of millimetres, got {value}")
-            setattr(self, name, value)
+        self.k1_mm, self.k2_mm = _pitch(self.k1_mm, "k1_mm"), _pitch(self.k2_mm, "k2_mm")
         origin = tuple(float(v) for v in self.origin_mm)
         if len(origin) != 2 or not all(np.isfinite(origin)):
             raise InputError(f"origin_mm must be two finite numbers, got {self.origin_mm}")
@@ -84,12 +80,27 @@ class Grid:
             raise InputError(f"a depth frame is a 2-D uint16 array, got {depth.dtype} of shape {depth.shape}")
         grid = _DepthGrid.__new__(_DepthGrid)
         grid.depth_mm, grid._z = depth, None
-        grid.k1_mm, grid.k2_mm = float(k1_mm), float(k2_mm)
+        grid.k1_mm, grid.k2_mm = _pitch(k1_mm, "k1_mm"), _pitch(k2_mm, "k2_mm")
         grid.origin_mm = tuple(float(v) for v in origin_mm)
         grid.pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
         _check_camera(camera, depth.shape)
         grid.camera = camera
         return grid
+
+    @classmethod
+    def of_frame(cls, depth_mm, k1_mm, k2_mm, camera=None):
+        """A grid of a depth frame as a camera or a recording gives it: uint16 mm with
+        0 invalid (kept as integers, :meth:`of_depth`), or float mm with NaN or an
+        infinity invalid (float64 in one pass, no second copy)."""
+        depth = np.asarray(depth_mm)
+        if depth.dtype == np.uint16:
+            return cls.of_depth(depth, k1_mm, k2_mm, camera=camera)
+        if depth.dtype.kind != "f" or depth.ndim != 2:
+            raise InputError("a depth frame is a 2-D array of uint16 mm (0 = invalid) or float mm (NaN = invalid), "
+                             f"got {depth.dtype} of shape {depth.shape}")
+        z = depth.astype(np.float64)
+        z[~np.isfinite(z)] = np.nan                         # infinities are as invalid as NaN
+        return cls.decoded(z, _pitch(k1_mm, "k1_mm"), _pitch(k2_mm, "k2_mm"), (0.0, 0.0), np.eye(4), camera)
 
     depth_mm = None             # uint16 mm, 0 = invalid, for a grid made by of_depth
 
@@ -143,6 +154,13 @@ class Grid:
         if not np.array_equal(self.pose, np.eye(4)):
             points = points @ self.pose[:3, :3].T + self.pose[:3, 3] / MM_PER_M
         return points
+
+
+def _pitch(value, name):
+    value = float(value)
+    if not (np.isfinite(value) and value > 0):
+        raise InputError(f"{name} must be a positive number of millimetres, got {value}")
+    return value
 
 
 def _check_camera(camera, shape):

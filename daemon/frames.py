@@ -18,21 +18,15 @@ __all__ = ["frame_grid", "grid_frame"]
 def frame_grid(message):
     """The Grid of a validated frame message: invalid = 0 (uint16) or NaN (float).
 
-    A uint16 frame stays the integers it came as (``Grid.of_depth``: the compact
+    ``Grid.of_frame``: a uint16 frame stays the integers it came as (the compact
     codec reads them without a float64 copy); a float frame becomes float64 in one
-    pass and the grid takes it as it is (``Grid.decoded``).  The general
-    constructor's copy and finiteness pass cost a worker a tenth of its frame
-    (profiled)."""
+    pass.  The general constructor's copy and finiteness pass cost a worker a tenth
+    of its frame (profiled)."""
     depth = frame_array(message)
     pitch = message.header.get("pitch_mm", (1.0, 1.0))
     if not all(np.isfinite(pitch)) or min(pitch) <= 0:
         raise WireError("bad_header", f"pitch_mm must be positive, got {pitch}")
-    camera = message.camera
-    if message.header["dtype"] == "<u2":
-        return Grid.of_depth(depth, pitch[0], pitch[1], camera=camera)
-    z = depth.astype(np.float64)
-    z[~np.isfinite(z)] = np.nan                             # infinities are as invalid as NaN
-    return Grid.decoded(z, pitch[0], pitch[1], (0.0, 0.0), np.eye(4), camera)
+    return Grid.of_frame(depth, pitch[0], pitch[1], camera=message.camera)
 
 
 def grid_frame(grid, floats=False):

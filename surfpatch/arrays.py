@@ -37,13 +37,7 @@ def compact_encode(array, max_error=0.0, relative_error=0.0, pitch_mm=(1.0, 1.0)
     """The compact record (ASCII bytes) of one depth frame."""
     from surfpatch.codec import Grid
     from surfpatch.codec.compact import encode_compact
-    frame = frame_of(array)
-    if frame.dtype == np.uint16:
-        grid = Grid.of_depth(np.ascontiguousarray(frame), *pitch_mm, camera=camera)
-    elif frame.dtype.kind == "f":
-        grid = Grid(frame, *pitch_mm, camera=camera)
-    else:
-        raise ValueError(f"a depth frame is uint16 mm (0 = invalid) or float mm (NaN = invalid), got {frame.dtype}")
+    grid = Grid.of_frame(frame_of(array), *pitch_mm, camera=camera)
     return encode_compact(grid, max_error, relative_error).encode("ascii")
 
 

@@ -81,9 +81,7 @@ class BagFrame:
         """The codec :class:`~surfpatch.codec.Grid` of the frame."""
         from surfpatch.codec import Grid
         k1, k2 = pitch_mm or self.wire_fields().get("pitch_mm", (1.0, 1.0))
-        if self.depth_mm.dtype == np.uint16:
-            return Grid.of_depth(self.depth_mm, k1, k2, camera=self.camera)
-        return Grid(self.depth_mm, k1, k2, camera=self.camera)
+        return Grid.of_frame(self.depth_mm, k1, k2, camera=self.camera)
 
 
 @dataclass

@@ -53,6 +53,13 @@ def test_the_array_api_refuses_what_is_not_one_depth_frame(array, message):
         compact_encode(array)
 
 
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_a_pitch_that_is_not_positive_is_refused_not_written_into_a_record_no_decoder_reads(dtype):
+    from surfpatch.codec import InputError
+    with pytest.raises(InputError, match="k1_mm must be a positive number of millimetres, got 0.0"):
+        compact_encode(np.full((4, 4), 700, dtype), pitch_mm=(0.0, 1.0))
+
+
 def test_numcodecs_finds_the_codec_by_its_entry_point_in_a_fresh_interpreter():
     code = ("import numcodecs, zarr.registry\n"
             "codec = numcodecs.get_codec({'id': 'surfpatch_compact', 'max_error': 1.0})\n"
