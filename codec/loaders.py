@@ -90,14 +90,22 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
     if not allow_empty and not grid.valid.any():
         raise _fail(path, f"no valid sample in its {grid.shape[0]} x {grid.shape[1]} grid"
                           + _unit_hint(suffix, units))
+    return _placed(path, grid, suffix, mesh, pitch_mm, camera, depth_scale)
+
+
+def _placed(path, grid, suffix, mesh, pitch_mm, camera, depth_scale):
+    """A loaded grid with its camera and depth scale (depth images) and its pitch,
+    from the arguments, else the sidecar beside the file."""
+    # The sidecar is read once, and only when something is left to take from it.
+    wanted = pitch_mm is None or (suffix in IMAGE_SUFFIXES and camera is None)
+    sidecar = _sidecar(path) if wanted and suffix in IMAGE_SUFFIXES + (".npy",) else {}
     if suffix in IMAGE_SUFFIXES:
-        grid = _with_camera(path, grid, camera or _sidecar(path, "intrinsics"), depth_scale)
+        grid = _with_camera(path, grid, camera or sidecar.get("intrinsics"), depth_scale)
     elif camera is not None or depth_scale is not None:
         raise _fail(path, "--intrinsics and --depth-scale are for 16-bit depth images (.png, .tif)")
     if mesh:                                    # a mesh's pitch is its plane and sample spacing
         return grid
-    return _with_pitch(grid, pitch_mm if pitch_mm is not None else _sidecar_pitch(path)
-                       if suffix in IMAGE_SUFFIXES + (".npy",) else None)
+    return _with_pitch(grid, pitch_mm if pitch_mm is not None else _sidecar_pitch(path, sidecar))
 
 
 def _with_pitch(grid, pitch_mm):
@@ -166,30 +174,28 @@ def _scaled(grid, mm_per_unit):
                         origin_mm=tuple(v * mm_per_unit for v in grid.origin_mm))
 
 
-def _sidecar(path, key):
-    """Field ``key`` of the ``<file>.json`` beside a frame, or None."""
+def _sidecar(path):
+    """The ``<file>.json`` beside a frame as a dict ({} when there is none, or when it
+    is somebody else's JSON: not ours to read)."""
     sidecar = Path(f"{path}.json")
     try:
-        meta = json.loads(sidecar.read_text()) if sidecar.is_file() else None
+        meta = json.loads(sidecar.read_text()) if sidecar.is_file() else {}
     except ValueError as exc:
         raise _fail(sidecar, f"sidecar is not JSON ({exc})") from None
-    return meta.get(key) if isinstance(meta, dict) else None
+    return meta if isinstance(meta, dict) else {}
 
 
-def _sidecar_pitch(path):
-    """``pitch_mm`` from ``<file>.json`` beside a frame, or None when there is none."""
-    sidecar = Path(f"{path}.json")
-    if not sidecar.is_file():
+def _sidecar_pitch(path, sidecar):
+    """``pitch_mm`` of a frame's sidecar (:func:`_sidecar`), or None when it has none."""
+    if "pitch_mm" not in sidecar:
         return None
+    where = Path(f"{path}.json")
     try:
-        meta = json.loads(sidecar.read_text())
-        if not isinstance(meta, dict) or "pitch_mm" not in meta:
-            return None                     # somebody else's JSON: not ours to read
-        k1, k2 = (float(v) for v in meta["pitch_mm"])
+        k1, k2 = (float(v) for v in sidecar["pitch_mm"])
     except (ValueError, TypeError) as exc:
-        raise _fail(sidecar, f"sidecar pitch_mm is not [row_mm, column_mm] ({exc})") from None
+        raise _fail(where, f"sidecar pitch_mm is not [row_mm, column_mm] ({exc})") from None
     if not (k1 > 0 and k2 > 0 and np.isfinite(k1) and np.isfinite(k2)):
-        raise _fail(sidecar, f"sidecar pitch_mm must be positive, got {k1}, {k2}")
+        raise _fail(where, f"sidecar pitch_mm must be positive, got {k1}, {k2}")
     return (k1, k2)
 
 
