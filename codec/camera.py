@@ -110,6 +110,15 @@ class Camera:
             raise InputError(f"the camera is {self.width} x {self.height} pixels, the frame "
                              f"{shape[1]} x {shape[0]}")
 
+    def footprint_mm(self, depth_mm):
+        """(row, column) pitch of a frame: one pixel's footprint at its median valid
+        depth (NaN and 0 are invalid), or at 1 m when nothing is valid.  The
+        summary pitch a pinhole frame carries (the simulator's convention)."""
+        depth = np.asarray(depth_mm)
+        valid = depth[np.isfinite(depth) & (depth > 0)]
+        median_mm = float(np.median(valid)) if valid.size else 1000.0
+        return median_mm / self.fy, median_mm / self.fx
+
     def rows_scaled(self, factor, height):
         """The camera of the same image with its rows ``factor`` times as dense and
         ``height`` of them (densification inserts rows between planes): row r'

@@ -112,8 +112,7 @@ def _with_pitch(grid, pitch_mm):
     """The grid with ``pitch_mm``; without one, a frame with a camera takes the pixel
     footprint at its median depth, and any other keeps its own."""
     if pitch_mm is None and grid.camera is not None and grid.valid.any():
-        depth = float(np.median(grid.z_mm[grid.valid]))
-        pitch_mm = (depth / grid.camera.fy, depth / grid.camera.fx)
+        pitch_mm = grid.camera.footprint_mm(grid.z_mm)
     return grid if pitch_mm is None else grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
 
 

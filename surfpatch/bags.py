@@ -71,10 +71,7 @@ class BagFrame:
         the stamp, and the pitch as the pixel footprint at the median depth."""
         fields = {"capture_ns": self.capture_ns}
         if self.camera is not None:
-            depth = self.depth_mm[self.depth_mm > 0] if self.depth_mm.dtype == np.uint16 else \
-                self.depth_mm[np.isfinite(self.depth_mm)]
-            median_mm = float(np.median(depth)) if depth.size else 1000.0
-            fields.update(camera=self.camera, pitch_mm=(median_mm / self.camera.fy, median_mm / self.camera.fx))
+            fields.update(camera=self.camera, pitch_mm=self.camera.footprint_mm(self.depth_mm))
         return fields
 
     def grid(self, pitch_mm=None):

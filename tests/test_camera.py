@@ -143,3 +143,11 @@ def test_a_grid_refuses_a_camera_of_another_size():
     from surfpatch.codec import Grid
     with pytest.raises(InputError, match="the camera is 640 x 480 pixels, the frame 64 x 48"):
         Grid(np.ones((48, 64)), camera=Camera(**KINECT))
+
+
+def test_the_footprint_pitch_is_at_the_median_valid_depth():
+    camera = Camera(500.0, 250.0, 1.5, 1.0, 4, 3)
+    depth = np.array([[0, 1000, 2000, 3000], [0, 0, 1000, 3000], [2000, 2000, 0, 0]], np.uint16)
+    assert camera.footprint_mm(depth) == (2000 / 250.0, 2000 / 500.0)
+    assert camera.footprint_mm(np.where(depth == 0, np.nan, depth)) == (8.0, 4.0)     # NaN invalid as 0 is
+    assert camera.footprint_mm(np.zeros((3, 4), np.uint16)) == (4.0, 2.0)             # nothing valid: at 1 m
