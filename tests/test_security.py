@@ -260,14 +260,13 @@ def test_check_config_refuses_a_secret_key_others_can_read(tmp_path):
     generate_keys(tmp_path, "encoder")
     secret = next(tmp_path.glob("*.key_secret"))
     (tmp_path / "clients").mkdir()
+    command = [sys.executable, "-m", "surfpatch", "encoder", "--check-config", "--ingest", "tcp://127.0.0.1:1",
+               "--publish", "tcp://127.0.0.1:2", "--curve-secret", str(secret), "--curve-clients",
+               str(tmp_path / "clients")]
     secret.chmod(0o644)
-    result = subprocess.run([sys.executable, "-m", "surfpatch", "encoder", "--check-config", "--ingest",
-                             "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2", "--curve-secret", str(secret),
-                             "--curve-clients", str(tmp_path / "clients")], capture_output=True, text=True)
+    result = subprocess.run(command, capture_output=True, text=True)
     assert result.returncode == 2 and "group or others can read this secret key" in result.stderr
     assert "Traceback" not in result.stderr
     secret.chmod(0o600)
-    result = subprocess.run([sys.executable, "-m", "surfpatch", "encoder", "--check-config", "--ingest",
-                             "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2", "--curve-secret", str(secret),
-                             "--curve-clients", str(tmp_path / "clients")], capture_output=True, text=True)
+    result = subprocess.run(command, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
