@@ -47,6 +47,7 @@ class Daemon:
         self.subscribers = 0
         self._waiting = settings.get("wait-subscribers", 0) > 0
         self.curve = self.publisher = self.metrics_server = self.poller = None
+        self.link_watches = []           # a LinkWatch per connecting socket (:mod:`.links`)
 
     # ----------------------------------------------------------- the subclass's part
     def _prepare(self):
@@ -107,6 +108,8 @@ class Daemon:
         try:
             while True:
                 watchdog.tick()
+                for watch in self.link_watches:
+                    watch.check()
                 if signals.reload:
                     signals.reload = False
                     self.reload()
@@ -182,6 +185,21 @@ class Daemon:
     def _rebind_publisher(self, endpoint):
         raise NotImplementedError
 
+    def _watch_links(self, sock, endpoints):
+        """Reconnect ``sock``'s links that libzmq drops for good (:mod:`.links`): each is
+        counted and logged as the error ``link_dropped``."""
+        from .links import LinkWatch
+
+        def report(kind, endpoint):
+            if kind == "dropped":
+                self._count("error", "link_dropped", f"ZeroMQ dropped the link to {endpoint} (a protocol error: "
+                            f"a message over --max-message-mb, or a bad greeting); connected again",
+                            endpoint=endpoint)
+            else:
+                self.counts["links_closed_by_peer"] += 1
+                self.log.info(f"the peer at {endpoint} closed the link; ZeroMQ reconnects")
+        self.link_watches.append(LinkWatch(sock, endpoints, report))
+
     def _count(self, kind, reason, message=None, **fields):
         """Count an ``error`` or ``drop`` under its ``reason`` (the summary's counts and
         the metric in :attr:`reason_metrics`), and log ``message`` when given."""
@@ -207,6 +225,8 @@ class Daemon:
             self.emit({"event": ready_event, "subscribers": self.subscribers})
 
     def _close(self):
+        for watch in self.link_watches:
+            watch.close()
         self._close_sockets()
         if self.publisher is not None:
             self.publisher.close()          # LINGER bounds this

@@ -173,7 +173,8 @@ def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
 
 
 #: What the encoder counts a frame or message under, besides the wire's reasons.
-ERROR_REASONS = (*WIRE_REASONS, "nan_flood", "encode_failed", "encode_timeout", "worker_died", "bad_kind", "bad_seq")
+ERROR_REASONS = (*WIRE_REASONS, "nan_flood", "encode_failed", "encode_timeout", "worker_died", "bad_kind", "bad_seq",
+                 "link_dropped")
 DROP_REASONS = ("behind", "spool_full", "worker_unavailable", "shutdown", "spool_gap")
 
 
@@ -253,6 +254,7 @@ class Encoder(Daemon):
             if s["ingest-mode"] == "sub":
                 sock.setsockopt(zmq.SUBSCRIBE, b"")    # every topic: bad topics are counted, not ignored
             sock.connect(endpoint)
+            self._watch_links(sock, [endpoint])
             self.ingest.append(sock)
         # READY only when every worker has imported the codec and said hello.
         try:

@@ -88,7 +88,8 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None
 #: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
 SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
 #: What the receiver counts a record or message under, besides the wire's reasons.
-ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "save_failed", "bad_kind")
+ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "save_failed", "bad_kind",
+                 "link_dropped")
 
 
 def check_settings(settings):
@@ -167,6 +168,7 @@ class Receiver(Daemon):
                 dealer.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
                 dealer.setsockopt(zmq.RCVHWM, s["credit"] + 16)   # credit bounds what can arrive
                 dealer.connect(endpoint)
+                self._watch_links(dealer, [endpoint])
                 epoch, seq = positions.get(endpoint, (None, None))
                 self.links[dealer] = (endpoint, ReliableReceiver(dealer, epoch, seq, s["credit"]))
         else:
@@ -176,6 +178,7 @@ class Receiver(Daemon):
             self.sub.setsockopt(zmq.SUBSCRIBE, b"")       # every topic: bad topics are counted
             for endpoint in s["connect"]:
                 self.sub.connect(endpoint)
+            self._watch_links(self.sub, s["connect"])
         if s["publish-clients"]:
             self.curve = CurveServer(context, s["curve-secret"], s["publish-clients"])   # before the bind
         if s["publish"]:
