@@ -98,6 +98,8 @@ def start_encoder(work, scanner, delivery="reliable", extra=(), log="encoder.log
             *extra]
     if delivery == "reliable":
         args += ["--spool", str(work["dir"] / "spool")]
+        if "--curve-secret" not in extra:
+            args += ["--allow-unauthenticated"]
     encoder = DaemonProcess(args, work["dir"] / log)
     encoder.wait_for("ready", 90)
     return encoder

@@ -30,7 +30,15 @@ from scipy.linalg import solveh_banded
 from .grid import fill_row_gaps, row_spans
 from .names import METHODS
 
-__all__ = ["METHODS", "densify", "laplace_strips"]
+__all__ = ["METHODS", "densify", "laplace_strips", "STRIP_SAMPLES", "output_rows"]
+
+#: Output samples densified at once: the working set beyond the output grid itself.
+STRIP_SAMPLES = 1 << 18
+
+
+def output_rows(rows, m):
+    """Rows of a grid of ``rows`` planes densified with ``m`` new rows per gap."""
+    return rows if m <= 0 or rows < 2 else (rows - 1) * (m + 1) + 1
 
 
 def densify(grid, m, method="laplace"):
@@ -48,15 +56,22 @@ def densify(grid, m, method="laplace"):
     lo = np.maximum(first[:-1], first[1:])
     hi = np.minimum(last[:-1], last[1:])
     exists = (first[:-1] >= 0) & (first[1:] >= 0) & (lo <= hi)
-    if method == "laplace":
-        new_rows = _laplace_gaps(planes, lo, hi, exists, m, grid.k1_mm / (m + 1), grid.k2_mm)
-    else:
-        new_rows = _cubic_gaps(planes, lo, hi, exists, m)
-    gaps, cols = new_rows.shape[0], planes.shape[1]
-    dense = np.empty((gaps, m + 1, cols))
-    dense[:, 0] = planes[:-1]
-    dense[:, 1:] = new_rows
-    dense = np.concatenate([dense.reshape(gaps * (m + 1), cols), planes[-1:]], axis=0)
+    gaps, cols = planes.shape[0] - 1, planes.shape[1]
+    dense = np.empty((gaps * (m + 1) + 1, cols))
+    # In strips of gaps: every gap's new rows depend on its own planes only (and the
+    # cubic's on two more), so peak memory is the output and one strip's work.
+    step = max(1, STRIP_SAMPLES // ((m + 1) * cols))
+    for g0 in range(0, gaps, step):
+        g1 = min(gaps, g0 + step)
+        if method == "laplace":
+            new_rows = _laplace_gaps(planes[g0:g1 + 1], lo[g0:g1], hi[g0:g1], exists[g0:g1], m,
+                                     grid.k1_mm / (m + 1), grid.k2_mm)
+        else:
+            new_rows = _cubic_gaps(planes, lo, hi, exists, m, g0, g1)
+        block = dense[g0 * (m + 1):g1 * (m + 1)].reshape(g1 - g0, m + 1, cols)
+        block[:, 0] = planes[g0:g1]
+        block[:, 1:] = new_rows
+    dense[-1] = planes[-1]
     # Plane rows keep the input's own validity (densification fills no hole in a plane).
     dense[::m + 1][np.isnan(grid.z_mm)] = np.nan
     camera = None if grid.camera is None else grid.camera.rows_scaled(m + 1, dense.shape[0])
@@ -140,19 +155,21 @@ def laplace_strips(top, bottom, left, right, strip, widths, dy, dx):
     return solution.reshape(n_cols, m)
 
 
-def _cubic_gaps(planes, lo, hi, exists, m):
+def _cubic_gaps(planes, lo, hi, exists, m, g0, g1):
+    """New rows of gaps ``g0 .. g1 - 1`` (a stencil reaches the planes around them)."""
     n_planes, cols = planes.shape
-    top, bottom = planes[:-1], planes[1:]
+    top, bottom = planes[g0:g1], planes[g0 + 1:g1 + 1]
+    lo, hi, exists = lo[g0:g1], hi[g0:g1], exists[g0:g1]
     out = _linear_new_rows(top, bottom, m)
     points = min(4, n_planes)
     if points > 2:
-        gap = np.arange(n_planes - 1)
+        gap = np.arange(g0, g1)
         start = np.clip(gap - 1, 0, n_planes - points)           # (gaps,)
         stencil = start[:, None] + np.arange(points)               # (gaps, points)
         target = gap[:, None] + np.arange(1, m + 1) / (m + 1)      # (gaps, m)
         nodes = stencil[:, None, :].astype(float)                  # (gaps, 1, points)
         # Lagrange weights w_p(t) = prod_{q != p} (t - x_q) / (x_p - x_q).
-        weights = np.ones((n_planes - 1, m, points))
+        weights = np.ones((g1 - g0, m, points))
         for p in range(points):
             for q in range(points):
                 if p != q:

@@ -129,6 +129,14 @@ ENCODER_SETTINGS = [
             reloadable=True),
     Setting("ingest-server-key", str, None, "CurveZMQ: the scanners' public key file: ingest connects as a CURVE "
             "client (with --curve-secret)", metavar="FILE"),
+    Setting("allow-unauthenticated", bool, False, "reliable without CURVE: any peer that reaches --publish may "
+            "claim a receiver's name and acknowledge its records; say so to run that way (a trusted network)"),
+    Setting("receivers", list, [], "reliable: receiver names the spool keeps records for until they come, however "
+            "long they are away; any other receiver expires after --receiver-ttl-s of silence", metavar="NAME"),
+    Setting("receiver-ttl-s", float, 3600.0, "reliable: an undeclared receiver silent this long is forgotten (the "
+            "spool stops keeping records for it)", _between(1, 10 ** 9), metavar="S"),
+    Setting("max-unacked", int, 4096, "reliable: records in flight to all receivers together (each gets its credit "
+            "within an equal share)", _between(1, 10 ** 6), metavar="N"),
     Setting("spool-max-mb", int, 1024, "reliable: spool size bound; when full, PULL ingest pushes back and SUB "
             "ingest drops frames (counted as spool_full)", _between(1, 10 ** 7), metavar="MIB"),
     Setting("spool-max-age-s", float, 86400.0, "reliable: records older than this are evicted even if not "
@@ -164,8 +172,13 @@ ENCODER_SETTINGS = [
             "and PULL ingest pushes back", _between(1, 10000), metavar="N"),
     Setting("wait-subscribers", int, 0, "start ingesting only when N receivers have subscribed", _between(0, 1000),
             metavar="N"),
-    Setting("max-message-mb", int, 64, "largest ingest message in MiB; ZeroMQ drops a peer that sends more",
-            _between(1, 1024), metavar="MIB"),
+    Setting("max-message-mb", int, 64, "largest ingest message in MiB; a peer that sends more loses its link "
+            "(counted as link_dropped, and connected again)", _between(1, 1024), metavar="MIB"),
+    Setting("max-samples", int, 1 << 23, "largest frame in samples (8.4 M: 4096 x 2048); a larger one is refused "
+            "as oversize.  At this size any uint16 frame makes a compact record under --max-record-mb",
+            _between(1, 1 << 24), metavar="N"),
+    Setting("max-record-mb", int, 32, "largest record published in MiB (the receivers' default --max-message-mb); "
+            "a larger one is refused and counted as record_too_large", _between(1, 1024), metavar="MIB"),
     Setting("queue", int, 16, "frames queued per ingest socket (ZeroMQ RCVHWM): with max-message-mb, the bound "
             "on ingest memory; SUB drops beyond it show up as sequence gaps", _between(1, 100000), metavar="N"),
     Setting("task-timeout-s", float, 10.0, "a frame with no result from the workers by then is counted as "
@@ -207,8 +220,14 @@ RECEIVER_SETTINGS = [
             metavar="ENDPOINT"),
     Setting("wait-subscribers", int, 0, "with --publish: start receiving only when N consumers have subscribed",
             _between(0, 1000), metavar="N"),
-    Setting("max-message-mb", int, 32, "largest record in MiB; ZeroMQ drops a peer that sends more",
+    Setting("max-message-mb", int, 32, "largest record in MiB (told to a reliable encoder, which sends a gap "
+            "instead of a larger one); a live link that carries more is dropped, counted and connected again",
             _between(1, 1024), metavar="MIB"),
+    Setting("max-samples", int, 1 << 24, "the most samples a record may decode to, densified (with --densify): "
+            "a larger one is refused before decoding (over_budget), which bounds a record's memory and time",
+            _between(1, 1 << 26), metavar="N"),
+    Setting("quarantine-max-mb", int, 256, "records a sink could not store are kept in --out/quarantine, the "
+            "newest within this many MiB", _between(0, 10 ** 6), metavar="MIB"),
     Setting("queue", int, 64, "records queued (ZeroMQ RCVHWM): with max-message-mb, the bound on memory",
             _between(1, 100000), metavar="N"),
     *_COMMON,

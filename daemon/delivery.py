@@ -1,16 +1,19 @@
 """Reliable delivery over ROUTER/DEALER: the encoder's sender, the receiver's side.
 
-The encoder binds a ROUTER; each receiver connects a DEALER with a fixed routing id
-(its name), so a receiver that restarts is the same peer.  The protocol
-(envelope layout in :mod:`.wire`)::
+The encoder binds a ROUTER; each receiver connects a DEALER and names itself in its
+hello, so a receiver that restarts is the same peer.  The protocol (envelope layout in
+:mod:`.wire`)::
 
     receiver                                  encoder (spool: epoch, seqs 0, 1, ...)
-       hello (last delivered, credit)  --->   resend from there
-                                       <---   start (epoch, first seq), when the
-                                              receiver has no position in this epoch
+       hello (last delivered, credit,  --->   resend from there
+              its size limit, name)
+                                       <---   start (epoch, first seq, the encoder's
+                                              record limit); a receiver with no
+                                              position in this epoch starts there
                                        <---   rec (epoch, seq, record) ... at most
                                               `credit` beyond the last ack
-                                       <---   gap (first, last): seqs the spool lost
+                                       <---   gap (first, last, reason): seqs the spool
+                                              lost, or records over the receiver's limit
        ack (last delivered, credit)    --->   cumulative; the spool may trim
 
 * The sender sends only durable entries (committed to the spool), in seq order, and
@@ -22,8 +25,25 @@ The encoder binds a ROUTER; each receiver connects a DEALER with a fixed routing
 * The receiver delivers a record only when it is the next seq of its epoch;
   anything at or below its position is a duplicate (counted, acknowledged again, not
   delivered), anything beyond, or of an epoch it was not started in, means a loss in
-  transit (it says hello to be resent from its position).  Its position survives a restart when the caller persists it
-  (the receiver daemon keeps it in the frames.jsonl delivery log).
+  transit (it says hello to be resent from its position).  Its position survives a
+  restart when the caller persists it (the receiver daemon keeps a checkpoint).  A
+  ``start`` of another epoch than the one it has a position in is reported: the spool
+  it had records of is gone, with whatever it had not yet delivered.
+
+**Nobody is trusted** (:class:`ReliableSender`):
+
+* *Who* a receiver is comes from its CURVE key when CURVE is on (the ZAP user id, named
+  by its key file in the clients folder); a name it claims is then ignored.  Without
+  CURVE the claimed name is all there is, and the encoder must be started with
+  ``--allow-unauthenticated``.
+* A second connection claiming a receiver heard within ``live_s`` is refused (counted
+  ``identity_in_use``) unless it proved the same key; after that it takes over.
+* A hello or ack naming a seq the spool never issued is refused (``bad_seq``).
+* A receiver the spool keeps records for is declared (``--receivers``) or expires after
+  ``ttl_s`` without a word, so a ghost that acked once cannot pin the spool.
+* The records in flight are bounded per receiver (its credit) and in total
+  (``max_unacked``, shared out among the receivers), and at most ``max_receivers``
+  are known at once.
 """
 
 import time
@@ -36,101 +56,187 @@ __all__ = ["ReliableSender", "ReliableReceiver", "Peer"]
 
 @dataclass
 class Peer:
+    route: bytes               # the ROUTER's routing id of its connection now
     acked: int                 # last seq acknowledged (-1: none)
     next_seq: int              # next seq to send
     credit: int
+    max_bytes: int             # the largest record it takes (0: the encoder's limit)
+    heard_s: float             # when it last spoke (monotonic)
     start: bool = False        # a start message is due before the next record
 
 
-#: How far past the spool's next seq a receiver may say it has been (16.7 M records,
-#: six days at 30 fps): a spool that lost its tail is believed up to this.
-MAX_SEQ_AHEAD = 1 << 24
-
-
 class ReliableSender:
-    """The encoder's side: a ROUTER socket and the spool."""
+    """The encoder's side: a ROUTER socket and the spool.
 
-    def __init__(self, socket, spool, count=lambda kind, reason, message=None, **fields: None, max_credit=1024):
+    ``names`` maps a CURVE user id (a Z85 key) to the receiver it is (None: no CURVE,
+    names as claimed).  ``declared`` receivers are kept for ever; others expire after
+    ``ttl_s`` of silence.  ``max_record_bytes`` is the encoder's own limit, sent in
+    every start."""
+
+    def __init__(self, socket, spool, count=lambda kind, reason, message=None, **fields: None, max_credit=1024,
+                 names=None, declared=(), ttl_s=3600.0, live_s=5.0, max_unacked=4096, max_receivers=256,
+                 max_record_bytes=0, clock=time.monotonic, log=None):
         self.socket = socket
         self.spool = spool
         self.count = count
         self.max_credit = max_credit
-        self.peers = {}
+        self.names = names
+        self.declared = set(declared)
+        self.ttl_s, self.live_s = ttl_s, live_s
+        self.max_unacked, self.max_receivers = max_unacked, max_receivers
+        self.max_record_bytes = max_record_bytes
+        self.clock = clock
+        self.log = log or (lambda message: None)
+        self.peers = {}               # receiver name -> Peer
         self.resent = 0               # records sent again after a hello moved a receiver back
+        self.refused_records = 0      # records over a receiver's limit, sent to it as gaps
+        self._opened_s = clock()      # receivers in acks.json from before are given a ttl from here
+        for name in self.declared:
+            self.spool.acks.setdefault(name, -1)        # kept for it from the start
 
-    def _start_for(self, receiver, delivered):
-        """The first seq a receiver needs: after what it says it has, or what the spool
-        knows it acknowledged, or (a receiver never seen) the oldest stored."""
-        if delivered is not None:
-            return delivered + 1
-        if receiver in self.spool.acks:
-            return self.spool.acks[receiver] + 1
-        first = self.spool.next_stored(0)
-        return self.spool.durable_seq if first is None else first
+    # ------------------------------------------------------------ who is speaking
+    def _identity(self, route, message, user_id):
+        """The receiver a message is from, or None (refused and counted)."""
+        if self.names is not None:
+            name = self.names(user_id) if user_id else None
+            if name is None:
+                self.count("error", "bad_identity", "a delivery message from a connection with no known CURVE key")
+            return name
+        if message.name is not None:
+            return message.name
+        for name, peer in self.peers.items():           # an ack names no one: its connection does
+            if peer.route == route:
+                return name
+        return route.decode("ascii", "replace")          # a 0.3 receiver: its routing id is its name
 
-    def handle(self, frames):
-        """One message from a receiver (ROUTER frames: identity first)."""
+    def _admit(self, name, route, proved):
+        """Whether ``route`` may speak for ``name`` now."""
+        peer = self.peers.get(name)
+        if peer is None:
+            if len(self.peers) >= self.max_receivers and name not in self.declared:
+                self.count("error", "too_many_receivers", f"receiver {name!r} refused: "
+                                                          f"{self.max_receivers} receivers are known already")
+                return False
+            return True
+        if peer.route == route:
+            return True
+        if proved or self.clock() - peer.heard_s > self.live_s:
+            self.log(f"receiver {name!r} came back on a new connection")
+            return True
+        self.count("error", "identity_in_use", f"a second connection claims receiver {name!r}, which is live: "
+                                               f"refused", receiver=name)
+        return False
+
+    def handle(self, frames, user_id=None):
+        """One message from a receiver (ROUTER frames: routing id first); ``user_id``
+        its connection's ZAP user id (CURVE)."""
         if len(frames) < 2:
             self.count("error", "bad_parts", "delivery message without a routing id")
             return
-        identity = bytes(frames[0])
-        receiver = identity.decode("ascii", "replace")
+        route = bytes(frames[0])
         try:
             message = unpack_delivery(frames[1:])
         except WireError as exc:
-            self.count("error", exc.reason, f"rejected delivery message from {receiver!r}: {exc}")
+            self.count("error", exc.reason, f"rejected delivery message: {exc}")
             return
         if message.kind not in ("hello", "ack"):
-            self.count("error", "bad_kind", f"receiver {receiver!r} sent {message.kind}")
+            self.count("error", "bad_kind", f"a receiver sent {message.kind}")
+            return
+        name = self._identity(route, message, user_id)
+        if name is None or not self._admit(name, route, proved=self.names is not None):
             return
         same_epoch = message.epoch == self.spool.epoch and message.seq != NO_SEQ
-        if same_epoch and message.seq >= self.spool.next_seq + MAX_SEQ_AHEAD:
-            # More than a spool could have lost: a hostile or broken peer.  Believing it
-            # would tell every other receiver that those seqs were lost (or overflow).
-            self.count("error", "bad_seq", f"receiver {receiver!r} claims seq {message.seq}, "
-                                           f"{message.seq - self.spool.next_seq} past the spool's next")
+        if same_epoch and message.seq >= self.spool.next_seq:
+            # A seq this spool never issued: believing it would tell every receiver that
+            # those seqs were lost, pin nothing real, or overflow.
+            self.count("error", "bad_seq", f"receiver {name!r} claims seq {message.seq}; the spool has issued "
+                                           f"{self.spool.next_seq}", receiver=name)
             return
         delivered = message.seq if same_epoch else None
-        credit = max(1, min(message.extra, self.max_credit))
-        if same_epoch and delivered >= self.spool.next_seq:
-            self.spool.skip_to(delivered + 1)     # the receiver saw seqs this spool lost: never reuse them
-        peer = self.peers.get(identity)
-        if message.kind == "hello" or peer is None:
-            start = self._start_for(receiver, delivered)
+        credit = max(1, min(message.extra & 0xFFFFFFFF, self.max_credit))
+        max_bytes = (message.extra >> 32) << 10
+        peer = self.peers.get(name)
+        now = self.clock()
+        if message.kind == "hello" or peer is None or peer.route != route:
+            start = self._start_for(name, delivered)
             if peer is not None and start < peer.next_seq:
                 self.resent += peer.next_seq - start      # sent once already: a receiver that came back
-            self.peers[identity] = Peer(start - 1, start, credit, start=delivered is None)
+            self.peers[name] = Peer(route, start - 1, start, credit, max_bytes, now, start=True)
         else:
-            peer.credit = credit
+            peer.credit, peer.max_bytes, peer.heard_s = credit, max_bytes, now
             if delivered is not None and delivered > peer.acked:
                 peer.acked = delivered
                 peer.next_seq = max(peer.next_seq, delivered + 1)
         if delivered is not None:
-            self.spool.acknowledge(receiver, delivered)
+            self.spool.acknowledge(name, delivered)
+
+    def _start_for(self, name, delivered):
+        """The first seq a receiver needs: after what it says it has, or what the spool
+        knows it acknowledged, or (a receiver never seen) the oldest stored."""
+        if delivered is not None:
+            return delivered + 1
+        if name in self.spool.acks:
+            return self.spool.acks[name] + 1
+        first = self.spool.next_stored(0)
+        return self.spool.durable_seq if first is None else first
+
+    def expire(self):
+        """Forget receivers silent for ``ttl_s`` (declared ones stay): the spool no
+        longer keeps records for them.  Return their names."""
+        now = self.clock()
+        gone = [name for name, peer in self.peers.items()
+                if now - peer.heard_s > self.ttl_s and name not in self.declared]
+        # A receiver in acks.json from before a restart has no peer: it has a ttl from the open.
+        gone += [name for name in self.spool.acks if name not in self.peers and name not in self.declared
+                 and now - self._opened_s > self.ttl_s]
+        for name in gone:
+            self.peers.pop(name, None)
+            self.spool.forget(name)
+        return gone
+
+    # ------------------------------------------------------------------ sending
+    def _window(self, peer):
+        """Records a receiver may have in flight: its credit, within its share of the total."""
+        return max(1, min(peer.credit, self.max_unacked // max(1, len(self.peers))))
+
+    def _limit(self, peer):
+        limits = [b for b in (peer.max_bytes, self.max_record_bytes) if b]
+        return min(limits) if limits else None
+
+    def _gap(self, name, peer, first, last, reason, why):
+        self.socket.send_multipart([peer.route] + pack_delivery("gap", self.spool.epoch, first, last,
+                                                               reason=reason))
+        self.count("drop", reason, why, receiver=name)
+        peer.next_seq = last + 1
 
     def pump(self, budget=256):
         """Send what each receiver's credit allows (at most ``budget`` messages)."""
         sent = 0
-        for identity, peer in self.peers.items():
+        for name, peer in self.peers.items():
             if peer.start:
-                self.socket.send_multipart([identity] + pack_delivery("start", self.spool.epoch, peer.next_seq))
+                self.socket.send_multipart([peer.route] + pack_delivery("start", self.spool.epoch, peer.next_seq,
+                                                                         self.max_record_bytes))
                 peer.start = False
+            window, limit = self._window(peer), self._limit(peer)
             while sent < budget and peer.next_seq < self.spool.durable_seq and (
-                    peer.next_seq - peer.acked - 1 < peer.credit):
+                    peer.next_seq - peer.acked - 1 < window):
                 seq = peer.next_seq
                 body = self.spool.read(seq)
                 if body is None:
                     following = self.spool.next_stored(seq)
                     last = (following if following is not None else self.spool.durable_seq) - 1
-                    self.socket.send_multipart([identity] + pack_delivery("gap", self.spool.epoch, seq, last))
-                    self.count("drop", "spool_gap", f"seqs {seq}..{last} are not in the spool: sent as a gap",
-                               receiver=identity.decode("ascii", "replace"))
-                    peer.next_seq = last + 1
+                    self._gap(name, peer, seq, last, "spool_gap", f"seqs {seq}..{last} are not in the spool: "
+                                                                  f"sent as a gap")
                 else:
                     parts = unpack_parts(body)
-                    self.socket.send_multipart([identity] + pack_delivery("rec", self.spool.epoch, seq, 0, parts),
-                                               copy=False)
-                    peer.next_seq = seq + 1
+                    if limit is not None and len(parts[-1]) > limit:
+                        self.refused_records += 1
+                        self._gap(name, peer, seq, seq, "too_large", f"record {seq} of {len(parts[-1])} bytes is "
+                                                                     f"over receiver {name!r}'s limit of {limit}")
+                    else:
+                        self.socket.send_multipart([peer.route] + pack_delivery("rec", self.spool.epoch, seq, 0,
+                                                                                 parts), copy=False)
+                        peer.next_seq = seq + 1
                 sent += 1
         return sent
 
@@ -138,8 +244,11 @@ class ReliableSender:
 class ReliableReceiver:
     """The receiver's side: a DEALER socket, its position and its credit."""
 
-    def __init__(self, socket, epoch=None, delivered=None, credit=64, hello_s=1.0):
+    def __init__(self, socket, epoch=None, delivered=None, credit=64, hello_s=1.0, name=None, max_bytes=0):
         self.socket = socket
+        self.name = name                        # what it claims to be (CURVE: its key decides)
+        self.max_bytes = max_bytes              # the largest record it takes, advertised
+        self.encoder_max_bytes = None           # the encoder's record limit, from its start
         self.epoch = epoch                      # the spool it has a position in (None: none yet)
         self.delivered = -1 if delivered is None else delivered     # last seq delivered there
         self.credit = credit
@@ -149,7 +258,9 @@ class ReliableReceiver:
 
     def _send(self, kind):
         seq = NO_SEQ if self.epoch is None or self.delivered < 0 else self.delivered
-        self.socket.send_multipart(pack_delivery(kind, self.epoch or 0, seq, self.credit))
+        extra = self.credit | (min(self.max_bytes >> 10, 0xFFFFFFFF) << 32)
+        self.socket.send_multipart(pack_delivery(kind, self.epoch or 0, seq, extra,
+                                                 name=self.name if kind == "hello" else None))
 
     def hello(self):
         self._send("hello")
@@ -168,14 +279,20 @@ class ReliableReceiver:
         """One message from the encoder: (kind, parts) to act on, or None.
 
         kind "rec": deliver ``parts`` (a record message) and then call :meth:`ack`;
-        kind "gap": ``parts`` is (first, last), seqs the encoder lost for good."""
+        kind "gap": ``parts`` is (first, last, reason), seqs it will never get;
+        kind "epoch": ``parts`` is (old epoch, last seq delivered there): the spool it
+        had a position in is gone, and what it had not yet delivered with it."""
         self.heard_s = time.monotonic()
         message = unpack_delivery(frames)          # WireError goes to the caller's counters
         if message.kind not in ("start", "rec", "gap"):
             raise WireError("bad_kind", f"the encoder sent {message.kind}")
         if message.kind == "start":
+            self.encoder_max_bytes = message.extra or None
             if message.epoch != self.epoch or self.delivered < 0:
+                lost = (self.epoch, self.delivered) if self.epoch is not None and message.epoch != self.epoch else None
                 self.epoch, self.delivered = message.epoch, message.seq - 1
+                if lost is not None:
+                    return "epoch", lost
             return None
         expected = self.delivered + 1
         last = message.extra if message.kind == "gap" else message.seq
@@ -191,5 +308,5 @@ class ReliableReceiver:
         if message.kind == "gap":
             self.counts["gap_seqs"] += last - message.seq + 1
             self.ack()
-            return "gap", (message.seq, last)
+            return "gap", (message.seq, last, message.reason)
         return "rec", message.parts

@@ -79,6 +79,10 @@ def check_settings(settings):
         raise SurfpatchError("encoder: --ingest-server-key needs --curve-secret (the encoder's own key)")
     if s["delivery"] == "reliable" and not s["spool"]:
         raise SurfpatchError("encoder: --delivery reliable needs --spool DIR")
+    if s["delivery"] == "reliable" and not s["curve-secret"] and not s["allow-unauthenticated"]:
+        raise SurfpatchError("encoder: --delivery reliable without CURVE lets any peer claim a receiver and "
+                             "acknowledge its records: give --curve-secret and --curve-clients, or "
+                             "--allow-unauthenticated on a trusted network")
     check_keys(s, "encoder", ("ingest-server-key",))
     try:
         get_codec(codec_config(s)).stream_encoder(**stream_settings(s))
@@ -174,8 +178,8 @@ def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
 
 #: What the encoder counts a frame or message under, besides the wire's reasons.
 ERROR_REASONS = (*WIRE_REASONS, "nan_flood", "encode_failed", "encode_timeout", "worker_died", "bad_kind", "bad_seq",
-                 "link_dropped")
-DROP_REASONS = ("behind", "spool_full", "worker_unavailable", "shutdown", "spool_gap")
+                 "link_dropped", "record_too_large", "bad_identity", "identity_in_use", "too_many_receivers")
+DROP_REASONS = ("behind", "spool_full", "worker_unavailable", "shutdown", "spool_gap", "too_large")
 
 
 class _Metrics:
@@ -237,7 +241,14 @@ class Encoder(Daemon):
                 self.spool = Spool.open(s["spool"], s["spool-max-mb"] * 2 ** 20, s["spool-max-age-s"])
             except SpoolError as exc:
                 raise SurfpatchError(f"encoder: {exc}") from None
-            self.sender = ReliableSender(None, self.spool, self._count)
+            self.sender = ReliableSender(None, self.spool, self._count,
+                                         names=self.curve.name_of if self.curve is not None else None,
+                                         declared=s["receivers"], ttl_s=s["receiver-ttl-s"],
+                                         max_unacked=s["max-unacked"], max_record_bytes=s["max-record-mb"] << 20,
+                                         log=self.log.info)
+            if self.curve is None:
+                self.log.warning("reliable delivery without CURVE (--allow-unauthenticated): any peer that reaches "
+                                 "--publish can claim a receiver's name")
             self.registry.register(SpoolCollector(self.spool, self.sender))
             self.poll_ms = 20                    # the spool's group commit is once a turn
         self._rebind_publisher(s["publish"])
@@ -263,13 +274,16 @@ class Encoder(Daemon):
             raise SurfpatchError(f"encoder: {exc}") from None
 
     def _rebind_publisher(self, endpoint):
-        """The publishing socket: XPUB live, ROUTER reliable (a restarted receiver
-        takes its id back; credit bounds what is in flight)."""
+        """The publishing socket: XPUB live, ROUTER reliable (credit bounds what is in
+        flight)."""
         zmq = self.zmq
         if self.sender is not None:
             def configure(sock):
-                sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+                # Receivers are named in their hellos, not by routing ids: a connection
+                # claiming another's routing id is never handed it.
+                sock.setsockopt(zmq.ROUTER_HANDOVER, 0)
                 sock.setsockopt(zmq.SNDHWM, 100000)
+                sock.setsockopt(zmq.MAXMSGSIZE, 4096)         # hellos and acks are a few dozen bytes
             self.sender.socket = self._bind_publisher(zmq.ROUTER, endpoint, configure)
         else:
             self._bind_publisher(zmq.XPUB, endpoint, lambda sock: sock.setsockopt(zmq.SNDHWM, 1000))
@@ -309,6 +323,10 @@ class Encoder(Daemon):
             self.spool.commit()                  # group commit: this turn's records are now stored
             self.sender.pump()
             if time.monotonic() - self._last_trim > 1.0:
+                for name in self.sender.expire():
+                    self.counts["receivers_expired"] += 1
+                    self.log.warning(f"receiver {name!r} silent for --receiver-ttl-s: the spool no longer keeps "
+                                     f"records for it", extra={"fields": {"receiver": name}})
                 self.spool.trim()
                 self._last_trim = time.monotonic()
         if not stopping:
@@ -345,6 +363,10 @@ class Encoder(Daemon):
             message = unpack(parts)
             if message.kind != "frame":
                 raise WireError("bad_topic", f"not a frame: {message.kind}.{message.sensor}")
+            rows, cols = message.header["shape"]
+            if rows * cols > self.settings["max-samples"]:
+                raise WireError("oversize", f"frame of {rows} x {cols} is over --max-samples "
+                                            f"({self.settings['max-samples']})")
         except WireError as exc:
             self._count("error", exc.reason, f"rejected frame: {exc}")
             return
@@ -373,6 +395,11 @@ class Encoder(Daemon):
             return
         figures = msgpack.unpackb(reply[2])
         record = reply[3:]
+        limit = self.settings["max-record-mb"] << 20
+        if len(record[3]) > limit:
+            self._count("error", "record_too_large", f"record of {len(record[3])} bytes is over --max-record-mb "
+                        f"({limit} bytes): not published")
+            return
         if self.spool is not None:
             self.spool.append(pack_parts(record))    # sent once committed (a turn: every turn)
         else:
@@ -390,9 +417,11 @@ class Encoder(Daemon):
         """Subscription events (live) or receivers' hello/ack messages (reliable)."""
         if self.sender is not None:
             for _ in range(1000):
+                connection = {}
                 try:
-                    # The ROUTER adds the routing id to a hello or ack.
-                    self.sender.handle(recv_bounded(self.publisher, 1 + CONTROL_FRAMES, self.zmq.NOBLOCK))
+                    # The ROUTER adds the routing id; a hello may add a name.
+                    frames = recv_bounded(self.publisher, 2 + CONTROL_FRAMES, self.zmq.NOBLOCK, connection)
+                    self.sender.handle(frames, connection.get("user_id"))
                 except self.zmq.Again:
                     break
                 except TooManyParts as exc:

@@ -189,7 +189,14 @@ def _contents(frame):
     return frame.buffer if len(frame) > 65536 else frame.bytes
 
 
-def recv_bounded(sock, max_parts, flags=0):
+def _user_id(frame):
+    try:
+        return frame.get("User-Id") or None    # the ZAP user id: a CURVE client's Z85 key
+    except Exception:                           # NULL security has no such property (EINVAL)
+        return None
+
+
+def recv_bounded(sock, max_parts, flags=0, properties=None):
     """The frames of the next message, at most ``max_parts`` of them: bytes, or for
     a frame over 64 KiB (a depth frame) a memoryview of ZeroMQ's own buffer, which
     spares the main thread a copy of every frame.
@@ -198,11 +205,15 @@ def recv_bounded(sock, max_parts, flags=0):
     one message of 200 frames of 1 MiB sits in ZeroMQ's queue as 200 MiB.  This
     reads frame by frame and lets every frame past ``max_parts`` go at once instead
     of holding a Python copy of the lot; then it raises :class:`TooManyParts`.
-    Raises zmq.Again like ``recv_multipart`` with NOBLOCK."""
+    Raises zmq.Again like ``recv_multipart`` with NOBLOCK.  A ``properties`` dict gets
+    the connection's ``user_id`` (None without CURVE), read from the message's last
+    frame (a ROUTER's routing-id frame has none)."""
     frame = sock.recv(flags, copy=False)
     parts, extra = [_contents(frame)], 0
     while frame.more:
         frame = sock.recv(copy=False)
+        if properties is not None and not frame.more:
+            properties["user_id"] = _user_id(frame)
         if len(parts) < max_parts:
             parts.append(_contents(frame))
         else:

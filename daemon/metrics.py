@@ -18,7 +18,8 @@ MAX_SENSORS = 32
 
 #: The wire's rejection reasons (:mod:`.wire`, :func:`.lifecycle.recv_bounded`).
 WIRE_REASONS = ("bad_parts", "bad_signature", "bad_version", "bad_topic", "bad_header", "header_too_large",
-                "bad_shape", "oversize", "bad_dtype", "size_mismatch", "bad_sensor", "bad_camera", "too_many_parts")
+                "bad_shape", "oversize", "bad_dtype", "size_mismatch", "bad_sensor", "bad_camera", "too_many_parts",
+                "bad_checksum")
 
 
 def new_registry(daemon, codec_id=""):

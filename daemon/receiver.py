@@ -18,29 +18,39 @@ before each acknowledgement, so a restart resumes where it stopped.
 
 import json
 import os
+import re
 import socket
 import time
 from collections import deque
 from pathlib import Path
 
 from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid, warm_up
+from surfpatch.codec.densify import output_rows
 from surfpatch.codec.files import declared_shape
 
 from .base import Daemon
+from .checkpoint import Checkpoint, Quarantine
 from .delivery import ReliableReceiver
 from .frames import grid_frame
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
 from .security import CurveServer, check_keys, make_curve_client
-from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_frame, unpack
+from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
 
 
+def _host_name():
+    """The host name as a receiver name (characters a name may not have become '-')."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "receiver"
 
-def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None):
+
+
+def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None, max_samples=None):
     """Decode (and densify) one record message; return (message, grid).  ``timings``
-    (a dict) gets ``decode_s`` and ``densify_s``.
+    (a dict) gets ``decode_s`` and ``densify_s``.  A record whose grid, or densified
+    grid, would have more than ``max_samples`` samples is refused (``over_budget``)
+    before anything is decoded.
 
     ``streams`` (a dict the caller keeps) holds each sensor's stream decoder
     (``codec.stream_decoder()``), so records coded against the sensor's previous
@@ -64,6 +74,10 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None
         # Before decoding: what a record declares is what it allocates.
         raise WireError("bad_record", f"record declares {declared[0]} x {declared[1]}, its header "
                                       f"{message.header['shape'][0]} x {message.header['shape'][1]}")
+    samples = output_rows(declared[0], densify_m) * declared[1]
+    if max_samples is not None and samples > max_samples:
+        raise WireError("over_budget", f"record of {declared[0]} x {declared[1]} would make {samples} samples "
+                                       f"(with --densify {densify_m}); --max-samples is {max_samples}")
     started = time.perf_counter()
     if streams is not None:
         key = (message.sensor, repr(sorted(message.header["codec"].items())))
@@ -89,13 +103,10 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None
 SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
 #: What the receiver counts a record or message under, besides the wire's reasons.
 ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "save_failed", "bad_kind",
-                 "link_dropped")
+                 "link_dropped", "over_budget", "quarantine_failed")
 
 
-def check_settings(settings):
-    """Refuse settings the receiver cannot start with (SurfpatchError, one line):
-    what ``--check-config`` and the start-up both check before opening anything."""
-    s = settings
+def _check_sinks(s):
     for ext in s["save"]:
         if ext not in SAVE_FORMATS:
             raise SurfpatchError(f"receiver: --save {ext}: choose {', '.join(SAVE_FORMATS)}")
@@ -105,8 +116,17 @@ def check_settings(settings):
         raise SurfpatchError(f"receiver: --record {s['record']} exists already; it is never overwritten")
     if s["record"] and not Path(s["record"]).resolve().parent.is_dir():
         raise SurfpatchError(f"receiver: --record {s['record']}: its folder does not exist")
+
+
+def check_settings(settings):
+    """Refuse settings the receiver cannot start with (SurfpatchError, one line):
+    what ``--check-config`` and the start-up both check before opening anything."""
+    s = settings
+    _check_sinks(s)
     if not s["connect"]:
         raise SurfpatchError("receiver: no --connect endpoint")
+    if s["name"] is not None and not NAME.match(s["name"]):
+        raise SurfpatchError(f"receiver: --name {s['name']!r}: use 1 to 64 of A-Z a-z 0-9 _ . -")
     if s["curve-server-key"] and not s["curve-secret"]:
         raise SurfpatchError("receiver: --curve-server-key needs --curve-secret (this receiver's own key)")
     if s["curve-secret"] and not (s["curve-server-key"] or s["publish-clients"]):
@@ -133,6 +153,8 @@ class Receiver(Daemon):
         self.m_bytes = PCounter("surfpatch_receiver_received_bytes", "bytes of records received", registry=r)
         self.m_errors = reason_counter("surfpatch_receiver_errors", "records rejected, by reason", ERROR_REASONS, r)
         self.m_gaps = PCounter("surfpatch_receiver_sequence_gaps", "records missing per sensor", registry=r)
+        self.m_quarantined = PCounter("surfpatch_receiver_quarantined_records", "records kept in --out/quarantine "
+                                      "(a sink could not store them)", registry=r)
         steps = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
         self.m_decode = Histogram("surfpatch_receiver_decode_seconds", "decode time per record", buckets=steps,
                                   registry=r)
@@ -144,6 +166,7 @@ class Receiver(Daemon):
         self.saved = {}
         self.last_grid = {}
         self.sub, self.links, self.jsonl, self.recorder = None, {}, None, None
+        self.checkpoint = self.quarantine = None
         self.reason_metrics = {"error": self.m_errors}
 
     def _prepare(self):
@@ -158,19 +181,27 @@ class Receiver(Daemon):
                 make_curve_client(sock, s["curve-secret"], s["curve-server-key"])
             return sock
 
+        if s["out"]:
+            out = Path(s["out"])
+            out.mkdir(parents=True, exist_ok=True)
+            # The position (reliable) and the log's length: read in O(1), whatever the uptime.
+            self.checkpoint = Checkpoint.open(out)
+            self.quarantine = Quarantine(out / "quarantine", s["quarantine-max-mb"] << 20)
         if s["delivery"] == "reliable":
             # One DEALER per encoder, each with its own position in that encoder's spool.
-            name = (s["name"] or socket.gethostname()).encode()
-            positions = self._delivery_positions()
+            # The name goes in the hello; the routing id is the ROUTER's to choose, so
+            # no connection can claim another's.
+            name = s["name"] or _host_name()
+            positions = self.checkpoint.positions if self.checkpoint is not None else {}
             for endpoint in s["connect"]:
                 dealer = secure(network_socket(context, zmq.DEALER))
-                dealer.setsockopt(zmq.ROUTING_ID, name)
-                dealer.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
+                dealer.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] << 20)
                 dealer.setsockopt(zmq.RCVHWM, s["credit"] + 16)   # credit bounds what can arrive
                 dealer.connect(endpoint)
                 self._watch_links(dealer, [endpoint])
                 epoch, seq = positions.get(endpoint, (None, None))
-                self.links[dealer] = (endpoint, ReliableReceiver(dealer, epoch, seq, s["credit"]))
+                self.links[dealer] = (endpoint, ReliableReceiver(dealer, epoch, seq, s["credit"], name=name,
+                                                                 max_bytes=s["max-message-mb"] << 20))
         else:
             self.sub = secure(network_socket(context, zmq.SUB))
             self.sub.setsockopt(zmq.MAXMSGSIZE, s["max-message-mb"] * 2 ** 20)
@@ -184,7 +215,6 @@ class Receiver(Daemon):
         if s["publish"]:
             self._rebind_publisher(s["publish"])
         if s["out"]:
-            Path(s["out"]).mkdir(parents=True, exist_ok=True)
             self.jsonl = open(Path(s["out"]) / "frames.jsonl", "a", buffering=1)
         if s["record"]:
             from .recorder import McapRecorder
@@ -210,40 +240,15 @@ class Receiver(Daemon):
             ready["publish"] = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
         return ready
 
-    def _delivery_positions(self):
-        """endpoint -> (epoch, last seq delivered), from the delivery log (frames.jsonl):
-        the lines written before a crash are what was delivered.  A torn last line
-        (a crash mid-write) is cut off first."""
-        if not self.settings["out"]:
-            return {}
-        out = Path(self.settings["out"])
-        out.mkdir(parents=True, exist_ok=True)
-        path = out / "frames.jsonl"
-        if not path.exists():
-            return {}
-        data = path.read_bytes()
-        if data and not data.endswith(b"\n"):
-            with open(path, "r+b") as f:
-                f.truncate(data.rfind(b"\n") + 1)
-            data = data[:data.rfind(b"\n") + 1]
-        positions = {}
-        for line in data.splitlines():
-            try:
-                entry = json.loads(line)
-            except ValueError:
-                continue
-            if isinstance(entry, dict) and "spool_seq" in entry and "endpoint" in entry:
-                positions[entry["endpoint"]] = (entry["epoch"], entry["spool_seq"])
-        return positions
-
     def _log_line(self, **entry):
         if self.jsonl is not None:
             self.jsonl.write(json.dumps(entry) + "\n")
 
     def _save(self, message, grid, types=None):
+        """Write the --save files; return what failed, as one line (None: nothing)."""
         s = self.settings
         keep = s["keep-last"]
-        paths = []
+        paths, failed = [], []
         for ext in types or s["save"]:
             name = f"{message.sensor}_{message.seq:08d}" + ("_points.ply" if ext == "points" else f".{ext}")
             path = Path(s["out"]) / name
@@ -254,6 +259,7 @@ class Receiver(Daemon):
                 # counted, and the other types and the stream go on. Exiting would
                 # crash-loop a reliable receiver on the same record for ever.
                 self._count("error", "save_failed", f"--save {ext}: {exc}", sensor=message.sensor, seq=message.seq)
+                failed.append(f"--save {ext}: {exc}")
                 continue
             paths.append(path)
         if keep:
@@ -262,6 +268,20 @@ class Receiver(Daemon):
             while len(history) > keep:
                 for old in history.popleft():
                     old.unlink(missing_ok=True)
+        return "; ".join(failed) or None
+
+    def _quarantine(self, parts, reason, error, received_ns, **fields):
+        """Keep a record a sink could not store under --out/quarantine/, with why."""
+        if self.quarantine is None:
+            return
+        try:
+            path = self.quarantine.keep(parts, reason, error, received_ns, **fields)
+        except OSError as exc:
+            self._count("error", "quarantine_failed", f"quarantine: {exc.strerror or exc}")
+            return
+        self.counts["quarantined"] += 1
+        self.m_quarantined.inc()
+        self.log.warning(f"record quarantined as {path.name}", extra={"fields": {"reason": reason}})
 
     def handle(self, parts, delivery=None):
         """Reconstruct one message and feed the sinks; count what goes wrong.
@@ -273,11 +293,15 @@ class Receiver(Daemon):
         try:
             timings = {}
             message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"], self.streams,
-                                        timings)
-        except (WireError, SurfpatchError) as exc:
+                                        timings, self.settings["max-samples"])
+        except (WireError, SurfpatchError, ValueError, MemoryError) as exc:
+            if not isinstance(exc, (WireError, SurfpatchError)):
+                exc = SurfpatchError(f"{type(exc).__name__}: {exc}")      # a decoder bug: this record only
+                exc.reason = "record_failed"
             reason = self._reject(exc, "record")
             self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(parts[-1]) if parts else 0,
                            received_ns=received_ns, **delivery)
+            self._quarantine(parts, reason, str(exc), received_ns, **delivery)
             return
         gap = self.sequences.missing_before(message.sensor, message.seq)
         if gap:
@@ -287,8 +311,10 @@ class Receiver(Daemon):
                                                                "after": message.seq - gap - 1}})
         if self.settings["save-last"]:
             self.last_grid[message.sensor] = (message, grid)
-        if self.settings["save"]:
-            self._save(message, grid)
+        failed = self._save(message, grid) if self.settings["save"] else None
+        if failed:
+            self._quarantine(parts, "save_failed", failed, received_ns, sensor=message.sensor, seq=message.seq,
+                             **delivery)
         if self.recorder is not None:
             try:
                 self.recorder.write(message.sensor, message.seq, message.capture_ns, grid)
@@ -383,17 +409,31 @@ class Receiver(Daemon):
             kind, body = action
             if kind == "rec":
                 self.handle(body, (endpoint, link.epoch, link.delivered))
-            else:
-                first, last = body
+            elif kind == "gap":
+                first, last, reason = body
                 self.counts["spool_gap_records"] += last - first + 1
-                self.log.warning("the encoder's spool lost records", extra={"fields": {"first": first, "last": last}})
-                self._log_line(ok=False, error=f"gap: spool seqs {first}..{last} lost by the encoder",
-                               endpoint=endpoint, epoch=link.epoch, spool_seq=last)
+                why = ("over this receiver's --max-message-mb" if reason == "too_large"
+                       else "lost by the encoder's spool")
+                self.log.warning(f"spool seqs {first}..{last} will not come: {why}",
+                                 extra={"fields": {"first": first, "last": last, "reason": reason or "spool_gap"}})
+                self._log_line(ok=False, error=f"gap: spool seqs {first}..{last} {why}", endpoint=endpoint,
+                               epoch=link.epoch, spool_seq=last)
+            else:
+                old_epoch, old_seq = body
+                self.counts["epoch_changes"] += 1
+                self.log.error(f"the encoder at {endpoint} has a new spool: records after seq {old_seq} of its old "
+                               f"spool {old_epoch:016x} that were not delivered are lost", extra={"fields": {
+                                   "old_epoch": f"{old_epoch:016x}", "last_seq": old_seq}})
+                self._log_line(ok=False, error=f"epoch: the encoder's spool {old_epoch:016x} is gone; records after "
+                               f"seq {old_seq} not delivered are lost", endpoint=endpoint, epoch=link.epoch,
+                               spool_seq=link.delivered)
             delivered = True
         if delivered:
-            if self.jsonl is not None:           # the log is the position: durable before the ack
+            if self.jsonl is not None:           # durable, then checkpointed, then acknowledged
                 self.jsonl.flush()
                 os.fsync(self.jsonl.fileno())
+                self.jsonl = self.checkpoint.save({ep: (ln.epoch, ln.delivered) for ep, ln in self.links.values()
+                                                   if ln.epoch is not None}, self.jsonl)
             link.ack()
 
     def _apply_reload(self, fresh):

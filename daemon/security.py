@@ -133,12 +133,17 @@ class CurveServer:
         self.auth.configure_curve(domain=ZAP_DOMAIN, location=str(self.clients_folder))
 
     def _client_keys(self):
+        """Z85 public key -> the client's name (its key file's stem)."""
         if not self.clients_folder.is_dir():
             raise KeyFileError(f"{self.clients_folder}: the allowed clients' folder does not exist")
-        keys = set()
+        keys = {}
         for path in sorted(self.clients_folder.glob("*.key")):
-            keys.add(load_public(path))
+            keys[load_public(path).decode("ascii")] = path.stem
         return keys
+
+    def name_of(self, user_id):
+        """The client a connection's ZAP user id (its Z85 key) is, or None."""
+        return self.clients.get(user_id)
 
     def apply(self, socket):
         """Make ``socket`` a CURVE server that fails closed without ZAP."""
@@ -152,7 +157,7 @@ class CurveServer:
         """Read the clients folder again; True when a key was removed (its sessions
         must be dropped: re-create the server socket)."""
         fresh = self._client_keys()
-        removed = bool(self.clients - fresh)
+        removed = bool(set(self.clients) - set(fresh))
         self.clients = fresh
         self.auth.configure_curve(domain=ZAP_DOMAIN, location=str(self.clients_folder))
         return removed

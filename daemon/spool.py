@@ -304,6 +304,11 @@ class Spool:
             self.acks[receiver] = min(seq, self.next_seq - 1)
             self._acks_changed = True
 
+    def forget(self, receiver):
+        """Keep nothing more for ``receiver`` (it expired)."""
+        if self.acks.pop(receiver, None) is not None:
+            self._acks_changed = True
+
     def _save_acks(self):
         self._acks_changed = False
         try:

@@ -37,6 +37,9 @@ intrinsics       map       optional, older senders: fx, fy, cx, cy; read as a
                            camera of the frame's size
 pose             [16 f]    optional: camera-to-world 4 x 4, row-major
 codec            map       records: the codec config (``get_codec`` rebuilds it)
+payload_crc32c   int       the CRC32C (Castagnoli) of the payload frame; written
+                           by every 0.4 sender, checked by every reader when
+                           present (``bad_checksum``)
 ===============  ========  =====================================================
 
 Readers are strict where it matters: the frame count, the signature and major version,
@@ -54,17 +57,25 @@ frames for ``rec``::
     frame 1  rec | gap | hello | ack  the kind
     frame 2  <u64 epoch, <u64 seq, <u64 extra   (24 bytes, little-endian)
     frames 3-6  (rec only) the record message above
+    frame 3  (hello, optional) the receiver's name, [A-Za-z0-9_.-]{1,64}
+             (gap, optional) the reason, ASCII: spool_gap | too_large
 
 =====  =====================  ===============================================
 kind   direction              meaning of seq / extra
 =====  =====================  ===============================================
-start  encoder -> receiver    the first seq it will send / 0: a receiver with no
-                              position in this epoch starts there
+start  encoder -> receiver    the first seq it will send / its record limit in
+                              bytes (0: none): a receiver with no position in
+                              this epoch starts there
 rec    encoder -> receiver    the record's spool seq / 0
-gap    encoder -> receiver    first lost seq / last lost seq (damaged or evicted)
-hello  receiver -> encoder    last seq delivered (2**64 - 1: none) / credit
-ack    receiver -> encoder    last seq delivered, cumulative / credit
+gap    encoder -> receiver    first seq it will not get / last (lost, evicted,
+                              or over the receiver's limit: the reason frame)
+hello  receiver -> encoder    last seq delivered (2**64 - 1: none) / credit in
+                              the low 32 bits, the largest record it takes in
+                              KiB in the high 32 (0: unsaid)
+ack    receiver -> encoder    last seq delivered, cumulative / as hello
 =====  =====================  ===============================================
+
+A 0.3 receiver sends no name: its DEALER routing id is taken as one.
 
 ``epoch`` names the encoder's spool (it changes only when the spool is new), so
 (epoch, seq) names a record for good.  *Credit* is how many records the receiver
@@ -76,13 +87,14 @@ import re
 import struct
 from dataclasses import dataclass, field
 
+import google_crc32c
 import msgpack
 import numpy as np
 
 __all__ = ["PROTOCOL_MAJOR", "SIGNATURE", "WireError", "Message", "pack_frame", "pack_record", "header_camera",
            "unpack", "frame_array", "MAX_HEADER_BYTES", "MAX_SAMPLES", "DELIVERY_SIGNATURE", "Delivery",
            "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ", "MESSAGE_FRAMES",
-           "CONTROL_FRAMES"]
+           "CONTROL_FRAMES", "NAME"]
 
 PROTOCOL_MAJOR = 1
 SIGNATURE = f"surfpatch/{PROTOCOL_MAJOR}".encode("ascii")
@@ -131,6 +143,7 @@ def _check_sensor(sensor):
 
 def _pack(kind, header, payload):
     sensor = _check_sensor(header["sensor"])
+    header["payload_crc32c"] = google_crc32c.value(payload)
     packed = msgpack.packb(header, use_bin_type=True)
     if len(packed) > MAX_HEADER_BYTES:
         raise WireError("header_too_large", f"header of {len(packed)} bytes exceeds {MAX_HEADER_BYTES}")
@@ -223,6 +236,10 @@ def _check_payload(kind, header, payload):
                                              f"{dtype} needs {expected}")
     elif dtype != "ascii" or not isinstance(header.get("codec"), dict):
         raise WireError("bad_header", "a record header needs dtype 'ascii' and a codec map")
+    if "payload_crc32c" in header:
+        crc = _expect(header, "payload_crc32c", int)
+        if google_crc32c.value(payload) != crc:
+            raise WireError("bad_checksum", f"the {kind}'s payload does not match its header's CRC32C")
 
 
 def _check_geometry(header):
@@ -283,6 +300,8 @@ DELIVERY_KINDS = (b"start", b"rec", b"gap", b"hello", b"ack")
 NO_SEQ = 2 ** 64 - 1                      # "nothing delivered yet" in hello / ack
 CONTROL_FRAMES = 3                        # an envelope's own frames; a rec adds MESSAGE_FRAMES
 _DELIVERY = struct.Struct("<QQQ")
+_OPTIONAL_FRAME = {b"hello": "name", b"gap": "reason"}       # a fourth frame these kinds may have
+NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}\Z")    # a receiver's name
 _COUNT = struct.Struct("<I")
 
 
@@ -293,11 +312,15 @@ class Delivery:
     seq: int
     extra: int
     parts: list = field(default_factory=list, repr=False)      # rec: the record's four frames
+    name: str = None           # hello: the name the receiver claims
+    reason: str = None         # gap: why
 
 
-def pack_delivery(kind, epoch, seq, extra=0, parts=()):
+def pack_delivery(kind, epoch, seq, extra=0, parts=(), name=None, reason=None):
     """Frames of a delivery envelope (see the module doc)."""
-    return [DELIVERY_SIGNATURE, kind.encode("ascii"), _DELIVERY.pack(epoch, seq, extra)] + list(parts)
+    optional = name if kind == "hello" else reason if kind == "gap" else None
+    tail = list(parts) + ([optional.encode("ascii")] if optional else [])
+    return [DELIVERY_SIGNATURE, kind.encode("ascii"), _DELIVERY.pack(epoch, seq, extra)] + tail
 
 
 def unpack_delivery(frames):
@@ -309,11 +332,20 @@ def unpack_delivery(frames):
     if kind not in DELIVERY_KINDS:
         raise WireError("bad_kind", f"unknown delivery kind {kind[:16]!r}")
     expected = CONTROL_FRAMES + (MESSAGE_FRAMES if kind == b"rec" else 0)
-    if len(frames) != expected:
+    if len(frames) != expected and not (kind in _OPTIONAL_FRAME and len(frames) == expected + 1):
         raise WireError("bad_parts", f"a {kind.decode()} message has {expected} frames, got {len(frames)}")
     if len(frames[2]) != _DELIVERY.size:
         raise WireError("bad_header", f"delivery header of {len(frames[2])} bytes, expected {_DELIVERY.size}")
     epoch, seq, extra = _DELIVERY.unpack(bytes(frames[2]))
+    if kind in _OPTIONAL_FRAME:
+        words = {}
+        if len(frames) > expected:
+            word = bytes(frames[expected]).decode("ascii", "replace")
+            if not NAME.match(word):
+                raise WireError("bad_header", f"a {kind.decode()}'s {_OPTIONAL_FRAME[kind]} must match "
+                                              f"[A-Za-z0-9_.-]{{1,64}}, got {word[:70]!r}")
+            words[_OPTIONAL_FRAME[kind]] = word
+        return Delivery(kind.decode(), epoch, seq, extra, **words)
     return Delivery(kind.decode(), epoch, seq, extra, [bytes(f) for f in frames[3:]])
 
 

@@ -347,15 +347,25 @@ def test_receiver_counts_gaps_and_bad_records(tmp_path):
         parts, _ = encode_frame(frame_parts(seq), CONFIG)
         receiver.handle(parts)
     good, _ = encode_frame(frame_parts(10), CONFIG)
-    receiver.handle(good[:3] + [good[3][:-40]])                   # truncated record
-    receiver.handle(good[:3] + [b"\xff" * 20])                    # not ASCII
+    receiver.handle(good[:3] + [good[3][:-40]])                   # cut short in transit: its CRC says so
+    receiver.handle(_with_payload(good, good[3][:-40]))           # cut short by its sender
+    receiver.handle(_with_payload(good, b"\xff" * 20))            # not ASCII
     receiver.handle([b"garbage"])
     receiver.jsonl.close()
     assert receiver.counts["records"] == 5 and receiver.counts["sequence_gaps"] == 2 + 3
+    assert receiver.counts["error:bad_checksum"] == 1
     assert receiver.counts["error:bad_record"] == 2 and receiver.counts["error:bad_parts"] == 1
     lines = [json.loads(line) for line in (tmp_path / "frames.jsonl").read_text().splitlines()]
     assert [line["gap_before"] for line in lines if line["ok"]] == [0, 0, 2, 0, 3]
-    assert sum(not line["ok"] for line in lines) == 3
+    assert sum(not line["ok"] for line in lines) == 4
+
+
+def _with_payload(parts, payload):
+    """A message with another payload, its header's CRC32C made to match."""
+    import google_crc32c
+    header = msgpack.unpackb(parts[2])
+    header["payload_crc32c"] = google_crc32c.value(payload)
+    return [parts[0], parts[1], msgpack.packb(header), payload]
 
 
 def test_a_record_declaring_more_than_its_header_is_refused_before_it_is_decoded(tmp_path):

@@ -241,6 +241,9 @@ def test_bench_keeps_the_depth_frames_when_another_input_fails(tmp_path, capsys)
     ("encoder", ["--ingest", "tcp://127.0.0.1:1"], "no --publish endpoint"),
     ("encoder", ["--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2", "--delivery", "reliable"],
      "needs --spool"),
+    ("encoder", ["--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2", "--delivery", "reliable",
+                 "--spool", "s"], "without CURVE lets any peer claim a receiver"),
+    ("receiver", ["--connect", "tcp://127.0.0.1:1", "--name", "a b"], "--name 'a b'"),
     ("receiver", ["--connect", "tcp://127.0.0.1:1", "--save", "bmp", "--out", "x"], "--save bmp"),
     ("receiver", [], "no --connect endpoint"),
 ])

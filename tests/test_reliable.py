@@ -133,7 +133,7 @@ def test_pull_ingest_is_pushed_back_while_the_spool_is_full(tmp_path):
     scanner.setsockopt(zmq.SNDHWM, 5)
     scanner_endpoint = f"tcp://127.0.0.1:{scanner.bind_to_random_port('tcp://127.0.0.1')}"
     encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
-                       "tcp://127.0.0.1:*", "--delivery", "reliable", "--spool", str(tmp_path / "spool"),
+                       "tcp://127.0.0.1:*", "--delivery", "reliable", "--allow-unauthenticated", "--spool", str(tmp_path / "spool"),
                        "--spool-max-mb", "1", "--workers", "1", "--queue", "5"], tmp_path / "encoder.log")
     receiver = None
     try:
@@ -292,7 +292,7 @@ TestDeliveryModel.settings = settings(max_examples=60, stateful_step_count=40, d
 
 def _reliable_pair(tmp_path, scanner_endpoint):
     encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
-                       "tcp://127.0.0.1:*", "--delivery", "reliable", "--spool", str(tmp_path / "spool"),
+                       "tcp://127.0.0.1:*", "--delivery", "reliable", "--allow-unauthenticated", "--spool", str(tmp_path / "spool"),
                        "--workers", "1", "--max-inflight", "64"], tmp_path / "encoder.log")
     endpoint = encoder.wait_for("ready", 60)["publish"]
     return encoder, endpoint

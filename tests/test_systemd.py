@@ -147,7 +147,7 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
     scanner_endpoint = f"tcp://127.0.0.1:{scanner.bind_to_random_port('tcp://127.0.0.1')}"
     keys = tmp_path / "keys"
     encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
-                       "tcp://127.0.0.1:*", "--workers", "1", "--delivery", "reliable",
+                       "tcp://127.0.0.1:*", "--workers", "1", "--delivery", "reliable", "--allow-unauthenticated",
                        "--spool", str(tmp_path / "encoder-state" / "spool"),
                        "--curve-secret", str(keys / "server/encoder.key_secret"),
                        "--curve-clients", str(keys / "clients")], tmp_path / "encoder.log", prefix, env("encoder"))

@@ -1,0 +1,153 @@
+"""What a receiver keeps in ``--out`` besides its frames: its position and its quarantine.
+
+``position.json`` (reliable delivery) is the receiver's checkpoint, rewritten
+atomically after the delivery log is fsynced and before each acknowledgement::
+
+    {"version": 1, "log_bytes": N, "positions": {ENDPOINT: [EPOCH, SEQ], ...}}
+
+``log_bytes`` is how long ``frames.jsonl`` was then: lines past it were delivered but
+never acknowledged, so they will come again, and they are cut off at the start (the
+log holds each record once).  Reading it costs the same after a minute or a year of
+uptime; the log itself rotates at ``max_log_bytes`` to ``frames.jsonl.1``.  A receiver
+from before 0.4 has no checkpoint: its position is read from the log once, line by
+line.
+
+``quarantine/`` keeps every record a sink could not store (and every record that did
+not decode): ``<received_ns>_<sensor>_<seq>_<reason>.msg`` holds its frames as the
+spool stores them (:func:`.wire.pack_parts`), and a ``.json`` beside it says why.  The
+newest are kept within ``max_bytes``.  A quarantined record is acknowledged: a reliable
+stream moves on, and nothing is lost without a trace.
+"""
+
+import json
+import os
+import re
+from collections import deque
+from pathlib import Path
+
+from surfpatch.errors import SurfpatchError
+
+from .wire import pack_parts
+
+__all__ = ["Checkpoint", "Quarantine", "LOG_NAME"]
+
+LOG_NAME = "frames.jsonl"
+_TAIL_BYTES = 1 << 16
+
+
+def _write_atomically(path, text):
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _cut_torn_tail(log):
+    """Cut a last line a crash left unfinished; reads only the log's last block."""
+    size = log.stat().st_size
+    with open(log, "r+b") as f:
+        f.seek(max(0, size - _TAIL_BYTES))
+        tail = f.read()
+        if tail and not tail.endswith(b"\n"):
+            cut = tail.rfind(b"\n")
+            f.truncate(size - len(tail) + cut + 1 if cut >= 0 else max(0, size - len(tail)))
+
+
+def _positions_from_log(log):
+    """endpoint -> (epoch, seq) of a pre-0.4 log, read line by line (bounded memory)."""
+    positions = {}
+    with open(log, "rb") as f:
+        for line in f:
+            try:
+                entry = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(entry, dict) and "spool_seq" in entry and "endpoint" in entry:
+                positions[entry["endpoint"]] = (entry["epoch"], entry["spool_seq"])
+    return positions
+
+
+class Checkpoint:
+    """A receiver's position in each encoder's spool, and the length of its log."""
+
+    FILE = "position.json"
+
+    def __init__(self, folder, positions, log_bytes, max_log_bytes):
+        self.folder = Path(folder)
+        self.positions = positions
+        self.log_bytes = log_bytes
+        self.max_log_bytes = max_log_bytes
+
+    @classmethod
+    def open(cls, folder, max_log_bytes=256 << 20):
+        folder = Path(folder)
+        path, log = folder / cls.FILE, folder / LOG_NAME
+        positions, log_bytes = {}, 0
+        if path.exists():
+            try:
+                data = json.loads(path.read_text())
+                positions = {str(k): (int(v[0]), int(v[1])) for k, v in data["positions"].items()}
+                log_bytes = int(data["log_bytes"])
+            except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
+                raise SurfpatchError(f"receiver: {path}: not a surfpatch checkpoint ({type(exc).__name__}); move it "
+                                     f"away to read the position from {LOG_NAME} instead") from None
+            if log.exists() and log.stat().st_size > log_bytes:
+                os.truncate(log, log_bytes)      # delivered, never acknowledged: they come again
+        elif log.exists():
+            _cut_torn_tail(log)
+            positions = _positions_from_log(log)
+        return cls(folder, positions, log_bytes, max_log_bytes)
+
+    def save(self, positions, log):
+        """Checkpoint ``positions`` with the open log file ``log`` (flushed and fsynced
+        by the caller); return the log to write on (a new one when it rotated)."""
+        self.positions = dict(positions)
+        self.log_bytes = log.tell()
+        if self.log_bytes > self.max_log_bytes:
+            log.close()
+            os.replace(self.folder / LOG_NAME, self.folder / f"{LOG_NAME}.1")
+            log = open(self.folder / LOG_NAME, "a", buffering=1)
+            self.log_bytes = 0
+        _write_atomically(self.folder / self.FILE, json.dumps(
+            {"version": 1, "log_bytes": self.log_bytes,
+             "positions": {k: list(v) for k, v in self.positions.items()}}))
+        return log
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
+
+
+class Quarantine:
+    """``folder``: the records a sink could not store, the newest within ``max_bytes``."""
+
+    def __init__(self, folder, max_bytes):
+        self.folder = Path(folder)
+        self.max_bytes = max_bytes
+        self.kept = deque()                      # (stem, bytes), oldest first
+        self.evicted = 0
+        if self.folder.is_dir():
+            for path in sorted(self.folder.glob("*.msg")):
+                self.kept.append((path.with_suffix(""), path.stat().st_size))
+        self.bytes = sum(size for _, size in self.kept)
+
+    def keep(self, parts, reason, error, received_ns, sensor=None, seq=None, **fields):
+        """Store one message and why; return the path of its frames.  OSError (a full
+        disk) goes to the caller, which counts it."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        name = f"{received_ns:020d}_{_UNSAFE.sub('_', str(sensor or 'unknown'))[:64]}_{seq if seq is not None else 'x'}"
+        stem = self.folder / f"{name}_{_UNSAFE.sub('_', reason)[:32]}"
+        body = pack_parts(parts)
+        stem.with_suffix(".msg").write_bytes(body)
+        stem.with_suffix(".json").write_text(json.dumps({"reason": reason, "error": error, "received_ns": received_ns,
+                                                         "sensor": sensor, "seq": seq, **fields}) + "\n")
+        self.kept.append((stem, len(body)))
+        self.bytes += len(body)
+        while self.bytes > self.max_bytes and len(self.kept) > 1:
+            old, size = self.kept.popleft()
+            for suffix in (".msg", ".json"):
+                old.with_suffix(suffix).unlink(missing_ok=True)
+            self.bytes -= size
+            self.evicted += 1
+        return stem.with_suffix(".msg")
