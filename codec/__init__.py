@@ -25,7 +25,7 @@ _EXPORTS = {
     "encode": ".codecs", "decode": ".codecs", "PaperCodec": ".codecs", "CompactCodec": ".codecs",
     "get_codec": ".codecs", "register_codec": ".codecs", "registered_codecs": ".codecs",
     "profile_codec": ".codecs", "PROFILES": ".codecs",
-    "densify": ".densify",
+    "densify": ".densify", "output_rows": ".densify",
     "evaluate": ".experiment", "load_dense": ".experiment", "sparse_rows": ".experiment",
     "load_record": ".files", "save_record": ".files",
     "load_grid": ".loaders", "save_grid": ".loaders",

@@ -49,7 +49,7 @@ hello, so a receiver that restarts is the same peer.  The protocol (envelope lay
 import time
 from dataclasses import dataclass
 
-from .wire import NO_SEQ, WireError, pack_delivery, unpack_delivery, unpack_parts
+from .wire import NAME, NO_SEQ, WireError, pack_delivery, unpack_delivery, unpack_parts
 
 __all__ = ["ReliableSender", "ReliableReceiver", "Peer"]
 
@@ -107,7 +107,11 @@ class ReliableSender:
         for name, peer in self.peers.items():           # an ack names no one: its connection does
             if peer.route == route:
                 return name
-        return route.decode("ascii", "replace")          # a 0.3 receiver: its routing id is its name
+        claimed = route.decode("ascii", "replace")
+        if NAME.match(claimed):
+            return claimed                               # a 0.3 receiver: its routing id is its name
+        self.count("error", "bad_identity", f"a {message.kind} from a connection that said no hello with a name")
+        return None
 
     def _admit(self, name, route, proved):
         """Whether ``route`` may speak for ``name`` now."""

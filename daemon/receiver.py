@@ -24,8 +24,7 @@ import time
 from collections import deque
 from pathlib import Path
 
-from surfpatch.codec import SurfpatchError, densify, get_codec, save_grid, warm_up
-from surfpatch.codec.densify import output_rows
+from surfpatch.codec import SurfpatchError, densify, get_codec, output_rows, save_grid, warm_up
 from surfpatch.codec.files import declared_shape
 
 from .base import Daemon

@@ -2,17 +2,25 @@
 real sockets, against running daemons.  No one message may stop, blind or mislead a
 daemon: it is counted, logged, and the stream goes on."""
 
+import json
+import shutil
+import socket
 import time
+import tracemalloc
 
 import numpy as np
 import pytest
 import zmq
 
-from support import frame_parts, tear_down
+from support import delivered, frame_parts, synthetic_frame, tear_down, wait_delivered
+from surfpatch.codec import Grid, SurfpatchError, densify, output_rows, profile_codec
+from surfpatch.daemon.checkpoint import Checkpoint, Quarantine
+from surfpatch.daemon.encoder import encode_frame
 from surfpatch.daemon.process import DaemonProcess
-from surfpatch.daemon.wire import pack_frame
+from surfpatch.daemon.receiver import reconstruct
+from surfpatch.daemon.wire import NO_SEQ, WireError, pack_delivery, pack_frame, unpack, unpack_parts
 
-pytestmark = pytest.mark.processes
+COMPACT = profile_codec("compact", max_error_mm=1.0).get_config()
 
 
 def _scanner(context, kind):
@@ -59,3 +67,268 @@ def test_an_oversized_frame_drops_the_link_which_is_counted_and_connected_again(
         assert "dropped the link" in (tmp_path / "encoder.log").read_text()
     finally:
         tear_down([encoder], [scanner], context)
+
+
+def _noise_frame(seq, shape=(1024, 1024)):
+    """A frame no codec shrinks much: a 1024 x 1024 one is a 2.4 MB compact record."""
+    noise = np.random.default_rng(seq).integers(1, 60000, shape).astype(np.uint16)
+    return pack_frame(noise, sensor="cam0", seq=seq, capture_ns=time.time_ns())
+
+
+def _reliable_encoder(tmp_path, scanner_endpoint, *extra, port="*"):
+    encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish",
+                             f"tcp://127.0.0.1:{port}", "--delivery", "reliable", "--allow-unauthenticated",
+                             "--spool", str(tmp_path / "spool"), "--workers", "1", *extra], tmp_path / "encoder.log")
+    return encoder, encoder.wait_for("ready", 60)["publish"]
+
+
+def _reliable_receiver(tmp_path, endpoint, *extra, log="receiver.log"):
+    receiver = DaemonProcess(["receiver", "--connect", endpoint, "--delivery", "reliable", "--name", "rx1",
+                              "--out", str(tmp_path / "rx"), "--credit", "16", *extra], tmp_path / log)
+    receiver.wait_for("ready", 60)
+    return receiver
+
+
+def test_a_record_no_sink_can_store_is_quarantined_and_the_reliable_stream_moves_on(tmp_path):
+    """A PNG holds 1..65535 mm: the red team's receiver exited 2 on a record of negative
+    depths, and its restart was resent the same record: a crash loop."""
+    context = zmq.Context()
+    scanner, scanner_endpoint = _scanner(context, zmq.PUSH)
+    encoder, endpoint = _reliable_encoder(tmp_path, scanner_endpoint)
+    receiver = _reliable_receiver(tmp_path, endpoint, "--save", "png")
+    try:
+        negative = synthetic_frame(0).astype(np.float32) - 1500.0          # -800 .. -100 mm
+        scanner.send_multipart(pack_frame(negative, sensor="cam0", seq=0, capture_ns=time.time_ns()))
+        for seq in range(1, 10):
+            scanner.send_multipart(frame_parts(seq))
+        lines = wait_delivered(tmp_path / "rx", 10)
+        assert [line["seq"] for line in lines] == list(range(10))
+        assert receiver.stop()["errors"] == {"save_failed": 1}
+        kept = sorted((tmp_path / "rx" / "quarantine").iterdir())
+        assert [p.suffix for p in kept] == [".json", ".msg"]
+        why = json.loads(kept[0].read_text())
+        assert why["reason"] == "save_failed" and why["seq"] == 0 and "--save png" in why["error"]
+        assert unpack(unpack_parts(kept[1].read_bytes())).seq == 0         # the record itself, to look at
+        receiver = _reliable_receiver(tmp_path, endpoint, "--save", "png", log="receiver2.log")
+        time.sleep(2)
+        assert len(delivered(tmp_path / "rx")) == 10                       # acknowledged: not sent again
+        assert receiver.stop()["records"] == 0
+    finally:
+        tear_down((encoder, receiver), [scanner], context)
+
+
+def test_a_record_over_a_receivers_limit_is_a_gap_for_it_and_the_stream_goes_on(tmp_path):
+    """A record over the receiver's --max-message-mb made libzmq drop the DEALER's link,
+    and nothing more was delivered.  The hello says the limit; the encoder sends a gap."""
+    context = zmq.Context()
+    scanner, scanner_endpoint = _scanner(context, zmq.PUSH)
+    encoder, endpoint = _reliable_encoder(tmp_path, scanner_endpoint)
+    receiver = _reliable_receiver(tmp_path, endpoint, "--max-message-mb", "1")
+    try:
+        for seq in range(6):
+            scanner.send_multipart(_noise_frame(seq) if seq == 2 else frame_parts(seq))
+        lines = wait_delivered(tmp_path / "rx", 6)
+        assert [line["spool_seq"] for line in lines] == list(range(6))
+        assert [line["ok"] for line in lines] == [True, True, False, True, True, True]
+        assert "over this receiver's --max-message-mb" in lines[2]["error"]
+        assert receiver.stop()["errors"] == {}
+        assert encoder.stop()["drops"] == {"too_large": 1}
+    finally:
+        tear_down((encoder, receiver), [scanner], context)
+
+
+def test_a_record_over_max_record_mb_is_refused_by_the_encoder_and_no_receiver_is_cut_off(tmp_path):
+    """A 37.6 MiB record of a noise frame went out to receivers that take 32 MiB: every
+    live receiver's link was cut, with 0 errors anywhere."""
+    context = zmq.Context()
+    scanner, scanner_endpoint = _scanner(context, zmq.XPUB)
+    encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*",
+                             "--max-record-mb", "1", "--wait-subscribers", "1"], tmp_path / "encoder.log")
+    receiver = None
+    try:
+        endpoint = encoder.wait_for("ready", 60)["publish"]
+        receiver = DaemonProcess(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx"),
+                                  "--max-message-mb", "1"], tmp_path / "receiver.log")
+        receiver.wait_for("ready", 60)
+        encoder.wait_for("ingesting", 30)
+        _wait_subscribed(scanner)
+        for seq in range(6):
+            scanner.send_multipart(_noise_frame(seq) if seq == 2 else frame_parts(seq))
+        lines = wait_delivered(tmp_path / "rx", 5)
+        assert [line["seq"] for line in lines] == [0, 1, 3, 4, 5]
+        assert encoder.stop()["errors"] == {"record_too_large": 1}
+        assert receiver.stop()["errors"] == {}
+    finally:
+        tear_down((encoder, receiver), [scanner], context)
+
+
+def _hostile(context, endpoint):
+    peer = context.socket(zmq.DEALER)
+    peer.setsockopt(zmq.LINGER, 0)
+    peer.connect(endpoint)
+    return peer
+
+
+def test_ghosts_skippers_and_hijackers_change_nothing_for_a_real_receiver(tmp_path):
+    """pin: a ghost acked one seq and left, and the spool was never trimmed again; skip:
+    a hello 10^9 ahead told rx1 that 10^9 seqs were lost; overflow: 2^64 - 2 crashed the
+    encoder; hijack: a peer claiming rx1 took its stream and acked what rx1 never got."""
+    context = zmq.Context()
+    scanner, scanner_endpoint = _scanner(context, zmq.PUSH)
+    encoder, endpoint = _reliable_encoder(tmp_path, scanner_endpoint, "--receiver-ttl-s", "2",
+                                          "--spool-max-mb", "8")
+    receiver = _reliable_receiver(tmp_path, endpoint)
+    peers = []
+    try:
+        for seq in range(10):
+            scanner.send_multipart(frame_parts(seq))
+        wait_delivered(tmp_path / "rx", 10)
+        epoch = int((tmp_path / "spool" / "epoch").read_text(), 16)
+        ghost = _hostile(context, endpoint)
+        ghost.send_multipart(pack_delivery("hello", 0, NO_SEQ, 1, name="ghost"))
+        ghost.send_multipart(pack_delivery("ack", epoch, 0, 1))
+        for claimed in (10 ** 9, 2 ** 64 - 2):
+            skipper = _hostile(context, endpoint)
+            skipper.send_multipart(pack_delivery("hello", epoch, claimed, 1, name="skipper"))
+            peers.append(skipper)
+        hijacker = _hostile(context, endpoint)
+        hijacker.send_multipart(pack_delivery("hello", epoch, 9, 64, name="rx1"))
+        hijacker.send_multipart(pack_delivery("ack", epoch, 9, 64))
+        peers += [ghost, hijacker]
+        time.sleep(1)
+        ghost.close()
+        for seq in range(10, 40):
+            scanner.send_multipart(frame_parts(seq))
+            time.sleep(0.1)
+        lines = wait_delivered(tmp_path / "rx", 40)
+        assert [line["spool_seq"] for line in lines] == list(range(40)) and all(line["ok"] for line in lines)
+        assert hijacker.poll(0) == 0                                   # it was sent nothing of rx1's
+        summary = encoder.stop()
+        assert summary["errors"] == {"bad_seq": 2, "identity_in_use": 1, "bad_identity": 1}
+        assert set(summary["spool"]["acks"]) == {"rx1"}                 # the ghost expired
+        assert summary["spool"]["acks"]["rx1"] == 39
+        assert receiver.stop()["delivery"]["gap_seqs"] == 0
+    finally:
+        tear_down((encoder, receiver), peers + [scanner], context)
+
+
+def _free_port():
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_a_lost_spool_is_reported_to_the_receiver_as_an_epoch_change(tmp_path):
+    """After the spool was lost, the new spool's epoch was adopted without a word, and
+    176 records rx1 never received were abandoned."""
+    context = zmq.Context()
+    scanner, scanner_endpoint = _scanner(context, zmq.PUSH)
+    port = _free_port()
+    encoder, endpoint = _reliable_encoder(tmp_path, scanner_endpoint, port=port)
+    receiver = _reliable_receiver(tmp_path, endpoint)
+    try:
+        for seq in range(5):
+            scanner.send_multipart(frame_parts(seq))
+        wait_delivered(tmp_path / "rx", 5)
+        encoder.stop()
+        shutil.rmtree(tmp_path / "spool")
+        encoder, _ = _reliable_encoder(tmp_path, scanner_endpoint, port=port)
+        for seq in range(5, 8):
+            scanner.send_multipart(frame_parts(seq))
+        lines = wait_delivered(tmp_path / "rx", 9)
+        assert lines[5]["ok"] is False and lines[5]["error"].startswith("epoch: the encoder's spool")
+        assert "records after seq 4 not delivered are lost" in lines[5]["error"]
+        assert [line["seq"] for line in lines[6:]] == [5, 6, 7]
+        assert "has a new spool" in (tmp_path / "receiver.log").read_text()
+    finally:
+        tear_down((encoder, receiver), [scanner], context)
+
+
+# ------------------------------------------------------------------ in process
+
+def test_the_checkpoint_is_read_in_constant_time_and_cuts_what_was_never_acknowledged(tmp_path):
+    """A receiver read its whole frames.jsonl at every start: a day at 30 fps took 31 s
+    and 1.44 GB.  The checkpoint is what it reads; the log is only cut back."""
+    log = tmp_path / "frames.jsonl"
+    acknowledged = b'{"seq": 1}\n' * 3
+    log.write_bytes(acknowledged + b'{"seq": 4}\n{"seq": 5, "tor')    # after the checkpoint, and torn
+    (tmp_path / "position.json").write_text(json.dumps(
+        {"version": 1, "log_bytes": len(acknowledged), "positions": {"tcp://e:1": [7, 41]}}))
+    checkpoint = Checkpoint.open(tmp_path)
+    assert checkpoint.positions == {"tcp://e:1": (7, 41)} and log.read_bytes() == acknowledged
+    with open(log, "a") as f:
+        f.write('{"seq": 6}\n')
+        f.flush()
+        checkpoint.save({"tcp://e:1": (7, 42)}, f)
+    assert Checkpoint.open(tmp_path).positions == {"tcp://e:1": (7, 42)}
+    assert Checkpoint.open(tmp_path).log_bytes == log.stat().st_size
+
+
+def test_a_log_from_before_the_checkpoint_gives_the_position_once(tmp_path):
+    lines = [{"endpoint": "tcp://e:1", "epoch": 7, "spool_seq": n, "ok": True} for n in range(5)]
+    (tmp_path / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines) + '{"torn')
+    assert Checkpoint.open(tmp_path).positions == {"tcp://e:1": (7, 4)}
+    assert (tmp_path / "frames.jsonl").read_text().endswith("}\n")
+
+
+def test_a_damaged_checkpoint_is_one_line_naming_it(tmp_path):
+    (tmp_path / "position.json").write_text("{nope")
+    with pytest.raises(SurfpatchError, match="position.json: not a surfpatch checkpoint"):
+        Checkpoint.open(tmp_path)
+
+
+def test_the_quarantine_keeps_the_newest_within_its_bound(tmp_path):
+    quarantine = Quarantine(tmp_path / "q", 3000)
+    for seq in range(5):
+        quarantine.keep([b"record.cam0", b"x", b"h", b"p" * 1000], "bad_record", "why", 10 + seq, "cam0", seq)
+    kept = sorted(p.name for p in (tmp_path / "q").glob("*.msg"))
+    assert kept == [f"{10 + seq:020d}_cam0_{seq}_bad_record.msg" for seq in (3, 4)] and quarantine.evicted == 3
+    assert Quarantine(tmp_path / "q", 3000).bytes == quarantine.bytes
+
+
+def test_a_record_over_the_sample_budget_costs_nothing_to_refuse(tmp_path):
+    """A legitimate 228-byte record of a flat 4096 x 4096 wall, at the example's
+    --densify 3, took a receiver past 6 GB in 50 s."""
+    wall = np.full((4096, 4096), 1000, np.uint16)
+    record, _ = encode_frame(pack_frame(wall, sensor="cam0", seq=0, capture_ns=1), COMPACT)
+    assert len(record[3]) < 400
+    tracemalloc.start()
+    started = time.perf_counter()
+    with pytest.raises(WireError, match="over_budget|--max-samples") as refused:
+        reconstruct(record, densify_m=3, max_samples=1 << 24)
+    elapsed_s = time.perf_counter() - started
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert refused.value.reason == "over_budget" and elapsed_s < 0.5 and peak < 1 << 20
+
+
+@pytest.mark.parametrize("method", ["laplace", "cubic"])
+def test_a_record_within_the_budget_costs_at_most_what_the_readme_says(method):
+    """The README's bound: decode and densify of a record within --max-samples N peak at
+    40 bytes a sample (the float64 output, its mask, and one strip's work)."""
+    rows, cols, m = 512, 2048, 3                     # 2045 x 2048 = 4.2 M output samples
+    z = (1000 + 50 * np.sin(np.arange(cols) / 40.0)[None, :] + np.arange(rows)[:, None]).astype(np.uint16)
+    record, _ = encode_frame(pack_frame(z, sensor="cam0", seq=0, capture_ns=1), COMPACT)
+    budget = output_rows(rows, m) * cols
+    tracemalloc.start()
+    _, grid = reconstruct(record, densify_m=m, method=method, max_samples=budget)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert grid.shape == (output_rows(rows, m), cols)
+    assert peak <= 40 * budget, f"{peak / budget:.1f} bytes a sample"
+
+
+def test_densifying_in_strips_is_bit_for_bit_the_whole_solve(monkeypatch):
+    import sys
+    densify_module = sys.modules["surfpatch.codec.densify"]
+    rng = np.random.default_rng(1)
+    z = 1000 + np.cumsum(rng.normal(0, 1, (120, 90)), axis=1)
+    z[rng.random(z.shape) < 0.1] = np.nan
+    z[7] = np.nan
+    grid = Grid(z, 1.5, 1.2)
+    for method in ("laplace", "cubic"):
+        whole = densify(grid, 3, method).z_mm
+        monkeypatch.setattr(densify_module, "STRIP_SAMPLES", 1000)       # 3 gaps a strip
+        strips = densify(grid, 3, method).z_mm
+        monkeypatch.undo()
+        np.testing.assert_array_equal(strips, whole)
