@@ -196,6 +196,8 @@ class DeliveryModel(RuleBasedStateMachine):
     flight never exceeds the credit."""
 
     CREDIT = 4
+    names = None                            # CURVE's user id -> name (None: no CURVE)
+    user_id = None                          # the receiver's, with CURVE
 
     def __init__(self):
         super().__init__()
@@ -203,15 +205,19 @@ class DeliveryModel(RuleBasedStateMachine):
         self.folder = tempfile.mkdtemp()
         self.spool = Spool.open(self.folder)
         self.to_receiver, self.to_encoder = _Wire(), _Wire()
-        self.sender = ReliableSender(self.to_receiver, self.spool)
+        self.route = b"rx"                  # the receiver's connection (its routing id)
+        self.sender = self._sender()
         self.delivered = []                 # what reached the sinks (persisted by the receiver)
         self.position = None                # the receiver's durable position
         self.stored = 0
         self._start_receiver()
 
+    def _sender(self):
+        return ReliableSender(self.to_receiver, self.spool, names=self.names)
+
     def _start_receiver(self):
         self.receiver = ReliableReceiver(self.to_encoder, self.spool.epoch if self.position is not None else None,
-                                         self.position, credit=self.CREDIT)
+                                         self.position, credit=self.CREDIT, name="rx")
         self.receiver.hello()
 
     @rule(count=st.integers(1, 5))
@@ -224,16 +230,18 @@ class DeliveryModel(RuleBasedStateMachine):
     @rule()
     def encoder_turn(self):
         for frames in self.to_encoder.queue:
-            self.sender.handle([b"rx"] + frames)
+            self.sender.handle([self.route] + frames, self.user_id)
         self.to_encoder.queue.clear()
         self.sender.pump()
-        for identity, peer in self.sender.peers.items():
-            assert peer.next_seq - peer.acked - 1 <= self.CREDIT
+        peer = self.sender.peers.get("rx")
+        assert peer is None or peer.next_seq - peer.acked - 1 <= self.CREDIT
 
     @rule(take=st.integers(1, 6))
     def receiver_turn(self, take):
         batch, self.to_receiver.queue = self.to_receiver.queue[:take], self.to_receiver.queue[take:]
         for frames in batch:
+            if frames[0] != self.route:
+                continue                                         # another peer's
             action = self.receiver.handle(frames[1:])            # the ROUTER's identity frame off
             if action is not None and action[0] == "rec":
                 self.delivered.append(action[1])
@@ -268,11 +276,17 @@ class DeliveryModel(RuleBasedStateMachine):
         self.spool.close()
         self.to_receiver.queue.clear()
         self.spool = Spool.open(self.folder)
-        self.sender = ReliableSender(self.to_receiver, self.spool)
+        self.sender = self._sender()
 
     @invariant()
     def exactly_once_in_order(self):
         assert self.delivered == [unpack_parts(body(n)) for n in range(len(self.delivered))]
+
+    @invariant()
+    def the_spool_believes_only_the_receiver(self):
+        """No seq is skipped, and the receiver is never taken to have what it has not."""
+        assert self.spool.next_seq == self.stored
+        assert self.spool.acks.get("rx", -1) <= (-1 if self.position is None else self.position)
 
     def teardown(self):
         # Let the protocol settle: everything stored arrives.
@@ -286,6 +300,36 @@ class DeliveryModel(RuleBasedStateMachine):
 
 TestDeliveryModel = DeliveryModel.TestCase
 TestDeliveryModel.settings = settings(max_examples=60, stateful_step_count=40, deadline=None)
+
+
+class HostileDeliveryModel(DeliveryModel):
+    """The same, with CURVE on and a hostile peer that may say anything: any kind, any
+    seq (up to 2^64 - 1), any epoch, credit and limit, claiming any name, with an
+    allowed key of its own or none, or bytes that are no message at all.  The real
+    receiver still gets every record exactly once, in order, within its credit."""
+
+    names = staticmethod({"K_rx": "rx", "K_evil": "evil"}.get)
+    user_id = "K_rx"
+
+    def _start_receiver(self):
+        self.route = os.urandom(5)          # a restarted receiver is a new connection
+        super()._start_receiver()
+
+    @rule(kind=st.sampled_from(["hello", "ack", "rec", "gap", "start"]), same_epoch=st.booleans(),
+          seq=st.one_of(st.integers(0, 8), st.just(NO_SEQ), st.integers(0, NO_SEQ)),
+          extra=st.integers(0, NO_SEQ), name=st.sampled_from([None, "rx", "evil"]),
+          key=st.sampled_from([None, "K_evil", "K_unknown"]), route=st.sampled_from([b"evil", b"rx"]))
+    def hostile_says(self, kind, same_epoch, seq, extra, name, key, route):
+        frames = pack_delivery(kind, self.spool.epoch if same_epoch else 12345, seq, extra, name=name)
+        self.sender.handle([route] + frames, key)
+
+    @rule(frames=st.lists(st.binary(max_size=40), max_size=8), key=st.sampled_from([None, "K_evil"]))
+    def hostile_garbage(self, frames, key):
+        self.sender.handle([b"evil"] + frames, key)
+
+
+TestHostileDeliveryModel = HostileDeliveryModel.TestCase
+TestHostileDeliveryModel.settings = settings(max_examples=150, stateful_step_count=40, deadline=None)
 
 
 # ------------------------------------------------------------------ the daemons, killed
