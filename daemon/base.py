@@ -139,9 +139,13 @@ class Daemon:
         self.context = context
         self._open_sockets(context)
         if self.settings["metrics-port"]:
-            from prometheus_client import start_http_server
-            self.metrics_server, _ = start_http_server(self.settings["metrics-port"], self.settings["metrics-host"],
-                                                       registry=self.registry)
+            from .metrics import MetricsServer
+            try:
+                self.metrics_server = MetricsServer(self.registry, self.settings["metrics-host"],
+                                                    self.settings["metrics-port"])
+            except OSError as exc:
+                raise SurfpatchError(f"{self.name}: --metrics-port {self.settings['metrics-port']}: "
+                                     f"{exc.strerror or exc}") from None
 
     def _bind_publisher(self, kind, endpoint, configure=None):
         """The publishing socket of ``kind`` (a CURVE server when keys are set), bound

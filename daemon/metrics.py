@@ -12,7 +12,8 @@
 
 from importlib import metadata
 
-__all__ = ["new_registry", "reason_counter", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS", "SpoolCollector"]
+__all__ = ["new_registry", "reason_counter", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS", "SpoolCollector",
+           "MetricsServer"]
 
 MAX_SENSORS = 32
 
@@ -112,3 +113,95 @@ class SpoolCollector:
                                   value=spool.counts["evicted"])
         yield CounterMetricFamily("surfpatch_encoder_resent", "records sent again to a receiver that came back",
                                   value=self.sender.resent)
+
+
+class MetricsServer:
+    """``GET /metrics`` of ``registry`` from one thread, whatever the connections.
+
+    prometheus_client's own server starts a thread per connection, against the units'
+    task limit, and a thousand idle connections spun it.  Here one thread multiplexes
+    every connection with a selector: a client gets ``timeout_s`` to send its request
+    and take the answer, at most ``max_connections`` are open (the oldest is closed for
+    a new one), and a request is read into at most 8 KiB.  A scrape answers while any
+    number of clients sit idle."""
+
+    def __init__(self, registry, host, port, timeout_s=5.0, max_connections=64):
+        import selectors
+        import socket
+        import threading
+        self.registry, self.timeout_s, self.max_connections = registry, timeout_s, max_connections
+        self.listener = socket.create_server((host, port), backlog=128)
+        self.listener.setblocking(False)
+        self.port = self.listener.getsockname()[1]
+        self.selector = selectors.DefaultSelector()
+        self.selector.register(self.listener, selectors.EVENT_READ)
+        self.clients = {}                                # socket -> [deadline, received, to send]
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._serve, name="metrics", daemon=True)
+        self.thread.start()
+
+    def _answer(self, request):
+        from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+        line = request.split(b"\r\n", 1)[0].split()
+        if len(line) < 2 or line[0] not in (b"GET", b"HEAD"):
+            return b"HTTP/1.1 405 Method Not Allowed\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+        if line[1].split(b"?")[0] not in (b"/metrics", b"/"):
+            return b"HTTP/1.1 404 Not Found\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+        body = generate_latest(self.registry)
+        head = (f"HTTP/1.1 200 OK\r\nContent-Type: {CONTENT_TYPE_LATEST}\r\nContent-Length: {len(body)}\r\n"
+                f"Connection: close\r\n\r\n").encode()
+        return head + (body if line[0] == b"GET" else b"")
+
+    def _close(self, sock):
+        self.selector.unregister(sock)
+        self.clients.pop(sock, None)
+        sock.close()
+
+    def _serve(self):
+        import selectors
+        import time
+        while not self._stop.is_set():
+            for key, _ in self.selector.select(0.2):
+                sock = key.fileobj
+                if sock is self.listener:
+                    self._accept(time.monotonic())
+                    continue
+                state = self.clients[sock]
+                try:
+                    if state[2] is None:
+                        chunk = sock.recv(4096)
+                        state[1] += chunk
+                        if not chunk or len(state[1]) > 8192:
+                            self._close(sock)
+                        elif b"\r\n\r\n" in state[1]:
+                            state[2] = memoryview(self._answer(state[1]))
+                            self.selector.modify(sock, selectors.EVENT_WRITE)
+                    else:
+                        state[2] = state[2][sock.send(state[2]):]
+                        if not state[2]:
+                            self._close(sock)
+                except OSError:
+                    self._close(sock)
+            now = time.monotonic()
+            for sock in [s for s, state in self.clients.items() if state[0] < now]:
+                self._close(sock)                        # too slow: its time is up
+        for sock in list(self.clients):
+            self._close(sock)
+        self.selector.close()
+        self.listener.close()
+
+    def _accept(self, now):
+        import selectors
+        try:
+            sock, _ = self.listener.accept()
+        except OSError:
+            return
+        if len(self.clients) >= self.max_connections:
+            self._close(min(self.clients, key=lambda s: self.clients[s][0]))     # the oldest goes
+        sock.setblocking(False)
+        self.clients[sock] = [now + self.timeout_s, b"", None]
+        self.selector.register(sock, selectors.EVENT_READ)
+
+    def shutdown(self):
+        self._stop.set()
+        self.thread.join(2)

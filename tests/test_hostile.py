@@ -332,3 +332,72 @@ def test_densifying_in_strips_is_bit_for_bit_the_whole_solve(monkeypatch):
         strips = densify(grid, 3, method).z_mm
         monkeypatch.undo()
         np.testing.assert_array_equal(strips, whole)
+
+
+def test_metrics_answer_on_one_thread_while_hundreds_of_clients_sit_idle():
+    """prometheus_client's server started a thread per connection (the units allow 256
+    tasks), and about 1,000 idle connections took /metrics down."""
+    import threading
+    import urllib.request
+
+    from prometheus_client import CollectorRegistry, Counter
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from surfpatch.daemon.metrics import MetricsServer
+    registry = CollectorRegistry()
+    Counter("surfpatch_test_things", "things", registry=registry).inc(3)
+    threads_before = threading.active_count()
+    server = MetricsServer(registry, "127.0.0.1", 0, timeout_s=30, max_connections=64)
+    idle = []
+    try:
+        for _ in range(300):
+            idle.append(socket.create_connection(("127.0.0.1", server.port)))
+            idle[-1].sendall(b"GET /metrics HTTP/1.1\r\n")               # and never the end of it
+        started = time.monotonic()
+        text = urllib.request.urlopen(f"http://127.0.0.1:{server.port}/metrics", timeout=5).read().decode()
+        assert time.monotonic() - started < 2
+        values = {s.name: s.value for f in text_string_to_metric_families(text) for s in f.samples}
+        assert values["surfpatch_test_things_total"] == 3
+        assert threading.active_count() == threads_before + 1 and len(server.clients) <= 64
+        for path, status in (("/nothing", 404),):
+            with pytest.raises(urllib.error.HTTPError) as answer:
+                urllib.request.urlopen(f"http://127.0.0.1:{server.port}{path}", timeout=5)
+            assert answer.value.code == status
+    finally:
+        for sock in idle:
+            sock.close()
+        server.shutdown()
+
+
+def test_no_change_to_a_compact_header_decodes_silently():
+    """The red team's 5,028 mutants that moved or rotated a patch in silence: every
+    word of the header line (origin and pose included) is under its CRC, and a word
+    after crc32= is refused."""
+    from support import golden_grid
+    from surfpatch.codec import RecordError
+    codec = profile_codec("compact", max_error_mm=0.05)
+    pose = np.eye(4)
+    pose[:3, 3] = (10.0, -20.0, 300.0)
+    text = codec.encode(Grid(golden_grid(), 1.0, 1.0, origin_mm=(1.5, -2.0), pose=pose))
+    header, rest = text.split("\n", 1)
+    assert "origin=" in header and "pose=" in header
+    decode = codec.decode
+    decode(text)
+    rng = np.random.default_rng(0)
+    alphabet = "0123456789abcdef.,=-+xe ABZ"
+    mutants = silent = 0
+    for position in range(len(header)):
+        for ch in rng.choice(list(alphabet), 3, replace=False):
+            mutant = header[:position] + ch + header[position + 1:]
+            if mutant == header:
+                continue
+            mutants += 1
+            try:
+                decode(mutant + "\n" + rest)
+                silent += 1
+            except RecordError:
+                pass
+    appended = header + " origin=9,9"
+    with pytest.raises(RecordError):
+        decode(appended + "\n" + rest)
+    assert mutants > 300 and silent == 0
