@@ -178,8 +178,9 @@ def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
 
 #: What the encoder counts a frame or message under, besides the wire's reasons.
 ERROR_REASONS = (*WIRE_REASONS, "nan_flood", "encode_failed", "encode_timeout", "worker_died", "bad_kind", "bad_seq",
-                 "link_dropped", "record_too_large", "bad_identity", "identity_in_use", "too_many_receivers")
-DROP_REASONS = ("behind", "spool_full", "worker_unavailable", "shutdown", "spool_gap", "too_large")
+                 "link_dropped", "record_too_large", "bad_identity", "identity_in_use", "too_many_receivers",
+                 "spool_failed")
+DROP_REASONS = ("behind", "spool_full", "worker_unavailable", "shutdown", "spool_gap", "too_large", "spool_failed")
 
 
 class _Metrics:
@@ -320,14 +321,20 @@ class Encoder(Daemon):
         self.pool.collect()
         self._release_ready()
         if self.spool is not None:
-            self.spool.commit()                  # group commit: this turn's records are now stored
+            try:
+                self.spool.commit()              # group commit: this turn's records are now stored
+            except SpoolError as exc:
+                self._count("error", "spool_failed", str(exc))
             self.sender.pump()
             if time.monotonic() - self._last_trim > 1.0:
                 for name in self.sender.expire():
                     self.counts["receivers_expired"] += 1
                     self.log.warning(f"receiver {name!r} silent for --receiver-ttl-s: the spool no longer keeps "
                                      f"records for it", extra={"fields": {"receiver": name}})
-                self.spool.trim()
+                try:
+                    self.spool.trim()
+                except SpoolError as exc:
+                    self._count("error", "spool_failed", str(exc))
                 self._last_trim = time.monotonic()
         if not stopping:
             for description in self.pool.restart_dead():
@@ -401,7 +408,11 @@ class Encoder(Daemon):
                         f"({limit} bytes): not published")
             return
         if self.spool is not None:
-            self.spool.append(pack_parts(record))    # sent once committed (a turn: every turn)
+            try:
+                self.spool.append(pack_parts(record))    # sent once committed (a turn: every turn)
+            except SpoolError as exc:
+                self._count("drop", "spool_failed", str(exc))
+                return
         else:
             self.publisher.send_multipart(record, copy=False)
         self.counts["records_out"] += 1

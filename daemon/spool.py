@@ -96,6 +96,7 @@ class Spool:
         self._file = None
         self._uncommitted = 0
         self._acks_changed = False
+        self._roll = False                  # the next append starts a new segment (after a write error)
         self.next_seq = self.durable_seq = 0
         # Segments roll over well before the byte bound: only whole segments are
         # trimmed, so one segment must never be the whole spool.
@@ -219,14 +220,22 @@ class Spool:
         if len(body) > MAX_ENTRY_BYTES:
             raise ValueError(f"a spool entry holds at most {MAX_ENTRY_BYTES} bytes, got {len(body)}")
         segment = self.segments[-1] if self.segments else None
-        if segment is None or len(segment.entries) >= SEGMENT_ENTRIES or segment.size >= self._segment_bytes:
+        if (segment is None or self._roll or len(segment.entries) >= SEGMENT_ENTRIES
+                or segment.size >= self._segment_bytes):
             segment = self._new_segment()
         seq = self.next_seq
         entry = _entry_bytes(self.epoch, seq, body)
-        if self._file is None or self._file.name != str(segment.path):
-            self._close_file()
-            self._file = open(segment.path, "ab")
-        self._file.write(entry)
+        try:
+            if self._file is None or self._file.name != str(segment.path):
+                self._close_file()
+                self._file = open(segment.path, "ab")
+            self._file.write(entry)
+        except OSError as exc:
+            # A full disk or a lost mount: this record is not stored (its seq is not
+            # used), and the next goes to a new segment, since this one may end in part
+            # of an entry.
+            self._give_up_file()
+            raise SpoolError(f"spool {segment.path}: {exc.strerror or exc}: record not stored") from None
         segment.entries[seq] = (segment.size, len(body))
         segment.size += len(entry)
         segment.written_s = time.time()
@@ -234,11 +243,26 @@ class Spool:
         self._uncommitted += 1
         return seq
 
+    def _give_up_file(self):
+        """Forget the open segment file after a write error: the next append starts a
+        segment of its own."""
+        if self._file is not None:
+            try:
+                self._file.close()
+            except OSError:
+                pass
+            self._file = None
+        self._roll = True
+
     def _new_segment(self):
         self.commit()
+        self._roll = False
         path = self.folder / f"{self.next_seq:020d}.seg"
-        path.touch()
-        _fsync_folder(self.folder)
+        try:
+            path.touch()
+            _fsync_folder(self.folder)
+        except OSError as exc:
+            raise SpoolError(f"spool {path}: {exc.strerror or exc}: record not stored") from None
         segment = _Segment(path, self.next_seq, written_s=time.time())
         self.segments.append(segment)
         return segment
@@ -249,8 +273,20 @@ class Spool:
         be sent."""
         committed, self._uncommitted = self._uncommitted, 0
         if self._file is not None and committed:
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            try:
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            except OSError as exc:
+                # After a failed fsync the page cache cannot be trusted: the batch is
+                # taken out of the index, so receivers are told of it as a gap.
+                segment = self.segments[-1]
+                for seq in range(self.next_seq - committed, self.next_seq):
+                    segment.entries.pop(seq, None)
+                path = self._file.name
+                self._give_up_file()
+                self.durable_seq = self.next_seq
+                raise SpoolError(f"spool {path}: {exc.strerror or exc}: {committed} records not stored "
+                                 f"(sent as a gap)") from None
         self.durable_seq = self.next_seq
         return committed
 
@@ -329,7 +365,10 @@ class Spool:
                 break
             self.counts["evicted"] += sum(1 for seq in oldest.entries if seq > acked_by_all)
             self.counts["trimmed"] += len(oldest.entries)
-            oldest.path.unlink(missing_ok=True)
+            try:
+                oldest.path.unlink(missing_ok=True)
+            except OSError as exc:
+                raise SpoolError(f"spool {oldest.path}: {exc.strerror or exc}: not trimmed") from None
             self.segments.pop(0)
             removed += 1
         if removed:

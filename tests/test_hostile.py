@@ -2,6 +2,7 @@
 real sockets, against running daemons.  No one message may stop, blind or mislead a
 daemon: it is counted, logged, and the stream goes on."""
 
+import errno
 import json
 import shutil
 import socket
@@ -401,3 +402,50 @@ def test_no_change_to_a_compact_header_decodes_silently():
     with pytest.raises(RecordError):
         decode(appended + "\n" + rest)
     assert mutants > 300 and silent == 0
+
+
+class _FailingFile:
+    """A spool segment file whose writes (or fsyncs) fail like a full disk."""
+
+    def __init__(self, inner, fail_write):
+        self.inner, self.fail_write = inner, fail_write
+        self.name = inner.name
+
+    def write(self, data):
+        if self.fail_write:
+            self.inner.write(data[:7])                    # part of an entry, then the error
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return self.inner.write(data)
+
+    def flush(self):
+        self.inner.flush()
+
+    def fileno(self):
+        if not self.fail_write:
+            raise OSError(errno.EIO, "Input/output error")
+        return self.inner.fileno()
+
+    def close(self):
+        self.inner.close()
+
+
+def test_spool_errors_while_running_name_the_path_and_lose_only_what_they_say(tmp_path):
+    """"I/O: Operation not permitted" named no path, and a write error ended the encoder."""
+    from surfpatch.daemon.spool import Spool, SpoolError
+    spool = Spool.open(tmp_path / "spool")
+    spool.append(b"zero")
+    spool.commit()
+    spool._file = _FailingFile(spool._file, fail_write=True)
+    with pytest.raises(SpoolError, match=r"spool .*\.seg: No space left on device: record not stored"):
+        spool.append(b"lost")
+    assert spool.next_seq == 1                                  # its seq was not used
+    spool.append(b"one")
+    spool._file = _FailingFile(spool._file, fail_write=False)   # written, then the fsync fails
+    with pytest.raises(SpoolError, match=r"Input/output error: 1 records not stored \(sent as a gap\)"):
+        spool.commit()
+    spool.append(b"two")
+    spool.commit()
+    assert [spool.read(seq) for seq in range(3)] == [b"zero", None, b"two"]
+    spool.close()
+    reopened = Spool.open(tmp_path / "spool")
+    assert reopened.read(0) == b"zero" and reopened.read(2) == b"two" and reopened.next_seq == 3
