@@ -31,6 +31,7 @@ import zmq
 
 from faultlib import (FPS, Pacer, SHAPE, render, Sampler, Scanner, delivered, frame, free_port, kill, rss_kib, settled_tally,
                      start_encoder, start_receiver, tally, wait_for_count)
+from hostile import SCENARIOS
 from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.spool import ENTRY_MAGIC, Spool
@@ -443,6 +444,7 @@ def main():
         "malformed": lambda w: malformed(w, 10000 // scale),
         "msgpack_bomb": lambda w: msgpack_bomb(),
         "curve": curve_scenarios,
+        **SCENARIOS,
     }
     chosen = [name for name in scenarios if not args.only or name in args.only.split(",")]
     results = {}

@@ -234,4 +234,6 @@ def render(results):
     if results.get("exposure"):
         lines += ["**systemd exposure** (`systemd-analyze security --offline=true`): " + ", ".join(
             f"{unit} {score}" for unit, score in results["exposure"].items()) + ".", ""]
+    from hostile import render_hostile
+    lines += ["", *render_hostile(results)]
     return "\n".join(lines)
