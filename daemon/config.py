@@ -189,7 +189,7 @@ ENCODER_SETTINGS = [
 RECEIVER_SETTINGS = [
     Setting("connect", list, [], "encoder endpoint(s) to subscribe to", _endpoints, metavar="ENDPOINT"),
     Setting("delivery", str, "live", "live: SUB; reliable: DEALER to the encoder's ROUTER, acknowledged, "
-            "deduplicated (position kept in --out/frames.jsonl)", _choice("live", "reliable")),
+            "deduplicated (position kept in --out/position.json)", _choice("live", "reliable")),
     Setting("name", str, None, "reliable: this receiver's id at the encoder (default: the host name); a "
             "restarted receiver with the same name resumes where it was", metavar="ID"),
     Setting("credit", int, 64, "reliable: records in flight beyond the last acknowledgement", _between(1, 1024),
