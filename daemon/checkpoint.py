@@ -27,21 +27,13 @@ from pathlib import Path
 
 from surfpatch.errors import SurfpatchError
 
+from .spool import write_atomically
 from .wire import pack_parts
 
 __all__ = ["Checkpoint", "Quarantine", "LOG_NAME"]
 
 LOG_NAME = "frames.jsonl"
 _TAIL_BYTES = 1 << 16
-
-
-def _write_atomically(path, text):
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _cut_torn_tail(log):
@@ -110,7 +102,7 @@ class Checkpoint:
             os.replace(self.folder / LOG_NAME, self.folder / f"{LOG_NAME}.1")
             log = open(self.folder / LOG_NAME, "a", buffering=1)
             self.log_bytes = 0
-        _write_atomically(self.folder / self.FILE, json.dumps(
+        write_atomically(self.folder / self.FILE, json.dumps(
             {"version": 1, "log_bytes": self.log_bytes,
              "positions": {k: list(v) for k, v in self.positions.items()}}))
         return log

@@ -51,7 +51,7 @@ from pathlib import Path
 
 import google_crc32c
 
-__all__ = ["Spool", "SpoolError", "ENTRY_MAGIC", "MAX_ENTRY_BYTES"]
+__all__ = ["Spool", "SpoolError", "ENTRY_MAGIC", "MAX_ENTRY_BYTES", "write_atomically"]
 
 ENTRY_MAGIC = b"SPE1"
 _HEAD = struct.Struct("<4sII")             # magic, body size, crc32c
@@ -120,7 +120,7 @@ class Spool:
                 self.epoch = int(text, 16)
             else:
                 self.epoch = secrets.randbits(63)
-                _write_atomically(epoch_file, f"{self.epoch:016x}\n")
+                write_atomically(epoch_file, f"{self.epoch:016x}\n")
             acks_file = self.folder / "acks.json"
             if acks_file.exists():
                 try:
@@ -348,7 +348,7 @@ class Spool:
     def _save_acks(self):
         self._acks_changed = False
         try:
-            _write_atomically(self.folder / "acks.json", json.dumps(self.acks))
+            write_atomically(self.folder / "acks.json", json.dumps(self.acks))
         except OSError:
             pass                            # receivers restate their position when they connect
 
@@ -378,7 +378,8 @@ class Spool:
         return removed
 
 
-def _write_atomically(path, text):
+def write_atomically(path, text):
+    """Replace ``path`` with ``text``: written beside it, fsynced, renamed, the folder fsynced."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     with open(tmp, "w") as f:
         f.write(text)
