@@ -151,7 +151,8 @@ def open_context(open_sockets, name):
 
 def network_socket(context, kind, linger_ms=0):
     """A socket that may cross hosts: ZeroMQ heartbeats notice a frozen or vanished peer
-    within seconds (ping every 1 s, give up after 5 s without traffic), reconnection
+    within seconds (ping every 1 s, give up after 5 s without traffic), a peer that does
+    not finish its handshake within 5 s is closed, reconnection
     backs off from 0.2 s to 5 s, and LINGER is bounded so close() never hangs."""
     import zmq
     sock = context.socket(kind)
@@ -159,6 +160,9 @@ def network_socket(context, kind, linger_ms=0):
     sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
     sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 5000)
     sock.setsockopt(zmq.HEARTBEAT_TTL, 5000)
+    # A connection that never completes its greeting (an idle raw TCP client) is closed
+    # after 5 s, not libzmq's 30: a thousand of them cannot hold descriptors for long.
+    sock.setsockopt(zmq.HANDSHAKE_IVL, 5000)
     sock.setsockopt(zmq.RECONNECT_IVL, 200)
     sock.setsockopt(zmq.RECONNECT_IVL_MAX, 5000)
     return sock

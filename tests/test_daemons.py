@@ -556,6 +556,7 @@ def test_network_sockets_have_heartbeats_and_bounded_linger():
         assert sock.getsockopt(zmq.LINGER) == 250
         assert sock.getsockopt(zmq.HEARTBEAT_IVL) == 1000 and sock.getsockopt(zmq.HEARTBEAT_TIMEOUT) == 5000
         assert sock.getsockopt(zmq.RECONNECT_IVL) == 200 and sock.getsockopt(zmq.RECONNECT_IVL_MAX) == 5000
+        assert sock.getsockopt(zmq.HANDSHAKE_IVL) == 5000
         sock.close()
     finally:
         context.term()

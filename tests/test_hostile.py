@@ -449,3 +449,36 @@ def test_spool_errors_while_running_name_the_path_and_lose_only_what_they_say(tm
     spool.close()
     reopened = Spool.open(tmp_path / "spool")
     assert reopened.read(0) == b"zero" and reopened.read(2) == b"two" and reopened.next_seq == 3
+
+
+def test_idle_connections_that_never_greet_are_closed_after_five_seconds(tmp_path):
+    """About 1,000 idle TCP connections exhausted the descriptors (the units now allow
+    65536); libzmq held each for 30 s.  The daemons close them after 5 s."""
+    context = zmq.Context()
+    scanner, scanner_endpoint = _scanner(context, zmq.XPUB)
+    encoder = DaemonProcess(["encoder", "--ingest", scanner_endpoint, "--publish", "tcp://127.0.0.1:*"],
+                            tmp_path / "encoder.log")
+    idle = []
+    try:
+        host, port = encoder.wait_for("ready", 60)["publish"].rsplit("/", 1)[1].split(":")
+        idle = [socket.create_connection((host, int(port))) for _ in range(200)]
+        time.sleep(7)
+        assert sum(1 for sock in idle if _closed_by_peer(sock)) == 200
+        assert encoder.stop()["records_out"] == 0 and encoder.process.returncode == 0
+    finally:
+        for sock in idle:
+            sock.close()
+        tear_down([encoder], [scanner], context)
+
+
+def _closed_by_peer(sock):
+    """Whether the server closed ``sock`` (after its greeting, which is read away)."""
+    sock.settimeout(0.5)
+    try:
+        while True:
+            if not sock.recv(65536):
+                return True
+    except ConnectionResetError:
+        return True
+    except socket.timeout:
+        return False
