@@ -482,3 +482,31 @@ def _closed_by_peer(sock):
         return True
     except socket.timeout:
         return False
+
+
+def test_records_in_flight_are_bounded_in_total_and_expired_receivers_are_released(tmp_path):
+    """Each new receiver name queued up to 1024 records in the encoder: twenty names took
+    it from 73 to 229 MB, never released."""
+    from surfpatch.daemon.delivery import ReliableSender
+    from surfpatch.daemon.spool import Spool
+    from surfpatch.daemon.wire import pack_parts, unpack_delivery
+    spool = Spool.open(tmp_path / "spool")
+    for n in range(3000):
+        spool.append(pack_parts([b"record.cam0", b"surfpatch/1", b"h", b"p%d" % n]))
+    spool.commit()
+    now = [0.0]
+    sent = []
+
+    class Wire:
+        def send_multipart(self, frames, copy=True):
+            sent.append(unpack_delivery([bytes(f) for f in frames[1:]]).kind)
+
+    sender = ReliableSender(Wire(), spool, max_unacked=1000, ttl_s=60, declared=["keeper"], clock=lambda: now[0])
+    for index in range(20):
+        sender.handle([b"route%d" % index] + pack_delivery("hello", 0, NO_SEQ, 1024, name=f"name{index}"))
+    while sender.pump():
+        pass
+    assert sent.count("rec") == 20 * (1000 // 20)                  # an equal share of 1000, not 20 x 1024
+    now[0] = 61.0
+    assert sorted(sender.expire()) == sorted(f"name{index}" for index in range(20))
+    assert sender.peers == {} and set(spool.acks) == {"keeper"}     # the declared one is kept for
