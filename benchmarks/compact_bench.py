@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from surfpatch.bench import JPEGXL_EFFORTS as EFFORTS
 from surfpatch.bench import ZDEPTH_BOUND, bar_table, plot_bench, run_bench
 
 FRAMES = ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/capture0002_depth_mm.png",
@@ -58,14 +59,37 @@ def report(rows, table, machine):
              "frame. Errors are measured by decoding, over the input's valid samples; *mask* says whether the "
              "validity mask came back exactly.", "",
              "## The bar: compact against the smallest peer within the same measured max error", "",
-             "| frame | max error mm | compact ratio | best peer | peer ratio | compact / peer bytes |",
-             "|---|---|---|---|---|---|"]
+             "Against every peer at any speed, and against the *fast* ones: those that encode the frame within "
+             "1.5 x JPEG-LS's time at that bound (the speed class the compact default is held to). Times are "
+             "best of 3 calls, one thread, in ms.", "",
+             "| frame | max error mm | compact ratio | enc / dec ms | best peer | ratio | enc / dec ms | compact / peer "
+             "| best fast peer | ratio | enc / dec ms | compact / fast peer |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in table:
-        share = f"{t['compact_bytes'] / t['peer_bytes']:.2f}" if t["peer_bytes"] else "-"
-        lines.append(f"| {t['file']} | {t['max_error_mm']:g} | {t['compact_ratio']:.2f} | {t['best_peer']} | "
-                     f"{t['peer_ratio']:.2f} | {share} |")
+        cells = []
+        for key in ("", "fast_"):
+            if t[key + "peer_bytes"]:
+                cells.append(f"{t['best_' + key + 'peer']} | {t[key + 'peer_ratio']:.2f} | "
+                             f"{t[key + 'peer_encode_ms']:.1f} / {t[key + 'peer_decode_ms']:.1f} | "
+                             f"{t['compact_bytes'] / t[key + 'peer_bytes']:.2f}")
+            else:
+                cells.append("- | - | - | -")
+        lines.append(f"| {t['file']} | {t['max_error_mm']:g} | {t['compact_ratio']:.2f} | "
+                     f"{t['compact_encode_ms']:.1f} / {t['compact_decode_ms']:.1f} | {cells[0]} | {cells[1]} |")
     wins = sum(t["compact_wins"] for t in table)
-    lines += ["", f"Compact is no larger than the best peer in **{wins} of {len(table)}** cases.", "",
+    fast_wins = sum(t["compact_wins_fast"] for t in table)
+    lines += ["", f"Compact is no larger than the best peer in **{wins} of {len(table)}** cases, and no larger "
+              f"than the best fast peer in **{fast_wins} of {len(table)}**.", "",
+              "## JPEG XL, effort by effort (lossless on the frame quantised with step 2e + 1)", "",
+              "| frame | max error mm | compact bytes | " + " | ".join(f"JPEG XL {k} bytes (enc ms)" for k in EFFORTS)
+              + " |", "|---|---|---|" + "---|" * len(EFFORTS)]
+    for t in table:
+        runs = {r["codec"]: r for r in rows if r["file"] == t["file"] and r["setting"] == f"e={t['max_error_mm']:g}"
+                and "bytes" in r}
+        cells = [f"{runs[f'jpegxl-{k}']['bytes']} ({runs[f'jpegxl-{k}']['encode_ms']:.0f})"
+                 if f"jpegxl-{k}" in runs else "-" for k in EFFORTS]
+        lines.append(f"| {t['file']} | {t['max_error_mm']:g} | {t['compact_bytes']} | " + " | ".join(cells) + " |")
+    lines += ["",
               "## Zdepth's bar: max error 1 mm + 0.25 % of depth on its own test vectors", "",
               "| frame | compact ratio | max error mm | RMSE mm | ≥ 7.8:1 |", "|---|---|---|---|---|"]
     for r in rows:
@@ -82,7 +106,8 @@ def report(rows, table, machine):
     lines += ["", "## Speed (best of 3 calls, ms)", "",
               "| frame | codec | setting | encode | decode |", "|---|---|---|---|---|"]
     for r in rows:
-        if "bytes" in r and r["codec"] in ("compact", "jpegls") and r["setting"] in ("e=0", "e=1"):
+        if "bytes" in r and r["codec"] in ("compact", "jpegls", "jpegxl-2", "rvl", "png-1") and r["setting"] in (
+                "e=0", "e=1"):
             lines.append(f"| {r['file']} | {r['codec']} | {r['setting']} | {r['encode_ms']:.1f} | "
                          f"{r['decode_ms']:.1f} |")
     lines += ["", "## Every run", "", "| frame | codec | setting | bytes | ratio | max error mm | RMSE mm | mask |",

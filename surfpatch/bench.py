@@ -18,9 +18,11 @@ from surfpatch.codec import CompactCodec, PaperCodec, load_grid
 from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder
 from surfpatch.errors import SurfpatchError, import_extra
 
-__all__ = ["run_bench", "bar_table", "plot_bench", "PEERS"]
+__all__ = ["run_bench", "bar_table", "plot_bench", "PEERS", "FAST_FACTOR"]
 
 PAPER_Q = (100, 50, 20)
+JPEGXL_EFFORTS = (1, 2, 3, 7)
+FAST_FACTOR = 1.5                     # a "fast" peer encodes within 1.5 x JPEG-LS's time
 ZDEPTH_BOUND = (1.0, 0.0025)          # about Zdepth's "lossless" depth steps (issue 5)
 
 
@@ -81,11 +83,40 @@ def _peer_zfp(ic, raw, e):
     return data, np.rint(back) if e == 0 else back, enc, dec
 
 
-def _peer_png(ic, raw, e):
+def _peer_png(ic, raw, e, level=9):
     q, step = _quantised(raw, e)
-    data, enc = _timed(ic.png_encode, q, level=9)
+    data, enc = _timed(ic.png_encode, q, level=level)
     back, dec = _timed(ic.png_decode, data)
     return data, back.astype(np.int64) * step, enc, dec
+
+
+def _peer_png1(ic, raw, e):
+    """PNG at zlib level 1: ROS image_transport's compressed default for 16-bit depth."""
+    return _peer_png(ic, raw, e, level=1)
+
+
+def _peer_jpegxl(effort):
+    """JPEG XL (libjxl's modular mode, lossless) at ``effort``, one thread, on the
+    frame quantised with step 2e + 1."""
+    def peer(ic, raw, e):
+        q, step = _quantised(raw, e)
+        data, enc = _timed(ic.jpegxl_encode, q, lossless=True, effort=effort, numthreads=1)
+        back, dec = _timed(ic.jpegxl_decode, data, numthreads=1)
+        return data, np.asarray(back).astype(np.int64) * step, enc, dec
+    return peer
+
+
+def _peer_rvl(ic, raw, e):
+    """RVL, the ROS compressedDepth codec (Wilson 2017; surfpatch's implementation,
+    word for word what compressed_depth_image_transport writes), on the quantised frame."""
+    from surfpatch._rvl import rvl_decode, rvl_encode
+    q, step = _quantised(raw, e)
+    words, enc = _timed(rvl_encode, q.ravel())
+    out = np.empty(q.size, np.uint16)
+    status, dec = _timed(rvl_decode, words, out)
+    if status:
+        raise RuntimeError(f"RVL did not decode its own words (status {status})")
+    return words.tobytes(), out.reshape(q.shape).astype(np.int64) * step, enc, dec
 
 
 def _peer_zstd(ic, raw, e):
@@ -98,7 +129,8 @@ def _peer_zstd(ic, raw, e):
 #: name -> function(imagecodecs, raw uint16 frame, max error) -> (bytes, decoded, enc ms, dec ms).
 #: For uint16 peers an invalid sample is 0, as the scanners write it.
 PEERS = {"jpegls": _peer_jpegls, "lerc": _peer_lerc, "sz3": _peer_sz3, "zfp": _peer_zfp,
-         "png": _peer_png, "zstd": _peer_zstd}
+         "png": _peer_png, "png-1": _peer_png1, "zstd": _peer_zstd, "rvl": _peer_rvl,
+         **{f"jpegxl-{effort}": _peer_jpegxl(effort) for effort in JPEGXL_EFFORTS}}
 
 
 def _imagecodecs():
@@ -224,8 +256,9 @@ def _temporal_rows(sequence, max_errors):
 
 
 def bar_table(rows, max_errors=(0, 1, 2)):
-    """Per (file, e): the compact record against the smallest peer whose *measured* max
-    error is within e, and whether compact is no larger."""
+    """Per file and bound: compact's record against the smallest peer within the same
+    measured max error, at any speed and among the fast ones (encoding the frame within
+    :data:`FAST_FACTOR` times JPEG-LS's time at that bound), with the times."""
     table = []
     files = list(dict.fromkeys(r["file"] for r in rows))
     for path in files:
@@ -236,12 +269,22 @@ def bar_table(rows, max_errors=(0, 1, 2)):
             rivals = [r for r in mine if r["codec"] in PEERS and r["max_error_mm"] <= e + 1e-9]
             if not compact:
                 continue
-            best = min(rivals, key=lambda r: r["bytes"]) if rivals else None
-            table.append({"file": path, "max_error_mm": e, "compact_bytes": compact[0]["bytes"],
-                          "compact_ratio": compact[0]["ratio"],
-                          "best_peer": f"{best['codec']} {best['setting']}" if best else None,
-                          "peer_bytes": best["bytes"] if best else None, "peer_ratio": best["ratio"] if best else None,
-                          "compact_wins": best is None or compact[0]["bytes"] <= best["bytes"]})
+            entry = {"file": path, "max_error_mm": e, "compact_bytes": compact[0]["bytes"],
+                     "compact_ratio": compact[0]["ratio"], "compact_encode_ms": compact[0]["encode_ms"],
+                     "compact_decode_ms": compact[0]["decode_ms"]}
+            jpegls = [r["encode_ms"] for r in mine if r["codec"] == "jpegls" and r["setting"] == f"e={e:g}"]
+            fast_ms = FAST_FACTOR * jpegls[0] if jpegls else float("inf")
+            entry["fast_encode_ms"] = round(fast_ms, 2) if jpegls else None
+            for key, pool in (("", rivals), ("fast_", [r for r in rivals if r["encode_ms"] <= fast_ms])):
+                best = min(pool, key=lambda r: r["bytes"]) if pool else None
+                entry.update({f"best_{key}peer": f"{best['codec']} {best['setting']}" if best else None,
+                              f"{key}peer_bytes": best["bytes"] if best else None,
+                              f"{key}peer_ratio": best["ratio"] if best else None,
+                              f"{key}peer_encode_ms": best["encode_ms"] if best else None,
+                              f"{key}peer_decode_ms": best["decode_ms"] if best else None,
+                              f"compact_wins{'_' + key.rstrip('_') if key else ''}":
+                                  best is None or compact[0]["bytes"] <= best["bytes"]})
+            table.append(entry)
     return table
 
 

@@ -155,7 +155,9 @@ def _is_depth_frame(path):
 
 
 RD_COLOURS = {"compact": "black", "compact-dct": "tab:gray", "paper-dct": "tab:red", "jpegls": "tab:blue",
-              "lerc": "tab:orange", "sz3": "tab:green", "zfp": "tab:purple", "png": "tab:brown", "zstd": "tab:pink"}
+              "lerc": "tab:orange", "sz3": "tab:green", "zfp": "tab:purple", "png": "tab:brown", "zstd": "tab:pink",
+              "png-1": "rosybrown", "rvl": "tab:olive", "jpegxl-1": "paleturquoise", "jpegxl-2": "mediumturquoise",
+              "jpegxl-3": "darkturquoise", "jpegxl-7": "teal"}
 
 
 def _rate_distortion_figure(results, path):

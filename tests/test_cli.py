@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from support import EXAMPLES
+from surfpatch.bench import PEERS
 from surfpatch.codec import dumps, load_grid
 
 FRAME = EXAMPLES / "azure_kinect_room0_depth_mm.png"
@@ -291,7 +292,12 @@ def test_bench_measures_every_codec_and_writes_the_plot(tmp_path):
     runs = [r for r in report["runs"] if "bytes" in r]
     codecs = {r["codec"] for r in runs}
     assert {"compact", "compact-temporal", "paper-dct", "compact-dct", "jpegls", "lerc", "sz3", "zfp", "png",
-            "zstd"} <= codecs
+            "png-1", "zstd", "rvl", "jpegxl-1", "jpegxl-2", "jpegxl-3", "jpegxl-7"} <= codecs
+    # Peers are measured, not assumed: what JPEG XL and RVL gave back is within the bound
+    # they were run at, with the mask exact.
+    for r in runs:
+        if r["codec"].startswith(("jpegxl", "rvl", "png")):
+            assert r["max_error_mm"] <= r["bound_mm"] and r["mask_exact"], r
     for r in runs:
         if r["codec"].startswith("compact") and r["bound_mm"] is not None:
             bound = max(r["bound_mm"], r.get("relative_error", 0) * 4000)
@@ -299,7 +305,11 @@ def test_bench_measures_every_codec_and_writes_the_plot(tmp_path):
     lossless = [r for r in runs if r["codec"] == "compact" and r["setting"] == "e=0"]
     assert all(r["max_error_mm"] == 0 for r in lossless)
     assert [t["max_error_mm"] for t in report["bar"]] == [0, 2, 0, 2]
-    assert all(t["compact_wins"] for t in report["bar"]), report["bar"]
+    for t in report["bar"]:
+        fast = [r for r in runs if r["file"] == t["file"] and r["codec"] in PEERS
+                and r["max_error_mm"] <= t["max_error_mm"] and r["encode_ms"] <= t["fast_encode_ms"]]
+        assert t["fast_peer_bytes"] == min(r["bytes"] for r in fast)
+        assert t["compact_wins_fast"] == (t["compact_bytes"] <= t["fast_peer_bytes"])
     assert (tmp_path / "bench.png").stat().st_size > 10_000
     np.testing.assert_array_equal(np.load(tmp_path / "crop2.npy"), grid.z_mm[101:229, 200:360])   # inputs untouched
     result = surfpatch("bench", crop, "--no-peers", "--no-temporal")

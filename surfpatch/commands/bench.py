@@ -85,8 +85,15 @@ def _print_runs(rows):
 
 
 def _print_bar(table):
-    print(f"{'file':<34} {'e mm':>5} {'compact':>8} {'best peer':<12} {'peer':>8}  compact no larger")
+    print(f"{'file':<34} {'e mm':>5} {'compact':>8} {'enc ms':>7} | {'best peer':<14} {'ratio':>6} {'enc ms':>7} "
+          f"{'no larger':>9} | {'best fast peer':<19} {'ratio':>6} {'enc ms':>7} {'no larger':>9}")
     for t in table:
-        peer = f"{t['peer_ratio']:>8.2f}" if t["peer_ratio"] else f"{'-':>8}"
+        cells = []
+        for key in ("", "fast_"):
+            wins = t["compact_wins" + ("_fast" if key else "")]
+            ratio = f"{t[key + 'peer_ratio']:>6.2f}" if t[key + "peer_ratio"] else f"{'-':>6}"
+            enc = f"{t[key + 'peer_encode_ms']:>7.1f}" if t[key + "peer_encode_ms"] is not None else f"{'-':>7}"
+            cells.append(f"{(t['best_' + key + 'peer'] or '-'):<{14 if not key else 19}} {ratio} {enc} "
+                         f"{'yes' if wins else 'NO':>9}")
         print(f"{Path(t['file']).name[:34]:<34} {t['max_error_mm']:>5g} {t['compact_ratio']:>8.2f} "
-              f"{(t['best_peer'] or '-'):<12} {peer}  {'yes' if t['compact_wins'] else 'NO'}")
+              f"{t['compact_encode_ms']:>7.1f} | {cells[0]} | {cells[1]}")
