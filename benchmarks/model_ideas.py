@@ -1,0 +1,221 @@
+"""Issue 15's groundwork: where compact's bytes go against JPEG XL, and what single
+modelling ideas would buy, each measured alone on every real frame.
+
+    python benchmarks/model_ideas.py [--data ../shared/data] [--out results]
+
+Each idea is an estimate, not a format: the compact walk's residuals of the lossless
+index image (the walk of ``surfpatch.codec._walk``, re-run here with the numbers kept),
+costed as each context's empirical token entropy, plus the raw bits, plus 12 bits for
+each (context, token) a table has to hold.  The same estimate for the shipped layout
+("base") is within a few per cent of the real payload, and ideas are compared with it,
+so what matters is each idea's change from base.  Ideas:
+
+* ``msb1``/``msb2``: the top 1 or 2 mantissa bits of a large residual in its token
+  (JPEG XL's hybrid integers), not in raw bits;
+* ``prev``: the residual context also by the size of the residual just coded in the
+  same step (3 classes more per context);
+* ``nb+2prev``: the same, by the neighbours' residuals plus twice the previous one;
+* ``raster MED``: a raster-order coder with LOCO-I's median predictor and 15 classes of
+  local activity, instead of the walk.
+
+The armour: an ASCII record cannot carry 8 bits a character.  Base 85 (the format's)
+costs 25 %; the densest printable alphabet (94 characters, 11 for 9 bytes) 22.2 %.
+Writes results/model_ideas.md and .json.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from surfpatch.codec import load_grid
+from surfpatch.codec.compact.bound import _step_arrays
+from surfpatch.codec.compact.levels import _quantise
+
+FRAMES = ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/person_depth_mm.png",
+          "kinect_pcl/frame_20121214T142255.814212_depth.tiff", "azure_kinect_zdepth/TestVector0_Room0.png",
+          "azure_kinect_zdepth/TestVector1_Ceiling0.png"]
+
+
+@njit(cache=True)
+def _walk_residuals(image, valid, axes, halves):
+    """Each valid sample's residual and context in the shipped walk (intra)."""
+    rows, cols = image.shape
+    f = image.ravel().copy()
+    v = valid.ravel()
+    res = np.zeros(f.size, np.int64)
+    cls = np.full(f.size, -1, np.int64)
+    if not v[0]:
+        f[0] = 0
+    for step in range(axes.size):
+        axis, half = axes[step], halves[step]
+        if axis == 1:
+            r0, dr, c0, dc, off = 0, 2 * half, half, 2 * half, half
+        else:
+            r0, dr, c0, dc, off = half, 2 * half, 0, half, half * cols
+        stride = 0 if half == 1 else (1 if half == 2 else 2)
+        for r in range(r0, rows, dr):
+            limit = r * cols + cols if axis == 1 else rows * cols
+            for c in range(c0, cols, dc):
+                i = r * cols + c
+                a, va = f[i - off], v[i - off]
+                if i + off < limit:
+                    b, vb = f[i + off], v[i + off]
+                else:
+                    b, vb = a, False
+                p = (a + b) >> 1 if va == vb else (a if va else b)
+                if va and vb:
+                    d, length = abs(a - b), 0
+                    while d:
+                        length += 1
+                        d >>= 1
+                    k = min(length, 10)
+                else:
+                    k = 11 if (va or vb) else 12
+                cls[i] = stride * 13 + k
+                if v[i]:
+                    res[i] = f[i] - p
+                else:
+                    f[i] = p
+    return res, cls
+
+
+@njit(cache=True)
+def _raster_residuals(image, valid):
+    """Residuals and activity of a raster coder with LOCO-I's median predictor."""
+    rows, cols = image.shape
+    f = image.copy()
+    res = np.zeros(rows * cols, np.int64)
+    act = np.zeros(rows * cols, np.int64)
+    err = np.zeros((rows, cols), np.int64)
+    for r in range(rows):
+        for c in range(cols):
+            w = f[r, c - 1] if c > 0 else (f[r - 1, c] if r > 0 else 0)
+            n = f[r - 1, c] if r > 0 else w
+            nw = f[r - 1, c - 1] if (r > 0 and c > 0) else n
+            ne = f[r - 1, c + 1] if (r > 0 and c + 1 < cols) else n
+            if nw >= max(w, n):
+                p = min(w, n)
+            elif nw <= min(w, n):
+                p = max(w, n)
+            else:
+                p = w + n - nw
+            act[r * cols + c] = (abs(w - nw) + abs(n - nw) + abs(ne - n) + abs(err[r, c - 1] if c > 0 else 0)
+                                 + abs(err[r - 1, c] if r > 0 else 0))
+            if valid[r, c]:
+                res[r * cols + c] = f[r, c] - p
+                err[r, c] = res[r * cols + c]
+            else:
+                f[r, c] = p
+    return res, act
+
+
+def _tokens(residuals, msb):
+    u = (residuals << 1) ^ (residuals >> 63)
+    k = np.where(u < 16, 0, np.floor(np.log2(np.maximum(u, 1))).astype(np.int64))
+    if msb == 0:
+        return np.where(u < 16, u, 12 + k), k
+    top = np.where(u < 16, 0, (u >> np.maximum(k - msb, 0)) & ((1 << msb) - 1))
+    return np.where(u < 16, u, 16 + (k - 4) * (1 << msb) + top), np.where(u < 16, 0, k - msb)
+
+
+def cost_bytes(residuals, contexts, msb=0, table_bits=12):
+    """Estimated coded bytes of residuals in contexts (see the module doc)."""
+    tokens, raw = _tokens(residuals, msb)
+    keys, counts = np.unique(contexts * 256 + tokens, return_counts=True)
+    totals = np.bincount(keys // 256, weights=counts)
+    entropy = -(counts * np.log2(counts / totals[keys // 256])).sum()
+    return (entropy + raw.sum() + table_bits * keys.size) / 8
+
+
+def _bit_class(x, top):
+    x = np.abs(x)
+    return np.minimum(np.where(x > 0, np.floor(np.log2(np.maximum(x, 1))) + 1, 0).astype(np.int64), top)
+
+
+def _step_neighbours(residuals, rows, cols, axes, halves):
+    """|residual| of the two predicting neighbours, and of the sample coded just before
+    in the same step, for every sample."""
+    size = np.abs(residuals)
+    neighbours, previous = np.zeros(rows * cols, np.int64), np.zeros(rows * cols, np.int64)
+    for axis, half in zip(axes, halves):
+        if axis == 1:
+            rr, cc, off = np.arange(0, rows, 2 * half), np.arange(half, cols, 2 * half), half
+            at = rr[:, None] * cols + cc[None, :]
+            b = np.where(cc[None, :] + half < cols, at + off, at - off)
+            before = np.where(rr[:, None] >= 2 * half, at - 2 * half * cols, at)
+        else:
+            rr, cc, off = np.arange(half, rows, 2 * half), np.arange(0, cols, half), half * cols
+            at = rr[:, None] * cols + cc[None, :]
+            b = np.where(at + off < rows * cols, at + off, at - off)
+            before = np.where(cc[None, :] >= half, at - half, at)
+        neighbours[at] = size[at - off] + size[b]
+        previous[at] = np.where(before != at, size[before], 0)
+    return neighbours, previous
+
+
+def ideas(path):
+    grid = load_grid(path)
+    _, _, image, valid, table, low = _quantise(grid, 0.0, 0.0)
+    index = np.where(valid, table[np.clip(image - low, 0, table.size - 1)], 0) if table.size else image.copy()
+    index = index.astype(np.int64)
+    rows, cols = index.shape
+    axes, halves = _step_arrays(rows, cols)
+    residuals, contexts = _walk_residuals(index, valid.copy(), axes, halves)
+    mask = valid.ravel() & (contexts >= 0)
+    r, c = residuals[mask], contexts[mask]
+    neighbours, previous = _step_neighbours(residuals, rows, cols, axes, halves)
+    base = cost_bytes(r, c)
+    out = {"base": base, "msb1": cost_bytes(r, c, 1), "msb2": cost_bytes(r, c, 2),
+           "prev": cost_bytes(r, c * 4 + _bit_class(previous, 3)[mask]),
+           "nb+2prev": cost_bytes(r, c * 4 + _bit_class(neighbours + 2 * previous, 3)[mask])}
+    raster, activity = _raster_residuals(index, valid)
+    edges = np.array([0, 1, 2, 3, 5, 7, 10, 14, 20, 30, 50, 80, 140, 250, 500])
+    out["raster MED"] = cost_bytes(raster[valid.ravel()], np.searchsorted(edges, activity, "right")[valid.ravel()])
+    return {k: round(v) for k, v in out.items()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results"))
+    args = parser.parse_args()
+    bench = json.loads((Path(args.out) / "compact_bench.json").read_text())["runs"]
+    rows = []
+    for name in FRAMES:
+        path = Path(args.data) / name
+        if not path.is_file():
+            sys.exit(f"missing frame: {path}")
+        runs = {r["codec"]: r for r in bench if r["file"] == name and r.get("setting") == "e=0" and "bytes" in r}
+        record = runs["compact"]["bytes"]
+        payload = round((record - 120) / 1.25)                  # less the header line and the armour
+        rows.append({"file": name, "record": record, "payload": payload, "jpegxl2": runs["jpegxl-2"]["bytes"],
+                     "jpegxl7": runs["jpegxl-7"]["bytes"], "ideas": ideas(path)})
+        print(f"{name}: {rows[-1]['ideas']}", file=sys.stderr)
+    out = Path(args.out)
+    (out / "model_ideas.json").write_text(json.dumps(rows, indent=1) + "\n")
+    names = list(rows[0]["ideas"])
+    lines = ["# Compact against JPEG XL: the armour, and single modelling ideas (lossless)", "",
+             "Written by `benchmarks/model_ideas.py`; the estimate and the ideas are in its docstring. *payload / "
+             "JPEG XL* is compact's binary payload (the record less its header line and base-85 armour) over JPEG "
+             "XL's bytes; *needed* is the modelling gain that would put the record at JPEG XL effort 2's size with "
+             "base 85 and with the densest printable armour (22.2 %).", "",
+             "| frame | record / JPEG XL 2 | payload / JPEG XL 2 | payload / JPEG XL 7 | needed for effort 2 "
+             "(base 85 / 94) | " + " | ".join(f"{n} vs base" for n in names[1:]) + " |",
+             "|---|---|---|---|---|" + "---|" * (len(names) - 1)]
+    for r in rows:
+        base = r["ideas"]["base"]
+        need85 = 1 - r["jpegxl2"] / 1.25 / r["payload"]
+        need94 = 1 - r["jpegxl2"] / 1.2222 / r["payload"]
+        lines.append(f"| {r['file']} | {r['record'] / r['jpegxl2']:.2f} | {r['payload'] / r['jpegxl2']:.2f} | "
+                     f"{r['payload'] / r['jpegxl7']:.2f} | {max(0, need85):.1%} / {max(0, need94):.1%} | "
+                     + " | ".join(f"{r['ideas'][n] / base - 1:+.1%}" for n in names[1:]) + " |")
+    (out / "model_ideas.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}/model_ideas.md and .json", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
