@@ -16,7 +16,13 @@ so what matters is each idea's change from base.  Ideas:
   same step (3 classes more per context);
 * ``nb+2prev``: the same, by the neighbours' residuals plus twice the previous one;
 * ``raster MED``: a raster-order coder with LOCO-I's median predictor and 15 classes of
-  local activity, instead of the walk.
+  local activity, instead of the walk;
+* ``learned tree``: the contexts as the leaves of a tree learned for the frame (what
+  JPEG XL's MA trees are), grown greedily on six properties (stride, neighbour spread,
+  the previous two residuals of the step, the neighbours' residuals, the level) while a
+  split saves more than a byte, each node costed at 2 bytes;
+* ``smoothed``: the walk's vertical steps predicted from the two neighbours and the four
+  diagonal ones (weights 3/4 and 1/4) where those agree.
 
 The armour: an ASCII record cannot carry 8 bits a character.  Base 85 (the format's)
 costs 25 %; the densest printable alphabet (94 characters, 11 for 9 bytes) 22.2 %.
@@ -157,6 +163,104 @@ def _step_neighbours(residuals, rows, cols, axes, halves):
     return neighbours, previous
 
 
+def _leaf_bytes(tokens, raw_bits, table_bits=12):
+    if tokens.size == 0:
+        return 0.0
+    _, counts = np.unique(tokens, return_counts=True)
+    return (-(counts * np.log2(counts / tokens.size)).sum() + raw_bits + table_bits * counts.size) / 8
+
+
+def learned_tree_bytes(residuals, properties, depth=10, min_gain=8.0):
+    """Estimated bytes with a context tree grown greedily on ``properties`` (columns),
+    splitting at their deciles and quartiles."""
+    tokens, raw = _tokens(residuals, 0)
+
+    def grow(selected, depth):
+        here = _leaf_bytes(tokens[selected], raw[selected].sum())
+        if depth == 0 or selected.size < 200:
+            return here
+        best = None
+        for column in properties[selected].T:
+            for threshold in np.unique(np.quantile(column, [0.1, 0.25, 0.5, 0.75, 0.9])):
+                left = column <= threshold
+                if left.all() or not left.any():
+                    continue
+                split = (_leaf_bytes(tokens[selected[left]], raw[selected[left]].sum())
+                         + _leaf_bytes(tokens[selected[~left]], raw[selected[~left]].sum()))
+                if best is None or split < best[0]:
+                    best = (split, left)
+        if best is None or here - best[0] < min_gain / 8:
+            return here
+        left = best[1]
+        return grow(selected[left], depth - 1) + grow(selected[~left], depth - 1) + 2
+    return grow(np.arange(residuals.size), depth)
+
+
+@njit(cache=True)
+def _smoothed_residuals(image, valid, axes, halves):
+    """The walk's residuals with the vertical steps smoothed by the diagonal neighbours."""
+    rows, cols = image.shape
+    f = image.ravel().copy()
+    v = valid.ravel()
+    res = np.zeros(f.size, np.int64)
+    cls = np.full(f.size, -1, np.int64)
+    if not v[0]:
+        f[0] = 0
+    for step in range(axes.size):
+        axis, half = axes[step], halves[step]
+        if axis == 1:
+            r0, dr, c0, dc, off = 0, 2 * half, half, 2 * half, half
+        else:
+            r0, dr, c0, dc, off = half, 2 * half, 0, half, half * cols
+        stride = 0 if half == 1 else (1 if half == 2 else 2)
+        for r in range(r0, rows, dr):
+            limit = r * cols + cols if axis == 1 else rows * cols
+            for c in range(c0, cols, dc):
+                i = r * cols + c
+                a, va = f[i - off], v[i - off]
+                if i + off < limit:
+                    b, vb = f[i + off], v[i + off]
+                else:
+                    b, vb = a, False
+                p = (a + b) >> 1 if va == vb else (a if va else b)
+                if axis == 0 and va and vb and c >= half and c + half < cols and i + off < limit:
+                    ul, ur, dl, dr_ = i - off - half, i - off + half, i + off - half, i + off + half
+                    if v[ul] and v[ur] and v[dl] and v[dr_] and abs(f[ul] + f[ur] - 2 * a) <= 2 and abs(
+                            f[dl] + f[dr_] - 2 * b) <= 2:
+                        p = (12 * (a + b) + 2 * (f[ul] + f[ur] + f[dl] + f[dr_]) + 16) // 32
+                if va and vb:
+                    d, length = abs(a - b), 0
+                    while d:
+                        length += 1
+                        d >>= 1
+                    k = min(length, 10)
+                else:
+                    k = 11 if (va or vb) else 12
+                cls[i] = stride * 13 + k
+                if v[i]:
+                    res[i] = f[i] - p
+                else:
+                    f[i] = p
+    return res, cls
+
+
+def _two_before(residuals, rows, cols, axes, halves):
+    """|residual| of the sample two before in the same step (same row, or same column)."""
+    size = np.abs(residuals)
+    out = np.zeros(rows * cols, np.int64)
+    for axis, half in zip(axes, halves):
+        if axis == 1:
+            rr, cc = np.arange(0, rows, 2 * half), np.arange(half, cols, 2 * half)
+            at = rr[:, None] * cols + cc[None, :]
+            before = np.where(cc[None, :] >= 3 * half, at - 2 * half, at)
+        else:
+            rr, cc = np.arange(half, rows, 2 * half), np.arange(0, cols, half)
+            at = rr[:, None] * cols + cc[None, :]
+            before = np.where(rr[:, None] >= 3 * half, at - 2 * half * cols, at)
+        out[at] = np.where(before != at, size[before], 0)
+    return out
+
+
 def ideas(path):
     grid = load_grid(path)
     _, _, image, valid, table, low = _quantise(grid, 0.0, 0.0)
@@ -172,6 +276,12 @@ def ideas(path):
     out = {"base": base, "msb1": cost_bytes(r, c, 1), "msb2": cost_bytes(r, c, 2),
            "prev": cost_bytes(r, c * 4 + _bit_class(previous, 3)[mask]),
            "nb+2prev": cost_bytes(r, c * 4 + _bit_class(neighbours + 2 * previous, 3)[mask])}
+    level = index.ravel()[mask]
+    before_previous = _two_before(residuals, rows, cols, axes, halves)[mask]
+    properties = np.stack([c // 13, c % 13, previous[mask], neighbours[mask], before_previous, level], axis=1)
+    out["learned tree"] = learned_tree_bytes(r, properties.astype(np.int64))
+    smoothed, smoothed_contexts = _smoothed_residuals(index, valid.copy(), axes, halves)
+    out["smoothed"] = cost_bytes(smoothed[mask], smoothed_contexts[mask])
     raster, activity = _raster_residuals(index, valid)
     edges = np.array([0, 1, 2, 3, 5, 7, 10, 14, 20, 30, 50, 80, 140, 250, 500])
     out["raster MED"] = cost_bytes(raster[valid.ravel()], np.searchsorted(edges, activity, "right")[valid.ravel()])
