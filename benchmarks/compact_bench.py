@@ -51,14 +51,8 @@ def main():
     print(f"wrote {out}/compact_bench.{{json,md,png}} in {elapsed:.0f} s", file=sys.stderr)
 
 
-def report(rows, table, machine):
-    lines = ["# Compact profile against the depth codecs", "",
-             "Written by `benchmarks/compact_bench.py` (the runs of `surfpatch bench`) on every real frame in "
-             f"`../shared/data`; {machine}, one process, one core per codec call. Sizes count every byte a codec "
-             "emits; the compact record's include its header line and base-85 armour. Ratios are to the raw uint16 "
-             "frame. Errors are measured by decoding, over the input's valid samples; *mask* says whether the "
-             "validity mask came back exactly.", "",
-             "## The bar: compact against the smallest peer within the same measured max error", "",
+def _bar_lines(table):
+    lines = ["## The bar: compact against the smallest peer within the same measured max error", "",
              "Against every peer at any speed, and against the *fast* ones: those that encode the frame within "
              "1.5 x JPEG-LS's time at that bound (the speed class the compact default is held to). Times are "
              "best of 3 calls, one thread, in ms.", "",
@@ -78,17 +72,31 @@ def report(rows, table, machine):
                      f"{t['compact_encode_ms']:.1f} / {t['compact_decode_ms']:.1f} | {cells[0]} | {cells[1]} |")
     wins = sum(t["compact_wins"] for t in table)
     fast_wins = sum(t["compact_wins_fast"] for t in table)
-    lines += ["", f"Compact is no larger than the best peer in **{wins} of {len(table)}** cases, and no larger "
-              f"than the best fast peer in **{fast_wins} of {len(table)}**.", "",
-              "## JPEG XL, effort by effort (lossless on the frame quantised with step 2e + 1)", "",
-              "| frame | max error mm | compact bytes | " + " | ".join(f"JPEG XL {k} bytes (enc ms)" for k in EFFORTS)
-              + " |", "|---|---|---|" + "---|" * len(EFFORTS)]
+    return lines + ["", f"Compact is no larger than the best peer in **{wins} of {len(table)}** cases, and no larger "
+                        f"than the best fast peer in **{fast_wins} of {len(table)}**.", ""]
+
+
+def _jpegxl_lines(rows, table):
+    lines = ["## JPEG XL, effort by effort (lossless on the frame quantised with step 2e + 1)", "",
+             "| frame | max error mm | compact bytes | " + " | ".join(f"JPEG XL {k} bytes (enc ms)" for k in EFFORTS)
+             + " |", "|---|---|---|" + "---|" * len(EFFORTS)]
     for t in table:
         runs = {r["codec"]: r for r in rows if r["file"] == t["file"] and r["setting"] == f"e={t['max_error_mm']:g}"
                 and "bytes" in r}
         cells = [f"{runs[f'jpegxl-{k}']['bytes']} ({runs[f'jpegxl-{k}']['encode_ms']:.0f})"
                  if f"jpegxl-{k}" in runs else "-" for k in EFFORTS]
         lines.append(f"| {t['file']} | {t['max_error_mm']:g} | {t['compact_bytes']} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def report(rows, table, machine):
+    lines = ["# Compact profile against the depth codecs", "",
+             "Written by `benchmarks/compact_bench.py` (the runs of `surfpatch bench`) on every real frame in "
+             f"`../shared/data`; {machine}, one process, one core per codec call. Sizes count every byte a codec "
+             "emits; the compact record's include its header line and base-85 armour. Ratios are to the raw uint16 "
+             "frame. Errors are measured by decoding, over the input's valid samples; *mask* says whether the "
+             "validity mask came back exactly.", ""]
+    lines += _bar_lines(table) + _jpegxl_lines(rows, table)
     lines += ["",
               "## Zdepth's bar: max error 1 mm + 0.25 % of depth on its own test vectors", "",
               "| frame | compact ratio | max error mm | RMSE mm | ≥ 7.8:1 |", "|---|---|---|---|---|"]

@@ -46,9 +46,45 @@ FRAMES = ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/person_depth_mm.png
           "azure_kinect_zdepth/TestVector1_Ceiling0.png"]
 
 
+@njit(cache=True, inline="always")
+def _step_geometry(axis, half, cols):
+    """(first row, row step, first column, column step, neighbour offset) of a step."""
+    if axis == 1:
+        return 0, 2 * half, half, 2 * half, half
+    return half, 2 * half, 0, half, half * cols
+
+
+@njit(cache=True, inline="always")
+def _spread_class(a, va, b, vb):
+    """The shipped walk's context within a stride: the bit length of |a - b| (at most
+    10), 11 with one neighbour valid, 12 with none."""
+    if not (va and vb):
+        return 11 if (va or vb) else 12
+    d, length = abs(a - b), 0
+    while d:
+        length += 1
+        d >>= 1
+    return min(length, 10)
+
+
+@njit(cache=True, inline="always")
+def _smoothed(f, v, i, off, half, c, cols, a, b, p):
+    """A vertical step's prediction with the four diagonal neighbours (weights 3/4 on
+    the two neighbours, 1/4 on the diagonals) where those agree with them."""
+    if c < half or c + half >= cols or i + off >= f.size:
+        return p
+    ul, ur, dl, dr = i - off - half, i - off + half, i + off - half, i + off + half
+    if not (v[ul] and v[ur] and v[dl] and v[dr]):
+        return p
+    if abs(f[ul] + f[ur] - 2 * a) > 2 or abs(f[dl] + f[dr] - 2 * b) > 2:
+        return p
+    return (12 * (a + b) + 2 * (f[ul] + f[ur] + f[dl] + f[dr]) + 16) // 32
+
+
 @njit(cache=True)
-def _walk_residuals(image, valid, axes, halves):
-    """Each valid sample's residual and context in the shipped walk (intra)."""
+def _walk_residuals(image, valid, axes, halves, smooth=False):
+    """Each valid sample's residual and context in the shipped walk (intra); with
+    ``smooth`` the vertical steps are predicted by :func:`_smoothed`."""
     rows, cols = image.shape
     f = image.ravel().copy()
     v = valid.ravel()
@@ -58,30 +94,18 @@ def _walk_residuals(image, valid, axes, halves):
         f[0] = 0
     for step in range(axes.size):
         axis, half = axes[step], halves[step]
-        if axis == 1:
-            r0, dr, c0, dc, off = 0, 2 * half, half, 2 * half, half
-        else:
-            r0, dr, c0, dc, off = half, 2 * half, 0, half, half * cols
+        r0, dr, c0, dc, off = _step_geometry(axis, half, cols)
         stride = 0 if half == 1 else (1 if half == 2 else 2)
         for r in range(r0, rows, dr):
             limit = r * cols + cols if axis == 1 else rows * cols
             for c in range(c0, cols, dc):
                 i = r * cols + c
                 a, va = f[i - off], v[i - off]
-                if i + off < limit:
-                    b, vb = f[i + off], v[i + off]
-                else:
-                    b, vb = a, False
+                b, vb = (f[i + off], v[i + off]) if i + off < limit else (a, False)
                 p = (a + b) >> 1 if va == vb else (a if va else b)
-                if va and vb:
-                    d, length = abs(a - b), 0
-                    while d:
-                        length += 1
-                        d >>= 1
-                    k = min(length, 10)
-                else:
-                    k = 11 if (va or vb) else 12
-                cls[i] = stride * 13 + k
+                if smooth and axis == 0 and va and vb:
+                    p = _smoothed(f, v, i, off, half, c, cols, a, b, p)
+                cls[i] = stride * 13 + _spread_class(a, va, b, vb)
                 if v[i]:
                     res[i] = f[i] - p
                 else:
@@ -196,54 +220,6 @@ def learned_tree_bytes(residuals, properties, depth=10, min_gain=8.0):
     return grow(np.arange(residuals.size), depth)
 
 
-@njit(cache=True)
-def _smoothed_residuals(image, valid, axes, halves):
-    """The walk's residuals with the vertical steps smoothed by the diagonal neighbours."""
-    rows, cols = image.shape
-    f = image.ravel().copy()
-    v = valid.ravel()
-    res = np.zeros(f.size, np.int64)
-    cls = np.full(f.size, -1, np.int64)
-    if not v[0]:
-        f[0] = 0
-    for step in range(axes.size):
-        axis, half = axes[step], halves[step]
-        if axis == 1:
-            r0, dr, c0, dc, off = 0, 2 * half, half, 2 * half, half
-        else:
-            r0, dr, c0, dc, off = half, 2 * half, 0, half, half * cols
-        stride = 0 if half == 1 else (1 if half == 2 else 2)
-        for r in range(r0, rows, dr):
-            limit = r * cols + cols if axis == 1 else rows * cols
-            for c in range(c0, cols, dc):
-                i = r * cols + c
-                a, va = f[i - off], v[i - off]
-                if i + off < limit:
-                    b, vb = f[i + off], v[i + off]
-                else:
-                    b, vb = a, False
-                p = (a + b) >> 1 if va == vb else (a if va else b)
-                if axis == 0 and va and vb and c >= half and c + half < cols and i + off < limit:
-                    ul, ur, dl, dr_ = i - off - half, i - off + half, i + off - half, i + off + half
-                    if v[ul] and v[ur] and v[dl] and v[dr_] and abs(f[ul] + f[ur] - 2 * a) <= 2 and abs(
-                            f[dl] + f[dr_] - 2 * b) <= 2:
-                        p = (12 * (a + b) + 2 * (f[ul] + f[ur] + f[dl] + f[dr_]) + 16) // 32
-                if va and vb:
-                    d, length = abs(a - b), 0
-                    while d:
-                        length += 1
-                        d >>= 1
-                    k = min(length, 10)
-                else:
-                    k = 11 if (va or vb) else 12
-                cls[i] = stride * 13 + k
-                if v[i]:
-                    res[i] = f[i] - p
-                else:
-                    f[i] = p
-    return res, cls
-
-
 def _two_before(residuals, rows, cols, axes, halves):
     """|residual| of the sample two before in the same step (same row, or same column)."""
     size = np.abs(residuals)
@@ -280,7 +256,7 @@ def ideas(path):
     before_previous = _two_before(residuals, rows, cols, axes, halves)[mask]
     properties = np.stack([c // 13, c % 13, previous[mask], neighbours[mask], before_previous, level], axis=1)
     out["learned tree"] = learned_tree_bytes(r, properties.astype(np.int64))
-    smoothed, smoothed_contexts = _smoothed_residuals(index, valid.copy(), axes, halves)
+    smoothed, smoothed_contexts = _walk_residuals(index, valid.copy(), axes, halves, True)
     out["smoothed"] = cost_bytes(smoothed[mask], smoothed_contexts[mask])
     raster, activity = _raster_residuals(index, valid)
     edges = np.array([0, 1, 2, 3, 5, 7, 10, 14, 20, 30, 50, 80, 140, 250, 500])

@@ -260,32 +260,32 @@ def bar_table(rows, max_errors=(0, 1, 2)):
     measured max error, at any speed and among the fast ones (encoding the frame within
     :data:`FAST_FACTOR` times JPEG-LS's time at that bound), with the times."""
     table = []
-    files = list(dict.fromkeys(r["file"] for r in rows))
-    for path in files:
+    for path in dict.fromkeys(r["file"] for r in rows):
         mine = [r for r in rows if r["file"] == path and "bytes" in r]
         for e in max_errors:
             compact = [r for r in mine if r["codec"] == "compact" and r["bound_mm"] == float(e)
                        and not r.get("relative_error")]
-            rivals = [r for r in mine if r["codec"] in PEERS and r["max_error_mm"] <= e + 1e-9]
-            if not compact:
-                continue
-            entry = {"file": path, "max_error_mm": e, "compact_bytes": compact[0]["bytes"],
-                     "compact_ratio": compact[0]["ratio"], "compact_encode_ms": compact[0]["encode_ms"],
-                     "compact_decode_ms": compact[0]["decode_ms"]}
-            jpegls = [r["encode_ms"] for r in mine if r["codec"] == "jpegls" and r["setting"] == f"e={e:g}"]
-            fast_ms = FAST_FACTOR * jpegls[0] if jpegls else float("inf")
-            entry["fast_encode_ms"] = round(fast_ms, 2) if jpegls else None
-            for key, pool in (("", rivals), ("fast_", [r for r in rivals if r["encode_ms"] <= fast_ms])):
-                best = min(pool, key=lambda r: r["bytes"]) if pool else None
-                entry.update({f"best_{key}peer": f"{best['codec']} {best['setting']}" if best else None,
-                              f"{key}peer_bytes": best["bytes"] if best else None,
-                              f"{key}peer_ratio": best["ratio"] if best else None,
-                              f"{key}peer_encode_ms": best["encode_ms"] if best else None,
-                              f"{key}peer_decode_ms": best["decode_ms"] if best else None,
-                              f"compact_wins{'_' + key.rstrip('_') if key else ''}":
-                                  best is None or compact[0]["bytes"] <= best["bytes"]})
-            table.append(entry)
+            if compact:
+                table.append(_bar_entry(path, e, compact[0], mine))
     return table
+
+
+def _bar_entry(path, e, compact, mine):
+    rivals = [r for r in mine if r["codec"] in PEERS and r["max_error_mm"] <= e + 1e-9]
+    jpegls = [r["encode_ms"] for r in mine if r["codec"] == "jpegls" and r["setting"] == f"e={e:g}"]
+    fast_ms = FAST_FACTOR * jpegls[0] if jpegls else float("inf")
+    entry = {"file": path, "max_error_mm": e, "compact_bytes": compact["bytes"], "compact_ratio": compact["ratio"],
+             "compact_encode_ms": compact["encode_ms"], "compact_decode_ms": compact["decode_ms"],
+             "fast_encode_ms": round(fast_ms, 2) if jpegls else None}
+    for key, pool in (("", rivals), ("fast_", [r for r in rivals if r["encode_ms"] <= fast_ms])):
+        best = min(pool, key=lambda r: r["bytes"]) if pool else None
+        entry.update({f"best_{key}peer": f"{best['codec']} {best['setting']}" if best else None,
+                      f"{key}peer_bytes": best["bytes"] if best else None,
+                      f"{key}peer_ratio": best["ratio"] if best else None,
+                      f"{key}peer_encode_ms": best["encode_ms"] if best else None,
+                      f"{key}peer_decode_ms": best["decode_ms"] if best else None,
+                      "compact_wins" + ("_fast" if key else ""): best is None or compact["bytes"] <= best["bytes"]})
+    return entry
 
 
 def plot_bench(rows, out_path):
