@@ -73,11 +73,17 @@ class Checkpoint:
         self.max_log_bytes = max_log_bytes
 
     @classmethod
-    def open(cls, folder, max_log_bytes=256 << 20):
+    def open(cls, folder, reliable=True, max_log_bytes=256 << 20):
+        """The checkpoint in ``folder``.  A live receiver (not ``reliable``) has no
+        position: its log only loses a torn last line, whatever a checkpoint from an
+        earlier reliable run says."""
         folder = Path(folder)
         path, log = folder / cls.FILE, folder / LOG_NAME
         positions, log_bytes = {}, 0
-        if path.exists():
+        if not reliable:
+            if log.exists():
+                _cut_torn_tail(log)
+        elif path.exists():
             try:
                 data = json.loads(path.read_text())
                 positions = {str(k): (int(v[0]), int(v[1])) for k, v in data["positions"].items()}

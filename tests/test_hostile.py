@@ -265,6 +265,13 @@ def test_the_checkpoint_is_read_in_constant_time_and_cuts_what_was_never_acknowl
     assert Checkpoint.open(tmp_path).log_bytes == log.stat().st_size
 
 
+def test_a_live_receiver_keeps_its_log_whatever_an_old_checkpoint_says(tmp_path):
+    (tmp_path / "frames.jsonl").write_text('{"seq": 1}\n{"seq": 2}\n{"tor')
+    (tmp_path / "position.json").write_text(json.dumps({"version": 1, "log_bytes": 0, "positions": {}}))
+    assert Checkpoint.open(tmp_path, reliable=False).positions == {}
+    assert (tmp_path / "frames.jsonl").read_text() == '{"seq": 1}\n{"seq": 2}\n'
+
+
 def test_a_log_from_before_the_checkpoint_gives_the_position_once(tmp_path):
     lines = [{"endpoint": "tcp://e:1", "epoch": 7, "spool_seq": n, "ok": True} for n in range(5)]
     (tmp_path / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines) + '{"torn')
