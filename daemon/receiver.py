@@ -338,9 +338,9 @@ class Receiver(Daemon):
         c = self.counts
         summary = {"event": "summary", "messages_in": c["messages_in"], "records": c["records"],
                    "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},
-                   "sequence_gaps": c["sequence_gaps"]}
+                   "sequence_gaps": c["sequence_gaps"], "quarantined": c["quarantined"]}
         if self.links:
-            summary["delivery"] = {"spool_gap_records": c["spool_gap_records"],
+            summary["delivery"] = {"spool_gap_records": c["spool_gap_records"], "epoch_changes": c["epoch_changes"],
                                    **{k: sum(link.counts[k] for _, link in self.links.values())
                                       for k in ("duplicates", "out_of_order", "gap_seqs", "hellos")}}
         return summary

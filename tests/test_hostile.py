@@ -104,7 +104,8 @@ def test_a_record_no_sink_can_store_is_quarantined_and_the_reliable_stream_moves
             scanner.send_multipart(frame_parts(seq))
         lines = wait_delivered(tmp_path / "rx", 10)
         assert [line["seq"] for line in lines] == list(range(10))
-        assert receiver.stop()["errors"] == {"save_failed": 1}
+        first = receiver.stop()
+        assert first["errors"] == {"save_failed": 1} and first["quarantined"] == 1
         kept = sorted((tmp_path / "rx" / "quarantine").iterdir())
         assert [p.suffix for p in kept] == [".json", ".msg"]
         why = json.loads(kept[0].read_text())
@@ -241,6 +242,7 @@ def test_a_lost_spool_is_reported_to_the_receiver_as_an_epoch_change(tmp_path):
         assert "records after seq 4 not delivered are lost" in lines[5]["error"]
         assert [line["seq"] for line in lines[6:]] == [5, 6, 7]
         assert "has a new spool" in (tmp_path / "receiver.log").read_text()
+        assert receiver.stop()["delivery"]["epoch_changes"] == 1
     finally:
         tear_down((encoder, receiver), [scanner], context)
 
