@@ -7,7 +7,9 @@ that would stop, blind or mislead a daemon, against real processes, and what it 
   a second connection claiming the live receiver's name;
 * ``record_budget``: memory and time of the hostile records at the receiver (a flat
   4096 x 4096 wall at --densify 3, and records at the --max-samples budget);
-* ``ready``: time from start to READY, warm kernel cache, both daemons.
+* ``ready``: time from start to READY, warm kernel cache, both daemons (``ready_cold``:
+  the encoder with an empty cache);
+* ``encoder_restart``: frames lost across an encoder restart, SUB and PULL ingest.
 """
 
 import statistics
@@ -17,7 +19,7 @@ import tracemalloc
 import numpy as np
 import zmq
 
-from faultlib import Scanner, delivered, frame, start_encoder, start_receiver
+from faultlib import Pacer, Scanner, delivered, frame, start_encoder, start_receiver
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.wire import NO_SEQ, pack_delivery, pack_frame
 
@@ -178,8 +180,57 @@ def ready(work, starts=5):
             for name, t in times.items()} | {"starts": starts}
 
 
+def encoder_restart(work, frames=300, at=90):
+    """Frames lost when the encoder restarts mid-stream (SIGTERM, then a new one at
+    once), live delivery, SUB and PULL ingest, 30 fps."""
+    out = {}
+    for mode in ("sub", "pull"):
+        work_mode = {"dir": work["dir"] / mode, "port": work["port"] + (1 if mode == "pull" else 0)}
+        work_mode["dir"].mkdir()
+        scanner = Scanner(zmq.PUB if mode == "sub" else zmq.PUSH)
+        extra = ["--ingest-mode", mode]
+        encoder = start_encoder(work_mode, scanner, "live", extra=extra)
+        receiver = start_receiver(work_mode, "live")
+        time.sleep(1)                                         # subscriptions settle
+        pacer = Pacer(scanner, frames)
+        try:
+            while pacer.sent < at:
+                time.sleep(0.01)
+            started = time.monotonic()
+            encoder.stop()
+            encoder = start_encoder(work_mode, scanner, "live", extra=extra, log="encoder2.log")
+            restart_s = time.monotonic() - started
+            pacer.join()
+            lines = _wait(work_mode["dir"] / "rx", frames, 10)
+        finally:
+            for daemon in (encoder, receiver):
+                daemon.kill()
+            scanner.close()
+        got = len({line["seq"] for line in lines if line.get("ok")})
+        out[mode] = {"sent": frames, "delivered": got, "lost": frames - got, "restart_s": round(restart_s, 2)}
+    return {"injected": f"encoder SIGTERM after frame {at} of {frames} at 30 fps, a new one started at once", **out}
+
+
+def ready_cold(work):
+    """Time to READY with an empty kernel cache (every kernel compiled first)."""
+    import os
+    scanner = Scanner()
+    environment = {**os.environ, "NUMBA_CACHE_DIR": str(work["dir"] / "empty-cache")}
+    try:
+        started = time.monotonic()
+        encoder = DaemonProcess(["encoder", "--ingest", scanner.endpoint, "--ingest-mode", "pull", "--publish",
+                                 "tcp://127.0.0.1:*"], work["dir"] / "encoder.log", env=environment)
+        encoder.wait_for("ready", 300)
+        cold = time.monotonic() - started
+        encoder.stop()
+    finally:
+        scanner.close()
+    return {"encoder_cold_s": round(cold, 1)}
+
+
 SCENARIOS = {"oversized_frame": oversized_frame, "poison_record": poison_record,
-             "delivery_attacks": delivery_attacks, "record_budget": record_budget, "ready": ready}
+             "delivery_attacks": delivery_attacks, "record_budget": record_budget, "ready": ready,
+             "ready_cold": ready_cold, "encoder_restart": encoder_restart}
 
 
 def render_hostile(results):
@@ -210,7 +261,16 @@ def render_hostile(results):
         lines.append("")
     r = results.get("ready")
     if r:
+        cold = results.get("ready_cold", {}).get("encoder_cold_s")
         lines += [f"**Time to READY** (warm kernel cache, {r['starts']} starts): encoder median "
                   f"{r['encoder']['median_s']} s (max {r['encoder']['max_s']}), receiver median "
-                  f"{r['receiver']['median_s']} s (max {r['receiver']['max_s']}).", ""]
+                  f"{r['receiver']['median_s']} s (max {r['receiver']['max_s']})"
+                  + (f"; with an empty cache (every kernel compiled before READY) the encoder took {cold} s" if cold
+                     else "") + ".", ""]
+    r = results.get("encoder_restart")
+    if r:
+        lines += [f"**Encoder restart** ({r['injected']}, live delivery): SUB ingest lost {r['sub']['lost']} of "
+                  f"{r['sub']['sent']} (restart {r['sub']['restart_s']} s, stop included), PULL ingest lost "
+                  f"{r['pull']['lost']} of {r['pull']['sent']} (restart {r['pull']['restart_s']} s): the pushing "
+                  "scanner's queue held its frames meanwhile.", ""]
     return lines
