@@ -46,6 +46,7 @@ hello, so a receiver that restarts is the same peer.  The protocol (envelope lay
   are known at once.
 """
 
+import errno
 import time
 from dataclasses import dataclass
 
@@ -63,6 +64,7 @@ class Peer:
     max_bytes: int             # the largest record it takes (0: the encoder's limit)
     heard_s: float             # when it last spoke (monotonic)
     start: bool = False        # a start message is due before the next record
+    gone: bool = False         # its connection has closed (a send was refused)
 
 
 class ReliableSender:
@@ -124,7 +126,9 @@ class ReliableSender:
             return True
         if peer.route == route:
             return True
-        if proved or self.clock() - peer.heard_s > self.live_s:
+        if proved or self.clock() - peer.heard_s > self.live_s or not self._send(peer, self._start(peer)):
+            # Its key says so, or the old connection is silent, or gone: the ROUTER
+            # (ROUTER_MANDATORY) refuses a send to a connection that has closed.
             self.log(f"receiver {name!r} came back on a new connection")
             return True
         self.count("error", "identity_in_use", f"a second connection claims receiver {name!r}, which is live: "
@@ -207,41 +211,68 @@ class ReliableSender:
         limits = [b for b in (peer.max_bytes, self.max_record_bytes) if b]
         return min(limits) if limits else None
 
+    def _send(self, peer, frames, copy=True):
+        """Send to a receiver without blocking; False when its connection is gone
+        (EHOSTUNREACH, with ROUTER_MANDATORY) or its queue is full (EAGAIN)."""
+        import zmq
+        try:
+            self.socket.send_multipart([peer.route] + frames, zmq.NOBLOCK, copy=copy)
+            return True
+        except zmq.ZMQError as exc:
+            if exc.errno == errno.EHOSTUNREACH:
+                peer.gone = True
+            elif exc.errno != errno.EAGAIN:
+                raise
+            return False
+
+    def _start(self, peer):
+        return pack_delivery("start", self.spool.epoch, peer.next_seq, self.max_record_bytes)
+
     def _gap(self, name, peer, first, last, reason, why):
-        self.socket.send_multipart([peer.route] + pack_delivery("gap", self.spool.epoch, first, last,
-                                                               reason=reason))
+        """Tell a receiver that ``first .. last`` will not come; False if it could not be told."""
+        if not self._send(peer, pack_delivery("gap", self.spool.epoch, first, last, reason=reason)):
+            return False
         self.count("drop", reason, why, receiver=name)
         peer.next_seq = last + 1
+        return True
 
     def pump(self, budget=256):
-        """Send what each receiver's credit allows (at most ``budget`` messages)."""
+        """Send what each receiver's credit allows (at most ``budget`` messages).  A
+        receiver whose connection has gone is dropped from the peers (the spool keeps
+        its position until it comes back or expires)."""
         sent = 0
-        for name, peer in self.peers.items():
-            if peer.start:
-                self.socket.send_multipart([peer.route] + pack_delivery("start", self.spool.epoch, peer.next_seq,
-                                                                         self.max_record_bytes))
-                peer.start = False
-            window, limit = self._window(peer), self._limit(peer)
-            while sent < budget and peer.next_seq < self.spool.durable_seq and (
-                    peer.next_seq - peer.acked - 1 < window):
-                seq = peer.next_seq
-                body = self.spool.read(seq)
-                if body is None:
-                    following = self.spool.next_stored(seq)
-                    last = (following if following is not None else self.spool.durable_seq) - 1
-                    self._gap(name, peer, seq, last, "spool_gap", f"seqs {seq}..{last} are not in the spool: "
-                                                                  f"sent as a gap")
+        for name, peer in list(self.peers.items()):
+            sent += self._pump_one(name, peer, budget - sent)
+            if peer.gone:
+                del self.peers[name]
+        return sent
+
+    def _pump_one(self, name, peer, budget):
+        sent = 0
+        if peer.start:
+            peer.start = not self._send(peer, self._start(peer))
+        window, limit = self._window(peer), self._limit(peer)
+        while (not peer.gone and sent < budget and peer.next_seq < self.spool.durable_seq
+               and peer.next_seq - peer.acked - 1 < window):
+            seq = peer.next_seq
+            body = self.spool.read(seq)
+            if body is None:
+                following = self.spool.next_stored(seq)
+                last = (following if following is not None else self.spool.durable_seq) - 1
+                done = self._gap(name, peer, seq, last, "spool_gap", f"seqs {seq}..{last} are not in the spool: "
+                                                                     f"sent as a gap")
+            else:
+                parts = unpack_parts(body)
+                if limit is not None and len(parts[-1]) > limit:
+                    done = self._gap(name, peer, seq, seq, "too_large", f"record {seq} of {len(parts[-1])} bytes "
+                                                                        f"is over receiver {name!r}'s limit of {limit}")
+                    self.refused_records += done
                 else:
-                    parts = unpack_parts(body)
-                    if limit is not None and len(parts[-1]) > limit:
-                        self.refused_records += 1
-                        self._gap(name, peer, seq, seq, "too_large", f"record {seq} of {len(parts[-1])} bytes is "
-                                                                     f"over receiver {name!r}'s limit of {limit}")
-                    else:
-                        self.socket.send_multipart([peer.route] + pack_delivery("rec", self.spool.epoch, seq, 0,
-                                                                                 parts), copy=False)
-                        peer.next_seq = seq + 1
-                sent += 1
+                    done = self._send(peer, pack_delivery("rec", self.spool.epoch, seq, 0, parts), copy=False)
+                    peer.next_seq += done
+            if not done:
+                break                           # gone, or its queue full: the next pump tries again
+            sent += 1
         return sent
 
 

@@ -283,6 +283,9 @@ class Encoder(Daemon):
                 # Receivers are named in their hellos, not by routing ids: a connection
                 # claiming another's routing id is never handed it.
                 sock.setsockopt(zmq.ROUTER_HANDOVER, 0)
+                # A send to a connection that has closed fails (EHOSTUNREACH) instead of
+                # vanishing: the sender learns that a receiver's old connection is gone.
+                sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
                 sock.setsockopt(zmq.SNDHWM, 100000)
                 sock.setsockopt(zmq.MAXMSGSIZE, 4096)         # hellos and acks are a few dozen bytes
             self.sender.socket = self._bind_publisher(zmq.ROUTER, endpoint, configure)

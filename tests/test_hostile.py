@@ -507,7 +507,7 @@ def test_records_in_flight_are_bounded_in_total_and_expired_receivers_are_releas
     sent = []
 
     class Wire:
-        def send_multipart(self, frames, copy=True):
+        def send_multipart(self, frames, flags=0, copy=True):
             sent.append(unpack_delivery([bytes(f) for f in frames[1:]]).kind)
 
     sender = ReliableSender(Wire(), spool, max_unacked=1000, ttl_s=60, declared=["keeper"], clock=lambda: now[0])
@@ -519,3 +519,28 @@ def test_records_in_flight_are_bounded_in_total_and_expired_receivers_are_releas
     now[0] = 61.0
     assert sorted(sender.expire()) == sorted(f"name{index}" for index in range(20))
     assert sender.peers == {} and set(spool.acks) == {"keeper"}     # the declared one is kept for
+
+
+def test_a_receiver_restarted_at_once_is_not_taken_for_a_hijacker(tmp_path):
+    """Without CURVE a second connection claiming a live receiver is refused; a
+    receiver that was killed and started again at once is no second connection: its
+    old one has closed, which the ROUTER (ROUTER_MANDATORY) tells the encoder."""
+    context = zmq.Context()
+    scanner, scanner_endpoint = _scanner(context, zmq.PUSH)
+    encoder, endpoint = _reliable_encoder(tmp_path, scanner_endpoint)
+    receiver = _reliable_receiver(tmp_path, endpoint)
+    try:
+        for seq in range(5):
+            scanner.send_multipart(frame_parts(seq))
+        wait_delivered(tmp_path / "rx", 5)
+        receiver.process.kill()
+        receiver.process.wait()
+        receiver = _reliable_receiver(tmp_path, endpoint, log="receiver2.log")
+        for seq in range(5, 10):
+            scanner.send_multipart(frame_parts(seq))
+        lines = wait_delivered(tmp_path / "rx", 10)
+        assert [line["spool_seq"] for line in lines] == list(range(10))
+        assert encoder.stop()["errors"] == {}                  # no identity_in_use
+        assert "came back on a new connection" in (tmp_path / "encoder.log").read_text()
+    finally:
+        tear_down((encoder, receiver), [scanner], context)

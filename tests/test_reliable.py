@@ -186,7 +186,7 @@ class _Wire:
     def __init__(self):
         self.queue = []
 
-    def send_multipart(self, frames, copy=True):
+    def send_multipart(self, frames, flags=0, copy=True):
         self.queue.append([bytes(f) for f in frames])
 
 
