@@ -175,7 +175,7 @@ def spool_damage(work):
         class Wire:
             queue = []
 
-            def send_multipart(self, frames, copy=True):
+            def send_multipart(self, frames, flags=0, copy=True):
                 self.queue.append([bytes(f) for f in frames])
 
         to_rx, to_enc = Wire(), Wire()
@@ -447,7 +447,11 @@ def main():
         **SCENARIOS,
     }
     chosen = [name for name in scenarios if not args.only or name in args.only.split(",")]
-    results = {}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "reliability.json"
+    results = json.loads(path.read_text()) if path.exists() and args.only else {}
+    results["exposure"] = exposure()
     for name in chosen:
         work = {"dir": Path(tempfile.mkdtemp(prefix=f"surfpatch-{name}-")), "port": free_port()}
         print(f"{name} ...", file=sys.stderr, flush=True)
@@ -456,14 +460,9 @@ def main():
         results[name]["elapsed_s"] = round(time.monotonic() - started, 1)
         print(f"{name}: {json.dumps(results[name])}", file=sys.stderr, flush=True)
         shutil.rmtree(work["dir"], ignore_errors=True)
-    results["exposure"] = exposure()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "reliability.json"
-    previous = json.loads(path.read_text()) if path.exists() and args.only else {}
-    previous.update(results)
-    path.write_text(json.dumps(previous, indent=1) + "\n")
-    (out / "reliability.md").write_text(render(previous))
+        # Written after every scenario: a scenario that fails loses only itself.
+        path.write_text(json.dumps(results, indent=1) + "\n")
+        (out / "reliability.md").write_text(render(results))
     print(f"wrote {path} and reliability.md", file=sys.stderr)
 
 
