@@ -544,3 +544,20 @@ def test_a_receiver_restarted_at_once_is_not_taken_for_a_hijacker(tmp_path):
         assert "came back on a new connection" in (tmp_path / "encoder.log").read_text()
     finally:
         tear_down((encoder, receiver), [scanner], context)
+
+
+def test_the_largest_frame_the_ingest_takes_makes_a_record_every_default_receiver_takes():
+    """The defaults agree end to end: a frame at the encoder's --max-samples, of noise,
+    lossless (the worst case for size), is a compact record under the encoder's
+    --max-record-mb and the receiver's --max-message-mb."""
+    from surfpatch.daemon import config as cfg
+    encoder = cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={})
+    receiver = cfg.resolve(cfg.RECEIVER_SETTINGS, {}, environ={})
+    rows = 4096
+    cols = encoder["max-samples"] // rows
+    noise = np.random.default_rng(0).integers(1, 65536, (rows, cols)).astype(np.uint16)
+    frame = pack_frame(noise, sensor="cam0", seq=0, capture_ns=1)
+    assert len(frame[3]) <= encoder["max-message-mb"] << 20
+    record, _ = encode_frame(frame, profile_codec("compact", max_error_mm=0.0).get_config())
+    limit = min(encoder["max-record-mb"], receiver["max-message-mb"]) << 20
+    assert len(record[3]) <= 21 << 20 <= limit                          # the README's 21 MiB

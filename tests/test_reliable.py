@@ -172,8 +172,14 @@ def test_parts_and_envelopes_round_trip_and_reject_damage():
             unpack_parts(bad)
     message = unpack_delivery(pack_delivery("rec", 7, 3, 0, parts))
     assert (message.kind, message.epoch, message.seq, message.parts) == ("rec", 7, 3, parts)
+    hello = unpack_delivery(pack_delivery("hello", 7, NO_SEQ, 16 | (1024 << 32), name="rx-1.lab"))
+    assert (hello.name, hello.extra & 0xFFFFFFFF, hello.extra >> 32) == ("rx-1.lab", 16, 1024)
+    assert unpack_delivery(pack_delivery("hello", 7, NO_SEQ, 16)).name is None          # a 0.3 receiver's
+    assert unpack_delivery(pack_delivery("gap", 7, 3, 5, reason="too_large")).reason == "too_large"
     for frames in ([b"x", b"rec", b"0" * 24], pack_delivery("rec", 1, 2)[:2] + [b"short"],
-                   pack_delivery("ack", 1, 2) + [b"extra"], [pack_delivery("ack", 1, 2)[0], b"nope", b"0" * 24]):
+                   pack_delivery("ack", 1, 2) + [b"extra"], [pack_delivery("ack", 1, 2)[0], b"nope", b"0" * 24],
+                   pack_delivery("hello", 1, 2) + [b"a name"], pack_delivery("hello", 1, 2) + [b"x" * 65],
+                   pack_delivery("hello", 1, 2, name="rx") + [b"more"], pack_delivery("gap", 1, 2) + [b"\xff"]):
         with pytest.raises(WireError):
             unpack_delivery(frames)
 
