@@ -19,7 +19,7 @@ import tracemalloc
 import numpy as np
 import zmq
 
-from faultlib import Pacer, Scanner, delivered, frame, start_encoder, start_receiver
+from faultlib import Pacer, Scanner, delivered, frame, start_encoder, start_receiver, wait_for_count
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.wire import NO_SEQ, pack_delivery, pack_frame
 
@@ -27,9 +27,8 @@ __all__ = ["SCENARIOS", "render_hostile"]
 
 
 def _wait(out, count, timeout_s=60):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and len(delivered(out)) < count:
-        time.sleep(0.05)
+    """The delivery log once ``count`` records are in it (or the time is up)."""
+    wait_for_count(out, count, timeout_s)
     return delivered(out)
 
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from surfpatch.bench import PEERS
 from surfpatch.codec import CompactCodec, Grid, load_grid
 from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder
 
@@ -33,11 +34,9 @@ PAIRS = (("Azure Kinect Room", ["TestVector0_Room0.png", "TestVector0_Room1.png"
 
 
 def _jpegxl(raw, e, effort):
+    """Bytes of `surfpatch bench`'s JPEG XL peer on the frame, its bound checked."""
     import imagecodecs
-    step = 2 * e + 1
-    q = ((raw.astype(np.int64) + e) // step).astype(np.uint16)
-    data = imagecodecs.jpegxl_encode(q, lossless=True, effort=effort, numthreads=1)
-    back = imagecodecs.jpegxl_decode(data, numthreads=1).astype(np.int64) * step
+    data, back, _, _ = PEERS[f"jpegxl-{effort}"](imagecodecs, raw, e)
     valid = raw > 0
     assert np.abs(back[valid] - raw[valid]).max() <= e          # measured, not assumed
     return len(data)

@@ -91,7 +91,6 @@ class ReliableSender:
         self.log = log or (lambda message: None)
         self.peers = {}               # receiver name -> Peer
         self.resent = 0               # records sent again after a hello moved a receiver back
-        self.refused_records = 0      # records over a receiver's limit, sent to it as gaps
         self._opened_s = clock()      # receivers in acks.json from before are given a ttl from here
         for name in self.declared:
             self.spool.acks.setdefault(name, -1)        # kept for it from the start
@@ -266,7 +265,6 @@ class ReliableSender:
                 if limit is not None and len(parts[-1]) > limit:
                     done = self._gap(name, peer, seq, seq, "too_large", f"record {seq} of {len(parts[-1])} bytes "
                                                                         f"is over receiver {name!r}'s limit of {limit}")
-                    self.refused_records += done
                 else:
                     done = self._send(peer, pack_delivery("rec", self.spool.epoch, seq, 0, parts), copy=False)
                     peer.next_seq += done
@@ -283,7 +281,6 @@ class ReliableReceiver:
         self.socket = socket
         self.name = name                        # what it claims to be (CURVE: its key decides)
         self.max_bytes = max_bytes              # the largest record it takes, advertised
-        self.encoder_max_bytes = None           # the encoder's record limit, from its start
         self.epoch = epoch                      # the spool it has a position in (None: none yet)
         self.delivered = -1 if delivered is None else delivered     # last seq delivered there
         self.credit = credit
@@ -322,7 +319,6 @@ class ReliableReceiver:
         if message.kind not in ("start", "rec", "gap"):
             raise WireError("bad_kind", f"the encoder sent {message.kind}")
         if message.kind == "start":
-            self.encoder_max_bytes = message.extra or None
             if message.epoch != self.epoch or self.delivered < 0:
                 lost = (self.epoch, self.delivered) if self.epoch is not None and message.epoch != self.epoch else None
                 self.epoch, self.delivered = message.epoch, message.seq - 1

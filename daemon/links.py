@@ -33,7 +33,6 @@ class LinkWatch:
         self.clock = clock
         self.monitor = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED | zmq.EVENT_CONNECT_RETRIED)
         self.pending = []                  # (time, endpoint) of disconnects not yet retried
-        self.reconnected = 0
 
     def check(self):
         """Read the monitor; reconnect what libzmq gave up."""
@@ -56,7 +55,6 @@ class LinkWatch:
             except zmq.ZMQError:
                 pass                       # libzmq has forgotten it already
             self.sock.connect(endpoint)
-            self.reconnected += 1
             self.report("dropped", endpoint)
 
     def close(self):

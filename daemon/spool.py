@@ -325,14 +325,6 @@ class Spool:
                     return f.read(size)
         return None
 
-    def skip_to(self, seq):
-        """Start numbering at ``seq`` (a receiver has seen seqs this spool lost)."""
-        if seq > self.next_seq:
-            self.commit()
-            self.next_seq = self.durable_seq = seq
-            if self.segments:
-                self._new_segment()
-
     # ------------------------------------------------------------------ acks and trimming
     def acknowledge(self, receiver, seq):
         """Record that ``receiver`` has every entry up to ``seq``."""
