@@ -111,12 +111,14 @@ class StreamTable:
         return coder
 
 
-def encode_frame(parts, config, streams=None, stream=None):
+def encode_frame(parts, config, streams=None, stream=None, checked=False):
     """Encode one frame message; return (record parts, figures).  Raises WireError
     (reason = the failed check) or SurfpatchError.  ``streams`` (a worker's
     :class:`StreamTable`) and ``stream`` (its settings) code the frame in its
-    sensor's stream; without them it is coded alone."""
-    message = unpack(parts)
+    sensor's stream; without them it is coded alone.  ``checked``: the encoder's main
+    loop has unpacked this message already, its payload's CRC32C included (a worker's
+    frame), so it is not computed again."""
+    message = unpack(parts, checksum=not checked)
     if message.kind != "frame":
         raise WireError("bad_topic", "the encoder takes frame messages")
     grid = frame_grid(message)
@@ -166,7 +168,7 @@ def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
         if parts is None:
             continue                                 # given up as encode_timeout meanwhile
         try:
-            record_parts, figures = encode_frame(parts, spec["codec"], streams, spec["stream"])
+            record_parts, figures = encode_frame(parts, spec["codec"], streams, spec["stream"], checked=True)
             results.send_multipart([task_id, b"ok", msgpack.packb(figures)] + record_parts)
         except WireError as exc:
             results.send_multipart([task_id, b"error", exc.reason.encode(), str(exc).encode()[:500]])

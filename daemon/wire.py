@@ -225,7 +225,7 @@ def _header(packed, sensor):
     return header
 
 
-def _check_payload(kind, header, payload):
+def _check_payload(kind, header, payload, checksum=True):
     shape, dtype = header["shape"], _expect(header, "dtype", str)
     if kind == "frame":
         if dtype not in FRAME_DTYPES:
@@ -238,7 +238,7 @@ def _check_payload(kind, header, payload):
         raise WireError("bad_header", "a record header needs dtype 'ascii' and a codec map")
     if "payload_crc32c" in header:
         crc = _expect(header, "payload_crc32c", int)
-        if google_crc32c.value(payload) != crc:
+        if checksum and google_crc32c.value(payload) != crc:
             raise WireError("bad_checksum", f"the {kind}'s payload does not match its header's CRC32C")
 
 
@@ -277,11 +277,13 @@ def header_camera(header):
     return camera
 
 
-def unpack(parts):
-    """Validate a received multipart message and return a :class:`Message`."""
+def unpack(parts, checksum=True):
+    """Validate a received multipart message and return a :class:`Message`.
+    ``checksum=False`` skips the payload's CRC32C (and only that): for a message this
+    process has already unpacked once."""
     kind, sensor, packed, payload = _envelope(parts)
     header = _header(packed, sensor)
-    _check_payload(kind, header, payload)
+    _check_payload(kind, header, payload, checksum)
     return Message(kind, sensor, header, payload, _check_geometry(header))
 
 

@@ -142,3 +142,16 @@ def test_garbled_messages_fail_only_with_wire_error(part, junk, where):
         return
     if message.kind == "frame":
         assert frame_array(message).size == message.header["shape"][0] * message.header["shape"][1]
+
+
+def test_a_damaged_payload_is_refused_by_its_checksum_unless_the_caller_checked_it_already():
+    import numpy as np
+    from surfpatch.daemon.wire import WireError, pack_frame, unpack
+    parts = pack_frame(np.arange(12, dtype=np.uint16).reshape(3, 4), sensor="cam0", seq=0, capture_ns=1)
+    damaged = parts[:3] + [bytes([parts[3][0] ^ 1]) + parts[3][1:]]
+    with pytest.raises(WireError) as refused:
+        unpack(damaged)
+    assert refused.value.reason == "bad_checksum"
+    assert unpack(damaged, checksum=False).seq == 0                 # every other check still runs
+    with pytest.raises(WireError):
+        unpack(damaged[:3] + [damaged[3][:-2]], checksum=False)
