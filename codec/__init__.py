@@ -23,6 +23,7 @@ from .names import METHODS, TRANSFORMS  # noqa: F401  (public, in __all__)
 _EXPORTS = {
     "Grid": ".grid", "Camera": ".camera",
     "encode": ".codecs", "decode": ".codecs", "PaperCodec": ".codecs", "CompactCodec": ".codecs",
+    "CompactCodecV2": ".codecs",
     "get_codec": ".codecs", "register_codec": ".codecs", "registered_codecs": ".codecs",
     "profile_codec": ".codecs", "PROFILES": ".codecs",
     "densify": ".densify", "output_rows": ".densify",

@@ -44,6 +44,31 @@ SPATIAL = SPREAD + 2           # residual contexts per stride class
 TEMPORAL = 11                  # temporal classes by bit length of |reference - spatial|
 
 
+# Learned contexts (effort max, :mod:`.compact.contexts`): a sample's *cell* is the
+# tuple (stride class, kind, west, north, neighbours), and a tree the encoder learns
+# for the frame maps each cell to a context.  *kind* is the fixed context within its
+# stride (spread classes 0..12, or SPATIAL + the temporal class); *west* and *north*
+# are the token classes of the samples coded before it in the same step (along the
+# row, and the previous row of the step); *neighbours* the sum of its two predicting
+# neighbours' token classes.  Everything a cell reads is decoded before the sample.
+KINDS = SPATIAL + TEMPORAL
+TOKEN_CLASSES = 7
+NEIGHBOUR_CLASSES = 8
+CELL_SHAPE = (STRIDES, KINDS, TOKEN_CLASSES, TOKEN_CLASSES, NEIGHBOUR_CLASSES)
+#: Token class of each token: 0, 1, 2-3, 4-7, 8-15, 16-17 (|residual| 8..31), the rest.
+TOKEN_CLASS = np.array([0, 1, 2, 2] + [3] * 4 + [4] * 8 + [5] * 2 + [6] * (MAX_TOKENS - 18), np.int64)
+
+
+@njit(cache=True, inline="always")
+def _cell(tokens, i, r, c, r0, c0, dr, dc, cols, off, inside, stride_class, kind):
+    """The cell of sample i (row r, column c) of a step (see CELL_SHAPE)."""
+    west = TOKEN_CLASS[tokens[i - np.uint64(dc)]] if c - dc >= c0 else 0
+    north = TOKEN_CLASS[tokens[i - np.uint64(dr * cols)]] if r - dr >= r0 else 0
+    near = TOKEN_CLASS[tokens[i - off]] + (TOKEN_CLASS[tokens[i + off]] if inside else 0)
+    return (((stride_class * KINDS + kind) * TOKEN_CLASSES + west) * TOKEN_CLASSES + north) * NEIGHBOUR_CLASSES \
+        + min(near, NEIGHBOUR_CLASSES - 1)
+
+
 def layout(delta):
     """(first spatial, first temporal context, number of contexts) of the residual section."""
     temporal = SPATIAL * STRIDES
@@ -99,7 +124,8 @@ def _step_layout(axis, half, rows, cols):
 
 @njit(cache=True, nogil=True)
 def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid_grid, residual_base,
-                temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain_flags, table, low):
+                temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain_flags, table, low,
+                tokens_grid=None, cells=None):
     """Walk an index image, tokenising each valid sample's residual as it goes.
 
     ``filled_grid`` is the index image; the walk overwrites its invalid samples with
@@ -115,9 +141,16 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
     counts each context's tokens; ``exceptions`` gets the ordinal, among the certain
     samples, of each one whose validity is not the expected one; ``uncertain_flags``
     the validity-is-unexpected flag of every uncertain sample.
+    With ``tokens_grid`` (a uint8 work array of the grid's shape) the contexts are
+    learned (effort max): ``symbols`` gets each sample's bare token and ``cells`` its
+    cell (see CELL_SHAPE), ``histogram`` is left alone, and the caller maps the
+    cells to contexts once it has learned them.
     Returns (valid samples, tokens with raw bits, exceptions, uncertain samples)."""
     rows, cols = filled_grid.shape
     filled, valid = filled_grid.ravel(), valid_grid.ravel()
+    if tokens_grid is not None:
+        tokens = tokens_grid.ravel()
+        tokens[0] = 0
     if ref_index_grid is not None:
         ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
     counts = histogram.ravel()              # indexed by symbol
@@ -141,7 +174,8 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                 i = row + np.uint64(c)
                 a = np.int64(filled[i - off])
                 va = valid[i - off]
-                if i + off < limit:
+                inside = i + off < limit
+                if inside:
                     b = np.int64(filled[i + off])
                     vb = valid[i + off]
                 else:
@@ -150,9 +184,11 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                 if ref_index_grid is None:
                     expected = va or vb
                     prediction, cls = _predict(a, va, b, vb, base, False, 0, temporal)
+                    kind = cls - base
                 else:
                     expected = ref_valid[i]
                     prediction, cls = _predict(a, va, b, vb, base, expected, ref_index[i] if expected else 0, temporal)
+                    kind = SPATIAL + cls - temporal if expected else cls - base
                 tv = valid[i]
                 if va == vb and va == expected:
                     if tv != expected:
@@ -168,9 +204,15 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                         value = np.int64(table[np.uint64(value - low)])
                         filled[i] = value
                     token, k, bits = split_value(value - prediction)
-                    symbol = cls * MAX_TOKENS + token
-                    symbols[np.uint64(n_res)] = symbol
-                    counts[np.uint64(symbol)] += 1
+                    if tokens_grid is None:
+                        symbol = cls * MAX_TOKENS + token
+                        symbols[np.uint64(n_res)] = symbol
+                        counts[np.uint64(symbol)] += 1
+                    else:
+                        cells[np.uint64(n_res)] = _cell(tokens, i, r, c, r0, c0, dr, dc, cols, off, inside,
+                                                        stride_class, kind)
+                        symbols[np.uint64(n_res)] = token
+                        tokens[i] = token
                     n_res += 1
                     if k:
                         raw[np.uint64(n_raw)] = bits
@@ -178,13 +220,15 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                         n_raw += 1
                 else:
                     filled[i] = prediction
+                    if tokens_grid is not None:
+                        tokens[i] = 0
     return n_res, n_raw, n_exceptions, n_uncertain
 
 
 @njit(cache=True, nogil=True)
 def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncertain_flags, ref_index_grid,
                 ref_valid_grid, residual_base, temporal_base, levels, unit, counts, freq, cum, symbol,
-                words, raw, filled_grid, valid_grid, z_grid):
+                words, raw, filled_grid, valid_grid, z_grid, tokens_grid=None, cell_contexts=None):
     """Fill ``z_grid`` (mm, NaN = invalid) from a residual section, decoding each
     sample's token with the context the walk gives it; returns a status: 0 = every
     value used exactly; 1 = the section has fewer values than the walk used (its
@@ -197,9 +241,13 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
     ``exceptions`` are the ordinals among the certain samples of those whose
     validity is not the expected one, increasing.  ``filled_grid`` and
     ``valid_grid`` are work arrays of the grid's shape (every sample is written
-    before it is read)."""
+    before it is read), and so is ``tokens_grid`` (uint8) in a record with learned
+    contexts, whose ``cell_contexts`` gives each cell's context (see CELL_SHAPE)."""
     rows, cols = shape
     filled, valid, z = filled_grid.ravel(), valid_grid.ravel(), z_grid.ravel()
+    if tokens_grid is not None:
+        tokens = tokens_grid.ravel()
+        tokens[0] = 0
     if ref_index_grid is not None:
         ref_index, ref_valid = ref_index_grid.ravel(), ref_valid_grid.ravel()
     slot_symbol, width = symbol.ravel(), freq.shape[1]
@@ -235,7 +283,8 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                 i = row + np.uint64(c)
                 a = np.int64(filled[i - off])
                 va = valid[i - off]
-                if i + off < limit:
+                inside = i + off < limit
+                if inside:
                     b = np.int64(filled[i + off])
                     vb = valid[i + off]
                 else:
@@ -244,9 +293,11 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                 if ref_index_grid is None:
                     expected = va or vb
                     prediction, cls = _predict(a, va, b, vb, base, False, 0, temporal)
+                    kind = cls - base
                 else:
                     expected = ref_valid[i]
                     prediction, cls = _predict(a, va, b, vb, base, expected, ref_index[i] if expected else 0, temporal)
+                    kind = SPATIAL + cls - temporal if expected else cls - base
                 if va == vb and va == expected:
                     surprise = next_exception == n_certain
                     if surprise:
@@ -263,8 +314,13 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                 if not tv:
                     filled[i] = prediction
                     z[i] = np.nan
+                    if tokens_grid is not None:
+                        tokens[i] = 0
                     continue
                 n_decoded += 1
+                if tokens_grid is not None:
+                    cls = cell_contexts[np.uint64(_cell(tokens, i, r, c, r0, c0, dr, dc, cols, off, inside,
+                                                        stride_class, kind))]
                 slot = x & slot_mask
                 token = slot_symbol[np.uint64(cls * PROB_SCALE + slot)]
                 entry = np.uint64(cls * width + token)
@@ -275,6 +331,8 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                     x = (x << 16) | np.int64(words[np.uint64(pos)])
                     pos += 1
                 x, x_next = x_next, x                   # the other state decodes the next token
+                if tokens_grid is not None:
+                    tokens[i] = token
                 if token >= DIRECT_TOKENS:
                     # A token with raw bits is finished after the step (no sample of
                     # a step reads another), so the bit reader stays out of this loop.

@@ -19,7 +19,7 @@ from .grid import Grid
 from .quality import check_q
 from .records import TRANSFORMS, dumps, loads, resolve_precision
 
-__all__ = ["PaperCodec", "CompactCodec", "get_codec", "register_codec", "registered_codecs", "profile_codec",
+__all__ = ["PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec", "register_codec", "registered_codecs", "profile_codec",
            "PROFILES", "FrameStreamEncoder", "FrameStreamDecoder", "encode", "decode"]
 
 _REGISTRY = {}
@@ -124,11 +124,14 @@ class CompactCodec:
     """The compact profile (:mod:`.compact`): error-bounded, or the paper's transform
     with entropy-coded coefficients when ``transform`` is given."""
 
-    codec_id = "surfpatch.compact.v2"
+    codec_id = "surfpatch.compact.v3"
+    #: The record format this codec writes; it reads every format this surfpatch reads.
+    version = 3
 
-    def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None):
-        from .compact.bound import _check_bound
+    def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None, effort="fast"):
+        from .compact.bound import _check_bound, _check_effort
         self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
+        self.effort, _ = _check_effort(effort, self.version)
         if transform is not None and transform not in TRANSFORMS:
             raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
         self.transform = transform
@@ -140,7 +143,8 @@ class CompactCodec:
 
     def encode(self, grid):
         from .compact import encode_compact
-        return encode_compact(grid, self.max_error_mm, self.relative_error, self.transform, self.q, self.precision)
+        return encode_compact(grid, self.max_error_mm, self.relative_error, self.transform, self.q, self.precision,
+                              self.effort, self.version)
 
     def decode(self, text, source="record", origin_mm=None, pose=None):
         """Grid of a compact record (its header carries placement and settings)."""
@@ -159,7 +163,7 @@ class CompactCodec:
         mode, every frame alone."""
         if self.transform is None and int(key_interval) > 1:
             from .compact import TemporalEncoder
-            return TemporalEncoder(self.max_error_mm, self.relative_error, key_interval)
+            return TemporalEncoder(self.max_error_mm, self.relative_error, key_interval, self.effort, self.version)
         return _frame_stream(self, key_interval)
 
     def stream_decoder(self):
@@ -169,6 +173,8 @@ class CompactCodec:
 
     def get_config(self):
         config = {"id": self.codec_id, "max_error_mm": self.max_error_mm, "relative_error": self.relative_error}
+        if self.version >= 3 and self.transform is None:
+            config["effort"] = self.effort
         if self.transform is not None:
             config.update(transform=self.transform, q=self.q, precision=self.precision)
         return config
@@ -180,9 +186,22 @@ class CompactCodec:
         return cls(**config)
 
     def __repr__(self):
+        name = type(self).__name__
         if self.transform is None:
-            return f"CompactCodec(max_error_mm={self.max_error_mm}, relative_error={self.relative_error})"
-        return f"CompactCodec(transform={self.transform!r}, q={self.q}, precision={self.precision})"
+            effort = f", effort={self.effort!r}" if self.version >= 3 else ""
+            return f"{name}(max_error_mm={self.max_error_mm}, relative_error={self.relative_error}{effort})"
+        return f"{name}(transform={self.transform!r}, q={self.q}, precision={self.precision})"
+
+
+@register_codec
+class CompactCodecV2(CompactCodec):
+    """The compact profile as surfpatch 0.2 to 0.4 wrote it (format 2, base-85
+    armour, fixed contexts): for data whose readers predate format 3.  Its config
+    is the one those versions wrote, so their arrays and sidecars keep working; it
+    decodes every format, like :class:`CompactCodec`."""
+
+    codec_id = "surfpatch.compact.v2"
+    version = 2
 
 
 def encode(grid: Grid, transform="dct", q=100, precision=None):
@@ -200,11 +219,13 @@ def decode(text, transform, origin_mm=(0.0, 0.0), pose=None, source="record"):
 PROFILES = {"paper": PaperCodec, "compact": CompactCodec}
 
 
-def profile_codec(profile, *, transform="dct", q=100, precision=None, max_error_mm=0.0, relative_error=0.0):
+def profile_codec(profile, *, transform="dct", q=100, precision=None, max_error_mm=0.0, relative_error=0.0,
+                  effort="fast"):
     """The codec of a named profile: the paper's with ``transform``, ``q`` and
-    ``precision``; the compact bound mode with ``max_error_mm`` and ``relative_error``."""
+    ``precision``; the compact bound mode with ``max_error_mm``, ``relative_error``
+    and ``effort``."""
     if profile == "paper":
         return PaperCodec(transform, q, precision)
     if profile == "compact":
-        return CompactCodec(max_error_mm, relative_error)
+        return CompactCodec(max_error_mm, relative_error, effort=effort)
     raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")

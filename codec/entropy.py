@@ -1,4 +1,4 @@
-"""Entropy coding of integer streams, and the printable armour of the compact profile.
+"""Entropy coding of integer streams (the compact profile's armour is :mod:`.armour`).
 
 The unit is a *section*: signed integers, each coded with the probability model of
 its *context* (residuals whose neighbours look alike, the gaps between mask
@@ -39,7 +39,7 @@ import numpy as np
 from .errors import RecordError
 
 __all__ = ["pack_streams", "unpack_streams", "encode_section", "read_section", "Section", "join_sections",
-           "split_sections", "armour", "dearmour", "MAX_MAGNITUDE", "MAX_TOKENS"]
+           "split_sections", "MAX_MAGNITUDE", "MAX_TOKENS"]
 
 MAX_MAGNITUDE = 2 ** 46          # |v| below this
 _ABSENT = 127
@@ -211,40 +211,3 @@ def unpack_streams(data, n_contexts, max_values, source="record"):
         raise RecordError("the payload's raw bits are " + ("cut short" if status == 1 else "too long"), None,
                           source)
     return np.split(values, np.cumsum(section.counts)[:-1])
-
-
-# --------------------------------------------------------------------------- armour
-
-#: RFC 1924's base-85 alphabet, the one ``base64.b85encode`` uses: no quote, backslash,
-#: comma or slash, so a record sits in JSON, CSV or a shell word as it is.
-ALPHABET = b"0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz!#$%&()*+-;<=>?@^_`{|}~"
-_ALPHABET = np.frombuffer(ALPHABET, np.uint8)
-_DIGIT = np.full(256, -1, np.int64)
-_DIGIT[_ALPHABET] = np.arange(85)
-
-
-def armour(data):
-    """Base-85 text of ``data``; the same characters as ``base64.b85encode(data)``,
-    built by a compiled loop (the standard library's is pure Python)."""
-    from ._armour import encode85
-    return encode85(np.frombuffer(bytes(data), np.uint8), _ALPHABET).tobytes().decode("ascii")
-
-
-def dearmour(text, source="record"):
-    """Bytes of :func:`armour` text; RecordError for a character outside the alphabet."""
-    from ._armour import decode85, encode85
-    raw = np.frombuffer(text.encode("ascii", "replace"), np.uint8)
-    if raw.size % 5 == 1:
-        raise RecordError(f"payload length {raw.size} is not a base-85 length", None, source)
-    data, status, bad = decode85(raw, _DIGIT)
-    if status == 1:
-        raise RecordError(f"payload character {bad + 1} ({chr(raw[bad])!r}) is not base-85", None, source)
-    if status == 2:
-        raise RecordError("payload has a base-85 group above 2**32", None, source)
-    tail = raw.size % 5
-    if tail and not np.array_equal(encode85(data[data.size - tail + 1:], _ALPHABET), raw[raw.size - tail:]):
-        # A short last group has several spellings of the same bytes; only the one
-        # armour() writes is accepted, so a changed character is never let through.
-        raise RecordError("payload's last base-85 group is not the canonical one: the record was changed",
-                          None, source)
-    return data.tobytes()

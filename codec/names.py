@@ -7,7 +7,7 @@ there is one list of each.
 
 __all__ = ["TRANSFORMS", "METHODS", "ALIGNMENTS", "PROFILE_NAMES", "UNITS", "IMAGE_SUFFIXES", "GRID_SUFFIXES",
            "MESH_SUFFIXES", "INPUT_SUFFIXES", "OUTPUT_SUFFIXES", "RECORD_SUFFIXES", "COMPACT_SUFFIX",
-           "COMPACT_FORMAT_PREFIX"]
+           "COMPACT_FORMAT_PREFIX", "EFFORTS"]
 
 #: The paper's row transforms (Tables 1-3).
 TRANSFORMS = ("dft", "dct", "dwt")
@@ -33,3 +33,7 @@ COMPACT_SUFFIX = ".spc"
 #: How every compact record's first line begins, whatever its version
 #: (``surfpatch-compact/2``): how a file is known for one.
 COMPACT_FORMAT_PREFIX = "surfpatch-compact/"
+#: How hard the compact encoder works (``--effort``), fastest first: ``fast`` keeps
+#: every frame real-time; ``max`` learns the frame's residual contexts (slower to
+#: encode, a little slower to decode, smaller).  The record says which made it.
+EFFORTS = ("fast", "max")

@@ -56,7 +56,7 @@ def codec_config(settings):
     """The codec config the settings describe (what travels in every record header)."""
     return profile_codec(settings["profile"], transform=settings["transform"], q=settings["q"],
                          precision=settings["precision"], max_error_mm=settings["max-error"],
-                         relative_error=settings["relative-error"]).get_config()
+                         relative_error=settings["relative-error"], effort=settings["effort"]).get_config()
 
 
 def stream_settings(settings):

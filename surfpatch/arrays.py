@@ -33,12 +33,13 @@ def frame_of(array):
     return array
 
 
-def compact_encode(array, max_error=0.0, relative_error=0.0, pitch_mm=(1.0, 1.0), camera=None):
-    """The compact record (ASCII bytes) of one depth frame."""
+def compact_encode(array, max_error=0.0, relative_error=0.0, pitch_mm=(1.0, 1.0), camera=None, effort="fast"):
+    """The compact record (ASCII bytes) of one depth frame; ``effort`` is ``fast``
+    (real-time) or ``max`` (smaller, slower to encode)."""
     from surfpatch.codec import Grid
     from surfpatch.codec.compact import encode_compact
     grid = Grid.of_frame(frame_of(array), *pitch_mm, camera=camera)
-    return encode_compact(grid, max_error, relative_error).encode("ascii")
+    return encode_compact(grid, max_error, relative_error, effort=effort).encode("ascii")
 
 
 def compact_decode(data, out=None, dtype=None):

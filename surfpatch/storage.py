@@ -29,14 +29,18 @@ class SurfpatchCompact(Codec):
 
     codec_id = "surfpatch_compact"
 
-    def __init__(self, max_error=0.0, relative_error=0.0, dtype="<u2"):
+    def __init__(self, max_error=0.0, relative_error=0.0, dtype="<u2", effort="fast"):
+        from surfpatch.codec.names import EFFORTS
         self.max_error, self.relative_error = float(max_error), float(relative_error)
+        if effort not in EFFORTS:
+            raise ValueError(f"surfpatch_compact effort must be one of {', '.join(EFFORTS)}, not {effort!r}")
+        self.effort = effort
         self.dtype = np.dtype(dtype).str
         if np.dtype(self.dtype) != np.uint16 and np.dtype(self.dtype).kind != "f":
             raise ValueError(f"surfpatch_compact stores uint16 or float depth, not {self.dtype}")
 
     def encode(self, buf):
-        return compact_encode(np.asarray(buf), self.max_error, self.relative_error)
+        return compact_encode(np.asarray(buf), self.max_error, self.relative_error, effort=self.effort)
 
     def decode(self, buf, out=None):
         return compact_decode(buf, out=out, dtype=self.dtype)

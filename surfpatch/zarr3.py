@@ -17,10 +17,15 @@ class CompactArrayCodec(ArrayBytesCodec):
     is_fixed_size = False
     max_error: float = 0.0
     relative_error: float = 0.0
+    effort: str = "fast"
 
-    def __init__(self, *, max_error=0.0, relative_error=0.0):
+    def __init__(self, *, max_error=0.0, relative_error=0.0, effort="fast"):
+        from surfpatch.codec.names import EFFORTS
+        if effort not in EFFORTS:
+            raise ValueError(f"surfpatch.compact effort must be one of {', '.join(EFFORTS)}, not {effort!r}")
         object.__setattr__(self, "max_error", float(max_error))
         object.__setattr__(self, "relative_error", float(relative_error))
+        object.__setattr__(self, "effort", effort)
 
     @classmethod
     def from_dict(cls, data):
@@ -30,7 +35,8 @@ class CompactArrayCodec(ArrayBytesCodec):
 
     def to_dict(self):
         return {"name": "surfpatch.compact",
-                "configuration": {"max_error": self.max_error, "relative_error": self.relative_error}}
+                "configuration": {"max_error": self.max_error, "relative_error": self.relative_error,
+                                  "effort": self.effort}}
 
     async def _decode_single(self, chunk_bytes, chunk_spec):
         frame = np.empty(chunk_spec.shape, chunk_spec.dtype.to_native_dtype())
@@ -38,7 +44,7 @@ class CompactArrayCodec(ArrayBytesCodec):
         return chunk_spec.prototype.nd_buffer.from_ndarray_like(frame)
 
     async def _encode_single(self, chunk_array, chunk_spec):
-        data = compact_encode(chunk_array.as_numpy_array(), self.max_error, self.relative_error)
+        data = compact_encode(chunk_array.as_numpy_array(), self.max_error, self.relative_error, effort=self.effort)
         return chunk_spec.prototype.buffer.from_bytes(data)
 
     def compute_encoded_size(self, input_byte_length, chunk_spec):

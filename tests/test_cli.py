@@ -251,7 +251,7 @@ def test_compact_encode_and_decode(tmp_path):
     assert "compact max error 1 mm, relative 0.0025" in result.stderr
     grid = load_grid(KINECT)
     assert record.read_text() == encode_compact(grid, 1.0, 0.0025)
-    assert json.loads(Path(str(record) + ".json").read_text())["codec"]["id"] == "surfpatch.compact.v2"
+    assert json.loads(Path(str(record) + ".json").read_text())["codec"]["id"] == "surfpatch.compact.v3"
     out = tmp_path / "frame.npy"
     result = surfpatch("decode", record, "-o", out)      # a compact record describes itself
     assert result.returncode == 0, result.stderr

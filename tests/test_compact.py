@@ -2,6 +2,7 @@
 records, golden records, transform mode."""
 
 import base64
+import itertools
 import zlib
 
 import numpy as np
@@ -14,7 +15,9 @@ from support import EXAMPLES, GOLDEN, golden_grid
 from surfpatch.codec import CompactCodec, Grid, InputError, PaperCodec, RecordError, get_codec, load_grid
 from surfpatch.codec.compact import (FORMAT, TemporalDecoder, TemporalEncoder, decode_compact, encode_compact,
                                      parse_compact_header, seal_record)
-from surfpatch.codec.entropy import armour, dearmour, pack_streams, unpack_streams
+from surfpatch.codec.armour import ALPHABETS, armour, armoured_length, dearmour
+from surfpatch.codec.entropy import pack_streams, unpack_streams
+from surfpatch.codec.names import EFFORTS
 
 
 def within_bound(decoded, z, max_error, relative=0.0):
@@ -38,27 +41,51 @@ float_grids = hnp.arrays(np.float64, st.tuples(st.integers(1, 20), st.integers(1
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(integer_grids, st.sampled_from([0.0, 0.5, 1.0, 2.0, 3.7, 50.0]), st.sampled_from([0.0, 0.001, 0.0025, 0.3]))
-def test_the_bound_holds_exactly_on_integer_grids(z, max_error, relative):
-    decoded = decode_compact(encode_compact(Grid(z), max_error, relative)).z_mm
+@given(integer_grids, st.sampled_from([0.0, 0.5, 1.0, 2.0, 3.7, 50.0]), st.sampled_from([0.0, 0.001, 0.0025, 0.3]),
+       st.sampled_from(EFFORTS))
+def test_the_bound_holds_exactly_on_integer_grids(z, max_error, relative, effort):
+    decoded = decode_compact(encode_compact(Grid(z), max_error, relative, effort=effort)).z_mm
     assert within_bound(decoded, z, max_error, relative)
     if max_error < 1 and relative * np.nanmax(np.abs(z), initial=0) < 1:
         np.testing.assert_array_equal(decoded, z)          # nothing to merge: lossless, bit for bit
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(float_grids, st.sampled_from([1e-3, 0.01, 0.25, 1.0, 7.0]), st.sampled_from([0.0, 0.01]))
-def test_the_bound_holds_exactly_on_fractional_grids(z, max_error, relative):
-    decoded = decode_compact(encode_compact(Grid(z), max_error, relative)).z_mm
+@given(float_grids, st.sampled_from([1e-3, 0.01, 0.25, 1.0, 7.0]), st.sampled_from([0.0, 0.01]),
+       st.sampled_from(EFFORTS))
+def test_the_bound_holds_exactly_on_fractional_grids(z, max_error, relative, effort):
+    decoded = decode_compact(encode_compact(Grid(z), max_error, relative, effort=effort)).z_mm
     assert within_bound(decoded, z, max_error, relative)
 
 
 @pytest.mark.parametrize("z", [np.full((5, 7), np.nan), np.full((1, 1), 812.0), np.full((1, 1), np.nan),
                                np.full((3, 9), 1234.0), np.arange(40.0).reshape(1, 40), np.arange(40.0).reshape(40, 1)])
 def test_degenerate_grids_round_trip(z):
-    for max_error in (0.0, 1.0):
-        decoded = decode_compact(encode_compact(Grid(z), max_error)).z_mm
+    for max_error, effort in itertools.product((0.0, 1.0), EFFORTS):
+        decoded = decode_compact(encode_compact(Grid(z), max_error, effort=effort)).z_mm
         assert within_bound(decoded, z, max_error)
+
+
+#: Every real depth frame in ../shared/data (the frames results/compact_bench.md measures).
+SHARED_FRAMES = ([f"kinect_pcl/capture000{k}_depth_mm.png" for k in range(1, 6)] + ["kinect_pcl/person_depth_mm.png"]
+                 + [f"kinect_pcl/frame_20121214T1422{t}_depth.tiff" for t in ("55.814212", "56.068683", "56.332395")]
+                 + [f"azure_kinect_zdepth/TestVector{v}.png" for v in ("0_Room0", "0_Room1", "1_Ceiling0",
+                                                                        "1_Ceiling1")])
+
+
+@pytest.mark.parametrize("name", SHARED_FRAMES, ids=lambda name: name.split("/")[-1])
+def test_every_effort_keeps_the_bound_and_the_mask_on_every_real_frame(name):
+    """And on every real frame effort max is smaller than fast (its learned contexts
+    pay for their tree)."""
+    from support import shared
+    grid = load_grid(shared(name))
+    for max_error in (0.0, 1.0, 2.0):
+        sizes = {}
+        for effort in EFFORTS:
+            text = encode_compact(grid, max_error, effort=effort)
+            assert within_bound(decode_compact(text).z_mm, grid.z_mm, max_error)
+            sizes[effort] = len(text)
+        assert sizes["max"] < sizes["fast"]
 
 
 depth_frames = hnp.arrays(np.uint16, st.tuples(st.integers(1, 24), st.integers(1, 24)),
@@ -127,11 +154,27 @@ def test_a_record_is_two_printable_lines_with_its_settings_first():
     header, payload = text.rstrip("\n").split("\n")
     assert header.startswith(FORMAT + " mode=bound shape=480x640 ")
     assert "max_error=1.0" in header and "relative_error=0.0025" in header and "frame=key" in header
+    assert "effort=fast" in header
     fields = parse_compact_header(header)
-    raw = base64.b85decode(payload)                 # the standard library reads the armour too
+    raw = base91_reference(payload, fields.payload_bytes)     # the armour, read by a plain big integer
     covered = header.rsplit(" crc32=", 1)[0].encode()
     assert fields.payload_bytes == len(raw) and fields.crc32 == zlib.crc32(covered + raw)
-    assert all(33 <= ord(c) < 127 for c in payload)
+    assert all(33 <= ord(c) < 127 and c not in "\"\\," for c in payload)     # JSON- and CSV-safe
+
+
+def base91_reference(text, n_bytes):
+    """Format 3's armour decoded the slow, obvious way: each 8 characters a base-91
+    number of 52 bits, the bits concatenated, the first n_bytes bytes taken."""
+    digit = {c: i for i, c in enumerate(ALPHABETS[91].decode())}
+    bits = 0
+    for g in range(0, len(text), 8):
+        value = 0
+        for ch in text[g:g + 8]:
+            value = value * 91 + digit[ch]
+        assert value < 2 ** 52
+        bits = (bits << 52) | value
+    total = 52 * (len(text) // 8)
+    return (bits >> (total - 8 * n_bytes)).to_bytes(n_bytes, "big")
 
 
 def test_placement_travels_in_the_header():
@@ -153,13 +196,16 @@ def test_every_truncation_and_flipped_character_is_rejected():
             decode_compact(header + "\n" + payload[:cut] + "\n")
     for position in list(range(0, len(payload), 3)) + [len(payload) - 1]:
         changed = "0" if payload[position] != "0" else "1"
-        with pytest.raises(RecordError, match="CRC|base-85|truncated|canonical"):
+        with pytest.raises(RecordError, match="CRC|base-91|truncated|padding"):
             decode_compact(header + "\n" + payload[:position] + changed + payload[position + 1:] + "\n")
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda h: h.replace("surfpatch-compact/2", "surfpatch-compact/3"), "not a compact format this version reads"),
-    (lambda h: h.replace("surfpatch-compact/2", "surfpatch-kompakt/2"), "not a compact record"),
+    (lambda h: h.replace("surfpatch-compact/3", "surfpatch-compact/4"), "not a compact format this version reads"),
+    (lambda h: h.replace("surfpatch-compact/3", "surfpatch-kompakt/3"), "not a compact record"),
+    (lambda h: h.replace("surfpatch-compact/3", "surfpatch-compact/2"), "unknown words: effort"),
+    (lambda h: h.replace("effort=fast", "effort=warp"), "effort='warp' is not one of fast, max"),
+    (lambda h: h.replace(" effort=fast", ""), "no effort="),
     (lambda h: h.replace("shape=6x13", "shape=13x6"), "CRC"),
     (lambda h: h.replace("max_error=0.05", "max_error=0.5"), "CRC"),
     (lambda h: h.replace("shape=6x13", "shape=99999x99999"), "limit"),
@@ -189,22 +235,27 @@ def test_a_word_after_the_crc_is_refused_not_believed(word):
 def test_a_version_1_record_is_refused_with_the_reason():
     header, payload = encode_compact(Grid(golden_grid()), 0.05).rstrip("\n").split("\n")
     with pytest.raises(RecordError, match="surfpatch-compact/1 is the format of surfpatch 0.1.*re-encode"):
-        decode_compact(header.replace("surfpatch-compact/2", "surfpatch-compact/1") + "\n" + payload + "\n")
+        decode_compact(header.replace("surfpatch-compact/3", "surfpatch-compact/1") + "\n" + payload + "\n")
 
 
-@pytest.mark.parametrize("payload, message", [("00,00", "not base-85"), ("~~~~~", "above 2"), ("000000", "length"),
-                                              ("0000001", "canonical")])
-def test_bad_armour_is_named(payload, message):
+@pytest.mark.parametrize("base, payload, n_bytes, message", [
+    (85, "00,00", 4, "not base-85"), (85, "~~~~~", 4, "above 2"), (85, "000000", 4, "truncated or padded"),
+    (85, "0000001", 5, "canonical"),
+    (91, "0000,000", 6, "not base-91"), (91, "~~~~~~~~", 6, "above 2"), (91, "0" * 9, 6, "truncated or padded"),
+    (91, "00000001", 6, "padding"), (91, "0" * 16, 6, "needs 8")])
+def test_bad_armour_is_named(base, payload, n_bytes, message):
     with pytest.raises(RecordError, match=message):
-        dearmour(payload)
+        dearmour(payload, base, n_bytes)
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.data())
 def test_mutated_payloads_raise_only_record_errors(data):
-    """With the CRC recomputed, damage reaches the payload decoder itself."""
-    header, payload = encode_compact(Grid(golden_grid()), 0.05).rstrip("\n").split("\n")
-    raw = bytearray(dearmour(payload))
+    """With the CRC recomputed, damage reaches the payload decoder itself (and at
+    effort max its context tree)."""
+    effort = data.draw(st.sampled_from(EFFORTS))
+    header, payload = encode_compact(golden_frame(), 1.0, effort=effort).rstrip("\n").split("\n")
+    raw = bytearray(dearmour(payload, 91, parse_compact_header(header).payload_bytes))
     for _ in range(data.draw(st.integers(1, 4))):
         raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
     raw = bytes(raw[:data.draw(st.integers(1, len(raw)))])
@@ -212,7 +263,7 @@ def test_mutated_payloads_raise_only_record_errors(data):
         grid = decode_compact(seal_record(parse_compact_header(header), raw))
     except RecordError:
         return
-    assert grid.shape == (6, 13)      # decoding garbage that happens to parse still gives the header's grid
+    assert grid.shape == (48, 64)     # decoding garbage that happens to parse still gives the header's grid
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -228,7 +279,7 @@ def test_mutated_delta_frames_raise_only_record_errors(data):
     delta = encoder.encode(Grid(moved))
     header, payload = delta.rstrip("\n").split("\n")
     assert "frame=delta" in header
-    raw = bytearray(dearmour(payload))
+    raw = bytearray(dearmour(payload, 91, parse_compact_header(header).payload_bytes))
     for _ in range(data.draw(st.integers(1, 3))):
         raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
     raw = bytes(raw[:data.draw(st.integers(1, len(raw)))])
@@ -239,6 +290,41 @@ def test_mutated_delta_frames_raise_only_record_errors(data):
     except RecordError:
         return
     assert grid.shape == z.shape
+
+
+@pytest.mark.parametrize("tree, message", [
+    (b"", "ends early"), (b"\x01", "malformed"), (b"\x06\x00\x00\x00", "malformed"),
+    (b"\x01\x02\x00\x00", "outside 0..1"), (b"\x02\x17\x00\x00", "outside 0..22"), (b"\x00\x00", "left over"),
+    (None, "more than 255 leaves")])
+def test_a_malformed_context_tree_is_refused_by_name(tree, message):
+    if tree is None:
+        tree = comb_tree([(1, 24), (2, 7), (3, 2)])         # a valid tree of 24 x 7 x 2 = 336 leaves
+    from surfpatch.codec.compact.contexts import read_contexts
+    with pytest.raises(RecordError, match=message):
+        read_contexts(tree)
+
+
+def comb_tree(properties):
+    """Tree bytes (preorder) that split each (property, values) in turn into single
+    values, each leaf of one split by the next property."""
+    if not properties:
+        return b"\0"
+    (p, values), rest = properties[0], properties[1:]
+    out = b""
+    for threshold in range(values - 1):         # a comb: value <= t left (a leaf of it), the rest right
+        out += bytes([p + 1, threshold]) + comb_tree(rest)
+    return out + comb_tree(rest)
+
+
+def test_a_context_tree_gives_every_cell_one_context():
+    from surfpatch.codec import _walk
+    from surfpatch.codec.compact.contexts import read_contexts
+    # Split on stride (0 | 1, 2), then the right side on west (<= 3 | > 3): three leaves.
+    table, n_contexts = read_contexts(b"\x01\x00\x00\x03\x03\x00\x00")
+    table = table.reshape(_walk.CELL_SHAPE)
+    assert n_contexts == 3 and np.all(table[0] == 0)
+    assert np.all(table[1:, :, :4] == 1) and np.all(table[1:, :, 4:] == 2)
+    assert read_contexts(comb_tree([(1, 24), (2, 7)]))[1] == 168           # the largest trees are fine
 
 
 def test_the_entropy_layer_and_its_kernels_agree_on_the_alphabet():
@@ -279,9 +365,12 @@ def test_entropy_streams_and_armour_round_trip():
                np.array([5]), rng.geometric(0.01, 3000), np.zeros(70, np.int64)]
     back = unpack_streams(pack_streams(streams), len(streams), 10 ** 6)
     assert all(np.array_equal(a, b) for a, b in zip(streams, back))
-    for n in range(12):
+    for n in list(range(30)) + [1000, 1001]:
         data = rng.bytes(n)
-        assert armour(data) == base64.b85encode(data).decode() and dearmour(armour(data)) == data
+        assert armour(data, 85) == base64.b85encode(data).decode() and dearmour(armour(data, 85), 85, n) == data
+        text = armour(data, 91)
+        assert len(text) == armoured_length(n, 91) == 8 * -(-8 * n // 52)
+        assert base91_reference(text, n) == data and dearmour(text, 91, n) == data
 
 
 # ------------------------------------------------------------------ temporal
@@ -407,13 +496,28 @@ def test_transform_mode_is_a_fraction_of_the_paper_record():
 
 
 def test_the_codec_object_travels_as_config():
-    codec = CompactCodec(1.0, 0.0025)
-    assert codec.get_config() == {"id": "surfpatch.compact.v2", "max_error_mm": 1.0, "relative_error": 0.0025}
+    codec = CompactCodec(1.0, 0.0025, effort="max")
+    assert codec.get_config() == {"id": "surfpatch.compact.v3", "max_error_mm": 1.0, "relative_error": 0.0025,
+                                  "effort": "max"}
     again = get_codec(codec.get_config())
     grid = Grid(golden_grid())
-    assert again.encode(grid) == codec.encode(grid)
+    assert again.encode(grid) == codec.encode(grid) and "effort=max" in codec.encode(grid)
     with pytest.raises(ValueError, match="relative error"):
         CompactCodec(1.0, 1.5)
+    with pytest.raises(ValueError, match="unknown effort 'warp'"):
+        CompactCodec(1.0, effort="warp")
+
+
+def test_the_version_2_codec_still_writes_what_0_4_wrote_and_reads_everything():
+    """Sidecars and zarr arrays written by 0.2 - 0.4 name surfpatch.compact.v2: that id
+    keeps writing format 2 (its golden records below) and reads format 3 too."""
+    v2 = get_codec({"id": "surfpatch.compact.v2", "max_error_mm": 2.0, "relative_error": 0.0})
+    assert v2.get_config() == {"id": "surfpatch.compact.v2", "max_error_mm": 2.0, "relative_error": 0.0}
+    assert v2.encode(golden_frame()) == (GOLDEN / "compact_kinect_e2_centred.txt").read_text()
+    v3_record = CompactCodec(2.0, effort="max").encode(golden_frame())
+    assert np.array_equal(v2.decode(v3_record).z_mm, decode_compact(v2.encode(golden_frame())).z_mm, equal_nan=True)
+    with pytest.raises(ValueError, match="format 2 has only effort fast"):
+        get_codec({"id": "surfpatch.compact.v2", "effort": "max"})
 
 
 # ------------------------------------------------------------------ error statistics
@@ -497,19 +601,58 @@ def golden_frame():
     return Grid(kinect_frame().z_mm[200:248, 300:364])
 
 
-# Records written by today's encoder: both directions byte for byte.  The lossy ones
-# are "centred" since surfpatch 0.2.1 placed each level at the weighted mean of the
-# values it covers; the format (and so the decoder) did not change.
+# Records both directions byte for byte: format 3 as today's encoder writes it, at
+# both efforts, and format 2 as 0.2.1 - 0.4 wrote it (which version=2 still writes).
+# The lossy format 2 ones are "centred" since 0.2.1 placed each level at the weighted
+# mean of the values it covers; the format (and so the decoder) did not change.
 GOLDEN_CASES = {
-    "compact_relief_e0.05_centred.txt": lambda: encode_compact(Grid(golden_grid()), 0.05),
-    "compact_kinect_e0.txt": lambda: encode_compact(golden_frame(), 0.0),
-    "compact_kinect_e2_centred.txt": lambda: encode_compact(golden_frame(), 2.0),
-    "compact_kinect_e1_r0.0025_centred.txt": lambda: encode_compact(golden_frame(), 1.0, 0.0025),
-    "compact_relief_dct_q50.txt": lambda: encode_compact(Grid(golden_grid()), transform="dct", q=50),
+    "compact3_relief_e0.05.txt": lambda: encode_compact(Grid(golden_grid()), 0.05),
+    "compact3_kinect_e0.txt": lambda: encode_compact(golden_frame(), 0.0),
+    "compact3_kinect_e0_max.txt": lambda: encode_compact(golden_frame(), 0.0, effort="max"),
+    "compact3_kinect_e2_max.txt": lambda: encode_compact(golden_frame(), 2.0, effort="max"),
+    "compact3_kinect_e1_r0.0025.txt": lambda: encode_compact(golden_frame(), 1.0, 0.0025),
+    "compact3_relief_dct_q50.txt": lambda: encode_compact(Grid(golden_grid()), transform="dct", q=50),
+    "compact_relief_e0.05_centred.txt": lambda: encode_compact(Grid(golden_grid()), 0.05, version=2),
+    "compact_kinect_e0.txt": lambda: encode_compact(golden_frame(), 0.0, version=2),
+    "compact_kinect_e2_centred.txt": lambda: encode_compact(golden_frame(), 2.0, version=2),
+    "compact_kinect_e1_r0.0025_centred.txt": lambda: encode_compact(golden_frame(), 1.0, 0.0025, version=2),
+    "compact_relief_dct_q50.txt": lambda: encode_compact(Grid(golden_grid()), transform="dct", q=50, version=2),
 }
 # Lossy records written by surfpatch 0.2.0 (levels at the edge of their range): an
 # archive of them must still decode to exactly the grids it decoded to then.
 ARCHIVED = ["compact_relief_e0.05.txt", "compact_kinect_e2.txt", "compact_kinect_e1_r0.0025.txt"]
+
+
+def moved_golden_frames():
+    """A key frame and the next one, moved: the crop with a patch 3 mm nearer."""
+    z = golden_frame().z_mm
+    moved = z.copy()
+    moved[10:20, 10:30] -= 3.0
+    return Grid(z), Grid(moved)
+
+
+def golden_stream(effort, version=3):
+    encoder = TemporalEncoder(1.0, key_interval=4, effort=effort, version=version)
+    return "".join(encoder.encode(grid) for grid in moved_golden_frames())
+
+
+#: Two-record streams (a key frame, then a delta frame against it), and the delta
+#: frame's grid: the temporal contexts, and at effort max the learned ones on top.
+GOLDEN_STREAMS = {"compact3_kinect_delta_max.txt": lambda: golden_stream("max"),
+                  "compact3_kinect_delta.txt": lambda: golden_stream("fast"),
+                  "compact_kinect_delta.txt": lambda: golden_stream("fast", 2)}
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN_STREAMS))
+def test_golden_delta_streams_are_byte_exact_both_ways(name):
+    expected_text = (GOLDEN / name).read_text()
+    assert GOLDEN_STREAMS[name]() == expected_text
+    lines = expected_text.splitlines(keepends=True)
+    assert "frame=delta" in lines[2]
+    decoder = TemporalDecoder()
+    decoder.decode("".join(lines[:2]))
+    decoded = decoder.decode("".join(lines[2:])).z_mm
+    assert decoded.tobytes() == np.load(GOLDEN / name.replace(".txt", ".npy")).tobytes()
 
 
 @pytest.mark.parametrize("name", sorted(GOLDEN_CASES))
@@ -532,8 +675,9 @@ def test_warm_up_compiles_every_kernel_a_depth_cameras_stream_uses():
     frame instead (several seconds on a cold cache: the red team's 418 drops)."""
     import subprocess
     import sys
-    code = ("from surfpatch.codec import _walk, warm_up\nwarm_up()\n"      # a fresh interpreter: nothing else ran
+    code = ("from surfpatch.codec import _tree, _walk, warm_up\nwarm_up()\n"      # a fresh interpreter: nothing else ran
             "print(sorted(n for n in ('scan', 'scan_depth', 'count_values', 'mark_present', 'cover_levels', "
-            "'encode_walk', 'decode_walk', 'reference_index', 'reconstruct') if not getattr(_walk, n).signatures))")
+            "'encode_walk', 'decode_walk', 'reference_index', 'reconstruct') if not getattr(_walk, n).signatures)"
+            " + [n for n in ('occupied_cells', 'grow_tree') if not getattr(_tree, n).signatures])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", f"compiled only on the first real frame: {out.strip()}"

@@ -564,16 +564,19 @@ def test_network_sockets_have_heartbeats_and_bounded_linger():
 
 # ------------------------------------------------------------------ compact profile
 
-COMPACT = {"id": "surfpatch.compact.v2", "max_error_mm": 1.0, "relative_error": 0.0}
+COMPACT = {"id": "surfpatch.compact.v3", "max_error_mm": 1.0, "relative_error": 0.0, "effort": "fast"}
 
 
 def test_compact_settings_make_the_compact_codec():
     default = cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={})
-    assert codec_config(default) == {"id": "surfpatch.compact.v2", "max_error_mm": 1.0, "relative_error": 0.0}
-    settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "compact", "max-error": "2", "key-interval": "5"},
-                           environ={})
+    assert codec_config(default) == COMPACT
+    settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "compact", "max-error": "2", "key-interval": "5",
+                                                  "effort": "max"}, environ={})
     # The key interval is the stream's, not the codec's: it never travels in a record.
-    assert codec_config(settings) == {"id": "surfpatch.compact.v2", "max_error_mm": 2.0, "relative_error": 0.0}
+    assert codec_config(settings) == {"id": "surfpatch.compact.v3", "max_error_mm": 2.0, "relative_error": 0.0,
+                                      "effort": "max"}
+    with pytest.raises(cfg.ConfigError, match="effort"):
+        cfg.resolve(cfg.ENCODER_SETTINGS, {"effort": "warp"}, environ={})
     assert stream_settings(settings) == {"key_interval": 5}
     with pytest.raises(cfg.ConfigError, match="relative-error"):
         cfg.resolve(cfg.ENCODER_SETTINGS, {"relative-error": "1.5"}, environ={})

@@ -126,7 +126,7 @@ def test_decode_checks_the_sidecar_against_the_record(tmp_path, capsys):
               expect="a compact record names its own settings")
     save_record(tmp_path / "p.rec", dumps(grid, "dwt", 50), CompactCodec(1.0))
     one_error(capsys, "decode", tmp_path / "p.rec", "-o", tmp_path / "o.npz",
-              expect="describes a surfpatch.compact.v2 record, but this is a paper one")
+              expect="describes a surfpatch.compact.v3 record, but this is a paper one")
     save_record(tmp_path / "p.rec", dumps(grid, "dwt", 50), PaperCodec("dwt", 50))
     one_error(capsys, "decode", tmp_path / "p.rec", "-o", tmp_path / "o.npz", "--transform", "dct",
               expect="--transform dct contradicts its sidecar (dwt)")

@@ -10,7 +10,7 @@ from pathlib import Path
 from support import REPO
 
 NUMERIC_ONLY = {"zmq", "msgpack", "open3d", "numba"}
-ALLOWED = {"mesh.py": {"open3d"}, "_walk.py": {"numba"}, "_rans.py": {"numba"}, "_armour.py": {"numba"}}
+ALLOWED = {"mesh.py": {"open3d"}, **{name: {"numba"} for name in ("_walk.py", "_rans.py", "_armour.py", "_tree.py")}}
 
 
 def _imports(path):
@@ -62,7 +62,7 @@ def test_project_modules_are_our_own_and_daemon_is_not_shadowed(tmp_path):
 PACKAGE_DIRS = {"surfpatch": REPO / "surfpatch", "surfpatch.codec": REPO / "codec",
                 "surfpatch.daemon": REPO / "daemon", "surfpatch.simulators": REPO / "simulators"}
 #: Numba kernels: sequential loops over every sample, long and branchy on purpose.
-KERNELS = {REPO / "codec" / "_walk.py", REPO / "codec" / "_rans.py", REPO / "codec" / "_armour.py"}
+KERNELS = {REPO / "codec" / n for n in ("_walk.py", "_rans.py", "_armour.py", "_tree.py")}
 PRODUCT_AND_BENCHMARKS = [REPO / "codec", REPO / "daemon", REPO / "simulators", REPO / "surfpatch",
                           REPO / "benchmarks"]
 

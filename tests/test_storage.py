@@ -81,6 +81,21 @@ def test_the_numcodecs_codec_keeps_the_bound_and_the_mask_frame_by_frame():
         assert np.array_equal(out.reshape(frame.shape), back)
 
 
+def test_the_effort_travels_in_the_config_and_old_configs_mean_fast():
+    from surfpatch.zarr3 import CompactArrayCodec
+    frame = depth_stack()[0]
+    codec = numcodecs.get_codec({"id": "surfpatch_compact", "max_error": 1.0, "effort": "max"})
+    assert numcodecs.get_codec(codec.get_config()).effort == "max"
+    data = codec.encode(frame)
+    assert b" effort=max " in data.split(b"\n")[0] and within(codec.decode(data), frame, 1.0)
+    fast = numcodecs.get_codec({"id": "surfpatch_compact", "max_error": 1.0})       # a 0.4 array's config
+    assert fast.effort == "fast" and len(fast.encode(frame)) > len(data)
+    assert CompactArrayCodec.from_dict({"name": "surfpatch.compact", "configuration": {"max_error": 1.0}}).effort \
+        == "fast"
+    with pytest.raises(ValueError, match="effort must be one of fast, max"):
+        numcodecs.get_codec({"id": "surfpatch_compact", "effort": "warp"})
+
+
 @pytest.mark.parametrize("max_error", [0.0, 1.0])
 def test_a_zarr_store_of_real_frames_reads_back_within_the_bound(tmp_path, max_error):
     from surfpatch.zarr3 import CompactArrayCodec
@@ -91,7 +106,7 @@ def test_a_zarr_store_of_real_frames_reads_back_within_the_bound(tmp_path, max_e
     array[:] = stack
     reopened = zarr.open_array(tmp_path / "depth.zarr", mode="r")           # by name, from the entry point
     assert reopened.metadata.to_dict()["codecs"][0] == {"name": "surfpatch.compact", "configuration": {
-        "max_error": max_error, "relative_error": 0.0}}
+        "max_error": max_error, "relative_error": 0.0, "effort": "fast"}}
     back = reopened[:]
     for frame, original in zip(back, stack):
         assert within(frame, original, max_error)

@@ -14,8 +14,9 @@ from surfpatch.codec import Grid, RecordError, get_codec, load_grid, registered_
 #: the registry without an entry here fails test_every_registered_codec_is_covered.
 CONFIGS = {
     "surfpatch.paper.v1": [{}, {"transform": "dwt", "q": 40}, {"transform": "dft", "q": 100, "precision": 6}],
-    "surfpatch.compact.v2": [{}, {"max_error_mm": 1.0}, {"max_error_mm": 1.0, "relative_error": 0.0025},
-                             {"transform": "dct", "q": 50}],
+    "surfpatch.compact.v3": [{}, {"max_error_mm": 1.0}, {"max_error_mm": 1.0, "relative_error": 0.0025},
+                             {"max_error_mm": 1.0, "effort": "max"}, {"transform": "dct", "q": 50}],
+    "surfpatch.compact.v2": [{}, {"max_error_mm": 1.0}, {"transform": "dct", "q": 50}],
 }
 CASES = [(codec_id, config) for codec_id, configs in CONFIGS.items() for config in configs]
 

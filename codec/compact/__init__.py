@@ -56,9 +56,12 @@ of its frequency instead of written as text.  It decodes to exactly the grid the
 paper record decodes to, at a fraction of the size.
 """
 
+import itertools
+
 import numpy as np
 
 from ..grid import Grid
+from ..names import EFFORTS
 from .frames import decode_compact, encode_compact
 from .header import FORMAT, CompactHeader, parse_compact_header, seal_record
 from .levels import MAX_LEVELS
@@ -73,10 +76,11 @@ def warm_up():
     the first real frame is not the slow one.  The daemons call it before READY."""
     z = np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]])
     # Float and uint16 frames (a depth camera's take their own scan), lossless and
-    # bounded (each places its levels with other kernels), key and delta frames.
+    # bounded (each places its levels with other kernels), key and delta frames, at
+    # every effort (a reload may change it).
     grids = (Grid(z), Grid.of_depth(np.nan_to_num(z).astype(np.uint16), 1.0, 1.0))
     for grid in grids:
-        for max_error_mm in (0.0, 1.0):
-            encoder, decoder = TemporalEncoder(max_error_mm, key_interval=2), TemporalDecoder()
+        for max_error_mm, effort in itertools.product((0.0, 1.0), EFFORTS):
+            encoder, decoder = TemporalEncoder(max_error_mm, key_interval=2, effort=effort), TemporalDecoder()
             for _ in range(2):
                 decoder.decode(encoder.encode(grid))

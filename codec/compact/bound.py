@@ -14,7 +14,9 @@ from .. import _walk
 from ..entropy import (MAX_TOKENS, encode_section, join_sections, pack_streams, read_section, split_sections,
                        unpack_streams)
 from ..errors import RecordError
-from .header import _header_for, seal_record
+from ..names import EFFORTS
+from .contexts import learn_contexts, read_contexts
+from .header import VERSION, VERSIONS, _header_for, seal_record
 from .levels import _REFERENCE_TABLE_SPAN, MAX_LEVELS, _nearest, _quantise, _work
 
 # The head section's streams.
@@ -61,9 +63,10 @@ def _reference_arrays(reference):
     return np.ascontiguousarray(ref_index, np.int32), np.ascontiguousarray(ref_valid)
 
 
-def _walk_encode(image, valid, table, low, reference=None):
-    """(residual section bytes, mask exception gaps, uncertain mask flags) of an
-    image from :func:`_quantise` (and its reference index image and mask, if delta).
+def _walk_encode(image, valid, table, low, reference=None, learned=False):
+    """(residual sections, mask exception gaps, uncertain mask flags) of an image
+    from :func:`_quantise` (and its reference index image and mask, if delta): the
+    residual section, after the context tree's with ``learned`` contexts (effort max).
 
     The walk writes each invalid sample's prediction into ``image`` (a copy would
     cost a pass over the frame) and each valid sample's level index: afterwards it
@@ -75,17 +78,27 @@ def _walk_encode(image, valid, table, low, reference=None):
     raw, nbits = _work("raw", n, np.int64), _work("nbits", n, np.uint8)
     exceptions, uncertain = _work("exceptions", n, np.int64), _work("uncertain", n, np.int64)
     histogram = np.zeros((n_contexts, MAX_TOKENS), np.int64)
+    tokens, cells = (_work("tokens", image.shape, np.uint8), _work("cells", n, np.uint16)) if learned else (None, None)
     n_res, n_raw, n_exceptions, n_uncertain = _walk.encode_walk(
         image, valid, *_step_arrays(*image.shape), ref_index, ref_valid,
-        residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain, table, low)
-    section = encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16))
+        residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain, table, low,
+        tokens, cells)
+    sections = []
+    if learned:
+        tree, cell_contexts, n_contexts = learn_contexts(cells[:n_res], symbols[:n_res])
+        symbols[:n_res] += (cell_contexts[cells[:n_res]] * MAX_TOKENS).astype(np.uint16)
+        histogram = np.bincount(symbols[:n_res], minlength=n_contexts * MAX_TOKENS).reshape(n_contexts, MAX_TOKENS)
+        sections.append(tree)
+    sections.append(encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16)))
     gaps = np.diff(exceptions[:n_exceptions], prepend=-1) - 1
-    return section, gaps, uncertain[:n_uncertain]
+    return sections, gaps, uncertain[:n_uncertain]
 
 
-def _walk_decode(section, gaps, bits, shape, first_value, first_valid, reference, levels, unit, source):
-    """z in mm (NaN = invalid) of a residual section and the head's mask streams."""
-    residual_base, temporal_base, n_contexts = _walk.layout(reference is not None)
+def _walk_decode(section, gaps, bits, shape, first_value, first_valid, reference, levels, unit, source,
+                 cell_contexts=None):
+    """z in mm (NaN = invalid) of a residual section and the head's mask streams;
+    ``cell_contexts`` is the context of every cell with learned contexts."""
+    residual_base, temporal_base, _ = _walk.layout(reference is not None)
     rows, cols = shape
     if gaps.size > rows * cols or bits.size > rows * cols or np.any(gaps < 0) or np.any((bits != 0) & (bits != 1)):
         raise RecordError("the payload's mask is malformed", None, source)
@@ -96,7 +109,8 @@ def _walk_decode(section, gaps, bits, shape, first_value, first_valid, reference
         (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), exceptions, bits,
         ref_index, ref_valid, residual_base, temporal_base, levels, float(unit), section.counts,
         section.freq, section.cum, section.symbol, section.words, section.raw,
-        _work("filled", shape, np.int32), _work("decoded valid", shape, bool), z)
+        _work("filled", shape, np.int32), _work("decoded valid", shape, bool), z,
+        None if cell_contexts is None else _work("decoded tokens", shape, np.uint8), cell_contexts)
     if status:
         raise RecordError(_DECODE_FAULTS[status], None, source)
     return z
@@ -128,29 +142,34 @@ def _levels_from_stream(stream, source):
     return np.concatenate([stream[:1], stream[0] + np.cumsum(steps)])
 
 
-def _bound_payload(image, valid, levels, table, low, reference=None):
-    """Payload: the head section (first sample, levels, mask streams), then the
-    residual section in walk order."""
-    section, gaps, uncertain = _walk_encode(image, valid, table, low, reference)
+def _bound_payload(image, valid, levels, table, low, reference=None, learned=False):
+    """Payload: the head section (first sample, levels, mask streams), then with
+    ``learned`` contexts the context tree, then the residual section in walk order."""
+    sections, gaps, uncertain = _walk_encode(image, valid, table, low, reference, learned)
     first = [int(valid[0, 0]), int(image[0, 0])]          # an index now (see _walk_encode)
     head = [np.concatenate([first, _level_stream(levels)]), gaps, uncertain]
-    return join_sections([pack_streams(head), section])
+    return join_sections([pack_streams(head)] + sections)
 
 
 def _bound_decode(header, payload, reference, source, reference_integral=False):
     delta = reference is not None
     rows, cols = header.rows, header.cols
-    head_bytes, section_bytes = split_sections(payload, 2, source)
+    learned = header.effort == "max"
+    head_bytes, *tree_bytes, section_bytes = split_sections(payload, 3 if learned else 2, source)
     head, gaps, bits = unpack_streams(head_bytes, _HEAD_CONTEXTS, 2 * rows * cols + MAX_LEVELS + 2, source)
     if head.size < 3 or head[0] not in (0, 1):
         raise RecordError("the payload's first sample is malformed", None, source)
     levels = _levels_from_stream(head[2:], source)
-    section = read_section(section_bytes, _walk.layout(delta)[2], rows * cols, source)
+    cell_contexts = None
+    n_contexts = _walk.layout(delta)[2]
+    if learned:
+        cell_contexts, n_contexts = read_contexts(tree_bytes[0], source)
+    section = read_section(section_bytes, n_contexts, rows * cols, source)
     ref = None
     if delta:
         ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
     return _walk_decode(section, gaps, bits, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
-                        header.unit_mm, source)
+                        header.unit_mm, source, cell_contexts)
 
 
 def _reference_index(reference_z, levels, unit, shape, source, integral=False):
@@ -185,18 +204,32 @@ def _check_bound(max_error_mm, relative_error):
     return max_error_mm, relative_error
 
 
+def _check_effort(effort, version=VERSION):
+    """``effort`` and ``version`` checked: a version this surfpatch writes, and an
+    effort it has (format 2 has only the fixed contexts of ``fast``)."""
+    if version not in VERSIONS:
+        raise ValueError(f"compact format version {version!r} is not one this surfpatch writes: "
+                         f"{', '.join(map(str, VERSIONS))}")
+    if effort not in EFFORTS:
+        raise ValueError(f"unknown effort {effort!r}: choose one of {', '.join(EFFORTS)}")
+    if version == 2 and effort != "fast":
+        raise ValueError(f"format 2 has only effort fast, not {effort!r}: write format 3 for it")
+    return effort, version
+
 
 def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False,
-                  reference_integral=False):
+                  reference_integral=False, effort="fast", version=VERSION):
     """(record text, reconstructed z or None, payload CRC, unit) in bound mode."""
     max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
+    effort, version = _check_effort(effort, version)
     unit, levels, image, valid, table, low = _quantise(grid, max_error_mm, relative_error)
-    header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit)
+    header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit,
+                         effort=effort, version=version)
     ref = None
     if reference is not None:
         ref = _reference_index(reference, levels, unit, grid.shape, "reference", reference_integral)
         header.frame, header.ref = "delta", reference_crc
-    payload = _bound_payload(image, valid, levels, table, low, ref)
+    payload = _bound_payload(image, valid, levels, table, low, ref, effort == "max")
     z = None
     if reconstruct:
         z = np.empty(grid.shape)

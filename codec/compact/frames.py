@@ -3,21 +3,27 @@
 from ..errors import RecordError
 from ..grid import Grid
 from ..records import MAX_SAMPLES, TRANSFORMS
-from .bound import _bound_decode, _encode_bound
-from .header import _split
+from .bound import _bound_decode, _check_effort, _encode_bound
+from .header import VERSION, _split
 from .transform import _decode_transform, _encode_transform
 
 __all__ = ["encode_compact", "decode_compact"]
 
 
-def encode_compact(grid, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None):
+def encode_compact(grid, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None,
+                   effort="fast", version=VERSION):
     """Compact record text of ``grid``: error-bounded, or with ``transform`` the
-    paper's transform with entropy-coded coefficients."""
+    paper's transform with entropy-coded coefficients.
+
+    ``effort`` (bound mode): ``fast``, real-time, or ``max``, contexts learned for
+    the frame (:mod:`.contexts`).  ``version``: the format to write, 3 or (for
+    readers that predate 3) 2, which has only effort fast."""
+    effort, version = _check_effort(effort, version)
     if transform is None:
-        return _encode_bound(grid, max_error_mm, relative_error)[0]
+        return _encode_bound(grid, max_error_mm, relative_error, effort=effort, version=version)[0]
     if transform not in TRANSFORMS:
         raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
-    return _encode_transform(grid, transform, q, precision)
+    return _encode_transform(grid, transform, q, precision, version)
 
 
 def decode_compact(text, source="record", max_samples=MAX_SAMPLES, reference=None):

@@ -12,15 +12,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
-from ..entropy import armour, dearmour
+from ..armour import armour, dearmour
 from ..errors import InputError, RecordError
-from ..names import COMPACT_FORMAT_PREFIX
+from ..names import COMPACT_FORMAT_PREFIX, EFFORTS
 from ..quality import check_q
 from ..records import MAX_SAMPLES, TRANSFORMS, record_lines
 
-__all__ = ["FORMAT", "CompactHeader", "parse_compact_header", "seal_record"]
+__all__ = ["FORMAT", "VERSION", "VERSIONS", "CompactHeader", "parse_compact_header", "seal_record"]
 
-FORMAT = COMPACT_FORMAT_PREFIX + "2"
+#: The version this surfpatch writes by default, and every version it reads, with
+#: the base of each one's armour (:mod:`..armour`).
+VERSION = 3
+VERSIONS = {2: 85, 3: 91}
+FORMAT = f"{COMPACT_FORMAT_PREFIX}{VERSION}"
 #: Earlier compact formats, and why this version does not read them.
 _RETIRED_FORMATS = {"surfpatch-compact/1": "the format of surfpatch 0.1 (residuals grouped by context, one rANS "
                                            "state), which this version no longer reads"}
@@ -45,15 +49,19 @@ class CompactHeader:
     origin_mm: tuple = (0.0, 0.0)
     pose: np.ndarray = None
     camera: Camera = None
+    version: int = VERSION
+    effort: str = "fast"
 
     def dumps(self):
-        words = [FORMAT, f"mode={self.mode}", f"shape={self.rows}x{self.cols}",
+        words = [f"{COMPACT_FORMAT_PREFIX}{self.version}", f"mode={self.mode}", f"shape={self.rows}x{self.cols}",
                  f"k1={self.k1_mm!r}", f"k2={self.k2_mm!r}"]
         if self.mode == "bound":
             words += [f"max_error={self.max_error_mm!r}", f"relative_error={self.relative_error!r}",
                       f"unit={self.unit_mm!r}", f"frame={self.frame}"]
             if self.frame == "delta":
                 words.append(f"ref={self.ref:08x}")
+            if self.version >= 3:
+                words.append(f"effort={self.effort}")
         else:
             words += [f"q={self.q}", f"precision={self.precision}"]
         if tuple(self.origin_mm) != (0.0, 0.0):
@@ -140,16 +148,22 @@ def _shape(text):
     return rows, cols
 
 
+_READABLE = {f"{COMPACT_FORMAT_PREFIX}{version}": version for version in VERSIONS}
+
+
 def _check_format(first, source):
-    """Refuse a first word that is not this version's format, saying which it is."""
+    """The version of a first word this surfpatch reads; RecordError saying what any
+    other first word is."""
+    if first in _READABLE:
+        return _READABLE[first]
     if first in _RETIRED_FORMATS:
         raise RecordError(f"{first} is {_RETIRED_FORMATS[first]}: re-encode the frame with this version", 1, source)
-    if first.startswith(COMPACT_FORMAT_PREFIX) and first != FORMAT:
-        raise RecordError(f"{first[:40]} is not a compact format this version reads (it reads {FORMAT}): "
+    readable = " and ".join(_READABLE)
+    if first.startswith(COMPACT_FORMAT_PREFIX):
+        raise RecordError(f"{first[:40]} is not a compact format this version reads (it reads {readable}): "
                           "decode it with the surfpatch that wrote it", 1, source)
-    if first != FORMAT:
-        raise RecordError(f"not a compact record: expected {FORMAT!r} first, found {first[:40] or 'nothing'!r}",
-                          1, source)
+    raise RecordError(f"not a compact record: expected {readable} first, found {first[:40] or 'nothing'!r}",
+                      1, source)
 
 
 def _take_bound(header, words, source):
@@ -163,6 +177,10 @@ def _take_bound(header, words, source):
         raise RecordError(f"header frame={header.frame!r} is not key or delta", 1, source)
     if header.frame == "delta":
         header.ref = words.take("ref", lambda t: int(t, 16))
+    if header.version >= 3:
+        header.effort = words.take("effort", str)
+        if header.effort not in EFFORTS:
+            raise RecordError(f"header effort={header.effort[:40]!r} is not one of {', '.join(EFFORTS)}", 1, source)
 
 
 def _take_transform(header, words, source):
@@ -175,7 +193,7 @@ def _take_transform(header, words, source):
 def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     """The :class:`CompactHeader` of a compact record's first line."""
     first, *rest = line.split(" ")
-    _check_format(first, source)
+    version = _check_format(first, source)
     if rest and not rest[-1].startswith("crc32=") and any(word.startswith("crc32=") for word in rest):
         # The checksum covers the line up to " crc32=": a word after it would be believed unchecked.
         raise RecordError("header has words after crc32=, which its checksum does not cover", 1, source)
@@ -189,7 +207,7 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     if rows * cols > max_samples:
         raise RecordError(f"header shape={rows}x{cols} exceeds the {max_samples}-sample limit", 1, source)
     header = CompactHeader(mode, rows, cols, _positive(words.take("k1", float), "k1", source),
-                           _positive(words.take("k2", float), "k2", source), 0, 0)
+                           _positive(words.take("k2", float), "k2", source), 0, 0, version=version)
     (_take_bound if mode == "bound" else _take_transform)(header, words, source)
     header.origin_mm = words.take("origin", _floats(2), (0.0, 0.0))
     header.pose = words.take("pose", lambda t: np.array(_floats(16)(t)).reshape(4, 4), np.eye(4))
@@ -214,7 +232,7 @@ def seal_record(header, payload):
     header.payload_bytes = len(payload)
     header.crc32 = 0
     header.crc32 = _checksum(header.dumps(), payload)
-    return header.dumps() + "\n" + armour(payload) + "\n"
+    return header.dumps() + "\n" + armour(payload, VERSIONS[header.version]) + "\n"
 
 
 def _split(text, source, max_samples):
@@ -227,11 +245,7 @@ def _split(text, source, max_samples):
     header = parse_compact_header(lines[0], source, max_samples)      # an old format's reason comes first
     if len(lines) != 2:
         raise RecordError(f"a compact record has 2 lines, this one has {len(lines)}", None, source)
-    expected = header.payload_bytes + (header.payload_bytes + 3) // 4
-    if len(lines[1]) != expected:
-        raise RecordError(f"payload has {len(lines[1])} characters, the header's bytes={header.payload_bytes} "
-                          f"needs {expected}: the record is truncated or padded", 2, source)
-    payload = dearmour(lines[1], source)
+    payload = dearmour(lines[1], VERSIONS[header.version], header.payload_bytes, source)
     checksum = _checksum(lines[0], payload)
     if checksum != header.crc32:
         raise RecordError(f"record CRC-32 is {checksum:08x}, the header says {header.crc32:08x}: "

@@ -4,9 +4,9 @@ import zlib
 
 from ..errors import RecordError
 from ..records import MAX_SAMPLES
-from .bound import _check_bound, _encode_bound
+from .bound import _check_bound, _check_effort, _encode_bound
 from .frames import _decode
-from .header import _split
+from .header import VERSION, _split
 
 __all__ = ["TemporalEncoder", "TemporalDecoder"]
 
@@ -23,8 +23,9 @@ class TemporalEncoder:
     that wins resets the wait to 1.
     """
 
-    def __init__(self, max_error_mm=0.0, relative_error=0.0, key_interval=30):
+    def __init__(self, max_error_mm=0.0, relative_error=0.0, key_interval=30, effort="fast", version=VERSION):
         self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
+        self.effort, self.version = _check_effort(effort, version)
         if int(key_interval) < 1:
             raise ValueError(f"key interval must be at least 1 frame, got {key_interval}")
         self.key_interval = int(key_interval)
@@ -56,11 +57,10 @@ class TemporalEncoder:
             usable = False
         text = None
         if usable:
-            text, z, crc, unit = _encode_bound(grid, self.max_error_mm, self.relative_error, ref[0], ref[1], True,
-                                               ref[3])
+            text, z, crc, unit = self._encode(grid, ref)
             if len(text) > self._key_bytes:
                 # Bigger than the last key frame (the scene moved): see if a key frame is smaller.
-                key = _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True)
+                key = self._encode(grid)
                 if len(key[0]) <= len(text):
                     text, z, crc, unit = key
                     usable = False
@@ -68,13 +68,23 @@ class TemporalEncoder:
             if usable:
                 self._wait = 1
         if text is None:
-            text, z, crc, unit = _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True)
+            text, z, crc, unit = self._encode(grid)
         if usable:
             self._since_key += 1
         else:
             self._since_key, self._key_bytes = 1, len(text)
         self._reference = (z, crc, (grid.k1_mm, grid.k2_mm), unit == 1.0)   # 1 mm units: integer values
         return text
+
+
+    def _encode(self, grid, reference=None):
+        """(text, reconstructed z, payload CRC, unit) of a key frame, or of a delta
+        frame against ``reference`` (the kept reference tuple)."""
+        if reference is None:
+            return _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True, effort=self.effort,
+                                 version=self.version)
+        return _encode_bound(grid, self.max_error_mm, self.relative_error, reference[0], reference[1], True,
+                             reference[3], self.effort, self.version)
 
 
 class TemporalDecoder:

@@ -14,7 +14,7 @@ from ..grid import fill_row_gaps, row_spans
 from ..quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept
 from ..records import resolve_precision, row_coefficients, row_samples
 from .bound import _rank_in_context
-from .header import _header_for, seal_record
+from .header import VERSION, _header_for, seal_record
 
 _FREQ_CLASSES = 12
 
@@ -42,7 +42,7 @@ def _coefficient_contexts(transform, lengths, q):
     return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
-def _encode_transform(grid, transform, q, precision):
+def _encode_transform(grid, transform, q, precision, version=VERSION):
     q = check_q(q)
     precision = resolve_precision(transform, precision)
     z = fill_row_gaps(grid.z_mm)
@@ -76,7 +76,7 @@ def _encode_transform(grid, transform, q, precision):
     streams[1] = np.diff(lengths, prepend=0)
     streams[2] = np.zeros(0, np.int64)
     payload = pack_streams(streams)
-    header = _header_for(grid, transform, q=q, precision=precision)
+    header = _header_for(grid, transform, q=q, precision=precision, version=version)
     return seal_record(header, payload)
 
 

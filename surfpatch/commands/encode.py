@@ -2,7 +2,7 @@
 
 import sys
 
-from surfpatch.codec.names import COMPACT_SUFFIX, INPUT_SUFFIXES, PROFILE_NAMES
+from surfpatch.codec.names import COMPACT_SUFFIX, EFFORTS, INPUT_SUFFIXES, PROFILE_NAMES
 
 from .common import (UsageError, add_codec_options, add_input_options, add_recording_options, each, expand, fraction,
                      load_input, non_negative_mm, open_recording, targets)
@@ -24,7 +24,7 @@ def register(commands):
                              "a folder with several inputs")
     encode.add_argument("--profile", choices=PROFILE_NAMES, default="paper",
                         help="paper: the paper's Tables 1-3 text (default); compact: an error-bounded, "
-                             "entropy-coded record that is still ASCII (two lines: settings, base-85 payload)")
+                             "entropy-coded record that is still ASCII (two lines: settings, base-91 payload)")
     add_codec_options(encode, compact=True)
     group = encode.add_argument_group("compact profile")
     group.add_argument("--max-error", type=non_negative_mm, default=None, metavar="MM",
@@ -33,6 +33,10 @@ def register(commands):
     group.add_argument("--relative-error", type=fraction, default=None, metavar="R",
                        help="...or within R * depth where that is larger: max(MM, R * z), the bound "
                             "time-of-flight and structured-light noise calls for (default 0)")
+    group.add_argument("--effort", choices=EFFORTS, default=None,
+                       help="fast: real-time, a few ms a 640 x 480 frame (default); max: contexts learned "
+                            "for each frame, 4-11 %% smaller records for 3-6 times the encode time. The "
+                            "record says which made it; decoding needs no option")
     add_input_options(encode)
     add_recording_options(encode)
     encode.set_defaults(func=cmd_encode)
@@ -42,22 +46,24 @@ def _encoder_codec(args):
     """(codec, description) of the encode options, refusing options that would be
     silently ignored."""
     from surfpatch.codec import CompactCodec, PaperCodec
-    bounded = args.max_error is not None or args.relative_error is not None
+    bounded = args.max_error is not None or args.relative_error is not None or args.effort is not None
     if args.profile == "compact":
         if args.transform is None and (args.q is not None or args.precision is not None):
             raise UsageError("--q and --precision go with --transform: a compact record without one is "
                              "bounded by --max-error instead")
         if args.transform is not None and bounded:
-            raise UsageError("--max-error and --relative-error do not apply with --transform: a compact "
-                             "transform record keeps the paper's Q rule instead of a bound")
+            raise UsageError("--max-error, --relative-error and --effort do not apply with --transform: a "
+                             "compact transform record keeps the paper's Q rule instead of a bound")
         max_error, relative = args.max_error or 0.0, args.relative_error or 0.0
         q = 100 if args.q is None else args.q
-        codec = CompactCodec(max_error, relative, args.transform, q, args.precision)
+        effort = args.effort or "fast"
+        codec = CompactCodec(max_error, relative, args.transform, q, args.precision, effort)
         settings = (f"compact {args.transform} Q={q}" if args.transform else
-                    f"compact max error {max_error:g} mm" + (f", relative {relative:g}" if relative else ""))
+                    f"compact max error {max_error:g} mm" + (f", relative {relative:g}" if relative else "")
+                    + f", effort {effort}")
         return codec, settings
     if bounded:
-        raise UsageError("--max-error and --relative-error need --profile compact")
+        raise UsageError("--max-error, --relative-error and --effort need --profile compact")
     transform, q = args.transform or "dct", 100 if args.q is None else args.q
     return PaperCodec(transform, q, args.precision), f"{transform} Q={q}"
 
