@@ -1,4 +1,4 @@
-"""Compiled base-85 armour of the compact profile (see :func:`.entropy.armour`).
+"""Compiled armours of the compact profile, base 85 and base 91 (see :mod:`.armour`).
 
 The numpy version built five int64 digits per 4-byte group, which cost half a
 millisecond a frame each way; these loops touch each byte once.

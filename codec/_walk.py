@@ -55,18 +55,40 @@ KINDS = SPATIAL + TEMPORAL
 TOKEN_CLASSES = 7
 NEIGHBOUR_CLASSES = 8
 CELL_SHAPE = (STRIDES, KINDS, TOKEN_CLASSES, TOKEN_CLASSES, NEIGHBOUR_CLASSES)
-#: Token class of each token: 0, 1, 2-3, 4-7, 8-15, 16-17 (|residual| 8..31), the rest.
-TOKEN_CLASS = np.array([0, 1, 2, 2] + [3] * 4 + [4] * 8 + [5] * 2 + [6] * (MAX_TOKENS - 18), np.int64)
+
+
+@njit(cache=True, inline="always")
+def _token_class(token):
+    """The class of a token: 0, 1, 2-3, 4-7, 8-15, 16-17 (|residual| 8..31), the rest.
+    Computed, not looked up: numba rebuilt a global table at every sample, which
+    tripled the walk's time."""
+    t = np.int64(token)
+    return bit_length(t) if t < DIRECT_TOKENS else (5 if t < 18 else 6)
 
 
 @njit(cache=True, inline="always")
 def _cell(tokens, i, r, c, r0, c0, dr, dc, cols, off, inside, stride_class, kind):
     """The cell of sample i (row r, column c) of a step (see CELL_SHAPE)."""
-    west = TOKEN_CLASS[tokens[i - np.uint64(dc)]] if c - dc >= c0 else 0
-    north = TOKEN_CLASS[tokens[i - np.uint64(dr * cols)]] if r - dr >= r0 else 0
-    near = TOKEN_CLASS[tokens[i - off]] + (TOKEN_CLASS[tokens[i + off]] if inside else 0)
+    west = _token_class(tokens[i - np.uint64(dc)]) if c - dc >= c0 else 0
+    north = _token_class(tokens[i - np.uint64(dr * cols)]) if r - dr >= r0 else 0
+    near = _token_class(tokens[i - off]) + (_token_class(tokens[i + off]) if inside else 0)
     return (((stride_class * KINDS + kind) * TOKEN_CLASSES + west) * TOKEN_CLASSES + north) * NEIGHBOUR_CLASSES \
         + min(near, NEIGHBOUR_CLASSES - 1)
+
+
+#: Contexts of the uncertain samples' mask flags (format 3): the validity of the
+#: samples coded before it in the step, along the row and in the previous row of
+#: the step (none, invalid, valid).  Measured on the real frames, the stride and the
+#: expected validity on top of these cost more in tables than they saved.
+FLAG_CONTEXTS = 9
+
+
+@njit(cache=True, inline="always")
+def _flag_context(valid, i, r, c, r0, c0, dr, dc, cols):
+    """The context of an uncertain sample's mask flag (see FLAG_CONTEXTS)."""
+    west = 1 + np.int64(valid[i - np.uint64(dc)]) if c - dc >= c0 else 0
+    north = 1 + np.int64(valid[i - np.uint64(dr * cols)]) if r - dr >= r0 else 0
+    return west * 3 + north
 
 
 def layout(delta):
@@ -140,7 +162,8 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
     raw bits, for :func:`._rans.pack_bits`); ``histogram`` (zeroed by the caller)
     counts each context's tokens; ``exceptions`` gets the ordinal, among the certain
     samples, of each one whose validity is not the expected one; ``uncertain_flags``
-    the validity-is-unexpected flag of every uncertain sample.
+    the validity-is-unexpected flag of every uncertain sample, plus twice its
+    context (:func:`_flag_context`).
     With ``tokens_grid`` (a uint8 work array of the grid's shape) the contexts are
     learned (effort max): ``symbols`` gets each sample's bare token and ``cells`` its
     cell (see CELL_SHAPE), ``histogram`` is left alone, and the caller maps the
@@ -196,7 +219,8 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
                         n_exceptions += 1
                     n_certain += 1
                 else:
-                    uncertain_flags[np.uint64(n_uncertain)] = tv != expected
+                    uncertain_flags[np.uint64(n_uncertain)] = np.int64(tv != expected) + 2 * _flag_context(
+                        valid, i, r, c, r0, c0, dr, dc, cols)
                     n_uncertain += 1
                 if tv:
                     value = np.int64(filled[i])
@@ -226,8 +250,8 @@ def encode_walk(filled_grid, valid_grid, axes, halves, ref_index_grid, ref_valid
 
 
 @njit(cache=True, nogil=True)
-def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncertain_flags, ref_index_grid,
-                ref_valid_grid, residual_base, temporal_base, levels, unit, counts, freq, cum, symbol,
+def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncertain_flags, flag_starts,
+                ref_index_grid, ref_valid_grid, residual_base, temporal_base, levels, unit, counts, freq, cum, symbol,
                 words, raw, filled_grid, valid_grid, z_grid, tokens_grid=None, cell_contexts=None):
     """Fill ``z_grid`` (mm, NaN = invalid) from a residual section, decoding each
     sample's token with the context the walk gives it; returns a status: 0 = every
@@ -239,7 +263,10 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
     a wrong final state); 7 = the raw bits ran out; 8 = raw bits left over.
 
     ``exceptions`` are the ordinals among the certain samples of those whose
-    validity is not the expected one, increasing.  ``filled_grid`` and
+    validity is not the expected one, increasing.  ``uncertain_flags`` are the
+    uncertain samples' flags grouped by context, context k's from
+    ``flag_starts[k]`` to ``flag_starts[k + 1]``; with two starts (format 2) all
+    are in one context, in walk order.  ``filled_grid`` and
     ``valid_grid`` are work arrays of the grid's shape (every sample is written
     before it is read), and so is ``tokens_grid`` (uint8) in a record with learned
     contexts, whose ``cell_contexts`` gives each cell's context (see CELL_SHAPE)."""
@@ -261,6 +288,7 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
     z[0] = levels_mm[first_value] if first_valid else np.nan
     n_decoded = 0                  # checked against the section's count at the end
     n_exceptions = n_certain = n_uncertain = 0
+    flag_cursor = flag_starts[:-1].copy()
     next_exception = exceptions[0] if exceptions.size else -1
     x, x_next, pos = start_states(words)
     bit_pos = 0
@@ -305,9 +333,14 @@ def decode_walk(shape, first_value, first_valid, axes, halves, exceptions, uncer
                         next_exception = exceptions[np.uint64(n_exceptions)] if n_exceptions < exceptions.size else -1
                     n_certain += 1
                 else:
-                    if n_uncertain >= uncertain_flags.size:
+                    context = 0
+                    if flag_starts.size > 2:
+                        context = _flag_context(valid, i, r, c, r0, c0, dr, dc, cols)
+                    at = flag_cursor[context]
+                    if at >= flag_starts[context + 1]:
                         return 2
-                    surprise = uncertain_flags[np.uint64(n_uncertain)] != 0
+                    surprise = uncertain_flags[np.uint64(at)] != 0
+                    flag_cursor[context] = at + 1
                     n_uncertain += 1
                 tv = expected != surprise
                 valid[i] = tv

@@ -19,8 +19,8 @@ from .grid import Grid
 from .quality import check_q
 from .records import TRANSFORMS, dumps, loads, resolve_precision
 
-__all__ = ["PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec", "register_codec", "registered_codecs", "profile_codec",
-           "PROFILES", "FrameStreamEncoder", "FrameStreamDecoder", "encode", "decode"]
+__all__ = ["PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec", "register_codec", "registered_codecs",
+           "profile_codec", "PROFILES", "FrameStreamEncoder", "FrameStreamDecoder", "encode", "decode"]
 
 _REGISTRY = {}
 

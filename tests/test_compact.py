@@ -675,7 +675,8 @@ def test_warm_up_compiles_every_kernel_a_depth_cameras_stream_uses():
     frame instead (several seconds on a cold cache: the red team's 418 drops)."""
     import subprocess
     import sys
-    code = ("from surfpatch.codec import _tree, _walk, warm_up\nwarm_up()\n"      # a fresh interpreter: nothing else ran
+    # A fresh interpreter: nothing else ran.
+    code = ("from surfpatch.codec import _tree, _walk, warm_up\nwarm_up()\n"
             "print(sorted(n for n in ('scan', 'scan_depth', 'count_values', 'mark_present', 'cover_levels', "
             "'encode_walk', 'decode_walk', 'reference_index', 'reconstruct') if not getattr(_walk, n).signatures)"
             " + [n for n in ('occupied_cells', 'grow_tree') if not getattr(_tree, n).signatures])")

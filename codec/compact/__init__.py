@@ -2,10 +2,12 @@
 
 A compact record is two lines of text::
 
-    surfpatch-compact/2 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0 frame=key bytes=35382 crc32=939c9678
-    <payload: the binary payload in RFC 1924 base 85>
+    surfpatch-compact/3 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0
+        frame=key effort=fast bytes=35382 crc32=14261304
+    <payload: the binary payload in base 91 (:mod:`..armour`)>
 
-The first line names the format and version and every codec setting; ``bytes`` is
+(the header is one line; it is folded here).  The first line names the format and
+version and every codec setting, and which effort made the record; ``bytes`` is
 the length of the binary payload and ``crc32`` the CRC-32 of the header line before
 it followed by the payload, so a truncated or corrupted record (settings included)
 is rejected, never decoded to a wrong grid.  Optional header words
@@ -39,6 +41,17 @@ Python's shortest round-trip repr, so a camera reads back exactly.
 3. *Entropy coding* (:mod:`.entropy`).  The payload is two sections: the *head*
    (first sample and levels, mask exception gaps, the other mask flags), coded
    stream by stream, then the residuals in walk order.
+
+**Effort** (``effort=fast|max``, format 3).  At ``fast`` the residual contexts are
+the fixed ones above.  At ``max`` the encoder learns a context tree for the frame
+over richer properties of each sample (:mod:`.contexts`: also the sizes of the
+residuals just coded around it), and the tree goes in the payload as a section
+between the head and the residuals.  The decoder reads the effort from the header.
+
+**Formats.**  Format 3 (surfpatch 0.5) is format 2 (0.2 - 0.4) with the base-91
+armour instead of base 85 (23.1 % over the bytes instead of 25 %), the ``effort``
+word, and effort max.  Both are read; ``version=2`` writes format 2 byte for byte
+as 0.4 did, for readers that predate 3 (its codec id is ``surfpatch.compact.v2``).
 
 Invalid samples stay invalid: the mask round-trips exactly.
 

@@ -22,8 +22,18 @@ from .levels import _REFERENCE_TABLE_SPAN, MAX_LEVELS, _nearest, _quantise, _wor
 # The head section's streams.
 _CTX_LEVELS = 0               # first sample and levels
 _CTX_SURPRISES = 1            # gaps between mask exceptions where both neighbours agreed
-_CTX_UNCERTAIN = 2            # the same exception flags, bit by bit, where they did not
-_HEAD_CONTEXTS = 3
+_CTX_UNCERTAIN = 2            # the same exception flags, bit by bit, where they did not: one
+                              # stream in format 2, one per _walk.FLAG_CONTEXTS context in 3
+
+
+def _flag_streams(uncertain, version):
+    """The head's streams of uncertain mask flags (the walk's flag + 2 x context)."""
+    if version < 3:
+        return [uncertain & 1]
+    contexts = uncertain >> 1
+    counts = np.bincount(contexts, minlength=_walk.FLAG_CONTEXTS)
+    ordered = (uncertain & 1)[np.argsort(contexts, kind="stable")]
+    return np.split(ordered, np.cumsum(counts)[:-1])
 
 
 @functools.lru_cache(maxsize=32)
@@ -94,19 +104,21 @@ def _walk_encode(image, valid, table, low, reference=None, learned=False):
     return sections, gaps, uncertain[:n_uncertain]
 
 
-def _walk_decode(section, gaps, bits, shape, first_value, first_valid, reference, levels, unit, source,
+def _walk_decode(section, gaps, flag_streams, shape, first_value, first_valid, reference, levels, unit, source,
                  cell_contexts=None):
     """z in mm (NaN = invalid) of a residual section and the head's mask streams;
     ``cell_contexts`` is the context of every cell with learned contexts."""
     residual_base, temporal_base, _ = _walk.layout(reference is not None)
     rows, cols = shape
+    bits = np.concatenate(flag_streams)
+    flag_starts = np.concatenate([[0], np.cumsum([len(f) for f in flag_streams])]).astype(np.int64)
     if gaps.size > rows * cols or bits.size > rows * cols or np.any(gaps < 0) or np.any((bits != 0) & (bits != 1)):
         raise RecordError("the payload's mask is malformed", None, source)
     exceptions = np.cumsum(gaps + 1) - 1
     ref_index, ref_valid = _reference_arrays(reference)
     z = np.empty(shape)
     status = _walk.decode_walk(
-        (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), exceptions, bits,
+        (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), exceptions, bits, flag_starts,
         ref_index, ref_valid, residual_base, temporal_base, levels, float(unit), section.counts,
         section.freq, section.cum, section.symbol, section.words, section.raw,
         _work("filled", shape, np.int32), _work("decoded valid", shape, bool), z,
@@ -142,12 +154,12 @@ def _levels_from_stream(stream, source):
     return np.concatenate([stream[:1], stream[0] + np.cumsum(steps)])
 
 
-def _bound_payload(image, valid, levels, table, low, reference=None, learned=False):
+def _bound_payload(image, valid, levels, table, low, reference=None, learned=False, version=VERSION):
     """Payload: the head section (first sample, levels, mask streams), then with
     ``learned`` contexts the context tree, then the residual section in walk order."""
     sections, gaps, uncertain = _walk_encode(image, valid, table, low, reference, learned)
     first = [int(valid[0, 0]), int(image[0, 0])]          # an index now (see _walk_encode)
-    head = [np.concatenate([first, _level_stream(levels)]), gaps, uncertain]
+    head = [np.concatenate([first, _level_stream(levels)]), gaps, *_flag_streams(uncertain, version)]
     return join_sections([pack_streams(head)] + sections)
 
 
@@ -156,7 +168,9 @@ def _bound_decode(header, payload, reference, source, reference_integral=False):
     rows, cols = header.rows, header.cols
     learned = header.effort == "max"
     head_bytes, *tree_bytes, section_bytes = split_sections(payload, 3 if learned else 2, source)
-    head, gaps, bits = unpack_streams(head_bytes, _HEAD_CONTEXTS, 2 * rows * cols + MAX_LEVELS + 2, source)
+    n_flag_streams = _walk.FLAG_CONTEXTS if header.version >= 3 else 1
+    head, gaps, *flag_streams = unpack_streams(head_bytes, _CTX_UNCERTAIN + n_flag_streams,
+                                               2 * rows * cols + MAX_LEVELS + 2, source)
     if head.size < 3 or head[0] not in (0, 1):
         raise RecordError("the payload's first sample is malformed", None, source)
     levels = _levels_from_stream(head[2:], source)
@@ -168,7 +182,7 @@ def _bound_decode(header, payload, reference, source, reference_integral=False):
     ref = None
     if delta:
         ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
-    return _walk_decode(section, gaps, bits, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
+    return _walk_decode(section, gaps, flag_streams, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
                         header.unit_mm, source, cell_contexts)
 
 
@@ -229,7 +243,7 @@ def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_
     if reference is not None:
         ref = _reference_index(reference, levels, unit, grid.shape, "reference", reference_integral)
         header.frame, header.ref = "delta", reference_crc
-    payload = _bound_payload(image, valid, levels, table, low, ref, effort == "max")
+    payload = _bound_payload(image, valid, levels, table, low, ref, effort == "max", version)
     z = None
     if reconstruct:
         z = np.empty(grid.shape)

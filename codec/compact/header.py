@@ -143,6 +143,14 @@ def _floats(count):
     return parse
 
 
+def _hex32(text):
+    """A 32-bit value as the header writes it, 8 lowercase hex digits: any other
+    spelling of the same number is refused, so no changed character is ignored."""
+    if len(text) != 8 or text.strip("0123456789abcdef"):
+        raise ValueError(text)
+    return int(text, 16)
+
+
 def _shape(text):
     rows, cols = (int(v) for v in text.split("x"))      # anything but two numbers: ValueError
     return rows, cols
@@ -176,7 +184,7 @@ def _take_bound(header, words, source):
     if header.frame not in ("key", "delta"):
         raise RecordError(f"header frame={header.frame!r} is not key or delta", 1, source)
     if header.frame == "delta":
-        header.ref = words.take("ref", lambda t: int(t, 16))
+        header.ref = words.take("ref", _hex32)
     if header.version >= 3:
         header.effort = words.take("effort", str)
         if header.effort not in EFFORTS:
@@ -213,7 +221,7 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     header.pose = words.take("pose", lambda t: np.array(_floats(16)(t)).reshape(4, 4), np.eye(4))
     header.camera = _take_camera(header, words, source)
     header.payload_bytes = words.take("bytes", int)
-    header.crc32 = words.take("crc32", lambda t: int(t, 16))
+    header.crc32 = words.take("crc32", _hex32)
     if words.fields:
         raise RecordError(f"header has unknown words: {', '.join(sorted(words.fields))}", 1, source)
     if not 0 < header.payload_bytes <= 16 * rows * cols + 4096:
