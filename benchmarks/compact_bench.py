@@ -78,14 +78,17 @@ def _bar_lines(table):
 
 def _jpegxl_lines(rows, table):
     lines = ["## JPEG XL, effort by effort (lossless on the frame quantised with step 2e + 1)", "",
-             "| frame | max error mm | compact bytes | " + " | ".join(f"JPEG XL {k} bytes (enc ms)" for k in EFFORTS)
-             + " |", "|---|---|---|" + "---|" * len(EFFORTS)]
+             "Compact at its default effort (fast) and at `--effort max`, against JPEG XL at each effort; the "
+             "targets of each effort are checked in `effort_targets.md`.", "",
+             "| frame | max error mm | compact bytes (enc ms) | compact max bytes (enc ms) | "
+             + " | ".join(f"JPEG XL {k} bytes (enc ms)" for k in EFFORTS) + " |",
+             "|---|---|---|---|" + "---|" * len(EFFORTS)]
     for t in table:
         runs = {r["codec"]: r for r in rows if r["file"] == t["file"] and r["setting"] == f"e={t['max_error_mm']:g}"
                 and "bytes" in r}
-        cells = [f"{runs[f'jpegxl-{k}']['bytes']} ({runs[f'jpegxl-{k}']['encode_ms']:.0f})"
-                 if f"jpegxl-{k}" in runs else "-" for k in EFFORTS]
-        lines.append(f"| {t['file']} | {t['max_error_mm']:g} | {t['compact_bytes']} | " + " | ".join(cells) + " |")
+        cells = [f"{runs[name]['bytes']} ({runs[name]['encode_ms']:.0f})" if name in runs else "-"
+                 for name in ["compact", "compact-max"] + [f"jpegxl-{k}" for k in EFFORTS]]
+        lines.append(f"| {t['file']} | {t['max_error_mm']:g} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -93,7 +96,7 @@ def report(rows, table, machine):
     lines = ["# Compact profile against the depth codecs", "",
              "Written by `benchmarks/compact_bench.py` (the runs of `surfpatch bench`) on every real frame in "
              f"`../shared/data`; {machine}, one process, one core per codec call. Sizes count every byte a codec "
-             "emits; the compact record's include its header line and base-85 armour. Ratios are to the raw uint16 "
+             "emits; the compact record's include its header line and base-91 armour. Ratios are to the raw uint16 "
              "frame. Errors are measured by decoding, over the input's valid samples; *mask* says whether the "
              "validity mask came back exactly.", ""]
     lines += _bar_lines(table) + _jpegxl_lines(rows, table)
@@ -114,8 +117,8 @@ def report(rows, table, machine):
     lines += ["", "## Speed (best of 3 calls, ms)", "",
               "| frame | codec | setting | encode | decode |", "|---|---|---|---|---|"]
     for r in rows:
-        if "bytes" in r and r["codec"] in ("compact", "jpegls", "jpegxl-2", "rvl", "png-1") and r["setting"] in (
-                "e=0", "e=1"):
+        timed = ("compact", "compact-max", "jpegls", "jpegxl-2", "rvl", "png-1")
+        if "bytes" in r and r["codec"] in timed and r["setting"] in ("e=0", "e=1"):
             lines.append(f"| {r['file']} | {r['codec']} | {r['setting']} | {r['encode_ms']:.1f} | "
                          f"{r['decode_ms']:.1f} |")
     lines += ["", "## Every run", "", "| frame | codec | setting | bytes | ratio | max error mm | RMSE mm | mask |",

@@ -87,7 +87,7 @@ def _cases(data):
     return cases
 
 
-def _measure(cases, rounds):
+def measure(cases, rounds):
     """Time every call of every case, interleaved: each round runs every case once."""
     for case in cases:                       # first calls touch caches and buffers
         for call in case["calls"]:
@@ -149,7 +149,7 @@ def main():
     args = parser.parse_args()
     warm_up()
     cases = _cases(args.data)
-    _measure(cases, args.rounds)
+    measure(cases, args.rounds)
     print("\n".join(_write(_rows(cases), args.rounds, Path(args.out))))
 
 

@@ -4,11 +4,13 @@ codecs a user would pick instead, on the same frames in one process.
 Every figure is measured: each codec's output is decoded again and compared with the
 input over its valid samples (max error, RMSE, and whether the validity mask came
 back exactly).  Sizes are the bytes a codec emits; the compact record's include its
-header line and base-85 armour.  Ratios are to the raw uint16 frame (2 bytes per
-sample).  Peers come from `imagecodecs` (``pip install surfpatch[bench]``); without it
+header line and base-91 armour.  ``compact`` is the default effort (fast) and
+``compact-max`` the learned contexts of ``--effort max``.  Ratios are to the raw
+uint16 frame (2 bytes per sample).  Peers come from `imagecodecs` (``pip install surfpatch[bench]``); without it
 only surfpatch's own profiles run.
 """
 
+import itertools
 import re
 import time
 
@@ -18,9 +20,11 @@ from surfpatch.codec import CompactCodec, PaperCodec, load_grid
 from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder
 from surfpatch.errors import SurfpatchError, import_extra
 
-__all__ = ["run_bench", "bar_table", "plot_bench", "PEERS", "FAST_FACTOR"]
+__all__ = ["run_bench", "bar_table", "plot_bench", "PEERS", "FAST_FACTOR", "COMPACT_EFFORTS"]
 
 PAPER_Q = (100, 50, 20)
+#: The compact rows and the effort of each: the default, and the learned contexts.
+COMPACT_EFFORTS = {"compact": "fast", "compact-max": "max"}
 JPEGXL_EFFORTS = (1, 2, 3, 7)
 FAST_FACTOR = 1.5                     # a "fast" peer encodes within 1.5 x JPEG-LS's time
 ZDEPTH_BOUND = (1.0, 0.0025)          # about Zdepth's "lossless" depth steps (issue 5)
@@ -178,16 +182,16 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
         bounds = [(float(e), 0.0) for e in max_errors]
         if ZDEPTH_BOUND not in bounds:
             bounds.append(ZDEPTH_BOUND)
-        for e, r in bounds:
-            codec = CompactCodec(e, r)
+        for (e, r), (name, effort) in itertools.product(bounds, COMPACT_EFFORTS.items()):
+            codec = CompactCodec(e, r, effort=effort)
             setting = f"e={e:g}" + (f" R={r:g}" if r else "")
             try:
                 text, enc = _timed(codec.encode, grid)
             except SurfpatchError as error:      # lossless on a fractional grid, say
-                rows.append({"file": str(path), "codec": "compact", "setting": setting, "error": str(error)})
+                rows.append({"file": str(path), "codec": name, "setting": setting, "error": str(error)})
                 continue
             back, dec = _timed(codec.decode, text)
-            rows.append(_row(path, "compact", setting, len(text), _measure(z, back.z_mm), enc, dec, e, samples,
+            rows.append(_row(path, name, setting, len(text), _measure(z, back.z_mm), enc, dec, e, samples,
                              relative_error=r))
         for q in paper_q:
             codec = PaperCodec("dct", q)

@@ -154,7 +154,7 @@ def _is_depth_frame(path):
     return Path(path).suffix.lower() in (".png", ".tif", ".tiff")
 
 
-RD_COLOURS = {"compact": "black", "compact-dct": "tab:gray", "paper-dct": "tab:red", "jpegls": "tab:blue",
+RD_COLOURS = {"compact": "black", "compact-max": "dimgray", "compact-dct": "tab:gray", "paper-dct": "tab:red", "jpegls": "tab:blue",
               "lerc": "tab:orange", "sz3": "tab:green", "zfp": "tab:purple", "png": "tab:brown", "zstd": "tab:pink",
               "png-1": "rosybrown", "rvl": "tab:olive", "jpegxl-1": "paleturquoise", "jpegxl-2": "mediumturquoise",
               "jpegxl-3": "darkturquoise", "jpegxl-7": "teal"}
@@ -171,7 +171,7 @@ def _rate_distortion_figure(results, path):
         points = _codec_points(runs, codec, len(frames))
         if not points:
             continue
-        style = dict(marker="o", ms=4, lw=2.4 if codec == "compact" else 1.2, color=RD_COLOURS.get(codec),
+        style = dict(marker="o", ms=4, lw=2.4 if codec in ("compact", "compact-max") else 1.2, color=RD_COLOURS.get(codec),
                      label=codec)
         floor = 0.02                                # lossless (and near-lossless) runs sit at 0.02 mm on the log axis
         left.plot([max(p[0], floor) for p in points], [p[2] for p in points], **style)
@@ -401,10 +401,11 @@ _SECTIONS = [
     ("rate_distortion.png", "Rate against distortion, beside the depth codecs",
      "On the inputs that are depth frames: the bytes of every codec's output, all frames together, against "
      "the worst max error (left) and the mean RMSE (right) measured by decoding, over the valid samples. "
-     "compact is this project's error-bounded profile at max error 0, 1 and 2 mm (base-85 armour "
-     "included); paper-dct the paper's records at Q = 100, 50, 20; compact-dct the paper's DCT with "
-     "entropy-coded coefficients; the others are what `surfpatch bench` runs (JPEG-LS near-lossless, LERC, "
-     "SZ3, zfp, PNG and zstd on quantised values). Lower and further left is better."),
+     "compact is this project's error-bounded profile at max error 0, 1 and 2 mm (base-91 armour "
+     "included) at its default effort, compact-max at --effort max; paper-dct the paper's records at "
+     "Q = 100, 50, 20; compact-dct the paper's DCT with entropy-coded coefficients; the others are what "
+     "`surfpatch bench` runs (JPEG-LS near-lossless, LERC, SZ3, zfp, PNG at levels 9 and 1, zstd, RVL and "
+     "JPEG XL at efforts 1, 2, 3 and 7 on quantised values). Lower and further left is better."),
 ]
 
 

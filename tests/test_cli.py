@@ -291,7 +291,7 @@ def test_bench_measures_every_codec_and_writes_the_plot(tmp_path):
     report = json.loads(result.stdout)
     runs = [r for r in report["runs"] if "bytes" in r]
     codecs = {r["codec"] for r in runs}
-    assert {"compact", "compact-temporal", "paper-dct", "compact-dct", "jpegls", "lerc", "sz3", "zfp", "png",
+    assert {"compact", "compact-max", "compact-temporal", "paper-dct", "compact-dct", "jpegls", "lerc", "sz3", "zfp", "png",
             "png-1", "zstd", "rvl", "jpegxl-1", "jpegxl-2", "jpegxl-3", "jpegxl-7"} <= codecs
     # Peers are measured, not assumed: what JPEG XL and RVL gave back is within the bound
     # they were run at, with the mask exact.
@@ -302,8 +302,8 @@ def test_bench_measures_every_codec_and_writes_the_plot(tmp_path):
         if r["codec"].startswith("compact") and r["bound_mm"] is not None:
             bound = max(r["bound_mm"], r.get("relative_error", 0) * 4000)
             assert r["max_error_mm"] <= bound and r["mask_exact"]
-    lossless = [r for r in runs if r["codec"] == "compact" and r["setting"] == "e=0"]
-    assert all(r["max_error_mm"] == 0 for r in lossless)
+    lossless = [r for r in runs if r["codec"] in ("compact", "compact-max") and r["setting"] == "e=0"]
+    assert len(lossless) == 4 and all(r["max_error_mm"] == 0 for r in lossless)
     assert [t["max_error_mm"] for t in report["bar"]] == [0, 2, 0, 2]
     for t in report["bar"]:
         fast = [r for r in runs if r["file"] == t["file"] and r["codec"] in PEERS

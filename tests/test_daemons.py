@@ -609,18 +609,23 @@ def test_compact_temporal_records_decode_per_sensor_and_recover_from_a_loss():
     reconstruct(records[5], streams=decoders)
 
 
-def test_compact_frames_flow_over_real_sockets(tmp_path):
+@pytest.mark.parametrize("effort", ["fast", "max"])
+def test_compact_frames_flow_over_real_sockets(tmp_path, effort):
+    """At either effort: the receiver needs no option to follow it."""
     from surfpatch.codec.compact import TemporalEncoder, TemporalDecoder
-    with running_pipeline(tmp_path, "--profile", "compact", "--max-error", "1", "--key-interval", "5") as (
-            scanner, encoder, receiver, out):
+    with running_pipeline(tmp_path, "--profile", "compact", "--max-error", "1", "--key-interval", "5",
+                          "--effort", effort) as (scanner, encoder, receiver, out):
         for seq in range(12):
             scanner.send_multipart(frame_parts(seq))
         lines = _wait_lines(out / "frames.jsonl", 12)
         assert [line["seq"] for line in lines] == list(range(12)) and all(line["ok"] for line in lines)
-        offline_encoder, offline_decoder = TemporalEncoder(1.0, key_interval=5), TemporalDecoder()
-        for seq in range(12):
+        offline_encoder = TemporalEncoder(1.0, key_interval=5, effort=effort)
+        offline_decoder = TemporalDecoder()
+        for seq, line in enumerate(lines):
             z = synthetic_frame(seq).astype(float)
-            expected = offline_decoder.decode(offline_encoder.encode(Grid(np.where(z == 0, np.nan, z), 1.5, 1.5)))
+            record = offline_encoder.encode(Grid(np.where(z == 0, np.nan, z), 1.5, 1.5))
+            assert line["record_bytes"] == len(record)                   # the record this effort writes
+            expected = offline_decoder.decode(record)
             assert np.load(out / f"cam0_{seq:08d}.npy").tobytes() == expected.z_mm.tobytes()
         summary = encoder.stop()
         assert summary["records_out"] == 12 and not summary["errors"]

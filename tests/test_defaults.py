@@ -209,10 +209,27 @@ def test_several_inputs_need_a_folder_output(tmp_path, capsys):
     (["--profile", "compact", "--transform", "dwt", "--max-error", "2"], "do not apply with --transform"),
     (["--max-error", "1"], "need --profile compact"),
     (["--relative-error", "0.01"], "need --profile compact"),
+    (["--effort", "max"], "need --profile compact"),
+    (["--profile", "compact", "--transform", "dct", "--effort", "max"], "do not apply with --transform"),
 ])
 def test_conflicting_options_are_refused_not_ignored(tmp_path, capsys, options, expect):
     one_error(capsys, "encode", AZURE, "-o", tmp_path / "x.rec", *options, expect=expect)
     assert not (tmp_path / "x.rec").exists()
+
+
+def test_the_effort_goes_in_the_record_and_decoding_needs_no_option(tmp_path, capsys):
+    sizes = {}
+    for effort in ("fast", "max"):
+        record = tmp_path / f"{effort}.spc"
+        assert run(capsys, "encode", KINECT, "-o", record, "--profile", "compact", "--max-error", "1",
+                   "--effort", effort)[0] == 0
+        assert f"effort={effort}" in record.read_text().split("\n")[0].split()
+        assert run(capsys, "decode", record, "-o", tmp_path / f"{effort}.npy")[0] == 0
+        decoded, original = np.load(tmp_path / f"{effort}.npy"), load_grid(KINECT).z_mm
+        assert np.array_equal(np.isnan(decoded), np.isnan(original))
+        assert np.nanmax(np.abs(decoded - original)) <= 1
+        sizes[effort] = record.stat().st_size
+    assert sizes["max"] < 0.98 * sizes["fast"]                # measured 0.97 on this frame
 
 
 def test_compact_transform_mode_still_takes_q(tmp_path, capsys):
@@ -231,7 +248,7 @@ def test_bench_keeps_the_depth_frames_when_another_input_fails(tmp_path, capsys)
     assert status == 0
     failed = [r for r in out["runs"] if "error" in r]
     assert {(Path(r["file"]).name, r["codec"], r["setting"]) for r in failed} == {
-        ("fractional.npy", "compact", "e=0"), ("missing.npy", "-", "-")}
+        ("fractional.npy", "compact", "e=0"), ("fractional.npy", "compact-max", "e=0"), ("missing.npy", "-", "-")}
     assert "missing.npy: no such file" in next(r["error"] for r in failed if r["codec"] == "-")
     assert [t["file"] for t in out["bar"]] == [str(AZURE)] * 2 + [str(tmp_path / "fractional.npy")]
 

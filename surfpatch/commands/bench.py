@@ -11,11 +11,13 @@ def register(commands):
     bench = commands.add_parser(
         "bench", help="compare the compact profile with the paper profile and other depth codecs",
         description="On each FILE (depth frames: uint16 mm PNG/TIFF, or any grid): the compact profile at each "
-                    "--max-error (and at 1 mm + 0.25 % of depth, Zdepth's bound), temporal compact over "
-                    "consecutive frames of one scene (same folder and shape, names differing only in digits), "
-                    "the paper profile and compact DCT at Q = 100, 50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), JPEG-LS, "
-                    "LERC, SZ3, zfp, PNG and zstd at the same bounds. Every error is measured by decoding. "
-                    "Prints one line per run, then the compact-vs-best-peer table.")
+                    "--max-error (and at 1 mm + 0.25 % of depth, Zdepth's bound) at its default effort and at "
+                    "--effort max (compact-max), temporal compact over consecutive frames of one scene (same "
+                    "folder and shape, names differing only in digits), the paper profile and compact DCT at "
+                    "Q = 100, 50, 20, and, when imagecodecs is installed (pip install 'surfpatch[bench]'), "
+                    "JPEG-LS, LERC, SZ3, zfp, PNG (levels 9 and 1), zstd, RVL and JPEG XL (efforts 1, 2, 3, 7) "
+                    "at the same bounds. Every error is measured by decoding. Prints one line per run, then the "
+                    "table of the default compact record against the best peer and the best fast peer.")
     bench.add_argument("files", nargs="+", metavar="FILES",
                        help="depth frames or grids; one that cannot be read is reported and skipped")
     bench.add_argument("--max-error", type=list_of(float, what="max error"), default=[0.0, 1.0, 2.0],
