@@ -24,8 +24,9 @@ so what matters is each idea's change from base.  Ideas:
 * ``smoothed``: the walk's vertical steps predicted from the two neighbours and the four
   diagonal ones (weights 3/4 and 1/4) where those agree.
 
-The armour: an ASCII record cannot carry 8 bits a character.  Base 85 (the format's)
-costs 25 %; the densest printable alphabet (94 characters, 11 for 9 bytes) 22.2 %.
+The armour: an ASCII record cannot carry 8 bits a character.  Base 91 (format 3's)
+costs 23.1 %, base 85 (format 2's) 25 %; the densest printable alphabet (94
+characters, 11 for 9 bytes) 22.2 %.
 Writes results/model_ideas.md and .json.
 """
 
@@ -38,6 +39,7 @@ import numpy as np
 from numba import njit
 
 from surfpatch.codec import load_grid
+from surfpatch.codec.compact import encode_compact
 from surfpatch.codec.compact.bound import _step_arrays
 from surfpatch.codec.compact.levels import _quantise
 
@@ -277,7 +279,8 @@ def main():
             sys.exit(f"missing frame: {path}")
         runs = {r["codec"]: r for r in bench if r["file"] == name and r.get("setting") == "e=0" and "bytes" in r}
         record = runs["compact"]["bytes"]
-        payload = round((record - 120) / 1.25)                  # less the header line and the armour
+        header = encode_compact(load_grid(path), 0.0).split("\n", 1)[0]
+        payload = int(header.rsplit(" bytes=", 1)[1].split()[0])     # the record less its header and armour
         rows.append({"file": name, "record": record, "payload": payload, "jpegxl2": runs["jpegxl-2"]["bytes"],
                      "jpegxl7": runs["jpegxl-7"]["bytes"], "ideas": ideas(path)})
         print(f"{name}: {rows[-1]['ideas']}", file=sys.stderr)
@@ -285,19 +288,20 @@ def main():
     (out / "model_ideas.json").write_text(json.dumps(rows, indent=1) + "\n")
     names = list(rows[0]["ideas"])
     lines = ["# Compact against JPEG XL: the armour, and single modelling ideas (lossless)", "",
-             "Written by `benchmarks/model_ideas.py`; the estimate and the ideas are in its docstring. *payload / "
-             "JPEG XL* is compact's binary payload (the record less its header line and base-85 armour) over JPEG "
-             "XL's bytes; *needed* is the modelling gain that would put the record at JPEG XL effort 2's size with "
-             "base 85 and with the densest printable armour (22.2 %).", "",
+             "Written by `benchmarks/model_ideas.py`; the estimate and the ideas are in its docstring. The record is "
+             "format 3 at its default effort. *payload / JPEG XL* is compact's binary payload (the record less its "
+             "header line and base-91 armour) over JPEG XL's bytes; *needed* is the modelling gain that would put "
+             "the record at JPEG XL effort 2's size with base 91 and with the densest printable armour (22.2 %). "
+             "The learned tree is what `--effort max` now ships (`results/effort_targets.md` has what it gives).", "",
              "| frame | record / JPEG XL 2 | payload / JPEG XL 2 | payload / JPEG XL 7 | needed for effort 2 "
-             "(base 85 / 94) | " + " | ".join(f"{n} vs base" for n in names[1:]) + " |",
+             "(base 91 / 94) | " + " | ".join(f"{n} vs base" for n in names[1:]) + " |",
              "|---|---|---|---|---|" + "---|" * (len(names) - 1)]
     for r in rows:
         base = r["ideas"]["base"]
-        need85 = 1 - r["jpegxl2"] / 1.25 / r["payload"]
+        need91 = 1 - r["jpegxl2"] / (16 / 13) / r["payload"]
         need94 = 1 - r["jpegxl2"] / 1.2222 / r["payload"]
         lines.append(f"| {r['file']} | {r['record'] / r['jpegxl2']:.2f} | {r['payload'] / r['jpegxl2']:.2f} | "
-                     f"{r['payload'] / r['jpegxl7']:.2f} | {max(0, need85):.1%} / {max(0, need94):.1%} | "
+                     f"{r['payload'] / r['jpegxl7']:.2f} | {max(0, need91):.1%} / {max(0, need94):.1%} | "
                      + " | ".join(f"{r['ideas'][n] / base - 1:+.1%}" for n in names[1:]) + " |")
     (out / "model_ideas.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out}/model_ideas.md and .json", file=sys.stderr)

@@ -283,37 +283,59 @@ TABLE_FAULTS = {1: "the payload ends inside its side information",
 
 
 @njit(cache=True, nogil=True)
-def read_tables(side, n_contexts, max_values, absent):
+def _read_varint(side, pos):
+    """(value, position after it, status) of the varint at ``pos``."""
+    value = 0
+    shift = 0
+    while True:
+        if pos >= side.size:
+            return value, pos, 1
+        byte = np.int64(side[pos])
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if byte < 0x80:
+            return value, pos, 0
+        if shift > 49:                  # 8 bytes, 56 bits: far above any count
+            return value, pos, 2
+
+
+@njit(cache=True, nogil=True)
+def read_tables(side, n_contexts, max_values, absent, total_only=False):
     """(per-context value counts, (n_contexts, MAX_TOKENS) table codes, status) of a
     section's inflated side information (layout in :mod:`.entropy`); status 0 or a
-    key of TABLE_FAULTS.  One compiled pass: the per-context loop in Python cost
-    about as much as decoding a small frame's residuals."""
+    key of TABLE_FAULTS.  With ``total_only`` (a walk-order section of format 3) the
+    side information has the total count first and a context's size 0 when it is
+    empty, and the counts returned are that total (in the first context) and zeros.
+    One compiled pass: the per-context loop in Python cost about as much as decoding
+    a small frame's residuals."""
     counts = np.zeros(n_contexts, np.int64)
     code = np.full((n_contexts, MAX_TOKENS), absent, np.uint8)
     pos = 0
-    for c in range(n_contexts):
-        value = 0
-        shift = 0
-        while True:
-            if pos >= side.size:
-                return counts, code, 1
-            byte = np.int64(side[pos])
-            pos += 1
-            value |= (byte & 0x7F) << shift
-            shift += 7
-            if byte < 0x80:
-                break
-            if shift > 49:                  # 8 bytes, 56 bits: far above any count
-                return counts, code, 2
+    if total_only:
+        value, pos, status = _read_varint(side, pos)
+        if status:
+            return counts, code, status
         if value > max_values:
             return counts, code, 3
-        counts[c] = value
-        if value == 0:
-            continue
+        if n_contexts:
+            counts[0] = value
+    for c in range(n_contexts):
+        if not total_only:
+            value, pos, status = _read_varint(side, pos)
+            if status:
+                return counts, code, status
+            if value > max_values:
+                return counts, code, 3
+            counts[c] = value
+            if value == 0:
+                continue
         if pos >= side.size:
             return counts, code, 1
         size = np.int64(side[pos])
         pos += 1
+        if total_only and size == 0:
+            continue
         if size < 2 or size > MAX_TOKENS:
             return counts, code, 4
         if pos + size > side.size:
@@ -334,16 +356,30 @@ def read_tables(side, n_contexts, max_values, absent):
 
 
 @njit(cache=True, nogil=True)
-def write_tables(histogram, absent):
+def _write_varint(out, pos, value):
+    while value >= 0x80:
+        out[pos] = np.uint8((value & 0x7F) | 0x80)
+        pos += 1
+        value >>= 7
+    out[pos] = np.uint8(value)
+    return pos + 1
+
+
+@njit(cache=True, nogil=True)
+def write_tables(histogram, absent, total_only=False):
     """(table codes, side information) of each context's token histogram: the
     side information :func:`read_tables` reads (each context's count as a varint,
-    then, for a context with values, its alphabet size and codes); a code is
-    -4 log2 of the token's frequency relative to the context's most frequent one,
-    rounded, 0 .. absent - 1, and ``absent`` for a token that does not occur."""
+    then, for a context with values, its alphabet size and codes; with
+    ``total_only`` the total count once, then each context's size, 0 if empty, and
+    codes); a code is -4 log2 of the token's frequency relative to the context's
+    most frequent one, rounded, 0 .. absent - 1, and ``absent`` for a token that
+    does not occur."""
     n_contexts, width = histogram.shape
     code = np.full((n_contexts, width), absent, np.uint8)
-    out = np.empty(n_contexts * (10 + 1 + width), np.uint8)
+    out = np.empty(10 + n_contexts * (10 + 1 + width), np.uint8)
     pos = 0
+    if total_only:
+        pos = _write_varint(out, pos, histogram.sum())
     for c in range(n_contexts):
         count = top = 0
         last = -1
@@ -353,14 +389,12 @@ def write_tables(histogram, absent):
             if h > 0:
                 top = max(top, h)
                 last = k
-        value = count
-        while value >= 0x80:
-            out[pos] = np.uint8((value & 0x7F) | 0x80)
-            pos += 1
-            value >>= 7
-        out[pos] = np.uint8(value)
-        pos += 1
+        if not total_only:
+            pos = _write_varint(out, pos, count)
         if last < 0:
+            if total_only:
+                out[pos] = 0
+                pos += 1
             continue
         size = max(2, last + 1)                 # a table has two entries at least
         out[pos] = np.uint8(size)

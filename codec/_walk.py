@@ -45,16 +45,21 @@ TEMPORAL = 11                  # temporal classes by bit length of |reference - 
 
 
 # Learned contexts (effort max, :mod:`.compact.contexts`): a sample's *cell* is the
-# tuple (stride class, kind, west, north, neighbours), and a tree the encoder learns
-# for the frame maps each cell to a context.  *kind* is the fixed context within its
-# stride (spread classes 0..12, or SPATIAL + the temporal class); *west* and *north*
-# are the token classes of the samples coded before it in the same step (along the
-# row, and the previous row of the step); *neighbours* the sum of its two predicting
-# neighbours' token classes.  Everything a cell reads is decoded before the sample.
+# tuple (stride class, kind, west, north, neighbours, west sign, north sign), and a
+# tree the encoder learns for the frame maps each cell to a context.  *kind* is the
+# fixed context within its stride (spread classes 0..12, or SPATIAL + the temporal
+# class); *west* and *north* are the token classes of the samples coded before it in
+# the same step (along the row, and the previous row of the step), and their signs
+# the signs of those samples' residuals (0 negative, 1 zero or unknown, 2 positive: a
+# large residual's sign is in its raw bits, read after the step); *neighbours* the sum
+# of its two predicting neighbours' token classes.  Everything a cell reads is
+# decoded before the sample.  The signs were measured to save 1-2 % more on the real
+# frames: on a curved surface the mean of two neighbours errs the same way along it.
 KINDS = SPATIAL + TEMPORAL
 TOKEN_CLASSES = 7
 NEIGHBOUR_CLASSES = 8
-CELL_SHAPE = (STRIDES, KINDS, TOKEN_CLASSES, TOKEN_CLASSES, NEIGHBOUR_CLASSES)
+SIGNS = 3
+CELL_SHAPE = (STRIDES, KINDS, TOKEN_CLASSES, TOKEN_CLASSES, NEIGHBOUR_CLASSES, SIGNS, SIGNS)
 
 
 @njit(cache=True, inline="always")
@@ -67,13 +72,24 @@ def _token_class(token):
 
 
 @njit(cache=True, inline="always")
+def _token_sign(token):
+    """0, 1 or 2 for a residual below, at or above 0 (1 for a token with raw bits,
+    whose sign the decoder reads only after the step).  Zigzag: odd is negative."""
+    t = np.int64(token)
+    if t == 0 or t >= DIRECT_TOKENS:
+        return 1
+    return 0 if t & 1 else 2
+
+
+@njit(cache=True, inline="always")
 def _cell(tokens, i, r, c, r0, c0, dr, dc, cols, off, inside, stride_class, kind):
     """The cell of sample i (row r, column c) of a step (see CELL_SHAPE)."""
-    west = _token_class(tokens[i - np.uint64(dc)]) if c - dc >= c0 else 0
-    north = _token_class(tokens[i - np.uint64(dr * cols)]) if r - dr >= r0 else 0
+    west_token = np.int64(tokens[i - np.uint64(dc)]) if c - dc >= c0 else 0
+    north_token = np.int64(tokens[i - np.uint64(dr * cols)]) if r - dr >= r0 else 0
     near = _token_class(tokens[i - off]) + (_token_class(tokens[i + off]) if inside else 0)
-    return (((stride_class * KINDS + kind) * TOKEN_CLASSES + west) * TOKEN_CLASSES + north) * NEIGHBOUR_CLASSES \
-        + min(near, NEIGHBOUR_CLASSES - 1)
+    cell = (((stride_class * KINDS + kind) * TOKEN_CLASSES + _token_class(west_token)) * TOKEN_CLASSES
+            + _token_class(north_token)) * NEIGHBOUR_CLASSES + min(near, NEIGHBOUR_CLASSES - 1)
+    return (cell * SIGNS + _token_sign(west_token)) * SIGNS + _token_sign(north_token)
 
 
 #: Contexts of the uncertain samples' mask flags (format 3): the validity of the

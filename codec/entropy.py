@@ -14,6 +14,9 @@ context as it reaches it).  A section is::
                   byte    K_c            alphabet size (largest token + 1, at least 2)
                   K_c bytes             -4 log2 of each token's frequency relative to the
                                          most frequent one, 0..126; 127 = absent
+              or, in a section a decoder reads in walk order (format 3's residuals),
+              whose walk gives every value its context: the total count once, as a
+              varint, then for each context K_c (0 for an empty context) and its codes
     varint  W       number of 16-bit rANS words
     2W bytes        the rANS words, little-endian, of every value's token in order, on
                     two interleaved coder states (even values on one, odd on the other);
@@ -125,13 +128,14 @@ def _tables(code):
     return freq, np.cumsum(freq, axis=1) - freq
 
 
-def encode_section(symbols, raw, nbits, n, n_raw, histogram, words):
+def encode_section(symbols, raw, nbits, n, n_raw, histogram, words, total_only=False):
     """Section bytes of the first ``n`` symbols (context * 64 + token, uint16) and
     their per-context token ``histogram``, and the first ``n_raw`` raw bit fields
     (their values and bit counts, in token order); ``words`` is a work array of at
-    least n + 4 uint16."""
+    least n + 4 uint16.  ``total_only``: the side information counts the values
+    once, not per context (a section decoded in walk order, format 3)."""
     rans = _kernels()
-    code, side = rans.write_tables(histogram, _ABSENT)
+    code, side = rans.write_tables(histogram, _ABSENT, total_only)
     freq, cum = _tables(code)
     n_words = rans.rans_encode(symbols, n, freq, cum, words) if n else 0
     side_bytes = zlib.compress(side.tobytes(), 9, wbits=-15)
@@ -166,7 +170,7 @@ class Section:
     raw: np.ndarray
 
 
-def read_section(data, n_contexts, max_values, source="record"):
+def read_section(data, n_contexts, max_values, source="record", total_only=False):
     """The :class:`Section` of section bytes; RecordError on damage to its framing.
 
     ``max_values`` bounds every declared count, so a forged payload cannot make the
@@ -184,7 +188,8 @@ def read_section(data, n_contexts, max_values, source="record"):
     n_words = reader.varint(len(data))
     words = np.frombuffer(reader.take(2 * n_words), "<u2").astype(np.uint16)
     raw = np.frombuffer(data[reader.pos:], np.uint8)
-    counts, code, status = rans.read_tables(np.frombuffer(side_bytes, np.uint8), n_contexts, max_values, _ABSENT)
+    counts, code, status = rans.read_tables(np.frombuffer(side_bytes, np.uint8), n_contexts, max_values, _ABSENT,
+                                            total_only)
     if status:
         raise RecordError(rans.TABLE_FAULTS[status], None, source)
     if counts.sum() > max_values:

@@ -293,7 +293,7 @@ def test_mutated_delta_frames_raise_only_record_errors(data):
 
 
 @pytest.mark.parametrize("tree, message", [
-    (b"", "ends early"), (b"\x01", "malformed"), (b"\x06\x00\x00\x00", "malformed"),
+    (b"", "ends early"), (b"\x01", "malformed"), (b"\x08\x00\x00\x00", "malformed"),
     (b"\x01\x02\x00\x00", "outside 0..1"), (b"\x02\x17\x00\x00", "outside 0..22"), (b"\x00\x00", "left over"),
     (None, "more than 255 leaves")])
 def test_a_malformed_context_tree_is_refused_by_name(tree, message):

@@ -3,7 +3,7 @@
 A compact record is two lines of text::
 
     surfpatch-compact/3 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0
-        frame=key effort=fast bytes=35382 crc32=14261304
+        frame=key effort=fast bytes=35232 crc32=eb56131d
     <payload: the binary payload in base 91 (:mod:`..armour`)>
 
 (the header is one line; it is folded here).  The first line names the format and

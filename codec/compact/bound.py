@@ -73,7 +73,7 @@ def _reference_arrays(reference):
     return np.ascontiguousarray(ref_index, np.int32), np.ascontiguousarray(ref_valid)
 
 
-def _walk_encode(image, valid, table, low, reference=None, learned=False):
+def _walk_encode(image, valid, table, low, reference=None, learned=False, version=VERSION):
     """(residual sections, mask exception gaps, uncertain mask flags) of an image
     from :func:`_quantise` (and its reference index image and mask, if delta): the
     residual section, after the context tree's with ``learned`` contexts (effort max).
@@ -88,7 +88,7 @@ def _walk_encode(image, valid, table, low, reference=None, learned=False):
     raw, nbits = _work("raw", n, np.int64), _work("nbits", n, np.uint8)
     exceptions, uncertain = _work("exceptions", n, np.int64), _work("uncertain", n, np.int64)
     histogram = np.zeros((n_contexts, MAX_TOKENS), np.int64)
-    tokens, cells = (_work("tokens", image.shape, np.uint8), _work("cells", n, np.uint16)) if learned else (None, None)
+    tokens, cells = (_work("tokens", image.shape, np.uint8), _work("cells", n, np.uint32)) if learned else (None, None)
     n_res, n_raw, n_exceptions, n_uncertain = _walk.encode_walk(
         image, valid, *_step_arrays(*image.shape), ref_index, ref_valid,
         residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain, table, low,
@@ -99,7 +99,8 @@ def _walk_encode(image, valid, table, low, reference=None, learned=False):
         symbols[:n_res] += (cell_contexts[cells[:n_res]] * MAX_TOKENS).astype(np.uint16)
         histogram = np.bincount(symbols[:n_res], minlength=n_contexts * MAX_TOKENS).reshape(n_contexts, MAX_TOKENS)
         sections.append(tree)
-    sections.append(encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16)))
+    sections.append(encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16),
+                                   total_only=version >= 3))
     gaps = np.diff(exceptions[:n_exceptions], prepend=-1) - 1
     return sections, gaps, uncertain[:n_uncertain]
 
@@ -157,7 +158,7 @@ def _levels_from_stream(stream, source):
 def _bound_payload(image, valid, levels, table, low, reference=None, learned=False, version=VERSION):
     """Payload: the head section (first sample, levels, mask streams), then with
     ``learned`` contexts the context tree, then the residual section in walk order."""
-    sections, gaps, uncertain = _walk_encode(image, valid, table, low, reference, learned)
+    sections, gaps, uncertain = _walk_encode(image, valid, table, low, reference, learned, version)
     first = [int(valid[0, 0]), int(image[0, 0])]          # an index now (see _walk_encode)
     head = [np.concatenate([first, _level_stream(levels)]), gaps, *_flag_streams(uncertain, version)]
     return join_sections([pack_streams(head)] + sections)
@@ -178,7 +179,7 @@ def _bound_decode(header, payload, reference, source, reference_integral=False):
     n_contexts = _walk.layout(delta)[2]
     if learned:
         cell_contexts, n_contexts = read_contexts(tree_bytes[0], source)
-    section = read_section(section_bytes, n_contexts, rows * cols, source)
+    section = read_section(section_bytes, n_contexts, rows * cols, source, total_only=header.version >= 3)
     ref = None
     if delta:
         ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)

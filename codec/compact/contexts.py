@@ -9,7 +9,7 @@ contexts.  The tree travels in the payload as its own section, in preorder, a by
 a node::
 
     0                   a leaf (leaves are numbered in preorder)
-    p + 1, t            a split on property p (0 .. 4, in CELL_SHAPE's order):
+    p + 1, t            a split on property p (0 .. 6, in CELL_SHAPE's order):
                         cells with that property <= t go left, the rest right
 
 Each split must leave both sides a non-empty range of the property, so a tree
@@ -20,7 +20,6 @@ table of every cell's context before it decodes a sample.
 import numpy as np
 
 from .. import _tree, _walk
-from ..entropy import MAX_TOKENS
 from ..errors import RecordError
 
 __all__ = ["learn_contexts", "read_contexts", "MAX_CONTEXTS"]
@@ -33,7 +32,10 @@ _SIZES = np.array(_walk.CELL_SHAPE, np.int64)
 def learn_contexts(cells, tokens):
     """(tree section bytes, context of every cell, number of contexts) learned from
     the samples' ``cells`` and ``tokens``."""
-    numbers, histograms = _tree.occupied_cells(cells, tokens, int(np.prod(_SIZES)), MAX_TOKENS)
+    # Histograms as wide as the largest token: most frames use a third of the 64, and
+    # the tree's search runs over every token column.
+    width = int(tokens.max()) + 1 if tokens.size else 1
+    numbers, histograms = _tree.occupied_cells(cells, tokens, int(np.prod(_SIZES)), width)
     properties = np.stack(np.unravel_index(numbers, _walk.CELL_SHAPE), axis=1).astype(np.int64)
     nodes, _ = _tree.grow_tree(properties, histograms, _SIZES, MAX_CONTEXTS)
     data = bytearray()
