@@ -105,9 +105,13 @@ def _summarise(cases, pairs):
         for way in ("encode", "decode"):
             for effort in ("fast", "max"):
                 pair[f"{effort}_{way}_vs_jpegls"] = round(ms[f"compact-{effort}"][way] / ms["jpegls"][way], 2)
-        pair["fast_met"] = bool(pair["fast_vs_jpegxl2"] <= 1 and pair["fast_encode_vs_jpegls"] <= FAST_FACTOR
+        # Sizes compared in bytes, not by the rounded ratios: 6 bytes in 42,000 round to 1.000.
+        pair["fast_no_larger_than_jpegxl2"] = b["compact-fast"] <= b["jpegxl-2"]
+        pair["max_no_larger_than_jpegxl2"] = b["compact-max"] <= b["jpegxl-2"]
+        pair["max_no_larger_than_jpegxl7"] = b["compact-max"] <= b["jpegxl-7"]
+        pair["fast_met"] = bool(pair["fast_no_larger_than_jpegxl2"] and pair["fast_encode_vs_jpegls"] <= FAST_FACTOR
                                 and pair["fast_decode_vs_jpegls"] <= FAST_FACTOR)
-        pair["max_met"] = bool(pair["max_vs_jpegxl7"] <= 1 and ms["compact-max"]["encode"] <= MAX_ENCODE_MS)
+        pair["max_met"] = bool(pair["max_no_larger_than_jpegxl7"] and ms["compact-max"]["encode"] <= MAX_ENCODE_MS)
     return pairs
 
 
@@ -122,18 +126,20 @@ def _lines(pairs, rounds, machine):
              "rounds (JPEG XL 7: one call). Every output was decoded and checked: bound held, mask exact.", "",
              "## Summary", "",
              "| target | met | closest / worst |", "|---|---|---|",
-             f"| fast record <= JPEG XL 2 | {count(lambda p: p['fast_vs_jpegxl2'] <= 1)} of {n} | worst "
+             f"| fast record <= JPEG XL 2 | {count(lambda p: p['fast_no_larger_than_jpegxl2'])} of {n} | worst "
              f"{worst('fast_vs_jpegxl2'):.3f} x |",
              f"| fast encode <= 1.5 x JPEG-LS | {count(lambda p: p['fast_encode_vs_jpegls'] <= FAST_FACTOR)} of {n} "
              f"| worst {worst('fast_encode_vs_jpegls'):.2f} x |",
              f"| fast decode <= 1.5 x JPEG-LS | {count(lambda p: p['fast_decode_vs_jpegls'] <= FAST_FACTOR)} of {n} "
              f"| worst {worst('fast_decode_vs_jpegls'):.2f} x |",
-             f"| max record <= JPEG XL 7 | {count(lambda p: p['max_vs_jpegxl7'] <= 1)} of {n} | best "
+             f"| max record <= JPEG XL 7 | {count(lambda p: p['max_no_larger_than_jpegxl7'])} of {n} | best "
              f"{min(p['max_vs_jpegxl7'] for p in pairs):.3f} x, worst {worst('max_vs_jpegxl7'):.3f} x |",
              f"| max encode <= 100 ms | {count(lambda p: p['ms']['compact-max']['encode'] <= MAX_ENCODE_MS)} of {n} "
              f"| worst {max(p['ms']['compact-max']['encode'] for p in pairs):.1f} ms |",
-             f"| (max record <= JPEG XL 2) | {count(lambda p: p['max_vs_jpegxl2'] <= 1)} of {n} | worst "
-             f"{worst('max_vs_jpegxl2'):.3f} x |", "",
+             f"| (max record <= JPEG XL 2) | {count(lambda p: p['max_no_larger_than_jpegxl2'])} of {n} | worst "
+             f"{worst('max_vs_jpegxl2'):.3f} x |",
+             f"| all of fast's targets at once | {count(lambda p: p['fast_met'])} of {n} | |",
+             f"| all of max's targets at once | {count(lambda p: p['max_met'])} of {n} | |", "",
              "## Every frame and bound", "",
              "| frame | e mm | fast bytes | max bytes | JPEG XL 2 | JPEG XL 7 | fast / JXL 2 | max / JXL 7 | "
              "max / JXL 2 | fast enc / dec vs JPEG-LS | max enc / dec ms | max dec vs JPEG-LS | JPEG-LS enc / dec ms "

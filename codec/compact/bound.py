@@ -21,16 +21,33 @@ from .levels import _REFERENCE_TABLE_SPAN, MAX_LEVELS, _nearest, _quantise, _wor
 
 # The head section's streams.
 _CTX_LEVELS = 0               # first sample and levels
-_CTX_SURPRISES = 1            # gaps between mask exceptions where both neighbours agreed
+_CTX_SURPRISES = 1            # gaps between mask exceptions where both neighbours agreed (in format
+                              # 3 as the signed value whose zigzag is the gap: see _gap_stream)
 _CTX_UNCERTAIN = 2            # the same exception flags, bit by bit, where they did not: one
                               # stream in format 2, one per _walk.FLAG_CONTEXTS context in 3
+
+
+def _gap_stream(gaps, version):
+    """The head's stream of mask exception gaps.  A stream is of signed values, each
+    zigzagged to a token; a gap is never negative, so format 3 sends the value whose
+    zigzag is the gap, and a large gap loses no raw bit to a sign it cannot have."""
+    if version < 3:
+        return gaps
+    return np.where(gaps & 1, -((gaps + 1) >> 1), gaps >> 1)
+
+
+def _gaps_of(stream, version):
+    """The gaps of a head's gap stream (:func:`_gap_stream` undone)."""
+    if version < 3:
+        return stream
+    return (stream << 1) ^ (stream >> 63)
 
 
 def _flag_streams(uncertain, version):
     """The head's streams of uncertain mask flags (the walk's flag + 2 x context)."""
     if version < 3:
         return [uncertain & 1]
-    contexts = uncertain >> 1
+    contexts = (uncertain >> 1).astype(np.uint8)          # 8-bit keys: numpy's stable sort is a radix sort
     counts = np.bincount(contexts, minlength=_walk.FLAG_CONTEXTS)
     ordered = (uncertain & 1)[np.argsort(contexts, kind="stable")]
     return np.split(ordered, np.cumsum(counts)[:-1])
@@ -160,7 +177,8 @@ def _bound_payload(image, valid, levels, table, low, reference=None, learned=Fal
     ``learned`` contexts the context tree, then the residual section in walk order."""
     sections, gaps, uncertain = _walk_encode(image, valid, table, low, reference, learned, version)
     first = [int(valid[0, 0]), int(image[0, 0])]          # an index now (see _walk_encode)
-    head = [np.concatenate([first, _level_stream(levels)]), gaps, *_flag_streams(uncertain, version)]
+    head = [np.concatenate([first, _level_stream(levels)]), _gap_stream(gaps, version),
+            *_flag_streams(uncertain, version)]
     return join_sections([pack_streams(head)] + sections)
 
 
@@ -183,7 +201,7 @@ def _bound_decode(header, payload, reference, source, reference_integral=False):
     ref = None
     if delta:
         ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
-    return _walk_decode(section, gaps, flag_streams, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
+    return _walk_decode(section, _gaps_of(gaps, header.version), flag_streams, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
                         header.unit_mm, source, cell_contexts)
 
 

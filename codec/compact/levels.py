@@ -86,7 +86,12 @@ def _integer_levels(counts, low, max_error_mm, relative_error):
     so the bound is checked once per value."""
     distinct = np.flatnonzero(counts)
     levels = _cover(distinct + low, counts[distinct], max_error_mm, relative_error, 0.0)
-    table = _nearest(levels, np.arange(low, low + counts.size)).astype(np.int32)
+    if levels.size == distinct.size:
+        # Every value its own level: a value's index is its rank (the table is read
+        # only at values the frame has), ten times faster than a search per value.
+        table = (np.cumsum(counts != 0) - 1).astype(np.int32)
+    else:
+        table = _nearest(levels, np.arange(low, low + counts.size)).astype(np.int32)
     if not _within_bound(levels[table[distinct]], distinct + low, max_error_mm, relative_error):
         raise AssertionError("error bound could not be met; this is a bug")
     return levels, table

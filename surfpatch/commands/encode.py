@@ -34,9 +34,9 @@ def register(commands):
                        help="...or within R * depth where that is larger: max(MM, R * z), the bound "
                             "time-of-flight and structured-light noise calls for (default 0)")
     group.add_argument("--effort", choices=EFFORTS, default=None,
-                       help="fast: real-time, a few ms a 640 x 480 frame (default); max: contexts learned "
-                            "for each frame, 4-11 %% smaller records for 3-6 times the encode time. The "
-                            "record says which made it; decoding needs no option")
+                       help="fast: real-time, 2-5 ms a 640 x 480 frame (default); max: contexts learned "
+                            "for each frame, records 3-15 %% smaller for 3-7 times the encode time (10-19 ms). "
+                            "The record says which made it; decoding needs no option")
     add_input_options(encode)
     add_recording_options(encode)
     encode.set_defaults(func=cmd_encode)
