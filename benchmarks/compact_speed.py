@@ -23,7 +23,7 @@ from time import perf_counter
 
 import numpy as np
 
-from surfpatch.codec import load_grid
+from surfpatch.codec import Grid, load_grid
 from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder, decode_compact, encode_compact, warm_up
 
 FRAMES = ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/capture0003_depth_mm.png",
@@ -40,14 +40,22 @@ STREAMS = {"still": ["kinect_pcl/capture0001_depth_mm.png"],
 
 
 def _codecs(grid, raw):
-    """(name, encode, decode) of every codec timed on one frame."""
+    """(name, encode, decode) of every codec timed on one frame.  Compact gets the
+    uint16 frame, as the encoder daemon does and as JPEG-LS does here (the same
+    record as the float grid's: ``test_compact.py`` checks it)."""
     import imagecodecs
+    frame = _depth_frame(grid)
     for e in BOUNDS_MM:
-        record = encode_compact(grid, e)
-        yield f"compact e={e:g}", (lambda e=e: encode_compact(grid, e)), (lambda r=record: decode_compact(r))
+        record = encode_compact(frame, e)
+        yield f"compact e={e:g}", (lambda e=e: encode_compact(frame, e)), (lambda r=record: decode_compact(r))
         data = imagecodecs.jpegls_encode(raw, level=int(e))
         yield (f"jpegls e={e:g}", (lambda e=e: imagecodecs.jpegls_encode(raw, level=int(e))),
                (lambda d=data: imagecodecs.jpegls_decode(d)))
+
+
+def _depth_frame(grid):
+    """The uint16 frame of an integer-mm grid, as a depth camera's frames arrive."""
+    return Grid.of_depth(np.where(np.isnan(grid.z_mm), 0, grid.z_mm).astype(np.uint16), grid.k1_mm, grid.k2_mm)
 
 
 def _stream(grids, name):
@@ -80,7 +88,7 @@ def _cases(data):
         missing = [name for name in names if not (Path(data) / name).is_file()]
         if missing:
             sys.exit(f"{Path(data) / missing[0]}: missing frame")
-        grids = [load_grid(Path(data) / name) for name in names]
+        grids = [_depth_frame(load_grid(Path(data) / name)) for name in names]
         codec, encode, decode = _stream(grids, stream)
         cases.append({"frame": names[0], "shape": "x".join(map(str, grids[0].shape)), "codec": codec,
                       "calls": (encode, decode), "ms": ([], [])})

@@ -14,7 +14,9 @@ JPEG XL is lossless (one thread) on the frame quantised with step 2e + 1, as in
 ``surfpatch bench``; JPEG-LS is its own near-lossless mode at e.  Times are medians
 over the rounds, which interleave every (frame, bound, codec) call as
 ``compact_speed.py`` does, so a noisy second slows all codecs alike; JPEG XL effort 7
-is too slow to interleave and is timed once.  Every record and peer output is
+is too slow to interleave and is timed once.  Compact is handed the uint16 frame, as
+the encoder daemon gets it off the wire and as JPEG-LS gets it here (it makes the same
+bytes as the float grid a file loads to: ``test_compact.py`` checks it).  Every record and peer output is
 decoded and checked: the bound on every valid sample, the mask exact.  Writes
 results/effort_targets.{json,md,png}.
 """
@@ -31,7 +33,7 @@ from compact_bench import FRAMES
 from compact_speed import measure
 
 from surfpatch.bench import _quantised
-from surfpatch.codec import load_grid
+from surfpatch.codec import Grid, load_grid
 from surfpatch.codec.compact import decode_compact, encode_compact, warm_up
 
 BOUNDS_MM = (0, 1, 2)
@@ -66,13 +68,16 @@ def _cases(data_folder):
             sys.exit(f"{path}: missing frame")
         grid = load_grid(path)
         raw = np.where(np.isnan(grid.z_mm), 0, grid.z_mm).astype(np.uint16)
+        frame = Grid.of_depth(raw, grid.k1_mm, grid.k2_mm)
         for e in BOUNDS_MM:
             pair = {"frame": name, "max_error_mm": e, "bytes": {}, "ms": {}}
             for effort in ("fast", "max"):
-                record = encode_compact(grid, e, effort=effort)
+                record = encode_compact(frame, e, effort=effort)
+                if record != encode_compact(grid, e, effort=effort):
+                    sys.exit(f"{name} e={e} {effort}: the uint16 frame and the float grid code differently")
                 _check(decode_compact(record).z_mm, grid, e, f"{name} e={e} {effort}")
                 pair["bytes"][f"compact-{effort}"] = len(record)
-                cases.append((pair, f"compact-{effort}", (lambda g=grid, e=e, f=effort: encode_compact(g, e, effort=f),
+                cases.append((pair, f"compact-{effort}", (lambda g=frame, e=e, f=effort: encode_compact(g, e, effort=f),
                                                           lambda r=record: decode_compact(r))))
             jpegls = ic.jpegls_encode(raw, level=e)
             cases.append((pair, "jpegls", (lambda raw=raw, e=e: ic.jpegls_encode(raw, level=e),
