@@ -22,7 +22,12 @@ so what matters is each idea's change from base.  Ideas:
   the previous two residuals of the step, the neighbours' residuals, the level) while a
   split saves more than a byte, each node costed at 2 bytes;
 * ``smoothed``: the walk's vertical steps predicted from the two neighbours and the four
-  diagonal ones (weights 3/4 and 1/4) where those agree.
+  diagonal ones (weights 3/4 and 1/4) where those agree;
+* ``cubic``: a sample whose two neighbours and the two beyond them (3 half-strides
+  out) are valid predicted by 4-tap cubic interpolation, (9 (a + b) - a' - b') / 16,
+  clipped to [a, b];
+* ``select``: where the two neighbours differ by 8 levels or more (an edge), the one
+  nearer the sample coded before it along its row, when that one's value is final.
 
 The armour: an ASCII record cannot carry 8 bits a character.  Base 91 (format 3's)
 costs 23.1 %, base 85 (format 2's) 25 %; the densest printable alphabet (94
@@ -83,15 +88,41 @@ def _smoothed(f, v, i, off, half, c, cols, a, b, p):
     return (12 * (a + b) + 2 * (f[ul] + f[ur] + f[dl] + f[dr]) + 16) // 32
 
 
+@njit(cache=True, inline="always")
+def _cubic(f, v, i, off, lo, hi, a, b, p):
+    """4-tap cubic interpolation from a, b and the samples beyond them, where valid."""
+    if not (lo and hi and v[i - 3 * off] and v[i + 3 * off]):
+        return p
+    q = (9 * (a + b) - f[i - 3 * off] - f[i + 3 * off] + 8) >> 4
+    return min(max(q, min(a, b)), max(a, b))
+
+
+@njit(cache=True, inline="always")
+def _idea_prediction(f, v, final, i, off, half, r, c, rows, cols, c0, dc, axis, a, b, p, smooth, mode):
+    """The prediction of a sample with both neighbours valid under the idea measured."""
+    if smooth and axis == 0:
+        return _smoothed(f, v, i, off, half, c, cols, a, b, p)
+    if mode == 1:
+        lo = (c - 3 * half >= 0) if axis == 1 else (r - 3 * half >= 0)
+        hi = (c + 3 * half < cols) if axis == 1 else (r + 3 * half < rows)
+        return _cubic(f, v, i, off, lo, hi, a, b, p)
+    if mode == 2 and abs(a - b) >= 8 and c - dc >= c0 and v[i - dc] and final[i - dc]:
+        w = f[i - dc]
+        return a if abs(w - a) <= abs(w - b) else b
+    return p
+
+
 @njit(cache=True)
-def _walk_residuals(image, valid, axes, halves, smooth=False):
+def _walk_residuals(image, valid, axes, halves, smooth=False, mode=0):
     """Each valid sample's residual and context in the shipped walk (intra); with
-    ``smooth`` the vertical steps are predicted by :func:`_smoothed`."""
+    ``smooth`` the vertical steps are predicted by :func:`_smoothed`; ``mode`` 1 is
+    ``cubic``, 2 ``select`` (see the module doc)."""
     rows, cols = image.shape
     f = image.ravel().copy()
     v = valid.ravel()
     res = np.zeros(f.size, np.int64)
     cls = np.full(f.size, -1, np.int64)
+    final = np.ones(f.size, np.bool_)       # the value is known within the step: no raw bits
     if not v[0]:
         f[0] = 0
     for step in range(axes.size):
@@ -105,11 +136,13 @@ def _walk_residuals(image, valid, axes, halves, smooth=False):
                 a, va = f[i - off], v[i - off]
                 b, vb = (f[i + off], v[i + off]) if i + off < limit else (a, False)
                 p = (a + b) >> 1 if va == vb else (a if va else b)
-                if smooth and axis == 0 and va and vb:
-                    p = _smoothed(f, v, i, off, half, c, cols, a, b, p)
+                if va and vb:
+                    p = _idea_prediction(f, v, final, i, off, half, r, c, rows, cols, c0, dc, axis, a, b, p, smooth,
+                                         mode)
                 cls[i] = stride * 13 + _spread_class(a, va, b, vb)
                 if v[i]:
                     res[i] = f[i] - p
+                    final[i] = ((res[i] << 1) ^ (res[i] >> 63)) < 16
                 else:
                     f[i] = p
     return res, cls
@@ -260,6 +293,9 @@ def ideas(path):
     out["learned tree"] = learned_tree_bytes(r, properties.astype(np.int64))
     smoothed, smoothed_contexts = _walk_residuals(index, valid.copy(), axes, halves, True)
     out["smoothed"] = cost_bytes(smoothed[mask], smoothed_contexts[mask])
+    for mode, name in ((1, "cubic"), (2, "select")):
+        other, other_contexts = _walk_residuals(index, valid.copy(), axes, halves, False, mode)
+        out[name] = cost_bytes(other[mask], other_contexts[mask])
     raster, activity = _raster_residuals(index, valid)
     edges = np.array([0, 1, 2, 3, 5, 7, 10, 14, 20, 30, 50, 80, 140, 250, 500])
     out["raster MED"] = cost_bytes(raster[valid.ravel()], np.searchsorted(edges, activity, "right")[valid.ravel()])

@@ -3,7 +3,7 @@
 A compact record is two lines of text::
 
     surfpatch-compact/3 mode=bound shape=480x640 k1=1.0 k2=1.0 max_error=1.0 relative_error=0.0 unit=1.0
-        frame=key effort=fast bytes=35232 crc32=eb56131d
+        frame=key effort=fast bytes=35118 crc32=98ccf32b
     <payload: the binary payload in base 91 (:mod:`..armour`)>
 
 (the header is one line; it is folded here).  The first line names the format and
@@ -50,8 +50,12 @@ between the head and the residuals.  The decoder reads the effort from the heade
 
 **Formats.**  Format 3 (surfpatch 0.5) is format 2 (0.2 - 0.4) with the base-91
 armour instead of base 85 (23.1 % over the bytes instead of 25 %), the ``effort``
-word, and effort max.  Both are read; ``version=2`` writes format 2 byte for byte
-as 0.4 did, for readers that predate 3 (its codec id is ``surfpatch.compact.v2``).
+word and effort max, and at either effort: the uncertain mask flags in contexts of
+the validity of the samples coded before them in their step (``_walk.FLAG_CONTEXTS``),
+the residual section's tables with one count for all contexts (the walk gives each
+value its context), and the mask gaps sent without a sign bit.  Both are read;
+``version=2`` writes format 2 byte for byte as 0.4 did, for readers that predate 3
+(its codec id is ``surfpatch.compact.v2``).
 
 Invalid samples stay invalid: the mask round-trips exactly.
 
