@@ -4,10 +4,11 @@
 
 Timings on a shared VM swing by a factor of two from second to second (another
 tenant on the same core), so one best-of-3 says little.  This script interleaves
-the codecs: each round times one call of every (frame, codec) pair in turn, so a
-slow second slows them all alike, and reports the median and the 10th and 90th
+the codecs: each round times one call of every (frame, codec) pair, in an order
+shuffled round by round, so a slow second slows them all alike, and reports the median and the 10th and 90th
 percentiles over the rounds, with the ratio of compact's median to JPEG-LS's at the
-same bound in the same rounds (below 1: compact is faster).  Two rows time the
+same bound in the same rounds (below 1: compact is faster), and format 2 (as
+surfpatch 0.4 wrote it) in the same rounds beside format 3.  Two rows time the
 temporal coders the daemons use, on a still scene and on a live one (``STREAMS``).
 The swings are contention for the core, not time taken from it: thread CPU time
 moves with wall time here.  One thread, one process (numba's kernels compiled
@@ -17,6 +18,7 @@ beforehand).  Writes results/compact_speed.{json,md}.
 import argparse
 import json
 import platform
+import random
 import sys
 from pathlib import Path
 from time import perf_counter
@@ -48,6 +50,10 @@ def _codecs(grid, raw):
     for e in BOUNDS_MM:
         record = encode_compact(frame, e)
         yield f"compact e={e:g}", (lambda e=e: encode_compact(frame, e)), (lambda r=record: decode_compact(r))
+        # Format 2 as 0.4 wrote it, in the same rounds: what format 3 costs in time.
+        old = encode_compact(frame, e, version=2)
+        yield (f"compact format 2 e={e:g}", (lambda e=e: encode_compact(frame, e, version=2)),
+               (lambda r=old: decode_compact(r)))
         data = imagecodecs.jpegls_encode(raw, level=int(e))
         yield (f"jpegls e={e:g}", (lambda e=e: imagecodecs.jpegls_encode(raw, level=int(e))),
                (lambda d=data: imagecodecs.jpegls_decode(d)))
@@ -96,12 +102,16 @@ def _cases(data):
 
 
 def measure(cases, rounds):
-    """Time every call of every case, interleaved: each round runs every case once."""
+    """Time every call of every case, interleaved: each round runs every case once,
+    in an order shuffled round by round.  In a fixed order a case that follows its
+    own kind (format 3 after format 2, say) ran up to 10 % faster than one that
+    follows another codec, whose code and tables the core has just loaded."""
     for case in cases:                       # first calls touch caches and buffers
         for call in case["calls"]:
             call()
+    order = random.Random(15)
     for round_ in range(rounds):
-        for case in cases:
+        for case in order.sample(cases, len(cases)):
             for call, times in zip(case["calls"], case["ms"]):
                 started = perf_counter()
                 call()
@@ -121,7 +131,8 @@ def _rows(cases):
         rows.append(row)
     by_case = {(row["frame"], row["codec"]): row for row in rows}
     for row in rows:
-        peer = by_case.get((row["frame"], row["codec"].split(" temporal")[0].replace("compact", "jpegls")))
+        peer = by_case.get((row["frame"], row["codec"].split(" temporal")[0].replace(" format 2", "")
+                            .replace("compact", "jpegls")))
         if row["codec"].startswith("compact") and peer:
             for way in ("encode", "decode"):
                 row[f"{way}_vs_jpegls"] = round(row[f"{way}_ms_median"] / peer[f"{way}_ms_median"], 2)
@@ -134,8 +145,8 @@ def _write(rows, rounds, out):
             "python": platform.python_version()}
     (out / "compact_speed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
     lines = ["# Compact profile speed against JPEG-LS", "",
-             f"`python benchmarks/compact_speed.py --rounds {rounds}`: {rounds} interleaved rounds, "
-             "one thread; ms, median (10th-90th percentile); \"/ JPEG-LS\" is compact's median over "
+             f"`python benchmarks/compact_speed.py --rounds {rounds}`: {rounds} interleaved rounds in shuffled "
+             "order, one thread; ms, median (10th-90th percentile); \"/ JPEG-LS\" is compact's median over "
              "JPEG-LS's at the same bound in the same rounds.", "",
              "| frame | shape | codec | encode ms | / JPEG-LS | decode ms | / JPEG-LS |",
              "|---|---|---|---|---|---|---|"]

@@ -12,8 +12,8 @@ The targets, armour included:
 
 JPEG XL is lossless (one thread) on the frame quantised with step 2e + 1, as in
 ``surfpatch bench``; JPEG-LS is its own near-lossless mode at e.  Times are medians
-over the rounds, which interleave every (frame, bound, codec) call as
-``compact_speed.py`` does, so a noisy second slows all codecs alike; JPEG XL effort 7
+over the rounds, which interleave every (frame, bound, codec) call in a shuffled
+order as ``compact_speed.py`` does, so a noisy second slows all codecs alike; JPEG XL effort 7
 is too slow to interleave and is timed once.  Compact is handed the uint16 frame, as
 the encoder daemon gets it off the wire and as JPEG-LS gets it here (it makes the same
 bytes as the float grid a file loads to: ``test_compact.py`` checks it).  Every record and peer output is
@@ -156,7 +156,8 @@ def _lines(pairs, rounds, machine):
             f"| {p['frame']} | {p['max_error_mm']} | {b['compact-fast']} | {b['compact-max']} | {b['jpegxl-2']} | "
             f"{b['jpegxl-7']} | {p['fast_vs_jpegxl2']:.3f} | {p['max_vs_jpegxl7']:.3f} | {p['max_vs_jpegxl2']:.3f} | "
             f"{p['fast_encode_vs_jpegls']:.2f} / {p['fast_decode_vs_jpegls']:.2f} | "
-            f"{ms['compact-max']['encode']:.1f} / {ms['compact-max']['decode']:.1f} | {p['max_decode_vs_jpegls']:.2f} | "
+            f"{ms['compact-max']['encode']:.1f} / {ms['compact-max']['decode']:.1f} | "
+            f"{p['max_decode_vs_jpegls']:.2f} | "
             f"{ms['jpegls']['encode']:.1f} / {ms['jpegls']['decode']:.1f} | "
             f"{ms['jpegxl-2']['encode']:.1f} / {ms['jpegxl-2']['decode']:.1f} | {ms['jpegxl-7']['encode']:.0f} |")
     return lines

@@ -91,12 +91,10 @@ def grow_tree(properties, histograms, sizes, max_leaves):
     """The tree over the occupied cells (their ``properties``, cells x properties,
     and token ``histograms``), each property p in 0 .. sizes[p] - 1.
 
-    Returns (nodes, leaf of each occupied cell): ``nodes`` in preorder, one int64
-    each: -1 for a leaf, else property * 256 + threshold.  Leaves are numbered in
-    preorder."""
+    Returns the nodes in preorder, one int64 each: -1 for a leaf, else property *
+    256 + threshold.  Leaves are numbered in preorder."""
     n_cells, n_properties = properties.shape
     order = np.arange(n_cells)
-    leaf_of = np.zeros(n_cells, np.int64)
     nodes = np.empty(2 * max_leaves, np.int64)
     marginal = np.empty((sizes.max(), histograms.shape[1]), np.int64)
     # The stack holds (start, end, low..., high...) of nodes still to visit; right
@@ -117,8 +115,6 @@ def grow_tree(properties, histograms, sizes, max_leaves):
         if p < 0 or saving <= SPLIT_BITS:
             nodes[n_nodes] = -1
             n_nodes += 1
-            for k in range(start, end):
-                leaf_of[order[k]] = leaves
             leaves += 1
             pending -= 1
             continue
@@ -142,4 +138,4 @@ def grow_tree(properties, histograms, sizes, max_leaves):
                 row[2 + n_properties + p] = threshold
             depth += 1
         pending += 1
-    return nodes[:n_nodes], leaf_of
+    return nodes[:n_nodes]

@@ -53,8 +53,9 @@ TEMPORAL = 11                  # temporal classes by bit length of |reference - 
 # the signs of those samples' residuals (0 negative, 1 zero or unknown, 2 positive: a
 # large residual's sign is in its raw bits, read after the step); *neighbours* the sum
 # of its two predicting neighbours' token classes.  Everything a cell reads is
-# decoded before the sample.  The signs were measured to save 1-2 % more on the real
-# frames: on a curved surface the mean of two neighbours errs the same way along it.
+# decoded before the sample.  The signs save 0.1-1.1 % more on the real frames (most
+# on the Azure Kinect's smooth surfaces: on a curved surface the mean of two
+# neighbours errs the same way all along it).
 KINDS = SPATIAL + TEMPORAL
 TOKEN_CLASSES = 7
 NEIGHBOUR_CLASSES = 8

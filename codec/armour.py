@@ -12,7 +12,7 @@ format's version chooses it:
   characters but quote, backslash and comma, so a record still sits in a JSON
   string or a CSV field as it is (not in a shell word: quote it there).  The
   densest printable armour, 94 characters, would cost 22.2 %; the three it leaves
-  out cost 0.9 % of a record.
+  out cost 0.7 % of a record.
 
 Both are canonical: a text is accepted only as the spelling :func:`armour` writes,
 so no changed character decodes to the same bytes unnoticed.

@@ -1,8 +1,9 @@
 """Error-bounded mode (``mode=bound``): the coarse-to-fine walk over level indices.
 
 The index image is coded coarse to fine (:mod:`.._walk`); the payload is the head
-section (first sample, levels, mask streams) and then the residual section in walk
-order (:mod:`..entropy`).  A delta frame predicts from its reference frame.
+section (first sample, levels, mask streams), at effort max the context tree
+(:mod:`.contexts`), and then the residual section in walk order (:mod:`..entropy`).
+A delta frame predicts from its reference frame.
 """
 
 import functools
@@ -201,8 +202,8 @@ def _bound_decode(header, payload, reference, source, reference_integral=False):
     ref = None
     if delta:
         ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
-    return _walk_decode(section, _gaps_of(gaps, header.version), flag_streams, (rows, cols), int(head[1]), bool(head[0]), ref, levels,
-                        header.unit_mm, source, cell_contexts)
+    return _walk_decode(section, _gaps_of(gaps, header.version), flag_streams, (rows, cols), int(head[1]),
+                        bool(head[0]), ref, levels, header.unit_mm, source, cell_contexts)
 
 
 def _reference_index(reference_z, levels, unit, shape, source, integral=False):

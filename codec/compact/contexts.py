@@ -37,7 +37,7 @@ def learn_contexts(cells, tokens):
     width = int(tokens.max()) + 1 if tokens.size else 1
     numbers, histograms = _tree.occupied_cells(cells, tokens, int(np.prod(_SIZES)), width)
     properties = np.stack(np.unravel_index(numbers, _walk.CELL_SHAPE), axis=1).astype(np.int64)
-    nodes, _ = _tree.grow_tree(properties, histograms, _SIZES, MAX_CONTEXTS)
+    nodes = _tree.grow_tree(properties, histograms, _SIZES, MAX_CONTEXTS)
     data = bytearray()
     for node in nodes:
         data += b"\0" if node < 0 else bytes([node // 256 + 1, node % 256])
