@@ -134,6 +134,9 @@ class CompactCodec:
         self.effort, _ = _check_effort(effort, self.version)
         if transform is not None and transform not in TRANSFORMS:
             raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
+        if transform is not None and self.effort != "fast":
+            raise ValueError("the effort is a bound-mode setting: transform mode codes the paper's coefficients "
+                             "one way")
         self.transform = transform
         self.q = check_q(q)
         if transform is None:

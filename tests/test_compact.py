@@ -506,6 +506,8 @@ def test_the_codec_object_travels_as_config():
         CompactCodec(1.0, 1.5)
     with pytest.raises(ValueError, match="unknown effort 'warp'"):
         CompactCodec(1.0, effort="warp")
+    with pytest.raises(ValueError, match="effort is a bound-mode setting"):
+        CompactCodec(transform="dct", effort="max")
 
 
 def test_the_version_2_codec_still_writes_what_0_4_wrote_and_reads_everything():
