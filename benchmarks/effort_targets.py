@@ -167,7 +167,8 @@ def _plot(pairs, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    labels = [f"{Path(p['frame']).stem[:18]} e{p['max_error_mm']}" for p in pairs]
+    labels = [f"{Path(p['frame']).stem.replace('_depth_mm', '').replace('_depth', '')[-16:]} e{p['max_error_mm']}"
+              for p in pairs]
     x = np.arange(len(pairs))
     figure, (sizes, times) = plt.subplots(2, 1, figsize=(13, 7.5), sharex=True)
     sizes.plot(x, [p["fast_vs_jpegxl2"] for p in pairs], "o-", label="fast / JPEG XL 2")
