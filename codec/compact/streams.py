@@ -20,7 +20,8 @@ class TemporalEncoder:
     smaller of the two is sent.  After a delta frame loses that way, the next 1, then
     2, 4, ... frames (at most ``key_interval``) are key frames without a delta try, so
     a scene that keeps moving costs one coding per frame instead of two; a delta frame
-    that wins resets the wait to 1.
+    that wins resets the wait to 1.  ``effort`` and ``version`` are those of
+    :func:`.encode_compact`, for every frame of the stream.
     """
 
     def __init__(self, max_error_mm=0.0, relative_error=0.0, key_interval=30, effort="fast", version=VERSION):
