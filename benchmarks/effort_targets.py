@@ -30,10 +30,10 @@ from time import perf_counter
 
 import numpy as np
 from compact_bench import FRAMES
-from compact_speed import measure
+from compact_speed import _depth_frame, measure
 
-from surfpatch.bench import _quantised
-from surfpatch.codec import Grid, load_grid
+from surfpatch.bench import _measure, jpegxl_calls
+from surfpatch.codec import load_grid
 from surfpatch.codec.compact import decode_compact, encode_compact, warm_up
 
 BOUNDS_MM = (0, 1, 2)
@@ -42,20 +42,20 @@ MAX_ENCODE_MS = 100.0
 
 
 def _check(decoded_mm, grid, e, what):
-    valid = ~np.isnan(grid.z_mm)
-    if not np.array_equal(~np.isnan(decoded_mm), valid):
+    figures = _measure(grid.z_mm, decoded_mm)
+    if not figures["mask_exact"]:
         sys.exit(f"{what}: the mask did not come back exactly")
-    if np.abs(decoded_mm[valid] - grid.z_mm[valid]).max(initial=0) > e:
+    if figures["max_error_mm"] > e:
         sys.exit(f"{what}: the bound {e} mm does not hold")
 
 
 def _jxl(ic, raw, e, effort):
-    q, step = _quantised(raw, e)
-    encode = lambda: ic.jpegxl_encode(q, lossless=True, effort=effort, numthreads=1)        # noqa: E731
+    """(bytes, encode call, decode call, decoded mm with NaN) of ``surfpatch bench``'s
+    JPEG XL peer at ``effort``."""
+    encode, decode, step = jpegxl_calls(ic, raw, e, effort)
     data = encode()
-    decode = lambda: ic.jpegxl_decode(data, numthreads=1)                                  # noqa: E731
-    back = np.asarray(decode()).astype(np.float64) * step
-    return data, encode, decode, np.where(back > 0, back, np.nan)
+    back = np.asarray(decode(data)).astype(np.float64) * step
+    return data, encode, (lambda: decode(data)), np.where(back > 0, back, np.nan)
 
 
 def _cases(data_folder):
@@ -67,8 +67,8 @@ def _cases(data_folder):
         if not path.is_file():
             sys.exit(f"{path}: missing frame")
         grid = load_grid(path)
-        raw = np.where(np.isnan(grid.z_mm), 0, grid.z_mm).astype(np.uint16)
-        frame = Grid.of_depth(raw, grid.k1_mm, grid.k2_mm)
+        frame = _depth_frame(grid)
+        raw = frame.depth_mm
         for e in BOUNDS_MM:
             pair = {"frame": name, "max_error_mm": e, "bytes": {}, "ms": {}}
             for effort in ("fast", "max"):

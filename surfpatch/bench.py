@@ -20,7 +20,7 @@ from surfpatch.codec import CompactCodec, PaperCodec, load_grid
 from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder
 from surfpatch.errors import SurfpatchError, import_extra
 
-__all__ = ["run_bench", "bar_table", "plot_bench", "PEERS", "FAST_FACTOR", "COMPACT_EFFORTS"]
+__all__ = ["run_bench", "bar_table", "plot_bench", "jpegxl_calls", "PEERS", "FAST_FACTOR", "COMPACT_EFFORTS"]
 
 PAPER_Q = (100, 50, 20)
 #: The compact rows and the effort of each: the default, and the learned contexts.
@@ -99,13 +99,21 @@ def _peer_png1(ic, raw, e):
     return _peer_png(ic, raw, e, level=1)
 
 
+def jpegxl_calls(ic, raw, e, effort):
+    """(encode, decode, step) of the JPEG XL peer: libjxl's modular mode, lossless at
+    ``effort``, one thread, on the frame quantised with step 2e + 1.  ``encode()``
+    gives the bytes, ``decode(data)`` the quantised frame, to multiply by ``step``."""
+    q, step = _quantised(raw, e)
+    return (lambda: ic.jpegxl_encode(q, lossless=True, effort=effort, numthreads=1),
+            lambda data: ic.jpegxl_decode(data, numthreads=1), step)
+
+
 def _peer_jpegxl(effort):
-    """JPEG XL (libjxl's modular mode, lossless) at ``effort``, one thread, on the
-    frame quantised with step 2e + 1."""
+    """The JPEG XL peer at ``effort`` (:func:`jpegxl_calls`)."""
     def peer(ic, raw, e):
-        q, step = _quantised(raw, e)
-        data, enc = _timed(ic.jpegxl_encode, q, lossless=True, effort=effort, numthreads=1)
-        back, dec = _timed(ic.jpegxl_decode, data, numthreads=1)
+        encode, decode, step = jpegxl_calls(ic, raw, e, effort)
+        data, enc = _timed(encode)
+        back, dec = _timed(decode, data)
         return data, np.asarray(back).astype(np.int64) * step, enc, dec
     return peer
 
