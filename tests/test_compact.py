@@ -76,16 +76,19 @@ SHARED_FRAMES = ([f"kinect_pcl/capture000{k}_depth_mm.png" for k in range(1, 6)]
 @pytest.mark.parametrize("name", SHARED_FRAMES, ids=lambda name: name.split("/")[-1])
 def test_every_effort_keeps_the_bound_and_the_mask_on_every_real_frame(name):
     """And on every real frame effort max is smaller than fast (its learned contexts
-    pay for their tree)."""
+    pay for their tree), and decodes to the very grid fast does: the effort changes
+    only the entropy coding, so the error statistics tested below hold at both."""
     from support import shared
     grid = load_grid(shared(name))
     for max_error in (0.0, 1.0, 2.0):
-        sizes = {}
+        sizes, grids = {}, {}
         for effort in EFFORTS:
             text = encode_compact(grid, max_error, effort=effort)
-            assert within_bound(decode_compact(text).z_mm, grid.z_mm, max_error)
+            grids[effort] = decode_compact(text).z_mm
+            assert within_bound(grids[effort], grid.z_mm, max_error)
             sizes[effort] = len(text)
         assert sizes["max"] < sizes["fast"]
+        assert grids["max"].tobytes() == grids["fast"].tobytes()
 
 
 depth_frames = hnp.arrays(np.uint16, st.tuples(st.integers(1, 24), st.integers(1, 24)),
