@@ -32,7 +32,7 @@ _EXPORTS = {
     "load_grid": ".loaders", "save_grid": ".loaders",
     "compression_rate": ".metrics", "error_stats": ".metrics", "reference_sizes": ".metrics",
     "DEFAULT_PRECISION": ".records", "dumps": ".records", "loads": ".records",
-    "warm_up": ".compact",
+    "warm_up": ".warm",
 }
 
 __all__ = sorted([*_EXPORTS, "TRANSFORMS", "METHODS", "SurfpatchError", "InputError", "RecordError"])

@@ -2,9 +2,19 @@
 
 Between planes r and r+1 (``k1`` apart) ``m`` new rows are inserted, so the output
 grid has ``(D1 - 1)(m + 1) + 1`` rows spaced ``k1 / (m + 1)``; plane r lands on
-output row ``r (m + 1)``.  A new row exists only over the overlap of the two planes'
-valid spans [v1, v2]; holes inside a plane's span are bridged linearly first (the
-paper profile's reading, paper notes).
+output row ``r (m + 1)`` with its own samples (densification fills no hole in a
+plane).  Where the new rows exist depends on what the grid is:
+
+* **a grid without a camera** (a mesh resampled by structured planes, a range grid,
+  an orthographic frame): the paper profile's reading (paper notes).  Holes inside a
+  plane's valid span [v1, v2] are bridged linearly first, and a new row exists over
+  the overlap of its two planes' spans.
+* **a pinhole frame** (a grid with a camera): nothing is bridged.  A new sample
+  exists only where the samples above and below it are both valid and no farther
+  apart in depth than the limit the meshes use (:data:`.meshtext.EDGE_FOOTPRINTS`
+  pixel footprints at their mean depth, ``20 z / f``), and the new rows of a gap are
+  solved separately on each side of a depth edge along either plane: the surface
+  between a person and the wall behind stays a hole.
 
 ``laplace``: the discrete Laplace equation on each strip with the true spacings
 dy = k1 / (m + 1) across rows and dx = k2 along them::
@@ -12,33 +22,47 @@ dy = k1 / (m + 1) across rows and dx = k2 along them::
     (u[i-1,j] - 2 u[i,j] + u[i+1,j]) / dy^2 + (u[i,j-1] - 2 u[i,j] + u[i,j+1]) / dx^2 = 0
 
 with Dirichlet data: the two planes above and below, and at the two ends of each new
-row the values interpolated linearly between the planes' end samples.  All strips are
-solved at once as one symmetric positive-definite banded system (unknowns ordered
-column by column within a strip, so the half-bandwidth is m) by a banded Cholesky
-solve: O(unknowns * m^2), no iteration, exact to rounding.
+row the values interpolated linearly between the planes' end samples.  Solved
+exactly (to rounding) by a sine transform across the strip and a tridiagonal solve
+along it (:mod:`._densify`): O(m) work a new sample, no iteration.
 
 ``cubic``: the paper's proposed improvement, a cubic (4-point Lagrange) polynomial
 through 4 consecutive planes, evaluated column by column at the new rows.  The
 stencil is centred on the gap and shifted inward at the first and last gap; where one
-of the outer planes is invalid at a column, that column falls back to the linear
-interpolation between the two bounding planes.
+of the outer planes is invalid at a column (or, in a pinhole frame, across a depth
+edge from its neighbour), that column falls back to the linear interpolation
+between the two bounding planes.
+
+Both run in one compiled pass (``nogil``: a receiver's worker threads densify on
+every core) whose working memory beyond the output grid is one strip's spectrum
+(``m`` x columns) and, without a camera, one bridged copy of the planes.
 """
 
 import numpy as np
-from scipy.linalg import solveh_banded
 
-from .grid import fill_row_gaps, row_spans
+from ._densify import CUBIC, LAPLACE, densify_kernel
+from .grid import Grid
+from .meshtext import EDGE_FOOTPRINTS
 from .names import METHODS
 
-__all__ = ["METHODS", "densify", "laplace_strips", "STRIP_SAMPLES", "output_rows"]
+__all__ = ["METHODS", "densify", "output_rows", "edge_per_mm", "PITCH_RANGE_MM", "warm_up"]
 
-#: Output samples densified at once: the working set beyond the output grid itself.
-STRIP_SAMPLES = 1 << 18
+#: Spacings the stencil can weigh: 1 / pitch^2 times depths and sums of them stay
+#: far inside float64 (a hostile header's 1e-300 mm overflowed the old solve).
+PITCH_RANGE_MM = (1e-100, 1e100)
 
 
 def output_rows(rows, m):
     """Rows of a grid of ``rows`` planes densified with ``m`` new rows per gap."""
     return rows if m <= 0 or rows < 2 else (rows - 1) * (m + 1) + 1
+
+
+def edge_per_mm(camera):
+    """The depth-edge limit of a pinhole frame as a factor of the two depths' sum: a
+    step ``|z1 - z2|`` over ``edge_per_mm(camera) * (z1 + z2)`` is an edge, which is
+    :data:`.meshtext.EDGE_FOOTPRINTS` pixel footprints at the mean depth (the meshes'
+    limit).  0 (no limit) for a grid without a camera."""
+    return 0.0 if camera is None else EDGE_FOOTPRINTS / (2.0 * min(camera.fx, camera.fy))
 
 
 def densify(grid, m, method="laplace"):
@@ -50,133 +74,34 @@ def densify(grid, m, method="laplace"):
         raise ValueError(f"the number of new rows per gap must be >= 0, got {m}")
     if m == 0 or grid.shape[0] < 2:
         return grid.replace()
-    planes = fill_row_gaps(grid.z_mm)
-    first, last = row_spans(~np.isnan(planes))
-    # The overlap of each pair of adjacent planes' spans, per gap.
-    lo = np.maximum(first[:-1], first[1:])
-    hi = np.minimum(last[:-1], last[1:])
-    exists = (first[:-1] >= 0) & (first[1:] >= 0) & (lo <= hi)
-    gaps, cols = planes.shape[0] - 1, planes.shape[1]
-    dense = np.empty((gaps * (m + 1) + 1, cols))
-    # In strips of gaps: every gap's new rows depend on its own planes only (and the
-    # cubic's on two more), so peak memory is the output and one strip's work.
-    step = max(1, STRIP_SAMPLES // ((m + 1) * cols))
-    for g0 in range(0, gaps, step):
-        g1 = min(gaps, g0 + step)
-        if method == "laplace":
-            new_rows = _laplace_gaps(planes[g0:g1 + 1], lo[g0:g1], hi[g0:g1], exists[g0:g1], m,
-                                     grid.k1_mm / (m + 1), grid.k2_mm)
-        else:
-            new_rows = _cubic_gaps(planes, lo, hi, exists, m, g0, g1)
-        block = dense[g0 * (m + 1):g1 * (m + 1)].reshape(g1 - g0, m + 1, cols)
-        block[:, 0] = planes[g0:g1]
-        block[:, 1:] = new_rows
-    dense[-1] = planes[-1]
-    # Plane rows keep the input's own validity (densification fills no hole in a plane).
-    dense[::m + 1][np.isnan(grid.z_mm)] = np.nan
+    z = np.ascontiguousarray(grid.z_mm, dtype=np.float64)
+    dense = np.empty((output_rows(z.shape[0], m), z.shape[1]))
+    dy, dx = grid.k1_mm / (m + 1), grid.k2_mm
+    if not (PITCH_RANGE_MM[0] <= min(dy, dx) and max(dy, dx) <= PITCH_RANGE_MM[1]):
+        raise ValueError(f"densify: a pitch of {grid.k1_mm:g} x {grid.k2_mm:g} mm (new rows {dy:g} mm apart) is "
+                         f"outside {PITCH_RANGE_MM[0]:g} .. {PITCH_RANGE_MM[1]:g} mm, where the Laplace stencil's "
+                         "weights 1 / pitch^2 stay finite")
+    densify_kernel(z, m, CUBIC if method == "cubic" else LAPLACE, dy, dx, edge_per_mm(grid.camera),
+                   grid.camera is None, _cubic_weights(m, z.shape[0]), dense)
     camera = None if grid.camera is None else grid.camera.rows_scaled(m + 1, dense.shape[0])
-    return grid.replace(z_mm=dense, k1_mm=grid.k1_mm / (m + 1), camera=camera)
+    # The kernel writes finite values or NaN only: the grid takes its array as it is.
+    return Grid.decoded(dense, grid.k1_mm / (m + 1), grid.k2_mm, grid.origin_mm, grid.pose, camera)
 
 
-def _linear_new_rows(top, bottom, m):
-    """(gaps, m, cols) values interpolated linearly between top and bottom planes."""
-    t = (np.arange(1, m + 1) / (m + 1))[None, :, None]
-    return (1 - t) * top[:, None, :] + t * bottom[:, None, :]
+def warm_up():
+    """Load (or compile) the kernel: one call compiles it for every method, m and grid."""
+    densify(Grid(np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]])), 1)
 
 
-def _span_mask(lo, hi, exists, cols):
-    j = np.arange(cols)
-    return exists[:, None] & (j >= lo[:, None]) & (j <= hi[:, None])
-
-
-def _laplace_gaps(planes, lo, hi, exists, m, dy, dx):
-    top, bottom = planes[:-1], planes[1:]
-    gaps, cols = top.shape
-    # Start from the linear interpolation: it is exact at the overlap's two end columns
-    # (the Dirichlet data there) and is what spans of one or two columns get.
-    out = _linear_new_rows(top, bottom, m)
-    inside = _span_mask(lo, hi, exists, cols)
-    out[~np.broadcast_to(inside[:, None, :], out.shape)] = np.nan
-    solvable = exists & (hi - lo >= 2)
-    if solvable.any():
-        g = np.nonzero(solvable)[0]
-        left = out[g, :, lo[g]]    # (strips, m): Dirichlet values at the left end
-        right = out[g, :, hi[g]]
-        # Interior columns lo+1 .. hi-1 of every strip, as (strip, column) pairs.
-        widths = hi[g] - lo[g] - 1
-        strip = np.repeat(np.arange(g.size), widths)
-        offsets = np.arange(widths.sum()) - np.repeat(np.cumsum(widths) - widths, widths)
-        col = lo[g][strip] + 1 + offsets
-        solution = laplace_strips(top[g[strip], col], bottom[g[strip], col], left, right,
-                                  strip, widths, dy, dx)
-        out[g[strip], :, col] = solution
-    return out
-
-
-def laplace_strips(top, bottom, left, right, strip, widths, dy, dx):
-    """Solve the Dirichlet Laplace problem on many strips of m rows at once.
-
-    ``top`` and ``bottom`` hold, for every interior column of every strip (in strip
-    order), the boundary values above and below; ``strip`` says which strip each column
-    belongs to and ``widths`` how many interior columns each strip has.  ``left`` and
-    ``right`` (strips, m) are the boundary values beyond the first and last interior
-    column.  Returns the (columns, m) solution.
-    """
-    m = left.shape[1]
-    n_cols = top.shape[0]
-    inv_dy2, inv_dx2 = 1.0 / dy ** 2, 1.0 / dx ** 2
-    ends = np.cumsum(widths)
-    first_col = np.zeros(n_cols, dtype=bool)
-    first_col[ends - widths] = True
-    last_col = np.zeros(n_cols, dtype=bool)
-    last_col[ends - 1] = True
-
-    # Right-hand side: every known neighbour moved across, per (column, row-in-strip).
-    rhs = np.zeros((n_cols, m))
-    rhs[:, 0] += top * inv_dy2
-    rhs[:, -1] += bottom * inv_dy2
-    rhs[first_col] += left * inv_dx2
-    rhs[last_col] += right * inv_dx2
-
-    # Upper banded form: ab[m - d, j] holds A[j - d, j].
-    size = n_cols * m
-    ab = np.zeros((m + 1, size))
-    ab[m] = 2 * inv_dy2 + 2 * inv_dx2
-    if m >= 2:
-        # Coupling to the row below in the same column; none from a column's last row
-        # to the next column's first.
-        down = np.full((n_cols, m), -inv_dy2)
-        down[:, 0] = 0.0
-        ab[m - 1] += down.ravel()
-    # Coupling to the same row of the next column, except across a strip boundary.
-    across = np.where(first_col, 0.0, -inv_dx2)
-    ab[0, m:] += np.repeat(across[1:], m)
-    solution = solveh_banded(ab, rhs.ravel(), check_finite=False)
-    return solution.reshape(n_cols, m)
-
-
-def _cubic_gaps(planes, lo, hi, exists, m, g0, g1):
-    """New rows of gaps ``g0 .. g1 - 1`` (a stencil reaches the planes around them)."""
-    n_planes, cols = planes.shape
-    top, bottom = planes[g0:g1], planes[g0 + 1:g1 + 1]
-    lo, hi, exists = lo[g0:g1], hi[g0:g1], exists[g0:g1]
-    out = _linear_new_rows(top, bottom, m)
-    points = min(4, n_planes)
-    if points > 2:
-        gap = np.arange(g0, g1)
-        start = np.clip(gap - 1, 0, n_planes - points)           # (gaps,)
-        stencil = start[:, None] + np.arange(points)               # (gaps, points)
-        target = gap[:, None] + np.arange(1, m + 1) / (m + 1)      # (gaps, m)
-        nodes = stencil[:, None, :].astype(float)                  # (gaps, 1, points)
-        # Lagrange weights w_p(t) = prod_{q != p} (t - x_q) / (x_p - x_q).
-        weights = np.ones((g1 - g0, m, points))
-        for p in range(points):
-            for q in range(points):
-                if p != q:
-                    weights[..., p] *= (target - nodes[..., q]) / (nodes[..., p] - nodes[..., q])
-        values = np.einsum("gip,gpc->gic", weights, planes[stencil])
-        usable = ~np.isnan(values)
-        out[usable] = values[usable]
-    inside = _span_mask(lo, hi, exists, cols)
-    out[~np.broadcast_to(inside[:, None, :], out.shape)] = np.nan
-    return out
+def _cubic_weights(m, planes):
+    """(3, m, P) Lagrange weights of the new rows of a gap through the P = min(4,
+    planes) planes of its stencil, by the gap's offset in the stencil (0 at the first
+    gap, 1 inside, P - 2 at the last): w_p(t) = prod_{q != p} (t - q) / (p - q)."""
+    points = min(4, planes)
+    target = np.arange(3)[:, None] + np.arange(1, m + 1)[None, :] / (m + 1)      # (offset, m)
+    weights = np.ones((3, m, points))
+    for p in range(points):
+        for q in range(points):
+            if p != q:
+                weights[..., p] *= (target - q) / (p - q)
+    return weights

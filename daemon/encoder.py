@@ -152,7 +152,7 @@ def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
     results = context.socket(zmq.PUSH)
     results.setsockopt(zmq.LINGER, 2000)
     results.connect(result_endpoint)
-    warm_up()                                        # the compact kernels, loaded or compiled
+    warm_up(densify=False)                           # the compact kernels, loaded or compiled
     results.send_multipart([b"hello"])               # imports done: ready for work
     streams = StreamTable()
     while True:

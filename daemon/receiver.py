@@ -169,7 +169,7 @@ class Receiver(Daemon):
         self.reason_metrics = {"error": self.m_errors}
 
     def _prepare(self):
-        warm_up()                        # the compact kernels: the first record is not the slow one
+        warm_up()                        # the compact and densify kernels: the first record is not the slow one
 
     def _open_sockets(self, context):
         import zmq

@@ -1,10 +1,17 @@
-"""Section 2.5 densification: Laplace against harmonic functions, cubic against cubics."""
+"""Section 2.5 densification: Laplace against its equation and a direct solve, cubic
+against cubics, both against 0.5.0's solver, and no bridging in pinhole frames."""
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
-from surfpatch.codec import Grid, densify
-from surfpatch.codec.densify import laplace_strips
+import reference_densify
+from support import shared
+from surfpatch.codec import Camera, Grid, densify
+from surfpatch.codec.densify import output_rows
+from surfpatch.codec.grid import fill_row_gaps, row_spans
 
 
 def _dense_and_sparse(u, rows, cols, k1, k2, m):
@@ -15,33 +22,82 @@ def _dense_and_sparse(u, rows, cols, k1, k2, m):
     return dense, Grid(dense[::m + 1], k1, k2)
 
 
-@pytest.mark.parametrize("m", [1, 2, 3, 5])
-def test_laplace_strip_reproduces_x2_minus_y2_on_an_anisotropic_grid(m):
-    """u = x^2 - y^2 is harmonic, and the 5-point stencil is exact on quadratics, so
-    with exact Dirichlet data the discrete solution is u itself."""
-    dy, dx, n = 3.0 / (m + 1), 0.25, 57
-    X, Y = np.meshgrid(np.arange(n + 2) * dx + 7.0, np.arange(m + 2) * dy - 2.0)
-    u = X ** 2 - Y ** 2
-    # Two strips side by side, solved in one call.
-    top = np.concatenate([u[0, 1:-1], u[0, 1:-1]])
-    bottom = np.concatenate([u[-1, 1:-1], u[-1, 1:-1]])
-    left = np.stack([u[1:-1, 0]] * 2)
-    right = np.stack([u[1:-1, -1]] * 2)
-    strip = np.repeat([0, 1], n)
-    solution = laplace_strips(top, bottom, left, right, strip, np.array([n, n]), dy, dx)
-    np.testing.assert_allclose(solution[:n].T, u[1:-1, 1:-1], atol=1e-9)
-    np.testing.assert_allclose(solution[n:].T, u[1:-1, 1:-1], atol=1e-9)
+def _residual(grid, out, m, dy, dx):
+    """The 5-point Laplace residual at every sample with four neighbours, the plane
+    rows as the solve saw them (holes inside a span bridged)."""
+    u = out.z_mm.copy()
+    u[::m + 1] = fill_row_gaps(grid.z_mm)
+    return ((u[:-2, 1:-1] - 2 * u[1:-1, 1:-1] + u[2:, 1:-1]) / dy ** 2
+            + (u[1:-1, :-2] - 2 * u[1:-1, 1:-1] + u[1:-1, 2:]) / dx ** 2)
 
 
-def test_laplace_uses_the_true_spacings():
-    """With dx != dy, u = x^2 - y^2 is reproduced only when the stencil weights are
-    1/dy^2 across rows and 1/dx^2 along them: swap the spacings and the solve misses."""
-    m, dy, dx, n = 3, 0.75, 0.25, 30
-    X, Y = np.meshgrid(np.arange(n + 2) * dx, np.arange(m + 2) * dy)
-    u = X ** 2 - Y ** 2
-    args = (u[0, 1:-1], u[-1, 1:-1], u[1:-1, 0][None], u[1:-1, -1][None], np.zeros(n, int), np.array([n]))
-    assert np.max(np.abs(laplace_strips(*args, dy, dx).T - u[1:-1, 1:-1])) < 1e-9
-    assert np.max(np.abs(laplace_strips(*args, dx, dy).T - u[1:-1, 1:-1])) > 1e-3
+def _solved(grid, m):
+    """Mask (of the residual's shape) of the new samples the Laplace solve owns:
+    rows between planes, columns strictly inside the overlap of the two planes'
+    spans (the run's end columns are Dirichlet data)."""
+    first, last = row_spans(~np.isnan(grid.z_mm))
+    rows, cols = output_rows(grid.shape[0], m), grid.shape[1]
+    mask = np.zeros((rows, cols), dtype=bool)
+    for g in range(grid.shape[0] - 1):
+        lo, hi = max(first[g], first[g + 1]), min(last[g], last[g + 1])
+        if first[g] >= 0 and first[g + 1] >= 0 and hi - lo >= 2:
+            mask[g * (m + 1) + 1:(g + 1) * (m + 1), lo + 1:hi] = True
+    return mask[1:-1, 1:-1]
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 5, 8])
+def test_laplace_solves_the_discrete_equation_with_the_true_spacings(m):
+    """At every solved sample the 5-point residual with weights 1/dy^2 across rows and
+    1/dx^2 along them is zero to rounding; with the spacings swapped it is not."""
+    rng = np.random.default_rng(m)
+    z = 1000 + np.cumsum(rng.normal(0, 2, (30, 70)), axis=1) + 40 * np.sin(np.arange(30) / 3)[:, None]
+    z[rng.random(z.shape) < 0.15] = np.nan
+    grid = Grid(z, 3.0, 0.25)
+    out = densify(grid, m, "laplace")
+    dy, dx = 3.0 / (m + 1), 0.25
+    solved = _solved(grid, m)
+    assert solved.sum() > 1000
+    scale = 1 / dy ** 2 + 1 / dx ** 2
+    assert np.max(np.abs(_residual(grid, out, m, dy, dx)[solved])) / scale < 1e-9
+    assert np.max(np.abs(_residual(grid, out, m, dx, dy)[solved])) / scale > 1e-3
+
+
+@pytest.mark.parametrize("k1, k2, m", [(3.0, 0.25, 3), (1.0, 1.0, 1), (0.5, 2.0, 4)])
+def test_laplace_equals_a_direct_solve_of_its_definition(k1, k2, m):
+    """One gap, against the full matrix of the definition assembled and solved densely."""
+    rng = np.random.default_rng(7)
+    planes = 800 + np.cumsum(rng.normal(0, 3, (2, 23)), axis=1)
+    out = densify(Grid(planes, k1, k2), m, "laplace").z_mm
+    np.testing.assert_allclose(out[1:m + 1, [0, -1]], [(1 - t) * planes[0, [0, -1]] + t * planes[1, [0, -1]]
+                                                        for t in np.arange(1, m + 1) / (m + 1)], atol=1e-9)
+    direct = _direct_laplace(planes[0], planes[1], out[1:m + 1, 0], out[1:m + 1, -1], k1 / (m + 1), k2)
+    np.testing.assert_allclose(out[1:m + 1, 1:-1], direct, atol=1e-9)
+
+
+def _direct_laplace(top, bottom, left, right, dy, dx):
+    """Dense solve of the Dirichlet problem on one strip (m rows, len(top) - 2 interior
+    columns), by assembling the full matrix: the definition, slowly."""
+    m, w = left.shape[0], top.shape[0] - 2
+    index = lambda i, j: i * w + j
+    a = np.zeros((m * w, m * w))
+    rhs = np.zeros(m * w)
+    for i in range(m):
+        for j in range(w):
+            row = index(i, j)
+            a[row, row] = -2 / dy ** 2 - 2 / dx ** 2
+            for di, dj, weight in ((-1, 0, dy), (1, 0, dy), (0, -1, dx), (0, 1, dx)):
+                ii, jj = i + di, j + dj
+                if 0 <= ii < m and 0 <= jj < w:
+                    a[row, index(ii, jj)] = 1 / weight ** 2
+                elif ii < 0:
+                    rhs[row] -= top[j + 1] / weight ** 2
+                elif ii >= m:
+                    rhs[row] -= bottom[j + 1] / weight ** 2
+                elif jj < 0:
+                    rhs[row] -= left[i] / weight ** 2
+                else:
+                    rhs[row] -= right[i] / weight ** 2
+    return np.linalg.solve(a, rhs).reshape(m, w)
 
 
 @pytest.mark.parametrize("method", ["laplace", "cubic"])
@@ -88,3 +144,121 @@ def test_bad_arguments():
         densify(Grid(np.zeros((2, 2))), 1, "spline")
     with pytest.raises(ValueError, match=">= 0"):
         densify(Grid(np.zeros((2, 2))), -1)
+
+
+# ---------------------------------------------------------------- against 0.5.0's solver
+
+@st.composite
+def grids_with_holes(draw):
+    rows = draw(st.integers(2, 9))
+    cols = draw(st.integers(1, 30))
+    z = draw(arrays(np.float64, (rows, cols), elements=st.floats(-3000, 3000, allow_nan=False)))
+    z = np.where(draw(arrays(np.bool_, (rows, cols))), np.nan, z)
+    return Grid(z, draw(st.floats(0.05, 20)), draw(st.floats(0.05, 20)))
+
+
+@settings(max_examples=200, deadline=None)
+@given(grids_with_holes(), st.integers(1, 6), st.sampled_from(["laplace", "cubic"]))
+def test_equals_the_previous_solver_on_grids_with_holes(grid, m, method):
+    new, old = densify(grid, m, method), reference_densify.densify(grid, m, method)
+    np.testing.assert_array_equal(np.isnan(new.z_mm), np.isnan(old.z_mm))
+    scale = 1 + np.nanmax(np.abs(grid.z_mm), initial=0)
+    np.testing.assert_allclose(new.z_mm, old.z_mm, rtol=0, atol=1e-11 * scale)
+    assert (new.k1_mm, new.k2_mm, new.origin_mm) == (old.k1_mm, old.k2_mm, old.origin_mm)
+
+
+@pytest.mark.parametrize("name", ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/person_depth_mm.png",
+                                  "kinect_pcl/frame_20121214T142255.814212_depth.tiff",
+                                  "azure_kinect_zdepth/TestVector0_Room0.png"])
+def test_equals_the_previous_solver_on_real_frames(name):
+    from PIL import Image
+    depth = np.asarray(Image.open(shared(name))).astype(np.uint16)
+    grid = Grid(np.where(depth == 0, np.nan, depth.astype(float)), 1.5, 1.1)
+    for m, method in ((3, "laplace"), (1, "laplace"), (3, "cubic"), (5, "cubic")):
+        new, old = densify(grid, m, method).z_mm, reference_densify.densify(grid, m, method).z_mm
+        np.testing.assert_array_equal(np.isnan(new), np.isnan(old))
+        assert np.nanmax(np.abs(new - old)) < 1e-8, (m, method)
+
+
+def test_cubic_is_the_lagrange_polynomial_through_four_planes():
+    rng = np.random.default_rng(3)
+    z = 500 + rng.normal(0, 20, (6, 15))
+    m = 3
+    out = densify(Grid(z, 2.0, 1.0), m, "cubic").z_mm
+    for g in range(5):
+        start = min(max(g - 1, 0), 6 - 4)
+        for i in range(1, m + 1):
+            t = g + i / (m + 1)
+            for j in range(15):
+                coefficients = np.polyfit(np.arange(start, start + 4), z[start:start + 4, j], 3)
+                assert abs(out[g * (m + 1) + i, j] - np.polyval(coefficients, t)) < 1e-8
+
+
+# ---------------------------------------------------------------- pinhole frames: no bridging
+
+CAMERA = dict(fx=525.0, fy=525.0, cx=319.5, cy=239.5)
+
+
+def _camera_grid(z):
+    rows, cols = z.shape
+    return Grid(z, 1.0, 1.0, camera=Camera(**CAMERA, width=cols, height=rows))
+
+
+@pytest.mark.parametrize("method", ["laplace", "cubic"])
+def test_an_invalid_band_between_two_depths_stays_a_hole(method):
+    """A person at 1 m left of a shadow band, the wall at 2 m right of it: without a
+    camera the band is bridged (the paper's reading); a pinhole frame keeps it empty."""
+    z = np.full((20, 60), 2000.0)
+    z[:, :25] = 1000.0
+    z[:, 25:32] = np.nan
+    bare = densify(Grid(z, 1.0, 1.0), 3, method)
+    assert bare.valid[1:-1:4, 25:32].all()                        # bridged, as documented
+    dense = densify(_camera_grid(z), 3, method)
+    assert not dense.valid[:, 25:32].any()
+    # Either side is a plane at its own depth: Laplace and cubic both reproduce it exactly.
+    np.testing.assert_allclose(dense.z_mm[:, :25], 1000.0, atol=1e-9)
+    np.testing.assert_allclose(dense.z_mm[:, 32:], 2000.0, atol=1e-9)
+    assert dense.valid[:, :25].all() and dense.valid[:, 32:].all()
+
+
+@pytest.mark.parametrize("method", ["laplace", "cubic"])
+def test_a_depth_edge_along_the_rows_is_not_smoothed_across(method):
+    """No hole at all, but a step from 1 m to 2 m between two columns: the Laplace runs
+    split there, so the new rows on each side keep their own depth."""
+    z = np.full((12, 40), 2000.0)
+    z[:, :20] = 1000.0 + np.arange(12)[:, None] * 0.5             # a gentle slope across planes
+    dense = densify(_camera_grid(z), 3, method)
+    assert dense.valid.all()
+    left, right = dense.z_mm[:, :20], dense.z_mm[:, 20:]
+    assert left.max() < 1006
+    np.testing.assert_allclose(right, 2000.0, atol=1e-9)
+    bare = densify(Grid(z, 1.0, 1.0), 3, "laplace")
+    assert np.abs(bare.z_mm[:, 19] - (1000 + np.arange(bare.shape[0]) * 0.125)).max() > 10    # bled across
+
+
+@pytest.mark.parametrize("method", ["laplace", "cubic"])
+def test_a_depth_edge_between_planes_gets_no_new_rows(method):
+    z = np.full((10, 30), 1000.0)
+    z[5:] = 3000.0                                                # planes 4 and 5 straddle an edge
+    dense = densify(_camera_grid(z), 3, method)
+    assert not dense.valid[4 * 4 + 1:5 * 4].any()                 # the gap between planes 4 and 5
+    assert dense.valid[:4 * 4 + 1].all() and dense.valid[5 * 4:].all()
+    # A step within the limit (20 pixel footprints, 20 z / f: 38 mm at 1 m) is surface.
+    z[5:] = 1000.0 + 30.0
+    assert densify(_camera_grid(z), 3, method).valid.all()
+
+
+def test_the_cubic_falls_back_to_linear_across_an_edge_in_its_stencil():
+    z = np.full((8, 10), 1000.0) + np.arange(8)[:, None] * 2.0
+    z[0] = 4000.0                                                 # an edge between planes 0 and 1
+    dense = densify(_camera_grid(z), 3, "cubic").z_mm
+    # Gap 1 (planes 1-2) would reach plane 0 with the cubic: it is linear instead.
+    np.testing.assert_allclose(dense[5:8, 0], 1002.0 + np.array([0.5, 1.0, 1.5]), atol=1e-9)
+
+
+@pytest.mark.parametrize("pitch", [1e-300, 1e-150, 1e150, 1e300])
+def test_a_pitch_the_stencil_cannot_weigh_is_refused(pitch):
+    with pytest.raises(ValueError, match="outside"):
+        densify(Grid(np.full((3, 4), 1000.0), pitch, 1.0), 3)
+    with pytest.raises(ValueError, match="outside"):
+        densify(Grid(np.full((3, 4), 1000.0), 1.0, pitch), 1)

@@ -328,22 +328,6 @@ def test_a_record_within_the_budget_costs_at_most_what_the_readme_says(method):
     assert peak <= 40 * budget, f"{peak / budget:.1f} bytes a sample"
 
 
-def test_densifying_in_strips_is_bit_for_bit_the_whole_solve(monkeypatch):
-    import sys
-    densify_module = sys.modules["surfpatch.codec.densify"]
-    rng = np.random.default_rng(1)
-    z = 1000 + np.cumsum(rng.normal(0, 1, (120, 90)), axis=1)
-    z[rng.random(z.shape) < 0.1] = np.nan
-    z[7] = np.nan
-    grid = Grid(z, 1.5, 1.2)
-    for method in ("laplace", "cubic"):
-        whole = densify(grid, 3, method).z_mm
-        monkeypatch.setattr(densify_module, "STRIP_SAMPLES", 1000)       # 3 gaps a strip
-        strips = densify(grid, 3, method).z_mm
-        monkeypatch.undo()
-        np.testing.assert_array_equal(strips, whole)
-
-
 def test_metrics_answer_on_one_thread_while_hundreds_of_clients_sit_idle():
     """prometheus_client's server started a thread per connection (the units allow 256
     tasks), and about 1,000 idle connections took /metrics down."""

@@ -1,6 +1,6 @@
 """Layering: codec/ needs only numpy, scipy, pywt (open3d only in codec/mesh.py, loaded
-when a mesh is used; numba only in the compact profile's kernels, loaded when a compact
-record is coded); the project's daemon is surfpatch.daemon, never a bare `daemon`."""
+when a mesh is used; numba only in the compiled kernels, loaded when a compact record
+is coded or a grid densified); the project's daemon is surfpatch.daemon, never a bare `daemon`."""
 
 import ast
 import subprocess
@@ -10,7 +10,7 @@ from pathlib import Path
 from support import REPO
 
 NUMERIC_ONLY = {"zmq", "msgpack", "open3d", "numba"}
-ALLOWED = {"mesh.py": {"open3d"}, **{name: {"numba"} for name in ("_walk.py", "_rans.py", "_armour.py", "_tree.py")}}
+ALLOWED = {"mesh.py": {"open3d"}, **{name: {"numba"} for name in ("_walk.py", "_rans.py", "_armour.py", "_tree.py", "_densify.py")}}
 
 
 def _imports(path):
@@ -62,7 +62,7 @@ def test_project_modules_are_our_own_and_daemon_is_not_shadowed(tmp_path):
 PACKAGE_DIRS = {"surfpatch": REPO / "surfpatch", "surfpatch.codec": REPO / "codec",
                 "surfpatch.daemon": REPO / "daemon", "surfpatch.simulators": REPO / "simulators"}
 #: Numba kernels: sequential loops over every sample, long and branchy on purpose.
-KERNELS = {REPO / "codec" / n for n in ("_walk.py", "_rans.py", "_armour.py", "_tree.py")}
+KERNELS = {REPO / "codec" / n for n in ("_walk.py", "_rans.py", "_armour.py", "_tree.py", "_densify.py")}
 PRODUCT_AND_BENCHMARKS = [REPO / "codec", REPO / "daemon", REPO / "simulators", REPO / "surfpatch",
                           REPO / "benchmarks"]
 
