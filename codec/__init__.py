@@ -26,7 +26,7 @@ _EXPORTS = {
     "CompactCodecV2": ".codecs",
     "get_codec": ".codecs", "register_codec": ".codecs", "registered_codecs": ".codecs",
     "profile_codec": ".codecs", "PROFILES": ".codecs",
-    "densify": ".densify", "output_rows": ".densify",
+    "densify": ".densification", "output_rows": ".densification",
     "evaluate": ".experiment", "load_dense": ".experiment", "sparse_rows": ".experiment",
     "load_record": ".files", "save_record": ".files",
     "load_grid": ".loaders", "save_grid": ".loaders",

@@ -9,7 +9,7 @@ import dataclasses
 import time
 
 from .codecs import PaperCodec
-from .densify import densify
+from .densification import densify
 from .loaders import load_grid
 from .metrics import compression_rate, error_stats, reference_sizes
 

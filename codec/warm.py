@@ -1,7 +1,7 @@
 """Load (or, the first time, compile) every compiled kernel of the codec."""
 
 from .compact import warm_up as warm_up_compact
-from .densify import warm_up as warm_up_densify
+from .densification import warm_up as warm_up_densify
 
 __all__ = ["warm_up"]
 

@@ -235,8 +235,13 @@ RECEIVER_SETTINGS = [
             _between(1, 1 << 26), metavar="N"),
     Setting("quarantine-max-mb", int, 256, "records a sink could not store are kept in --out/quarantine, the "
             "newest within this many MiB", _between(0, 10 ** 6), metavar="MIB"),
-    Setting("queue", int, 64, "records queued (ZeroMQ RCVHWM): with max-message-mb, the bound on memory",
-            _between(1, 100000), metavar="N"),
+    Setting("workers", int, 2, "threads decoding and densifying at once (a sensor's frames still come out in "
+            "order)", _between(1, 64), metavar="N"),
+    # Default 64: two seconds of frames at 30 fps wait before a live receiver drops the
+    # oldest, and a flood ends with at most 64 records to catch up on (results/receiver.md).
+    Setting("queue", int, 64, "records waiting for a worker (and ZeroMQ's RCVHWM); live: beyond it the oldest "
+            "is dropped and counted as behind, so new frames keep flowing.  With max-message-mb, the bound on "
+            "memory", _between(1, 100000), metavar="N"),
     *_COMMON,
 ]
 

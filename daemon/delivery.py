@@ -47,12 +47,13 @@ hello, so a receiver that restarts is the same peer.  The protocol (envelope lay
 """
 
 import errno
+import logging
 import time
 from dataclasses import dataclass
 
 from .wire import NAME, NO_SEQ, WireError, pack_delivery, unpack_delivery, unpack_parts
 
-__all__ = ["ReliableSender", "ReliableReceiver", "Peer"]
+__all__ = ["ReliableSender", "ReliableReceiver", "Peer", "describe_event"]
 
 
 @dataclass
@@ -275,7 +276,12 @@ class ReliableSender:
 
 
 class ReliableReceiver:
-    """The receiver's side: a DEALER socket, its position and its credit."""
+    """The receiver's side: a DEALER socket, its positions and its credit.
+
+    Two positions: ``delivered``, the last seq handed to the daemon (what ordering
+    and duplicates are judged by), and ``done``, the last one the daemon has made
+    durable (:meth:`completed`), which is all a hello or an ack ever names: records
+    in the daemon's hands but not yet stored stay in the encoder's spool."""
 
     def __init__(self, socket, epoch=None, delivered=None, credit=64, hello_s=1.0, name=None, max_bytes=0):
         self.socket = socket
@@ -283,13 +289,15 @@ class ReliableReceiver:
         self.max_bytes = max_bytes              # the largest record it takes, advertised
         self.epoch = epoch                      # the spool it has a position in (None: none yet)
         self.delivered = -1 if delivered is None else delivered     # last seq delivered there
+        self.done_epoch, self.done = epoch, self.delivered          # the durable position
         self.credit = credit
         self.hello_s = hello_s
         self.heard_s = 0.0
         self.counts = {"duplicates": 0, "out_of_order": 0, "gap_seqs": 0, "hellos": 0}
 
     def _send(self, kind):
-        seq = NO_SEQ if self.epoch is None or self.delivered < 0 else self.delivered
+        durable = self.epoch is not None and self.done_epoch == self.epoch and self.done >= 0
+        seq = self.done if durable else NO_SEQ
         extra = self.credit | (min(self.max_bytes >> 10, 0xFFFFFFFF) << 32)
         self.socket.send_multipart(pack_delivery(kind, self.epoch or 0, seq, extra,
                                                  name=self.name if kind == "hello" else None))
@@ -302,9 +310,16 @@ class ReliableReceiver:
     def ack(self):
         self._send("ack")
 
-    def tick(self):
-        """Say hello again after ``hello_s`` of silence (the encoder may have restarted)."""
-        if time.monotonic() - self.heard_s > self.hello_s:
+    def completed(self, epoch, seq):
+        """The daemon has stored everything through ``seq`` of ``epoch``: the position
+        its acks and hellos name from now on."""
+        self.done_epoch, self.done = epoch, seq
+
+    def tick(self, busy=False):
+        """Say hello again after ``hello_s`` of silence (the encoder may have restarted),
+        unless the daemon is ``busy`` with records it has (then the encoder is waiting
+        for its acks, which are on their way)."""
+        if not busy and time.monotonic() - self.heard_s > self.hello_s:
             self.hello()
 
     def handle(self, frames):
@@ -341,3 +356,19 @@ class ReliableReceiver:
             self.ack()
             return "gap", (message.seq, last, message.reason)
         return "rec", message.parts
+
+
+def describe_event(kind, body, endpoint):
+    """(log level, message, log fields, the frames.jsonl error) of what
+    :meth:`ReliableReceiver.handle` returned as ``gap`` or ``epoch`` for ``endpoint``."""
+    if kind == "gap":
+        first, last, reason = body
+        why = "over this receiver's --max-message-mb" if reason == "too_large" else "lost by the encoder's spool"
+        return (logging.WARNING, f"spool seqs {first}..{last} will not come: {why}",
+                {"first": first, "last": last, "reason": reason or "spool_gap"},
+                f"gap: spool seqs {first}..{last} {why}")
+    old_epoch, old_seq = body
+    return (logging.ERROR, f"the encoder at {endpoint} has a new spool: records after seq {old_seq} of its old "
+            f"spool {old_epoch:016x} that were not delivered are lost",
+            {"old_epoch": f"{old_epoch:016x}", "last_seq": old_seq},
+            f"epoch: the encoder's spool {old_epoch:016x} is gone; records after seq {old_seq} not delivered are lost")

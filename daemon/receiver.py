@@ -2,18 +2,24 @@
 
 ::
 
-    encoder(s) --SUB--> decode --> densify (--densify M --method ...) --> sinks
-                                                                      |-> DIR/frames.jsonl (one line per record)
-                                                                      |-> DIR/<sensor>_<seq>.<npy|png|ply|obj>
-                                                                      '-> XPUB frame.<sensor> (float32 grids)
+    encoder(s) --SUB--> backlog --> workers: decode, densify --> in arrival order, sinks
+                (main loop: unpack,   (--workers threads,          |-> DIR/frames.jsonl (a line per record)
+                 gaps, drop-oldest)    :mod:`.reconstruct`)         |-> DIR/<sensor>_<seq>.<npy|png|ply|...>
+                                                                   |-> --record MCAP
+                                                                   '-> XPUB frame.<sensor> (float32 grids)
 
 Each record's header carries its codec config, so the receiver needs no out-of-band
-knowledge.  Sequence gaps are detected per sensor (PUB/SUB drops silently under load)
-and counted; a malformed record is logged and counted, and the receiver goes on.
-With ``--delivery reliable`` it connects one DEALER per encoder (:mod:`.delivery`),
-delivers each spool seq once, and keeps its position in frames.jsonl, fsynced
-before each acknowledgement, so a restart resumes where it stopped.
-:func:`reconstruct` is the pure step; the loop around it owns the sockets.
+knowledge.  The main loop takes everything off the sockets as it comes, so ZeroMQ's
+queue never fills; the records wait in the backlog for a worker (:mod:`.pipeline`),
+and come back in arrival order, each sensor's frames in sequence.  Sequence gaps are
+counted per sensor on arrival (PUB/SUB drops silently under load).  A live receiver
+that falls behind keeps at most ``--queue`` records waiting and drops the oldest,
+each counted as ``behind`` with its sensor, so new frames keep flowing.  A malformed
+record is logged and counted, and the receiver goes on.  With ``--delivery
+reliable`` it connects one DEALER per encoder (:mod:`.delivery`), delivers each
+spool seq once, drops nothing (its credit bounds what the encoder sends), and keeps
+its position in frames.jsonl, fsynced before each acknowledgement, so a restart
+resumes where it stopped.
 """
 
 import json
@@ -24,19 +30,21 @@ import time
 from collections import deque
 from pathlib import Path
 
-from surfpatch.codec import SurfpatchError, densify, get_codec, output_rows, save_grid, warm_up
-from surfpatch.codec.files import declared_shape
+from surfpatch.codec import SurfpatchError, warm_up
 
 from .base import Daemon
 from .checkpoint import Checkpoint, Quarantine
-from .delivery import ReliableReceiver
+from .delivery import ReliableReceiver, describe_event
 from .frames import grid_frame
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
+from .outputs import SAVE_FORMATS, SavedFiles, check_outputs
+from .pipeline import Pipeline
+from .reconstruct import reconstruct, reconstruct_message, stream_key
 from .security import CurveServer, check_keys, make_curve_client
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
 
-__all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
+__all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]      # reconstruct: from .reconstruct
 
 
 def _host_name():
@@ -45,83 +53,16 @@ def _host_name():
 
 
 
-def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None, max_samples=None):
-    """Decode (and densify) one record message; return (message, grid).  ``timings``
-    (a dict) gets ``decode_s`` and ``densify_s``.  A record whose grid, or densified
-    grid, would have more than ``max_samples`` samples is refused (``over_budget``)
-    before anything is decoded.
-
-    ``streams`` (a dict the caller keeps) holds each sensor's stream decoder
-    (``codec.stream_decoder()``), so records coded against the sensor's previous
-    frame decode; without it every record is decoded alone, and such records are
-    refused.  Raises WireError (reason = the failed check) or SurfpatchError
-    (``bad_record``)."""
-    message = unpack(parts)
-    if message.kind != "record":
-        raise WireError("bad_topic", "the receiver takes record messages")
-    try:
-        codec = get_codec(message.header["codec"])
-    except (TypeError, ValueError) as exc:
-        raise WireError("bad_codec", f"record codec config: {exc}") from None
-    try:
-        text = bytes(message.payload).decode("ascii")
-    except UnicodeDecodeError:
-        raise WireError("bad_record", "record payload is not ASCII") from None
-    source = f"record {message.sensor}#{message.seq}"
-    declared = declared_shape(text, source)
-    if list(declared) != list(message.header["shape"]):
-        # Before decoding: what a record declares is what it allocates.
-        raise WireError("bad_record", f"record declares {declared[0]} x {declared[1]}, its header "
-                                      f"{message.header['shape'][0]} x {message.header['shape'][1]}")
-    samples = output_rows(declared[0], densify_m) * declared[1]
-    if max_samples is not None and samples > max_samples:
-        raise WireError("over_budget", f"record of {declared[0]} x {declared[1]} would make {samples} samples "
-                                       f"(with --densify {densify_m}); --max-samples is {max_samples}")
-    started = time.perf_counter()
-    if streams is not None:
-        key = (message.sensor, repr(sorted(message.header["codec"].items())))
-        decoder = streams.get(key)
-        if decoder is None:
-            decoder = streams[key] = codec.stream_decoder()
-        grid = decoder.decode(text, source=source)
-    else:
-        grid = codec.decode(text, source=source)
-    if list(grid.shape) != list(message.header["shape"]):
-        raise WireError("bad_record", f"record decodes to {grid.shape}, header says {message.header['shape']}")
-    if grid.camera is None and message.camera is not None:    # a paper record's travels in the wire header
-        grid = grid.replace(camera=message.camera)
-    decoded = time.perf_counter()
-    if densify_m:
-        grid = densify(grid, densify_m, method)
-    if timings is not None:
-        timings.update(decode_s=decoded - started, densify_s=time.perf_counter() - decoded)
-    return message, grid
-
-
-#: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
-SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
 #: What the receiver counts a record or message under, besides the wire's reasons.
 ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "save_failed", "bad_kind",
                  "link_dropped", "over_budget", "quarantine_failed")
-
-
-def _check_sinks(s):
-    for ext in s["save"]:
-        if ext not in SAVE_FORMATS:
-            raise SurfpatchError(f"receiver: --save {ext}: choose {', '.join(SAVE_FORMATS)}")
-    if (s["save"] or s["save-last"]) and not s["out"]:
-        raise SurfpatchError("receiver: --save and --save-last need --out DIR")
-    if s["record"] and Path(s["record"]).exists():
-        raise SurfpatchError(f"receiver: --record {s['record']} exists already; it is never overwritten")
-    if s["record"] and not Path(s["record"]).resolve().parent.is_dir():
-        raise SurfpatchError(f"receiver: --record {s['record']}: its folder does not exist")
 
 
 def check_settings(settings):
     """Refuse settings the receiver cannot start with (SurfpatchError, one line):
     what ``--check-config`` and the start-up both check before opening anything."""
     s = settings
-    _check_sinks(s)
+    check_outputs(s)
     if not s["connect"]:
         raise SurfpatchError("receiver: no --connect endpoint")
     if s["name"] is not None and not NAME.match(s["name"]):
@@ -161,8 +102,12 @@ class Receiver(Daemon):
                                    "--densify)", buckets=steps, registry=r)
         self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
+        self.m_behind = PCounter("surfpatch_receiver_behind_records", "live records dropped because newer ones "
+                                 "waited (the backlog held --queue), by sensor", ["sensor"], registry=r)
         self.streams = {}                        # (sensor, codec config) -> its stream decoder
-        self.saved = {}
+        self.backlog = deque()                   # arrived, waiting for a worker
+        self.pipeline = None
+        self.saved = SavedFiles(settings["out"], settings["keep-last"])
         self.last_grid = {}
         self.sub, self.links, self.jsonl, self.recorder = None, {}, None, None
         self.checkpoint = self.quarantine = None
@@ -180,6 +125,7 @@ class Receiver(Daemon):
                 make_curve_client(sock, s["curve-secret"], s["curve-server-key"])
             return sock
 
+        self.pipeline = Pipeline(s["workers"])
         if s["out"]:
             out = Path(s["out"])
             out.mkdir(parents=True, exist_ok=True)
@@ -229,7 +175,7 @@ class Receiver(Daemon):
             self.curve.self_test(self.publisher.getsockopt(zmq.LAST_ENDPOINT).decode(), zmq.SUB)
 
     def _polled_sockets(self):
-        return self._inputs()
+        return [*self._inputs(), self.pipeline.wake_fd]       # a worker's result wakes the loop
 
     def _ready_event(self):
         for _, link in self.links.values():
@@ -245,29 +191,10 @@ class Receiver(Daemon):
 
     def _save(self, message, grid, types=None):
         """Write the --save files; return what failed, as one line (None: nothing)."""
-        s = self.settings
-        keep = s["keep-last"]
-        paths, failed = [], []
-        for ext in types or s["save"]:
-            name = f"{message.sensor}_{message.seq:08d}" + ("_points.ply" if ext == "points" else f".{ext}")
-            path = Path(s["out"]) / name
-            try:
-                save_grid(grid, path, points=ext == "points")
-            except (SurfpatchError, OSError) as exc:
-                # A frame a file type cannot hold (a PNG of negative depths) or a full disk:
-                # counted, and the other types and the stream go on. Exiting would
-                # crash-loop a reliable receiver on the same record for ever.
-                self._count("error", "save_failed", f"--save {ext}: {exc}", sensor=message.sensor, seq=message.seq)
-                failed.append(f"--save {ext}: {exc}")
-                continue
-            paths.append(path)
-        if keep:
-            history = self.saved.setdefault(message.sensor, deque())
-            history.append(paths)
-            while len(history) > keep:
-                for old in history.popleft():
-                    old.unlink(missing_ok=True)
-        return "; ".join(failed) or None
+        failed = self.saved.write(message, grid, types or self.settings["save"])
+        for ext, exc in failed:
+            self._count("error", "save_failed", f"--save {ext}: {exc}", sensor=message.sensor, seq=message.seq)
+        return "; ".join(f"--save {ext}: {exc}" for ext, exc in failed) or None
 
     def _quarantine(self, parts, reason, error, received_ns, **fields):
         """Keep a record a sink could not store under --out/quarantine/, with why."""
@@ -282,38 +209,74 @@ class Receiver(Daemon):
         self.m_quarantined.inc()
         self.log.warning(f"record quarantined as {path.name}", extra={"fields": {"reason": reason}})
 
-    def handle(self, parts, delivery=None):
-        """Reconstruct one message and feed the sinks; count what goes wrong.
-        ``delivery`` (reliable mode: endpoint, epoch, seq) goes into its log line."""
-        delivery = {} if delivery is None else dict(zip(("endpoint", "epoch", "spool_seq"), delivery))
-        received_ns = time.time_ns()
+    # ------------------------------------------------------------------ one record
+    def _arrive(self, parts, delivery=None):
+        """A message off the wire: unpacked and checked here (cheap), gaps counted at
+        arrival (a record dropped later as ``behind`` is not a gap); an _Arrival, or
+        None when the message was refused (counted)."""
+        item = _Arrival(parts, delivery, time.time_ns())
         self.counts["messages_in"] += 1
         self.m_bytes.inc(sum(len(p) for p in parts))
         try:
+            message = unpack(parts)
+            if message.kind != "record":
+                raise WireError("bad_topic", f"the receiver takes record messages, not {message.kind} messages")
+        except WireError as exc:
+            self._refuse(item, exc)
+            return None
+        item.message = message
+        item.gap = self.sequences.missing_before(message.sensor, message.seq)
+        if item.gap:
+            self.counts["sequence_gaps"] += item.gap
+            self.m_gaps.inc(item.gap)
+            self.log.warning("sequence gap", extra={"fields": {"sensor": message.sensor, "missing": item.gap,
+                                                               "after": message.seq - item.gap - 1}})
+        return item
+
+    def _work(self, item):
+        """What a worker runs for ``item``: (grid, timings, the message --publish sends)."""
+        s = self.settings
+        densify_m, method, budget = s["densify"], s["method"], s["max-samples"]   # as they are now (a reload)
+
+        publish = self.publisher is not None
+        message = item.message
+
+        def work(decoded):
             timings = {}
-            message, grid = reconstruct(parts, self.settings["densify"], self.settings["method"], self.streams,
-                                        timings, self.settings["max-samples"])
-        except (WireError, SurfpatchError, ValueError, MemoryError) as exc:
-            if not isinstance(exc, (WireError, SurfpatchError)):
-                exc = SurfpatchError(f"{type(exc).__name__}: {exc}")      # a decoder bug: this record only
-                exc.reason = "record_failed"
-            reason = self._reject(exc, "record")
-            self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(parts[-1]) if parts else 0,
-                           received_ns=received_ns, **delivery)
-            self._quarantine(parts, reason, str(exc), received_ns, **delivery)
+            grid = reconstruct_message(message, densify_m, method, self.streams, timings, budget, decoded)
+            if not publish:
+                return grid, timings, None
+            depth, fields = grid_frame(grid, floats=True)        # float32 and its CRC, off the main thread
+            return grid, timings, pack_frame(depth, sensor=message.sensor, seq=message.seq,
+                                             capture_ns=message.capture_ns, **fields)
+        return work
+
+    def handle(self, parts, delivery=None):
+        """Reconstruct one message in this thread and feed the sinks (what the loop
+        does through its workers).  ``delivery`` (reliable: endpoint, epoch, seq) goes
+        into its log line."""
+        item = self._arrive(parts, delivery)
+        if item is not None:
+            try:
+                result, error = self._work(item)(lambda: None), None
+            except Exception as exc:              # noqa: BLE001 (a record's failure is the record's)
+                result, error = None, exc
+            self._finish_record(item, result, error)
+
+    def _finish_record(self, item, result, error):
+        """A reconstructed record to the sinks, in order; or its failure counted."""
+        if error is not None:
+            self._refuse(item, error)
             return
-        gap = self.sequences.missing_before(message.sensor, message.seq)
-        if gap:
-            self.counts["sequence_gaps"] += gap
-            self.m_gaps.inc(gap)
-            self.log.warning("sequence gap", extra={"fields": {"sensor": message.sensor, "missing": gap,
-                                                               "after": message.seq - gap - 1}})
+        grid, timings, published = result
+        message = item.message
+        delivery = _delivery_fields(item.delivery)
         if self.settings["save-last"]:
             self.last_grid[message.sensor] = (message, grid)
         failed = self._save(message, grid) if self.settings["save"] else None
         if failed:
-            self._quarantine(parts, "save_failed", failed, received_ns, sensor=message.sensor, seq=message.seq,
-                             **delivery)
+            self._quarantine(item.parts, "save_failed", failed, item.received_ns, sensor=message.sensor,
+                             seq=message.seq, **delivery)
         if self.recorder is not None:
             try:
                 self.recorder.write(message.sensor, message.seq, message.capture_ns, grid)
@@ -321,9 +284,7 @@ class Receiver(Daemon):
                 self._count("error", "record_failed", f"--record: {exc.strerror}", sensor=message.sensor,
                             seq=message.seq)
         if self.publisher is not None:
-            depth, fields = grid_frame(grid, floats=True)
-            self.publisher.send_multipart(pack_frame(depth, sensor=message.sensor, seq=message.seq,
-                                               capture_ns=message.capture_ns, **fields), copy=False)
+            self.publisher.send_multipart(published, copy=False)
         latency_ms = (time.time_ns() - message.capture_ns) / 1e6
         self.counts["records"] += 1
         self.m_records.labels(self.m_sensor(message.sensor)).inc()
@@ -332,12 +293,35 @@ class Receiver(Daemon):
         if self.settings["densify"]:
             self.m_densify.observe(timings["densify_s"])
         self._log_line(sensor=message.sensor, seq=message.seq, ok=True, error=None, record_bytes=len(message.payload),
-                       latency_ms=round(latency_ms, 3), shape=list(grid.shape), gap_before=gap, **delivery)
+                       latency_ms=round(latency_ms, 3), shape=list(grid.shape), gap_before=item.gap, **delivery)
+
+    def _refuse(self, item, exc):
+        """Count, log and quarantine a record that could not be reconstructed."""
+        if not isinstance(exc, (WireError, SurfpatchError)):
+            if not isinstance(exc, (ValueError, MemoryError)):
+                self.log.error("a record failed unexpectedly", exc_info=exc)
+            exc = SurfpatchError(f"{type(exc).__name__}: {exc}")      # a decoder bug: this record only
+            exc.reason = "record_failed"
+        reason = self._reject(exc, "record")
+        delivery = _delivery_fields(item.delivery)
+        self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(item.parts[-1]) if item.parts else 0,
+                       received_ns=item.received_ns, **delivery)
+        self._quarantine(item.parts, reason, str(exc), item.received_ns, **delivery)
+
+    def _behind(self, item):
+        """A live record dropped unreconstructed: newer ones were waiting."""
+        sensor = item.message.sensor
+        self.counts["drop:behind"] += 1
+        self.m_behind.labels(self.m_sensor(sensor)).inc()
+        self._log_line(sensor=sensor, seq=item.message.seq, ok=False, error=f"behind: dropped, {self.settings['queue']}"
+                       f" newer records were waiting", record_bytes=len(item.message.payload),
+                       received_ns=item.received_ns, gap_before=item.gap)
 
     def summary(self):
         c = self.counts
         summary = {"event": "summary", "messages_in": c["messages_in"], "records": c["records"],
                    "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},
+                   "drops": {k[5:]: v for k, v in c.items() if k.startswith("drop:")},
                    "sequence_gaps": c["sequence_gaps"], "quarantined": c["quarantined"]}
         if self.links:
             summary["delivery"] = {"spool_gap_records": c["spool_gap_records"], "epoch_changes": c["epoch_changes"],
@@ -345,32 +329,81 @@ class Receiver(Daemon):
                                       for k in ("duplicates", "out_of_order", "gap_seqs", "hellos")}}
         return summary
 
+    # ------------------------------------------------------------------ the loop
     def _turn(self, events, stopping):
         if self.publisher is not None and self.publisher in events:
             self._tally_subscriptions("publishing")
-        if self.sub in events and not self._waiting:
-            self._receive_live()
-        for dealer, (endpoint, link) in self.links.items():
-            if dealer in events and not self._waiting:
+        self._release()
+        if not self._waiting:
+            if self.sub is not None:
+                self._receive_live()
+            for dealer, (endpoint, link) in self.links.items():
                 self._receive_reliably(dealer, endpoint, link)
-            link.tick()
+        self._feed()
+        self._release()
+        for _, link in self.links.values():
+            link.tick(busy=self.pipeline.queued > 0)
+
+    def _feed(self):
+        """Hand the backlog to the workers, a few records each: the rest wait in the
+        backlog, where a live receiver that falls behind drops the oldest."""
+        while self.backlog and self.pipeline.inflight < self.pipeline.workers + 1:
+            item = self.backlog.popleft()
+            if item.message is not None:
+                self.pipeline.submit(item, self._work(item), stream=stream_key(item.message))
+            else:                                 # refused on arrival, or a delivery event: only its place
+                self.pipeline.place(item)
+
+    def _release(self):
+        """What the workers finished, to the sinks in arrival order; then (reliable)
+        the log made durable, the position checkpointed and acknowledged."""
+        positions = {}
+        for item, result, error in self.pipeline.released():
+            if item.action == "behind":
+                self._behind(item)
+            elif item.action is not None:
+                self._delivery_event(item)
+            elif item.message is not None:        # (else refused on arrival, counted then)
+                self._finish_record(item, result, error)
+            if item.delivery is not None:
+                positions[item.delivery[0]] = item.delivery[1:]
+        if not positions:
+            return
+        if self.jsonl is not None:               # durable, then checkpointed, then acknowledged
+            self.jsonl.flush()
+            os.fsync(self.jsonl.fileno())
+        for endpoint, link in self.links.values():
+            if endpoint in positions:
+                link.completed(*positions[endpoint])
+        if self.checkpoint is not None:
+            self.jsonl = self.checkpoint.save({ep: (ln.done_epoch, ln.done) for ep, ln in self.links.values()
+                                               if ln.done_epoch is not None}, self.jsonl)
+        for endpoint, link in self.links.values():
+            if endpoint in positions:
+                link.ack()
 
     def _drained(self, stopping_for_s):
-        """Drain what is already queued, within the drain bound, then stop."""
-        queued = any(sock.poll(0) for sock in self._inputs())
+        """Drain what is already queued and in the workers, within the drain bound, then stop."""
+        queued = self.backlog or self.pipeline.queued or any(sock.poll(0) for sock in self._inputs())
         return not queued or stopping_for_s > self.settings["drain-s"]
 
     def _status(self):
         errors = sum(v for k, v in self.counts.items() if k.startswith("error:"))
-        return f"records {self.counts['records']}, gaps {self.counts['sequence_gaps']}, errors {errors}"
+        return (f"records {self.counts['records']}, gaps {self.counts['sequence_gaps']}, behind "
+                f"{self.counts['drop:behind']}, errors {errors}")
 
     def _finish(self):
         for message, grid in self.last_grid.values():
             self._save(message, grid, self.settings["save"] or ["ply"])
 
     def _receive_live(self):
+        """Everything the SUB holds, into the backlog: ZeroMQ's queue never fills, so its
+        input never stops (libzmq aborts in ``restart_input`` when a connection whose
+        input stopped on a full queue is replaced after a heartbeat timeout: libzmq
+        issue 3937).  Past ``queue`` waiting, the oldest is dropped as ``behind``."""
         zmq = self.zmq
-        for _ in range(50):
+        dropped = 0
+        for _ in range(4096):
             try:
                 parts = recv_bounded(self.sub, MESSAGE_FRAMES, zmq.NOBLOCK)
             except zmq.Again:
@@ -378,7 +411,19 @@ class Receiver(Daemon):
             except TooManyParts as exc:
                 self._reject(exc)
                 continue
-            self.handle(parts)
+            item = self._arrive(parts)
+            if item is None:
+                continue
+            self.backlog.append(item)
+            while len(self.backlog) > self.settings["queue"]:
+                oldest = self.backlog.popleft()
+                oldest.action = "behind"          # counted and logged in its place, unreconstructed
+                self.pipeline.place(oldest)
+                dropped += 1
+        if dropped:
+            self.log.warning(f"{dropped} records dropped unreconstructed: the receiver is behind",
+                             extra={"fields": {"reason": "behind", "dropped": dropped,
+                                               "queue": self.settings["queue"]}})
 
     def _reject(self, exc, what="message"):
         """Count and log a rejected input under its reason; return the reason."""
@@ -391,10 +436,10 @@ class Receiver(Daemon):
         return [self.sub] if self.sub is not None else list(self.links)
 
     def _receive_reliably(self, dealer, endpoint, link):
-        """Deliver what one encoder sent, make the log durable, then acknowledge."""
+        """What one encoder sent, into the backlog in spool order: its credit bounds it,
+        and nothing is dropped.  Acknowledged once released (:meth:`_release`)."""
         zmq = self.zmq
-        delivered = False
-        for _ in range(50):
+        for _ in range(4096):
             try:
                 frames = recv_bounded(dealer, CONTROL_FRAMES + MESSAGE_FRAMES, zmq.NOBLOCK)
                 action = link.handle(frames)
@@ -406,34 +451,25 @@ class Receiver(Daemon):
             if action is None:
                 continue
             kind, body = action
-            if kind == "rec":
-                self.handle(body, (endpoint, link.epoch, link.delivered))
-            elif kind == "gap":
-                first, last, reason = body
-                self.counts["spool_gap_records"] += last - first + 1
-                why = ("over this receiver's --max-message-mb" if reason == "too_large"
-                       else "lost by the encoder's spool")
-                self.log.warning(f"spool seqs {first}..{last} will not come: {why}",
-                                 extra={"fields": {"first": first, "last": last, "reason": reason or "spool_gap"}})
-                self._log_line(ok=False, error=f"gap: spool seqs {first}..{last} {why}", endpoint=endpoint,
-                               epoch=link.epoch, spool_seq=last)
+            delivery = (endpoint, link.epoch, link.delivered)
+            if kind == "rec":                     # refused on arrival: still in the stream, for its place
+                item = self._arrive(body, delivery) or _Arrival(body, delivery, time.time_ns())
             else:
-                old_epoch, old_seq = body
-                self.counts["epoch_changes"] += 1
-                self.log.error(f"the encoder at {endpoint} has a new spool: records after seq {old_seq} of its old "
-                               f"spool {old_epoch:016x} that were not delivered are lost", extra={"fields": {
-                                   "old_epoch": f"{old_epoch:016x}", "last_seq": old_seq}})
-                self._log_line(ok=False, error=f"epoch: the encoder's spool {old_epoch:016x} is gone; records after "
-                               f"seq {old_seq} not delivered are lost", endpoint=endpoint, epoch=link.epoch,
-                               spool_seq=link.delivered)
-            delivered = True
-        if delivered:
-            if self.jsonl is not None:           # durable, then checkpointed, then acknowledged
-                self.jsonl.flush()
-                os.fsync(self.jsonl.fileno())
-                self.jsonl = self.checkpoint.save({ep: (ln.epoch, ln.delivered) for ep, ln in self.links.values()
-                                                   if ln.epoch is not None}, self.jsonl)
-            link.ack()
+                item = _Arrival(None, delivery, time.time_ns(), action=(kind, body))
+            self.backlog.append(item)
+
+    def _delivery_event(self, item):
+        """A reliable link's gap or spool change, counted and logged in its place in the stream."""
+        kind, body = item.action
+        endpoint, epoch, seq = item.delivery
+        if kind == "gap":
+            self.counts["spool_gap_records"] += body[1] - body[0] + 1
+        else:
+            self.counts["epoch_changes"] += 1
+        level, text, fields, error = describe_event(kind, body, endpoint)
+        self.log.log(level, text, extra={"fields": fields})
+        self._log_line(ok=False, error=error, endpoint=endpoint, epoch=epoch,
+                       spool_seq=body[1] if kind == "gap" else seq)
 
     def _apply_reload(self, fresh):
         for key in ("densify", "method"):
@@ -441,9 +477,25 @@ class Receiver(Daemon):
         self.log.info("reloaded", extra={"fields": {"densify": fresh["densify"], "method": fresh["method"]}})
 
     def _close_sockets(self):
+        if self.pipeline is not None:
+            self.pipeline.close()
         for sock in self._inputs():
             sock.close(linger=0)
         if self.jsonl is not None:
             self.jsonl.close()
         if self.recorder is not None:
             self.recorder.close()                # the MCAP summary and index
+
+
+class _Arrival:
+    """A message in the receiver's hands, from arrival to its sinks."""
+
+    __slots__ = ("parts", "delivery", "received_ns", "message", "gap", "action")
+
+    def __init__(self, parts, delivery, received_ns, action=None):
+        self.parts, self.delivery, self.received_ns, self.action = parts, delivery, received_ns, action
+        self.message, self.gap = None, 0
+
+
+def _delivery_fields(delivery):
+    return {} if delivery is None else dict(zip(("endpoint", "epoch", "spool_seq"), delivery))

@@ -29,11 +29,38 @@ import numpy as np
 
 from surfpatch.codec import Grid, reference_sizes
 from surfpatch.daemon.process import DaemonProcess
+from surfpatch.errors import SurfpatchError
 from surfpatch.daemon.replay import open_publisher, publish_stream
 from surfpatch.daemon.wire import frame_array, unpack
 
 __all__ = ["DemoSettings", "run_demo", "demo_verdict", "render_frames", "start_pipeline", "stream_and_measure",
-           "summarise"]
+           "summarise", "DaemonExited"]
+
+
+class DaemonExited(SurfpatchError):
+    """A daemon of the demo stopped while it should have been running."""
+
+
+def _last_log_line(daemon, limit=300):
+    try:
+        with open(daemon.log.name, errors="replace") as log:
+            lines = [line.strip() for line in log if line.strip()]
+    except OSError:
+        return "(its log cannot be read)"
+    return (lines[-1][:limit] if lines else "(its log is empty)")
+
+
+def _exited(name, daemon, status):
+    return DaemonExited(f"the {name} exited with status {status} while the demo ran; its last log line: "
+                        f"{_last_log_line(daemon)!r} (log: {daemon.log.name})")
+
+
+def check_running(daemons):
+    """DaemonExited naming the first of ``daemons`` ((name, DaemonProcess) pairs) that has exited."""
+    for name, daemon in daemons:
+        status = daemon.process.poll()
+        if status is not None:
+            raise _exited(name, daemon, status)
 
 
 @dataclass(frozen=True)
@@ -145,7 +172,8 @@ def start_pipeline(settings, context, sim_endpoint, out):
     try:
         encoder_endpoint = encoder.wait_for("ready", 60)["publish"]
         receiver = DaemonProcess(["receiver", "--connect", encoder_endpoint, "--publish", "tcp://127.0.0.1:*",
-                                  "--wait-subscribers", "1", "--out", str(out), "--save-last", "--densify",
+                                  "--wait-subscribers", "1", "--out", str(out), "--save-last",
+                                  "--workers", str(settings.workers), "--densify",
                                   str(settings.densify), "--method", settings.method, "--log-format", "json"],
                                  out / "receiver.log")
         subscriber.connect(receiver.wait_for("ready", 60)["publish"])
@@ -206,26 +234,41 @@ def _same_camera(seen, sent):
                                         a[k] == b[k] for k in a)
 
 
-def stream_and_measure(settings, rendered, sim_socket, subscriber, progress):
+def stream_and_measure(settings, rendered, sim_socket, subscriber, progress, daemons=()):
     """Publish the frames at the demo's rate on a thread and measure what comes back,
     until every frame is back or nothing more has come for 10 s after the last one
-    went out."""
+    went out.  If one of ``daemons`` ((name, DaemonProcess) pairs) exits meanwhile,
+    the stream stops at once and DaemonExited says which one and why."""
     measured = Measured(stream={}, obj_sizes=[])
+    stop = threading.Event()
+    frames = _until(stop, zip(rendered.depth, rendered.fields))
     streamer = threading.Thread(target=lambda: measured.stream.update(publish_stream(
-        sim_socket, zip(rendered.depth, rendered.fields), settings.fps, "sim0", 30, settings.frames, progress)))
+        sim_socket, frames, settings.fps, "sim0", 30, settings.frames, progress)), daemon=True)
     streamer.start()
     quiet_until = None
-    while measured.received < settings.frames:
-        if subscriber.poll(200):
-            measured.received += 1
-            quiet_until = None
-            _compare(measured, rendered, settings, unpack(subscriber.recv_multipart()))
-        elif not streamer.is_alive():
-            quiet_until = quiet_until or time.monotonic() + 10
-            if time.monotonic() > quiet_until:
-                break                       # nothing more is coming: the rest was lost
-    streamer.join()
+    try:
+        while measured.received < settings.frames:
+            check_running(daemons)
+            if subscriber.poll(200):
+                measured.received += 1
+                quiet_until = None
+                _compare(measured, rendered, settings, unpack(subscriber.recv_multipart()))
+            elif not streamer.is_alive():
+                quiet_until = quiet_until or time.monotonic() + 10
+                if time.monotonic() > quiet_until:
+                    break                       # nothing more is coming: the rest was lost
+    finally:
+        stop.set()
+        streamer.join(5 + 1 / settings.fps)     # it stops at the next frame it would send
     return measured
+
+
+def _until(stop, items):
+    """``items`` until ``stop`` is set."""
+    for item in items:
+        if stop.is_set():
+            return
+        yield item
 
 
 def _per_frame_cpu_ms(daemon, frames):
@@ -297,17 +340,35 @@ def run_demo(progress=True, **options):
     try:
         encoder, receiver, subscriber = start_pipeline(settings, context,
                                                        sim_socket.getsockopt(zmq.LAST_ENDPOINT).decode(), out)
+        daemons = (("encoder", encoder), ("receiver", receiver))
         try:
             say(f"streaming {settings.frames} frames at {settings.fps:g} fps: {settings.describe()}, "
                 f"{settings.workers} workers")
-            measured = stream_and_measure(settings, rendered, sim_socket, subscriber, progress)
+            measured = stream_and_measure(settings, rendered, sim_socket, subscriber, progress, daemons)
+            encoder_summary, receiver_summary = _stop(daemons)
+        except BaseException:
+            for _, daemon in daemons:
+                daemon.kill()
+            raise
         finally:
-            encoder_summary, receiver_summary = encoder.stop(), receiver.stop()
-            subscriber.close()
+            subscriber.close(linger=0)
     finally:
         sim_socket.close(linger=0)
-        context.term()
+        context.destroy(linger=0)               # whatever is left open: never a wait
     return summarise(settings, rendered, measured, encoder, receiver, encoder_summary, receiver_summary, out)
+
+
+def _stop(daemons):
+    """Each daemon stopped (SIGTERM, drained) and its summary; DaemonExited if one had
+    died or stops without its summary."""
+    check_running(daemons)
+    summaries = []
+    for name, daemon in daemons:
+        try:
+            summaries.append(daemon.stop())
+        except RuntimeError:
+            raise _exited(name, daemon, daemon.process.returncode) from None
+    return summaries
 
 
 def demo_verdict(summary):

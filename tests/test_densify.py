@@ -10,7 +10,7 @@ from hypothesis.extra.numpy import arrays
 import reference_densify
 from support import shared
 from surfpatch.codec import Camera, Grid, densify
-from surfpatch.codec.densify import output_rows
+from surfpatch.codec.densification import output_rows
 from surfpatch.codec.grid import fill_row_gaps, row_spans
 
 

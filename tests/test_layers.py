@@ -29,6 +29,18 @@ def test_codec_never_imports_the_wire_and_keeps_open3d_and_numba_in_their_module
         assert found <= allowed, f"{path.name} imports {sorted(found - allowed)}"
 
 
+def test_no_lazily_exported_name_is_also_a_module_name():
+    """Importing a submodule sets the package's attribute of its name: a function
+    exported lazily under the same name (``codec.densify`` was both) would then be the
+    module for whoever imported it after, depending on import order."""
+    import surfpatch.codec
+    import surfpatch.simulators
+    for package, folder in ((surfpatch.codec, REPO / "codec"), (surfpatch.simulators, REPO / "simulators")):
+        modules = {p.stem for p in folder.glob("*.py")} | {p.name for p in folder.iterdir() if p.is_dir()}
+        exported = set(dir(package))
+        assert not exported & modules, f"{package.__name__} exports module names {sorted(exported & modules)}"
+
+
 def _run(code, cwd):
     return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, check=True).stdout
 

@@ -214,6 +214,7 @@ class DeliveryModel(RuleBasedStateMachine):
         self.route = b"rx"                  # the receiver's connection (its routing id)
         self.sender = self._sender()
         self.delivered = []                 # what reached the sinks (persisted by the receiver)
+        self.in_hand = []                   # handed to the daemon, not yet stored (its workers have them)
         self.position = None                # the receiver's durable position
         self.stored = 0
         self._start_receiver()
@@ -250,9 +251,16 @@ class DeliveryModel(RuleBasedStateMachine):
                 continue                                         # another peer's
             action = self.receiver.handle(frames[1:])            # the ROUTER's identity frame off
             if action is not None and action[0] == "rec":
-                self.delivered.append(action[1])
-        if batch:
-            self.position = self.receiver.delivered              # durable, then acknowledged
+                self.in_hand.append(action[1])
+
+    @rule()
+    def receiver_stores(self):
+        """The daemon's workers finish what it has: durable, then acknowledged."""
+        if self.receiver.epoch is not None and self.receiver.delivered >= 0:
+            self.delivered += self.in_hand
+            self.in_hand = []
+            self.position = self.receiver.delivered
+            self.receiver.completed(self.receiver.epoch, self.position)
             self.receiver.ack()
 
     @precondition(lambda self: self.to_receiver.queue)
@@ -275,6 +283,7 @@ class DeliveryModel(RuleBasedStateMachine):
     def kill_receiver(self):
         self.to_receiver.queue.clear()
         self.to_encoder.queue.clear()
+        self.in_hand = []                   # never stored: the encoder must send them again
         self._start_receiver()
 
     @rule()
@@ -300,6 +309,7 @@ class DeliveryModel(RuleBasedStateMachine):
             self.receiver_silent_for_a_while()
             self.encoder_turn()
             self.receiver_turn(1000)
+            self.receiver_stores()
         assert len(self.delivered) == self.stored
         self.spool.close()
 

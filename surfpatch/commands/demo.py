@@ -32,7 +32,7 @@ def register(commands):
     demo.add_argument("--key-interval", type=int_in(1, 100000, "--key-interval"), default=1, metavar="N",
                       help="compact profile: key frame every N, delta frames between (default 1)")
     demo.add_argument("--workers", type=int_in(1, 64, "--workers"), default=2, metavar="N",
-                      help="encoder worker processes (default 2)")
+                      help="worker threads of the encoder and of the receiver, each (default 2)")
     add_densify_options(demo)
     demo.add_argument("--out", default="demo-output", metavar="DIR", help="output folder (default demo-output)")
     demo.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -65,12 +65,12 @@ def register(commands):
 
 
 def cmd_demo(args):
-    from surfpatch.demo import demo_verdict, run_demo
-    summary = run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
-                       size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
-                       densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,
-                       profile=args.profile, max_error=args.max_error, relative_error=args.relative_error,
-                       key_interval=args.key_interval)
+    from surfpatch.demo import DaemonExited, demo_verdict, run_demo
+    try:
+        summary = _run_demo(args, run_demo)
+    except DaemonExited as exc:
+        print(f"surfpatch: demo failed: {exc}", file=sys.stderr)
+        return 1
     summary = json_safe(summary)
     if args.json:
         print(json.dumps(summary, allow_nan=False))
@@ -84,6 +84,14 @@ def cmd_demo(args):
     if failure:
         print(f"surfpatch: {failure}", file=sys.stderr)
     return status
+
+
+def _run_demo(args, run_demo):
+    return run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
+                    size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
+                    densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,
+                    profile=args.profile, max_error=args.max_error, relative_error=args.relative_error,
+                    key_interval=args.key_interval)
 
 
 def cmd_replay(args):

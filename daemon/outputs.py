@@ -1,0 +1,57 @@
+"""The receiver's per-frame files (``--save`` in ``--out``, the last ``--keep-last``
+of each sensor kept), and the check of its output settings."""
+
+from collections import deque
+from pathlib import Path
+
+from surfpatch.codec import SurfpatchError, save_grid
+
+__all__ = ["SAVE_FORMATS", "SavedFiles", "check_outputs"]
+
+#: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
+SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
+
+
+def check_outputs(s):
+    """SurfpatchError (one line) for output settings a receiver cannot start with."""
+    for ext in s["save"]:
+        if ext not in SAVE_FORMATS:
+            raise SurfpatchError(f"receiver: --save {ext}: choose {', '.join(SAVE_FORMATS)}")
+    if (s["save"] or s["save-last"]) and not s["out"]:
+        raise SurfpatchError("receiver: --save and --save-last need --out DIR")
+    if s["record"] and Path(s["record"]).exists():
+        raise SurfpatchError(f"receiver: --record {s['record']} exists already; it is never overwritten")
+    if s["record"] and not Path(s["record"]).resolve().parent.is_dir():
+        raise SurfpatchError(f"receiver: --record {s['record']}: its folder does not exist")
+
+
+class SavedFiles:
+    """Writes each frame's --save files as ``<sensor>_<seq>.<ext>``; ``keep`` > 0 keeps
+    only the files of a sensor's last ``keep`` frames."""
+
+    def __init__(self, out, keep=0):
+        self.out, self.keep = Path(out) if out else None, keep
+        self.history = {}                         # sensor -> deque of each frame's paths
+
+    def write(self, message, grid, types):
+        """Write the files; return the failures as (type, exception) pairs.  A frame a
+        type cannot hold (a PNG of negative depths) or a full disk fails that type
+        only: the others and the stream go on (exiting would crash-loop a reliable
+        receiver on the same record for ever)."""
+        paths, failed = [], []
+        for ext in types:
+            name = f"{message.sensor}_{message.seq:08d}" + ("_points.ply" if ext == "points" else f".{ext}")
+            path = self.out / name
+            try:
+                save_grid(grid, path, points=ext == "points")
+            except (SurfpatchError, OSError) as exc:
+                failed.append((ext, exc))
+                continue
+            paths.append(path)
+        if self.keep:
+            history = self.history.setdefault(message.sensor, deque())
+            history.append(paths)
+            while len(history) > self.keep:
+                for old in history.popleft():
+                    old.unlink(missing_ok=True)
+        return failed

@@ -1,0 +1,159 @@
+"""The receiver's worker pool: records reconstructed on threads, released in order.
+
+::
+
+    pipeline = Pipeline(workers=2)
+    pipeline.submit(item, work, stream=key)      # work(ready) runs on a worker thread
+    pipeline.place(item)                         # no work, only a place in the order
+    for item, result, error in pipeline.released():
+        ...                                      # in submission order
+    pipeline.wake_fd                             # readable when a result is ready (poll it)
+    pipeline.close()
+
+``work`` is called on a worker thread with one argument, ``ready``: a callable the
+work calls once it has finished the part that must run in stream order (a sensor's
+stream decoder keeps its previous frame, so the records of one stream decode one
+after the other).  Everything after ``ready()`` (densification) runs in parallel
+with the next record of the same stream; records of other streams never wait.  The
+numerical kernels release the GIL (numba ``nogil``), so two threads use two cores.
+
+Ordering without deadlock: the task queue hands tasks out in submission order, so the
+task a worker waits on (the previous record of its stream) was handed out earlier
+and is running or done; the wait never reaches a task still in the queue.
+
+The pool holds only what it was given: the caller bounds it (``inflight``) and keeps
+its own backlog, which is where a live receiver drops the oldest record when it falls
+behind.
+"""
+
+import os
+import queue
+import threading
+import time
+from collections import deque
+
+__all__ = ["Pipeline"]
+
+
+class Pipeline:
+    """``workers`` threads; results released in the order the work was submitted."""
+
+    def __init__(self, workers, name="reconstruct"):
+        if workers < 1:
+            raise ValueError(f"a pipeline needs at least one worker, got {workers}")
+        self.workers = workers
+        self._tasks = queue.SimpleQueue()       # (task, work, before, turn); None stops a worker
+        self._queue = deque()                   # (item, task), in submission order
+        self._streams = {}                      # stream key -> the event its last submitted task sets
+        self._working = 0
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        # Daemon threads: a worker stuck in a record cannot hold the process's exit
+        # (concurrent.futures joins its threads at exit).
+        self._threads = [threading.Thread(target=self._worker, name=f"{name}-{index}", daemon=True)
+                         for index in range(workers)]
+        for thread in self._threads:
+            thread.start()
+
+    @property
+    def wake_fd(self):
+        """A file descriptor that becomes readable when a result is ready."""
+        return self._wake_r
+
+    @property
+    def inflight(self):
+        """Tasks with work submitted and not yet released."""
+        return self._working
+
+    @property
+    def queued(self):
+        """Everything not yet released: the tasks and the places."""
+        return len(self._queue)
+
+    def submit(self, item, work, stream=None):
+        """Run ``work(ready)`` on a worker; ``item`` comes back with its result.  Tasks
+        with the same ``stream`` key run their part before ``ready()`` one at a time,
+        in submission order."""
+        before = self._streams.get(stream) if stream is not None else None
+        turn = threading.Event()
+        if stream is not None:
+            self._streams[stream] = turn
+        task = _Task()
+        task.work = True
+        self._working += 1
+        self._tasks.put((task, work, before, turn))
+        self._queue.append((item, task))
+
+    def place(self, item):
+        """``item`` comes back in its place in the order, with no result: what needs no
+        work (a record refused on arrival, or dropped) keeps the output in arrival order."""
+        task = _Task()
+        task.done = True
+        self._queue.append((item, task))
+
+    def _worker(self):
+        while True:
+            job = self._tasks.get()
+            if job is None:
+                return
+            task, work, before, turn = job
+            if before is not None:
+                before.wait()
+            try:
+                task.result = work(turn.set)
+            except BaseException as exc:          # the record's failure, handed to the caller
+                task.error = exc
+            finally:
+                turn.set()                        # also when the work failed or never called ready()
+                task.done = True
+                self._wake()
+
+    def _wake(self):
+        try:
+            os.write(self._wake_w, b"\0")
+        except OSError:                           # full (a wake is pending anyway) or closed
+            pass
+
+    def released(self):
+        """(item, result, exception) of the finished tasks at the head, in submission order."""
+        try:
+            while os.read(self._wake_r, 4096):
+                pass
+        except BlockingIOError:
+            pass
+        while self._queue and self._queue[0][1].done:
+            item, task = self._queue.popleft()
+            self._working -= task.work
+            yield item, task.result, task.error
+
+    def forget(self, stream):
+        """Drop a stream's ordering (its decoder was discarded)."""
+        self._streams.pop(stream, None)
+
+    def close(self, wait_s=2.0):
+        """Stop the workers once what is running is done, waiting at most ``wait_s`` in
+        all (a worker stuck in a record is abandoned: a daemon thread, it ends with the
+        process).  Work not yet started is dropped."""
+        self._queue.clear()
+        self._working = 0
+        try:
+            while True:
+                self._tasks.get_nowait()
+        except queue.Empty:
+            pass
+        for _ in self._threads:
+            self._tasks.put(None)
+        deadline = time.monotonic() + wait_s
+        for thread in self._threads:
+            thread.join(max(0.0, deadline - time.monotonic()))
+        if not any(thread.is_alive() for thread in self._threads):    # else one may still write to it
+            for fd in (self._wake_r, self._wake_w):
+                os.close(fd)
+
+
+class _Task:
+    __slots__ = ("done", "result", "error", "work")
+
+    def __init__(self):
+        self.done, self.result, self.error, self.work = False, None, None, False

@@ -1,0 +1,87 @@
+"""The receiver's pure step: a record message in, its grid out (decoded, densified).
+
+:func:`reconstruct` takes the message's frames; :func:`reconstruct_message` an
+unpacked message, which is what the receiver's workers run (the main loop unpacks
+and checks each message as it arrives).  Neither touches a socket or a file.
+"""
+
+import time
+
+from surfpatch.codec import densify, get_codec, output_rows
+from surfpatch.codec.files import declared_shape
+
+from .wire import WireError, unpack
+
+__all__ = ["reconstruct", "reconstruct_message", "stream_key"]
+
+
+def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None, max_samples=None):
+    """Decode (and densify) one record message; return (message, grid).  ``timings``
+    (a dict) gets ``decode_s`` and ``densify_s``.  A record whose grid, or densified
+    grid, would have more than ``max_samples`` samples is refused (``over_budget``)
+    before anything is decoded.
+
+    ``streams`` (a dict the caller keeps) holds each sensor's stream decoder
+    (``codec.stream_decoder()``), so records coded against the sensor's previous
+    frame decode; without it every record is decoded alone, and such records are
+    refused.  Raises WireError (reason = the failed check) or SurfpatchError
+    (``bad_record``)."""
+    message = unpack(parts)
+    return message, reconstruct_message(message, densify_m, method, streams, timings, max_samples)
+
+
+def stream_key(message):
+    """The stream a record message decodes in: its sensor and codec config (a stream
+    decoder keeps the sensor's previous frame for records coded against it)."""
+    try:
+        return message.sensor, repr(sorted(message.header["codec"].items()))
+    except (AttributeError, KeyError, TypeError):
+        return message.sensor, None
+
+
+def reconstruct_message(message, densify_m=0, method="laplace", streams=None, timings=None, max_samples=None,
+                        decoded=None):
+    """:func:`reconstruct` of an unpacked message: its grid.  ``decoded()``, when given,
+    is called once the stream decoder is done with the record (the rest, densification,
+    needs no order)."""
+    if message.kind != "record":
+        raise WireError("bad_topic", "the receiver takes record messages")
+    try:
+        codec = get_codec(message.header["codec"])
+    except (TypeError, ValueError) as exc:
+        raise WireError("bad_codec", f"record codec config: {exc}") from None
+    try:
+        text = bytes(message.payload).decode("ascii")
+    except UnicodeDecodeError:
+        raise WireError("bad_record", "record payload is not ASCII") from None
+    source = f"record {message.sensor}#{message.seq}"
+    declared = declared_shape(text, source)
+    if list(declared) != list(message.header["shape"]):
+        # Before decoding: what a record declares is what it allocates.
+        raise WireError("bad_record", f"record declares {declared[0]} x {declared[1]}, its header "
+                                      f"{message.header['shape'][0]} x {message.header['shape'][1]}")
+    samples = output_rows(declared[0], densify_m) * declared[1]
+    if max_samples is not None and samples > max_samples:
+        raise WireError("over_budget", f"record of {declared[0]} x {declared[1]} would make {samples} samples "
+                                       f"(with --densify {densify_m}); --max-samples is {max_samples}")
+    started = time.perf_counter()
+    if streams is not None:
+        key = stream_key(message)
+        decoder = streams.get(key)
+        if decoder is None:
+            decoder = streams[key] = codec.stream_decoder()
+        grid = decoder.decode(text, source=source)
+    else:
+        grid = codec.decode(text, source=source)
+    if decoded is not None:
+        decoded()
+    if list(grid.shape) != list(message.header["shape"]):
+        raise WireError("bad_record", f"record decodes to {grid.shape}, header says {message.header['shape']}")
+    if grid.camera is None and message.camera is not None:    # a paper record's travels in the wire header
+        grid = grid.replace(camera=message.camera)
+    decode_done = time.perf_counter()
+    if densify_m:
+        grid = densify(grid, densify_m, method)
+    if timings is not None:
+        timings.update(decode_s=decode_done - started, densify_s=time.perf_counter() - decode_done)
+    return grid
