@@ -21,7 +21,8 @@ renders, cycled), compact profile at 1 mm.  In one run it measures:
   (p50, p99);
 * **the highest rate the encoder sustains** (the first kind): ``--sweep`` rates of 600
   frames each, until one drops a frame or the scanner stand-in cannot send that fast;
-* **the whole pipeline** (encoder and receiver) at each ``--pipeline-rates``: each
+* **the whole pipeline** (encoder and receiver, ``--workers`` threads each, the receiver
+  densifying with ``--densify``) at each ``--pipeline-rates``: each
   daemon's steady CPU per frame, drops, latency capture -> reconstructed (the
   receiver's frames.jsonl).
 
@@ -57,9 +58,10 @@ class Setup:
     workers: int
     kind: str
     logs: Path
+    densify: int = 0            # the receiver's --densify (and the in-process receiver step's)
 
     def with_kind(self, kind):
-        return Setup(self.codec_args, self.workers, kind, self.logs)
+        return Setup(self.codec_args, self.workers, kind, self.logs, self.densify)
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
@@ -106,7 +108,7 @@ def _frame_messages(frames, fields, count):
             for seq, (depth, extra) in enumerate(zip(frames[:count], fields[:count]))]
 
 
-def in_process(frames, fields, config):
+def in_process(frames, fields, config, densify_m=0):
     """Median CPU ms per frame of the workers' step, the receiver's, and the bare codec,
     each frame straight after the last (caches warm)."""
     codec = get_codec(config)
@@ -119,7 +121,7 @@ def in_process(frames, fields, config):
             times[name].append(time.process_time() - started)
         record_parts = result[0]
         started = time.process_time()
-        reconstruct(record_parts)
+        reconstruct(record_parts, densify_m=densify_m)
         times["reconstruct"].append(time.process_time() - started)
         grid = frame_grid(unpack(parts))
         started = time.process_time()
@@ -154,7 +156,7 @@ def _paced(step, items, rate, threads):
     return round(1e3 * float(np.mean([cpu for per_thread in cpu_s for cpu in per_thread])), 2)
 
 
-def in_process_paced(frames, fields, config, rates, workers, count=300):
+def in_process_paced(frames, fields, config, rates, workers, count=300, densify_m=0):
     """The same steps at the stream's pace, without a daemon: a frame that arrives
     after an idle gap finds the caches cold, and costs more than one straight after
     another (measured: 1.4 x for the encode step at 30 fps)."""
@@ -164,7 +166,8 @@ def in_process_paced(frames, fields, config, rates, workers, count=300):
     for rate in rates:
         out[f"{rate:g}"] = {
             "encode_frame_cpu_ms": _paced(lambda parts: encode_frame(parts, config), messages, rate, workers),
-            "reconstruct_cpu_ms": _paced(reconstruct, records, rate, 1)}
+            "reconstruct_cpu_ms": _paced(lambda parts: reconstruct(parts, densify_m=densify_m), records, rate,
+                                         workers)}
     return out
 
 
@@ -240,7 +243,8 @@ def whole_pipeline(frames, fields, rate, setup):
                                              setup.logs / f"pipeline_encoder_{setup.kind}_{rate:g}.log")
     receiver = None
     try:
-        receiver, _, receiver_startup = _start(["receiver", "--connect", ready["publish"], "--out", str(out)],
+        receiver, _, receiver_startup = _start(["receiver", "--connect", ready["publish"], "--out", str(out),
+                                                "--densify", str(setup.densify), "--workers", str(setup.workers)],
                                                setup.logs / f"pipeline_receiver_{rate:g}.log")
         encoder.wait_for("ingesting", 30)
         cpu_ready = (tree_cpu_s(encoder.process.pid), tree_cpu_s(receiver.process.pid))
@@ -318,7 +322,8 @@ def render_md(result):
     runs = f"medians of {len(every_rate[0]['runs'])} runs per rate" if every_rate else "one run per rate"
     lines = ["# The pipeline in steady state", "",
              f"`python benchmarks/pipeline.py {result.get('command', '')}`: 640 x 480 structured-light frames, "
-             f"{result.get('codec', 'compact 1 mm')}, {result['workers']} workers, {result['cpus']} cores; {runs}. "
+             f"{result.get('codec', 'compact 1 mm')}, {result['workers']} workers, {result['cpus']} cores; {runs}"
+             + (f"; the receiver densifies (--densify {result['densify']})" if result.get("densify") else "") + ". "
              "CPU per frame is read from /proc after READY and before the stop (start-up excluded), for the daemon "
              "and its workers.", "",
              "## In process (the same frames, no daemon)", "",
@@ -393,6 +398,8 @@ def main():
                         help="rates for the highest sustained rate ('' for none)")
     parser.add_argument("--sweep-frames", type=int, default=600, help="frames per sweep rate")
     parser.add_argument("--pipeline-rates", type=_rates, default=_rates("30"))
+    parser.add_argument("--densify", type=int, default=0, help="the receiver's --densify in the pipeline and the "
+                        "in-process receiver step (default 0)")
     parser.add_argument("--profile", choices=("compact", "paper"), default="compact")
     parser.add_argument("--max-error", type=float, default=1.0, help="compact: the bound in mm")
     parser.add_argument("--transform", default="dct", help="paper: the transform")
@@ -409,12 +416,13 @@ def main():
     frames, fields = all_frames[:args.frames], all_fields[:args.frames]
     from surfpatch.codec import warm_up
     warm_up()
-    setup = Setup(codec_args, args.workers, kinds[0], Path(tempfile.mkdtemp(prefix="surfpatch-pipeline-")))
+    setup = Setup(codec_args, args.workers, kinds[0], Path(tempfile.mkdtemp(prefix="surfpatch-pipeline-")),
+                  args.densify)
     result = {"frames": args.frames, "workers": args.workers, "cpus": os.cpu_count(), "codec": label,
               "command": " ".join(sys.argv[1:]) or "(defaults)",
-              "in_process": in_process(frames, fields, config),
+              "densify": args.densify, "in_process": in_process(frames, fields, config, args.densify),
               "in_process_paced": in_process_paced(frames, fields, config, sorted({*args.rates, *args.pipeline_rates}),
-                                                   args.workers),
+                                                   args.workers, densify_m=args.densify),
               "encoder": {kind: {} for kind in kinds}, "pipeline": {}}
     print(json.dumps({k: result[k] for k in ("in_process", "in_process_paced")}), file=sys.stderr)
     for kind in kinds:

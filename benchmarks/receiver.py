@@ -1,7 +1,7 @@
 """The receiver at the camera's rate: densification beside decoding, the receiver's
 sustained rate with densification on, a flood, and the demo.
 
-    python benchmarks/receiver.py [--rounds 30] [--rates 30,60,90,120,150] [--frames 600]
+    python benchmarks/receiver.py [--rounds 30] [--rates 30,60,...,210] [--frames 600]
                                   [--workers 2] [--out results/receiver.json]
     python benchmarks/receiver.py --render results/receiver.json     # only the .md again
 
@@ -17,8 +17,9 @@ simulator's tabletop frames without it), compact at 1 mm, with the Kinect's came
 * **sustained**: a real ``surfpatch receiver --densify 3`` connected to a light sender
   of pre-encoded records (restamped and paced at each rate): records reconstructed,
   dropped as ``behind``, sequence gaps, the receiver's CPU per frame (the process and
-  its threads, from /proc, start-up excluded), latency capture -> reconstructed, peak
-  RSS.  A rate is sustained when every record is reconstructed.
+  its threads, and its main thread alone, from /proc, start-up excluded), latency
+  capture -> reconstructed, peak RSS.  A rate is sustained when every record is
+  reconstructed.
 * **flood**: 1,000 records at 200 fps, then 10 at 2 fps: every record is reconstructed
   or counted (behind, gap, error), the peak RSS, and how soon after the flood the
   new records come out.
@@ -117,9 +118,11 @@ def _stamped(record, seq):
                        **extra)
 
 
-def tree_cpu_s(pid):
-    """CPU seconds (user + system) of ``pid`` and its threads, from /proc."""
-    with open(f"/proc/{pid}/stat") as f:
+def cpu_s(pid, thread=None):
+    """CPU seconds (user + system) of process ``pid`` (all its threads), or of one of
+    its threads, from /proc."""
+    path = f"/proc/{pid}/stat" if thread is None else f"/proc/{pid}/task/{thread}/stat"
+    with open(path) as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) * TICK_S
 
@@ -146,7 +149,8 @@ def run_receiver(recs, schedule, workers, densify_m, logs, label):
         if not sender.poll(30000):
             raise RuntimeError("the receiver never subscribed")
         sender.recv()
-        cpu_ready = tree_cpu_s(receiver.process.pid)
+        pid = receiver.process.pid
+        cpu_ready, main_ready = cpu_s(pid), cpu_s(pid, pid)
         seq, phase_ends = 0, []
         for count, rate in schedule:
             start = time.monotonic()
@@ -165,8 +169,8 @@ def run_receiver(recs, schedule, workers, densify_m, logs, label):
             if len(lines) >= seq:
                 break
             time.sleep(0.2)
-        cpu = tree_cpu_s(receiver.process.pid) - cpu_ready
-        rss = peak_rss_mb(receiver.process.pid)
+        cpu, main_cpu = cpu_s(pid) - cpu_ready, cpu_s(pid, pid) - main_ready
+        rss = peak_rss_mb(pid)
     finally:
         summary = receiver.stop()
         sender.close(linger=0)
@@ -177,6 +181,7 @@ def run_receiver(recs, schedule, workers, densify_m, logs, label):
     figures = {"sent": seq, "reconstructed": summary["records"], "behind": summary.get("drops", {}).get("behind", 0),
                "sequence_gaps": summary["sequence_gaps"], "errors": sum(summary["errors"].values()),
                "receiver_cpu_ms_per_frame": round(1e3 * cpu / max(1, len(ok)), 2),
+               "main_thread_cpu_ms_per_frame": round(1e3 * main_cpu / max(1, len(ok)), 2),
                "latency_p50_ms": round(float(np.percentile(latency, 50)), 1),
                "latency_p99_ms": round(float(np.percentile(latency, 99)), 1), "peak_rss_mb": rss}
     return figures, lines, phase_ends
@@ -248,12 +253,13 @@ def render_md(result):
             lines.append(f"- {case} ({label}): {min(values)}-{max(values)} x decode; target <= {TARGETS[case]}: "
                          f"{met} of {len(values)}")
     lines += ["", f"## Sustained rate (`surfpatch receiver --densify 3 --workers {result['workers']}`)", "",
-              "| rate fps | sent | reconstructed | behind | gaps | CPU ms a frame | p50 ms | p99 ms | peak RSS MB |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| rate fps | sent | reconstructed | behind | gaps | CPU ms a frame | of it, main thread | p50 ms | "
+              "p99 ms | peak RSS MB |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in result["sustained"]:
         lines.append(f"| {row['rate_fps']:g} | {row['sent']} | {row['reconstructed']} | {row['behind']} | "
-                     f"{row['sequence_gaps']} | {row['receiver_cpu_ms_per_frame']} | {row['latency_p50_ms']} | "
-                     f"{row['latency_p99_ms']} | {row['peak_rss_mb']} |")
+                     f"{row['sequence_gaps']} | {row['receiver_cpu_ms_per_frame']} | "
+                     f"{row['main_thread_cpu_ms_per_frame']} | {row['latency_p50_ms']} | {row['latency_p99_ms']} | "
+                     f"{row['peak_rss_mb']} |")
     f = result["flood"]
     lines += ["", "## Flood: 1,000 records at 200 fps, then 10 at 2 fps", "",
               f"- sent {f['sent']}: reconstructed {f['reconstructed']}, behind {f['behind']}, gaps "
@@ -274,7 +280,7 @@ def render_md(result):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rounds", type=int, default=30)
-    parser.add_argument("--rates", default="30,60,90,120,150")
+    parser.add_argument("--rates", default="30,60,90,120,150,180,210")
     parser.add_argument("--frames", type=int, default=600, help="records per sustained rate")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-demo", action="store_true")

@@ -34,11 +34,13 @@ def grid_frame(grid, floats=False):
     where every valid value is an integer in 1..65535 (what a depth camera sends),
     float32 mm with NaN otherwise, or always with ``floats``."""
     z = grid.z_mm
-    valid = ~np.isnan(z)
-    values = z[valid]
-    if not floats and np.all(values == np.rint(values)) and np.all((values >= 1) & (values <= 65535)):
-        depth = np.where(valid, z, 0).astype(np.uint16)
-    else:
+    depth = None
+    if not floats:                        # (the test alone cost a densified frame 10 ms)
+        valid = ~np.isnan(z)
+        values = z[valid]
+        if np.all(values == np.rint(values)) and np.all((values >= 1) & (values <= 65535)):
+            depth = np.where(valid, z, 0).astype(np.uint16)
+    if depth is None:
         depth = z.astype(np.float32)
     fields = {"pitch_mm": (grid.k1_mm, grid.k2_mm)}
     if grid.camera is not None:

@@ -32,7 +32,7 @@ import threading
 import time
 from collections import deque
 
-__all__ = ["Pipeline"]
+__all__ = ["Pipeline", "Arrival"]
 
 
 class Pipeline:
@@ -150,6 +150,29 @@ class Pipeline:
         if not any(thread.is_alive() for thread in self._threads):    # else one may still write to it
             for fd in (self._wake_r, self._wake_w):
                 os.close(fd)
+
+
+class Arrival:
+    """A message in the receiver's hands, from arrival to its sinks: its frames, where
+    it came from (reliable: endpoint, epoch, spool seq), when, the unpacked message,
+    the sequence gap before it, and, for what needs no work, its ``action`` (a
+    delivery event, or a drop)."""
+
+    __slots__ = ("parts", "delivery", "received_ns", "message", "gap", "action")
+
+    def __init__(self, parts, delivery, received_ns, action=None):
+        self.parts, self.delivery, self.received_ns, self.action = parts, delivery, received_ns, action
+        self.message, self.gap = None, 0
+
+    def dropped(self):
+        """This record as dropped (``behind``): what its log line needs, not its bytes."""
+        self.action = ("behind", self.message.sensor, self.message.seq, len(self.message.payload))
+        self.parts = self.message = None
+        return self
+
+    def delivery_fields(self):
+        """Its log line's endpoint, epoch and spool_seq (reliable), or nothing."""
+        return {} if self.delivery is None else dict(zip(("endpoint", "epoch", "spool_seq"), self.delivery))
 
 
 class _Task:

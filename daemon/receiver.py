@@ -39,7 +39,7 @@ from .frames import grid_frame
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
 from .outputs import SAVE_FORMATS, SavedFiles, check_outputs
-from .pipeline import Pipeline
+from .pipeline import Arrival, Pipeline
 from .reconstruct import reconstruct, reconstruct_message, stream_key
 from .security import CurveServer, check_keys, make_curve_client
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
@@ -50,7 +50,6 @@ __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]      # r
 def _host_name():
     """The host name as a receiver name (characters a name may not have become '-')."""
     return re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "receiver"
-
 
 
 #: What the receiver counts a record or message under, besides the wire's reasons.
@@ -212,9 +211,9 @@ class Receiver(Daemon):
     # ------------------------------------------------------------------ one record
     def _arrive(self, parts, delivery=None):
         """A message off the wire: unpacked and checked here (cheap), gaps counted at
-        arrival (a record dropped later as ``behind`` is not a gap); an _Arrival, or
+        arrival (a record dropped later as ``behind`` is not a gap); an Arrival, or
         None when the message was refused (counted)."""
-        item = _Arrival(parts, delivery, time.time_ns())
+        item = Arrival(parts, delivery, time.time_ns())
         self.counts["messages_in"] += 1
         self.m_bytes.inc(sum(len(p) for p in parts))
         try:
@@ -270,7 +269,7 @@ class Receiver(Daemon):
             return
         grid, timings, published = result
         message = item.message
-        delivery = _delivery_fields(item.delivery)
+        delivery = item.delivery_fields()
         if self.settings["save-last"]:
             self.last_grid[message.sensor] = (message, grid)
         failed = self._save(message, grid) if self.settings["save"] else None
@@ -303,19 +302,19 @@ class Receiver(Daemon):
             exc = SurfpatchError(f"{type(exc).__name__}: {exc}")      # a decoder bug: this record only
             exc.reason = "record_failed"
         reason = self._reject(exc, "record")
-        delivery = _delivery_fields(item.delivery)
+        delivery = item.delivery_fields()
         self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(item.parts[-1]) if item.parts else 0,
                        received_ns=item.received_ns, **delivery)
         self._quarantine(item.parts, reason, str(exc), item.received_ns, **delivery)
 
     def _behind(self, item):
         """A live record dropped unreconstructed: newer ones were waiting."""
-        sensor = item.message.sensor
+        _, sensor, seq, record_bytes = item.action
         self.counts["drop:behind"] += 1
         self.m_behind.labels(self.m_sensor(sensor)).inc()
-        self._log_line(sensor=sensor, seq=item.message.seq, ok=False, error=f"behind: dropped, {self.settings['queue']}"
-                       f" newer records were waiting", record_bytes=len(item.message.payload),
-                       received_ns=item.received_ns, gap_before=item.gap)
+        self._log_line(sensor=sensor, seq=seq, ok=False, error=f"behind: dropped, {self.settings['queue']} newer "
+                       f"records were waiting", record_bytes=record_bytes, received_ns=item.received_ns,
+                       gap_before=item.gap)
 
     def summary(self):
         c = self.counts
@@ -359,7 +358,7 @@ class Receiver(Daemon):
         the log made durable, the position checkpointed and acknowledged."""
         positions = {}
         for item, result, error in self.pipeline.released():
-            if item.action == "behind":
+            if item.action is not None and item.action[0] == "behind":
                 self._behind(item)
             elif item.action is not None:
                 self._delivery_event(item)
@@ -416,9 +415,7 @@ class Receiver(Daemon):
                 continue
             self.backlog.append(item)
             while len(self.backlog) > self.settings["queue"]:
-                oldest = self.backlog.popleft()
-                oldest.action = "behind"          # counted and logged in its place, unreconstructed
-                self.pipeline.place(oldest)
+                self.pipeline.place(self.backlog.popleft().dropped())   # counted and logged in its place
                 dropped += 1
         if dropped:
             self.log.warning(f"{dropped} records dropped unreconstructed: the receiver is behind",
@@ -453,9 +450,9 @@ class Receiver(Daemon):
             kind, body = action
             delivery = (endpoint, link.epoch, link.delivered)
             if kind == "rec":                     # refused on arrival: still in the stream, for its place
-                item = self._arrive(body, delivery) or _Arrival(body, delivery, time.time_ns())
+                item = self._arrive(body, delivery) or Arrival(body, delivery, time.time_ns())
             else:
-                item = _Arrival(None, delivery, time.time_ns(), action=(kind, body))
+                item = Arrival(None, delivery, time.time_ns(), action=(kind, body))
             self.backlog.append(item)
 
     def _delivery_event(self, item):
@@ -478,6 +475,11 @@ class Receiver(Daemon):
 
     def _close_sockets(self):
         if self.pipeline is not None:
+            left = len(self.backlog) + self.pipeline.inflight
+            if left:                              # past --drain-s: counted, never silently gone
+                self.counts["drop:shutdown"] += left
+                self.log.warning(f"{left} records not reconstructed by the end of --drain-s",
+                                 extra={"fields": {"reason": "shutdown", "dropped": left}})
             self.pipeline.close()
         for sock in self._inputs():
             sock.close(linger=0)
@@ -485,17 +487,3 @@ class Receiver(Daemon):
             self.jsonl.close()
         if self.recorder is not None:
             self.recorder.close()                # the MCAP summary and index
-
-
-class _Arrival:
-    """A message in the receiver's hands, from arrival to its sinks."""
-
-    __slots__ = ("parts", "delivery", "received_ns", "message", "gap", "action")
-
-    def __init__(self, parts, delivery, received_ns, action=None):
-        self.parts, self.delivery, self.received_ns, self.action = parts, delivery, received_ns, action
-        self.message, self.gap = None, 0
-
-
-def _delivery_fields(delivery):
-    return {} if delivery is None else dict(zip(("endpoint", "epoch", "spool_seq"), delivery))

@@ -4,4 +4,4 @@ Subpackages: :mod:`surfpatch.codec` (the codec), :mod:`surfpatch.daemon` (encode
 receiver daemons), :mod:`surfpatch.simulators` (synthetic scanners).
 """
 
-__version__ = "0.5.0"
+__version__ = "0.6.0"

@@ -127,7 +127,7 @@ class Measured:
     squared_m: float = 0.0   # metric: the receiver's back-projected points against the truth's
     compared_m: int = 0
     camera_lost: int = 0     # reconstructions whose camera was not the simulator's
-    obj_sizes: list = None   # (seq, OBJ bytes of the reconstruction), every 10th frame
+    obj_grids: list = None   # (seq, grid) of every 10th reconstruction, its OBJ size measured after the stream
 
 
 def _progress(text):
@@ -203,8 +203,8 @@ def _compare(measured, rendered, settings, message):
         if rendered.camera is not None:
             _compare_metric(measured, rendered, settings, message, reference, both)
     if message.seq % 10 == 0:
-        grid = Grid(z, *message.header["pitch_mm"])
-        measured.obj_sizes.append((message.seq, reference_sizes(grid, 4)["obj_bytes"]))
+        # Sized after the stream: 0.1 s of CPU a frame here would compete with the daemons.
+        measured.obj_grids.append((message.seq, Grid(z, *message.header["pitch_mm"])))
 
 
 def _compare_metric(measured, rendered, settings, message, reference, both):
@@ -239,7 +239,7 @@ def stream_and_measure(settings, rendered, sim_socket, subscriber, progress, dae
     until every frame is back or nothing more has come for 10 s after the last one
     went out.  If one of ``daemons`` ((name, DaemonProcess) pairs) exits meanwhile,
     the stream stops at once and DaemonExited says which one and why."""
-    measured = Measured(stream={}, obj_sizes=[])
+    measured = Measured(stream={}, obj_grids=[])
     stop = threading.Event()
     frames = _until(stop, zip(rendered.depth, rendered.fields))
     streamer = threading.Thread(target=lambda: measured.stream.update(publish_stream(
@@ -282,7 +282,7 @@ def summarise(settings, rendered, measured, encoder, receiver, encoder_summary, 
     sizes = {line["seq"]: line["record_bytes"] for line in ok}
     latencies = np.array([line["latency_ms"] for line in ok]) if ok else np.array([np.nan])
     bytes_per_frame = float(np.mean(list(sizes.values()))) if sizes else float("nan")
-    ratios = [obj / sizes[seq] for seq, obj in measured.obj_sizes if seq in sizes]
+    ratios = [reference_sizes(grid, 4)["obj_bytes"] / sizes[seq] for seq, grid in measured.obj_grids if seq in sizes]
     errors = sum(encoder_summary.get("errors", {}).values()) + sum(receiver_summary.get("errors", {}).values())
     sent, encoded = measured.stream.get("frames_sent", 0), encoder_summary.get("records_out", 0)
     reconstructed = receiver_summary.get("records", 0)
