@@ -74,7 +74,7 @@ def kernels(frames, rounds):
         text = codec.encode(Grid.of_depth(depth, 1.0, 1.0, camera=camera))
         with_camera = codec.decode(text)
         bare = with_camera.replace(camera=None)
-        steps = {"decode": lambda: codec.decode(text)}
+        steps = {"decode": lambda text=text: codec.decode(text)}
         for label, grid in (("camera", with_camera), ("bare", bare)):
             for case, m, method in CASES:
                 steps[f"{case}_{label}"] = (lambda g=grid, m=m, method=method: densify(g, m, method))
@@ -206,7 +206,7 @@ def sustained(recs, rates, count, workers, logs):
 
 def flood(recs, workers, logs):
     figures, lines, ends = run_receiver(recs, [(1000, 200.0), (10, 2.0)], workers, 3, logs, "flood")
-    flood_end_seq, flood_end_ns = ends[0]
+    flood_end_seq = ends[0][0]
     after = [line for line in lines if line.get("ok") and line["seq"] >= flood_end_seq]
     accounted = figures["reconstructed"] + figures["behind"] + figures["sequence_gaps"] + figures["errors"]
     figures.update(after_flood_reconstructed=len(after), after_flood_sent=10,

@@ -264,4 +264,4 @@ def _cubic_gap(planes, g, m, weights, edge_per_mm, linked, usable, out):
         else:
             for j in range(cols):
                 value = w0 * p0[j] + w1 * p1[j] + w2 * p2[j] + w3 * p3[j]
-                row[j] = value if value == value else (1 - t) * top[j] + t * bottom[j]
+                row[j] = (1 - t) * top[j] + t * bottom[j] if np.isnan(value) else value

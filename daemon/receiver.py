@@ -44,7 +44,7 @@ from .reconstruct import reconstruct, reconstruct_message, stream_key
 from .security import CurveServer, check_keys, make_curve_client
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
 
-__all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]      # reconstruct: from .reconstruct
+__all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
 
 
 def _host_name():

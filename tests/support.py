@@ -41,8 +41,8 @@ def tear_down(daemons, sockets, context):
         if daemon is not None:
             daemon.kill()
     for sock in sockets:
-        sock.close()
-    context.term()
+        sock.close(linger=0)
+    context.destroy(linger=0)                # whatever is still open: never a wait
 
 
 def synthetic_frame(seq, shape=(48, 64)):

@@ -173,7 +173,7 @@ def subscribe_to_publisher(args, endpoint, topic, count):
     finally:
         process.kill()
         subscriber.close()
-        context.term()
+        context.destroy(linger=0)
     return received, process.returncode, out, err
 
 

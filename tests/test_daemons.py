@@ -208,7 +208,7 @@ def test_sigterm_drains_and_tells_systemd(tmp_path):
         encoder.kill()
         listener.close()
         scanner.close()
-        context.term()
+        context.destroy(linger=0)
 
 
 @contextlib.contextmanager
@@ -235,7 +235,7 @@ def encoder_with_records(tmp_path, *args):
         encoder.kill()
         records.close()
         scanner.close()
-        context.term()
+        context.destroy(linger=0)
 
 
 def next_header(records):
@@ -559,7 +559,7 @@ def test_network_sockets_have_heartbeats_and_bounded_linger():
         assert sock.getsockopt(zmq.HANDSHAKE_IVL) == 5000
         sock.close()
     finally:
-        context.term()
+        context.destroy(linger=0)
 
 
 # ------------------------------------------------------------------ compact profile

@@ -385,7 +385,7 @@ def test_replay_reports_the_rate_it_achieved_over_n_minus_1_intervals():
         result = publish_stream(publisher, frames, 20.0, wait_s=10, progress=False)
         subscriber.close(linger=0)
     finally:
-        context.term()
+        context.destroy(linger=0)
     assert result["frames_sent"] == 5 and 17.0 < result["achieved_fps"] <= 20.0
 
 

@@ -518,7 +518,7 @@ def test_a_receiver_restarted_at_once_is_not_taken_for_a_hijacker(tmp_path):
             scanner.send_multipart(frame_parts(seq))
         wait_delivered(tmp_path / "rx", 5)
         receiver.process.kill()
-        receiver.process.wait()
+        receiver.process.wait(timeout=30)
         receiver = _reliable_receiver(tmp_path, endpoint, log="receiver2.log")
         for seq in range(5, 10):
             scanner.send_multipart(frame_parts(seq))

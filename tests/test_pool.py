@@ -49,7 +49,7 @@ def test_threads_release_every_record_in_order_and_keep_no_frame():
         assert pool.handoff == {} and pool.inflight == 0    # the frames went by reference, and are gone
     finally:
         pool.close()
-        context.term()
+        context.destroy(linger=0)
     assert not any(worker.is_alive() for worker in pool.workers)
 
 
@@ -65,7 +65,7 @@ def test_a_bad_frame_is_an_error_reply_and_the_threads_go_on():
         assert [reply[1] for reply in replies] == [b"ok", b"error", b"ok"] and replies[1][2] == b"size_mismatch"
     finally:
         pool.close()
-        context.term()
+        context.destroy(linger=0)
 
 
 def _dies_on_its_first_task(context, task_endpoints, result_endpoint, alive, handoff=None):
@@ -94,7 +94,7 @@ def test_a_dead_thread_is_restarted_and_its_frame_times_out():
         assert replies[0][1:3] == [b"error", b"encode_timeout"] and pool.handoff == {}
     finally:
         pool.close()
-        context.term()
+        context.destroy(linger=0)
 
 
 def test_threads_and_processes_give_the_same_records():
@@ -107,7 +107,7 @@ def test_threads_and_processes_give_the_same_records():
             records[kind] = [reply[3:] for reply in encode_through(pool, frames)]
         finally:
             pool.close()
-    context.term()
+    context.destroy(linger=0)
     strip = [[part for i, part in enumerate(record) if i != 2] for record in records["threads"]]
     assert len(records["threads"]) == 6
     # The header holds each frame's own encode time; the rest is identical.

@@ -262,7 +262,7 @@ def test_the_demo_stops_when_its_receiver_dies_and_names_it(tmp_path):
         assert receiver is not None, "the demo never streamed"
         os.kill(receiver, signal.SIGKILL)
         killed = time.monotonic()
-        out, err = demo.communicate(timeout=30)
+        _, err = demo.communicate(timeout=30)
         assert time.monotonic() - killed < 10
     finally:
         if demo.poll() is None:

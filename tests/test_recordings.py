@@ -292,7 +292,7 @@ def test_realtime_replay_keeps_the_recorded_spacing_and_stamps():
     elapsed_s = time.monotonic() - started
     received = [unpack(subscriber.recv_multipart()) for _ in range(3)]
     subscriber.close()
-    context.term()
+    context.destroy(linger=0)
     assert summary["frames_sent"] == 3 and 0.29 <= elapsed_s < 1.0          # 2 x 150 ms, not 2 ms at --fps 1000
     assert [message.capture_ns for message in received] == stamps
 

@@ -379,7 +379,7 @@ def test_a_killed_receiver_loses_nothing_and_gets_nothing_twice(tmp_path):
             time.sleep(1 / 30)
             if seq == 30:
                 receiver.process.send_signal(signal.SIGKILL)       # no goodbye, mid-stream
-                receiver.process.wait()
+                receiver.process.wait(timeout=30)
             if seq == 60:
                 receiver = _receiver(tmp_path, endpoint, "receiver2.log")
         lines = wait_delivered(tmp_path / "rx", total)
@@ -413,7 +413,7 @@ def test_a_killed_encoder_resumes_from_its_spool(tmp_path):
             time.sleep(0.1)
         time.sleep(0.5)
         os.kill(encoder.process.pid, signal.SIGKILL)
-        encoder.process.wait()
+        encoder.process.wait(timeout=30)
         encoder, endpoint2 = _reliable_pair(tmp_path, scanner_endpoint)
         receiver = _receiver(tmp_path, endpoint2)
         for seq in range(20, 30):

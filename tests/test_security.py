@@ -193,7 +193,7 @@ def test_a_revoked_key_loses_its_open_session_on_sighup(tmp_path, keys):
         encoder.kill()
         sub.close()
         scanner.close()
-        context.term()
+        context.destroy(linger=0)
 
 
 def test_a_readable_secret_key_stops_the_daemon_with_one_line(tmp_path, keys):
@@ -247,7 +247,7 @@ def test_the_receivers_publish_socket_lets_in_only_allowed_consumers(tmp_path, k
     finally:
         receiver.kill()
         pub.close()
-        context.term()
+        context.destroy(linger=0)
 
 
 def test_check_config_refuses_a_secret_key_others_can_read(tmp_path):

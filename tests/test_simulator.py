@@ -195,7 +195,7 @@ def test_publishing_delivers_every_frame_in_order():
     finally:
         publisher.join(timeout=30)
         subscriber.close()
-        context.term()
+        context.destroy(linger=0)
     assert [m.seq for m in received] == list(range(25))
     assert all(m.sensor == "terrain-cam" for m in received)
     assert all(b.capture_ns >= a.capture_ns for a, b in zip(received, received[1:]))

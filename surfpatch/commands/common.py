@@ -261,5 +261,5 @@ def publish_to(endpoint, send):
     except TimeoutError as exc:
         raise InputError(str(exc)) from None
     finally:
-        context.term()
+        context.destroy(linger=2000)         # bounded, whatever is still open
     print(json.dumps(summary))
