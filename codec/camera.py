@@ -17,9 +17,10 @@ Back-projection follows the optical frame (x right, y down, z forward)::
 With no distortion that is exactly Open3D's ``PointCloud.create_from_depth_image``.
 """
 
-import functools
 import math
 import re
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,10 @@ MM_PER_M = 1000.0
 _FRAME_ID = re.compile(r"[A-Za-z0-9_./-]{1,128}")
 _UNDISTORT_ITERATIONS = 50
 _UNDISTORT_TOLERANCE = 1e-12          # normalised units: well under 1e-6 px for any real focal length
+#: What the cameras' rays may hold, together (x and y, 16 bytes a pixel): one camera of
+#: the largest frame a receiver takes (16.8 M pixels, 268 MB) fits, and eight such, from
+#: eight records, no longer stay resident (they held 2.45 GB).
+RAYS_CACHE_BYTES = 384 << 20
 
 
 def _finite(values):
@@ -147,10 +152,53 @@ class Camera:
         return self.fx * x + self.cx, self.fy * y + self.cy
 
 
-@functools.lru_cache(maxsize=8)
+class _RaysCache:
+    """Each camera's rays, least recently used first out, within ``limit_bytes`` (a
+    camera's rays larger than that are worked out and not kept).  Thread-safe: a
+    receiver's workers warm it while its main loop reads it."""
+
+    def __init__(self, limit_bytes):
+        self.limit_bytes, self.bytes = limit_bytes, 0
+        self._rays = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, camera):
+        with self._lock:
+            if camera in self._rays:
+                self._rays.move_to_end(camera)
+                return self._rays[camera]
+        rays = _work_out_rays(camera)
+        size = rays[0].nbytes + rays[1].nbytes
+        with self._lock:
+            if size <= self.limit_bytes and camera not in self._rays:
+                self._rays[camera] = rays
+                self.bytes += size
+                while self.bytes > self.limit_bytes:
+                    _, (x, y) = self._rays.popitem(last=False)
+                    self.bytes -= x.nbytes + y.nbytes
+        return rays
+
+    def clear(self):
+        with self._lock:
+            self._rays.clear()
+            self.bytes = 0
+
+
+_RAYS = _RaysCache(RAYS_CACHE_BYTES)
+
+
+def rays_cache_bytes():
+    """Bytes the rays of recent cameras hold now (at most :data:`RAYS_CACHE_BYTES`)."""
+    return _RAYS.bytes
+
+
 def _rays(camera):
     """A stream's frames share a camera: its rays are worked out once (an undistortion
-    iterates over every pixel)."""
+    iterates over every pixel) and kept, within :data:`RAYS_CACHE_BYTES`."""
+    return _RAYS.get(camera)
+
+
+def _work_out_rays(camera):
     v, u = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64)
     x, y = undistort((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, camera.distortion)
     x.flags.writeable = y.flags.writeable = False

@@ -12,13 +12,19 @@
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import sys
 import time
 
-__all__ = ["sd_notify", "Signals", "Watchdog", "setup_logging", "open_context", "network_socket",
+__all__ = ["host_name", "sd_notify", "Signals", "Watchdog", "setup_logging", "open_context", "network_socket",
            "SequenceGaps", "recv_bounded", "TooManyParts", "bind_retrying"]
+
+
+def host_name():
+    """The host name as a receiver name (characters a name may not have become '-')."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "receiver"
 
 
 def sd_notify(message):

@@ -1,12 +1,12 @@
 """The receiver's per-frame files (``--save`` in ``--out``, the last ``--keep-last``
 of each sensor kept), and the check of its output settings."""
 
-from collections import deque
+from collections import OrderedDict, deque
 from pathlib import Path
 
 from surfpatch.codec import SurfpatchError, save_grid
 
-__all__ = ["SAVE_FORMATS", "SavedFiles", "check_outputs"]
+__all__ = ["SAVE_FORMATS", "SavedFiles", "LastGrids", "check_outputs"]
 
 #: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
 SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
@@ -55,3 +55,21 @@ class SavedFiles:
                 for old in history.popleft():
                     old.unlink(missing_ok=True)
         return failed
+
+
+class LastGrids:
+    """--save-last: each sensor's last (message, grid), for the last ``limit`` sensors
+    seen (a flood of sensor names must not keep a grid each)."""
+
+    def __init__(self, limit):
+        self.limit = limit
+        self._last = OrderedDict()
+
+    def keep(self, message, grid):
+        self._last[message.sensor] = (message, grid)
+        self._last.move_to_end(message.sensor)
+        while len(self._last) > self.limit:
+            self._last.popitem(last=False)
+
+    def values(self):
+        return list(self._last.values())

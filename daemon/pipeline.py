@@ -80,7 +80,7 @@ class Pipeline:
         if stream is not None:
             self._streams[stream] = turn
         task = _Task()
-        task.work = True
+        task.work, task.stream, task.turn = True, stream, turn
         self._working += 1
         self._tasks.put((task, work, before, turn))
         self._queue.append((item, task))
@@ -125,11 +125,14 @@ class Pipeline:
         while self._queue and self._queue[0][1].done:
             item, task = self._queue.popleft()
             self._working -= task.work
+            if task.stream is not None and self._streams.get(task.stream) is task.turn:
+                del self._streams[task.stream]        # nothing of that stream is pending: no state kept
             yield item, task.result, task.error
 
-    def forget(self, stream):
-        """Drop a stream's ordering (its decoder was discarded)."""
-        self._streams.pop(stream, None)
+    @property
+    def streams(self):
+        """Streams with a task pending (their ordering is kept until it is released)."""
+        return len(self._streams)
 
     def close(self, wait_s=2.0):
         """Stop the workers once what is running is done, waiting at most ``wait_s`` in
@@ -176,7 +179,8 @@ class Arrival:
 
 
 class _Task:
-    __slots__ = ("done", "result", "error", "work")
+    __slots__ = ("done", "result", "error", "work", "stream", "turn")
 
     def __init__(self):
         self.done, self.result, self.error, self.work = False, None, None, False
+        self.stream = self.turn = None

@@ -24,8 +24,6 @@ resumes where it stopped.
 
 import json
 import os
-import re
-import socket
 import time
 from collections import deque
 from pathlib import Path
@@ -36,25 +34,21 @@ from .base import Daemon
 from .checkpoint import Checkpoint, Quarantine
 from .delivery import ReliableReceiver, describe_event
 from .frames import grid_frame
-from .lifecycle import TooManyParts, network_socket, recv_bounded
+from .lifecycle import TooManyParts, host_name, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
-from .outputs import SAVE_FORMATS, SavedFiles, check_outputs
+from .outputs import SAVE_FORMATS, LastGrids, SavedFiles, check_outputs
 from .pipeline import Arrival, Pipeline
-from .reconstruct import reconstruct, reconstruct_message, stream_key
+from .recorder import MAX_STAMP_NS
+from .reconstruct import MAX_STREAMS, StreamDecoders, reconstruct, reconstruct_message, stream_key
 from .security import CurveServer, check_keys, make_curve_client
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
 
 
-def _host_name():
-    """The host name as a receiver name (characters a name may not have become '-')."""
-    return re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "receiver"
-
-
 #: What the receiver counts a record or message under, besides the wire's reasons.
 ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "save_failed", "bad_kind",
-                 "link_dropped", "over_budget", "quarantine_failed")
+                 "link_dropped", "over_budget", "quarantine_failed", "internal")
 
 
 def check_settings(settings):
@@ -103,11 +97,11 @@ class Receiver(Daemon):
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
         self.m_behind = PCounter("surfpatch_receiver_behind_records", "live records dropped because newer ones "
                                  "waited (the backlog held --queue), by sensor", ["sensor"], registry=r)
-        self.streams = {}                        # (sensor, codec config) -> its stream decoder
+        self.streams = StreamDecoders()          # (sensor, codec config) -> its stream decoder, the last 64
         self.backlog = deque()                   # arrived, waiting for a worker
         self.pipeline = None
         self.saved = SavedFiles(settings["out"], settings["keep-last"])
-        self.last_grid = {}
+        self.last_grid = LastGrids(MAX_STREAMS)
         self.sub, self.links, self.jsonl, self.recorder = None, {}, None, None
         self.checkpoint = self.quarantine = None
         self.reason_metrics = {"error": self.m_errors}
@@ -135,7 +129,7 @@ class Receiver(Daemon):
             # One DEALER per encoder, each with its own position in that encoder's spool.
             # The name goes in the hello; the routing id is the ROUTER's to choose, so
             # no connection can claim another's.
-            name = s["name"] or _host_name()
+            name = s["name"] or host_name()
             positions = self.checkpoint.positions if self.checkpoint is not None else {}
             for endpoint in s["connect"]:
                 dealer = secure(network_socket(context, zmq.DEALER))
@@ -220,6 +214,9 @@ class Receiver(Daemon):
             message = unpack(parts)
             if message.kind != "record":
                 raise WireError("bad_topic", f"the receiver takes record messages, not {message.kind} messages")
+            if self.recorder is not None and message.capture_ns > MAX_STAMP_NS:
+                raise WireError("bad_header", f"capture_ns {message.capture_ns} is after 2038-01-19, past what a "
+                                              "ROS 2 stamp (int32 seconds) in --record holds")
         except WireError as exc:
             self._refuse(item, exc)
             return None
@@ -238,11 +235,16 @@ class Receiver(Daemon):
         densify_m, method, budget = s["densify"], s["method"], s["max-samples"]   # as they are now (a reload)
 
         publish = self.publisher is not None
+        # The rays of a camera (an undistortion over every pixel) are worked out here, off
+        # the main loop, when a sink will need them: the sinks then find them cached.
+        rays = bool({"pcd", "points", "ply", "obj"} & set(s["save"])) or (s["record"] and s["record-points"])
         message = item.message
 
         def work(decoded):
             timings = {}
             grid = reconstruct_message(message, densify_m, method, self.streams, timings, budget, decoded)
+            if rays and grid.camera is not None:
+                grid.camera.rays()
             if not publish:
                 return grid, timings, None
             depth, fields = grid_frame(grid, floats=True)        # float32 and its CRC, off the main thread
@@ -263,15 +265,21 @@ class Receiver(Daemon):
             self._finish_record(item, result, error)
 
     def _finish_record(self, item, result, error):
-        """A reconstructed record to the sinks, in order; or its failure counted."""
-        if error is not None:
-            self._refuse(item, error)
-            return
-        grid, timings, published = result
+        """A reconstructed record to the sinks, in order; or its failure counted.  One
+        guard: whatever a sink raises is this record's failure, never the daemon's."""
+        if error is None:
+            try:
+                self._to_sinks(item, *result)
+                return
+            except Exception as exc:              # noqa: BLE001 (counted as internal, with its traceback)
+                error = exc
+        self._refuse(item, error)
+
+    def _to_sinks(self, item, grid, timings, published):
         message = item.message
         delivery = item.delivery_fields()
         if self.settings["save-last"]:
-            self.last_grid[message.sensor] = (message, grid)
+            self.last_grid.keep(message, grid)
         failed = self._save(message, grid) if self.settings["save"] else None
         if failed:
             self._quarantine(item.parts, "save_failed", failed, item.received_ns, sensor=message.sensor,
@@ -297,10 +305,11 @@ class Receiver(Daemon):
     def _refuse(self, item, exc):
         """Count, log and quarantine a record that could not be reconstructed."""
         if not isinstance(exc, (WireError, SurfpatchError)):
-            if not isinstance(exc, (ValueError, MemoryError)):
-                self.log.error("a record failed unexpectedly", exc_info=exc)
-            exc = SurfpatchError(f"{type(exc).__name__}: {exc}")      # a decoder bug: this record only
-            exc.reason = "record_failed"
+            unexpected = not isinstance(exc, (ValueError, MemoryError))    # (a decoder's refusal)
+            if unexpected:
+                self.log.error("a record failed unexpectedly (a bug): counted as internal", exc_info=exc)
+            exc = SurfpatchError(f"{type(exc).__name__}: {exc}")      # this record only
+            exc.reason = "internal" if unexpected else "record_failed"
         reason = self._reject(exc, "record")
         delivery = item.delivery_fields()
         self._log_line(ok=False, error=f"{reason}: {exc}", record_bytes=len(item.parts[-1]) if item.parts else 0,

@@ -5,14 +5,49 @@ unpacked message, which is what the receiver's workers run (the main loop unpack
 and checks each message as it arrives).  Neither touches a socket or a file.
 """
 
+import threading
 import time
+from collections import OrderedDict
 
 from surfpatch.codec import densify, get_codec, output_rows
 from surfpatch.codec.files import declared_shape
 
 from .wire import WireError, unpack
 
-__all__ = ["reconstruct", "reconstruct_message", "stream_key"]
+__all__ = ["reconstruct", "reconstruct_message", "stream_key", "StreamDecoders", "MAX_STREAMS"]
+
+#: Streams (sensor and codec config) a receiver keeps a decoder for; the least recently
+#: used goes first.  A decoder keeps its sensor's previous frame: 0.5 kept one per name
+#: for ever, and 120 sensor names held 1 GB.
+MAX_STREAMS = 64
+
+
+class StreamDecoders:
+    """Each stream's decoder, at most ``limit`` of them, the least recently used
+    dropped first (its next delta record is then refused until a key frame, as after
+    a loss).  ``get`` and item assignment as a dict's; safe from several threads."""
+
+    def __init__(self, limit=MAX_STREAMS):
+        self.limit = limit
+        self._decoders = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            decoder = self._decoders.get(key)
+            if decoder is not None:
+                self._decoders.move_to_end(key)
+            return decoder
+
+    def __setitem__(self, key, decoder):
+        with self._lock:
+            self._decoders[key] = decoder
+            self._decoders.move_to_end(key)
+            while len(self._decoders) > self.limit:
+                self._decoders.popitem(last=False)
+
+    def __len__(self):
+        return len(self._decoders)
 
 
 def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None, max_samples=None):

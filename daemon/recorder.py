@@ -24,10 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["McapRecorder", "RECORD_ENCODINGS"]
+__all__ = ["McapRecorder", "RECORD_ENCODINGS", "MAX_STAMP_NS"]
 
 RECORD_ENCODINGS = ("32FC1", "16UC1")
 _TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/PointCloud2")
+
+
+#: The latest capture time a ROS 2 header stamp holds (builtin_interfaces/Time: int32
+#: seconds): 2038-01-19T03:14:07.999999999Z.  The receiver refuses a later one before it
+#: decodes, when it records.
+MAX_STAMP_NS = (2 ** 31 - 1) * 10 ** 9 + 999_999_999
 
 
 class McapRecorder:
@@ -54,8 +60,9 @@ class McapRecorder:
         return self._channels[topic]
 
     def _write(self, topic, msgtype, message, stamp_ns, seq):
+        # MCAP's sequence is u32: the low 32 bits of the record's seq (a gap still shows).
         self._writer.add_message(self._channel(topic, msgtype), log_time=stamp_ns, publish_time=stamp_ns,
-                                 data=bytes(self.store.serialize_cdr(message, msgtype)), sequence=seq)
+                                 data=bytes(self.store.serialize_cdr(message, msgtype)), sequence=seq & 0xFFFFFFFF)
 
     def write(self, sensor, seq, capture_ns, grid):
         """Record one reconstructed frame (a :class:`~surfpatch.codec.Grid`)."""

@@ -524,8 +524,9 @@ def test_a_receiver_restarted_at_once_is_not_taken_for_a_hijacker(tmp_path):
             scanner.send_multipart(frame_parts(seq))
         lines = wait_delivered(tmp_path / "rx", 10)
         assert [line["spool_seq"] for line in lines] == list(range(10))
-        assert encoder.stop()["errors"] == {}                  # no identity_in_use
-        assert "came back on a new connection" in (tmp_path / "encoder.log").read_text()
+        # No identity_in_use.  Whether the encoder first saw the old connection close (a
+        # send refused) or the new hello is a matter of timing: either admits it.
+        assert encoder.stop()["errors"] == {}
     finally:
         tear_down((encoder, receiver), [scanner], context)
 

@@ -1,0 +1,143 @@
+"""One record's failure is that record's (issue 27, the receiver's part): header
+numbers past what a sink holds, a sink that raises, hostile pitches, and per-camera
+and per-sensor state that stays bounded."""
+
+import json
+import logging
+import time
+
+import numpy as np
+import pytest
+
+from support import synthetic_frame
+from surfpatch.codec import Camera, CompactCodec, Grid
+from surfpatch.codec import camera as camera_module
+from surfpatch.daemon import config as cfg
+from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.pipeline import Pipeline
+from surfpatch.daemon.reconstruct import MAX_STREAMS
+from surfpatch.daemon.receiver import Receiver
+from surfpatch.daemon.recorder import MAX_STAMP_NS, McapRecorder
+from surfpatch.daemon.wire import pack_frame
+
+CONFIG = CompactCodec(1.0).get_config()
+CAMERA = {"fx": 60.0, "fy": 60.0, "cx": 31.5, "cy": 23.5, "width": 64, "height": 48}
+
+
+def _receiver(tmp_path, **changes):
+    settings = cfg.resolve(cfg.RECEIVER_SETTINGS, {"connect": ["tcp://127.0.0.1:1"], "out": str(tmp_path / "rx"),
+                                                   **changes}, environ={})
+    (tmp_path / "rx").mkdir(exist_ok=True)
+    receiver = Receiver(settings, emit=lambda event: None)
+    receiver.jsonl = open(tmp_path / "rx" / "frames.jsonl", "a", buffering=1)
+    receiver.publisher = None
+    return receiver
+
+
+def _record(seq, sensor="cam0", capture_ns=1_700_000_000_000_000_000, **fields):
+    parts, _ = encode_frame(pack_frame(synthetic_frame(seq % 7), sensor=sensor, seq=seq, capture_ns=capture_ns,
+                                       camera=CAMERA, **fields), CONFIG)
+    return parts
+
+
+def _lines(tmp_path):
+    return [json.loads(line) for line in (tmp_path / "rx" / "frames.jsonl").read_text().splitlines()]
+
+
+def test_stamps_after_2038_and_seqs_past_2_32_do_not_stop_a_recording_receiver(tmp_path):
+    """0.5: a struct.error in the MCAP recorder (a ROS 2 stamp's seconds are int32; MCAP's
+    sequence is u32) and exit 1."""
+    from mcap.reader import make_reader
+    receiver = _receiver(tmp_path, record=str(tmp_path / "rx.mcap"))
+    receiver.recorder = McapRecorder(tmp_path / "rx.mcap")
+    receiver.handle(_record(0))
+    receiver.handle(_record(1, capture_ns=MAX_STAMP_NS + 1))                 # 2038-01-19T03:14:08Z
+    receiver.handle(_record(2, capture_ns=2 ** 63 - 1))
+    receiver.handle(_record(2 ** 40))
+    receiver.handle(_record(2 ** 40 + 1, capture_ns=MAX_STAMP_NS))           # the last stamp it holds
+    receiver.recorder.close()
+    receiver.jsonl.close()
+    assert receiver.counts["records"] == 3 and receiver.counts["error:bad_header"] == 2
+    lines = _lines(tmp_path)
+    assert [line["ok"] for line in lines] == [True, False, False, True, True]
+    assert "after 2038-01-19" in lines[1]["error"]
+    with open(tmp_path / "rx.mcap", "rb") as f:
+        images = [(message.sequence, message.log_time) for _, channel, message in make_reader(f).iter_messages()
+                  if channel.topic.endswith("/image")]
+    assert images == [(0, 1_700_000_000_000_000_000), (0, 1_700_000_000_000_000_000), (1, MAX_STAMP_NS)]
+
+
+def test_a_sink_that_raises_counts_that_record_as_internal_and_the_stream_goes_on(tmp_path, caplog):
+    receiver = _receiver(tmp_path)
+
+    class Broken:
+        def write(self, *args):
+            raise KeyError("a bug in a sink")
+    receiver.recorder = Broken()
+    from surfpatch.daemon.checkpoint import Quarantine
+    receiver.quarantine = Quarantine(tmp_path / "rx" / "quarantine", 1 << 20)
+    receiver.log.propagate = True
+    with caplog.at_level(logging.ERROR, logger="surfpatch.receiver"):
+        receiver.handle(_record(0))
+    receiver.recorder = None
+    receiver.handle(_record(1))
+    receiver.jsonl.close()
+    assert receiver.counts["error:internal"] == 1 and receiver.counts["records"] == 1
+    logged = [record for record in caplog.records if record.exc_info]
+    assert len(logged) == 1 and logged[0].exc_info[0] is KeyError and "internal" in logged[0].getMessage()
+    assert [line["ok"] for line in _lines(tmp_path)] == [False, True]
+    assert receiver.counts["quarantined"] == 1
+
+
+@pytest.mark.parametrize("pitch", [1e-300, 1e-154, 1e154, 1e300])
+def test_a_hostile_pitch_with_densify_is_that_records_failure(tmp_path, pitch):
+    """0.5: ZeroDivisionError / OverflowError in the Laplace solve, and the receiver died."""
+    receiver = _receiver(tmp_path, densify=3)
+    grid = Grid(np.where(synthetic_frame(0) == 0, np.nan, synthetic_frame(0).astype(float)), pitch, 1.0)
+    text = CompactCodec(1.0).encode(grid)
+    from surfpatch.daemon.wire import pack_record
+    receiver.handle(pack_record(text, sensor="cam0", seq=0, capture_ns=1, shape=grid.shape, codec=CONFIG))
+    receiver.handle(_record(1))
+    receiver.jsonl.close()
+    assert receiver.counts["error:record_failed"] == 1 and receiver.counts["records"] == 1
+    assert "outside 1e-100 .. 1e+100 mm" in _lines(tmp_path)[0]["error"]
+
+
+def test_the_rays_of_many_cameras_stay_within_their_byte_limit(monkeypatch):
+    """0.5 kept 8 cameras' rays whatever their size: 2.45 GB after 8 small records."""
+    cache = camera_module._RaysCache(limit_bytes=3 * 640 * 480 * 16)
+    monkeypatch.setattr(camera_module, "_RAYS", cache)
+    for index in range(8):
+        camera = Camera(500.0 + index, 500.0, 319.5, 239.5, 640, 480, distortion=(0.1, -0.05, 0.0, 0.0, 0.01))
+        x, y = camera.rays()
+        assert x.shape == (480, 640)
+        assert cache.bytes <= cache.limit_bytes
+    assert cache.bytes == 3 * 640 * 480 * 16                 # the three most recent
+    too_big = Camera(500.0, 500.0, 1000, 1000, 2000, 2000)
+    assert too_big.rays()[0].shape == (2000, 2000) and cache.bytes <= cache.limit_bytes
+
+
+def test_many_sensor_names_keep_a_bounded_number_of_decoders_and_grids(tmp_path):
+    """0.5 kept a decoder and a frame for every sensor name: 120 names held 1 GB."""
+    receiver = _receiver(tmp_path, **{"save-last": True})
+    for index in range(2 * MAX_STREAMS):
+        receiver.handle(_record(0, sensor=f"cam{index}"))
+    receiver.jsonl.close()
+    assert receiver.counts["records"] == 2 * MAX_STREAMS
+    assert len(receiver.streams) == MAX_STREAMS and len(receiver.last_grid.values()) == MAX_STREAMS
+    assert receiver.last_grid.values()[-1][0].sensor == f"cam{2 * MAX_STREAMS - 1}"
+
+
+def test_the_pool_keeps_no_ordering_state_for_streams_with_nothing_pending():
+    pipeline = Pipeline(2)
+    try:
+        for index in range(200):
+            pipeline.submit(index, lambda ready: None, stream=f"sensor{index}")
+        released = []
+        deadline = time.monotonic() + 30
+        while len(released) < 200 and time.monotonic() < deadline:
+            released += list(pipeline.released())
+            time.sleep(0.01)
+        assert len(released) == 200 and pipeline.streams == 0
+    finally:
+        pipeline.close()
