@@ -122,6 +122,7 @@ class Daemon:
                 self._turn(self._poll(stopping_at is not None), stopping_at is not None)
                 if time.monotonic() - last_status > 5:
                     sd_notify(f"STATUS={self._status()}")
+                    self._check_metrics_server()
                     last_status = time.monotonic()
         finally:
             self._finish()
@@ -146,6 +147,20 @@ class Daemon:
             except OSError as exc:
                 raise SurfpatchError(f"{self.name}: --metrics-port {self.settings['metrics-port']}: "
                                      f"{exc.strerror or exc}") from None
+
+    def _check_metrics_server(self):
+        """A metrics server whose thread died is started again (counted, logged): a
+        daemon must not run on with its monitoring blind."""
+        if self.metrics_server is None or self.metrics_server.alive:
+            return
+        from .metrics import MetricsServer
+        self.counts["metrics_restarts"] += 1
+        self.log.error("the metrics server had stopped: starting it again")
+        try:
+            self.metrics_server = MetricsServer(self.registry, self.settings["metrics-host"],
+                                                self.settings["metrics-port"])
+        except OSError as exc:
+            self.log.error(f"the metrics server cannot start again: {exc.strerror or exc}")
 
     def _bind_publisher(self, kind, endpoint, configure=None):
         """The publishing socket of ``kind`` (a CURVE server when keys are set), bound

@@ -136,6 +136,7 @@ class MetricsServer:
         self.selector = selectors.DefaultSelector()
         self.selector.register(self.listener, selectors.EVENT_READ)
         self.clients = {}                                # socket -> [deadline, received, to send]
+        self.failures = 0                                # turns that raised (each closed every client)
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._serve, name="metrics", daemon=True)
         self.thread.start()
@@ -153,42 +154,61 @@ class MetricsServer:
         return head + (body if line[0] == b"GET" else b"")
 
     def _close(self, sock):
-        self.selector.unregister(sock)
+        try:
+            self.selector.unregister(sock)
+        except (KeyError, ValueError):
+            pass
         self.clients.pop(sock, None)
         sock.close()
 
     def _serve(self):
-        import selectors
-        import time
         while not self._stop.is_set():
-            for key, _ in self.selector.select(0.2):
-                sock = key.fileobj
-                if sock is self.listener:
-                    self._accept(time.monotonic())
-                    continue
-                state = self.clients[sock]
-                try:
-                    if state[2] is None:
-                        chunk = sock.recv(4096)
-                        state[1] += chunk
-                        if not chunk or len(state[1]) > 8192:
-                            self._close(sock)
-                        elif b"\r\n\r\n" in state[1]:
-                            state[2] = memoryview(self._answer(state[1]))
-                            self.selector.modify(sock, selectors.EVENT_WRITE)
-                    else:
-                        state[2] = state[2][sock.send(state[2]):]
-                        if not state[2]:
-                            self._close(sock)
-                except OSError:
+            try:
+                self._turn()
+            except Exception:                            # noqa: BLE001 (this server must not die of one client)
+                self.failures += 1
+                for sock in list(self.clients):
                     self._close(sock)
-            now = time.monotonic()
-            for sock in [s for s, state in self.clients.items() if state[0] < now]:
-                self._close(sock)                        # too slow: its time is up
         for sock in list(self.clients):
             self._close(sock)
         self.selector.close()
         self.listener.close()
+
+    @property
+    def alive(self):
+        """Whether the server thread still serves (the daemons check, and restart it)."""
+        return self.thread.is_alive()
+
+    def _turn(self):
+        """One select: serve what is ready, close who is out of time."""
+        import selectors
+        import time
+        for key, _ in self.selector.select(0.2):
+            sock = key.fileobj
+            if sock is self.listener:
+                self._accept(time.monotonic())
+                continue
+            state = self.clients.get(sock)
+            if state is None:                        # closed earlier in this batch (an eviction)
+                continue
+            try:
+                if state[2] is None:
+                    chunk = sock.recv(4096)
+                    state[1] += chunk
+                    if not chunk or len(state[1]) > 8192:
+                        self._close(sock)
+                    elif b"\r\n\r\n" in state[1]:
+                        state[2] = memoryview(self._answer(state[1]))
+                        self.selector.modify(sock, selectors.EVENT_WRITE)
+                else:
+                    state[2] = state[2][sock.send(state[2]):]
+                    if not state[2]:
+                        self._close(sock)
+            except OSError:
+                self._close(sock)
+        now = time.monotonic()
+        for sock in [s for s, state in self.clients.items() if state[0] < now]:
+            self._close(sock)                        # too slow: its time is up
 
     def _accept(self, now):
         import selectors

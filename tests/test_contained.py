@@ -141,3 +141,37 @@ def test_the_pool_keeps_no_ordering_state_for_streams_with_nothing_pending():
         assert len(released) == 200 and pipeline.streams == 0
     finally:
         pipeline.close()
+
+
+def test_metrics_survive_a_slowloris_that_evicts_clients_mid_batch():
+    """0.5: with its connections full, a new one evicted a client that was ready in the
+    same select batch; the thread died of a KeyError and every later scrape failed."""
+    import socket
+    import urllib.request
+
+    from prometheus_client import CollectorRegistry, Counter
+
+    from surfpatch.daemon.metrics import MetricsServer
+    registry = CollectorRegistry()
+    Counter("surfpatch_test_things", "things", registry=registry).inc()
+    server = MetricsServer(registry, "127.0.0.1", 0, timeout_s=30, max_connections=8)
+    slow = []
+    try:
+        for round_ in range(25):
+            for _ in range(8):                   # more than it keeps: every accept evicts one
+                sock = socket.create_connection(("127.0.0.1", server.port))
+                sock.sendall(b"GET /metr")          # and never the rest
+                slow.append(sock)
+            for sock in slow[-16:]:
+                try:
+                    sock.sendall(b"i")               # ready to read in the same batch as the accepts
+                except OSError:
+                    pass
+            time.sleep(0.01)
+        assert server.alive
+        text = urllib.request.urlopen(f"http://127.0.0.1:{server.port}/metrics", timeout=5).read().decode()
+        assert "surfpatch_test_things_total 1.0" in text
+    finally:
+        for sock in slow:
+            sock.close()
+        server.shutdown()
