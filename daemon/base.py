@@ -34,6 +34,7 @@ class Daemon:
     machine-readable events (JSON lines on stdout from the command line)."""
 
     name = "daemon"                      # the subclass's: "encoder", "receiver"
+    settings_table = ()                  # the subclass's: its config.Setting rows
     poll_ms = 100
 
     def __init__(self, settings, reload_settings=None, emit=print):
@@ -184,14 +185,21 @@ class Daemon:
         # for): RELOADING=1 with the monotonic time, then READY=1 once it is done.
         sd_notify(f"RELOADING=1\nMONOTONIC_USEC={time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000}")
         try:
-            self._apply_reload(self._reload_settings())
+            fresh = self._reload_settings()
+            self._apply_reload(fresh)
             revoked = self.curve.reload() if self.curve is not None else False
         except (ValueError, SurfpatchError) as exc:
             self.log.error(f"reload refused, keeping the running settings: {exc}")
             self.counts["reloads_refused"] += 1
             sd_notify(f"STATUS=reload refused, running settings kept: {str(exc)[:200]}\nREADY=1")
             return
-        sd_notify("READY=1")
+        restart = [s.name for s in self.settings_table if not s.reloadable and s.name != "config"
+                   and fresh.get(s.name) != self.settings.get(s.name)]
+        if restart:
+            # Said, not silently ignored: these keep their running values until a restart.
+            self.log.warning(f"reload: {', '.join(restart)} changed, and take effect only at a restart",
+                             extra={"fields": {"need_restart": restart}})
+        sd_notify("READY=1" + (f"\nSTATUS=reloaded; {', '.join(restart)} need a restart"[:250] if restart else ""))
         if revoked:
             endpoint = self.publisher.getsockopt(self.zmq.LAST_ENDPOINT).decode()
             self.poller.unregister(self.publisher)

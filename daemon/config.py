@@ -49,6 +49,15 @@ def _between(low, high):
     return check
 
 
+def _lossless_or_between(low, high):
+    """0 (lossless), or a bound from ``low``: a positive bound below it cannot be coded
+    (z values overflow the levels) and would fail every float frame."""
+    def check(value):
+        if value != 0 and not low <= value <= high:
+            raise ValueError(f"must be 0 (lossless) or {low:g}..{high:g}")
+    return check
+
+
 def _endpoints(value):
     for endpoint in value:
         if "://" not in endpoint:
@@ -149,7 +158,8 @@ ENCODER_SETTINGS = [
     Setting("profile", str, "compact", "codec profile: compact (error-bounded, entropy-coded, still ASCII) or "
             "paper (the paper's Tables 1-3 text, with --transform and --q)", _choice("paper", "compact"),
             reloadable=True),
-    Setting("max-error", float, 1.0, "compact: every valid sample decodes within MM", _between(0, 1e6),
+    Setting("max-error", float, 1.0, "compact: every valid sample decodes within MM (0: lossless)",
+            _lossless_or_between(1e-6, 1e6),
             reloadable=True, metavar="MM"),
     Setting("relative-error", float, 0.0, "compact: ...or within R * depth where larger, max(MM, R z)",
             _between(0, 0.999), reloadable=True, metavar="R"),

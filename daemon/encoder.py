@@ -37,6 +37,7 @@ import msgpack
 
 from surfpatch.codec import SurfpatchError, get_codec, profile_codec, warm_up
 
+from . import config
 from .base import Daemon
 from .delivery import ReliableSender
 from .frames import frame_grid
@@ -214,6 +215,7 @@ class Encoder(Daemon):
     """The encoder daemon.  ``settings`` is a resolved dict (:mod:`.config`)."""
 
     name = "encoder"
+    settings_table = config.ENCODER_SETTINGS
 
     def __init__(self, settings, reload_settings=None, emit=print):
         super().__init__(settings, reload_settings, emit)

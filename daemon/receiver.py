@@ -30,6 +30,7 @@ from pathlib import Path
 
 from surfpatch.codec import SurfpatchError, warm_up
 
+from . import config
 from .base import Daemon
 from .checkpoint import Checkpoint, Quarantine
 from .delivery import ReliableReceiver, describe_event
@@ -74,6 +75,7 @@ class Receiver(Daemon):
     """The receiver daemon.  ``settings`` is a resolved dict (:mod:`.config`)."""
 
     name = "receiver"
+    settings_table = config.RECEIVER_SETTINGS
 
     def __init__(self, settings, reload_settings=None, emit=print):
         super().__init__(settings, reload_settings, emit)

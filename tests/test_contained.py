@@ -175,3 +175,26 @@ def test_metrics_survive_a_slowloris_that_evicts_clients_mid_batch():
         for sock in slow:
             sock.close()
         server.shutdown()
+
+
+def test_a_reload_says_which_changed_settings_need_a_restart(tmp_path, caplog):
+    """0.5 ignored a changed setting that does not reload, without a word."""
+    receiver = _receiver(tmp_path)
+    fresh = cfg.resolve(cfg.RECEIVER_SETTINGS, {"connect": ["tcp://127.0.0.1:1"], "out": str(tmp_path / "rx"),
+                                                "densify": 2, "workers": 4, "queue": 8}, environ={})
+    receiver._reload_settings = lambda: fresh
+    receiver.log.propagate = True
+    with caplog.at_level(logging.WARNING, logger="surfpatch.receiver"):
+        receiver.reload()
+    receiver.jsonl.close()
+    assert receiver.settings["densify"] == 2 and receiver.settings["workers"] == 2     # reloaded; kept
+    warnings = [record.getMessage() for record in caplog.records if record.levelno == logging.WARNING]
+    assert warnings == ["reload: workers, queue changed, and take effect only at a restart"]
+
+
+@pytest.mark.parametrize("bound", ["1e-300", "1e-7"])
+def test_a_bound_no_frame_can_be_coded_with_is_refused_at_start_and_at_reload(bound):
+    """0.5 took --max-error 1e-300 (start, --check-config, reload), then every float frame failed."""
+    with pytest.raises(cfg.ConfigError, match=r"max-error \(from --max-error\): must be 0 \(lossless\) or 1e-06"):
+        cfg.resolve(cfg.ENCODER_SETTINGS, {"max-error": bound}, environ={})
+    assert cfg.resolve(cfg.ENCODER_SETTINGS, {"max-error": "0"}, environ={})["max-error"] == 0
