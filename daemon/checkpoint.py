@@ -7,7 +7,10 @@ atomically after the delivery log is fsynced and before each acknowledgement::
 
 ``log_bytes`` is how long ``frames.jsonl`` was then: lines past it were delivered but
 never acknowledged, so they will come again, and they are cut off at the start (the
-log holds each record once).  Reading it costs the same after a minute or a year of
+log holds each record once).  A checkpoint that is not one (not JSON, or numbers no
+position can be: Infinity, 1e400, a seq past 2^63) is moved aside to
+``position.json.bad`` and reported, and the position is read from the log instead: a
+crash-looping receiver would never get past it.  Reading it costs the same after a minute or a year of
 uptime; the log itself rotates at ``max_log_bytes`` to ``frames.jsonl.1``.  A receiver
 from before 0.4 has no checkpoint: its position is read from the log once, line by
 line.
@@ -24,8 +27,6 @@ import os
 import re
 from collections import deque
 from pathlib import Path
-
-from surfpatch.errors import SurfpatchError
 
 from .spool import write_atomically
 from .wire import pack_parts
@@ -61,42 +62,66 @@ def _positions_from_log(log):
     return positions
 
 
+_SEQ_LIMIT = 1 << 63
+
+
+def _whole(value, low, high):
+    """``value`` if it is an integer in [low, high), else ValueError."""
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value < high:
+        raise ValueError(f"{value!r} is not a whole number in {low}..{high - 1}")
+    return value
+
+
+def _read_checkpoint(path):
+    """(positions, log_bytes) of a checkpoint file; ValueError naming what is wrong."""
+    try:
+        data = json.loads(path.read_text())
+        items = data["positions"].items()
+        positions = {str(k): (_whole(v[0], 0, 1 << 64), _whole(v[1], -1, _SEQ_LIMIT)) for k, v in items}
+        return positions, _whole(data["log_bytes"], 0, _SEQ_LIMIT)
+    except (KeyError, TypeError, IndexError, AttributeError) as exc:
+        raise ValueError(f"{type(exc).__name__}: {exc}") from None
+
+
 class Checkpoint:
     """A receiver's position in each encoder's spool, and the length of its log."""
 
     FILE = "position.json"
 
-    def __init__(self, folder, positions, log_bytes, max_log_bytes):
+    def __init__(self, folder, positions, log_bytes, max_log_bytes, problems=()):
         self.folder = Path(folder)
         self.positions = positions
         self.log_bytes = log_bytes
         self.max_log_bytes = max_log_bytes
+        self.problems = list(problems)          # what was wrong with the files found (the daemon logs them)
 
     @classmethod
-    def open(cls, folder, reliable=True, max_log_bytes=256 << 20):
+    def open(cls, folder, reliable=True, max_log_bytes=256 << 20, report=None):
         """The checkpoint in ``folder``.  A live receiver (not ``reliable``) has no
         position: its log only loses a torn last line, whatever a checkpoint from an
-        earlier reliable run says."""
+        earlier reliable run says.  ``report(line)`` is told what was wrong with the
+        files found (also kept in :attr:`problems`)."""
         folder = Path(folder)
         path, log = folder / cls.FILE, folder / LOG_NAME
-        positions, log_bytes = {}, 0
-        if not reliable:
-            if log.exists():
-                _cut_torn_tail(log)
-        elif path.exists():
+        positions, log_bytes, problems = {}, 0, []
+        if reliable and path.exists():
             try:
-                data = json.loads(path.read_text())
-                positions = {str(k): (int(v[0]), int(v[1])) for k, v in data["positions"].items()}
-                log_bytes = int(data["log_bytes"])
-            except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
-                raise SurfpatchError(f"receiver: {path}: not a surfpatch checkpoint ({type(exc).__name__}); move it "
-                                     f"away to read the position from {LOG_NAME} instead") from None
-            if log.exists() and log.stat().st_size > log_bytes:
-                os.truncate(log, log_bytes)      # delivered, never acknowledged: they come again
-        elif log.exists():
+                positions, log_bytes = _read_checkpoint(path)
+            except (OSError, ValueError) as exc:
+                os.replace(path, path.with_name(cls.FILE + ".bad"))
+                problems.append(f"{path}: not a surfpatch checkpoint ({exc}): moved aside to {cls.FILE}.bad; the "
+                                f"position is read from {LOG_NAME}")
+            else:
+                if log.exists() and log.stat().st_size > log_bytes:
+                    os.truncate(log, log_bytes)  # delivered, never acknowledged: they come again
+                return cls(folder, positions, log_bytes, max_log_bytes)
+        if log.exists():
             _cut_torn_tail(log)
-            positions = _positions_from_log(log)
-        return cls(folder, positions, log_bytes, max_log_bytes)
+            if reliable:
+                positions = _positions_from_log(log)
+        for problem in problems if report is not None else ():
+            report(problem)
+        return cls(folder, positions, log_bytes, max_log_bytes, problems)
 
     def save(self, positions, log):
         """Checkpoint ``positions`` with the open log file ``log`` (flushed and fsynced

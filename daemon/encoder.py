@@ -246,6 +246,8 @@ class Encoder(Daemon):
                 self.spool = Spool.open(s["spool"], s["spool-max-mb"] * 2 ** 20, s["spool-max-age-s"])
             except SpoolError as exc:
                 raise SurfpatchError(f"encoder: {exc}") from None
+            for problem in self.spool.problems:
+                self.log.error(problem)
             self.sender = ReliableSender(None, self.spool, self._count,
                                          names=self.curve.name_of if self.curve is not None else None,
                                          declared=s["receivers"], ttl_s=s["receiver-ttl-s"],

@@ -125,7 +125,7 @@ class Receiver(Daemon):
             out = Path(s["out"])
             out.mkdir(parents=True, exist_ok=True)
             # The position (reliable) and the log's length: read in O(1), whatever the uptime.
-            self.checkpoint = Checkpoint.open(out, reliable=s["delivery"] == "reliable")
+            self.checkpoint = Checkpoint.open(out, reliable=s["delivery"] == "reliable", report=self.log.error)
             self.quarantine = Quarantine(out / "quarantine", s["quarantine-max-mb"] << 20)
         if s["delivery"] == "reliable":
             # One DEALER per encoder, each with its own position in that encoder's spool.

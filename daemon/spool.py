@@ -83,6 +83,10 @@ def _entry_bytes(epoch, seq, body):
     return _HEAD.pack(ENTRY_MAGIC, len(body), crc) + name + body
 
 
+#: Seqs a spool issues stay below this: every later sum and the wire's u64 hold them.
+SEQ_LIMIT = 1 << 62
+
+
 class Spool:
     """An open spool (one process at a time: the encoder)."""
 
@@ -97,6 +101,7 @@ class Spool:
         self._uncommitted = 0
         self._acks_changed = False
         self._roll = False                  # the next append starts a new segment (after a write error)
+        self.problems = []                  # what was wrong with the files found, moved aside (the encoder logs it)
         self.next_seq = self.durable_seq = 0
         # Segments roll over well before the byte bound: only whole segments are
         # trimmed, so one segment must never be the whole spool.
@@ -121,20 +126,18 @@ class Spool:
             else:
                 self.epoch = secrets.randbits(63)
                 write_atomically(epoch_file, f"{self.epoch:016x}\n")
-            acks_file = self.folder / "acks.json"
-            if acks_file.exists():
-                try:
-                    acks = json.loads(acks_file.read_text())
-                    self.acks = {str(k): int(v) for k, v in acks.items()}
-                except (ValueError, TypeError, AttributeError):
-                    self.acks = {}          # rewritten at the next ack; receivers say where they are
-            names = sorted(p for p in self.folder.iterdir() if p.suffix == ".seg")
+            self.acks = self._read_acks(self.folder / "acks.json")
+            names = []
+            for path in sorted(p for p in self.folder.iterdir() if p.suffix == ".seg"):
+                if not (path.stem.isdigit() and int(path.stem) < SEQ_LIMIT):
+                    # A seq no spool issues (a 25-digit name): believed, it made every later seq overflow.
+                    os.replace(path, path.with_name(path.name + ".bad"))
+                    self.problems.append(f"spool {self.folder}: {path.name} is not a segment name: moved aside to "
+                                         f"{path.name}.bad (its records are not sent)")
+                else:
+                    names.append(path)
             for index, path in enumerate(names):
-                try:
-                    first = int(path.stem)
-                except ValueError:
-                    raise SpoolError(f"spool {self.folder}: {path.name} is not a segment name") from None
-                self._recover(path, first, last=index == len(names) - 1)
+                self._recover(path, int(path.stem), last=index == len(names) - 1)
         except OSError as exc:
             if isinstance(exc, SpoolError):
                 raise
@@ -144,6 +147,24 @@ class Spool:
         self.next_seq = max([s.last_seq + 1 for s in self.segments] + [s.first_seq for s in self.segments]
                             + [a + 1 for a in self.acks.values()] + [0])
         self.durable_seq = self.next_seq
+
+    def _read_acks(self, path):
+        """The acknowledgements in ``acks.json``; one that is not whole numbers of seqs
+        (Infinity, 1e30, 2^64) is moved aside and reported, and the receivers say where
+        they are in their hellos."""
+        if not path.exists():
+            return {}
+        try:
+            acks = json.loads(path.read_text())
+            if not isinstance(acks, dict) or not all(isinstance(v, int) and not isinstance(v, bool)
+                                                     and -1 <= v < SEQ_LIMIT for v in acks.values()):
+                raise ValueError("not a map of receiver names to seqs")
+            return {str(k): v for k, v in acks.items()}
+        except ValueError as exc:
+            os.replace(path, path.with_name("acks.json.bad"))
+            self.problems.append(f"spool {self.folder}: acks.json: {exc}: moved aside to acks.json.bad; receivers "
+                                 "say where they are when they connect")
+            return {}
 
     def _recover(self, path, first_seq, last):
         data = path.read_bytes()

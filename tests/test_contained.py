@@ -198,3 +198,38 @@ def test_a_bound_no_frame_can_be_coded_with_is_refused_at_start_and_at_reload(bo
     with pytest.raises(cfg.ConfigError, match=r"max-error \(from --max-error\): must be 0 \(lossless\) or 1e-06"):
         cfg.resolve(cfg.ENCODER_SETTINGS, {"max-error": bound}, environ={})
     assert cfg.resolve(cfg.ENCODER_SETTINGS, {"max-error": "0"}, environ={})["max-error"] == 0
+
+
+@pytest.mark.parametrize("acks", ['{"rx": Infinity}', '{"rx": 1e30}', '{"rx": 18446744073709551616}', '[1, 2]',
+                                  '{"rx": true}', "{nope"])
+def test_corrupt_spool_acks_are_moved_aside_and_reported(tmp_path, acks):
+    """0.5: READY, then a crash at the first record (a seq past the wire's u64), a restart loop."""
+    from surfpatch.daemon.spool import Spool
+    spool = Spool.open(tmp_path / "spool")
+    spool.append(b"one")
+    spool.commit()
+    spool.close()
+    (tmp_path / "spool" / "acks.json").write_text(acks)
+    spool = Spool.open(tmp_path / "spool")
+    try:
+        assert spool.acks == {} and spool.next_seq == 1
+        assert len(spool.problems) == 1 and "acks.json" in spool.problems[0] and "moved aside" in spool.problems[0]
+        assert (tmp_path / "spool" / "acks.json.bad").read_text() == acks
+        assert spool.append(b"two") == 1
+    finally:
+        spool.close()
+
+
+def test_a_segment_no_spool_issues_is_moved_aside_and_reported(tmp_path):
+    from surfpatch.daemon.spool import Spool
+    spool = Spool.open(tmp_path / "spool")
+    spool.append(b"one")
+    spool.commit()
+    spool.close()
+    (tmp_path / "spool" / ("9" * 25 + ".seg")).write_bytes(b"")
+    spool = Spool.open(tmp_path / "spool")
+    try:
+        assert spool.next_seq == 1 and len(spool.problems) == 1 and "9" * 25 in spool.problems[0]
+        assert (tmp_path / "spool" / ("9" * 25 + ".seg.bad")).exists()
+    finally:
+        spool.close()

@@ -14,7 +14,7 @@ import pytest
 import zmq
 
 from support import delivered, frame_parts, synthetic_frame, tear_down, wait_delivered
-from surfpatch.codec import Grid, SurfpatchError, densify, output_rows, profile_codec
+from surfpatch.codec import Grid, output_rows, profile_codec
 from surfpatch.daemon.checkpoint import Checkpoint, Quarantine
 from surfpatch.daemon.encoder import encode_frame
 from surfpatch.daemon.process import DaemonProcess
@@ -281,10 +281,21 @@ def test_a_log_from_before_the_checkpoint_gives_the_position_once(tmp_path):
     assert (tmp_path / "frames.jsonl").read_text().endswith("}\n")
 
 
-def test_a_damaged_checkpoint_is_one_line_naming_it(tmp_path):
-    (tmp_path / "position.json").write_text("{nope")
-    with pytest.raises(SurfpatchError, match="position.json: not a surfpatch checkpoint"):
-        Checkpoint.open(tmp_path)
+@pytest.mark.parametrize("text", ["{nope", '{"version": 1, "log_bytes": 0, "positions": {"tcp://e:1": [7, Infinity]}}',
+                                  '{"version": 1, "log_bytes": 1e400, "positions": {}}',
+                                  '{"version": 1, "log_bytes": 0, "positions": {"tcp://e:1": [7, 18446744073709551616]}}',
+                                  '{"version": 1, "log_bytes": 0, "positions": {"tcp://e:1": [-1, 3]}}', "[]"])
+def test_a_damaged_checkpoint_is_moved_aside_reported_and_the_log_gives_the_position(tmp_path, text):
+    """0.5: one line and exit 2 (a crash loop under systemd), or an internal error for
+    numbers no position can be."""
+    lines = [{"endpoint": "tcp://e:1", "epoch": 7, "spool_seq": n, "ok": True} for n in range(3)]
+    (tmp_path / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    (tmp_path / "position.json").write_text(text)
+    reported = []
+    checkpoint = Checkpoint.open(tmp_path, report=reported.append)
+    assert checkpoint.positions == {"tcp://e:1": (7, 2)}
+    assert len(reported) == 1 and "position.json: not a surfpatch checkpoint" in reported[0]
+    assert (tmp_path / "position.json.bad").read_text() == text and not (tmp_path / "position.json").exists()
 
 
 def test_the_quarantine_keeps_the_newest_within_its_bound(tmp_path):
