@@ -84,7 +84,7 @@ class SpoolCollector:
 
     def __init__(self, spool, sender, clock=None):
         import time
-        self.spool, self.sender, self.clock = spool, sender, clock or time.time
+        self.spool, self.sender, self.clock = spool, sender, clock or time.monotonic    # the spool's ages
 
     def collect(self):
         from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily

@@ -70,7 +70,7 @@ class _Segment:
     first_seq: int
     entries: dict = field(default_factory=dict)     # seq -> (offset, size)
     size: int = 0
-    written_s: float = 0.0                          # when its last entry was written
+    written_s: float = 0.0                          # when its last entry was written (monotonic clock)
 
     @property
     def last_seq(self):
@@ -168,7 +168,10 @@ class Spool:
 
     def _recover(self, path, first_seq, last):
         data = path.read_bytes()
-        segment = _Segment(path, first_seq, written_s=path.stat().st_mtime)
+        # Its age read once off the wall clock, kept on the monotonic one: a clock that
+        # steps later (an NTP correction of days) ages nothing.
+        age_s = max(0.0, time.time() - path.stat().st_mtime)
+        segment = _Segment(path, first_seq, written_s=time.monotonic() - age_s)
         offset, expected = 0, first_seq
         while offset < len(data):
             entry = self._parse(data, offset)
@@ -259,7 +262,7 @@ class Spool:
             raise SpoolError(f"spool {segment.path}: {exc.strerror or exc}: record not stored") from None
         segment.entries[seq] = (segment.size, len(body))
         segment.size += len(entry)
-        segment.written_s = time.time()
+        segment.written_s = time.monotonic()
         self.next_seq += 1
         self._uncommitted += 1
         return seq
@@ -284,7 +287,7 @@ class Spool:
             _fsync_folder(self.folder)
         except OSError as exc:
             raise SpoolError(f"spool {path}: {exc.strerror or exc}: record not stored") from None
-        segment = _Segment(path, self.next_seq, written_s=time.time())
+        segment = _Segment(path, self.next_seq, written_s=time.monotonic())
         self.segments.append(segment)
         return segment
 
@@ -367,8 +370,9 @@ class Spool:
 
     def trim(self, now_s=None):
         """Delete segments every receiver has acknowledged, and segments older than
-        max_age_s (their unacknowledged entries counted as evicted); never the open one."""
-        now_s = time.time() if now_s is None else now_s
+        max_age_s (their unacknowledged entries counted as evicted); never the open one.
+        Ages are on the monotonic clock (``now_s``: a ``time.monotonic()`` reading)."""
+        now_s = time.monotonic() if now_s is None else now_s
         acked_by_all = min(self.acks.values()) if self.acks else -1
         removed = 0
         while len(self.segments) > 1:

@@ -233,3 +233,21 @@ def test_a_segment_no_spool_issues_is_moved_aside_and_reported(tmp_path):
         assert (tmp_path / "spool" / ("9" * 25 + ".seg.bad")).exists()
     finally:
         spool.close()
+
+
+def test_a_wall_clock_step_of_days_evicts_nothing_from_the_spool(tmp_path, monkeypatch):
+    """0.5 aged records by the wall clock: an NTP correction of two days on a board
+    without an RTC evicted 81 of 110 fresh records."""
+    from surfpatch.daemon import spool as spool_module
+    spool = spool_module.Spool.open(tmp_path / "spool", max_age_s=3600)
+    try:
+        for index in range(6):
+            spool.append(b"record %d" % index)
+            spool.commit()
+            spool._roll = True                       # a segment each, so the oldest may go
+        wall = time.time()
+        monkeypatch.setattr(spool_module.time, "time", lambda: wall + 2 * 86400)
+        assert spool.trim() == 0 and spool.counts["evicted"] == 0
+        assert spool.trim(now_s=time.monotonic() + 3601) == 5          # really old: gone, counted
+    finally:
+        spool.close()

@@ -109,7 +109,7 @@ def test_trimming_keeps_what_a_receiver_still_needs_and_evicts_by_age(tmp_path, 
     spool.acknowledge("b", 5)
     assert spool.trim() == 1 and spool.next_stored(0) == 4       # b still needs 4 and 5
     assert spool.counts["evicted"] == 0
-    assert spool.trim(now_s=time.time() + 3600) == 1              # too old: gone, counted for b
+    assert spool.trim(now_s=time.monotonic() + 3600) == 1         # too old: gone, counted for b
     assert spool.counts["evicted"] == 2 and spool.next_stored(0) == 8
 
 
