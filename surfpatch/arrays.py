@@ -19,7 +19,7 @@ The numcodecs and zarr codecs (:mod:`surfpatch.storage`) are built on these thre
 
 import numpy as np
 
-__all__ = ["compact_encode", "compact_decode", "compact_check", "frame_of"]
+__all__ = ["compact_encode", "compact_decode", "compact_check", "frame_of", "MAX_SAMPLES"]
 
 
 def frame_of(array):
@@ -42,16 +42,28 @@ def compact_encode(array, max_error=0.0, relative_error=0.0, pitch_mm=(1.0, 1.0)
     return encode_compact(grid, max_error, relative_error, effort=effort).encode("ascii")
 
 
-def compact_decode(data, out=None, dtype=None):
+#: The most samples a chunk decodes to without an ``out`` that says its size (the
+#: receiver's default budget): a 230-byte chunk declaring 8192 x 8192 took 1.3 GB.
+MAX_SAMPLES = 1 << 24
+
+
+def compact_decode(data, out=None, dtype=None, max_samples=MAX_SAMPLES):
     """The frame of a compact record: float64 mm with NaN; or of ``dtype``; or written
     into ``out`` (uint16: 0 = invalid; float: NaN) of the frame's size, which is
-    returned."""
+    returned.  What the record declares is held to ``out``'s size, or to
+    ``max_samples``, before anything is decoded (ValueError)."""
     from surfpatch.codec import RecordError
     from surfpatch.codec.compact import decode_compact
+    from surfpatch.codec.files import declared_shape
     try:
         text = bytes(data).decode("ascii")
     except UnicodeDecodeError:
         raise RecordError("a compact record is ASCII; these bytes are not", None, "array") from None
+    rows, cols = declared_shape(text, "array")
+    limit = np.asarray(out).size if out is not None else max_samples
+    if rows * cols > limit or (out is not None and rows * cols != limit):
+        raise ValueError(f"the chunk's record declares {rows} x {cols} samples; "
+                         + (f"out holds {limit}" if out is not None else f"more than the {limit} allowed"))
     z = decode_compact(text, source="array").z_mm
     if out is None and dtype is None:
         return z

@@ -52,6 +52,8 @@ CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 INTEGER_ENCODINGS = ("16UC1", "mono16")
 _COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")      # format, depthParam[0], depthParam[1]
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: The largest image a message may decode to: the wire's bound on a frame's samples.
+MAX_IMAGE_SAMPLES = 1 << 24
 
 
 class BagError(SurfpatchError):
@@ -289,7 +291,6 @@ def _metres_to_mm(image):
 
 def _compressed_depth(message, depth_scale):
     """(depth in mm, units per metre) of a ``compressedDepth`` CompressedImage."""
-    from PIL import Image
     fmt = message.format
     if "compressedDepth" not in fmt:
         raise _BadMessage("unsupported_encoding")
@@ -303,8 +304,7 @@ def _compressed_depth(message, depth_scale):
     else:
         if body[:8] != _PNG_MAGIC:
             raise _BadMessage("bad_image")
-        with Image.open(io.BytesIO(body)) as png:
-            quantised = np.asarray(png)
+        quantised = _png_pixels(body)
     if quantised.ndim != 2:
         raise _BadMessage("bad_image")
     if fmt.split(";")[0].strip() == "32FC1":
@@ -314,6 +314,24 @@ def _compressed_depth(message, depth_scale):
             depth_m = np.where(q == 0, np.nan, depth_a / (q - depth_b))
         return _metres_to_mm(depth_m), 1000.0
     return _integers_to_mm(quantised.astype(np.uint16), depth_scale or 1000.0), depth_scale or 1000.0
+
+
+def _png_pixels(body):
+    """The pixels of a PNG held to :data:`MAX_IMAGE_SAMPLES` by its header, before they
+    are decoded: a 329 KB PNG declaring 13000 x 13000 took replay to 1 GB.  (Pillow's
+    own decompression-bomb warning is ours to give, as ``oversize``.)"""
+    import warnings
+
+    from PIL import Image
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(body)) as png:
+                if png.size[0] * png.size[1] > MAX_IMAGE_SAMPLES:
+                    raise _BadMessage("oversize")
+                return np.asarray(png)
+    except Image.DecompressionBombError:
+        raise _BadMessage("oversize") from None
 
 
 _RVL_FAULTS = {1: "its RVL code runs past the end of the message", 2: "its RVL runs overflow the image"}

@@ -251,3 +251,44 @@ def test_a_wall_clock_step_of_days_evicts_nothing_from_the_spool(tmp_path, monke
         assert spool.trim(now_s=time.monotonic() + 3601) == 5          # really old: gone, counted
     finally:
         spool.close()
+
+
+def test_a_chunk_is_held_to_its_size_before_it_is_decoded():
+    """0.5 decoded a chunk before checking its shape: 230 bytes declaring 8192 x 8192
+    allocated 0.9-1.3 GB in numcodecs and zarr."""
+    import tracemalloc
+
+    from surfpatch.arrays import compact_decode, compact_encode
+    from surfpatch.storage import SurfpatchCompact
+    flat = np.full((2048, 2048), 1000, np.uint16)
+    record = compact_encode(flat, 1.0)
+    assert len(record) < 2000
+    tracemalloc.start()
+    with pytest.raises(ValueError, match="declares 2048 x 2048 samples; more than the 1048576 allowed"):
+        compact_decode(record, max_samples=1 << 20)
+    with pytest.raises(ValueError, match="declares 2048 x 2048 samples; out holds 307200"):
+        SurfpatchCompact().decode(record, out=np.empty((480, 640), np.uint16))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 1 << 20
+    np.testing.assert_array_equal(compact_decode(record, dtype=np.uint16), flat)     # within the default limit
+
+
+def test_a_compressed_depth_png_is_held_to_the_frame_bound_before_it_is_decoded():
+    """0.5: a 329 KB compressedDepth PNG declaring 13000 x 13000 took replay to 1 GB (7.3
+    GB as 32FC1).  A PNG's size is in its header: checked before its pixels are read."""
+    import struct
+    import zlib
+    from types import SimpleNamespace
+
+    from surfpatch import bags
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    png = (bags._PNG_MAGIC + chunk(b"IHDR", struct.pack(">IIBBBBB", 13000, 13000, 16, 0, 0, 0, 0))
+           + chunk(b"IDAT", zlib.compress(b"\0" * 1000)) + chunk(b"IEND", b""))
+    for fmt in ("16UC1; compressedDepth png", "32FC1; compressedDepth png"):
+        message = SimpleNamespace(format=fmt, data=np.frombuffer(bytes(12) + png, np.uint8))
+        with pytest.raises(bags._BadMessage) as caught:
+            bags._compressed_depth(message, None)
+        assert caught.value.reason == "oversize"
