@@ -14,7 +14,11 @@ import time
 from .frames import grid_frame
 from .wire import pack_frame
 
-__all__ = ["open_publisher", "publish_stream", "replay_frames"]
+__all__ = ["open_publisher", "publish_stream", "replay_frames", "MAX_STAMP_STEP_S"]
+
+#: With --realtime, the longest wait between two recorded stamps that is kept; a longer
+#: one (or a stamp going back) is a jump, and the timeline starts again there.
+MAX_STAMP_STEP_S = 10.0
 
 
 def open_publisher(context, endpoint):
@@ -38,7 +42,9 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
 
     A frame whose fields hold ``capture_ns`` (a recording's stamp) keeps it; the others
     are stamped when sent.  With ``realtime`` the frames keep their recorded spacing
-    (their ``capture_ns``) instead of ``fps``."""
+    (their ``capture_ns``) instead of ``fps``; a stamp that jumps (back, or ahead by
+    more than :data:`MAX_STAMP_STEP_S`) starts the timeline again from its frame,
+    counted as ``stamp_jumps`` (one far-future stamp held 0.5's replay for ever)."""
     import zmq
     try:
         if socket.poll(int(wait_s * 1000), zmq.POLLIN) == 0:
@@ -46,13 +52,18 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
         socket.recv()                             # the subscription message
         period_s = 1.0 / fps
         start = time.monotonic()
-        sent, late, worst_late_ms, first_ns = 0, 0, 0.0, None
+        sent, late, worst_late_ms, first_ns, previous_ns, jumps, anchor = 0, 0, 0.0, None, None, 0, start
         for index, (depth, fields) in enumerate(frames):
             fields = dict(fields)
             capture_ns = fields.pop("capture_ns", None)
             if realtime and capture_ns is not None:
-                first_ns = capture_ns if first_ns is None else first_ns
-                due = start + max(0, capture_ns - first_ns) / 1e9
+                if previous_ns is None:
+                    first_ns = capture_ns
+                elif not 0 <= capture_ns - previous_ns <= MAX_STAMP_STEP_S * 1e9:
+                    jumps += 1                    # sent now, and the timeline goes on from it
+                    first_ns, anchor = capture_ns, time.monotonic()
+                previous_ns = capture_ns
+                due = anchor + (capture_ns - first_ns) / 1e9
             else:
                 due = start + index * period_s
             now = time.monotonic()
@@ -71,6 +82,7 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
     finally:
         socket.close()
     return {"frames_sent": sent, "frames_late": late, "worst_late_ms": round(worst_late_ms, 1),
+            **({"stamp_jumps": jumps} if realtime else {}),
             "elapsed_s": round(elapsed, 3),
             # N frames span N - 1 frame periods, from the first send to the last.
             "achieved_fps": round((sent - 1) / elapsed, 2) if sent > 1 and elapsed > 0 else None}

@@ -292,3 +292,34 @@ def test_a_compressed_depth_png_is_held_to_the_frame_bound_before_it_is_decoded(
         with pytest.raises(bags._BadMessage) as caught:
             bags._compressed_depth(message, None)
         assert caught.value.reason == "oversize"
+
+
+def test_realtime_replay_takes_a_stamp_that_jumps_as_a_new_start():
+    """0.5 waited for a far-future stamp for ever (and sent everything after a stamp
+    that went back as late as it could be)."""
+    import threading
+
+    import zmq
+
+    from surfpatch.daemon.replay import open_publisher, publish_stream
+    context = zmq.Context()
+    publisher = open_publisher(context, "tcp://127.0.0.1:*")
+    sub = context.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.connect(publisher.getsockopt(zmq.LAST_ENDPOINT).decode())
+    base = 1_700_000_000_000_000_000
+    stamps = [base, base + 50_000_000, base + 10 ** 9 * 86400 * 365 * 30, base + 10 ** 9 * 86400 * 365 * 30 + 50_000_000,
+              base - 10 ** 12, base - 10 ** 12 + 50_000_000]
+    frames = [(synthetic_frame(0), {"capture_ns": stamp}) for stamp in stamps]
+    result = {}
+    thread = threading.Thread(target=lambda: result.update(publish_stream(publisher, frames, 30, "rec", 10,
+                                                                          realtime=True, progress=False)))
+    started = time.monotonic()
+    thread.start()
+    thread.join(30)
+    try:
+        assert not thread.is_alive() and time.monotonic() - started < 10
+        assert result["frames_sent"] == 6 and result["stamp_jumps"] == 2
+    finally:
+        sub.close(linger=0)
+        context.destroy(linger=0)
