@@ -18,7 +18,8 @@ line.
 ``quarantine/`` keeps every record a sink could not store (and every record that did
 not decode): ``<received_ns>_<sensor>_<seq>_<reason>.msg`` holds its frames as the
 spool stores them (:func:`.wire.pack_parts`), and a ``.json`` beside it says why.  The
-newest are kept within ``max_bytes``.  A quarantined record is acknowledged: a reliable
+newest are kept within ``max_bytes`` of disk, both files and their blocks counted (the
+newest one always).  A quarantined record is acknowledged: a reliable
 stream moves on, and nothing is lost without a trace.
 """
 
@@ -123,16 +124,22 @@ class Checkpoint:
             report(problem)
         return cls(folder, positions, log_bytes, max_log_bytes, problems)
 
+    def rotated(self, log):
+        """The log to write on: ``log``, or a new one when it passed ``max_log_bytes``
+        (the old one is ``frames.jsonl.1``).  A live receiver calls it as it writes; a
+        reliable one's :meth:`save` does."""
+        if log.tell() <= self.max_log_bytes:
+            return log
+        log.close()
+        os.replace(self.folder / LOG_NAME, self.folder / f"{LOG_NAME}.1")
+        return open(self.folder / LOG_NAME, "a", buffering=1)
+
     def save(self, positions, log):
         """Checkpoint ``positions`` with the open log file ``log`` (flushed and fsynced
         by the caller); return the log to write on (a new one when it rotated)."""
         self.positions = dict(positions)
+        log = self.rotated(log)
         self.log_bytes = log.tell()
-        if self.log_bytes > self.max_log_bytes:
-            log.close()
-            os.replace(self.folder / LOG_NAME, self.folder / f"{LOG_NAME}.1")
-            log = open(self.folder / LOG_NAME, "a", buffering=1)
-            self.log_bytes = 0
         write_atomically(self.folder / self.FILE, json.dumps(
             {"version": 1, "log_bytes": self.log_bytes,
              "positions": {k: list(v) for k, v in self.positions.items()}}))
@@ -140,6 +147,20 @@ class Checkpoint:
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
+
+
+def _on_disk(stem):
+    """What a quarantined record takes on disk: its frames and its reason, in the
+    blocks the file system gives them (a small record's two files take 8 KiB, not its
+    200 bytes: --quarantine-max-mb 1 held 18.4 MiB when only the frames were counted)."""
+    total = 0
+    for suffix in (".msg", ".json"):
+        try:
+            status = stem.with_suffix(suffix).stat()
+        except FileNotFoundError:
+            continue
+        total += max(status.st_size, status.st_blocks * 512)
+    return total
 
 
 class Quarantine:
@@ -152,7 +173,7 @@ class Quarantine:
         self.evicted = 0
         if self.folder.is_dir():
             for path in sorted(self.folder.glob("*.msg")):
-                self.kept.append((path.with_suffix(""), path.stat().st_size))
+                self.kept.append((path.with_suffix(""), _on_disk(path.with_suffix(""))))
         self.bytes = sum(size for _, size in self.kept)
 
     def keep(self, parts, reason, error, received_ns, sensor=None, seq=None, **fields):
@@ -161,12 +182,12 @@ class Quarantine:
         self.folder.mkdir(parents=True, exist_ok=True)
         name = f"{received_ns:020d}_{_UNSAFE.sub('_', str(sensor or 'unknown'))[:64]}_{seq if seq is not None else 'x'}"
         stem = self.folder / f"{name}_{_UNSAFE.sub('_', reason)[:32]}"
-        body = pack_parts(parts)
-        stem.with_suffix(".msg").write_bytes(body)
+        stem.with_suffix(".msg").write_bytes(pack_parts(parts))
         stem.with_suffix(".json").write_text(json.dumps({"reason": reason, "error": error, "received_ns": received_ns,
                                                          "sensor": sensor, "seq": seq, **fields}) + "\n")
-        self.kept.append((stem, len(body)))
-        self.bytes += len(body)
+        size = _on_disk(stem)
+        self.kept.append((stem, size))
+        self.bytes += size
         while self.bytes > self.max_bytes and len(self.kept) > 1:
             old, size = self.kept.popleft()
             for suffix in (".msg", ".json"):

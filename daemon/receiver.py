@@ -377,7 +377,8 @@ class Receiver(Daemon):
                 self._finish_record(item, result, error)
             if item.delivery is not None:
                 positions[item.delivery[0]] = item.delivery[1:]
-        if not positions:
+        if not positions:                        # live: the log rotates as it grows (reliable: in save)
+            self.jsonl = self.checkpoint.rotated(self.jsonl) if self.sub and self.jsonl else self.jsonl
             return
         if self.jsonl is not None:               # durable, then checkpointed, then acknowledged
             self.jsonl.flush()
@@ -398,9 +399,8 @@ class Receiver(Daemon):
         return not queued or stopping_for_s > self.settings["drain-s"]
 
     def _status(self):
-        errors = sum(v for k, v in self.counts.items() if k.startswith("error:"))
-        return (f"records {self.counts['records']}, gaps {self.counts['sequence_gaps']}, behind "
-                f"{self.counts['drop:behind']}, errors {errors}")
+        c, errors = self.counts, sum(v for k, v in self.counts.items() if k.startswith("error:"))
+        return f"records {c['records']}, gaps {c['sequence_gaps']}, behind {c['drop:behind']}, errors {errors}"
 
     def _finish(self):
         for message, grid in self.last_grid.values():

@@ -308,8 +308,8 @@ def test_realtime_replay_takes_a_stamp_that_jumps_as_a_new_start():
     sub.setsockopt(zmq.SUBSCRIBE, b"")
     sub.connect(publisher.getsockopt(zmq.LAST_ENDPOINT).decode())
     base = 1_700_000_000_000_000_000
-    stamps = [base, base + 50_000_000, base + 10 ** 9 * 86400 * 365 * 30, base + 10 ** 9 * 86400 * 365 * 30 + 50_000_000,
-              base - 10 ** 12, base - 10 ** 12 + 50_000_000]
+    future = base + 10 ** 9 * 86400 * 365 * 30
+    stamps = [base, base + 50_000_000, future, future + 50_000_000, base - 10 ** 12, base - 10 ** 12 + 50_000_000]
     frames = [(synthetic_frame(0), {"capture_ns": stamp}) for stamp in stamps]
     result = {}
     thread = threading.Thread(target=lambda: result.update(publish_stream(publisher, frames, 30, "rec", 10,
@@ -323,3 +323,25 @@ def test_realtime_replay_takes_a_stamp_that_jumps_as_a_new_start():
     finally:
         sub.close(linger=0)
         context.destroy(linger=0)
+
+
+def test_the_quarantine_counts_what_it_takes_on_disk(tmp_path):
+    """0.5 counted only the frames' bytes: --quarantine-max-mb 1 held 18.4 MiB."""
+    from surfpatch.daemon.checkpoint import Quarantine
+    quarantine = Quarantine(tmp_path / "q", 64 << 10)
+    for seq in range(100):
+        quarantine.keep([b"record.cam0", b"x", b"h", b"p" * 200], "bad_record", "why", 10 + seq, "cam0", seq)
+    on_disk = sum(max(p.stat().st_size, p.stat().st_blocks * 512) for p in (tmp_path / "q").iterdir())
+    assert on_disk <= 64 << 10 and quarantine.bytes == on_disk
+    assert len(list((tmp_path / "q").glob("*.msg"))) == len(list((tmp_path / "q").glob("*.json")))
+
+
+def test_a_live_receivers_log_rotates(tmp_path):
+    from surfpatch.daemon.checkpoint import Checkpoint
+    checkpoint = Checkpoint.open(tmp_path, reliable=False, max_log_bytes=1000)
+    log = open(tmp_path / "frames.jsonl", "a", buffering=1)
+    for index in range(100):
+        log.write(json.dumps({"seq": index, "ok": True}) + "\n")
+        log = checkpoint.rotated(log)
+    log.close()
+    assert (tmp_path / "frames.jsonl.1").stat().st_size <= 1100 and (tmp_path / "frames.jsonl").stat().st_size <= 1100

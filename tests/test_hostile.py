@@ -299,12 +299,15 @@ def test_a_damaged_checkpoint_is_moved_aside_reported_and_the_log_gives_the_posi
 
 
 def test_the_quarantine_keeps_the_newest_within_its_bound(tmp_path):
-    quarantine = Quarantine(tmp_path / "q", 3000)
+    probe = Quarantine(tmp_path / "probe", 1 << 30)
+    probe.keep([b"record.cam0", b"x", b"h", b"p" * 1000], "bad_record", "why", 1, "cam0", 0)
+    bound = 2 * probe.bytes + probe.bytes // 2          # two records' files, in their blocks
+    quarantine = Quarantine(tmp_path / "q", bound)
     for seq in range(5):
         quarantine.keep([b"record.cam0", b"x", b"h", b"p" * 1000], "bad_record", "why", 10 + seq, "cam0", seq)
     kept = sorted(p.name for p in (tmp_path / "q").glob("*.msg"))
     assert kept == [f"{10 + seq:020d}_cam0_{seq}_bad_record.msg" for seq in (3, 4)] and quarantine.evicted == 3
-    assert Quarantine(tmp_path / "q", 3000).bytes == quarantine.bytes
+    assert Quarantine(tmp_path / "q", bound).bytes == quarantine.bytes
 
 
 def test_a_record_over_the_sample_budget_costs_nothing_to_refuse(tmp_path):
