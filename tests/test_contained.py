@@ -345,3 +345,19 @@ def test_a_live_receivers_log_rotates(tmp_path):
         log = checkpoint.rotated(log)
     log.close()
     assert (tmp_path / "frames.jsonl.1").stat().st_size <= 1100 and (tmp_path / "frames.jsonl").stat().st_size <= 1100
+
+
+@pytest.mark.parametrize("unit", [1e300, 1e306])
+def test_a_re_sealed_record_whose_unit_makes_infinite_depths_is_refused(unit):
+    """A header edited and sealed again (its CRC made to match) decoded to infinities
+    (1e306) or to depths no later stage can square (1e300)."""
+    from surfpatch.codec import RecordError
+    from surfpatch.codec.compact.header import dearmour, parse_compact_header, seal_record
+    from surfpatch.codec.compact.header import VERSIONS
+    grid = Grid(np.where(synthetic_frame(0) == 0, np.nan, synthetic_frame(0).astype(float)), 1.0, 1.0)
+    first, armoured = CompactCodec(1.0).encode(grid).rstrip("\n").split("\n")
+    header = parse_compact_header(first)
+    payload = dearmour(armoured, VERSIONS[header.version], header.payload_bytes, "test")
+    header.unit_mm = unit
+    with pytest.raises(RecordError, match=r"are not depths \(beyond 1e\+15 mm\)"):
+        CompactCodec(1.0).decode(seal_record(header, payload))

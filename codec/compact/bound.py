@@ -14,7 +14,7 @@ import numpy as np
 from .. import _walk
 from ..entropy import (MAX_TOKENS, encode_section, join_sections, pack_streams, read_section, split_sections,
                        unpack_streams)
-from ..errors import RecordError
+from ..errors import InputError, RecordError
 from ..names import EFFORTS
 from .contexts import learn_contexts, read_contexts
 from .header import VERSION, VERSIONS, _header_for, seal_record
@@ -183,6 +183,11 @@ def _bound_payload(image, valid, levels, table, low, reference=None, learned=Fal
     return join_sections([pack_streams(head)] + sections)
 
 
+#: No decoded depth is farther than this (a billion km): what a record declares beyond is
+#: hostile, and every later square and sum of depths stays far inside float64.
+MAX_DEPTH_MM = 1e15
+
+
 def _bound_decode(header, payload, reference, source, reference_integral=False):
     delta = reference is not None
     rows, cols = header.rows, header.cols
@@ -194,6 +199,12 @@ def _bound_decode(header, payload, reference, source, reference_integral=False):
     if head.size < 3 or head[0] not in (0, 1):
         raise RecordError("the payload's first sample is malformed", None, source)
     levels = _levels_from_stream(head[2:], source)
+    with np.errstate(over="ignore", invalid="ignore"):
+        # Every decoded depth is a level times the unit: a re-sealed header's unit of
+        # 1e306 made infinite depths, which nothing downstream expects.
+        if not np.all(np.abs(np.asarray(levels, dtype=np.float64) * header.unit_mm) <= MAX_DEPTH_MM):
+            raise RecordError(f"the payload's levels at unit={header.unit_mm!r} are not depths (beyond "
+                              f"{MAX_DEPTH_MM:g} mm)", 1, source)
     cell_contexts = None
     n_contexts = _walk.layout(delta)[2]
     if learned:
@@ -257,6 +268,8 @@ def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_
     max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
     effort, version = _check_effort(effort, version)
     unit, levels, image, valid, table, low = _quantise(grid, max_error_mm, relative_error)
+    if np.abs(np.asarray(levels, dtype=np.float64)).max(initial=0.0) * unit > MAX_DEPTH_MM:
+        raise InputError(f"z values beyond {MAX_DEPTH_MM:g} mm cannot be coded (no decoder takes them)")
     header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit,
                          effort=effort, version=version)
     ref = None

@@ -1,9 +1,11 @@
 """One compact frame: :func:`encode_compact` and :func:`decode_compact`."""
 
+import numpy as np
+
 from ..errors import RecordError
 from ..grid import Grid
 from ..records import MAX_SAMPLES, TRANSFORMS
-from .bound import _bound_decode, _check_effort, _encode_bound
+from .bound import MAX_DEPTH_MM, _bound_decode, _check_effort, _encode_bound
 from .header import VERSION, _split
 from .transform import _decode_transform, _encode_transform
 
@@ -44,4 +46,6 @@ def _decode(header, payload, reference, source, reference_integral=False):
                           reference_integral)
     else:
         z = _decode_transform(header, payload, source)
+        if np.nanmax(np.abs(z), initial=0.0) > MAX_DEPTH_MM:      # (a re-sealed header's coefficients)
+            raise RecordError(f"the record decodes to depths beyond {MAX_DEPTH_MM:g} mm", None, source)
     return Grid.decoded(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose, header.camera)
