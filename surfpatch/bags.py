@@ -108,6 +108,7 @@ class DepthRecording:
         self._topic, self._camera_info_topic, self.depth_scale = topic, camera_info_topic, depth_scale
         self.skipped = _Skipped()
         self._reader = None
+        self._mismatch = None                   # why the last frame's size did not fit its CameraInfo
 
     # ------------------------------------------------------------ opening
     def __enter__(self):
@@ -206,6 +207,8 @@ class DepthRecording:
                 continue
             yielded = True
             yield BagFrame(depth_mm, camera, capture_ns)
+        if not yielded and self._mismatch is not None:
+            raise BagError(self._mismatch)
 
     def _depth(self, message, msgtype):
         """(depth in mm, the source's units per metre) of an image message."""
@@ -239,9 +242,11 @@ class DepthRecording:
         distortion = [float(v) for v in _field(info, "d", "D")]
         model = info.distortion_model
         if (int(info.height), int(info.width)) != tuple(shape):
-            # Every frame would disagree: the recording is wrong, not one message.
-            raise BagError(f"{self.path}: the CameraInfo on {self.camera_topic} is {info.width} x {info.height}, "
-                           f"the images on {self.topic} {shape[1]} x {shape[0]}")
+            # One odd message is skipped; if every one disagrees, frames() says the
+            # recording is wrong.
+            self._mismatch = (f"{self.path}: the CameraInfo on {self.camera_topic} is {info.width} x {info.height}, "
+                              f"the images on {self.topic} {shape[1]} x {shape[0]}")
+            raise _BadMessage("camera_size_mismatch")
         try:
             if any(distortion) and (model not in ("plumb_bob", "rational_polynomial") or any(distortion[5:])):
                 raise InputError(f"distortion model {model} is not plumb_bob")

@@ -361,3 +361,14 @@ def test_a_re_sealed_record_whose_unit_makes_infinite_depths_is_refused(unit):
     header.unit_mm = unit
     with pytest.raises(RecordError, match=r"are not depths \(beyond 1e\+15 mm\)"):
         CompactCodec(1.0).decode(seal_record(header, payload))
+
+
+def test_one_frame_of_another_size_in_a_recording_is_skipped_and_counted(tmp_path):
+    """0.5 stopped the whole replay on it, though one unreadable message is skipped."""
+    from support import write_depth_bag
+    from surfpatch.bags import DepthRecording
+    frames = [synthetic_frame(0), synthetic_frame(1)[:24, :32].copy(), synthetic_frame(2)]
+    path = write_depth_bag(tmp_path / "d.bag", "ros1", frames)
+    with DepthRecording(path) as recording:
+        got = [frame.depth_mm.shape for frame in recording.frames()]
+    assert got == [(48, 64), (48, 64)] and recording.skipped.reasons == {"camera_size_mismatch": 1}
