@@ -74,13 +74,13 @@ def densify(grid, m, method="laplace"):
         raise ValueError(f"the number of new rows per gap must be >= 0, got {m}")
     if m == 0 or grid.shape[0] < 2:
         return grid.replace()
-    z = np.ascontiguousarray(grid.z_mm, dtype=np.float64)
-    dense = np.empty((output_rows(z.shape[0], m), z.shape[1]))
     dy, dx = grid.k1_mm / (m + 1), grid.k2_mm
     if not (PITCH_RANGE_MM[0] <= min(dy, dx) and max(dy, dx) <= PITCH_RANGE_MM[1]):
         raise ValueError(f"densify: a pitch of {grid.k1_mm:g} x {grid.k2_mm:g} mm (new rows {dy:g} mm apart) is "
                          f"outside {PITCH_RANGE_MM[0]:g} .. {PITCH_RANGE_MM[1]:g} mm, where the Laplace stencil's "
                          "weights 1 / pitch^2 stay finite")
+    z = np.ascontiguousarray(grid.z_mm, dtype=np.float64)
+    dense = np.empty((output_rows(z.shape[0], m), z.shape[1]))
     densify_kernel(z, m, CUBIC if method == "cubic" else LAPLACE, dy, dx, edge_per_mm(grid.camera),
                    grid.camera is None, _cubic_weights(m, z.shape[0]), dense)
     camera = None if grid.camera is None else grid.camera.rows_scaled(m + 1, dense.shape[0])
