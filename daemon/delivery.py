@@ -40,7 +40,8 @@ hello, so a receiver that restarts is the same peer.  The protocol (envelope lay
   ``identity_in_use``) unless it proved the same key; after that it takes over.
 * A hello or ack naming a seq the spool never issued is refused (``bad_seq``).
 * A receiver the spool keeps records for is declared (``--receivers``) or expires after
-  ``ttl_s`` without a word, so a ghost that acked once cannot pin the spool.
+  ``ttl_s`` without a word (``live_s`` while the spool is full), so a ghost that acked
+  once cannot pin the spool.
 * The records in flight are bounded per receiver (its credit) and in total
   (``max_unacked``, shared out among the receivers), and at most ``max_receivers``
   are known at once.
@@ -190,13 +191,17 @@ class ReliableSender:
 
     def expire(self):
         """Forget receivers silent for ``ttl_s`` (declared ones stay): the spool no
-        longer keeps records for them.  Return their names."""
+        longer keeps records for them.  Return their names.  While the spool is full,
+        silence costs an undeclared receiver its place after ``live_s`` already (a
+        receiver that is there says hello or acks every second): a ghost that said
+        hello once held every receiver's records back for the whole ttl."""
         now = self.clock()
+        ttl_s = self.live_s if self.spool.full() else self.ttl_s
         gone = [name for name, peer in self.peers.items()
-                if now - peer.heard_s > self.ttl_s and name not in self.declared]
+                if now - peer.heard_s > ttl_s and name not in self.declared]
         # A receiver in acks.json from before a restart has no peer: it has a ttl from the open.
         gone += [name for name in self.spool.acks if name not in self.peers and name not in self.declared
-                 and now - self._opened_s > self.ttl_s]
+                 and now - self._opened_s > ttl_s]
         for name in gone:
             self.peers.pop(name, None)
             self.spool.forget(name)

@@ -372,3 +372,29 @@ def test_one_frame_of_another_size_in_a_recording_is_skipped_and_counted(tmp_pat
     with DepthRecording(path) as recording:
         got = [frame.depth_mm.shape for frame in recording.frames()]
     assert got == [(48, 64), (48, 64)] and recording.skipped.reasons == {"camera_size_mismatch": 1}
+
+
+def test_a_ghost_that_said_hello_once_cannot_pin_a_full_spool(tmp_path):
+    """0.5 (--allow-unauthenticated): one hello at seq 0, then silence, and the spool kept
+    everything for it for --receiver-ttl-s (an hour): 1,081 of 1,257 frames dropped as
+    spool_full.  A full spool gives a silent undeclared receiver live_s (5 s)."""
+    from surfpatch.daemon.delivery import ReliableSender
+    from surfpatch.daemon.spool import Spool
+    from surfpatch.daemon.wire import NO_SEQ, pack_delivery, pack_parts
+
+    class Wire:
+        def send_multipart(self, frames, flags=0, copy=True):
+            pass
+    spool = Spool.open(tmp_path / "spool", max_bytes=4096)
+    now = [0.0]
+    sender = ReliableSender(Wire(), spool, ttl_s=3600, declared=["keeper"], clock=lambda: now[0])
+    sender.handle([b"ghost-route"] + pack_delivery("hello", 0, NO_SEQ, 64, name="ghost"))
+    now[0] = 6.0
+    assert sender.expire() == []                                   # not full: the ghost has its hour
+    for n in range(100):
+        spool.append(pack_parts([b"record.cam0", b"surfpatch/1", b"h", b"p" * 100 + b"%d" % n]))
+    spool.commit()
+    assert spool.full()
+    assert sender.expire() == ["ghost"] and "ghost" not in spool.acks
+    assert "keeper" in spool.acks                                  # a declared receiver is kept for
+    spool.close()
