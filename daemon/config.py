@@ -223,7 +223,8 @@ RECEIVER_SETTINGS = [
             "pcd (organised cloud in metres), points (a .ply point cloud in metres)", None,
             metavar="EXT"),
     Setting("record", str, None, "write the reconstructed frames into this new MCAP file (sensor_msgs Image, "
-            "CameraInfo, optionally PointCloud2, ROS 2): Foxglove, ros2 bag and rosbags open it", metavar="FILE"),
+            "CameraInfo, optionally PointCloud2, ROS 2): Foxglove, ros2 bag and rosbags open it.  Never written "
+            "over: if FILE exists (a restart), FILE's stem.1.mcap (.2, ...) beside it", metavar="FILE"),
     Setting("record-encoding", str, "32FC1", "--record images: 32FC1 (metres, NaN invalid) or 16UC1 (mm, 0 invalid)",
             _choice("32FC1", "16UC1")),
     Setting("record-points", bool, False, "--record also a PointCloud2 of each frame (x y z metres, organised)"),

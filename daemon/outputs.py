@@ -19,8 +19,6 @@ def check_outputs(s):
             raise SurfpatchError(f"receiver: --save {ext}: choose {', '.join(SAVE_FORMATS)}")
     if (s["save"] or s["save-last"]) and not s["out"]:
         raise SurfpatchError("receiver: --save and --save-last need --out DIR")
-    if s["record"] and Path(s["record"]).exists():
-        raise SurfpatchError(f"receiver: --record {s['record']} exists already; it is never overwritten")
     if s["record"] and not Path(s["record"]).resolve().parent.is_dir():
         raise SurfpatchError(f"receiver: --record {s['record']}: its folder does not exist")
 

@@ -159,9 +159,9 @@ class Receiver(Daemon):
         if s["record"]:
             from .recorder import McapRecorder
             try:
-                self.recorder = McapRecorder(s["record"], s["record-encoding"], s["record-points"])
+                self.recorder = McapRecorder(s["record"], s["record-encoding"], s["record-points"], self.log.warning)
             except OSError as exc:
-                raise SurfpatchError(f"receiver: --record {s['record']}: {exc.strerror}") from None
+                raise SurfpatchError(f"receiver: --record {s['record']}: {exc.strerror or exc}") from None
 
     def _rebind_publisher(self, endpoint):
         zmq = self.zmq

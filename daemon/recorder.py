@@ -39,12 +39,12 @@ MAX_STAMP_NS = (2 ** 31 - 1) * 10 ** 9 + 999_999_999
 class McapRecorder:
     """An MCAP file of reconstructed frames (see the module docstring)."""
 
-    def __init__(self, path, encoding="32FC1", points=False):
+    def __init__(self, path, encoding="32FC1", points=False, report=None):
         from mcap.writer import CompressionType, Writer
         from rosbags.typesys import Stores, get_typestore
         if encoding not in RECORD_ENCODINGS:
             raise ValueError(f"record encoding {encoding!r}: choose {', '.join(RECORD_ENCODINGS)}")
-        self.path, self.encoding, self.points = Path(path), encoding, points
+        self.path, self.encoding, self.points = _fresh(Path(path), report), encoding, points
         self.store = get_typestore(Stores.ROS2_HUMBLE)
         self._file = open(self.path, "xb")                 # never over a file that is there
         self._writer = Writer(self._file, compression=CompressionType.ZSTD)
@@ -92,6 +92,21 @@ class McapRecorder:
     def close(self):
         self._writer.finish()
         self._file.close()
+
+
+def _fresh(path, report):
+    """``path``, or when a file is there (a receiver restarted after a crash: refusing
+    it would be a restart loop) the first free ``<stem>.N<suffix>``, with ``report``
+    told which.  Nothing is ever written over."""
+    if not path.exists():
+        return path
+    for number in range(1, 100000):
+        candidate = path.with_name(f"{path.stem}.{number}{path.suffix}")
+        if not candidate.exists():
+            if report is not None:
+                report(f"--record {path} exists already: recording into {candidate.name} beside it")
+            return candidate
+    raise FileExistsError(f"{path} and 99,999 numbered files beside it exist")
 
 
 def _camera_info(types, header, camera):

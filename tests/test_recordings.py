@@ -5,7 +5,6 @@ and receiver, and the receiver's MCAP read back with rosbags and mcap."""
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -264,13 +263,20 @@ def test_a_replayed_recording_comes_out_as_open3ds_clouds_and_an_mcap(tmp_path, 
     assert len(infos) == len(frames) and list(infos[0].k) == [525.0, 0.0, 319.5, 0.0, 525.0, 239.5, 0.0, 0.0, 1.0]
 
 
-def test_the_receiver_never_records_over_a_file(tmp_path):
+def test_the_receiver_never_records_over_a_file_and_a_restart_records_beside_it(tmp_path):
+    """0.5 refused to start when --record existed: after a crash, a restart loop."""
+    from surfpatch.daemon.recorder import McapRecorder
     (tmp_path / "out.mcap").write_bytes(b"keep me")
-    result = subprocess.run([sys.executable, "-m", "surfpatch", "receiver", "--connect", "tcp://127.0.0.1:1",
-                             "--record", str(tmp_path / "out.mcap")], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2 and "exists already; it is never overwritten" in result.stderr
-    assert "Traceback" not in result.stderr and (tmp_path / "out.mcap").read_bytes() == b"keep me"
-    assert Path(tmp_path / "out.mcap").stat().st_size == 7
+    (tmp_path / "out.1.mcap").write_bytes(b"and me")
+    said = []
+    recorder = McapRecorder(tmp_path / "out.mcap", report=said.append)
+    recorder.close()
+    assert recorder.path == tmp_path / "out.2.mcap" and said == [
+        f"--record {tmp_path / 'out.mcap'} exists already: recording into out.2.mcap beside it"]
+    assert (tmp_path / "out.mcap").read_bytes() == b"keep me" and (tmp_path / "out.1.mcap").read_bytes() == b"and me"
+    from mcap.reader import make_reader
+    with open(recorder.path, "rb") as f:
+        assert make_reader(f).get_summary() is not None
 
 
 def test_realtime_replay_keeps_the_recorded_spacing_and_stamps():
