@@ -21,7 +21,7 @@ from .names import METHODS, TRANSFORMS  # noqa: F401  (public, in __all__)
 
 #: public name -> the module that defines it
 _EXPORTS = {
-    "Grid": ".grid", "Camera": ".camera",
+    "Grid": ".grid", "Camera": ".camera", "rays_cache_bytes": ".camera",
     "encode": ".codecs", "decode": ".codecs", "PaperCodec": ".codecs", "CompactCodec": ".codecs",
     "CompactCodecV2": ".codecs",
     "get_codec": ".codecs", "register_codec": ".codecs", "registered_codecs": ".codecs",

@@ -12,7 +12,7 @@
 
 from importlib import metadata
 
-__all__ = ["new_registry", "reason_counter", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS", "SpoolCollector",
+__all__ = ["new_registry", "reason_counter", "held_gauge", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS", "SpoolCollector",
            "MetricsServer"]
 
 MAX_SENSORS = 32
@@ -48,6 +48,16 @@ def reason_counter(name, documentation, reasons, registry):
     for reason in reasons:
         counter.labels(reason)
     return counter
+
+
+def held_gauge(name, documentation, sources, registry):
+    """A gauge labelled ``what``, each value read at scrape time from ``sources[what]()``
+    (what a daemon holds: cache bytes, decoders, queued records)."""
+    from prometheus_client import Gauge
+    gauge = Gauge(name, documentation, ["what"], registry=registry)
+    for what, read in sources.items():
+        gauge.labels(what).set_function(read)
+    return gauge
 
 
 class SensorLabels:

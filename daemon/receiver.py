@@ -28,7 +28,7 @@ import time
 from collections import deque
 from pathlib import Path
 
-from surfpatch.codec import SurfpatchError, warm_up
+from surfpatch.codec import SurfpatchError, rays_cache_bytes, warm_up
 
 from . import config
 from .base import Daemon
@@ -36,7 +36,7 @@ from .checkpoint import Checkpoint, Quarantine
 from .delivery import ReliableReceiver, describe_event
 from .frames import grid_frame
 from .lifecycle import TooManyParts, host_name, network_socket, recv_bounded
-from .metrics import WIRE_REASONS, SensorLabels, new_registry, reason_counter
+from .metrics import WIRE_REASONS, SensorLabels, held_gauge, new_registry, reason_counter
 from .outputs import SAVE_FORMATS, LastGrids, SavedFiles, check_outputs
 from .pipeline import Arrival, Pipeline
 from .recorder import MAX_STAMP_NS
@@ -91,8 +91,7 @@ class Receiver(Daemon):
         self.m_quarantined = PCounter("surfpatch_receiver_quarantined_records", "records kept in --out/quarantine "
                                       "(a sink could not store them)", registry=r)
         steps = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
-        self.m_decode = Histogram("surfpatch_receiver_decode_seconds", "decode time per record", buckets=steps,
-                                  registry=r)
+        self.m_decode = Histogram("surfpatch_receiver_decode_seconds", "record decode time", buckets=steps, registry=r)
         self.m_densify = Histogram("surfpatch_receiver_densify_seconds", "densification time per record (with "
                                    "--densify)", buckets=steps, registry=r)
         self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
@@ -101,11 +100,13 @@ class Receiver(Daemon):
                                  "waited (the backlog held --queue), by sensor", ["sensor"], registry=r)
         self.streams = StreamDecoders()          # (sensor, codec config) -> its stream decoder, the last 64
         self.backlog = deque()                   # arrived, waiting for a worker
-        self.pipeline = None
         self.saved = SavedFiles(settings["out"], settings["keep-last"])
         self.last_grid = LastGrids(MAX_STREAMS)
-        self.sub, self.links, self.jsonl, self.recorder = None, {}, None, None
-        self.checkpoint = self.quarantine = None
+        held_gauge("surfpatch_receiver_held", "what the receiver holds, each bounded", {
+            "rays_cache_bytes": rays_cache_bytes, "stream_decoders": lambda: len(self.streams),
+            "backlog_records": lambda: len(self.backlog)}, r)
+        self.sub = self.jsonl = self.recorder = self.pipeline = self.checkpoint = self.quarantine = None
+        self.links = {}
         self.reason_metrics = {"error": self.m_errors}
 
     def _prepare(self):
@@ -255,9 +256,8 @@ class Receiver(Daemon):
         return work
 
     def handle(self, parts, delivery=None):
-        """Reconstruct one message in this thread and feed the sinks (what the loop
-        does through its workers).  ``delivery`` (reliable: endpoint, epoch, seq) goes
-        into its log line."""
+        """Reconstruct one message in this thread and feed the sinks, as the loop does through
+        its workers; ``delivery`` (reliable: endpoint, epoch, seq) goes into its log line."""
         item = self._arrive(parts, delivery)
         if item is not None:
             try:

@@ -398,3 +398,17 @@ def test_a_ghost_that_said_hello_once_cannot_pin_a_full_spool(tmp_path):
     assert sender.expire() == ["ghost"] and "ghost" not in spool.acks
     assert "keeper" in spool.acks                                  # a declared receiver is kept for
     spool.close()
+
+
+def test_the_receiver_says_what_it_holds(tmp_path):
+    from prometheus_client import generate_latest
+    from prometheus_client.parser import text_string_to_metric_families
+    receiver = _receiver(tmp_path)
+    for index in range(3):
+        receiver.handle(_record(0, sensor=f"cam{index}"))
+    receiver.jsonl.close()
+    held = {sample.labels["what"]: sample.value
+            for family in text_string_to_metric_families(generate_latest(receiver.registry).decode())
+            for sample in family.samples if sample.name == "surfpatch_receiver_held"}
+    assert held["stream_decoders"] == 3 and held["backlog_records"] == 0
+    assert held["rays_cache_bytes"] == camera_module.rays_cache_bytes()
