@@ -23,8 +23,8 @@ from collections import Counter
 
 from surfpatch.errors import SurfpatchError
 
-from .lifecycle import SequenceGaps, Signals, Watchdog, bind_retrying, network_socket, open_context, sd_notify, \
-    setup_logging
+from .lifecycle import SequenceGaps, Signals, Watchdog, bind_retrying, network_socket, open_context, \
+    raise_descriptor_limit, sd_notify, setup_logging
 
 __all__ = ["Daemon"]
 
@@ -95,6 +95,7 @@ class Daemon:
         import zmq
         self.zmq = zmq
         signals = signals or Signals().install()
+        raise_descriptor_limit()
         self._prepare()
         self.context = open_context(self._open, self.name)
         self.poller = zmq.Poller()

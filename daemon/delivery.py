@@ -245,9 +245,14 @@ class ReliableSender:
         """Send what each receiver's credit allows (at most ``budget`` messages).  A
         receiver whose connection has gone is dropped from the peers (the spool keeps
         its position until it comes back or expires)."""
+        from .spool import SpoolError
         sent = 0
         for name, peer in list(self.peers.items()):
-            sent += self._pump_one(name, peer, budget - sent)
+            try:
+                sent += self._pump_one(name, peer, budget - sent)
+            except SpoolError as exc:            # a record not read now (no descriptor left): the next pump tries
+                self.count("error", "spool_failed", str(exc))
+                break
             if peer.gone:
                 del self.peers[name]
         return sent

@@ -18,13 +18,29 @@ import socket
 import sys
 import time
 
-__all__ = ["host_name", "sd_notify", "Signals", "Watchdog", "setup_logging", "open_context", "network_socket",
-           "SequenceGaps", "recv_bounded", "TooManyParts", "bind_retrying"]
+__all__ = ["host_name", "raise_descriptor_limit", "sd_notify", "Signals", "Watchdog", "setup_logging", "open_context",
+           "network_socket", "SequenceGaps", "recv_bounded", "TooManyParts", "bind_retrying"]
 
 
 def host_name():
     """The host name as a receiver name (characters a name may not have become '-')."""
     return re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "receiver"
+
+
+def raise_descriptor_limit(cap=1 << 16):
+    """Raise the soft limit on open files to the hard one (at most ``cap``): a flood of
+    idle connections took the last of 1,024 descriptors and the spool could open no
+    file.  (The units set ``LimitNOFILE=65536`` themselves.)  Return the limit now."""
+    import resource
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    wanted = cap if hard == resource.RLIM_INFINITY else min(hard, cap)
+    if soft != resource.RLIM_INFINITY and soft < wanted:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (wanted, hard))
+            return wanted
+        except (ValueError, OSError):
+            pass
+    return soft
 
 
 def sd_notify(message):

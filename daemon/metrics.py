@@ -12,8 +12,8 @@
 
 from importlib import metadata
 
-__all__ = ["new_registry", "reason_counter", "held_gauge", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS", "SpoolCollector",
-           "MetricsServer"]
+__all__ = ["new_registry", "reason_counter", "held_gauge", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS",
+           "SpoolCollector", "MetricsServer"]
 
 MAX_SENSORS = 32
 

@@ -344,9 +344,13 @@ class Spool:
                 if self._file is not None and self._file.name == str(segment.path):
                     self._file.flush()
                 offset, size = place
-                with open(segment.path, "rb") as f:
-                    f.seek(offset + _HEAD.size + _NAME.size)
-                    return f.read(size)
+                try:
+                    with open(segment.path, "rb") as f:
+                        f.seek(offset + _HEAD.size + _NAME.size)
+                        return f.read(size)
+                except OSError as exc:           # no descriptor left (a connection flood), a lost disk
+                    raise SpoolError(f"spool {segment.path}: {exc.strerror or exc}: record {seq} not read "
+                                     "now") from None
         return None
 
     # ------------------------------------------------------------------ acks and trimming
@@ -389,7 +393,10 @@ class Spool:
             self.segments.pop(0)
             removed += 1
         if removed:
-            _fsync_folder(self.folder)
+            try:
+                _fsync_folder(self.folder)
+            except OSError as exc:
+                raise SpoolError(f"spool {self.folder}: {exc.strerror or exc}: trimmed, not yet durable") from None
         if removed or self._acks_changed:        # so a crash forgets at most one trim interval of acks
             self._save_acks()
         return removed

@@ -412,3 +412,48 @@ def test_the_receiver_says_what_it_holds(tmp_path):
             for sample in family.samples if sample.name == "surfpatch_receiver_held"}
     assert held["stream_decoders"] == 3 and held["backlog_records"] == 0
     assert held["rays_cache_bytes"] == camera_module.rays_cache_bytes()
+
+
+def test_a_spool_that_cannot_open_a_file_costs_a_turn_not_the_encoder(tmp_path, monkeypatch):
+    """0.5: an idle TCP flood took the last descriptor, the spool's read raised
+    'Too many open files' through the sender, and the encoder exited."""
+    import builtins
+    import errno
+
+    from surfpatch.daemon import spool as spool_module
+    from surfpatch.daemon.delivery import ReliableSender
+    from surfpatch.daemon.wire import NO_SEQ, pack_delivery, pack_parts
+    spool = spool_module.Spool.open(tmp_path / "spool")
+    for n in range(5):
+        spool.append(pack_parts([b"record.cam0", b"surfpatch/1", b"h", b"p%d" % n]))
+    spool.commit()
+    sent, counted = [], []
+
+    class Wire:
+        def send_multipart(self, frames, flags=0, copy=True):
+            sent.append(frames)
+    sender = ReliableSender(Wire(), spool, count=lambda kind, reason, message=None, **f: counted.append(reason))
+    sender.handle([b"route"] + pack_delivery("hello", 0, NO_SEQ, 64, name="rx"))
+    real_open = builtins.open
+
+    def no_descriptors(path, *args, **kwargs):
+        if str(path).endswith(".seg"):
+            raise OSError(errno.EMFILE, "Too many open files")
+        return real_open(path, *args, **kwargs)
+    monkeypatch.setattr(builtins, "open", no_descriptors)
+    sender.pump()
+    assert counted == ["spool_failed"]
+    monkeypatch.setattr(builtins, "open", real_open)
+    assert sender.pump() == 5                                    # the next turn sends them
+    spool.close()
+
+
+def test_the_daemons_raise_their_descriptor_limit():
+    import subprocess
+    import sys
+    code = ("import resource; soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE); "
+            "resource.setrlimit(resource.RLIMIT_NOFILE, (256, hard)); "
+            "from surfpatch.daemon.lifecycle import raise_descriptor_limit; "
+            "print(raise_descriptor_limit(), min(hard, 1 << 16) if hard != resource.RLIM_INFINITY else 1 << 16)")
+    now, wanted = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert int(now) == int(wanted) >= 256
