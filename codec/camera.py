@@ -33,6 +33,7 @@ MM_PER_M = 1000.0
 _FRAME_ID = re.compile(r"[A-Za-z0-9_./-]{1,128}")
 _UNDISTORT_ITERATIONS = 50
 _UNDISTORT_TOLERANCE = 1e-12          # normalised units: well under 1e-6 px for any real focal length
+_UNDISTORT_RESIDUAL = 1e-9            # an unconverged point within this of its pixel keeps its ray
 #: What the cameras' rays may hold, together (x and y, 16 bytes a pixel): one camera of
 #: the largest frame a receiver takes (16.8 M pixels, 268 MB) fits, and eight such, from
 #: eight records, no longer stay resident (they held 2.45 GB).
@@ -168,14 +169,14 @@ class _RaysCache:
                 self._rays.move_to_end(camera)
                 return self._rays[camera]
         rays = _work_out_rays(camera)
-        size = rays[0].nbytes + rays[1].nbytes
+        size = _held_bytes(rays[0]) + _held_bytes(rays[1])
         with self._lock:
             if size <= self.limit_bytes and camera not in self._rays:
                 self._rays[camera] = rays
                 self.bytes += size
                 while self.bytes > self.limit_bytes:
                     _, (x, y) = self._rays.popitem(last=False)
-                    self.bytes -= x.nbytes + y.nbytes
+                    self.bytes -= _held_bytes(x) + _held_bytes(y)
         return rays
 
     def clear(self):
@@ -199,10 +200,23 @@ def _rays(camera):
 
 
 def _work_out_rays(camera):
-    v, u = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64)
-    x, y = undistort((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, camera.distortion)
+    columns = (np.arange(camera.width, dtype=np.float64) - camera.cx) / camera.fx
+    rows = (np.arange(camera.height, dtype=np.float64) - camera.cy) / camera.fy
+    if not camera.distortion:           # x depends on the column only, y on the row: no image of rays
+        x = np.broadcast_to(columns[None, :], (camera.height, camera.width))
+        y = np.broadcast_to(rows[:, None], (camera.height, camera.width))
+        return x, y
+    from ._rays import undistort_pixels
+    x, y = np.empty((camera.height, camera.width)), np.empty((camera.height, camera.width))
+    undistort_pixels(camera.fx, camera.fy, camera.cx, camera.cy, np.array(camera.distortion, np.float64),
+                     _UNDISTORT_ITERATIONS, _UNDISTORT_TOLERANCE, _UNDISTORT_RESIDUAL, x, y)
     x.flags.writeable = y.flags.writeable = False
     return x, y
+
+
+def _held_bytes(array):
+    """Memory an array holds (a broadcast view holds only its base)."""
+    return array.base.nbytes if array.base is not None and array.strides.count(0) else array.nbytes
 
 
 def _number(value, name):
@@ -227,20 +241,15 @@ def distort(x, y, distortion):
 def undistort(x_d, y_d, distortion):
     """Invert :func:`distort` (the normalised coordinates whose distortion gives
     ``x_d, y_d``) by fixed-point iteration, as OpenCV's ``undistortPoints`` does,
-    but to convergence: to 1e-12 of a normalised unit, where OpenCV stops after five
-    rounds.  Vectorised over any shape."""
-    x_d, y_d = np.asarray(x_d, dtype=np.float64), np.asarray(y_d, dtype=np.float64)
+    but to convergence: each point to 1e-12 of a normalised unit (OpenCV stops after
+    five rounds), in at most 50 rounds.  A point that does not converge and does not
+    distort back onto ``x_d, y_d`` (to 1e-9) is NaN: beyond the fold of a strongly
+    distorted lens no ray maps there.  Any shape; compiled (:mod:`._rays`)."""
+    x_d, y_d = np.broadcast_arrays(np.asarray(x_d, dtype=np.float64), np.asarray(y_d, dtype=np.float64))
     if not distortion:
         return x_d.copy(), y_d.copy()
-    k1, k2, p1, p2, k3 = distortion
-    x, y = x_d.copy(), y_d.copy()
-    for _ in range(_UNDISTORT_ITERATIONS):
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        x_next = (x_d - (2 * p1 * x * y + p2 * (r2 + 2 * x * x))) / radial
-        y_next = (y_d - (p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)) / radial
-        step = max(float(np.nanmax(np.abs(x_next - x), initial=0)), float(np.nanmax(np.abs(y_next - y), initial=0)))
-        x, y = x_next, y_next
-        if step < _UNDISTORT_TOLERANCE:
-            break
+    from ._rays import undistort_points
+    x, y = np.empty(x_d.shape), np.empty(x_d.shape)
+    undistort_points(np.ravel(x_d), np.ravel(y_d), np.array(distortion, np.float64), _UNDISTORT_ITERATIONS,
+                     _UNDISTORT_TOLERANCE, _UNDISTORT_RESIDUAL, x.reshape(-1), y.reshape(-1))
     return x, y

@@ -132,7 +132,15 @@ class Grid:
         in row-major order: back-projected through the camera when there is one
         (the optical frame, in mm), else x and y from the pitch."""
         if self.camera is not None:
-            local = self.camera.points_m(self.z_mm)[self.valid] * MM_PER_M
+            # Only the valid samples, column by column: the same arithmetic as
+            # camera.points_m (so the same bits) without its (rows, cols, 3) image.
+            self.camera.check_shape(self.z_mm.shape)
+            valid = self.valid
+            z_m = self.z_mm[valid].astype(np.float64) / MM_PER_M
+            local = np.empty((z_m.size, 3))
+            for axis, ray in enumerate(self.camera.rays()):
+                local[:, axis] = ray[valid] * z_m * MM_PER_M
+            local[:, 2] = z_m * MM_PER_M
         else:
             x, y = self.xy_mm()
             rows, cols = np.nonzero(self.valid)

@@ -35,7 +35,7 @@ import numpy as np
 from .errors import InputError
 from .grid import Grid
 from .camera import MM_PER_M
-from .meshtext import EDGE_FOOTPRINTS, obj_text, ply_bytes, short_triangles, triangles, xyz_text
+from .meshtext import EDGE_FOOTPRINTS, obj_chunks, ply_chunks, short_triangles, triangles, xyz_chunks
 from .names import GRID_SUFFIXES, IMAGE_SUFFIXES, MESH_SUFFIXES, OUTPUT_SUFFIXES, UNITS
 from .records import MAX_SAMPLES
 
@@ -380,7 +380,7 @@ def _regular_grid(path, xyz):
 
 # ----------------------------------------------------------------------- writers
 
-def save_grid(grid, path, precision=4, points=False, max_edge_mm=None):
+def save_grid(grid, path, precision=4, points=False, max_edge_mm=None, progress=None):
     """Write a grid by extension: .npy, .npz, .png (uint16 mm), .ply, .obj, .xyz (mm),
     .pcd (an organised point cloud in metres, NaN where invalid).
 
@@ -390,7 +390,8 @@ def save_grid(grid, path, precision=4, points=False, max_edge_mm=None):
     mesh.  A mesh leaves out triangles with an edge longer than ``max_edge_mm``; for a
     pinhole frame the default is :data:`.meshtext.EDGE_FOOTPRINTS` pixel footprints at
     the triangle's depth, so no triangle spans a depth edge; other grids keep every
-    triangle unless it is given.
+    triangle unless it is given.  Meshes and point lists are written a block at a time,
+    ``progress()`` (when given) called after each: a daemon's watchdog keeps ticking.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -407,24 +408,34 @@ def save_grid(grid, path, precision=4, points=False, max_edge_mm=None):
     elif suffix == ".pcd":
         _save_pcd(grid, path)
     elif points and suffix == ".ply":
-        path.write_bytes(ply_bytes(grid.points_mm() / MM_PER_M, np.zeros((0, 3), np.int64), units="m"))
+        _write(path, ply_chunks(grid.points_mm() / MM_PER_M, np.zeros((0, 3), np.int64), units="m"), progress)
     else:
         vertices = grid.points_mm()
         if suffix == ".xyz":
-            path.write_text(xyz_text(vertices, precision))
+            _write(path, xyz_chunks(vertices, precision), progress)
             return
         tris = _mesh_triangles(grid, vertices, max_edge_mm)
-        if suffix == ".obj":
-            path.write_text(obj_text(vertices, tris, precision))
-        else:
-            path.write_bytes(ply_bytes(vertices, tris))
+        _write(path, obj_chunks(vertices, tris, precision) if suffix == ".obj" else ply_chunks(vertices, tris),
+               progress)
+
+
+def _write(path, chunks, progress):
+    """Write text or bytes pieces to ``path`` as they come (a large mesh is never
+    held whole)."""
+    with open(path, "wb") as file:
+        for chunk in chunks:
+            file.write(chunk.encode("ascii") if isinstance(chunk, str) else chunk)
+            if progress is not None:
+                progress()
 
 
 def _mesh_triangles(grid, vertices, max_edge_mm):
     tris = triangles(grid.valid)
     if max_edge_mm is None and grid.camera is not None:
-        depth = grid.z_mm[grid.valid][tris].mean(axis=1)
-        max_edge_mm = EDGE_FOOTPRINTS * depth / min(grid.camera.fx, grid.camera.fy)
+        depth_mm, focal_px = grid.z_mm[grid.valid], min(grid.camera.fx, grid.camera.fy)
+
+        def max_edge_mm(block):                 # EDGE_FOOTPRINTS pixel footprints at the triangle's depth
+            return EDGE_FOOTPRINTS * depth_mm[block].mean(axis=1) / focal_px
     return tris if max_edge_mm is None else short_triangles(tris, vertices, max_edge_mm)
 
 

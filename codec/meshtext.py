@@ -17,7 +17,8 @@ daemon can report rates per frame; the tests check them against the texts.
 
 import numpy as np
 
-__all__ = ["triangles", "round_for_print", "obj_text", "xyz_text", "obj_size", "xyz_size", "ply_bytes"]
+__all__ = ["triangles", "round_for_print", "obj_text", "obj_chunks", "xyz_text", "xyz_chunks", "obj_size", "xyz_size",
+           "ply_bytes", "ply_chunks"]
 
 _POWERS_OF_TEN = 10 ** np.arange(1, 19, dtype=np.int64)
 
@@ -25,15 +26,17 @@ _POWERS_OF_TEN = 10 ** np.arange(1, 19, dtype=np.int64)
 def triangles(valid):
     """(t, 3) 0-based vertex indices of the mesh of a validity mask."""
     valid = np.asarray(valid, dtype=bool)
-    index = np.full(valid.shape, -1, dtype=np.int64)
-    index[valid] = np.arange(int(valid.sum()))
+    count = int(valid.sum())
+    index = np.full(valid.shape, -1, dtype=np.int32 if count < 2 ** 31 - 1 else np.int64)   # half the bytes
+    index[valid] = np.arange(count)
     a, b = index[:-1, :-1], index[:-1, 1:]
     c, d = index[1:, :-1], index[1:, 1:]
     cell = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
-    a, b, c, d = a[cell], b[cell], c[cell], d[cell]
-    tris = np.empty((2 * a.size, 3), dtype=np.int64)
-    tris[0::2] = np.column_stack([a, b, d])
-    tris[1::2] = np.column_stack([a, d, c])
+    tris = np.empty((2 * int(cell.sum()), 3), dtype=index.dtype)
+    for column, corner in ((0, a), (1, b), (2, d)):         # (a, b, d) then (a, d, c), a corner at a time
+        tris[0::2, column] = corner[cell]
+    for column, corner in ((0, a), (1, d), (2, c)):
+        tris[1::2, column] = corner[cell]
     return tris
 
 
@@ -43,13 +46,24 @@ def triangles(valid):
 EDGE_FOOTPRINTS = 20.0
 
 
+#: Triangles (or points) worked on, or written, at a time: the temporaries of a mesh
+#: stay a few tens of MB whatever its size (one array pass over 33 M triangles of a
+#: 4096 x 4096 frame peaked at 6.5 GB).
+BLOCK = 1 << 16
+
+
 def short_triangles(tris, points, max_edge_mm):
-    """The triangles whose every edge is at most ``max_edge_mm`` (a number, or one
-    per triangle) long."""
-    a, b, c = (points[tris[:, k]] for k in range(3))
-    longest = np.maximum(np.maximum(np.linalg.norm(a - b, axis=1), np.linalg.norm(b - c, axis=1)),
-                         np.linalg.norm(c - a, axis=1))
-    return tris[longest <= max_edge_mm]
+    """The triangles whose every edge is at most ``max_edge_mm`` long: a number, or a
+    function of a block of triangles giving one limit per triangle."""
+    keep = np.empty(len(tris), dtype=bool)
+    for start in range(0, len(tris), BLOCK):
+        block = tris[start:start + BLOCK]
+        a, b, c = (points[block[:, k]] for k in range(3))
+        longest = np.maximum(np.maximum(np.linalg.norm(a - b, axis=1), np.linalg.norm(b - c, axis=1)),
+                             np.linalg.norm(c - a, axis=1))
+        limit = max_edge_mm(block) if callable(max_edge_mm) else max_edge_mm
+        keep[start:start + BLOCK] = longest <= limit
+    return tris[keep]
 
 
 def round_for_print(values, precision):
@@ -63,16 +77,29 @@ def round_for_print(values, precision):
 
 def obj_text(points, tris, precision):
     """Wavefront OBJ text of vertices ``points`` (n, 3) and 0-based ``tris``."""
-    vertex = f"v %.{precision}f %.{precision}f %.{precision}f\n"
-    parts = [(vertex * len(points)) % tuple(round_for_print(points, precision).ravel().tolist())]
-    parts.append(("f %d %d %d\n" * len(tris)) % tuple((tris + 1).ravel().tolist()))
-    return "".join(parts)
+    return "".join(obj_chunks(points, tris, precision))
+
+
+def obj_chunks(points, tris, precision):
+    """:func:`obj_text` in pieces of :data:`BLOCK` lines (for a file: the text of a
+    large mesh is never held whole)."""
+    yield from xyz_chunks(points, precision, prefix="v ")
+    for start in range(0, len(tris), BLOCK):
+        block = tris[start:start + BLOCK]
+        yield ("f %d %d %d\n" * len(block)) % tuple((block + 1).ravel().tolist())
 
 
 def xyz_text(points, precision):
     """Plain ``x y z`` lines of ``points`` (n, 3)."""
-    line = f"%.{precision}f %.{precision}f %.{precision}f\n"
-    return (line * len(points)) % tuple(round_for_print(points, precision).ravel().tolist())
+    return "".join(xyz_chunks(points, precision))
+
+
+def xyz_chunks(points, precision, prefix=""):
+    """:func:`xyz_text` (each line after ``prefix``) in pieces of :data:`BLOCK` lines."""
+    line = f"{prefix}%.{precision}f %.{precision}f %.{precision}f\n"
+    for start in range(0, len(points), BLOCK):
+        block = points[start:start + BLOCK]
+        yield (line * len(block)) % tuple(round_for_print(block, precision).ravel().tolist())
 
 
 def _int_digits(values):
@@ -102,10 +129,19 @@ def obj_size(points, tris, precision):
 def ply_bytes(points, tris, units="mm"):
     """Binary little-endian PLY: float64 vertices, int32 triangle lists (none: a
     point cloud), the unit in a comment."""
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment surfpatch reconstruction ({units})\n"
-              f"element vertex {len(points)}\nproperty double x\nproperty double y\nproperty double z\n"
-              f"element face {len(tris)}\nproperty list uchar int vertex_indices\nend_header\n")
-    faces = np.zeros(len(tris), dtype=[("n", "u1"), ("v", "<i4", (3,))])
-    faces["n"] = 3
-    faces["v"] = tris
-    return header.encode("ascii") + np.asarray(points, dtype="<f8").tobytes() + faces.tobytes()
+    return b"".join(ply_chunks(points, tris, units))
+
+
+def ply_chunks(points, tris, units="mm"):
+    """:func:`ply_bytes` in pieces of :data:`BLOCK` vertices or faces."""
+    yield (f"ply\nformat binary_little_endian 1.0\ncomment surfpatch reconstruction ({units})\n"
+           f"element vertex {len(points)}\nproperty double x\nproperty double y\nproperty double z\n"
+           f"element face {len(tris)}\nproperty list uchar int vertex_indices\nend_header\n").encode("ascii")
+    for start in range(0, len(points), BLOCK):
+        yield np.asarray(points[start:start + BLOCK], dtype="<f8").tobytes()
+    for start in range(0, len(tris), BLOCK):
+        block = tris[start:start + BLOCK]
+        faces = np.zeros(len(block), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+        faces["n"] = 3
+        faces["v"] = block
+        yield faces.tobytes()

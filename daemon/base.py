@@ -49,6 +49,7 @@ class Daemon:
         self._waiting = settings.get("wait-subscribers", 0) > 0
         self.curve = self.publisher = self.metrics_server = self.poller = None
         self.link_watches = []           # a LinkWatch per connecting socket (:mod:`.links`)
+        self.watchdog = Watchdog()       # ticked by the loop, and by long work in it (a large mesh)
 
     # ----------------------------------------------------------- the subclass's part
     def _prepare(self):
@@ -101,7 +102,6 @@ class Daemon:
         self.poller = zmq.Poller()
         for sock in ([self.publisher] if self.publisher is not None else []) + self._polled_sockets():
             self.poller.register(sock, zmq.POLLIN)
-        watchdog = Watchdog()
         sd_notify("READY=1")
         ready = self._ready_event()
         self.emit(ready)
@@ -109,7 +109,7 @@ class Daemon:
         started, stopping_at, last_status = time.monotonic(), None, 0.0
         try:
             while True:
-                watchdog.tick()
+                self.watchdog.tick()
                 for watch in self.link_watches:
                     watch.check()
                 if signals.reload:

@@ -6,10 +6,17 @@ from pathlib import Path
 
 from surfpatch.codec import SurfpatchError, save_grid
 
-__all__ = ["SAVE_FORMATS", "SavedFiles", "LastGrids", "check_outputs"]
+__all__ = ["SAVE_FORMATS", "SAVE_MAX_SAMPLES", "SavedFiles", "LastGrids", "check_outputs"]
 
 #: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
 SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
+#: The largest grid (samples) a --save type is written for.  A mesh peaks at about 80
+#: bytes a sample, and OBJ's text takes 12 us a sample (results/reliability.md, "Sink
+#: cost"): these keep one file within about 650 MB and 13 s (the receiver's loop, which
+#: writes them, ticks the watchdog meanwhile).  A larger grid fails that type
+#: (``save_failed``, the record quarantined) and the others are written.  The other
+#: types take anything --max-samples lets through (16.7 M samples: at most 2 s, 1 GB).
+SAVE_MAX_SAMPLES = {"obj": 1 << 20, "ply": 1 << 23}
 
 
 def check_outputs(s):
@@ -27,8 +34,8 @@ class SavedFiles:
     """Writes each frame's --save files as ``<sensor>_<seq>.<ext>``; ``keep`` > 0 keeps
     only the files of a sensor's last ``keep`` frames."""
 
-    def __init__(self, out, keep=0):
-        self.out, self.keep = Path(out) if out else None, keep
+    def __init__(self, out, keep=0, progress=None):
+        self.out, self.keep, self.progress = Path(out) if out else None, keep, progress
         self.history = {}                         # sensor -> deque of each frame's paths
 
     def write(self, message, grid, types):
@@ -40,8 +47,13 @@ class SavedFiles:
         for ext in types:
             name = f"{message.sensor}_{message.seq:08d}" + ("_points.ply" if ext == "points" else f".{ext}")
             path = self.out / name
+            limit = SAVE_MAX_SAMPLES.get(ext)
+            if limit is not None and grid.z_mm.size > limit:
+                failed.append((ext, SurfpatchError(f"a grid of {grid.z_mm.size} samples is over the {limit} "
+                                                   f"this type is written for (--save pcd and points take any size)")))
+                continue
             try:
-                save_grid(grid, path, points=ext == "points")
+                save_grid(grid, path, points=ext == "points", progress=self.progress)
             except (SurfpatchError, OSError) as exc:
                 failed.append((ext, exc))
                 continue

@@ -100,7 +100,7 @@ class Receiver(Daemon):
                                  "waited (the backlog held --queue), by sensor", ["sensor"], registry=r)
         self.streams = StreamDecoders()          # (sensor, codec config) -> its stream decoder, the last 64
         self.backlog = deque()                   # arrived, waiting for a worker
-        self.saved = SavedFiles(settings["out"], settings["keep-last"])
+        self.saved = SavedFiles(settings["out"], settings["keep-last"], progress=self.watchdog.tick)
         self.last_grid = LastGrids(MAX_STREAMS)
         held_gauge("surfpatch_receiver_held", "what the receiver holds, each bounded", {
             "rays_cache_bytes": rays_cache_bytes, "stream_decoders": lambda: len(self.streams),
@@ -334,7 +334,7 @@ class Receiver(Daemon):
                    "drops": {k[5:]: v for k, v in c.items() if k.startswith("drop:")},
                    "sequence_gaps": c["sequence_gaps"], "quarantined": c["quarantined"]}
         if self.links:
-            summary["delivery"] = {"spool_gap_records": c["spool_gap_records"], "epoch_changes": c["epoch_changes"],
+            summary["delivery"] = {**{k: c[k] for k in ("spool_gap_records", "epoch_changes", "spool_rollbacks")},
                                    **{k: sum(link.counts[k] for _, link in self.links.values())
                                       for k in ("duplicates", "out_of_order", "gap_seqs", "hellos")}}
         return summary
@@ -473,7 +473,7 @@ class Receiver(Daemon):
         if kind == "gap":
             self.counts["spool_gap_records"] += body[1] - body[0] + 1
         else:
-            self.counts["epoch_changes"] += 1
+            self.counts["epoch_changes" if kind == "epoch" else "spool_rollbacks"] += 1
         level, text, fields, error = describe_event(kind, body, endpoint)
         self.log.log(level, text, extra={"fields": fields})
         self._log_line(ok=False, error=error, endpoint=endpoint, epoch=epoch,

@@ -10,7 +10,8 @@ from pathlib import Path
 from support import REPO
 
 NUMERIC_ONLY = {"zmq", "msgpack", "open3d", "numba"}
-ALLOWED = {"mesh.py": {"open3d"}, **{name: {"numba"} for name in ("_walk.py", "_rans.py", "_armour.py", "_tree.py", "_densify.py")}}
+KERNEL_NAMES = ("_walk.py", "_rans.py", "_armour.py", "_tree.py", "_densify.py", "_rays.py")
+ALLOWED = {"mesh.py": {"open3d"}, **{name: {"numba"} for name in KERNEL_NAMES}}
 
 
 def _imports(path):
@@ -74,7 +75,7 @@ def test_project_modules_are_our_own_and_daemon_is_not_shadowed(tmp_path):
 PACKAGE_DIRS = {"surfpatch": REPO / "surfpatch", "surfpatch.codec": REPO / "codec",
                 "surfpatch.daemon": REPO / "daemon", "surfpatch.simulators": REPO / "simulators"}
 #: Numba kernels: sequential loops over every sample, long and branchy on purpose.
-KERNELS = {REPO / "codec" / n for n in ("_walk.py", "_rans.py", "_armour.py", "_tree.py", "_densify.py")}
+KERNELS = {REPO / "codec" / n for n in KERNEL_NAMES}
 PRODUCT_AND_BENCHMARKS = [REPO / "codec", REPO / "daemon", REPO / "simulators", REPO / "surfpatch",
                           REPO / "benchmarks"]
 
