@@ -457,3 +457,80 @@ def test_the_daemons_raise_their_descriptor_limit():
             "print(raise_descriptor_limit(), min(hard, 1 << 16) if hard != resource.RLIM_INFINITY else 1 << 16)")
     now, wanted = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert int(now) == int(wanted) >= 256
+
+
+STRONG_DISTORTION = (-0.9, 0.5, 0.01, 0.01, -0.3)         # the red team's lens: it folds inside the image
+
+
+def test_a_strongly_distorted_camera_gets_rays_where_they_exist_and_nan_beyond_its_fold():
+    """0.5: 50 whole-image rounds (16.7 M pixels: 40 s, 1.9 GB); now each pixel stops on
+    its own and a pixel no ray maps to is NaN, not the last iterate."""
+    from surfpatch.codec.camera import distort
+    n = 512
+    camera = Camera(fx=0.4 * n, fy=0.4 * n, cx=n / 2, cy=n / 2, width=n, height=n, distortion=STRONG_DISTORTION)
+    import tracemalloc
+    Camera(**CAMERA, distortion=STRONG_DISTORTION).rays()         # the kernel loaded (its memory is not the rays')
+    camera_module._RAYS.clear()
+    tracemalloc.start()
+    x, y = camera.rays()
+    peak_bytes = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak_bytes < 16 * n * n + (1 << 20)                 # the rays themselves and no temporaries
+    v, u = np.mgrid[0:n, 0:n].astype(float)
+    x_d, y_d = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
+    has_ray = ~np.isnan(x)
+    assert np.array_equal(has_ray, ~np.isnan(y)) and has_ray[n // 2, n // 2] and not has_ray[0, 0]
+    # Radially, k1 = -0.9 folds at r = 0.70 (r_d = 0.45): no pixel beyond r_d 0.47 has a ray.
+    r_d = np.hypot(x_d, y_d)
+    assert not has_ray[r_d > 0.47].any() and has_ray[r_d < 0.40].all()
+    back_x, back_y = distort(x[has_ray], y[has_ray], STRONG_DISTORTION)
+    assert np.abs(back_x - x_d[has_ray]).max() * camera.fx < 1e-6
+    assert np.abs(back_y - y_d[has_ray]).max() * camera.fy < 1e-6
+
+
+def _camera_grid(n, distortion=()):
+    camera = Camera(fx=0.8 * n, fy=0.8 * n, cx=n / 2, cy=n / 2, width=n, height=n, distortion=distortion)
+    rows = np.arange(n)[:, None]
+    return Grid(1000.0 + 0.1 * rows + 0.0 * np.arange(n)[None, :], 1.0, 1.0, camera=camera)
+
+
+@pytest.mark.parametrize("suffix, bytes_per_sample", [(".ply", 120), (".obj", 120), (".pcd", 80)])
+def test_a_sinks_memory_is_bounded_by_its_samples(tmp_path, suffix, bytes_per_sample):
+    """0.5: a mesh of a 4096 x 4096 frame peaked at 6.5 GB (390 bytes a sample): whole-array
+    passes over its 33 M triangles and the whole text held at once."""
+    import tracemalloc
+
+    from surfpatch.codec import save_grid
+    grid = _camera_grid(600, (0.1, -0.05, 0.001, 0.001, 0.0))
+    grid.camera.rays()                                          # the rays cache is not the sink's
+    tracemalloc.start()
+    save_grid(grid, tmp_path / f"frame{suffix}")
+    peak_bytes = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak_bytes < bytes_per_sample * grid.z_mm.size
+    assert (tmp_path / f"frame{suffix}").stat().st_size > 12 * grid.z_mm.size
+
+
+def test_a_large_mesh_ticks_the_watchdog_as_it_is_written(tmp_path):
+    from surfpatch.codec import save_grid
+    from surfpatch.codec.meshtext import BLOCK
+    ticks = []
+    grid = _camera_grid(600)                                    # 360,000 samples, 717,602 triangles
+    save_grid(grid, tmp_path / "frame.ply", progress=lambda: ticks.append(1))
+    assert len(ticks) == 1 + -(-grid.z_mm.size // BLOCK) + -(-717_602 // BLOCK)    # header, vertices, faces
+
+
+def test_a_grid_over_a_save_types_limit_fails_that_type_and_the_others_are_written(tmp_path, monkeypatch, caplog):
+    from surfpatch.daemon import outputs
+    monkeypatch.setitem(outputs.SAVE_MAX_SAMPLES, "obj", 47 * 64)            # one row short of the frame
+    receiver = _receiver(tmp_path, save=["obj", "npy", "ply"])
+    receiver.log.propagate = True
+    receiver.handle(_record(0))
+    receiver.handle(_record(1))
+    receiver.jsonl.close()
+    lines = _lines(tmp_path)
+    assert receiver.counts["error:save_failed"] == 2
+    assert all(line["ok"] for line in lines) and receiver.counts["records"] == 2     # the record itself is fine
+    assert "--save obj: a grid of 3072 samples is over the 3008 this type is written for" in caplog.text
+    assert sorted(p.name for p in (tmp_path / "rx").glob("cam0_*")) == [
+        "cam0_00000000.npy", "cam0_00000000.ply", "cam0_00000001.npy", "cam0_00000001.ply"]
