@@ -38,7 +38,15 @@ hello, so a receiver that restarts is the same peer.  The protocol (envelope lay
   ``--allow-unauthenticated``.
 * A second connection claiming a receiver heard within ``live_s`` is refused (counted
   ``identity_in_use``) unless it proved the same key; after that it takes over.
-* A hello or ack naming a seq the spool never issued is refused (``bad_seq``).
+* A hello or ack naming a seq the spool never issued, or one it issued since it opened
+  but never sent that receiver, is refused (``bad_seq``): an ack changes nothing, a
+  hello is started at the seq the spool opened at, with a start that says so.  That is
+  how a spool restored from a backup or a VM snapshot (same epoch, older seqs) is
+  found: its receivers come back with seqs it has not sent them.  They report it
+  (``rollback``) and take the seqs from there on as the new records they are; 0.6's
+  took them for duplicates of what they had, and lost them silently.  (A restored
+  spool that opens again before its receivers come back is not found: what it issued
+  before that second opening is taken for duplicates.)
 * A receiver the spool keeps records for is declared (``--receivers``) or expires after
   ``ttl_s`` without a word (``live_s`` while the spool is full), so a ghost that acked
   once cannot pin the spool.
@@ -50,11 +58,17 @@ hello, so a receiver that restarts is the same peer.  The protocol (envelope lay
 import errno
 import logging
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
-from .wire import NAME, NO_SEQ, WireError, pack_delivery, unpack_delivery, unpack_parts
+from .wire import NAME, NO_SEQ, START_BELOW, WireError, pack_delivery, unpack_delivery, unpack_parts
 
 __all__ = ["ReliableSender", "ReliableReceiver", "Peer", "describe_event"]
+
+#: Receiver names the sender remembers having started since the spool opened.  A name
+#: forgotten (a flood of names) that comes back claiming a seq of this opening is taken
+#: for a restored spool's receiver: it is sent records again (duplicates), not lost.
+STARTED_NAMES = 4096
 
 
 @dataclass
@@ -66,6 +80,7 @@ class Peer:
     max_bytes: int             # the largest record it takes (0: the encoder's limit)
     heard_s: float             # when it last spoke (monotonic)
     start: bool = False        # a start message is due before the next record
+    below: bool = False        # its hello named a seq this spool never issued (the start says so)
     gone: bool = False         # its connection has closed (a send was refused)
 
 
@@ -92,6 +107,7 @@ class ReliableSender:
         self.clock = clock
         self.log = log or (lambda message: None)
         self.peers = {}               # receiver name -> Peer
+        self.started = OrderedDict()  # names sent a start since the spool opened (the latest STARTED_NAMES)
         self.resent = 0               # records sent again after a hello moved a receiver back
         self._opened_s = clock()      # receivers in acks.json from before are given a ttl from here
         for name in self.declared:
@@ -155,22 +171,16 @@ class ReliableSender:
         if name is None or not self._admit(name, route, proved=self.names is not None):
             return
         same_epoch = message.epoch == self.spool.epoch and message.seq != NO_SEQ
-        if same_epoch and message.seq >= self.spool.next_seq:
-            # A seq this spool never issued: believing it would tell every receiver that
-            # those seqs were lost, pin nothing real, or overflow.
-            self.count("error", "bad_seq", f"receiver {name!r} claims seq {message.seq}; the spool has issued "
-                                           f"{self.spool.next_seq}", receiver=name)
+        ahead = same_epoch and self._claims_unsent(name, message)
+        if ahead and message.kind != "hello":
             return
-        delivered = message.seq if same_epoch else None
+        delivered = message.seq if same_epoch and not ahead else None
         credit = max(1, min(message.extra & 0xFFFFFFFF, self.max_credit))
         max_bytes = (message.extra >> 32) << 10
         peer = self.peers.get(name)
         now = self.clock()
         if message.kind == "hello" or peer is None or peer.route != route:
-            start = self._start_for(name, delivered)
-            if peer is not None and start < peer.next_seq:
-                self.resent += peer.next_seq - start      # sent once already: a receiver that came back
-            self.peers[name] = Peer(route, start - 1, start, credit, max_bytes, now, start=True)
+            self._restart(name, Peer(route, -1, -1, credit, max_bytes, now, start=True, below=ahead), delivered)
         else:
             peer.credit, peer.max_bytes, peer.heard_s = credit, max_bytes, now
             if delivered is not None and delivered > peer.acked:
@@ -178,6 +188,35 @@ class ReliableSender:
                 peer.next_seq = max(peer.next_seq, delivered + 1)
         if delivered is not None:
             self.spool.acknowledge(name, delivered)
+
+    def _restart(self, name, peer, delivered):
+        """Take ``peer`` as receiver ``name``'s, its stream restarted after
+        ``delivered``; one whose claim was refused (``peer.below``) is started where
+        the spool opened, with a start that says so."""
+        start = self.spool.opened_seq if peer.below else self._start_for(name, delivered)
+        self.started[name] = True
+        if len(self.started) > STARTED_NAMES:
+            self.started.popitem(last=False)
+        known = self.peers.get(name)
+        if known is not None and start < known.next_seq:
+            self.resent += known.next_seq - start         # sent once already: a receiver that came back
+        peer.acked, peer.next_seq = start - 1, start
+        self.peers[name] = peer
+
+    def _claims_unsent(self, name, message):
+        """Whether a hello or ack of this spool's epoch names a seq the spool never
+        issued, or one it issued since it opened but never sent this receiver (counted
+        ``bad_seq``).  Believed, the first told every receiver that those seqs were
+        lost, pinned nothing real, or overflowed; the second is a spool restored from an
+        older copy, reissuing seqs the receiver had (it took them for duplicates)."""
+        spool = self.spool
+        if message.seq < spool.next_seq and (message.seq < spool.opened_seq or name in self.started):
+            return False
+        self.count("error", "bad_seq", f"receiver {name!r} claims seq {message.seq}, which this spool did not send "
+                                       f"it since it opened at seq {spool.opened_seq} (it has issued "
+                                       f"{spool.next_seq}): a spool restored from an older copy, or a forged "
+                                       f"{message.kind}", receiver=name)
+        return True
 
     def _start_for(self, name, delivered):
         """The first seq a receiver needs: after what it says it has, or what the spool
@@ -231,7 +270,8 @@ class ReliableSender:
             return False
 
     def _start(self, peer):
-        return pack_delivery("start", self.spool.epoch, peer.next_seq, self.max_record_bytes)
+        limit = min(self.max_record_bytes, START_BELOW - 1)
+        return pack_delivery("start", self.spool.epoch, peer.next_seq, limit | (START_BELOW if peer.below else 0))
 
     def _gap(self, name, peer, first, last, reason, why):
         """Tell a receiver that ``first .. last`` will not come; False if it could not be told."""
@@ -338,7 +378,10 @@ class ReliableReceiver:
         kind "rec": deliver ``parts`` (a record message) and then call :meth:`ack`;
         kind "gap": ``parts`` is (first, last, reason), seqs it will never get;
         kind "epoch": ``parts`` is (old epoch, last seq delivered there): the spool it
-        had a position in is gone, and what it had not yet delivered with it."""
+        had a position in is gone, and what it had not yet delivered with it;
+        kind "rollback": ``parts`` is (first seq, its position): the encoder's spool
+        never issued its position, so it was restored from an older copy; the seqs
+        from ``first`` on are new records (delivered, not taken for duplicates)."""
         self.heard_s = time.monotonic()
         message = unpack_delivery(frames)          # WireError goes to the caller's counters
         if message.kind not in ("start", "rec", "gap"):
@@ -349,6 +392,10 @@ class ReliableReceiver:
                 self.epoch, self.delivered = message.epoch, message.seq - 1
                 if lost is not None:
                     return "epoch", lost
+            elif message.extra & START_BELOW:
+                rolled_back = (message.seq, self.done)
+                self.delivered = message.seq - 1
+                return "rollback", rolled_back
             return None
         expected = self.delivered + 1
         last = message.extra if message.kind == "gap" else message.seq
@@ -370,13 +417,21 @@ class ReliableReceiver:
 
 def describe_event(kind, body, endpoint):
     """(log level, message, log fields, the frames.jsonl error) of what
-    :meth:`ReliableReceiver.handle` returned as ``gap`` or ``epoch`` for ``endpoint``."""
+    :meth:`ReliableReceiver.handle` returned as ``gap``, ``epoch`` or ``rollback`` for
+    ``endpoint``."""
     if kind == "gap":
         first, last, reason = body
         why = "over this receiver's --max-message-mb" if reason == "too_large" else "lost by the encoder's spool"
         return (logging.WARNING, f"spool seqs {first}..{last} will not come: {why}",
                 {"first": first, "last": last, "reason": reason or "spool_gap"},
                 f"gap: spool seqs {first}..{last} {why}")
+    if kind == "rollback":
+        first, last = body
+        return (logging.ERROR, f"the encoder at {endpoint} started this receiver at spool seq {first}, below "
+                f"{last + 1}: its spool was restored from an older copy; seqs {first}..{last} are new records now, "
+                f"and what the lost copy held after seq {first - 1} that this receiver had not got is lost",
+                {"first": first, "last": last, "reason": "spool_rollback"},
+                f"rollback: the encoder's spool was restored from an older copy at seq {first}")
     old_epoch, old_seq = body
     return (logging.ERROR, f"the encoder at {endpoint} has a new spool: records after seq {old_seq} of its old "
             f"spool {old_epoch:016x} that were not delivered are lost",

@@ -103,6 +103,7 @@ class Spool:
         self._roll = False                  # the next append starts a new segment (after a write error)
         self.problems = []                  # what was wrong with the files found, moved aside (the encoder logs it)
         self.next_seq = self.durable_seq = 0
+        self.opened_seq = 0                 # next_seq when it opened: later seqs were issued by this opening
         # Segments roll over well before the byte bound: only whole segments are
         # trimmed, so one segment must never be the whole spool.
         self._segment_bytes = max(1, min(64 << 20, self.max_bytes // 8))
@@ -146,7 +147,7 @@ class Spool:
         # name and every acknowledgement (a damaged last entry may have been delivered).
         self.next_seq = max([s.last_seq + 1 for s in self.segments] + [s.first_seq for s in self.segments]
                             + [a + 1 for a in self.acks.values()] + [0])
-        self.durable_seq = self.next_seq
+        self.durable_seq = self.opened_seq = self.next_seq
 
     def _read_acks(self, path):
         """The acknowledgements in ``acks.json``; one that is not whole numbers of seqs

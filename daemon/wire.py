@@ -64,8 +64,10 @@ frames for ``rec``::
 kind   direction              meaning of seq / extra
 =====  =====================  ===============================================
 start  encoder -> receiver    the first seq it will send / its record limit in
-                              bytes (0: none): a receiver with no position in
-                              this epoch starts there
+                              bytes (0: none) in the low 63 bits: a receiver
+                              with no position in this epoch starts there; bit
+                              63 set: the hello named a seq this spool never
+                              issued (a spool restored from an older copy)
 rec    encoder -> receiver    the record's spool seq / 0
 gap    encoder -> receiver    first seq it will not get / last (lost, evicted,
                               or over the receiver's limit: the reason frame)
@@ -93,7 +95,7 @@ import numpy as np
 
 __all__ = ["PROTOCOL_MAJOR", "SIGNATURE", "WireError", "Message", "pack_frame", "pack_record", "header_camera",
            "unpack", "frame_array", "MAX_HEADER_BYTES", "MAX_SAMPLES", "DELIVERY_SIGNATURE", "Delivery",
-           "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ", "MESSAGE_FRAMES",
+           "pack_delivery", "unpack_delivery", "pack_parts", "unpack_parts", "NO_SEQ", "START_BELOW", "MESSAGE_FRAMES",
            "CONTROL_FRAMES", "NAME"]
 
 PROTOCOL_MAJOR = 1
@@ -300,6 +302,7 @@ def frame_array(message):
 DELIVERY_SIGNATURE = b"surfpatch-rel/1"
 DELIVERY_KINDS = (b"start", b"rec", b"gap", b"hello", b"ack")
 NO_SEQ = 2 ** 64 - 1                      # "nothing delivered yet" in hello / ack
+START_BELOW = 1 << 63                     # start: "your position is beyond this spool" (wire table)
 CONTROL_FRAMES = 3                        # an envelope's own frames; a rec adds MESSAGE_FRAMES
 _DELIVERY = struct.Struct("<QQQ")
 _OPTIONAL_FRAME = {b"hello": "name", b"gap": "reason"}       # a fourth frame these kinds may have

@@ -206,7 +206,9 @@ def test_ghosts_skippers_and_hijackers_change_nothing_for_a_real_receiver(tmp_pa
         assert [line["spool_seq"] for line in lines] == list(range(40)) and all(line["ok"] for line in lines)
         assert hijacker.poll(0) == 0                                   # it was sent nothing of rx1's
         summary = encoder.stop()
-        assert summary["errors"] == {"bad_seq": 2, "identity_in_use": 1, "bad_identity": 1}
+        # The first skipper is refused its seq and started where the spool opened; the
+        # second, claiming the same name within live_s, is refused as that name's.
+        assert summary["errors"] == {"bad_seq": 1, "identity_in_use": 2, "bad_identity": 1}
         assert set(summary["spool"]["acks"]) == {"rx1"}                 # the ghost expired
         assert summary["spool"]["acks"]["rx1"] == 39
         assert receiver.stop()["delivery"]["gap_seqs"] == 0

@@ -446,12 +446,75 @@ def test_a_hello_claiming_seqs_no_spool_could_have_lost_is_refused_and_changes_n
     counted = []
     sender = ReliableSender(_Wire(), spool, lambda kind, reason, message=None, **fields: counted.append(reason))
     sender.handle([b"ghost"] + pack_delivery("hello", spool.epoch, claimed, 2))
-    assert counted == ["bad_seq"] and spool.next_seq == 3 and "ghost" not in sender.peers
+    assert counted == ["bad_seq"] and spool.next_seq == 3 and spool.acks == {}
+    ghost = sender.peers["ghost"]                     # started where the spool opened, told so
+    assert (ghost.acked, ghost.next_seq, ghost.below) == (-1, 0, True)
+    sender.handle([b"ghost"] + pack_delivery("ack", spool.epoch, claimed, 2))
+    assert counted == ["bad_seq", "bad_seq"] and ghost.acked == -1 and spool.acks == {}
     wire = _Wire()
     sender.socket = wire
     sender.handle([b"r1"] + pack_delivery("hello", spool.epoch, NO_SEQ, 8))
     sender.pump()
-    assert [unpack_delivery(frames[1:]).kind for frames in wire.queue] == ["start", "rec", "rec", "rec"]   # no gap
+    assert [unpack_delivery(frames[1:]).kind for frames in wire.queue if frames[0] == b"r1"] == [
+        "start", "rec", "rec", "rec"]                                                                    # no gap
+
+
+def _exchange(sender, receiver, wire_to_encoder, wire_to_receiver, route=b"rx1"):
+    """Carry messages both ways until both are quiet; the receiver's events, in order,
+    with each record it delivered as ("rec", its header frame)."""
+    events = []
+    while wire_to_encoder.queue or wire_to_receiver.queue:
+        for frames in wire_to_encoder.queue:
+            sender.handle([route] + frames)
+        wire_to_encoder.queue.clear()
+        sender.pump()
+        incoming, wire_to_receiver.queue = wire_to_receiver.queue, []
+        for frames in incoming:
+            action = receiver.handle(frames[1:])
+            if action is None:
+                continue
+            kind, body = action
+            events.append((kind, bytes(body[2])) if kind == "rec" else (kind, body))
+            receiver.completed(receiver.epoch, receiver.delivered)
+            receiver.ack()
+    return events
+
+
+def test_a_spool_restored_from_an_older_copy_is_reported_and_loses_no_new_record(tmp_path):
+    """0.5: a spool restored from a backup (same epoch, older seqs) reissued seqs the
+    receiver had, and it took 10 of 15 new records for duplicates: lost silently."""
+    import shutil
+    spool = filled_spool(tmp_path / "spool", 5)
+    spool.commit()
+    spool.close()
+    shutil.copytree(tmp_path / "spool", tmp_path / "backup")             # the backup, at seq 4
+    spool = Spool.open(tmp_path / "spool")
+    for n in range(5, 15):
+        spool.append(body(n))
+    spool.commit()
+    to_encoder, to_receiver = _Wire(), _Wire()
+    sender = ReliableSender(to_receiver, spool, lambda *args, **fields: None)
+    receiver = ReliableReceiver(to_encoder, credit=64, name="rx1")
+    receiver.hello()
+    events = _exchange(sender, receiver, to_encoder, to_receiver)
+    assert events == [("rec", b"h%d" % n) for n in range(15)]
+    assert receiver.done == 14
+    spool.close()
+    shutil.rmtree(tmp_path / "spool")
+    shutil.copytree(tmp_path / "backup", tmp_path / "spool")            # restored: the last ten are gone
+    spool = Spool.open(tmp_path / "spool")
+    assert spool.next_seq == 5
+    new_records = [spool.append(body(100 + n)) for n in range(15)]
+    spool.commit()
+    counted = []
+    sender = ReliableSender(to_receiver, spool, lambda kind, reason, message=None, **fields: counted.append(reason))
+    receiver.hello()                                                     # as after an encoder restart
+    events = _exchange(sender, receiver, to_encoder, to_receiver)
+    assert counted == ["bad_seq"]
+    assert events[0] == ("rollback", (5, 14))
+    # Every new record, none taken for a duplicate of what the lost copy held at its seq.
+    assert events[1:] == [("rec", b"h%d" % (100 + n)) for n in range(15)] and new_records == list(range(5, 20))
+    assert receiver.counts["duplicates"] == 0 and receiver.done == 19 and spool.acks == {"rx1": 19}
 
 
 def test_the_spool_metrics_say_what_is_stored_and_how_far_behind_each_receiver_is(tmp_path):
