@@ -7,6 +7,7 @@ A spool is a folder::
     00000000000000000000.seg   segments, named by the seq of their first entry; a new one
     00000000000000004096.seg   every 4096 entries or max_bytes / 8 (at most 64 MiB)
     acks.json              each receiver's cumulative acknowledgement (rewritten atomically)
+    next.spare             the next segment, empty, open before it is needed
 
 A segment is a sequence of entries, each::
 
@@ -33,6 +34,16 @@ CRC), the seqs in between become a *gap* (a seq with no entry), which receivers
 are told about explicitly; otherwise the rest of the segment is cut off.  Numbering
 goes on past every seq the spool or a receiver has seen, so a seq is never reused.
 
+**Descriptors.**  A flood of idle connections at the encoder can take every
+descriptor the process may have, so the spool keeps open, ahead of need, the ones its
+work takes: the folder (fsynced after a new segment or a trim), the segment being
+written, the *next* segment (``next.spare``, renamed when the spool rolls over), and
+readers of the last :data:`READERS` older segments read (the segment being written is
+read through its own file).  With no descriptor left it still
+stores, commits, rolls over once, trims and sends what receivers usually need (the
+recent segments); only a reader for an older segment, a second rollover and the acks
+file need one, and fail as a counted ``SpoolError`` the encoder retries.
+
 **Bounds.**  ``max_bytes`` and ``max_age_s``: :meth:`Spool.full` says when the bytes
 are used up (the encoder then stops taking frames: PULL ingest sees back-pressure,
 SUB ingest counts ``spool_full`` drops), and :meth:`Spool.trim` deletes whole
@@ -46,6 +57,7 @@ import os
 import secrets
 import struct
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -58,6 +70,8 @@ _HEAD = struct.Struct("<4sII")             # magic, body size, crc32c
 _NAME = struct.Struct("<QQ")               # epoch, seq
 MAX_ENTRY_BYTES = 256 * 2 ** 20            # an entry's body; anything larger is damage
 SEGMENT_ENTRIES = 4096                     # entries per segment file
+READERS = 8                                # segments kept open for reading (most recent use)
+SPARE_NAME = "next.spare"                  # the next segment, opened before it is needed
 
 
 class SpoolError(OSError):
@@ -98,6 +112,9 @@ class Spool:
         self.acks = {}                      # receiver id -> highest seq acknowledged
         self.counts = {"recovered": 0, "torn_tail_bytes": 0, "corrupt_entries": 0, "evicted": 0, "trimmed": 0}
         self._file = None
+        self._spare = None                  # next.seg, open for appending
+        self._readers = OrderedDict()       # segment path -> open file, least recently read first
+        self._folder_fd = None
         self._uncommitted = 0
         self._acks_changed = False
         self._roll = False                  # the next append starts a new segment (after a write error)
@@ -139,6 +156,8 @@ class Spool:
                     names.append(path)
             for index, path in enumerate(names):
                 self._recover(path, int(path.stem), last=index == len(names) - 1)
+            self._folder_fd = os.open(self.folder, os.O_RDONLY)
+            self._arm_spare()
         except OSError as exc:
             if isinstance(exc, SpoolError):
                 raise
@@ -251,9 +270,8 @@ class Spool:
         seq = self.next_seq
         entry = _entry_bytes(self.epoch, seq, body)
         try:
-            if self._file is None or self._file.name != str(segment.path):
-                self._close_file()
-                self._file = open(segment.path, "ab")
+            if self._file is None:
+                self._file = open(segment.path, "a+b")       # read too: sending it needs no descriptor
             self._file.write(entry)
         except OSError as exc:
             # A full disk or a lost mount: this record is not stored (its seq is not
@@ -281,16 +299,35 @@ class Spool:
 
     def _new_segment(self):
         self.commit()
-        self._roll = False
         path = self.folder / f"{self.next_seq:020d}.seg"
         try:
-            path.touch()
-            _fsync_folder(self.folder)
+            if self._spare is None:
+                self._arm_spare()
+            os.replace(self.folder / SPARE_NAME, path)     # renaming takes no descriptor
+            self._sync_folder()
         except OSError as exc:
             raise SpoolError(f"spool {path}: {exc.strerror or exc}: record not stored") from None
+        self._close_file()
+        self._file, self._spare, self._roll = self._spare, None, False
         segment = _Segment(path, self.next_seq, written_s=time.monotonic())
         self.segments.append(segment)
+        try:
+            self._arm_spare()
+        except OSError:
+            pass                                # no descriptor now: the next rollover tries again
         return segment
+
+    def _arm_spare(self):
+        """Open the next segment (empty) now, so rolling over needs no descriptor."""
+        if self._spare is None:
+            self._spare = open(self.folder / SPARE_NAME, "a+b")      # appends land at the end after reads
+            self._spare.truncate(0)
+
+    def _sync_folder(self):
+        if self._folder_fd is None:
+            _fsync_folder(self.folder)
+        else:
+            os.fsync(self._folder_fd)
 
     def commit(self):
         """Make every appended entry durable (fsync); return how many were committed.
@@ -324,6 +361,13 @@ class Spool:
     def close(self):
         self._close_file()
         self._save_acks()
+        for file in [self._spare, *self._readers.values()]:
+            if file is not None:
+                file.close()
+        self._spare, self._readers = None, OrderedDict()
+        if self._folder_fd is not None:
+            os.close(self._folder_fd)
+            self._folder_fd = None
 
     # ------------------------------------------------------------------ reading
     def next_stored(self, seq):
@@ -342,17 +386,25 @@ class Spool:
                 place = segment.entries.get(seq)
                 if place is None:
                     return None
-                if self._file is not None and self._file.name == str(segment.path):
-                    self._file.flush()
+                writing = self._file is not None and segment is self.segments[-1]
                 offset, size = place
                 try:
-                    with open(segment.path, "rb") as f:
-                        f.seek(offset + _HEAD.size + _NAME.size)
-                        return f.read(size)
+                    reader = self._file if writing else self._reader(segment.path)
+                    reader.seek(offset + _HEAD.size + _NAME.size)
+                    return reader.read(size)
                 except OSError as exc:           # no descriptor left (a connection flood), a lost disk
                     raise SpoolError(f"spool {segment.path}: {exc.strerror or exc}: record {seq} not read "
                                      "now") from None
         return None
+
+    def _reader(self, path):
+        reader = self._readers.pop(path, None)
+        if reader is None:
+            reader = open(path, "rb")
+            if len(self._readers) >= READERS:
+                self._readers.popitem(last=False)[1].close()
+        self._readers[path] = reader
+        return reader
 
     # ------------------------------------------------------------------ acks and trimming
     def acknowledge(self, receiver, seq):
@@ -391,11 +443,14 @@ class Spool:
                 oldest.path.unlink(missing_ok=True)
             except OSError as exc:
                 raise SpoolError(f"spool {oldest.path}: {exc.strerror or exc}: not trimmed") from None
+            reader = self._readers.pop(oldest.path, None)
+            if reader is not None:
+                reader.close()
             self.segments.pop(0)
             removed += 1
         if removed:
             try:
-                _fsync_folder(self.folder)
+                self._sync_folder()
             except OSError as exc:
                 raise SpoolError(f"spool {self.folder}: {exc.strerror or exc}: trimmed, not yet durable") from None
         if removed or self._acks_changed:        # so a crash forgets at most one trim interval of acks

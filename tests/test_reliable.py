@@ -15,7 +15,7 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, 
 from support import frame_parts, synthetic_frame, tear_down, wait_delivered
 from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
 from surfpatch.daemon.process import DaemonProcess
-from surfpatch.daemon.spool import ENTRY_MAGIC, Spool
+from surfpatch.daemon.spool import ENTRY_MAGIC, Spool, SpoolError
 from surfpatch.daemon.wire import (NO_SEQ, WireError, pack_delivery, pack_parts, unpack_delivery, unpack_parts)
 
 from surfpatch.daemon.wire import pack_frame as _pack_frame
@@ -542,3 +542,39 @@ def test_the_spool_metrics_say_what_is_stored_and_how_far_behind_each_receiver_i
     assert samples[("surfpatch_encoder_spool_unacked_age_seconds", ())] == 2.5
     assert samples[("surfpatch_encoder_resent_total", ())] == 3
     assert samples[("surfpatch_encoder_spool_evicted_total", ())] == 0
+
+
+def test_a_spool_with_no_descriptor_left_stores_rolls_over_sends_and_trims(tmp_path):
+    """0.5's encoder exited when an idle TCP flood took every descriptor (its spool opened
+    a file for every record it sent); 0.6 counted spool_failed and sent nothing until the
+    flood ended.  The spool now holds what that work needs ahead of need."""
+    import resource
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    entry_bytes = 28 + len(body(0))                  # magic, size, crc32c, epoch, seq, body
+    spool = Spool.open(tmp_path / "spool", max_bytes=8 * 3 * entry_bytes)         # a segment of 3 entries
+    spool.append(body(0))                            # the first segment (the encoder's first frame)
+    taken = []
+    resource.setrlimit(resource.RLIMIT_NOFILE, (len(os.listdir("/proc/self/fd")) + 8, hard))
+    try:
+        while True:                                  # every descriptor the process may have, taken
+            try:
+                taken.append(os.open(os.devnull, os.O_RDONLY))
+            except OSError:
+                break
+        seqs = [spool.append(body(n)) for n in range(1, 9)]             # rollovers at seqs 3 and 6
+        assert spool.commit() == 3 and seqs == list(range(1, 9)) and len(spool.segments) == 3
+        assert [spool.read(seq) for seq in range(6, 9)] == [body(n) for n in range(6, 9)]
+        with pytest.raises(SpoolError, match="Too many open files: record 1 not read now"):
+            spool.read(1)                                                # an old segment: a reader is one more
+        spool.acknowledge("rx1", 5)
+        assert spool.trim() == 2                                         # the folder fsynced: no descriptor
+        os.close(taken.pop())
+        assert spool.read(7) == body(7)
+    finally:
+        for fd in taken:
+            os.close(fd)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    spool.close()
+    again = Spool.open(tmp_path / "spool")
+    assert again.next_stored(0) == 6 and [again.read(seq) for seq in (6, 7, 8)] == [body(n) for n in (6, 7, 8)]
+
