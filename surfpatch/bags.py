@@ -30,8 +30,10 @@ The frame's camera comes from the ``sensor_msgs/CameraInfo`` beside the image to
 recording's only CameraInfo topic) or ``camera_info_topic``: the latest one recorded at
 or before the frame, else the first.  Its header stamp is the frame's ``capture_ns``.
 A message that cannot be read (corrupt, another size than its camera, an encoding
-we do not read) is counted in ``skipped`` and left out; a recording that is not one,
-or a topic it does not have, is a :class:`BagError` (one line).
+we do not read) is counted in ``skipped`` and left out; where the recording itself
+stops being readable (a damaged chunk or database page) the rest is one
+``unreadable_rest``; a recording that is not one, or a topic it does not have, is a
+:class:`BagError` (one line).
 """
 
 import bisect
@@ -115,8 +117,8 @@ class DepthRecording:
         from rosbags.highlevel import AnyReader, AnyReaderError
         if not self.path.exists():
             raise BagError(f"{self.path}: no such recording")
-        reader = AnyReader([self.path])
         try:
+            reader = AnyReader([self.path])
             reader.open()
         except (AnyReaderError, Exception) as exc:       # rosbags raises several kinds for a non-bag
             raise BagError(f"{self.path}: not a ROS bag or MCAP recording ({_first_line(exc)})") from None
@@ -171,7 +173,7 @@ class DepthRecording:
         if not chosen:
             return None, []
         messages = []
-        for connection, _, raw in self._reader.messages(connections=chosen[:1]):
+        for connection, raw in self._messages(chosen[:1]):
             try:
                 message = self._reader.deserialize(raw, connection.msgtype)
             except Exception:                           # a corrupt CameraInfo is left out, like a frame
@@ -187,7 +189,7 @@ class DepthRecording:
         A topic whose first readable message is in an encoding we do not read (an
         ``rgb8`` camera, say) is a :class:`BagError`: it is not a depth stream."""
         yielded = False
-        for connection, _, raw in self._reader.messages(connections=[self.connection]):
+        for connection, raw in self._messages([self.connection]):
             try:
                 message = self._reader.deserialize(raw, connection.msgtype)
                 capture_ns = _stamp_ns(message.header)
@@ -209,6 +211,21 @@ class DepthRecording:
             yield BagFrame(depth_mm, camera, capture_ns)
         if not yielded and self._mismatch is not None:
             raise BagError(self._mismatch)
+
+    def _messages(self, connections):
+        """(connection, raw message) of ``connections`` in recorded order, up to where the
+        recording can no longer be read: a damaged chunk, index or database page ends
+        it (counted as ``unreadable_rest`` in ``skipped``), like a torn tail."""
+        messages = self._reader.messages(connections=connections)
+        while True:
+            try:
+                connection, _, raw = next(messages)
+            except StopIteration:
+                return
+            except Exception:           # rosbags', sqlite's and the decompressors' errors alike
+                self.skipped.add("unreadable_rest")
+                return
+            yield connection, raw
 
     def _depth(self, message, msgtype):
         """(depth in mm, the source's units per metre) of an image message."""
@@ -287,7 +304,8 @@ def _metres_to_mm(image):
     whole mm to within a micrometre (an mm camera's driver wrote it: float32 metres
     cannot hold 2.967 exactly, and the codec's lossless mode needs the integers)."""
     depth = image.astype(np.float64) * 1000.0
-    depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    # Beyond float32 in mm (a damaged message: 1e37 m) is no depth, not an infinite one.
+    depth[~np.isfinite(depth) | (depth <= 0) | (depth > np.finfo(np.float32).max)] = np.nan
     whole = np.rint(depth)
     if np.nanmax(np.abs(depth - whole), initial=0.0) < 1e-3 and np.nanmax(whole, initial=0.0) <= 65535:
         return np.where(np.isnan(whole), 0, whole).astype(np.uint16)

@@ -21,3 +21,6 @@ def test_the_corpus_meets_only_clean_errors(target):
 
 def test_the_crashes_found_are_in_the_corpus():
     assert len(list((CORPUS / "record").glob("crash-*"))) >= 3
+    # Small recordings (12 x 16 Kinect crops) that rosbags' and sqlite's errors took out
+    # of 0.6's reader mid-recording: 60 of 2,400 mutants (a torn MCAP chunk, a bad size).
+    assert len(list((CORPUS / "recording").glob("crash-*"))) >= 30

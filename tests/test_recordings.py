@@ -317,3 +317,34 @@ def test_the_record_encoding_16uc1_writes_millimetres(tmp_path):
         message = reader.deserialize(raw, connection.msgtype)
     assert connection.topic == "/cam_0/depth/image" and message.encoding == "16UC1"
     assert np.array_equal(np.frombuffer(message.data.tobytes(), "<u2").reshape(480, 640), depth)
+
+
+@pytest.mark.parametrize("kind", ["sqlite3", "mcap"])
+def test_a_recording_damaged_in_its_middle_gives_the_frames_before_and_counts_the_rest(tmp_path, kind):
+    """0.6: sqlite's CorruptError, rosbags' ReaderError (a torn MCAP chunk) came out of
+    the reader mid-recording: an internal error in 1 % of damaged bags."""
+    frames = kinect_frames()
+    folder = write_depth_bag(bag_path(tmp_path, kind), kind, frames * 4)
+    storage = next(p for p in folder.iterdir() if p.suffix in (".db3", ".mcap"))
+    data = bytearray(storage.read_bytes())
+    middle = len(data) // 2
+    if kind == "sqlite3":
+        data[middle:middle + 4096] = bytes(range(256)) * 16      # a damaged database page
+    else:                                                         # the CRC of a chunk in the middle
+        chunks, offset = [], 8                                    # after the magic: opcode, u64 length, body
+        while offset < len(data) and data[offset] != 0x0F:        # (0x0F: the footer)
+            length = int.from_bytes(data[offset + 1:offset + 9], "little")
+            if data[offset] == 0x06:
+                chunks.append(offset)
+            offset += 9 + length
+        crc_at = chunks[len(chunks) // 2] + 9 + 24                 # start, end, uncompressed size, then crc
+        data[crc_at:crc_at + 4] = bytes(4 * [0x5A])
+    storage.write_bytes(bytes(data))
+    with DepthRecording(folder) as recording:
+        read = list(recording.frames())
+        skipped = dict(recording.skipped.reasons)
+    assert 0 < len(read) < len(frames) * 4
+    # Once for each topic read up to the damage: the images, and the CameraInfo beside them.
+    assert set(skipped) <= {"unreadable_rest", "bad_message"} and 1 <= skipped.get("unreadable_rest", 0) <= 2
+    stamps = [frame.capture_ns for frame in read]
+    assert stamps == sorted(stamps) and stamps[0] == 1_700_000_000_000_000_000

@@ -4,9 +4,11 @@ them under atheris (coverage-guided) on demand.
     pip install atheris            # or: pip install -e ".[fuzz]"
     python tests/fuzz/targets.py record tests/fuzz/corpus/record -max_total_time=300
     python tests/fuzz/targets.py wire tests/fuzz/corpus/wire -max_total_time=300
+    python tests/fuzz/targets.py recording tests/fuzz/corpus/recording -max_total_time=300
 
 Each target takes bytes and may raise only the project's own errors for bad input
-(RecordError / InputError for records, WireError for messages): anything else is a
+(RecordError / InputError for records, WireError for messages, BagError for
+recordings): anything else is a
 crash, which atheris reports with the input that caused it.  New corpus entries
 that atheris writes into the folder are replayed by ``tests/test_fuzz_corpus.py``
 as ordinary tests, so a crash once found stays fixed.
@@ -65,7 +67,27 @@ def wire_target(data):
         pass
 
 
-TARGETS = {"record": record_target, "wire": wire_target}
+def recording_target(data):
+    """A recording: the first byte picks a ROS 1 bag (even) or an MCAP file (odd), the
+    rest is the file.  Every frame it yields is read; only BagError may come out."""
+    import tempfile
+    from pathlib import Path
+
+    from surfpatch.bags import BagError, DepthRecording
+    if not data:
+        return
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / ("depth.mcap" if data[0] % 2 else "depth.bag")
+        path.write_bytes(data[1:])
+        try:
+            with DepthRecording(path) as recording:
+                for _ in recording.frames():
+                    pass
+        except BagError:
+            pass
+
+
+TARGETS = {"record": record_target, "wire": wire_target, "recording": recording_target}
 
 
 def main():
