@@ -254,7 +254,8 @@ def poison_headers(work, good=30):
 
 def state_bombs(work, cameras=8, sensors=120, side=2896):
     """Memory that stays: ``cameras`` small records (flat walls) of ``side``-pixel
-    frames (the encoder's default --max-samples) with a camera each, saved as PCD (0.5 kept each camera's rays: 2.45 GB), then
+    frames (the encoder's default --max-samples) with a camera each, saved as PCD (0.5
+    kept each camera's rays: 2.45 GB), then
     frames from ``sensors`` sensor names (0.5 kept a decoder and a frame per name: 1 GB)."""
     from faultlib import Sampler, rss_kib
     scanner = Scanner()
@@ -317,7 +318,8 @@ def metrics_slowloris(work, slow=200, rounds=5):
             started = time.monotonic()
             try:
                 text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
-                scrapes.append(("surfpatch_receiver_received_bytes_total" in text, round(time.monotonic() - started, 3)))
+                answered = "surfpatch_receiver_received_bytes_total" in text
+                scrapes.append((answered, round(time.monotonic() - started, 3)))
             except OSError:
                 scrapes.append((False, round(time.monotonic() - started, 3)))
         alive = receiver.process.poll() is None
@@ -507,8 +509,39 @@ SCENARIOS = {"oversized_frame": oversized_frame, "poison_record": poison_record,
              "delivery_attacks": delivery_attacks, "restored_spool": restored_spool, "record_budget": record_budget,
              "sink_cost": sink_cost, "descriptor_flood": descriptor_flood, "poison_headers": poison_headers,
              "state_bombs": state_bombs, "metrics_slowloris": metrics_slowloris, "decoder_bombs": decoder_bombs,
-             "ready": ready,
-             "ready_cold": ready_cold, "encoder_restart": encoder_restart}
+             "ready": ready, "ready_cold": ready_cold, "encoder_restart": encoder_restart}
+
+
+#: The third red-team round's paragraphs of results/reliability.md, by scenario.
+THIRD_ROUND = {
+    "poison_headers": lambda r: (
+        f"**Poison headers** ({r['injected']}) through a default reliable encoder to a receiver with --densify 3 "
+        f"--record: {r['good_delivered']} of {r['good_sent']} good frames after them delivered, receiver still up: "
+        f"{r['receiver_alive']}, receiver errors {r['receiver_errors']}, {r['quarantined']} quarantined; seq 2^40 "
+        f"delivered: {r['seq_2_40_delivered']} (0.5: the first of them killed it)."),
+    "state_bombs": lambda r: (
+        f"**Memory that stays**: {r['injected']}: {r['records']} records, errors {r['errors']}; receiver RSS "
+        f"{r['rss_start_mb']} MB at the start, {r['rss_after_cameras_mb']} MB after the cameras, {r['rss_end_mb']} MB "
+        f"at the end, peak {r['rss_peak_mb']} MB (0.5: 2.45 GB after the cameras, 1 GB after the names; the unit's "
+        "MemoryMax is 2G)."),
+    "metrics_slowloris": lambda r: (
+        f"**Metrics slowloris**: {r['injected']} ({r['connections']} connections made): {r['scrapes_ok']} of "
+        f"{r['scrapes']} scrapes answered, the slowest in {r['slowest_scrape_s']} s; receiver still up: "
+        f"{r['receiver_alive']} (0.5: the metrics thread died at the first)."),
+    "decoder_bombs": lambda r: (
+        f"**Decoder bombs**: a {r['record_bytes']}-byte compact chunk declaring 8192 x 8192: "
+        + "; ".join(f"{label}: {c['outcome']} ({c['peak_kb']} KB traced, {c['ms']} ms)"
+                    for label, c in r["cases"].items()) + " (0.5: 0.9-1.3 GB each)."),
+    "restored_spool": lambda r: (
+        f"**Restored spool**: {r['injected']}: {r['new_delivered']} of {r['new_sent']} new frames delivered (0.6: "
+        f"5 of 15, the rest taken for duplicates); the receiver logged {r['rollback_lines']}; encoder errors "
+        f"{r['encoder_errors']}; receiver delivery {r['receiver_delivery']}."),
+    "descriptor_flood": lambda r: (
+        f"**Descriptor flood**: {r['injected']}: the encoder held {r['encoder_open_fds_max']} of its {r['limit']} "
+        f"descriptors at most; {r['delivered']} of {r['sent']} delivered, encoder still up: {r['encoder_alive']}, "
+        f"encoder errors {r['encoder_errors']}, receiver errors {r['receiver_errors']} (0.6: 337 spool_failed "
+        "turns; 0.5 exited)."),
+}
 
 
 def render_hostile(results):
@@ -530,41 +563,7 @@ def render_hostile(results):
                   f"({r['lost']} lost, {r['receiver_gap_seqs']} gap seqs), the hijacker {r['hijacker_records']} "
                   f"records; encoder errors {r['encoder_errors']}; spool acks at the end {r['spool_acks']} (the "
                   "ghost expired after --receiver-ttl-s 2).", ""]
-    r = results.get("poison_headers")
-    if r:
-        lines += [f"**Poison headers** ({r['injected']}) through a default reliable encoder to a receiver with "
-                  f"--densify 3 --record: {r['good_delivered']} of {r['good_sent']} good frames after them delivered, "
-                  f"receiver still up: {r['receiver_alive']}, receiver errors {r['receiver_errors']}, "
-                  f"{r['quarantined']} quarantined; seq 2^40 delivered: {r['seq_2_40_delivered']} (0.5: the first of "
-                  "them killed it).", ""]
-    r = results.get("state_bombs")
-    if r:
-        lines += [f"**Memory that stays**: {r['injected']}: {r['records']} records, errors {r['errors']}; receiver "
-                  f"RSS {r['rss_start_mb']} MB at the start, {r['rss_after_cameras_mb']} MB after the cameras, "
-                  f"{r['rss_end_mb']} MB at the end, peak {r['rss_peak_mb']} MB (0.5: 2.45 GB after the cameras, "
-                  "1 GB after the names; the unit's MemoryMax is 2G).", ""]
-    r = results.get("metrics_slowloris")
-    if r:
-        lines += [f"**Metrics slowloris**: {r['injected']} ({r['connections']} connections made): {r['scrapes_ok']} "
-                  f"of {r['scrapes']} scrapes answered, the slowest in {r['slowest_scrape_s']} s; receiver still up: "
-                  f"{r['receiver_alive']} (0.5: the metrics thread died at the first).", ""]
-    r = results.get("decoder_bombs")
-    if r:
-        lines += [f"**Decoder bombs**: a {r['record_bytes']}-byte compact chunk declaring 8192 x 8192: "
-                  + "; ".join(f"{label}: {c['outcome']} ({c['peak_kb']} KB traced, {c['ms']} ms)"
-                              for label, c in r["cases"].items()) + " (0.5: 0.9-1.3 GB each).", ""]
-    r = results.get("restored_spool")
-    if r:
-        lines += [f"**Restored spool**: {r['injected']}: {r['new_delivered']} of {r['new_sent']} new frames "
-                  f"delivered (0.6: 5 of 15, the rest taken for duplicates); the receiver logged "
-                  f"{r['rollback_lines']}; encoder errors {r['encoder_errors']}; receiver delivery "
-                  f"{r['receiver_delivery']}.", ""]
-    r = results.get("descriptor_flood")
-    if r:
-        lines += [f"**Descriptor flood**: {r['injected']}: the encoder held {r['encoder_open_fds_max']} of its "
-                  f"{r['limit']} descriptors at most; {r['delivered']} of {r['sent']} delivered, encoder still up: "
-                  f"{r['encoder_alive']}, encoder errors {r['encoder_errors']}, receiver errors "
-                  f"{r['receiver_errors']} (0.6: 337 spool_failed turns; 0.5 exited).", ""]
+    lines += [line for name, text in THIRD_ROUND.items() if results.get(name) for line in (text(results[name]), "")]
     r = results.get("record_budget")
     if r:
         lines += [f"**Memory and time per hostile record** at the receiver (--max-samples {r['max_samples']}; "
