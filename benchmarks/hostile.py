@@ -255,8 +255,8 @@ def poison_headers(work, good=30):
 def state_bombs(work, cameras=8, sensors=120, side=2896):
     """Memory that stays: ``cameras`` small records (flat walls) of ``side``-pixel
     frames (the encoder's default --max-samples) with a camera each, saved as PCD (0.5
-    kept each camera's rays: 2.45 GB), then
-    frames from ``sensors`` sensor names (0.5 kept a decoder and a frame per name: 1 GB)."""
+    kept each camera's rays: 2.45 GB), then frames from ``sensors`` sensor names (0.5
+    kept a decoder and a frame per name: 1 GB)."""
     from faultlib import Sampler, rss_kib
     scanner = Scanner()
     encoder = receiver = sampler = None
