@@ -141,6 +141,12 @@ def wait_for_count(out, count, timeout_s):
     return False
 
 
+def wait_delivered(out, count, timeout_s=60):
+    """The delivery log once ``count`` records are in it (or the time is up)."""
+    wait_for_count(out, count, timeout_s)
+    return delivered(out)
+
+
 def settled_tally(work, total, timeout_s):
     """The tally of the receiver's delivery log once ``total`` distinct records are in
     (or ``timeout_s`` has passed), read a second later so late duplicates count too."""

@@ -132,7 +132,7 @@ class Grid:
         in row-major order: back-projected through the camera when there is one
         (the optical frame, in mm), else x and y from the pitch."""
         if self.camera is not None:
-            # Only the valid samples, column by column: the same arithmetic as
+            # Only the valid samples, one axis at a time: the same arithmetic as
             # camera.points_m (so the same bits) without its (rows, cols, 3) image.
             self.camera.check_shape(self.z_mm.shape)
             valid = self.valid

@@ -11,11 +11,12 @@ __all__ = ["SAVE_FORMATS", "SAVE_MAX_SAMPLES", "SavedFiles", "LastGrids", "check
 #: --save types: a file suffix, or ``points`` (a .ply point cloud in metres).
 SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
 #: The largest grid (samples) a --save type is written for.  A mesh peaks at about 80
-#: bytes a sample, and OBJ's text takes 12 us a sample (results/reliability.md, "Sink
-#: cost"): these keep one file within about 650 MB and 13 s (the receiver's loop, which
+#: bytes a sample, and OBJ's text takes 9 us a sample (results/reliability.md, "Sink
+#: cost"): these keep one file within about 630 MB and 10 s (the receiver's loop, which
 #: writes them, ticks the watchdog meanwhile).  A larger grid fails that type
 #: (``save_failed``, the record quarantined) and the others are written.  The other
-#: types take anything --max-samples lets through (16.7 M samples: at most 2 s, 1 GB).
+#: types take anything --max-samples lets through (16.8 M samples: at most 1.8 s and
+#: 1 GB, and 4.1 s more for a distorted camera's first rays).
 SAVE_MAX_SAMPLES = {"obj": 1 << 20, "ply": 1 << 23}
 
 
@@ -50,7 +51,7 @@ class SavedFiles:
             limit = SAVE_MAX_SAMPLES.get(ext)
             if limit is not None and grid.z_mm.size > limit:
                 failed.append((ext, SurfpatchError(f"a grid of {grid.z_mm.size} samples is over the {limit} "
-                                                   f"this type is written for (--save pcd and points take any size)")))
+                                                   f"this type is written for (--save pcd or points take any size)")))
                 continue
             try:
                 save_grid(grid, path, points=ext == "points", progress=self.progress)

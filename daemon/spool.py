@@ -39,10 +39,11 @@ descriptor the process may have, so the spool keeps open, ahead of need, the one
 work takes: the folder (fsynced after a new segment or a trim), the segment being
 written, the *next* segment (``next.spare``, renamed when the spool rolls over), and
 readers of the last :data:`READERS` older segments read (the segment being written is
-read through its own file).  With no descriptor left it still
-stores, commits, rolls over once, trims and sends what receivers usually need (the
-recent segments); only a reader for an older segment, a second rollover and the acks
-file need one, and fail as a counted ``SpoolError`` the encoder retries.
+read through its own file).  At a rollover the old segment's descriptor, closed, is
+the one the next spare takes.  So with no descriptor left it still stores, commits,
+rolls over, trims and sends what receivers usually need (the recent segments); only a
+reader for an older segment and the acks file need a new one, and fail as a counted
+``SpoolError`` the encoder retries (or, for the acks, a position receivers restate).
 
 **Bounds.**  ``max_bytes`` and ``max_age_s``: :meth:`Spool.full` says when the bytes
 are used up (the encoder then stops taking frames: PULL ingest sees back-pressure,
@@ -112,7 +113,7 @@ class Spool:
         self.acks = {}                      # receiver id -> highest seq acknowledged
         self.counts = {"recovered": 0, "torn_tail_bytes": 0, "corrupt_entries": 0, "evicted": 0, "trimmed": 0}
         self._file = None
-        self._spare = None                  # next.seg, open for appending
+        self._spare = None                  # next.spare, open for appending
         self._readers = OrderedDict()       # segment path -> open file, least recently read first
         self._folder_fd = None
         self._uncommitted = 0
@@ -306,6 +307,9 @@ class Spool:
             os.replace(self.folder / SPARE_NAME, path)     # renaming takes no descriptor
             self._sync_folder()
         except OSError as exc:
+            if self._spare is not None and not (self.folder / SPARE_NAME).exists():
+                self._spare.close()                         # gone from the folder: open another next time
+                self._spare = None
             raise SpoolError(f"spool {path}: {exc.strerror or exc}: record not stored") from None
         self._close_file()
         self._file, self._spare, self._roll = self._spare, None, False

@@ -416,17 +416,22 @@ def test_the_receiver_says_what_it_holds(tmp_path):
 
 def test_a_spool_that_cannot_open_a_file_costs_a_turn_not_the_encoder(tmp_path, monkeypatch):
     """0.5: an idle TCP flood took the last descriptor, the spool's read raised
-    'Too many open files' through the sender, and the encoder exited."""
+    'Too many open files' through the sender, and the encoder exited.  (A read of an
+    older segment still needs a descriptor: test_reliable holds the rest to none.)"""
     import builtins
     import errno
 
     from surfpatch.daemon import spool as spool_module
     from surfpatch.daemon.delivery import ReliableSender
     from surfpatch.daemon.wire import NO_SEQ, pack_delivery, pack_parts
-    spool = spool_module.Spool.open(tmp_path / "spool")
-    for n in range(5):
-        spool.append(pack_parts([b"record.cam0", b"surfpatch/1", b"h", b"p%d" % n]))
+    bodies = [pack_parts([b"record.cam0", b"surfpatch/1", b"h", b"p%d" % n]) for n in range(5)]
+    # Segments of two entries: the first records are in segments the spool holds no
+    # reader for yet (the one being written is read through its own file).
+    spool = spool_module.Spool.open(tmp_path / "spool", max_bytes=8 * 2 * (28 + len(bodies[0])))
+    for body in bodies:
+        spool.append(body)
     spool.commit()
+    assert len(spool.segments) == 3
     sent, counted = [], []
 
     class Wire:
