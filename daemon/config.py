@@ -24,6 +24,7 @@ import tomli_w
 from surfpatch.codec.names import EFFORTS
 from surfpatch.errors import SurfpatchError
 
+from .endpoints import check_endpoint
 from .pool import WORKER_KINDS
 
 __all__ = ["Setting", "ConfigError", "ENCODER_SETTINGS", "RECEIVER_SETTINGS", "resolve", "add_arguments",
@@ -59,14 +60,15 @@ def _lossless_or_between(low, high):
 
 
 def _endpoints(value):
+    """Endpoints to connect to (:mod:`.endpoints`)."""
     for endpoint in value:
-        if "://" not in endpoint:
-            raise ValueError(f"{endpoint!r} is not a ZeroMQ endpoint (tcp://HOST:PORT, ipc://PATH)")
+        check_endpoint(endpoint)
 
 
 def _endpoint(value):
+    """An endpoint to bind."""
     if value is not None:
-        _endpoints([value])
+        check_endpoint(value, bind=True)
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,16 @@ def int_in(low, high, what):
     return parse
 
 
+def bind_endpoint(text):
+    """A ZeroMQ endpoint to bind, checked as the daemons check theirs (a port past 65535
+    wrapped round in libzmq)."""
+    from surfpatch.daemon.endpoints import check_endpoint
+    try:
+        return check_endpoint(text, bind=True)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def float_in(what, low, high, low_open=True, high_open=True):
     """A parser for a number in an interval, with a one-line error naming it."""
     def parse(text):

@@ -5,8 +5,8 @@ import sys
 
 from surfpatch.codec.names import PROFILE_NAMES, TRANSFORMS
 
-from .common import (UsageError, add_densify_options, add_recording_options, add_scanner_options, fraction, int_in,
-                     json_safe, non_negative_mm, open_recording, positive_float, publish_to)
+from .common import (UsageError, add_densify_options, add_recording_options, add_scanner_options, bind_endpoint,
+                     fraction, int_in, json_safe, non_negative_mm, open_recording, positive_float, publish_to)
 
 
 def register(commands):
@@ -55,7 +55,8 @@ def register(commands):
                        metavar="S", help="16UC1/mono16: units per metre (default 1000, mm)")
     group.add_argument("--realtime", action="store_true",
                        help="keep the recorded spacing of the frames instead of --fps")
-    replay.add_argument("--endpoint", required=True, metavar="E", help="endpoint to bind, e.g. tcp://127.0.0.1:5555")
+    replay.add_argument("--endpoint", required=True, type=bind_endpoint, metavar="E",
+                        help="endpoint to bind, e.g. tcp://127.0.0.1:5555 (tcp://127.0.0.1:* picks a free port)")
     replay.add_argument("--fps", type=positive_float("--fps"), default=30.0, metavar="F",
                         help="frames per second to publish at (default 30)")
     replay.add_argument("--sensor", default="replay", metavar="NAME", help="sensor id (default replay)")

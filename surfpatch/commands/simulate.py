@@ -6,7 +6,7 @@ from pathlib import Path
 
 from surfpatch.simulators.names import FRAME_FORMATS
 
-from .common import UsageError, add_scanner_options, int_in, intrinsics, positive_float, publish_to
+from .common import UsageError, add_scanner_options, bind_endpoint, int_in, intrinsics, positive_float, publish_to
 
 
 def register(commands):
@@ -28,7 +28,8 @@ def register(commands):
                           help="frame rate: capture times and live pacing (default 30)")
     target = simulate.add_mutually_exclusive_group()
     target.add_argument("--out", metavar="DIR", help="write frames into DIR (created if missing)")
-    target.add_argument("--publish", metavar="ENDPOINT", help="bind ENDPOINT (e.g. tcp://127.0.0.1:5555) and publish")
+    target.add_argument("--publish", type=bind_endpoint, metavar="ENDPOINT",
+                        help="bind ENDPOINT (e.g. tcp://127.0.0.1:5555) and publish")
     simulate.add_argument("--format", choices=FRAME_FORMATS, default="png",
                           help="file format with --out: png (uint16 mm) or npz (float mm, NaN) (default png)")
     simulate.add_argument("--sensor-id", default="sim0", metavar="NAME",
