@@ -140,8 +140,7 @@ class Daemon:
 
     def _open(self, context):
         self.context = context
-        self._open_sockets(context)
-        if self.settings["metrics-port"]:
+        if self.settings["metrics-port"]:        # first: a taken port fails before any worker starts
             from .metrics import MetricsServer
             try:
                 self.metrics_server = MetricsServer(self.registry, self.settings["metrics-host"],
@@ -149,6 +148,13 @@ class Daemon:
             except OSError as exc:
                 raise SurfpatchError(f"{self.name}: --metrics-port {self.settings['metrics-port']}: "
                                      f"{exc.strerror or exc}") from None
+        try:
+            self._open_sockets(context)
+        except BaseException:
+            if self.metrics_server is not None:
+                self.metrics_server.shutdown()
+                self.metrics_server = None
+            raise
 
     def _check_metrics_server(self):
         """A metrics server whose thread died is started again (counted, logged): a

@@ -72,14 +72,24 @@ def _process_main(target, task_endpoints, result_endpoint):
     context.term()
 
 
+def _until_closed(target, *args):
+    """Run a worker thread's ``target``; the daemon's context closing under it (a start
+    that failed after the pool began) ends it quietly, not with a traceback a thread."""
+    import zmq
+    try:
+        target(*args)
+    except zmq.ContextTerminated:
+        pass
+
+
 class _ThreadWorker:
     """A worker thread, with the liveness calls of a multiprocessing.Process."""
 
     def __init__(self, target, context, task_endpoints, result_endpoint, handoff, name):
         self._stop = threading.Event()
-        self.thread = threading.Thread(target=target, name=name, daemon=True,
-                                       args=(context, task_endpoints, result_endpoint, lambda: not self._stop.is_set(),
-                                             handoff))
+        self.thread = threading.Thread(target=_until_closed, name=name, daemon=True,
+                                       args=(target, context, task_endpoints, result_endpoint,
+                                             lambda: not self._stop.is_set(), handoff))
         self.thread.start()
 
     @property

@@ -455,6 +455,27 @@ def test_print_and_check_config_cli(tmp_path):
     assert bad.returncode == 2 and "densify (from --densify)" in bad.stderr and "Traceback" not in bad.stderr
 
 
+@pytest.mark.parametrize("daemon, options", [
+    ("encoder", ["--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:*", "--workers", "2"]),
+    ("receiver", ["--connect", "tcp://127.0.0.1:1"]),
+])
+def test_a_taken_metrics_port_is_one_line_and_no_thread_traceback(daemon, options):
+    """0.6's encoder started its workers first; the failed start closed their context
+    under them and each printed a ZMQError traceback before the clean line."""
+    import socket
+    import subprocess
+    import sys
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        run = subprocess.run([sys.executable, "-m", "surfpatch", daemon, *options, "--metrics-port", str(port)],
+                             capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2
+    assert run.stderr.splitlines() == [f"surfpatch: error: {daemon}: --metrics-port {port}: Address already in use "
+                                       f"(while attempting to bind on address ('127.0.0.1', {port}))"]
+
+
 def test_sd_notify_is_a_no_op_outside_systemd(monkeypatch, tmp_path):
     monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
     assert sd_notify("READY=1") is False
