@@ -294,9 +294,20 @@ def _file_layer(config_path, by_name):
     values = {}
     for name, value in data.items():
         if name not in by_name or name == "config":
-            raise ConfigError(f"config {config_path}: unknown setting {name!r}")
+            raise ConfigError(f"config {config_path}: unknown setting {name!r}{_nearest(name, by_name)}")
         values[name] = by_name[name].convert(value, config_path)
     return values
+
+
+def _nearest(name, by_name):
+    """A hint at the setting a mistyped name meant ('' when none is near)."""
+    import difflib
+    known = [n for n in by_name if n != "config"]
+    spelt = str(name).replace("_", "-").lower()
+    if spelt in known:
+        return f": did you mean {spelt!r}? (settings are spelt with dashes, as on the command line)"
+    close = difflib.get_close_matches(spelt, known, n=1, cutoff=0.7)
+    return f": did you mean {close[0]!r}?" if close else ""
 
 
 def _cli_layer(cli, by_name):

@@ -429,3 +429,16 @@ def test_the_spool_checksum_is_crc32c_as_before():
     import google_crc32c
     assert google_crc32c.value(b"123456789") == 0xE3069283
     assert google_crc32c.extend(google_crc32c.value(b"name"), b"body") == google_crc32c.value(b"namebody")
+
+
+@pytest.mark.parametrize("line, hint", [
+    ("max_error = 2", "unknown setting 'max_error': did you mean 'max-error'? (settings are spelt with dashes"),
+    ("metrics-prot = 9100", "unknown setting 'metrics-prot': did you mean 'metrics-port'?"),
+    ("colour = 'blue'", "unknown setting 'colour'"),
+])
+def test_an_unknown_toml_setting_names_the_one_it_was_likely_meant_to_be(capsys, tmp_path, line, hint):
+    """0.6: "unknown setting 'max_error'", with no hint that settings are spelt max-error."""
+    config = tmp_path / "encoder.toml"
+    config.write_text(line + "\n")
+    error = one_error(capsys, "encoder", "--config", config, "--check-config", expect=hint)
+    assert line.startswith("colour") == ("did you mean" not in error)
