@@ -40,7 +40,7 @@ from .metrics import WIRE_REASONS, SensorLabels, held_gauge, new_registry, reaso
 from .outputs import SAVE_FORMATS, LastGrids, SavedFiles, check_outputs
 from .pipeline import Arrival, Pipeline
 from .recorder import MAX_STAMP_NS
-from .reconstruct import MAX_STREAMS, StreamDecoders, reconstruct, reconstruct_message, stream_key
+from .reconstruct import MAX_STREAMS, StreamDecoders, not_a_record, reconstruct, reconstruct_message, stream_key
 from .security import CurveServer, check_keys, make_curve_client
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
 
@@ -216,7 +216,7 @@ class Receiver(Daemon):
         try:
             message = unpack(parts)
             if message.kind != "record":
-                raise WireError("bad_topic", f"the receiver takes record messages, not {message.kind} messages")
+                raise not_a_record(message)
             if self.recorder is not None and message.capture_ns > MAX_STAMP_NS:
                 raise WireError("bad_header", f"capture_ns {message.capture_ns} is after 2038-01-19, past what a "
                                               "ROS 2 stamp (int32 seconds) in --record holds")

@@ -14,7 +14,7 @@ from surfpatch.codec.files import declared_shape
 
 from .wire import WireError, unpack
 
-__all__ = ["reconstruct", "reconstruct_message", "stream_key", "StreamDecoders", "MAX_STREAMS"]
+__all__ = ["reconstruct", "reconstruct_message", "stream_key", "not_a_record", "StreamDecoders", "MAX_STREAMS"]
 
 #: Streams (sensor and codec config) a receiver keeps a decoder for; the least recently
 #: used goes first.  A decoder keeps its sensor's previous frame: 0.5 kept one per name
@@ -65,6 +65,14 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None
     return message, reconstruct_message(message, densify_m, method, streams, timings, max_samples)
 
 
+def not_a_record(message):
+    """The ``bad_topic`` WireError of a message that is no record, pointing at the
+    likely mistake: frames come from a scanner's endpoint, not the encoder's."""
+    hint = ("; frames come from a scanner (or replay, or simulate): connect the receiver to the encoder's "
+            "--publish endpoint instead" if message.kind == "frame" else "")
+    return WireError("bad_topic", f"the receiver takes record messages, not {message.kind} messages{hint}")
+
+
 def stream_key(message):
     """The stream a record message decodes in: its sensor and codec config (a stream
     decoder keeps the sensor's previous frame for records coded against it)."""
@@ -80,7 +88,7 @@ def reconstruct_message(message, densify_m=0, method="laplace", streams=None, ti
     is called once the stream decoder is done with the record (the rest, densification,
     needs no order)."""
     if message.kind != "record":
-        raise WireError("bad_topic", "the receiver takes record messages")
+        raise not_a_record(message)
     try:
         codec = get_codec(message.header["codec"])
     except (TypeError, ValueError) as exc:

@@ -539,3 +539,16 @@ def test_a_grid_over_a_save_types_limit_fails_that_type_and_the_others_are_writt
     assert "--save obj: a grid of 3072 samples is over the 3008 this type is written for" in caplog.text
     assert sorted(p.name for p in (tmp_path / "rx").glob("cam0_*")) == [
         "cam0_00000000.npy", "cam0_00000000.ply", "cam0_00000001.npy", "cam0_00000001.ply"]
+
+
+def test_a_receiver_given_a_scanners_frames_says_where_to_connect(tmp_path):
+    """0.6 quarantined a scanner's frames as bad_topic with no hint that it was connected
+    to the scanner's endpoint instead of the encoder's."""
+    receiver = _receiver(tmp_path)
+    receiver.handle(pack_frame(synthetic_frame(0), sensor="cam0", seq=0, capture_ns=1))
+    receiver.handle(_record(1))
+    receiver.jsonl.close()
+    lines = _lines(tmp_path)
+    assert receiver.counts["error:bad_topic"] == 1 and [line["ok"] for line in lines] == [False, True]
+    assert "not frame messages; frames come from a scanner (or replay, or simulate): connect the receiver to the " \
+           "encoder's --publish endpoint instead" in lines[0]["error"]
