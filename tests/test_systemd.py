@@ -69,8 +69,7 @@ def test_curve_drop_ins_hand_the_secret_over_as_a_credential(daemon, tmp_path):
 
 def test_shipped_configs_are_valid_as_the_units_start_them(tmp_path):
     """The units' ExecStart arguments with the shipped TOML: --check-config checks what
-    the daemon checks at start, so the receiver's config is valid only with the
-    unit's --out, which its `save` needs."""
+    the daemon checks at start."""
     import shlex
     for daemon in ("encoder", "receiver"):
         text = (REPO / "systemd" / f"surfpatch-{daemon}.service").read_text()
@@ -80,6 +79,15 @@ def test_shipped_configs_are_valid_as_the_units_start_them(tmp_path):
                                 capture_output=True, text=True)
         assert result.returncode == 0, result.stderr
         assert arguments[0] == daemon
+
+
+@pytest.mark.parametrize("daemon", ["encoder", "receiver"])
+def test_shipped_configs_are_valid_on_their_own(daemon):
+    """0.6's receiver.toml failed --check-config by itself: its `save` needed the
+    unit's --out.  A file an operator copies must stand alone."""
+    result = subprocess.run([sys.executable, "-m", "surfpatch", daemon, "--config",
+                             str(REPO / "systemd" / f"{daemon}.toml"), "--check-config"], capture_output=True, text=True)
+    assert result.returncode == 0 and result.stderr.strip() == f"{daemon} configuration is valid", result.stderr
 
 
 # ------------------------------------------------------------------ running under the units' restrictions

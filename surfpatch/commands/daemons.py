@@ -9,7 +9,7 @@ def register(commands):
     for name, table, help_text, description in (
             ("encoder", ENCODER_SETTINGS, "the streaming encoder daemon (frames in, records out)",
              "Subscribe (or PULL) to depth frames from scanners, encode each with the chosen transform and Q "
-             "in a pool of worker processes, and publish the records in sequence order. Settings: defaults < "
+             "in a pool of workers (threads of this process, or processes with --worker-kind), and publish the records in sequence order. Settings: defaults < "
              "--config TOML < SURFPATCH_* environment < these options. SIGTERM/SIGINT drain and stop; SIGHUP "
              "reloads the codec settings. Events (ready, summary) go to stdout as JSON lines, logs to stderr."),
             ("receiver", RECEIVER_SETTINGS, "the receiver daemon (records in, reconstructed surfaces out)",
