@@ -25,7 +25,7 @@ from pathlib import Path
 from .camera import Camera
 from .codecs import PaperCodec
 from .errors import InputError, RecordError
-from .names import COMPACT_FORMAT_PREFIX, COMPACT_SUFFIX, RECORD_SUFFIXES
+from .names import COMPACT_FORMAT_PREFIX, COMPACT_SUFFIX, RECORD_SUFFIXES, TRANSFORMS
 from .records import record_lines
 
 __all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
@@ -129,6 +129,25 @@ def _read_sidecar(record_path):
     return config, origin, pose, camera
 
 
+def _with_transform_hint(error, text, transform, origin, limit):
+    """``error`` (a paper record that failed as ``transform``) saying which transform it
+    was read as and why, and which one it does parse as, if any (a DCT record named
+    .dft failed with "line 2: L must be an integer" and no word of the transform)."""
+    from .records import loads
+    parses_as = []
+    for other in TRANSFORMS:
+        if other != transform:
+            try:
+                loads(text, other, source="", max_samples=limit)
+                parses_as.append(other)
+            except RecordError:
+                pass
+    hint = f" (read as a {transform} record, from {origin}"
+    hint += f"; it parses as a {parses_as[0]} record: pass --transform {parses_as[0]} or rename it)" if parses_as \
+        else ")"
+    return RecordError(error.message + hint, error.line, error.source)
+
+
 def load_record(path, transform=None, max_samples=None):
     """The :class:`~surfpatch.codec.Grid` a record file decodes to, in the input's own
     coordinates when its sidecar says where the patch was.
@@ -158,11 +177,15 @@ def load_record(path, transform=None, max_samples=None):
     suffix = RECORD_SUFFIXES.get(Path(path).suffix.lower())
     if transform is not None and named is not None and transform != named:
         raise RecordError(f"--transform {transform} contradicts its sidecar ({named})", None, source)
+    origin = "--transform" if transform else "its sidecar" if named else f"its suffix {Path(path).suffix}"
     transform = transform or named or suffix
     if transform is None:
         raise RecordError("a paper record, but cannot tell the transform: pass --transform, keep RECORD.json "
                           "beside it, or name it .dft, .dct or .dwt", None, source)
-    grid, _ = loads(text, transform, source=source, max_samples=limit)
+    try:
+        grid, _ = loads(text, transform, source=source, max_samples=limit)
+    except RecordError as exc:
+        raise _with_transform_hint(exc, text, transform, origin, limit) from None
     if sidecar is not None:
         grid = grid.replace(origin_mm=sidecar[1], pose=grid.pose if sidecar[2] is None else sidecar[2],
                             camera=sidecar[3])

@@ -21,8 +21,7 @@ class RecordError(SurfpatchError):
     """A malformed record.  ``line`` is the 1-based line number, or None."""
 
     def __init__(self, message, line=None, source="record"):
-        self.line = line
-        self.source = source
+        self.message, self.line, self.source = message, line, source
         where = f"{source}: line {line}: " if line is not None else f"{source}: "
         super().__init__(where + message)
 

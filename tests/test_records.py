@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from support import GOLDEN, golden_grid, shared
+from support import EXAMPLES, GOLDEN, golden_grid, one_error, run, shared
 from surfpatch.codec import Grid, RecordError, dumps, load_grid, loads
 from surfpatch.codec.records import MAX_SAMPLES, parse_header
 
@@ -176,3 +176,20 @@ def test_fast_fixed_point_matches_percent_formatting():
         expected = [template % tuple(r) for r in (np.round(values, precision) + 0.0).tolist()]
         assert _format_rows(values, precision) == expected
         assert _format_rows(values[2:], precision) == expected[2:]
+
+
+@pytest.mark.parametrize("named, hint", [
+    ("frame.dft", "(read as a dft record, from its suffix .dft; it parses as a dct record: pass --transform dct "
+                  "or rename it)"),
+    ("frame.txt", "(read as a dwt record, from --transform; it parses as a dct record: pass --transform dct"),
+])
+def test_a_paper_record_read_as_the_wrong_transform_says_which_it_was_read_as(capsys, tmp_path, named, hint):
+    """0.6: a DCT record named .dft failed with "line N: L must be an integer" and never
+    named the transform it had been read as."""
+    status, _ = run(capsys, "encode", EXAMPLES / "kinect_capture0001_depth_mm.png", "-o", tmp_path / "frame.dct",
+                    "--profile", "paper", "--transform", "dct", "--q", "20")
+    assert status == 0
+    (tmp_path / "frame.dct").rename(tmp_path / named)
+    (tmp_path / "frame.dct.json").unlink()                   # no sidecar to say dct
+    extra = ["--transform", "dwt"] if named.endswith(".txt") else []
+    one_error(capsys, "decode", tmp_path / named, "-o", tmp_path / "out.npy", *extra, expect=hint)
