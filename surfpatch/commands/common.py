@@ -196,9 +196,17 @@ def expand(paths, suffixes, what):
     files, several = [], len(paths) > 1
     for path in map(Path, paths):
         if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+            entries = sorted(path.iterdir())
+            found = [p for p in entries if p.is_file() and p.suffix.lower() in suffixes]
             if not found:
                 raise UsageError(f"{path}: a folder with no {what} ({', '.join(suffixes)})")
+            companions = {f"{p.name}.json" for p in found}        # sidecars travel with their files
+            left_out = [p.name + ("/" if p.is_dir() else "") for p in entries
+                        if p not in found and p.name not in companions]
+            if left_out:                             # said, so a frame in a sub-folder is not lost unseen
+                shown = ", ".join(left_out[:5]) + (f" and {len(left_out) - 5} more" if len(left_out) > 5 else "")
+                print(f"{path}: {len(found)} {what}; left out {len(left_out)} other entries (sub-folders are not "
+                      f"read): {shown}", file=sys.stderr)
             files.extend(found)
             several = True
         else:
