@@ -148,6 +148,18 @@ def _with_transform_hint(error, text, transform, origin, limit):
     return RecordError(error.message + hint, error.line, error.source)
 
 
+def _paper_transform(path, given, named, source):
+    """(transform, where it came from) of a paper record: ``given`` (--transform), else
+    its sidecar's ``named``, else its suffix."""
+    if given is not None and named is not None and given != named:
+        raise RecordError(f"--transform {given} contradicts its sidecar ({named})", None, source)
+    transform = given or named or RECORD_SUFFIXES.get(Path(path).suffix.lower())
+    if transform is None:
+        raise RecordError("a paper record, but cannot tell the transform: pass --transform, keep RECORD.json "
+                          "beside it, or name it .dft, .dct or .dwt", None, source)
+    return transform, "--transform" if given else "its sidecar" if named else f"its suffix {Path(path).suffix}"
+
+
 def load_record(path, transform=None, max_samples=None):
     """The :class:`~surfpatch.codec.Grid` a record file decodes to, in the input's own
     coordinates when its sidecar says where the patch was.
@@ -173,15 +185,7 @@ def load_record(path, transform=None, max_samples=None):
     if config is not None and config["id"] != PaperCodec.codec_id:
         raise RecordError(f"its sidecar {sidecar_path(path).name} describes a {config['id']} record, but this is "
                           "a paper one (k1 k2 D1 D2 Q)", None, source)
-    named = config.get("transform") if config else None
-    suffix = RECORD_SUFFIXES.get(Path(path).suffix.lower())
-    if transform is not None and named is not None and transform != named:
-        raise RecordError(f"--transform {transform} contradicts its sidecar ({named})", None, source)
-    origin = "--transform" if transform else "its sidecar" if named else f"its suffix {Path(path).suffix}"
-    transform = transform or named or suffix
-    if transform is None:
-        raise RecordError("a paper record, but cannot tell the transform: pass --transform, keep RECORD.json "
-                          "beside it, or name it .dft, .dct or .dwt", None, source)
+    transform, origin = _paper_transform(path, transform, config.get("transform") if config else None, source)
     try:
         grid, _ = loads(text, transform, source=source, max_samples=limit)
     except RecordError as exc:

@@ -316,18 +316,3 @@ def test_bench_measures_every_codec_and_writes_the_plot(tmp_path):
     assert result.returncode == 0 and "compact" in result.stdout and "jpegls" not in result.stdout
     _assert_clean_error(surfpatch("bench", tmp_path / "missing.png"), "missing.png", "no such file")
 
-
-def test_a_folder_input_says_what_it_left_out(tmp_path, capsys):
-    """0.6 skipped a folder's sub-folders and other files without a word: a frame in a
-    sub-folder was lost unseen.  Sidecars beside their files are not 'left out'."""
-    from support import run
-    frames = tmp_path / "frames"
-    (frames / "older").mkdir(parents=True)
-    shutil.copy(EXAMPLES / "kinect_capture0001_depth_mm.png", frames / "a.png")
-    shutil.copy(EXAMPLES / "kinect_capture0001_depth_mm.png", frames / "older" / "b.png")
-    (frames / "notes.txt").write_text("calibration on Tuesday")
-    status, lines = run(capsys, "encode", frames, "-o", tmp_path / "records")
-    assert status == 0
-    assert f"{frames}: 1 inputs; left out 2 other entries (sub-folders are not read): notes.txt, older/" in lines
-    status, lines = run(capsys, "decode", tmp_path / "records", "-o", tmp_path / "decoded", "--format", "npy")
-    assert status == 0 and not any("left out" in line for line in lines)         # each record's .json is its own

@@ -8,6 +8,7 @@ that function; tests/test_cli.py runs it as a subprocess), so they cost millisec
 import argparse
 import json
 import re
+import shutil
 import struct
 import subprocess
 import sys
@@ -442,3 +443,18 @@ def test_an_unknown_toml_setting_names_the_one_it_was_likely_meant_to_be(capsys,
     config.write_text(line + "\n")
     error = one_error(capsys, "encoder", "--config", config, "--check-config", expect=hint)
     assert line.startswith("colour") == ("did you mean" not in error)
+
+
+def test_a_folder_input_says_what_it_left_out(tmp_path, capsys):
+    """0.6 skipped a folder's sub-folders and other files without a word: a frame in a
+    sub-folder was lost unseen.  Sidecars beside their files are not 'left out'."""
+    frames = tmp_path / "frames"
+    (frames / "older").mkdir(parents=True)
+    shutil.copy(EXAMPLES / "kinect_capture0001_depth_mm.png", frames / "a.png")
+    shutil.copy(EXAMPLES / "kinect_capture0001_depth_mm.png", frames / "older" / "b.png")
+    (frames / "notes.txt").write_text("calibration on Tuesday")
+    status, lines = run(capsys, "encode", frames, "-o", tmp_path / "records")
+    assert status == 0
+    assert f"{frames}: 1 inputs; left out 2 other entries (sub-folders are not read): notes.txt, older/" in lines
+    status, lines = run(capsys, "decode", tmp_path / "records", "-o", tmp_path / "decoded", "--format", "npy")
+    assert status == 0 and not any("left out" in line for line in lines)         # each record's .json is its own
