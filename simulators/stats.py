@@ -6,7 +6,8 @@
 * ``flat_patch_sigma_mm``: noise on flat surfaces.  The frame is cut into 16 x 16
   tiles; a plane is fitted by least squares to every fully valid tile; the figure is
   the 10th percentile of the residual standard deviations, i.e. the noise of the
-  flattest tenth of the frame, where curvature does not count.
+  flattest tenth of the frame, where curvature does not count (None when no tile is
+  wholly valid).
 """
 
 import numpy as np
@@ -21,7 +22,7 @@ def _flat_patch_sigma(z):
     tiles = z[:rows, :cols].reshape(rows // TILE, TILE, cols // TILE, TILE).swapaxes(1, 2).reshape(-1, TILE * TILE)
     tiles = tiles[~np.isnan(tiles).any(axis=1)]
     if len(tiles) == 0:
-        return float("nan")
+        return None                          # no tile wholly valid: nothing to measure (JSON null, not NaN)
     r, c = np.mgrid[0:TILE, 0:TILE]
     design = np.column_stack([np.ones(TILE * TILE), r.ravel(), c.ravel()])
     # One least-squares solve for every tile at once: the columns of tiles.T.

@@ -316,3 +316,18 @@ def test_bench_measures_every_codec_and_writes_the_plot(tmp_path):
     assert result.returncode == 0 and "compact" in result.stdout and "jpegls" not in result.stdout
     _assert_clean_error(surfpatch("bench", tmp_path / "missing.png"), "missing.png", "no such file")
 
+
+
+def test_simulate_warns_of_a_scene_it_cannot_see_and_writes_strict_json(tmp_path):
+    """0.6: a mesh in metres rendered 100 % invalid frames without a word, and --describe
+    printed NaN, which strict JSON parsers refuse."""
+    scene = tmp_path / "plane_m.obj"
+    scene.write_text("v -0.5 -0.5 0\nv 0.5 -0.5 0\nv 0.5 0.5 0\nv -0.5 0.5 0\nf 1 2 3\nf 1 3 4\n")
+    result = surfpatch("simulate", "--scene", scene, "--size", "160x120", "--intrinsics", "131.25,131.25,79.5,59.5",
+                       "--describe")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout, parse_constant=lambda name: pytest.fail(f"{name} in --describe's JSON"))
+    assert report["simulated"]["fraction_invalid"] == 1.0 and report["simulated"]["flat_patch_sigma_mm"] is None
+    assert result.stderr.splitlines() == [
+        "simulate: warning: frame 0 of the scene plane_m has no valid depth: the camera sees none of it (a mesh in "
+        "metres is read as millimetres, 1000 times too small: scale it by 1000)"]

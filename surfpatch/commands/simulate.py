@@ -54,21 +54,33 @@ def cmd_simulate(args):
                                 pitch_mm=args.pitch, pose=args.pose, speed=args.speed, fps=args.fps, seed=args.seed)
     if args.describe:
         frame = simulator.render(0)
+        _warn_if_empty(frame, 0, simulator.scene.name)
         report = {"sensor": simulator.sensor.describe(), "camera": simulator.camera.describe(),
                   "scene": simulator.scene.name,
                   "simulated": {**frame_stats(frame.depth_uint16()), "render_ms": round(frame.render_ms, 1)}}
         if args.compare:
             from surfpatch.codec import load_grid
             report["real"] = {"file": args.compare, **frame_stats(load_grid(args.compare).z_mm)}
-        print(json.dumps(report, indent=1))
+        print(json.dumps(report, indent=1, allow_nan=False))          # strict JSON: no NaN
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         for index in range(args.frames):
-            write_frame(simulator.render(index), simulator.camera, out, args.format)
+            frame = simulator.render(index)
+            if index == 0:
+                _warn_if_empty(frame, index, simulator.scene.name)
+            write_frame(frame, simulator.camera, out, args.format)
             if (index + 1) % max(1, args.frames // 10) == 0 or index + 1 == args.frames:
                 print(f"rendered {index + 1}/{args.frames} frames into {out}", file=sys.stderr)
     if args.publish:
         publish_to(args.publish, lambda socket: publish_frames(simulator, args.frames, socket, args.sensor_id,
                                                                args.wait))
     return 0
+
+
+def _warn_if_empty(frame, index, scene):
+    """One line on stderr when a frame has no valid depth at all: the camera sees none
+    of the scene (0.6 wrote such frames without a word)."""
+    if not frame.depth_uint16().any():
+        print(f"simulate: warning: frame {index} of the scene {scene} has no valid depth: the camera sees none of "
+              "it (a mesh in metres is read as millimetres, 1000 times too small: scale it by 1000)", file=sys.stderr)
