@@ -80,7 +80,7 @@ class Peer:
     max_bytes: int             # the largest record it takes (0: the encoder's limit)
     heard_s: float             # when it last spoke (monotonic)
     start: bool = False        # a start message is due before the next record
-    below: bool = False        # its hello named a seq this spool never issued (the start says so)
+    below: bool = False        # its hello named a seq this spool did not send it (the start says so)
     gone: bool = False         # its connection has closed (a send was refused)
 
 
