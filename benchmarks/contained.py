@@ -17,7 +17,7 @@ import tracemalloc
 
 import numpy as np
 
-from faultlib import Sampler, Scanner, frame, free_port, rss_kib, start_encoder, start_receiver, wait_delivered, \
+from faultlib import Sampler, Scanner, frame, free_port, kill, rss_kib, start_encoder, start_receiver, wait_delivered, \
     wait_for_count
 from surfpatch.daemon.wire import pack_frame
 
@@ -57,8 +57,7 @@ def restored_spool(work, before=5, lost=10, after=15):
         received = receiver.stop()
     finally:
         for daemon in (encoder, receiver):
-            if daemon is not None:
-                daemon.kill()
+            kill(daemon)
         scanner.close()
     new = {line["seq"] for line in lines if line.get("ok") and line.get("seq", 0) >= 1000}
     rollbacks = [line["error"] for line in lines if str(line.get("error", "")).startswith("rollback")]
@@ -104,8 +103,7 @@ def descriptor_flood(work, limit=256, connections=1000, frames=150):
         for sock in flood:
             sock.close()
         for daemon in (encoder, receiver):
-            if daemon is not None:
-                daemon.kill()
+            kill(daemon)
         scanner.close()
     return {"injected": f"{len(flood)} idle TCP connections at an encoder held to {limit} descriptors, "
                         f"{frames - 10} frames at 30 fps meanwhile", "sent": frames,
@@ -140,8 +138,7 @@ def poison_headers(work, good=30):
         encoder.stop()
     finally:
         for daemon in (encoder, receiver):
-            if daemon is not None:
-                daemon.kill()
+            kill(daemon)
         scanner.close()
     return {"injected": ", ".join(poisons), "good_sent": good,
             "good_delivered": len({line["seq"] for line in lines
@@ -183,8 +180,7 @@ def state_bombs(work, cameras=8, sensors=120, side=2896):
         if sampler is not None:
             sampler.stop.set()
         for daemon in (encoder, receiver):
-            if daemon is not None:
-                daemon.kill()
+            kill(daemon)
         scanner.close()
     return {"injected": f"{cameras} records of {side} x {side} walls with a camera each (--save pcd), then "
                         f"{sensors} sensor names", "records": received["records"], "errors": received["errors"],

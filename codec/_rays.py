@@ -34,7 +34,7 @@ def _undistort_point(x_d, y_d, k1, k2, p1, p2, k3, iterations, tolerance, residu
         step = max(abs(x_next - x), abs(y_next - y))
         x, y = x_next, y_next
         if step < tolerance:
-            return x, y, True
+            return x, y
         # A contraction's steps shrink: steps that grow (or NaN) twice mean no fixed point
         # here (beyond the lens's fold), so the rest of the budget would be spent for nothing.
         if not step < last_step:
@@ -47,35 +47,27 @@ def _undistort_point(x_d, y_d, k1, k2, p1, p2, k3, iterations, tolerance, residu
     x_error = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - x_d
     y_error = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - y_d
     if abs(x_error) < residual_limit and abs(y_error) < residual_limit:
-        return x, y, True
-    return math.nan, math.nan, False
+        return x, y
+    return math.nan, math.nan
 
 
 @njit(cache=True, nogil=True)
 def undistort_points(x_d, y_d, coefficients, iterations, tolerance, residual_limit, x_out, y_out):
-    """Undistort the 1-D ``x_d, y_d`` into ``x_out, y_out``; return how many points
-    had no ray (NaN)."""
+    """Undistort the 1-D ``x_d, y_d`` into ``x_out, y_out`` (NaN where no ray maps)."""
     k1, k2, p1, p2, k3 = coefficients[0], coefficients[1], coefficients[2], coefficients[3], coefficients[4]
-    unresolved = 0
     for i in range(x_d.size):
-        x, y, ok = _undistort_point(x_d[i], y_d[i], k1, k2, p1, p2, k3, iterations, tolerance, residual_limit)
-        x_out[i], y_out[i] = x, y
-        unresolved += not ok and not (math.isnan(x_d[i]) or math.isnan(y_d[i]))
-    return unresolved
+        x_out[i], y_out[i] = _undistort_point(x_d[i], y_d[i], k1, k2, p1, p2, k3, iterations, tolerance,
+                                              residual_limit)
 
 
 @njit(cache=True, nogil=True)
 def undistort_pixels(fx, fy, cx, cy, coefficients, iterations, tolerance, residual_limit, x_out, y_out):
     """The rays (x, y at z = 1) of every pixel of an image ``x_out.shape`` (rows,
-    columns) into ``x_out, y_out``; return how many pixels had no ray (NaN)."""
+    columns) into ``x_out, y_out`` (NaN where no ray maps)."""
     k1, k2, p1, p2, k3 = coefficients[0], coefficients[1], coefficients[2], coefficients[3], coefficients[4]
     rows, columns = x_out.shape
-    unresolved = 0
     for v in range(rows):
         y_d = (v - cy) / fy
         for u in range(columns):
-            x, y, ok = _undistort_point((u - cx) / fx, y_d, k1, k2, p1, p2, k3, iterations, tolerance,
-                                        residual_limit)
-            x_out[v, u], y_out[v, u] = x, y
-            unresolved += not ok
-    return unresolved
+            x_out[v, u], y_out[v, u] = _undistort_point((u - cx) / fx, y_d, k1, k2, p1, p2, k3, iterations,
+                                                        tolerance, residual_limit)

@@ -134,18 +134,16 @@ def _with_transform_hint(error, text, transform, origin, limit):
     was read as and why, and which one it does parse as, if any (a DCT record named
     .dft failed with "line 2: L must be an integer" and no word of the transform)."""
     from .records import loads
-    parses_as = []
+    hint = f" (read as a {transform} record, from {origin}"
     for other in TRANSFORMS:
         if other != transform:
             try:
                 loads(text, other, source="", max_samples=limit)
-                parses_as.append(other)
             except RecordError:
-                pass
-    hint = f" (read as a {transform} record, from {origin}"
-    hint += f"; it parses as a {parses_as[0]} record: pass --transform {parses_as[0]} or rename it)" if parses_as \
-        else ")"
-    return RecordError(error.message + hint, error.line, error.source)
+                continue
+            hint += f"; it parses as a {other} record: pass --transform {other} or rename it"
+            break
+    return RecordError(error.message + hint + ")", error.line, error.source)
 
 
 def _paper_transform(path, given, named, source):

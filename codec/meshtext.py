@@ -18,7 +18,7 @@ daemon can report rates per frame; the tests check them against the texts.
 import numpy as np
 
 __all__ = ["triangles", "round_for_print", "obj_text", "obj_chunks", "xyz_text", "xyz_chunks", "obj_size", "xyz_size",
-           "ply_bytes", "ply_chunks"]
+           "ply_chunks"]
 
 _POWERS_OF_TEN = 10 ** np.arange(1, 19, dtype=np.int64)
 
@@ -126,14 +126,9 @@ def obj_size(points, tris, precision):
     return (_fixed_chars(points, precision) + 5 * len(points)) + (face_chars + 5 * len(tris))
 
 
-def ply_bytes(points, tris, units="mm"):
-    """Binary little-endian PLY: float64 vertices, int32 triangle lists (none: a
-    point cloud), the unit in a comment."""
-    return b"".join(ply_chunks(points, tris, units))
-
-
 def ply_chunks(points, tris, units="mm"):
-    """:func:`ply_bytes` in pieces of :data:`BLOCK` vertices or faces."""
+    """Binary little-endian PLY (float64 vertices, int32 triangle lists, none for a
+    point cloud, the unit in a comment) in pieces of :data:`BLOCK` vertices or faces."""
     yield (f"ply\nformat binary_little_endian 1.0\ncomment surfpatch reconstruction ({units})\n"
            f"element vertex {len(points)}\nproperty double x\nproperty double y\nproperty double z\n"
            f"element face {len(tris)}\nproperty list uchar int vertex_indices\nend_header\n").encode("ascii")

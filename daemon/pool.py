@@ -74,7 +74,7 @@ def _process_main(target, task_endpoints, result_endpoint):
 
 def _until_closed(target, *args):
     """Run a worker thread's ``target``; the daemon's context closing under it (a start
-    that failed after the pool began) ends it quietly, not with a traceback a thread."""
+    that failed after the pool began) ends it quietly, not with the thread's traceback."""
     import zmq
     try:
         target(*args)

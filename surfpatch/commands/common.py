@@ -200,9 +200,8 @@ def expand(paths, suffixes, what):
             found = [p for p in entries if p.is_file() and p.suffix.lower() in suffixes]
             if not found:
                 raise UsageError(f"{path}: a folder with no {what} ({', '.join(suffixes)})")
-            companions = {f"{p.name}.json" for p in found}        # sidecars travel with their files
-            left_out = [p.name + ("/" if p.is_dir() else "") for p in entries
-                        if p not in found and p.name not in companions]
+            taken = {p.name for p in found} | {f"{p.name}.json" for p in found}   # sidecars travel with their files
+            left_out = [p.name + ("/" if p.is_dir() else "") for p in entries if p.name not in taken]
             if left_out:                             # said, so a frame in a sub-folder is not lost unseen
                 shown = ", ".join(left_out[:5]) + (f" and {len(left_out) - 5} more" if len(left_out) > 5 else "")
                 print(f"{path}: {len(found)} {what}; left out {len(left_out)} other entries (sub-folders are not "
