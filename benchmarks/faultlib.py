@@ -106,8 +106,10 @@ def start_encoder(work, scanner, delivery="reliable", extra=(), log="encoder.log
 
 
 def start_receiver(work, delivery="reliable", log="receiver.log", name="rx1", extra=()):
-    args = ["receiver", "--connect", f"tcp://127.0.0.1:{work['port']}", "--delivery", delivery, "--name", name,
-            "--out", str(work["dir"] / "rx"), "--credit", "64", *extra]
+    args = ["receiver", "--connect", f"tcp://127.0.0.1:{work['port']}", "--delivery", delivery,
+            "--out", str(work["dir"] / "rx"), *extra]
+    if delivery == "reliable":                     # a name and credit apply only to reliable delivery
+        args += ["--name", name, "--credit", "64"]
     receiver = DaemonProcess(args, work["dir"] / log)
     receiver.wait_for("ready", 90)
     return receiver

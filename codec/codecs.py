@@ -7,20 +7,24 @@ Every codec also gives its own stream coders, for a sensor's frames in order:
 profile's keep the previous frame and code delta frames against it.  Stream settings
 (the key interval) belong to the stream, not to the codec config: a decoder needs no
 knob to follow a stream.  The daemons see codecs only through this interface and the
-registry (:func:`get_codec`, :func:`profile_codec`).
+registry (:func:`get_codec`, :func:`profile_codec`); every front door (``encode``,
+the encoder daemon and its config files, the demo) turns its options into a codec
+through :func:`choose_codec`, which refuses an option the choice would ignore.
 
 A codec rebuilds from its config alone (``get_codec(codec.get_config())``), so a
 record's sidecar or a wire header says everything a decoder needs.  When an encoded
 format changes, its id changes, so old data never decodes with the wrong algorithm.
 """
 
-from .errors import RecordError
+from .errors import RecordError, SurfpatchError
 from .grid import Grid
+from .names import CODEC_OPTIONS
 from .quality import check_q
 from .records import TRANSFORMS, dumps, loads, resolve_precision
 
 __all__ = ["PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec", "register_codec", "registered_codecs",
-           "profile_codec", "PROFILES", "FrameStreamEncoder", "FrameStreamDecoder", "encode", "decode"]
+           "profile_codec", "PROFILES", "choose_codec", "OptionConflict", "CODEC_DEFAULTS", "FrameStreamEncoder",
+           "FrameStreamDecoder", "encode", "decode"]
 
 _REGISTRY = {}
 
@@ -232,3 +236,59 @@ def profile_codec(profile, *, transform="dct", q=100, precision=None, max_error_
     if profile == "compact":
         return CompactCodec(max_error_mm, relative_error, effort=effort)
     raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
+
+
+#: The value of each codec option a user leaves out (``surfpatch encode``'s; the
+#: encoder daemon states its own in its settings table).
+CODEC_DEFAULTS = {"transform": "dct", "q": 100, "precision": None, "max-error": 0.0, "relative-error": 0.0,
+                  "effort": "fast", "key-interval": 1}
+
+_WHY_IGNORED = {   # mode -> (verb for one option, for several, why)
+    "paper": ("needs", "need", "--profile compact: the paper profile keeps its Q rule"),
+    "compact": ("goes", "go", "with --transform: a compact record without one is bounded by --max-error instead"),
+    "compact transform": ("does not apply", "do not apply", "with --transform: a compact transform record keeps "
+                          "the paper's Q rule instead of a bound, and codes every frame alone"),
+}
+
+
+class OptionConflict(SurfpatchError):
+    """Codec options the chosen way of coding would ignore (one line naming them)."""
+
+
+def _flag(name):
+    return f"--{name}"
+
+
+def choose_codec(profile, given, defaults=None, spell=_flag):
+    """``(codec, stream settings, description)`` of ``profile`` with the options a user gave.
+
+    ``given`` maps option names (:data:`~.names.CODEC_OPTIONS`) to the values the user
+    set, and only those; ``defaults`` are the front door's values for the rest
+    (:data:`CODEC_DEFAULTS` where it has none).  ``--transform`` with the compact profile
+    codes that transform's coefficients.  An option the result would ignore raises
+    :class:`OptionConflict`, naming it as ``spell`` spells it, so ``encode``, the encoder
+    daemon, its TOML and environment layers and the demo refuse the same things.
+    """
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
+    given = {name: value for name, value in given.items() if value is not None}
+    mode = "compact transform" if profile == "compact" and "transform" in given else profile
+    ignored = [name for name in given if name not in CODEC_OPTIONS[mode]]
+    if ignored:
+        one, several, why = _WHY_IGNORED[mode]
+        spelt = [spell(name) for name in ignored]
+        names = spelt[0] if len(spelt) == 1 else f"{', '.join(spelt[:-1])} and {spelt[-1]}"
+        raise OptionConflict(f"{names} {one if len(spelt) == 1 else several} {why}")
+    v = {**CODEC_DEFAULTS, **(defaults or {}), **given}
+    stream = {"key_interval": v["key-interval"] if mode == "compact" else 1}
+    if mode == "paper":
+        return PaperCodec(v["transform"], v["q"], v["precision"]), stream, f"{v['transform']} Q={v['q']}"
+    if mode == "compact transform":
+        codec = CompactCodec(transform=v["transform"], q=v["q"], precision=v["precision"])
+        return codec, stream, f"compact {v['transform']} Q={v['q']}"
+    codec = CompactCodec(v["max-error"], v["relative-error"], effort=v["effort"])
+    described = (f"compact max error {codec.max_error_mm:g} mm"
+                 + (f", relative {codec.relative_error:g}" if codec.relative_error else "")
+                 + f", effort {codec.effort}"
+                 + (f", key frame every {stream['key_interval']}" if stream["key_interval"] > 1 else ""))
+    return codec, stream, described

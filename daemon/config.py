@@ -8,7 +8,10 @@ help).  Values are layered, each layer overriding the one before::
 A TOML file holds a flat table of the same names (``transform = "dct"``); the
 environment spells them in upper case with dashes as underscores
 (``SURFPATCH_METRICS_PORT=9101``); list settings take comma-separated values there.
-Unknown names in a file are an error, so a typo is never silently ignored.
+Unknown names in a file are an error, so a typo is never silently ignored; so is a
+setting the others make moot (``spool`` with ``delivery = "live"``, a setting's
+``needs``), and the codec settings go through the same check as ``surfpatch encode``'s
+options (:func:`surfpatch.codec.choose_codec`): what any layer sets must take effect.
 """
 
 import os
@@ -27,7 +30,7 @@ from surfpatch.errors import SurfpatchError
 from .endpoints import check_endpoint
 from .pool import WORKER_KINDS
 
-__all__ = ["Setting", "ConfigError", "ENCODER_SETTINGS", "RECEIVER_SETTINGS", "resolve", "add_arguments",
+__all__ = ["Setting", "Settings", "ConfigError", "ENCODER_SETTINGS", "RECEIVER_SETTINGS", "resolve", "add_arguments",
            "format_config"]
 
 
@@ -80,6 +83,9 @@ class Setting:
     check: object = None
     metavar: str = None
     reloadable: bool = False     # takes effect on SIGHUP
+    #: ``(other setting, its values)``: this one applies only when the other has one
+    #: of them (``None``: when the other is set at all); set otherwise, it is refused.
+    needs: tuple = None
 
     @property
     def env(self):
@@ -111,6 +117,8 @@ class Setting:
         return value
 
 
+_RELIABLE = ("delivery", ("reliable",))
+
 _COMMON = [
     Setting("config", str, None, "TOML file of settings (flat table of these names)", metavar="FILE"),
     Setting("metrics-port", int, 0, "serve Prometheus metrics on 127.0.0.1:PORT (0: off)", _between(0, 65535),
@@ -133,7 +141,8 @@ ENCODER_SETTINGS = [
     Setting("delivery", str, "live", "live: PUB/SUB, a slow or absent receiver loses records (counted as its "
             "sequence gaps); reliable: spooled to --spool, acknowledged, resent, every record delivered once",
             _choice("live", "reliable")),
-    Setting("spool", str, None, "reliable: the spool folder (the unit's StateDirectory)", metavar="DIR"),
+    Setting("spool", str, None, "reliable: the spool folder (the unit's StateDirectory)", metavar="DIR",
+            needs=_RELIABLE),
     Setting("curve-secret", str, None, "CurveZMQ: this encoder's secret key file (0600; 'credential:NAME' reads "
             "systemd's $CREDENTIALS_DIRECTORY/NAME); makes --publish a CURVE server", metavar="FILE"),
     Setting("curve-clients", str, None, "CurveZMQ: folder of the receivers' public keys (*.key) allowed to "
@@ -142,17 +151,19 @@ ENCODER_SETTINGS = [
     Setting("ingest-server-key", str, None, "CurveZMQ: the scanners' public key file: ingest connects as a CURVE "
             "client (with --curve-secret)", metavar="FILE"),
     Setting("allow-unauthenticated", bool, False, "reliable without CURVE: any peer that reaches --publish may "
-            "claim a receiver's name and acknowledge its records; say so to run that way (a trusted network)"),
+            "claim a receiver's name and acknowledge its records; say so to run that way (a trusted network)",
+            needs=_RELIABLE),
     Setting("receivers", list, [], "reliable: receiver names the spool keeps records for until they come, however "
-            "long they are away; any other receiver expires after --receiver-ttl-s of silence", metavar="NAME"),
+            "long they are away; any other receiver expires after --receiver-ttl-s of silence", metavar="NAME",
+            needs=_RELIABLE),
     Setting("receiver-ttl-s", float, 3600.0, "reliable: an undeclared receiver silent this long is forgotten (the "
-            "spool stops keeping records for it)", _between(1, 10 ** 9), metavar="S"),
+            "spool stops keeping records for it)", _between(1, 10 ** 9), metavar="S", needs=_RELIABLE),
     Setting("max-unacked", int, 4096, "reliable: records in flight to all receivers together (each gets its credit "
-            "within an equal share)", _between(1, 10 ** 6), metavar="N"),
+            "within an equal share)", _between(1, 10 ** 6), metavar="N", needs=_RELIABLE),
     Setting("spool-max-mb", int, 1024, "reliable: spool size bound; when full, PULL ingest pushes back and SUB "
-            "ingest drops frames (counted as spool_full)", _between(1, 10 ** 7), metavar="MIB"),
+            "ingest drops frames (counted as spool_full)", _between(1, 10 ** 7), metavar="MIB", needs=_RELIABLE),
     Setting("spool-max-age-s", float, 86400.0, "reliable: records older than this are evicted even if not "
-            "acknowledged (counted; receivers get a gap)", _between(1, 10 ** 9), metavar="S"),
+            "acknowledged (counted; receivers get a gap)", _between(1, 10 ** 9), metavar="S", needs=_RELIABLE),
     # Default compact at 1 mm: on the demo's frames its records are 11x smaller than the
     # paper profile's at Q = 20, every sample within 1 mm (the paper profile's RMSE is
     # 14 mm) with the mask exact, and the encoder sustains 240 fps against the paper
@@ -210,9 +221,9 @@ RECEIVER_SETTINGS = [
     Setting("delivery", str, "live", "live: SUB; reliable: DEALER to the encoder's ROUTER, acknowledged, "
             "deduplicated (position kept in --out/position.json)", _choice("live", "reliable")),
     Setting("name", str, None, "reliable: this receiver's id at the encoder (default: the host name); a "
-            "restarted receiver with the same name resumes where it was", metavar="ID"),
+            "restarted receiver with the same name resumes where it was", metavar="ID", needs=_RELIABLE),
     Setting("credit", int, 64, "reliable: records in flight beyond the last acknowledgement", _between(1, 1024),
-            metavar="N"),
+            metavar="N", needs=_RELIABLE),
     Setting("curve-secret", str, None, "CurveZMQ: this receiver's secret key file (0600; 'credential:NAME' reads "
             "systemd's $CREDENTIALS_DIRECTORY/NAME)", metavar="FILE"),
     Setting("curve-server-key", str, None, "CurveZMQ: the encoder's public key file; with --curve-secret, "
@@ -228,18 +239,19 @@ RECEIVER_SETTINGS = [
             "CameraInfo, optionally PointCloud2, ROS 2): Foxglove, ros2 bag and rosbags open it.  Never written "
             "over: if FILE exists (a restart), FILE's stem.1.mcap (.2, ...) beside it", metavar="FILE"),
     Setting("record-encoding", str, "32FC1", "--record images: 32FC1 (metres, NaN invalid) or 16UC1 (mm, 0 invalid)",
-            _choice("32FC1", "16UC1")),
-    Setting("record-points", bool, False, "--record also a PointCloud2 of each frame (x y z metres, organised)"),
+            _choice("32FC1", "16UC1"), needs=("record", None)),
+    Setting("record-points", bool, False, "--record also a PointCloud2 of each frame (x y z metres, organised)",
+            needs=("record", None)),
     Setting("save-last", bool, False, "at shutdown, write each sensor's last reconstruction into --out "
             "(as every --save type, or ply)"),
     Setting("keep-last", int, 0, "keep only the files of the last N frames per sensor (0: keep all)",
-            _between(0, 10 ** 9), metavar="N"),
+            _between(0, 10 ** 9), metavar="N", needs=("save", None)),
     Setting("densify", int, 0, "new rows between adjacent planes", _between(0, 64), metavar="M", reloadable=True),
     Setting("method", str, "laplace", "densification method", _choice("laplace", "cubic"), reloadable=True),
     Setting("publish", str, None, "endpoint to bind for reconstructed grids (PUB, frame.<sensor>)", _endpoint,
             metavar="ENDPOINT"),
     Setting("wait-subscribers", int, 0, "with --publish: start receiving only when N consumers have subscribed",
-            _between(0, 1000), metavar="N"),
+            _between(0, 1000), metavar="N", needs=("publish", None)),
     Setting("max-message-mb", int, 32, "largest record in MiB (told to a reliable encoder, which sends a gap "
             "instead of a larger one); a live link that carries more is dropped, counted and connected again",
             _between(1, 1024), metavar="MIB"),
@@ -320,33 +332,74 @@ def _cli_layer(cli, by_name):
     return values
 
 
+class Settings(dict):
+    """Resolved settings, by name; ``given`` names the layer each explicitly set one
+    came from (``--q``, the TOML file's path, ``SURFPATCH_Q``), for the checks that
+    refuse a setting that would be ignored."""
+
+    def __init__(self, values, given=None):
+        super().__init__(values)
+        self.given = dict(given or {})
+
+    def spell(self, name):
+        """How a message names setting ``name``: as its layer spells it."""
+        layer = self.given.get(name, f"--{name}")
+        return layer if layer == f"--{name}" else f"{name} (from {layer})"
+
+
 def resolve(table, cli=None, environ=None):
-    """Settings as a dict: defaults < TOML file < environment < command line."""
+    """:class:`Settings`: defaults < TOML file < environment < command line; a setting
+    set where its ``needs`` do not hold is a ConfigError."""
     cli = cli or {}
     environ = os.environ if environ is None else environ
     by_name = {s.name: s for s in table}
     values = {s.name: s.default for s in table}
+    given = {}
     config_path = cli.get("config") or environ.get("SURFPATCH_CONFIG")
     if config_path:
-        values.update(_file_layer(config_path, by_name))
-    values.update({s.name: s.convert(environ[s.env], s.env) for s in table
-                   if s.env in environ and s.name != "config"})
-    values.update(_cli_layer(cli, by_name))
+        layer = _file_layer(config_path, by_name)
+        values.update(layer)
+        given.update(dict.fromkeys(layer, config_path))
+    for s in table:
+        if s.env in environ and s.name != "config":
+            values[s.name] = s.convert(environ[s.env], s.env)
+            given[s.name] = s.env
+    layer = _cli_layer(cli, by_name)
+    values.update(layer)
+    given.update({name: f"--{name}" for name in layer if name != "config"})
     values["config"] = config_path
-    return values
+    settings = Settings(values, given)
+    _check_needs(table, settings)
+    return settings
+
+
+def _check_needs(table, settings):
+    for setting in table:
+        if setting.needs is None or setting.name not in settings.given:
+            continue
+        other, allowed = setting.needs
+        value = settings[other]
+        if (allowed is None and not value) or (allowed is not None and value not in allowed):
+            wanted = f"--{other}" if allowed is None else f"--{other} {' or '.join(allowed)}"
+            raise ConfigError(f"{settings.spell(setting.name)} applies only with {wanted}, and would be ignored "
+                              f"here: drop it, or add {wanted}")
 
 
 def format_config(table, values):
-    """The resolved settings as TOML (what --print-config shows)."""
+    """The resolved settings as TOML (what --print-config shows).  Settings left at
+    their defaults are comments: read back, the file sets what was set, and nothing a
+    profile or delivery mode would ignore (``q`` with compact, ``spool`` with live)."""
     lines = []
     for setting in table:
         value = values[setting.name]
         if setting.name == "config" or value is None:
             lines.append(f"# {setting.name} = (unset)  # {setting.help}")
-        else:
-            # tomli-w quotes and escapes (a Windows path, a quote in a name): the output
-            # always reads back with tomllib as the same value.
-            lines.append(tomli_w.dumps({setting.name: value}).rstrip("\n"))
+            continue
+        # tomli-w quotes and escapes (a Windows path, a quote in a name): the output
+        # always reads back with tomllib as the same value.
+        text = tomli_w.dumps({setting.name: value}).rstrip("\n")
+        lines.append(text if setting.name in values.given else "\n".join(f"# {line}" for line in text.split("\n"))
+                     + "  # default")
     return "\n".join(lines) + "\n"
 
 

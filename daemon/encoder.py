@@ -35,7 +35,8 @@ import time
 
 import msgpack
 
-from surfpatch.codec import SurfpatchError, get_codec, profile_codec, warm_up
+from surfpatch.codec import SurfpatchError, choose_codec, get_codec, warm_up
+from surfpatch.codec.names import CODEC_OPTIONS
 
 from . import config
 from .base import Daemon
@@ -48,27 +49,24 @@ from .security import CurveServer, check_keys, make_curve_client
 from .spool import Spool, SpoolError
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_parts, pack_record, unpack
 
-__all__ = ["encode_frame", "Encoder", "codec_config", "stream_settings", "check_settings", "StreamTable",
+__all__ = ["encode_frame", "Encoder", "codec_choice", "check_settings", "StreamTable",
            "worker_loop"]
 
 
-
-def codec_config(settings):
-    """The codec config the settings describe (what travels in every record header)."""
-    return profile_codec(settings["profile"], transform=settings["transform"], q=settings["q"],
-                         precision=settings["precision"], max_error_mm=settings["max-error"],
-                         relative_error=settings["relative-error"], effort=settings["effort"]).get_config()
-
-
-def stream_settings(settings):
-    """The stream settings (how a sensor's frames are coded in order), apart from the
-    codec config: a decoder needs none of them."""
-    return {"key_interval": settings["key-interval"]}
+def codec_choice(settings):
+    """``(codec config, stream settings, description)`` of resolved :class:`.config.Settings`:
+    the config travels in every record header, the key interval stays here.  A codec
+    setting the choice would ignore, from any layer, is refused (``encode``'s rule)."""
+    names = dict.fromkeys(name for options in CODEC_OPTIONS.values() for name in options)   # in order
+    given = {n: settings[n] for n in names if n in settings.given}
+    codec, stream, described = choose_codec(settings["profile"], given, {n: settings[n] for n in names},
+                                            settings.spell)
+    return codec.get_config(), stream, described
 
 
 def check_settings(settings):
-    """Refuse settings the encoder cannot start with (SurfpatchError, one line):
-    what ``--check-config`` and the start-up both check before opening anything."""
+    """Refuse settings the encoder cannot start with (SurfpatchError, one line), else
+    describe its codec: what ``--check-config`` and the start-up check before opening anything."""
     s = settings
     if not s["ingest"]:
         raise SurfpatchError("encoder: no --ingest endpoint")
@@ -86,9 +84,11 @@ def check_settings(settings):
                              "--allow-unauthenticated on a trusted network")
     check_keys(s, "encoder", ("ingest-server-key",))
     try:
-        get_codec(codec_config(s)).stream_encoder(**stream_settings(s))
+        config, stream, described = codec_choice(s)
+        get_codec(config).stream_encoder(**stream)
     except ValueError as exc:
         raise SurfpatchError(f"encoder: codec settings: {exc}") from None
+    return described
 
 
 class StreamTable:
@@ -219,7 +219,7 @@ class Encoder(Daemon):
 
     def __init__(self, settings, reload_settings=None, emit=print):
         super().__init__(settings, reload_settings, emit)
-        self._set_codec(codec_config(settings), stream_settings(settings))
+        self._set_codec(*codec_choice(settings)[:2])
         self.metrics = _Metrics(self.config["id"])
         self.registry = self.metrics.registry
         self.reason_metrics = {"error": self.metrics.errors, "drop": self.metrics.drops}
@@ -452,7 +452,7 @@ class Encoder(Daemon):
             self._tally_subscriptions("ingesting")
 
     def _apply_reload(self, fresh):
-        config, stream = codec_config(fresh), stream_settings(fresh)
+        config, stream, _ = codec_choice(fresh)
         get_codec(config).stream_encoder(**stream)       # refused here, not in the workers
         self._set_codec(config, stream)
         self.log.info("reloaded codec settings", extra={"fields": {**config, **stream}})

@@ -74,33 +74,43 @@ class DemoSettings:
     size: tuple = (640, 480)
     pose: str = "fixed"
     profile: str = "compact"
-    transform: str = "dct"
-    q: int = 20
-    max_error: float = 1.0
-    relative_error: float = 0.0
-    key_interval: int = 1
+    # The codec options a user gave (None: not given, the encoder daemon's default);
+    # one the profile would ignore is refused (choose_codec), as by the daemon itself.
+    transform: str = None
+    q: int = None
+    max_error: float = None
+    relative_error: float = None
+    key_interval: int = None
     workers: int = 2
     densify: int = 0
     method: str = "laplace"
     seed: int = 0
     out_dir: str = "demo-output"
 
+    def _given(self):
+        return {"transform": self.transform, "q": self.q, "max-error": self.max_error,
+                "relative-error": self.relative_error, "key-interval": self.key_interval}
+
+    def codec(self):
+        """(codec config, stream settings, description) the encoder daemon will use."""
+        from surfpatch.codec import choose_codec
+        from surfpatch.daemon.config import ENCODER_SETTINGS
+        defaults = {s.name: s.default for s in ENCODER_SETTINGS}
+        codec, stream, described = choose_codec(self.profile, self._given(), defaults)
+        return codec.get_config(), stream, described
+
     def codec_args(self):
-        return ["--profile", self.profile, "--transform", self.transform, "--q", str(self.q), "--max-error",
-                str(self.max_error), "--relative-error", str(self.relative_error), "--key-interval",
-                str(self.key_interval)]
+        given = [(f"--{name}", str(value)) for name, value in self._given().items() if value is not None]
+        return ["--profile", self.profile, *(word for pair in given for word in pair)]
 
     def describe(self):
-        if self.profile == "paper":
-            return f"{self.transform} Q={self.q}"
-        return (f"compact max error {self.max_error:g} mm"
-                + (f" + {self.relative_error:g} z" if self.relative_error else "")
-                + (f", key frame every {self.key_interval}" if self.key_interval > 1 else ""))
+        return self.codec()[2]
 
     def summary_settings(self):
-        codec = ({"transform": self.transform, "q": self.q} if self.profile == "paper" else
-                 {"max_error_mm": self.max_error, "relative_error": self.relative_error,
-                  "key_interval": self.key_interval})
+        config, stream, _ = self.codec()
+        codec = {k: v for k, v in config.items() if k != "id"}
+        if stream["key_interval"] > 1:
+            codec["key_interval"] = stream["key_interval"]
         return {"scene": self.scene, "camera": self.camera, "sensor": self.sensor, "size": list(self.size),
                 "pose": self.pose, "profile": self.profile, **codec, "workers": self.workers,
                 "densify": self.densify, "method": self.method}
@@ -302,6 +312,7 @@ def summarise(settings, rendered, measured, encoder, receiver, encoder_summary, 
         "dropped_after_encoder": encoded - reconstructed,
         "errors": errors,
         "encoder_drops": encoder_summary.get("drops", {}),
+        "receiver_drops": receiver_summary.get("drops", {}),
         "sequence_gaps": receiver_summary.get("sequence_gaps", 0),
         "bytes_per_frame": round(bytes_per_frame, 1),
         "ratio_vs_raw": round(rendered.depth[0].nbytes / bytes_per_frame, 4),
@@ -330,6 +341,7 @@ def run_demo(progress=True, **options):
     return the summary dict."""
     import zmq
     settings = DemoSettings(**options)
+    settings.codec()                     # a codec option the profile would ignore is refused before anything runs
     say = _progress if progress else (lambda text: None)
     out = Path(settings.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -405,8 +417,8 @@ def _failure(summary):
             ("dropped_before_encoder", "before the encoder"), ("dropped_by_encoder", "by the encoder"),
             ("dropped_after_encoder", "after it")) if summary[key]]
         problems.append(f"{summary['frames_dropped']} of {summary['frames_sent']} frames lost "
-                        f"({', '.join(parts)}" + (f"; encoder drops {summary['encoder_drops']}"
-                                                 if summary["encoder_drops"] else "") + ")")
+                        f"({', '.join(parts)}" + "".join(f"; {who} drops {summary[key]}" for who, key in (
+                            ("encoder", "encoder_drops"), ("receiver", "receiver_drops")) if summary.get(key)) + ")")
     if summary["errors"]:
         problems.append(f"{summary['errors']} errors (see the daemons' logs in {summary['output']})")
     bad_exits = {name: code for name, code in summary["exit_status"].items() if code not in (0, None)}

@@ -16,7 +16,7 @@ from support import frame_parts, synthetic_frame, tear_down
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.process import DaemonProcess
-from surfpatch.daemon.encoder import codec_config, encode_frame, stream_settings
+from surfpatch.daemon.encoder import codec_choice, encode_frame
 from surfpatch.daemon.lifecycle import sd_notify
 from surfpatch.daemon.receiver import Receiver, reconstruct
 from surfpatch.daemon.wire import SIGNATURE, pack_frame
@@ -45,7 +45,7 @@ def test_pure_steps_match_the_offline_codec():
 
 def test_codec_config_fills_in_the_precision():
     settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "paper", "transform": "dft", "q": 30}, environ={})
-    assert codec_config(settings) == {"id": "surfpatch.paper.v1", "transform": "dft", "q": 30, "precision": 5}
+    assert codec_choice(settings)[0] == {"id": "surfpatch.paper.v1", "transform": "dft", "q": 30, "precision": 5}
 
 
 # ------------------------------------------------------------------ real sockets
@@ -245,11 +245,11 @@ def next_header(records):
 
 def test_sighup_reloads_codec_settings(tmp_path):
     config_file = tmp_path / "encoder.toml"
-    config_file.write_text('transform = "dct"\nq = 20\n')
+    config_file.write_text('profile = "paper"\ntransform = "dct"\nq = 20\n')
     with encoder_with_records(tmp_path, "--config", str(config_file), "--workers", "1") as (scanner, encoder, records):
         scanner.send_multipart(frame_parts(0))
         assert next_header(records)["codec"]["q"] == 20
-        config_file.write_text('transform = "dwt"\nq = 70\n')
+        config_file.write_text('profile = "paper"\ntransform = "dwt"\nq = 70\n')
         encoder.process.send_signal(signal.SIGHUP)
         time.sleep(0.5)
         scanner.send_multipart(frame_parts(1))
@@ -266,7 +266,7 @@ def test_a_reload_tells_systemd_it_began_and_ended_and_a_refused_one_says_why(tm
     listener.bind(str(notify_path))
     listener.settimeout(30)
     config_file = tmp_path / "encoder.toml"
-    config_file.write_text("q = 20\n")
+    config_file.write_text('profile = "paper"\nq = 20\n')
     os.environ["NOTIFY_SOCKET"] = str(notify_path)
     try:
         encoder = DaemonProcess(["encoder", "--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:*",
@@ -291,11 +291,16 @@ def test_a_reload_tells_systemd_it_began_and_ended_and_a_refused_one_says_why(tm
             assert reloading == "RELOADING=1" and int(monotonic.split("=")[1]) >= before_us
             return second
 
-        config_file.write_text("q = 70\n")
+        config_file.write_text('profile = "paper"\nq = 70\n')
         assert reload_messages() == "READY=1"
-        config_file.write_text("q = 700\n")                 # out of range: refused
+        config_file.write_text('profile = "paper"\nq = 700\n')       # out of range: refused
         status, ready = reload_messages().split("\n")
         assert status.startswith("STATUS=reload refused, running settings kept: q") and ready == "READY=1"
+        config_file.write_text('profile = "paper"\nq = 70\neffort = "max"\n')    # ignored by the paper profile
+        status, ready = reload_messages().split("\n")
+        assert status == (f"STATUS=reload refused, running settings kept: effort (from {config_file}) needs "
+                          f"--profile compact: the paper profile keeps its Q rule")[:len(status)]
+        assert ready == "READY=1"
         encoder.stop()
         assert encoder.process.returncode == 0
     finally:
@@ -590,15 +595,16 @@ COMPACT = {"id": "surfpatch.compact.v3", "max_error_mm": 1.0, "relative_error": 
 
 def test_compact_settings_make_the_compact_codec():
     default = cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={})
-    assert codec_config(default) == COMPACT
+    assert codec_choice(default)[:2] == (COMPACT, {"key_interval": 1})
     settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"profile": "compact", "max-error": "2", "key-interval": "5",
                                                   "effort": "max"}, environ={})
     # The key interval is the stream's, not the codec's: it never travels in a record.
-    assert codec_config(settings) == {"id": "surfpatch.compact.v3", "max_error_mm": 2.0, "relative_error": 0.0,
-                                      "effort": "max"}
+    config, stream, described = codec_choice(settings)
+    assert config == {"id": "surfpatch.compact.v3", "max_error_mm": 2.0, "relative_error": 0.0, "effort": "max"}
+    assert described == "compact max error 2 mm, effort max, key frame every 5"
     with pytest.raises(cfg.ConfigError, match="effort"):
         cfg.resolve(cfg.ENCODER_SETTINGS, {"effort": "warp"}, environ={})
-    assert stream_settings(settings) == {"key_interval": 5}
+    assert stream == {"key_interval": 5}
     with pytest.raises(cfg.ConfigError, match="relative-error"):
         cfg.resolve(cfg.ENCODER_SETTINGS, {"relative-error": "1.5"}, environ={})
 

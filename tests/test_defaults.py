@@ -206,12 +206,13 @@ def test_several_inputs_need_a_folder_output(tmp_path, capsys):
 # ------------------------------------------------------------------ conflicting options
 
 @pytest.mark.parametrize("options, expect", [
-    (["--profile", "compact", "--q", "50"], "--q and --precision go with --transform"),
-    (["--profile", "compact", "--transform", "dwt", "--max-error", "2"], "do not apply with --transform"),
-    (["--max-error", "1"], "need --profile compact"),
-    (["--relative-error", "0.01"], "need --profile compact"),
-    (["--effort", "max"], "need --profile compact"),
-    (["--profile", "compact", "--transform", "dct", "--effort", "max"], "do not apply with --transform"),
+    (["--profile", "compact", "--q", "50"], "--q goes with --transform"),
+    (["--profile", "compact", "--q", "50", "--precision", "3"], "--q and --precision go with --transform"),
+    (["--profile", "compact", "--transform", "dwt", "--max-error", "2"], "--max-error does not apply with --transform"),
+    (["--max-error", "1"], "--max-error needs --profile compact"),
+    (["--relative-error", "0.01"], "--relative-error needs --profile compact"),
+    (["--effort", "max", "--max-error", "1"], "--max-error and --effort need --profile compact"),
+    (["--profile", "compact", "--transform", "dct", "--effort", "max"], "--effort does not apply with --transform"),
 ])
 def test_conflicting_options_are_refused_not_ignored(tmp_path, capsys, options, expect):
     one_error(capsys, "encode", AZURE, "-o", tmp_path / "x.rec", *options, expect=expect)
@@ -261,7 +262,7 @@ def test_bench_keeps_the_depth_frames_when_another_input_fails(tmp_path, capsys)
      "needs --spool"),
     ("encoder", ["--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2", "--delivery", "reliable",
                  "--spool", "s"], "without CURVE lets any peer claim a receiver"),
-    ("receiver", ["--connect", "tcp://127.0.0.1:1", "--name", "a b"], "--name 'a b'"),
+    ("receiver", ["--connect", "tcp://127.0.0.1:1", "--delivery", "reliable", "--name", "a b"], "--name 'a b'"),
     ("receiver", ["--connect", "tcp://127.0.0.1:1", "--save", "bmp", "--out", "x"], "--save bmp"),
     ("receiver", [], "no --connect endpoint"),
 ])
@@ -272,7 +273,7 @@ def test_check_config_refuses_what_the_daemon_would_refuse(capsys, daemon, optio
 def test_check_config_accepts_a_startable_configuration(capsys):
     status, lines = run(capsys, "encoder", "--ingest", "tcp://127.0.0.1:1", "--publish", "tcp://127.0.0.1:2",
                         "--check-config")
-    assert status == 0 and lines == ["encoder configuration is valid"]
+    assert status == 0 and lines == ["encoder configuration is valid: compact max error 1 mm, effort fast"]
 
 
 # ------------------------------------------------------------------ the demo's verdict
@@ -415,13 +416,16 @@ def test_print_config_is_toml_that_reads_back_as_the_same_settings(tmp_path, hos
 
     from surfpatch.daemon.config import ENCODER_SETTINGS, format_config, resolve
     endpoint = f"ipc:///tmp/{hostile}"                   # a list of strings, quoted the same way
-    values = resolve(ENCODER_SETTINGS, {"spool": hostile, "ingest": ["tcp://127.0.0.1:5555", endpoint]}, environ={})
+    values = resolve(ENCODER_SETTINGS, {"spool": hostile, "delivery": "reliable",
+                                        "ingest": ["tcp://127.0.0.1:5555", endpoint]}, environ={})
     text = format_config(ENCODER_SETTINGS, values)
     parsed = tomllib.loads(text)
     assert parsed["spool"] == hostile and parsed["ingest"] == ["tcp://127.0.0.1:5555", endpoint]
     (tmp_path / "encoder.toml").write_text(text)
     again = resolve(ENCODER_SETTINGS, {"config": str(tmp_path / "encoder.toml")}, environ={})
     assert {k: v for k, v in again.items() if k != "config"} == {k: v for k, v in values.items() if k != "config"}
+    # What was set reads back as set; the defaults are comments, so nothing moot is set.
+    assert set(again.given) == {"spool", "delivery", "ingest"} and 'q = 20  # default' in text
 
 
 def test_the_spool_checksum_is_crc32c_as_before():

@@ -71,4 +71,4 @@ def test_replay_and_simulate_refuse_a_port_libzmq_would_wrap(capsys, tmp_path):
 def test_a_good_configuration_is_still_valid(capsys):
     status, lines = run(capsys, "encoder", "--ingest", "tcp://[::1]:5555", "--publish", "tcp://*:5556",
                         "--check-config")
-    assert status == 0 and lines == ["encoder configuration is valid"]
+    assert status == 0 and lines == ["encoder configuration is valid: compact max error 1 mm, effort fast"]

@@ -87,7 +87,8 @@ def test_shipped_configs_are_valid_on_their_own(daemon):
     unit's --out.  A file an operator copies must stand alone."""
     result = subprocess.run([sys.executable, "-m", "surfpatch", daemon, "--config",
                              str(REPO / "systemd" / f"{daemon}.toml"), "--check-config"], capture_output=True, text=True)
-    assert result.returncode == 0 and result.stderr.strip() == f"{daemon} configuration is valid", result.stderr
+    assert result.returncode == 0 and result.stderr.strip() == f"{daemon} configuration is valid" + (
+        ": compact max error 1 mm, effort fast" if daemon == "encoder" else ""), result.stderr
 
 
 # ------------------------------------------------------------------ running under the units' restrictions

@@ -41,7 +41,7 @@ def cmd_daemon(args):
         from surfpatch.daemon.receiver import Receiver as Daemon
         from surfpatch.daemon.receiver import check_settings
     if args.check_config:
-        check_settings(settings)                 # what the daemon checks before it opens anything
-        print(f"{args.daemon} configuration is valid", file=sys.stderr)
+        described = check_settings(settings)     # what the daemon checks before it opens anything
+        print(f"{args.daemon} configuration is valid" + (f": {described}" if described else ""), file=sys.stderr)
         return 0
     return Daemon(settings, reload_settings=lambda: resolve(args.table, cli), emit=_emit).run()

@@ -20,17 +20,21 @@ def register(commands):
                       help="frames to stream (default 150)")
     demo.add_argument("--fps", type=positive_float("--fps"), default=30.0, metavar="F", help="rate (default 30)")
     add_scanner_options(demo)
-    demo.add_argument("--profile", choices=PROFILE_NAMES, default="compact",
-                      help="codec profile (default compact, as the encoder daemon)")
-    demo.add_argument("--transform", choices=TRANSFORMS, default="dct",
-                      help="paper profile transform (default dct)")
-    demo.add_argument("--q", type=int_in(1, 100, "Q"), default=20, help="paper profile quality (default 20)")
-    demo.add_argument("--max-error", type=non_negative_mm, default=1.0, metavar="MM",
-                      help="compact profile bound (default 1)")
-    demo.add_argument("--relative-error", type=fraction, default=0.0, metavar="R",
-                      help="compact profile depth-proportional bound (default 0)")
-    demo.add_argument("--key-interval", type=int_in(1, 100000, "--key-interval"), default=1, metavar="N",
-                      help="compact profile: key frame every N, delta frames between (default 1)")
+    group = demo.add_argument_group("codec (as the encoder daemon's settings, with its defaults; an option the "
+                                    "profile would ignore is refused)")
+    group.add_argument("--profile", choices=PROFILE_NAMES, default="compact",
+                       help="codec profile (default compact)")
+    group.add_argument("--transform", choices=TRANSFORMS, default=None,
+                       help="paper: row transform (default dct); compact: code this transform's coefficients "
+                            "instead of bounding the error")
+    group.add_argument("--q", type=int_in(1, 100, "Q"), default=None,
+                       help="with the paper profile or --transform: quality (default 20)")
+    group.add_argument("--max-error", type=non_negative_mm, default=None, metavar="MM",
+                       help="compact: bound in mm (default 1)")
+    group.add_argument("--relative-error", type=fraction, default=None, metavar="R",
+                       help="compact: depth-proportional bound (default 0)")
+    group.add_argument("--key-interval", type=int_in(1, 100000, "--key-interval"), default=None, metavar="N",
+                       help="compact: key frame every N, delta frames between (default 1)")
     demo.add_argument("--workers", type=int_in(1, 64, "--workers"), default=2, metavar="N",
                       help="worker threads of the encoder and of the receiver, each (default 2)")
     add_densify_options(demo)

@@ -44,28 +44,12 @@ def register(commands):
 
 def _encoder_codec(args):
     """(codec, description) of the encode options, refusing options that would be
-    silently ignored."""
-    from surfpatch.codec import CompactCodec, PaperCodec
-    bounded = args.max_error is not None or args.relative_error is not None or args.effort is not None
-    if args.profile == "compact":
-        if args.transform is None and (args.q is not None or args.precision is not None):
-            raise UsageError("--q and --precision go with --transform: a compact record without one is "
-                             "bounded by --max-error instead")
-        if args.transform is not None and bounded:
-            raise UsageError("--max-error, --relative-error and --effort do not apply with --transform: a "
-                             "compact transform record keeps the paper's Q rule instead of a bound")
-        max_error, relative = args.max_error or 0.0, args.relative_error or 0.0
-        q = 100 if args.q is None else args.q
-        effort = args.effort or "fast"
-        codec = CompactCodec(max_error, relative, args.transform, q, args.precision, effort)
-        settings = (f"compact {args.transform} Q={q}" if args.transform else
-                    f"compact max error {max_error:g} mm" + (f", relative {relative:g}" if relative else "")
-                    + f", effort {effort}")
-        return codec, settings
-    if bounded:
-        raise UsageError("--max-error, --relative-error and --effort need --profile compact")
-    transform, q = args.transform or "dct", 100 if args.q is None else args.q
-    return PaperCodec(transform, q, args.precision), f"{transform} Q={q}"
+    silently ignored (the rule every front door shares: :func:`~surfpatch.codec.choose_codec`)."""
+    from surfpatch.codec import choose_codec
+    given = {"transform": args.transform, "q": args.q, "precision": args.precision, "max-error": args.max_error,
+             "relative-error": args.relative_error, "effort": args.effort}
+    codec, _, described = choose_codec(args.profile, given)
+    return codec, described
 
 
 def cmd_encode(args):

@@ -1,0 +1,115 @@
+"""One check of the codec options for every front door (issue 28, item 3): an option the
+chosen coding would ignore is refused by `encode`, the encoder daemon (its command line,
+TOML file, environment, `--check-config` and reload) and the demo alike, and a setting
+the others make moot (`spool` with live delivery) is refused by the daemons' tables."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from support import REPO, one_error, run
+from surfpatch.daemon import config as cfg
+from surfpatch.daemon.encoder import check_settings
+from surfpatch.errors import SurfpatchError
+
+OPTIONS = {"transform": "dwt", "q": "50", "precision": "3", "max-error": "1", "relative-error": "0.01",
+           "effort": "max"}
+DAEMON = ["encoder", "--ingest", "tcp://127.0.0.1:5555", "--publish", "tcp://127.0.0.1:5556"]
+
+
+def _flags(names):
+    return [word for name in names for word in (f"--{name}", OPTIONS[name])]
+
+
+def _reason(line):
+    """What a refusal says about the options, without the front door's prefix."""
+    return line.split("codec settings: ")[-1].removeprefix("surfpatch: error: ")
+
+
+@pytest.mark.parametrize("profile", ["paper", "compact"])
+def test_encode_and_the_encoder_daemon_accept_and_refuse_the_same_options(tmp_path, capsys, profile):
+    frame = tmp_path / "frame.npy"
+    np.save(frame, np.arange(64, dtype=np.float64).reshape(8, 8) + 500)
+    refused = 0
+    for size in range(len(OPTIONS) + 1):
+        for names in itertools.combinations(OPTIONS, size):
+            given = ["--profile", profile, *_flags(names)]
+            encode_status, encode_lines = run(capsys, "encode", frame, "-o", tmp_path / "out.rec", *given)
+            daemon_status, daemon_lines = run(capsys, *DAEMON, *given, "--check-config")
+            assert encode_status == daemon_status, (names, encode_lines, daemon_lines)
+            if encode_status:
+                refused += 1
+                assert encode_status == 2 and len(encode_lines) == len(daemon_lines) == 1
+                assert _reason(encode_lines[0]) == _reason(daemon_lines[0]), names
+            else:
+                assert daemon_lines[0].startswith("encoder configuration is valid: ")
+    # paper: the 56 of 64 subsets holding a bound option; compact: the 24 without
+    # --transform holding --q or --precision, and the 28 with it holding a bound option.
+    assert refused == {"paper": 56, "compact": 24 + 28}[profile]
+
+
+def test_the_daemon_names_the_layer_an_ignored_option_came_from(tmp_path, monkeypatch):
+    toml = tmp_path / "encoder.toml"
+    toml.write_text('profile = "paper"\neffort = "max"\nmax-error = 2.0\n')
+    settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"config": str(toml), "ingest": ["tcp://a:1"],
+                                                  "publish": "tcp://*:2"}, environ={})
+    with pytest.raises(SurfpatchError) as caught:
+        check_settings(settings)
+    assert str(caught.value) == (f"encoder: codec settings: max-error (from {toml}) and effort (from {toml}) need "
+                                 "--profile compact: the paper profile keeps its Q rule")
+    settings = cfg.resolve(cfg.ENCODER_SETTINGS, {"ingest": ["tcp://a:1"], "publish": "tcp://*:2"},
+                           environ={"SURFPATCH_Q": "50"})
+    with pytest.raises(SurfpatchError, match=r"q \(from SURFPATCH_Q\) goes with --transform"):
+        check_settings(settings)
+    # A default is not a choice: the defaults of both profiles' options never conflict.
+    assert check_settings(cfg.resolve(cfg.ENCODER_SETTINGS, {"ingest": ["tcp://a:1"], "publish": "tcp://*:2"},
+                                      environ={})) == "compact max error 1 mm, effort fast"
+    assert check_settings(cfg.resolve(cfg.ENCODER_SETTINGS, {"ingest": ["tcp://a:1"], "publish": "tcp://*:2",
+                                                             "profile": "paper"}, environ={})) == "dct Q=20"
+
+
+def test_compact_with_a_transform_is_the_same_record_kind_everywhere(capsys):
+    status, lines = run(capsys, *DAEMON, "--transform", "dwt", "--q", "50", "--check-config")
+    assert status == 0 and lines == ["encoder configuration is valid: compact dwt Q=50"]
+
+
+@pytest.mark.parametrize("table, given, expect", [
+    (cfg.ENCODER_SETTINGS, {"spool": "/tmp/s"}, "--spool applies only with --delivery reliable"),
+    (cfg.ENCODER_SETTINGS, {"receivers": ["rx1"]}, "--receivers applies only with --delivery reliable"),
+    (cfg.RECEIVER_SETTINGS, {"name": "rx1"}, "--name applies only with --delivery reliable"),
+    (cfg.RECEIVER_SETTINGS, {"credit": 8}, "--credit applies only with --delivery reliable"),
+    (cfg.RECEIVER_SETTINGS, {"record-encoding": "16UC1"}, "--record-encoding applies only with --record"),
+    (cfg.RECEIVER_SETTINGS, {"keep-last": 3, "out": "/tmp"}, "--keep-last applies only with --save"),
+    (cfg.RECEIVER_SETTINGS, {"wait-subscribers": 1}, "--wait-subscribers applies only with --publish"),
+])
+def test_a_setting_the_others_make_moot_is_refused(table, given, expect):
+    with pytest.raises(cfg.ConfigError, match=expect):
+        cfg.resolve(table, given, environ={})
+    other, allowed = next(s.needs for s in table if s.name in given and s.needs)
+    fixed = {**given, other: allowed[0] if allowed else ("x" if other == "record" else
+                                                          ["ply"] if other == "save" else "tcp://*:1")}
+    cfg.resolve(table, fixed, environ={})              # what it needs given: accepted
+
+
+def test_a_moot_setting_in_a_file_names_the_file(tmp_path):
+    toml = tmp_path / "receiver.toml"
+    toml.write_text('credit = 8\n')
+    with pytest.raises(cfg.ConfigError, match=rf"credit \(from {tmp_path}.*\) applies only with --delivery reliable"):
+        cfg.resolve(cfg.RECEIVER_SETTINGS, {"config": str(toml)}, environ={})
+    assert cfg.resolve(cfg.RECEIVER_SETTINGS, {"config": str(toml)}, environ={"SURFPATCH_DELIVERY": "reliable"})
+
+
+@pytest.mark.parametrize("options, expect", [
+    (["--q", "50"], "--q goes with --transform"),
+    (["--profile", "paper", "--max-error", "2"], "--max-error needs --profile compact"),
+    (["--transform", "dct", "--key-interval", "5"], "--key-interval does not apply with --transform"),
+])
+def test_the_demo_refuses_what_the_encoder_would_ignore_before_it_renders(tmp_path, capsys, options, expect):
+    one_error(capsys, "demo", "--frames", "2", "--out", tmp_path / "demo", *options, expect=expect)
+    assert not (tmp_path / "demo").exists()
+
+
+def test_the_shipped_configs_set_nothing_that_is_ignored():
+    for name, table in (("encoder", cfg.ENCODER_SETTINGS), ("receiver", cfg.RECEIVER_SETTINGS)):
+        cfg.resolve(table, {"config": str(REPO / "systemd" / f"{name}.toml")}, environ={})
