@@ -70,10 +70,11 @@ def _bar_lines(table):
                 cells.append("- | - | - | -")
         lines.append(f"| {t['file']} | {t['max_error_mm']:g} | {t['compact_ratio']:.2f} | "
                      f"{t['compact_encode_ms']:.1f} / {t['compact_decode_ms']:.1f} | {cells[0]} | {cells[1]} |")
-    wins = sum(t["compact_wins"] for t in table)
-    fast_wins = sum(t["compact_wins_fast"] for t in table)
-    return lines + ["", f"Compact is no larger than the best peer in **{wins} of {len(table)}** cases, and no larger "
-                        f"than the best fast peer in **{fast_wins} of {len(table)}**.", ""]
+    compared = [t for t in table if t["compact_wins"] is not None]        # cases with a peer to compare with
+    fast = [t for t in table if t["compact_wins_fast"] is not None]
+    wins, fast_wins = sum(t["compact_wins"] for t in compared), sum(t["compact_wins_fast"] for t in fast)
+    return lines + ["", f"Compact is no larger than the best peer in **{wins} of {len(compared)}** cases, and no "
+                        f"larger than the best fast peer in **{fast_wins} of {len(fast)}**.", ""]
 
 
 def _jpegxl_lines(rows, table):

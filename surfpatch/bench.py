@@ -296,7 +296,9 @@ def _bar_entry(path, e, compact, mine):
                       f"{key}peer_ratio": best["ratio"] if best else None,
                       f"{key}peer_encode_ms": best["encode_ms"] if best else None,
                       f"{key}peer_decode_ms": best["decode_ms"] if best else None,
-                      "compact_wins" + ("_fast" if key else ""): best is None or compact["bytes"] <= best["bytes"]})
+                      # None: no peer to compare with (none ran, or none within the bound)
+                      "compact_wins" + ("_fast" if key else ""): None if best is None else
+                      compact["bytes"] <= best["bytes"]})
     return entry
 
 
@@ -311,6 +313,13 @@ def plot_bench(rows, out_path):
     lines = (len(files) + columns - 1) // columns
     figure, axes = plt.subplots(lines, columns, figsize=(4 * columns, 3.2 * lines), squeeze=False)
     codecs = list(dict.fromkeys(r["codec"] for r in rows if "bytes" in r and r["codec"] != "compact-temporal"))
+    # One colour per codec (tab20 has 20; the bench runs 17), dashed past the first 10 so
+    # neighbours in the legend differ twice over; compact is the heavy black line.
+    colours = plt.get_cmap("tab20").colors
+    palette = [colours[k] for k in (*range(0, 20, 2), *range(1, 20, 2))]    # the dark ten, then their light pairs
+    styles = {"compact": ("black", "-")}
+    for i, codec in enumerate(c for c in codecs if c != "compact"):
+        styles[codec] = (palette[i % 20], "-" if i < 10 else "--")
     for ax, path in zip(axes.ravel(), files):
         for codec in codecs:
             points = sorted((r["max_error_mm"], r["ratio"]) for r in rows
@@ -318,8 +327,9 @@ def plot_bench(rows, out_path):
                             and not r.get("relative_error"))
             if points:
                 x, y = zip(*points)
+                colour, style = styles[codec]
                 ax.plot(np.maximum(x, 0.05), y, marker="o", ms=3, lw=2.2 if codec == "compact" else 1,
-                        label=codec)
+                        color=colour, linestyle=style, label=codec)
         ax.set_xscale("log")
         ax.set_title(Path(path).name[:34], fontsize=8)
         ax.set_xlabel("measured max error, mm (0 plotted at 0.05)", fontsize=7)

@@ -462,3 +462,47 @@ def test_a_folder_input_says_what_it_left_out(tmp_path, capsys):
     assert f"{frames}: 1 inputs; left out 2 other entries (sub-folders are not read): notes.txt, older/" in lines
     status, lines = run(capsys, "decode", tmp_path / "records", "-o", tmp_path / "decoded", "--format", "npy")
     assert status == 0 and not any("left out" in line for line in lines)         # each record's .json is its own
+
+
+# ------------------------------------------------------------------ bench: results first, plot after
+
+def _bench_crop(tmp_path):
+    crop = tmp_path / "crop.npy"
+    np.save(crop, load_grid(KINECT).z_mm[100:164, 200:264])
+    return crop
+
+
+def test_bench_refuses_a_plot_it_cannot_write_before_it_runs(tmp_path, capsys, monkeypatch):
+    crop = _bench_crop(tmp_path)
+    one_error(capsys, "bench", crop, "--no-peers", "--no-temporal", "--plot", tmp_path / "missing" / "b.png",
+              expect=["missing", "does not exist"])
+    monkeypatch.setitem(sys.modules, "matplotlib", None)          # a core install: no matplotlib
+    one_error(capsys, "bench", crop, "--no-peers", "--no-temporal", "--plot", tmp_path / "b.png",
+              expect="pip install 'surfpatch[report]'")
+    one_error(capsys, "bench", crop, "--topic", "/depth", expect="--topic: for a recording")
+
+
+def test_a_plot_that_fails_after_the_run_loses_no_result(tmp_path, capsys):
+    crop = _bench_crop(tmp_path)
+    (tmp_path / "taken.png").mkdir()                              # the plot is named as a folder: savefig fails
+    status = main(["bench", str(crop), "--no-peers", "--no-temporal", "--max-error", "0,1", "--json",
+                   "--plot", str(tmp_path / "taken.png")])
+    out, err = capsys.readouterr()
+    assert status == 3
+    report = json.loads(out)                                      # every result is out, before the plot
+    assert [t["max_error_mm"] for t in report["bar"]] == [0, 1]
+    assert {r["codec"] for r in report["runs"]} >= {"compact", "compact-max", "paper-dct"}
+    warning = [line for line in err.splitlines() if line.startswith("surfpatch: warning: --plot")]
+    assert len(warning) == 1 and "not written" in warning[0]
+
+
+def test_bench_without_peers_claims_no_comparison(tmp_path, capsys):
+    crop = _bench_crop(tmp_path)
+    assert main(["bench", str(crop), "--no-peers", "--no-temporal", "--max-error", "1", "--json"]) == 0
+    out, err = capsys.readouterr()
+    (entry,) = json.loads(out)["bar"]
+    assert entry["best_peer"] is None and entry["compact_wins"] is None and entry["compact_wins_fast"] is None
+    assert "surfpatch: note: no peer codec ran (--no-peers), so compact is compared with nothing" in err
+    assert main(["bench", str(crop), "--no-peers", "--no-temporal", "--max-error", "1"]) == 0
+    bar_line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert bar_line.split("|")[1].split() == bar_line.split("|")[2].split() == ["-"] * 4   # no "yes" against "-"
