@@ -96,8 +96,13 @@ def resample_mesh(mesh, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca
     rows = int(np.floor((high[1] - low[1]) / plane_spacing_mm)) + 1
     from .records import MAX_SAMPLES
     if rows * cols > MAX_SAMPLES:
-        raise InputError(f"{source}: {rows} x {cols} samples exceed the limit of {MAX_SAMPLES}; "
-                         "use larger spacings")
+        # A mesh in mm read as metres is 1000 times too large: say so before spacings.
+        fits = extent[0] * extent[1] / (MAX_SAMPLES * sample_spacing_mm)     # rows x cols at the limit
+        advice = f"use larger spacings (--plane-spacing {fits:.3g} fits)"
+        if units == "m":
+            advice = f"if its lengths are in millimetres, drop --units m; else {advice}"
+        raise InputError(f"{source}: the mesh spans {extent[0]:.4g} x {extent[1]:.4g} mm (read as {units}), "
+                         f"{rows} x {cols} samples at these spacings, over the limit of {MAX_SAMPLES}: {advice}")
     x = low[0] + np.arange(cols) * sample_spacing_mm
     y = low[1] + np.arange(rows) * plane_spacing_mm
     start_z = high[2] + 1.0 + 0.01 * (high[2] - low[2])

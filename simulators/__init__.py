@@ -23,7 +23,7 @@ __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 
 def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light", *, size=(640, 480),
-                    intrinsics=None, pitch_mm=0.5, pose="fixed", speed=None, fps=30.0, seed=0):
+                    intrinsics=None, pitch_mm=0.5, pose="fixed", speed=None, fps=30.0, seed=0, units=None):
     """A :class:`.render.Simulator` from names and numbers (what `surfpatch simulate` takes)."""
     from surfpatch.errors import InputError
 
@@ -48,4 +48,4 @@ def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light
         raise InputError(f"unknown sensor {sensor!r}: choose one of {', '.join(SENSORS)}")
     if pose not in POSES:
         raise InputError(f"unknown pose {pose!r}: choose one of {', '.join(POSES)}")
-    return Simulator(make_scene(scene), cam, SENSORS[sensor](), pose=pose, speed=speed, fps=fps, seed=seed)
+    return Simulator(make_scene(scene, units), cam, SENSORS[sensor](), pose=pose, speed=speed, fps=fps, seed=seed)

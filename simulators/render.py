@@ -102,6 +102,21 @@ class Simulator:
             shadow = found & blocked.astype(bool)
         return Render(depth, incidence, shadow, albedo)
 
+    def why_empty(self, frame):
+        """One line saying why ``frame`` holds no valid depth (None when it has some):
+        the camera misses the scene, or the scene lies outside the sensor's range (a
+        mesh in metres read as millimetres)."""
+        if frame.depth_uint16().any():
+            return None
+        seen = frame.ideal_mm[np.isfinite(frame.ideal_mm)]
+        name = f"frame {frame.index} of the scene {self.scene.name}"
+        if not seen.size:
+            return f"{name} has no valid depth: the camera sees none of the scene"
+        near, far = getattr(self.sensor, "near_mm", None), getattr(self.sensor, "far_mm", None)
+        reach = f", outside the sensor's {near:g}-{far:g} mm" if near is not None else ""
+        hint = ": a mesh in metres? give --units m" if seen.max() < (near or 0) else ""
+        return f"{name} has no valid depth: the scene lies {seen.min():.4g}-{seen.max():.4g} mm away{reach}{hint}"
+
     def render(self, index):
         """Frame ``index``: measured and ideal depth, and its metadata."""
         started = time.perf_counter()

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from surfpatch.codec.meshtext import triangles as grid_triangles
+from surfpatch.codec.names import UNITS
 from surfpatch.errors import InputError, import_extra
 
 from .names import SCENE_NAMES
@@ -132,9 +133,13 @@ def _terrain(seed=0):
 BUILTIN_SCENES = dict(zip(SCENE_NAMES, (_face, _tabletop, _terrain)))
 
 
-def make_scene(name):
-    """A built-in scene by name, or a mesh file by path."""
+def make_scene(name, units=None):
+    """A built-in scene by name, or a mesh file by path in ``units`` (mm, or m: the
+    simulator works in mm; a built-in scene takes none)."""
     if name in BUILTIN_SCENES:
+        if units is not None:
+            raise InputError(f"--units {units}: the built-in scene {name} is in mm already; --units is for a "
+                             "mesh file")
         return BUILTIN_SCENES[name]()
     path = Path(name)
     if not path.suffix:
@@ -143,6 +148,7 @@ def make_scene(name):
     if not path.is_file():
         raise InputError(f"{path}: no such mesh file")
     vertices, tris = load_mesh(path)
+    vertices = vertices * UNITS[units or "mm"]
     low, high = vertices.min(axis=0), vertices.max(axis=0)
     diagonal = float(np.linalg.norm(high - low)) or 1.0
     centre = (low + high) / 2

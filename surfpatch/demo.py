@@ -69,6 +69,7 @@ class DemoSettings:
     frames: int = 150
     fps: float = 30.0
     scene: str = "tabletop"
+    units: str = None            # a mesh file scene's unit (None: mm)
     camera: str = "pinhole"
     sensor: str = "structured-light"
     size: tuple = (640, 480)
@@ -111,7 +112,7 @@ class DemoSettings:
         codec = {k: v for k, v in config.items() if k != "id"}
         if stream["key_interval"] > 1:
             codec["key_interval"] = stream["key_interval"]
-        return {"scene": self.scene, "camera": self.camera, "sensor": self.sensor, "size": list(self.size),
+        return {"scene": self.scene, **({"units": self.units} if self.units else {}), "camera": self.camera, "sensor": self.sensor, "size": list(self.size),
                 "pose": self.pose, "profile": self.profile, **codec, "workers": self.workers,
                 "densify": self.densify, "method": self.method}
 
@@ -146,8 +147,9 @@ def _progress(text):
 
 def render_frames(settings, say):
     from surfpatch.simulators import build_simulator, frame_pitch_mm
+    from surfpatch.errors import InputError
     simulator = build_simulator(settings.scene, settings.camera, settings.sensor, size=settings.size,
-                                pose=settings.pose, fps=settings.fps, seed=settings.seed)
+                                pose=settings.pose, fps=settings.fps, seed=settings.seed, units=settings.units)
     say(f"rendering {settings.frames} frames ({settings.scene}, {settings.camera} {settings.size[0]}x"
         f"{settings.size[1]}, {settings.sensor})")
     depth, fields, truth = [], [], {}
@@ -155,6 +157,8 @@ def render_frames(settings, say):
     started = time.perf_counter()
     for index in range(settings.frames):
         frame = simulator.render(index)
+        if index == 0 and simulator.why_empty(frame):        # nothing to stream: said before the daemons start
+            raise InputError(simulator.why_empty(frame))
         depth.append(frame.depth_uint16())
         fields.append({"pitch_mm": frame_pitch_mm(frame, simulator.camera), "pose": np.asarray(frame.meta["pose"]),
                        **({"camera": camera} if camera is not None else {})})
@@ -343,10 +347,10 @@ def run_demo(progress=True, **options):
     settings = DemoSettings(**options)
     settings.codec()                     # a codec option the profile would ignore is refused before anything runs
     say = _progress if progress else (lambda text: None)
+    rendered = render_frames(settings, say)   # a scene the camera cannot see is refused before --out is made
     out = Path(settings.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "frames.jsonl").unlink(missing_ok=True)
-    rendered = render_frames(settings, say)
     context = zmq.Context()
     sim_socket = open_publisher(context, "tcp://127.0.0.1:*")
     try:
@@ -393,9 +397,10 @@ def _warnings(summary):
     period_ms = 1e3 / summary["fps"]
     receiver_ms = summary.get("receiver_cpu_ms_per_frame")
     if receiver_ms and receiver_ms > period_ms:
+        p99 = summary["latency_p99_ms"]
         warnings.append(f"the receiver needs {receiver_ms:g} ms of CPU a frame, more than the {period_ms:.3g} ms "
-                        f"between frames at {summary['fps']:g} fps: it cannot keep up, and latency grows "
-                        f"(p99 {summary['latency_p99_ms']:g} ms)" + (" (--densify costs most of it)"
+                        f"between frames at {summary['fps']:g} fps: it cannot keep up, and latency grows"
+                        + (f" (p99 {p99:g} ms)" if p99 is not None else "") + (" (--densify costs most of it)"
                                                                      if summary["settings"]["densify"] else ""))
     encoder_ms = summary.get("encoder_cpu_ms_per_frame")
     workers = summary["settings"]["workers"]

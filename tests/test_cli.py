@@ -328,12 +328,24 @@ def test_simulate_warns_of_a_scene_it_cannot_see_and_writes_strict_json(tmp_path
     """0.6: a mesh in metres rendered 100 % invalid frames without a word, and --describe
     printed NaN, which strict JSON parsers refuse."""
     scene = tmp_path / "plane_m.obj"
-    scene.write_text("v -0.5 -0.5 0\nv 0.5 -0.5 0\nv 0.5 0.5 0\nv -0.5 0.5 0\nf 1 2 3\nf 1 3 4\n")
+    scene.write_text("v -0.25 -0.25 0\nv 0.25 -0.25 0\nv 0.25 0.25 0\nv -0.25 0.25 0\nf 1 2 3\nf 1 3 4\n")
     result = surfpatch("simulate", "--scene", scene, "--size", "160x120", "--intrinsics", "131.25,131.25,79.5,59.5",
                        "--describe")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout, parse_constant=lambda name: pytest.fail(f"{name} in --describe's JSON"))
     assert report["simulated"]["fraction_invalid"] == 1.0 and report["simulated"]["flat_patch_sigma_mm"] is None
     assert result.stderr.splitlines() == [
-        "simulate: warning: frame 0 of the scene plane_m has no valid depth: the camera sees none of it (a mesh in "
-        "metres is read as millimetres, 1000 times too small: scale it by 1000)"]
+        "simulate: warning: frame 0 of the scene plane_m has no valid depth: the scene lies 2.121-2.121 mm away, "
+        "outside the sensor's 450-4000 mm: a mesh in metres? give --units m"]
+    result = surfpatch("simulate", "--scene", scene, "--units", "m", "--size", "160x120", "--intrinsics",
+                       "131.25,131.25,79.5,59.5", "--describe")
+    assert result.returncode == 0 and result.stderr == "", result.stderr
+    assert json.loads(result.stdout)["simulated"]["fraction_invalid"] < 0.99          # 2.12 m away: seen
+    # The demo refuses a scene it cannot see, before it makes --out (0.6: a TypeError after
+    # streaming 150 empty frames).
+    result = surfpatch("demo", "--scene", scene, "--size", "160x120", "--frames", "3", "--out", tmp_path / "demo")
+    last = result.stderr.strip().splitlines()[-1]
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert last.startswith("surfpatch: error: frame 0 of the scene plane_m has no valid depth") and "--units m" in last
+    assert not (tmp_path / "demo").exists()
+    _assert_clean_error(surfpatch("simulate", "--units", "m", "--describe"), "--units is for a mesh file")

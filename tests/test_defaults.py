@@ -307,6 +307,10 @@ def test_a_receiver_that_cannot_keep_up_is_warned_about():
     assert status == 0 and line is None
     assert warnings[0].startswith("the receiver needs 178 ms of CPU a frame, more than the 33.3 ms")
     assert "--densify" in warnings[0] and "rmse_mm is null" in warnings[1]
+    # Nothing came back at all: no latency to quote (0.6: a TypeError formatting None).
+    status, line, warnings = demo_verdict(summary(receiver_cpu_ms_per_frame=178.0, latency_p99_ms=None,
+                                                  settings={"densify": 0, "workers": 2}))
+    assert warnings[0].endswith("it cannot keep up, and latency grows")
 
 
 # ------------------------------------------------------------------ help
@@ -506,3 +510,17 @@ def test_bench_without_peers_claims_no_comparison(tmp_path, capsys):
     assert main(["bench", str(crop), "--no-peers", "--no-temporal", "--max-error", "1"]) == 0
     bar_line = capsys.readouterr().out.strip().splitlines()[-1]
     assert bar_line.split("|")[1].split() == bar_line.split("|")[2].split() == ["-"] * 4   # no "yes" against "-"
+
+
+def test_a_mesh_read_in_the_wrong_unit_is_named_both_ways(tmp_path, capsys):
+    """0.6 told a mesh in mm read with --units m to "use larger spacings"."""
+    pytest.importorskip("open3d")
+    plane_mm = tmp_path / "plane_mm.obj"          # 300 mm square, in mm
+    plane_mm.write_text("v 0 0 0\nv 300 0 1\nv 300 300 2\nv 0 300 1\nf 1 2 3\nf 1 3 4\n")
+    one_error(capsys, "encode", plane_mm, "-o", tmp_path / "x.dct", "--units", "m", "--align", "none",
+              expect=["plane_mm.obj: the mesh spans 3e+05 x 3e+05 mm (read as m)",
+                      "if its lengths are in millimetres, drop --units m; else use larger spacings"])
+    plane_m = tmp_path / "plane_m.obj"            # the same plane in metres
+    plane_m.write_text("v 0 0 0\nv 0.3 0 0.001\nv 0.3 0.3 0.002\nv 0 0.3 0.001\nf 1 2 3\nf 1 3 4\n")
+    one_error(capsys, "encode", plane_m, "-o", tmp_path / "x.dct", expect="if its lengths are in metres, give --units m")
+    assert run(capsys, "encode", plane_m, "-o", tmp_path / "x.dct", "--units", "m")[0] == 0

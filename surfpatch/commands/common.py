@@ -163,6 +163,8 @@ def add_scanner_options(parser):
     group = parser.add_argument_group("simulated scanner")
     group.add_argument("--scene", default="tabletop", metavar="{" + ",".join(SCENE_NAMES) + ",FILE}",
                        help="built-in scene or a mesh file (OBJ, PLY, STL, OFF); default tabletop")
+    group.add_argument("--units", choices=tuple(UNITS), default=None,
+                       help="a mesh file scene's length unit (default mm; m scales it by 1000)")
     group.add_argument("--camera", choices=CAMERA_NAMES, default="pinhole",
                        help="pinhole (z-depth per pixel) or ortho (a regular x-y grid in mm); default pinhole")
     group.add_argument("--size", type=frame_size, default=(640, 480), metavar="WxH",

@@ -92,8 +92,9 @@ def cmd_demo(args):
 
 
 def _run_demo(args, run_demo):
-    return run_demo(frames=args.frames, fps=args.fps, scene=args.scene, camera=args.camera, sensor=args.sensor,
-                    size=args.size, pose=args.pose, transform=args.transform, q=args.q, workers=args.workers,
+    return run_demo(frames=args.frames, fps=args.fps, scene=args.scene, units=args.units, camera=args.camera,
+                    sensor=args.sensor, size=args.size, pose=args.pose, transform=args.transform, q=args.q,
+                    workers=args.workers,
                     densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,
                     profile=args.profile, max_error=args.max_error, relative_error=args.relative_error,
                     key_interval=args.key_interval)

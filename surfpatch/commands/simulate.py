@@ -51,10 +51,11 @@ def cmd_simulate(args):
     if args.compare and not args.describe:
         raise UsageError("simulate: --compare goes with --describe")
     simulator = build_simulator(args.scene, args.camera, args.sensor, size=args.size, intrinsics=args.intrinsics,
-                                pitch_mm=args.pitch, pose=args.pose, speed=args.speed, fps=args.fps, seed=args.seed)
+                                pitch_mm=args.pitch, pose=args.pose, speed=args.speed, fps=args.fps, seed=args.seed,
+                                units=args.units)
     if args.describe:
         frame = simulator.render(0)
-        _warn_if_empty(frame, 0, simulator.scene.name)
+        _warn_if_empty(simulator, frame)
         report = {"sensor": simulator.sensor.describe(), "camera": simulator.camera.describe(),
                   "scene": simulator.scene.name,
                   "simulated": {**frame_stats(frame.depth_uint16()), "render_ms": round(frame.render_ms, 1)}}
@@ -68,7 +69,7 @@ def cmd_simulate(args):
         for index in range(args.frames):
             frame = simulator.render(index)
             if index == 0:
-                _warn_if_empty(frame, index, simulator.scene.name)
+                _warn_if_empty(simulator, frame)
             write_frame(frame, simulator.camera, out, args.format)
             if (index + 1) % max(1, args.frames // 10) == 0 or index + 1 == args.frames:
                 print(f"rendered {index + 1}/{args.frames} frames into {out}", file=sys.stderr)
@@ -78,9 +79,9 @@ def cmd_simulate(args):
     return 0
 
 
-def _warn_if_empty(frame, index, scene):
-    """One line on stderr when a frame has no valid depth at all: the camera sees none
-    of the scene (0.6 wrote such frames without a word)."""
-    if not frame.depth_uint16().any():
-        print(f"simulate: warning: frame {index} of the scene {scene} has no valid depth: the camera sees none of "
-              "it (a mesh in metres is read as millimetres, 1000 times too small: scale it by 1000)", file=sys.stderr)
+def _warn_if_empty(simulator, frame):
+    """One line on stderr when a frame has no valid depth at all, saying why (0.6 wrote
+    such frames without a word)."""
+    why = simulator.why_empty(frame)
+    if why:
+        print(f"simulate: warning: {why}", file=sys.stderr)
