@@ -88,10 +88,11 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
             "achieved_fps": round((sent - 1) / elapsed, 2) if sent > 1 and elapsed > 0 else None}
 
 
-def replay_frames(paths, depth_scale=None):
+def replay_frames(paths, depth_scale=None, camera=None):
     """(depth, header fields) of recorded frames: uint16 mm where the values allow,
-    float32 otherwise; the pitch and camera from the file or its sidecar."""
+    float32 otherwise; the pitch and camera from the file or its sidecar, unless
+    ``camera`` (a :class:`~surfpatch.codec.Camera` config) is given."""
     from surfpatch.codec import load_grid
     for path in paths:
         # A frame with nothing in view is still a frame.
-        yield grid_frame(load_grid(path, allow_empty=True, depth_scale=depth_scale))
+        yield grid_frame(load_grid(path, allow_empty=True, camera=camera, depth_scale=depth_scale))

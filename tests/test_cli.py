@@ -225,6 +225,32 @@ def test_replay_publishes_recorded_frames(tmp_path):
     np.testing.assert_array_equal(frame_array(received[1]), np.asarray(Image.open(frames[1])))
 
 
+def test_replay_takes_a_folder_with_intrinsics_and_depth_scale_as_encode_does(tmp_path):
+    """0.6's replay took no folder and no camera for PNG frames, so a receiver's .pcd of a
+    replayed PNG was a pixel-index relief."""
+    from PIL import Image
+
+    from surfpatch.daemon.wire import frame_array
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    depth = np.asarray(Image.open(EXAMPLES / "kinect_capture0001_depth_mm.png"))
+    for name in ("b.png", "a.png"):                  # sent in name order
+        shutil.copy(EXAMPLES / "kinect_capture0001_depth_mm.png", frames / name)
+    endpoint = f"ipc://{tmp_path / 'replay.ipc'}"
+    received, status, out, err = subscribe_to_publisher(
+        ["replay", frames, "--endpoint", endpoint, "--sensor", "rec", "--intrinsics", "525,525,319.5,239.5",
+         "--depth-scale", "5000"], endpoint, b"frame.rec", 2)
+    assert status == 0, err
+    assert [m.seq for m in received] == [0, 1]
+    for message in received:
+        camera = message.camera.get_config()
+        assert (camera["fx"], camera["cx"], camera["width"], camera["height"]) == (525.0, 319.5, 640, 480)
+        # 5000 units per metre: each value is 0.2 mm, so the frame comes in at a fifth of its values.
+        np.testing.assert_allclose(frame_array(message)[depth > 0], depth[depth > 0] / 5, rtol=1e-6)
+    result = surfpatch("replay", frames, "--endpoint", endpoint, "--fps", "10", "--realtime")
+    _assert_clean_error(result, "--fps and --realtime")
+
+
 def test_replay_refuses_an_unreadable_file_before_sending(tmp_path):
     (tmp_path / "bad.png").write_bytes(b"nope")
     result = surfpatch("replay", tmp_path / "bad.png", "--endpoint", "tcp://127.0.0.1:*")

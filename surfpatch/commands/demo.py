@@ -5,7 +5,7 @@ import sys
 
 from surfpatch.codec.names import PROFILE_NAMES, TRANSFORMS
 
-from .common import (UsageError, add_densify_options, add_recording_options, add_scanner_options, bind_endpoint,
+from .common import (UsageError, add_densify_options, add_recording_options, add_scanner_options, bind_endpoint, expand,
                      fraction, int_in, json_safe, non_negative_mm, open_recording, positive_float, publish_to)
 
 
@@ -52,17 +52,23 @@ def register(commands):
                     "it; each frame keeps its header stamp as its capture time. A message that cannot be read is "
                     "counted, reported and skipped.")
     replay.add_argument("files", nargs="+", metavar="FILES",
-                        help="one recording, or depth frames (.png/.tif uint16 mm, .npy, .npz) sent in the order "
-                             "given")
+                        help="one recording, or depth frames (.png/.tif uint16 mm, .npy, .npz) or folders of them, "
+                             "sent in the order given (a folder's frames sorted by name)")
+    frames = replay.add_argument_group("depth frames (as encode takes them)")
+    frames.add_argument("--intrinsics", default=None, metavar="FX,FY,CX,CY|FILE",
+                        help="16-bit images: the pinhole camera, in pixels or as a file (Open3D "
+                             "PinholeCameraIntrinsic .json, ROS camera_info .yaml); default: each frame's sidecar "
+                             "<frame>.json 'intrinsics' (what simulate writes), else none (a height field)")
+    frames.add_argument("--depth-scale", type=positive_float("a depth scale (units per metre)"), default=None,
+                        metavar="S", help="16-bit images and 16UC1/mono16 recordings: units per metre (default: the "
+                                          "camera's, else 1000, mm; TUM 5000, RealSense D405 10000)")
     group = add_recording_options(replay)
-    group.add_argument("--depth-scale", type=positive_float("a depth scale (units per metre)"), default=None,
-                       metavar="S", help="16UC1/mono16: units per metre (default 1000, mm)")
     group.add_argument("--realtime", action="store_true",
                        help="keep the recorded spacing of the frames instead of --fps")
     replay.add_argument("--endpoint", required=True, type=bind_endpoint, metavar="E",
                         help="endpoint to bind, e.g. tcp://127.0.0.1:5555 (tcp://127.0.0.1:* picks a free port)")
-    replay.add_argument("--fps", type=positive_float("--fps"), default=30.0, metavar="F",
-                        help="frames per second to publish at (default 30)")
+    replay.add_argument("--fps", type=positive_float("--fps"), default=None, metavar="F",
+                        help="frames per second to publish at (default 30; not with --realtime)")
     replay.add_argument("--sensor", default="replay", metavar="NAME", help="sensor id (default replay)")
     replay.add_argument("--wait", type=positive_float("--wait"), default=30.0, metavar="S",
                         help="seconds to wait for a subscriber (default 30)")
@@ -102,21 +108,30 @@ def _run_demo(args, run_demo):
 
 def cmd_replay(args):
     from surfpatch.bags import is_recording
+    if args.fps is not None and args.realtime:
+        raise UsageError("--fps and --realtime: --realtime keeps the recorded spacing, so --fps would be ignored")
+    args.fps = args.fps or 30.0
     if any(is_recording(path) for path in args.files):
         return _replay_recording(args)
     if args.topic or args.camera_info_topic or args.realtime:
         raise UsageError("--topic, --camera-info-topic and --realtime are for a recording (a ROS bag or MCAP)")
+    from surfpatch.camera_files import read_intrinsics
     from surfpatch.codec import load_grid
+    from surfpatch.codec.names import GRID_SUFFIXES
     from surfpatch.daemon.replay import publish_stream, replay_frames
-    for path in args.files:                      # every file must load before anything is sent
-        load_grid(path, allow_empty=True, depth_scale=args.depth_scale)
-    publish_to(args.endpoint, lambda socket: publish_stream(socket, replay_frames(args.files, args.depth_scale),
-                                                            args.fps, args.sensor, args.wait, len(args.files)))
+    files, _ = expand(args.files, GRID_SUFFIXES, "depth frames")
+    camera = read_intrinsics(args.intrinsics) if args.intrinsics else None
+    for path in files:                           # every file must load before anything is sent
+        load_grid(path, allow_empty=True, camera=camera, depth_scale=args.depth_scale)
+    publish_to(args.endpoint, lambda socket: publish_stream(
+        socket, replay_frames(files, args.depth_scale, camera), args.fps, args.sensor, args.wait, len(files)))
     return 0
 
 
 def _replay_recording(args):
     from surfpatch.daemon.replay import publish_stream
+    if args.intrinsics:
+        raise UsageError("a recording's camera is its CameraInfo; --intrinsics is for depth images")
     if len(args.files) != 1:
         raise UsageError("replay takes one recording at a time (a ROS bag, a ROS 2 bag folder or an .mcap file)")
     recording = open_recording(args, args.files[0])
