@@ -59,7 +59,7 @@ for args in (["simulate", "--frames", "1", "--out", {str(tmp_path / "sim")!r}],
     assert len(errors) == 3 and "Traceback" not in result.stderr
     assert "the simulator needs open3d" in errors[0] and "pip install 'surfpatch[mesh]'" in errors[0]
     assert "reading a mesh needs open3d" in errors[1] and "pip install 'surfpatch[mesh]'" in errors[1]
-    assert "bench --plot needs matplotlib" in errors[2] and "pip install 'surfpatch[report]'" in errors[2]
+    assert "b.png needs matplotlib" in errors[2] and "pip install 'surfpatch[report]'" in errors[2]   # before the run
 
 
 def test_every_module_parses_as_python_3_10():
