@@ -322,6 +322,23 @@ def _nearest(name, by_name):
     return f": did you mean {close[0]!r}?" if close else ""
 
 
+#: SURFPATCH_* variables that are not settings: the command line's and the run script's.
+OTHER_VARIABLES = ("SURFPATCH_CONFIG", "SURFPATCH_DEBUG", "SURFPATCH_VENV")
+
+
+def _check_environment(table, environ):
+    """A SURFPATCH_* variable no daemon has is a typo (a setting of the other daemon is
+    not: one environment may serve both); refused with the nearest name."""
+    import difflib
+    known = {s.env for s in ENCODER_SETTINGS + RECEIVER_SETTINGS} | set(OTHER_VARIABLES)
+    for variable in sorted(environ):
+        if variable.startswith("SURFPATCH_") and variable not in known:
+            names = {s.env[len("SURFPATCH_"):]: s.env for s in table}      # compared without the prefix
+            close = difflib.get_close_matches(variable[len("SURFPATCH_"):], names, n=1, cutoff=0.7)
+            raise ConfigError(f"environment {variable}: no such setting" + (f": did you mean {names[close[0]]}?"
+                                                                            if close else ""))
+
+
 def _cli_layer(cli, by_name):
     values = {}
     for name, value in cli.items():
@@ -360,6 +377,7 @@ def resolve(table, cli=None, environ=None):
         layer = _file_layer(config_path, by_name)
         values.update(layer)
         given.update(dict.fromkeys(layer, config_path))
+    _check_environment(table, environ)
     for s in table:
         if s.env in environ and s.name != "config":
             values[s.name] = s.convert(environ[s.env], s.env)

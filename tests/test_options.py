@@ -113,3 +113,13 @@ def test_the_demo_refuses_what_the_encoder_would_ignore_before_it_renders(tmp_pa
 def test_the_shipped_configs_set_nothing_that_is_ignored():
     for name, table in (("encoder", cfg.ENCODER_SETTINGS), ("receiver", cfg.RECEIVER_SETTINGS)):
         cfg.resolve(table, {"config": str(REPO / "systemd" / f"{name}.toml")}, environ={})
+
+
+def test_a_mistyped_environment_setting_is_refused_with_the_nearest_name():
+    with pytest.raises(cfg.ConfigError, match="environment SURFPATCH_MAX_EROR: no such setting: did you mean "
+                                              "SURFPATCH_MAX_ERROR?"):
+        cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={"SURFPATCH_MAX_EROR": "2"})
+    with pytest.raises(cfg.ConfigError, match="environment SURFPATCH_NOTHING_LIKE_IT: no such setting$"):
+        cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={"SURFPATCH_NOTHING_LIKE_IT": "1"})
+    # One environment may serve both daemons: the receiver's setting is no typo to the encoder.
+    assert cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={"SURFPATCH_DENSIFY": "3", "SURFPATCH_DEBUG": "1"})
