@@ -178,10 +178,10 @@ ENCODER_SETTINGS = [
             _between(0, 0.999), reloadable=True, metavar="R"),
     # Default fast: max learns each frame's contexts, 4 to 8 times fast's encode time
     # (results/effort_targets.md: 10-18 ms a frame), which leaves a 30 fps stream on two
-    # worker threads little headroom; its records are 3-15 % smaller.
+    # worker threads little headroom; its records are 2.9-14.9 % smaller (13 real frames).
     Setting("effort", str, "fast", "compact: fast (real-time) or max (contexts learned per frame: records "
-            "0.85-0.97 of fast's size, 10-18 ms a 640 x 480 frame to encode)", _choice(*EFFORTS),
-            reloadable=True),
+            "0.85-0.97 of fast's size on the real frames benched, 10-18 ms a 640 x 480 frame to encode)",
+            _choice(*EFFORTS), reloadable=True),
     Setting("key-interval", int, 1, "compact: code a sensor's frames against the previous one, with a key "
             "frame every N (1: every frame stands alone)", _between(1, 100000), reloadable=True, metavar="N"),
     Setting("transform", str, "dct", "paper: row transform", _choice("dft", "dct", "dwt"), reloadable=True),

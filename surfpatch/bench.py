@@ -302,6 +302,15 @@ def _bar_entry(path, e, compact, mine):
     return entry
 
 
+def codec_styles(codecs, colours):
+    """(colour, line style) per codec, no two alike: compact the black line, the others
+    tab20's ten dark colours solid, then their light pairs dashed (the bench runs 17)."""
+    palette = [colours[k] for k in (*range(0, 20, 2), *range(1, 20, 2))]
+    others = [c for c in codecs if c != "compact"]
+    return {"compact": ("black", "-"),
+            **{codec: (palette[i % 20], "-" if i < 10 else "--") for i, codec in enumerate(others)}}
+
+
 def plot_bench(rows, out_path):
     """Ratio against measured max error, one panel per frame, one line per codec."""
     matplotlib = import_extra("matplotlib", "report", "bench --plot", SurfpatchError)
@@ -313,13 +322,7 @@ def plot_bench(rows, out_path):
     lines = (len(files) + columns - 1) // columns
     figure, axes = plt.subplots(lines, columns, figsize=(4 * columns, 3.2 * lines), squeeze=False)
     codecs = list(dict.fromkeys(r["codec"] for r in rows if "bytes" in r and r["codec"] != "compact-temporal"))
-    # One colour per codec (tab20 has 20; the bench runs 17), dashed past the first 10 so
-    # neighbours in the legend differ twice over; compact is the heavy black line.
-    colours = plt.get_cmap("tab20").colors
-    palette = [colours[k] for k in (*range(0, 20, 2), *range(1, 20, 2))]    # the dark ten, then their light pairs
-    styles = {"compact": ("black", "-")}
-    for i, codec in enumerate(c for c in codecs if c != "compact"):
-        styles[codec] = (palette[i % 20], "-" if i < 10 else "--")
+    styles = codec_styles(codecs, plt.get_cmap("tab20").colors)
     for ax, path in zip(axes.ravel(), files):
         for codec in codecs:
             points = sorted((r["max_error_mm"], r["ratio"]) for r in rows

@@ -524,3 +524,13 @@ def test_a_mesh_read_in_the_wrong_unit_is_named_both_ways(tmp_path, capsys):
     plane_m.write_text("v 0 0 0\nv 0.3 0 0.001\nv 0.3 0.3 0.002\nv 0 0.3 0.001\nf 1 2 3\nf 1 3 4\n")
     one_error(capsys, "encode", plane_m, "-o", tmp_path / "x.dct", expect="if its lengths are in metres, give --units m")
     assert run(capsys, "encode", plane_m, "-o", tmp_path / "x.dct", "--units", "m")[0] == 0
+
+
+def test_every_codec_in_the_bench_plot_has_its_own_colour():
+    """0.6's bench.png drew 17 codecs in matplotlib's 10 default colours."""
+    matplotlib = pytest.importorskip("matplotlib")
+    from surfpatch.bench import PEERS, codec_styles
+    codecs = ["compact", "compact-max", "paper-dct", "compact-dct", *PEERS]
+    styles = codec_styles(codecs, matplotlib.colormaps["tab20"].colors)
+    assert len(codecs) == 16 and len(set(styles.values())) == len(codecs)    # all but compact-temporal, not drawn
+    assert len({colour for colour, _ in styles.values()}) == len(codecs)       # by colour alone, too

@@ -35,8 +35,9 @@ def register(commands):
                             "time-of-flight and structured-light noise calls for (default 0)")
     group.add_argument("--effort", choices=EFFORTS, default=None,
                        help="fast: real-time, 2-5 ms a 640 x 480 frame (default); max: contexts learned "
-                            "for each frame, records 3-15 %% smaller for 4-8 times the encode time (10-18 ms). "
-                            "The record says which made it; decoding needs no option")
+                            "for each frame, records 2.9-14.9 %% smaller on the real frames benched, for 4-8 "
+                            "times the encode time (10-18 ms). The record says which made it; decoding needs no "
+                            "option")
     add_input_options(encode)
     add_recording_options(encode)
     encode.set_defaults(func=cmd_encode)
