@@ -198,6 +198,11 @@ ENCODER_SETTINGS = [
     Setting("worker-kind", str, "threads", "threads: in this process, frames passed by reference; processes: "
             "each worker a process of its own (a native crash takes down only that worker)",
             _choice(*WORKER_KINDS)),
+    # Default 300: a first start with an empty numba cache compiles the kernels, 30 s on
+    # an idle 2-core machine and three times that with both cores busy (a fixed 60 s
+    # failed there); the units' TimeoutStartSec is above it.
+    Setting("start-timeout-s", float, 300.0, "how long the workers may take to start (to load, or on a first "
+            "start compile, the codec's kernels) before the encoder gives up", _between(1, 3600), metavar="S"),
     Setting("max-inflight", int, 8, "frames in the workers at once; beyond it SUB ingest drops (counted) "
             "and PULL ingest pushes back", _between(1, 10000), metavar="N"),
     Setting("wait-subscribers", int, 0, "start ingesting only when N receivers have subscribed", _between(0, 1000),

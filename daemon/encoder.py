@@ -276,7 +276,7 @@ class Encoder(Daemon):
             self.ingest.append(sock)
         # READY only when every worker has imported the codec and said hello.
         try:
-            self.pool = WorkerPool(context, s["workers"], worker_loop, kind=s["worker-kind"])
+            self.pool = WorkerPool(context, s["workers"], worker_loop, s["worker-kind"], s["start-timeout-s"])
         except PoolError as exc:
             raise SurfpatchError(f"encoder: {exc}") from None
 

@@ -113,7 +113,7 @@ class _ThreadWorker:
 class WorkerPool:
     """``workers`` threads or processes (``kind``) running ``target``."""
 
-    def __init__(self, context, workers, target, kind="threads", start_timeout_s=60.0):
+    def __init__(self, context, workers, target, kind="threads", start_timeout_s=300.0):
         import zmq
         if kind not in WORKER_KINDS:
             raise ValueError(f"worker kind {kind!r}: expected one of {', '.join(WORKER_KINDS)}")

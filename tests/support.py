@@ -80,6 +80,18 @@ def wait_delivered(out, count, timeout_s=60):
     raise AssertionError(f"{len(delivered(out))} of {count} records delivered after {timeout_s} s")
 
 
+def wait_for_log(path, text, timeout_s=60, after=0):
+    """The offset just past the first ``text`` in the log file ``path`` at or beyond
+    offset ``after``, waiting for it: a daemon's step seen done, not slept on."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = Path(path).read_text(errors="replace").find(text, after)
+        if found >= 0:
+            return found + len(text)
+        time.sleep(0.05)
+    raise AssertionError(f"{path}: no {text!r} after {timeout_s} s")
+
+
 def run(capsys, *args):
     """(exit status, stderr lines) of ``surfpatch ARGS`` run in this process."""
     from surfpatch.cli import main
