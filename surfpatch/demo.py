@@ -112,9 +112,9 @@ class DemoSettings:
         codec = {k: v for k, v in config.items() if k != "id"}
         if stream["key_interval"] > 1:
             codec["key_interval"] = stream["key_interval"]
-        return {"scene": self.scene, **({"units": self.units} if self.units else {}), "camera": self.camera, "sensor": self.sensor, "size": list(self.size),
-                "pose": self.pose, "profile": self.profile, **codec, "workers": self.workers,
-                "densify": self.densify, "method": self.method}
+        return {"scene": self.scene, **({"units": self.units} if self.units else {}), "camera": self.camera,
+                "sensor": self.sensor, "size": list(self.size), "pose": self.pose, "profile": self.profile, **codec,
+                "workers": self.workers, "densify": self.densify, "method": self.method}
 
 
 @dataclass

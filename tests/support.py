@@ -80,6 +80,33 @@ def wait_delivered(out, count, timeout_s=60):
     raise AssertionError(f"{len(delivered(out))} of {count} records delivered after {timeout_s} s")
 
 
+def free_port():
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    import socket
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def wait_metric(port, sample, value, timeout_s=60):
+    """Wait until a daemon's /metrics on ``port`` says ``sample value`` (the sample as
+    Prometheus writes it, labels included): a count reached, not a sleep guessed."""
+    import urllib.request
+    line = f"{sample} {float(value)}"
+    deadline = time.monotonic() + timeout_s
+    text = ""
+    while time.monotonic() < deadline:
+        try:
+            text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+        except OSError:
+            text = ""                            # not serving yet
+        if line in text.splitlines():
+            return text
+        time.sleep(0.05)
+    found = [t for t in text.splitlines() if t.startswith(sample.split("{")[0])]
+    raise AssertionError(f"no {line!r} after {timeout_s} s: {found}")
+
+
 def wait_for_log(path, text, timeout_s=60, after=0):
     """The offset just past the first ``text`` in the log file ``path`` at or beyond
     offset ``after``, waiting for it: a daemon's step seen done, not slept on."""

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zmq
 
-from support import frame_parts, synthetic_frame, tear_down, wait_for_log
+from support import free_port, frame_parts, synthetic_frame, tear_down, wait_for_log
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.process import DaemonProcess
@@ -529,15 +529,10 @@ def test_a_dead_worker_process_is_replaced_and_its_frame_counted(tmp_path):
         assert seqs == sorted(seqs) and len(seqs) + summary["errors"].get("encode_timeout", 0) == 8
 
 
-def _free_port():
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
 
 def test_metrics_endpoint_counts_frames_errors_and_latency(tmp_path):
     import urllib.request
-    port = _free_port()
+    port = free_port()
     with encoder_with_records(tmp_path, "--workers", "1", "--metrics-port", str(port)) as (scanner, encoder, records):
         for seq in range(3):
             scanner.send_multipart(frame_parts(seq))

@@ -522,7 +522,8 @@ def test_a_mesh_read_in_the_wrong_unit_is_named_both_ways(tmp_path, capsys):
                       "if its lengths are in millimetres, drop --units m; else use larger spacings"])
     plane_m = tmp_path / "plane_m.obj"            # the same plane in metres
     plane_m.write_text("v 0 0 0\nv 0.3 0 0.001\nv 0.3 0.3 0.002\nv 0 0.3 0.001\nf 1 2 3\nf 1 3 4\n")
-    one_error(capsys, "encode", plane_m, "-o", tmp_path / "x.dct", expect="if its lengths are in metres, give --units m")
+    one_error(capsys, "encode", plane_m, "-o", tmp_path / "x.dct",
+              expect="if its lengths are in metres, give --units m")
     assert run(capsys, "encode", plane_m, "-o", tmp_path / "x.dct", "--units", "m")[0] == 0
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zmq
 
-from support import delivered, frame_parts, synthetic_frame, tear_down, wait_delivered
+from support import delivered, frame_parts, free_port, synthetic_frame, tear_down, wait_delivered, wait_metric
 from surfpatch.codec import Grid, output_rows, profile_codec
 from surfpatch.daemon.checkpoint import Checkpoint, Quarantine
 from surfpatch.daemon.encoder import encode_frame
@@ -46,8 +46,10 @@ def test_an_oversized_frame_drops_the_link_which_is_counted_and_connected_again(
     scanner's PUSH blocked for ever."""
     context = zmq.Context()
     scanner, endpoint = _scanner(context, zmq.XPUB if mode == "sub" else zmq.PUSH)
+    port = free_port()
     encoder = DaemonProcess(["encoder", "--ingest", endpoint, "--ingest-mode", mode, "--publish", "tcp://127.0.0.1:*",
-                             "--max-message-mb", "1", "--max-inflight", "1000"], tmp_path / "encoder.log")
+                             "--max-message-mb", "1", "--max-inflight", "1000", "--metrics-port", str(port)],
+                            tmp_path / "encoder.log")
     try:
         encoder.wait_for("ready", 60)
         if mode == "sub":
@@ -61,7 +63,7 @@ def test_an_oversized_frame_drops_the_link_which_is_counted_and_connected_again(
             time.sleep(2)
         for seq in range(2, 27):
             scanner.send_multipart(frame_parts(seq), flags=zmq.NOBLOCK if mode == "sub" else 0)
-        time.sleep(2)
+        wait_metric(port, 'surfpatch_encoder_records_published_total{sensor="cam0"}', 26)
         summary = encoder.stop()
         assert summary["errors"] == {"link_dropped": 1}
         assert summary["frames_in"] == 26 and summary["records_out"] == 26       # the 25 after it, and the first
@@ -216,18 +218,13 @@ def test_ghosts_skippers_and_hijackers_change_nothing_for_a_real_receiver(tmp_pa
         tear_down((encoder, receiver), peers + [scanner], context)
 
 
-def _free_port():
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
 
 def test_a_lost_spool_is_reported_to_the_receiver_as_an_epoch_change(tmp_path):
     """After the spool was lost, the new spool's epoch was adopted without a word, and
     176 records rx1 never received were abandoned."""
     context = zmq.Context()
     scanner, scanner_endpoint = _scanner(context, zmq.PUSH)
-    port = _free_port()
+    port = free_port()
     encoder, endpoint = _reliable_encoder(tmp_path, scanner_endpoint, port=port)
     receiver = _reliable_receiver(tmp_path, endpoint)
     try:

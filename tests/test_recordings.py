@@ -2,7 +2,6 @@
 built here with rosbags from the real Kinect frames, replayed through a real encoder
 and receiver, and the receiver's MCAP read back with rosbags and mcap."""
 
-import socket
 import subprocess
 import sys
 
@@ -10,8 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from support import (EXAMPLES, KINECT_INTRINSICS, SHARED_DATA, delivered, one_error, run, usage_error, wait_delivered,
-                     write_depth_bag)
+from support import (EXAMPLES, KINECT_INTRINSICS, SHARED_DATA, delivered, free_port, one_error, run, usage_error,
+                     wait_delivered, write_depth_bag)
 from surfpatch.bags import BagError, DepthRecording
 from surfpatch.codec import Camera
 from surfpatch.daemon.process import DaemonProcess
@@ -190,11 +189,6 @@ def test_bench_takes_a_recording_as_consecutive_frames(tmp_path, capsys):
     assert len([row for row in rows if row["codec"] == "compact-temporal" and row["setting"] == "e=1"]) == 2
 
 
-def _free_port():
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
 
 def open3d_cloud(depth):
     o3d = pytest.importorskip("open3d")
@@ -211,7 +205,7 @@ def test_a_replayed_recording_comes_out_as_open3ds_clouds_and_an_mcap(tmp_path, 
     from rosbags.highlevel import AnyReader
     frames = kinect_frames()
     bag = write_depth_bag(bag_path(tmp_path, kind), kind, frames, encoding=encoding, compressed=compressed)
-    port = _free_port()
+    port = free_port()
     encoder = DaemonProcess(["encoder", "--ingest", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
                              "--max-error", max_error, "--wait-subscribers", "1"], tmp_path / "encoder.log")
     receiver = None

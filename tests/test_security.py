@@ -14,7 +14,7 @@ import time
 import pytest
 import zmq
 
-from support import frame_parts, tear_down, wait_delivered
+from support import frame_parts, tear_down, wait_delivered, wait_for_log
 from surfpatch.codec import SurfpatchError
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.security import (CurveServer, KeyFileError, generate_keys, load_secret, make_curve_client,
@@ -48,9 +48,11 @@ def test_key_files_are_written_private_and_checked(tmp_path, monkeypatch):
         resolve_path("credential:enc.key")
 
 
-def _count(sock, wait_s=0.3):
+def _count(sock, wait_s=0.3, first_wait_s=None):
+    """Messages ``sock`` receives until none comes for ``wait_s`` (``first_wait_s`` for
+    the first: what a loaded machine's handshake may take)."""
     n = 0
-    while sock.poll(int(wait_s * 1000)):
+    while sock.poll(int((wait_s if n or first_wait_s is None else first_wait_s) * 1000)):
         sock.recv_multipart()
         n += 1
     return n
@@ -75,10 +77,14 @@ def test_only_allowed_keys_get_in_and_the_self_test_catches_an_open_door(keys):
                 make_curve_client(sock, secret, keys / "server/encoder.key")
             sock.connect(endpoint)
             clients[name] = sock
-        time.sleep(0.5)
+        # The allowed client's subscription reaching the XPUB is its handshake done (a
+        # sleep here lost messages on a loaded machine).
+        assert pub.poll(20_000) and pub.recv() == b"\x01"
         for n in range(5):
             pub.send_multipart([b"x", b"%d" % n])
-        assert {name: _count(sock) for name, sock in clients.items()} == {"allowed": 5, "unknown": 0, "null": 0}
+        first = {"allowed": 20.0, "unknown": 0.5, "null": 0.5}
+        assert {name: _count(sock, 1.0, first[name]) for name, sock in clients.items()} == {
+            "allowed": 5, "unknown": 0, "null": 0}
         for sock in clients.values():
             sock.close()
         server.stop()
@@ -102,10 +108,10 @@ def test_only_allowed_keys_get_in_and_the_self_test_catches_an_open_door(keys):
         context.destroy(linger=0)
 
 
-def _curve_encoder(tmp_path, keys, scanner_endpoint, reliable=True):
+def _curve_encoder(tmp_path, keys, scanner_endpoint, reliable=True, extra=()):
     args = ["encoder", "--ingest", scanner_endpoint, "--ingest-mode", "pull", "--publish", "tcp://127.0.0.1:*",
             "--workers", "1", "--curve-secret", str(keys / "server/encoder.key_secret"),
-            "--curve-clients", str(keys / "clients")]
+            "--curve-clients", str(keys / "clients"), *extra]
     if reliable:
         args += ["--delivery", "reliable", "--spool", str(tmp_path / "spool"), "--task-timeout-s", "60"]
     encoder = DaemonProcess(args, tmp_path / "encoder.log")
@@ -171,24 +177,25 @@ def test_a_good_stream_loses_nothing_under_a_junk_flood_and_strangers_get_nothin
 
 def test_a_revoked_key_loses_its_open_session_on_sighup(tmp_path, keys):
     context, scanner, scanner_endpoint = _scanner()
-    encoder, endpoint = _curve_encoder(tmp_path, keys, scanner_endpoint, reliable=False)
+    # It ingests (PULL: the frames wait) only once the subscriber below is in.
+    encoder, endpoint = _curve_encoder(tmp_path, keys, scanner_endpoint, reliable=False,
+                                       extra=["--wait-subscribers", "1"])
     sub = context.socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"")
     sub.setsockopt(zmq.LINGER, 0)
     make_curve_client(sub, keys / "clients/rx1.key_secret", keys / "server/encoder.key")
     sub.connect(endpoint)
     try:
-        time.sleep(1.0)
         for seq in range(5):
             scanner.send_multipart(frame_parts(seq))
-        assert _count(sub, 3.0) == 5
+        encoder.wait_for("ingesting", 60)
+        assert _count(sub, 1.0, 20.0) == 5
         (keys / "clients/rx1.key").unlink()
         encoder.process.send_signal(signal.SIGHUP)
-        time.sleep(1.5)
+        wait_for_log(tmp_path / "encoder.log", "every session was reset")
         for seq in range(5, 10):
             scanner.send_multipart(frame_parts(seq))
         assert _count(sub, 2.0) == 0
-        assert "every session was reset" in (tmp_path / "encoder.log").read_text()
     finally:
         encoder.kill()
         sub.close()
@@ -217,9 +224,10 @@ def test_the_receivers_publish_socket_lets_in_only_allowed_consumers(tmp_path, k
     pub = context.socket(zmq.XPUB)
     pub.setsockopt(zmq.LINGER, 0)
     port = pub.bind_to_random_port("tcp://127.0.0.1")
+    # It reads its records only once the viewer is in: they wait in its SUB till then.
     receiver = DaemonProcess(["receiver", "--connect", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
                         "--curve-secret", str(keys / "clients/rx1.key_secret"), "--publish-clients",
-                        str(tmp_path / "consumers")], tmp_path / "receiver.log")
+                        str(tmp_path / "consumers"), "--wait-subscribers", "1"], tmp_path / "receiver.log")
     try:
         endpoint = receiver.wait_for("ready", 60)["publish"]
         consumers = {}
@@ -233,7 +241,6 @@ def test_the_receivers_publish_socket_lets_in_only_allowed_consumers(tmp_path, k
             consumers[name] = sock
         assert pub.poll(10_000)
         pub.recv()                                   # the receiver's subscription
-        time.sleep(1.0)
         from surfpatch.codec import CompactCodec, Grid
         import numpy as np
         codec = CompactCodec(1.0)
@@ -241,7 +248,9 @@ def test_the_receivers_publish_socket_lets_in_only_allowed_consumers(tmp_path, k
         for seq in range(3):
             pub.send_multipart(pack_record(codec.encode(Grid(np.full((8, 8), 900.0))), sensor="cam0", seq=seq,
                                            capture_ns=time.time_ns(), shape=[8, 8], codec=codec.get_config()))
-        assert {name: _count(sock, 3.0) for name, sock in consumers.items()} == {"viewer": 3, "intruder": 0}
+        first = {"viewer": 20.0, "intruder": 1.0}
+        assert {name: _count(sock, 1.0, first[name]) for name, sock in consumers.items()} == {"viewer": 3,
+                                                                                              "intruder": 0}
         for sock in consumers.values():
             sock.close()
     finally:
