@@ -120,13 +120,18 @@ def add_input_options(parser):
     group.add_argument("--units", choices=tuple(UNITS), default=None,
                        help="length unit of a mesh, range grid or .npy/.npz grid (default: mm, but m for a "
                             "Stanford range grid); depth frames are uint16 mm")
+    add_camera_options(group)
+
+
+def add_camera_options(group):
+    """A depth image's camera and depth scale (`encode`, `eval` and `replay` alike)."""
     group.add_argument("--intrinsics", default=None, metavar="FX,FY,CX,CY|FILE",
-                       help="depth images: the pinhole camera, in pixels or as a file (Open3D "
-                            "PinholeCameraIntrinsic .json, ROS camera_info .yaml); default: the frame's "
-                            "sidecar, else none (a height field)")
+                       help="16-bit depth images: the pinhole camera, in pixels or as a file (Open3D "
+                            "PinholeCameraIntrinsic .json, ROS camera_info .yaml); default: the frame's sidecar "
+                            "<frame>.json 'intrinsics' (what simulate writes), else none (a height field)")
     group.add_argument("--depth-scale", type=positive_float("a depth scale (units per metre)"), default=None,
-                       metavar="S", help="depth images: units per metre (default 1000, mm; TUM 5000, RealSense "
-                                         "D405 10000)")
+                       metavar="S", help="16-bit depth images and 16UC1/mono16 recordings: units per metre "
+                                         "(default: the camera's, else 1000, mm; TUM 5000, RealSense D405 10000)")
 
 
 def add_recording_options(parser):

@@ -5,8 +5,9 @@ import sys
 
 from surfpatch.codec.names import PROFILE_NAMES, TRANSFORMS
 
-from .common import (UsageError, add_densify_options, add_recording_options, add_scanner_options, bind_endpoint, expand,
-                     fraction, int_in, json_safe, non_negative_mm, open_recording, positive_float, publish_to)
+from .common import (UsageError, add_camera_options, add_densify_options, add_recording_options, add_scanner_options,
+                     bind_endpoint, expand, fraction, int_in, json_safe, non_negative_mm, open_recording,
+                     positive_float, publish_to)
 
 
 def register(commands):
@@ -54,14 +55,7 @@ def register(commands):
     replay.add_argument("files", nargs="+", metavar="FILES",
                         help="one recording, or depth frames (.png/.tif uint16 mm, .npy, .npz) or folders of them, "
                              "sent in the order given (a folder's frames sorted by name)")
-    frames = replay.add_argument_group("depth frames (as encode takes them)")
-    frames.add_argument("--intrinsics", default=None, metavar="FX,FY,CX,CY|FILE",
-                        help="16-bit images: the pinhole camera, in pixels or as a file (Open3D "
-                             "PinholeCameraIntrinsic .json, ROS camera_info .yaml); default: each frame's sidecar "
-                             "<frame>.json 'intrinsics' (what simulate writes), else none (a height field)")
-    frames.add_argument("--depth-scale", type=positive_float("a depth scale (units per metre)"), default=None,
-                        metavar="S", help="16-bit images and 16UC1/mono16 recordings: units per metre (default: the "
-                                          "camera's, else 1000, mm; TUM 5000, RealSense D405 10000)")
+    add_camera_options(replay.add_argument_group("depth frames (as encode takes them)"))
     group = add_recording_options(replay)
     group.add_argument("--realtime", action="store_true",
                        help="keep the recorded spacing of the frames instead of --fps")
