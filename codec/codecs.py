@@ -16,13 +16,16 @@ record's sidecar or a wire header says everything a decoder needs.  When an enco
 format changes, its id changes, so old data never decodes with the wrong algorithm.
 """
 
+from pathlib import PurePath
+
 from .errors import RecordError, SurfpatchError
 from .grid import Grid
-from .names import CODEC_OPTIONS
+from .names import CODEC_OPTIONS, COMPACT_FORMAT_PREFIX, RECORD_SUFFIXES
 from .quality import check_q
-from .records import TRANSFORMS, dumps, loads, resolve_precision
+from .records import MAX_SAMPLES, TRANSFORMS, dumps, loads, record_lines, resolve_precision
 
-__all__ = ["PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec", "register_codec", "registered_codecs",
+__all__ = ["Codec", "PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec", "register_codec", "registered_codecs",
+           "record_codec", "declared_shape",
            "profile_codec", "PROFILES", "choose_codec", "OptionConflict", "CODEC_DEFAULTS", "FrameStreamEncoder",
            "FrameStreamDecoder", "encode", "decode"]
 
@@ -30,8 +33,94 @@ _REGISTRY = {}
 
 
 def register_codec(cls):
+    """Register a :class:`Codec` subclass under its ``codec_id`` (a class decorator):
+    its configs then rebuild it (:func:`get_codec`), and the records whose first line
+    it :meth:`~Codec.claims` are read through it (:func:`record_codec`)."""
+    if not (isinstance(cls, type) and issubclass(cls, Codec)) or not cls.codec_id:
+        raise TypeError(f"{cls!r}: a codec is a Codec subclass with a codec_id")
     _REGISTRY[cls.codec_id] = cls
     return cls
+
+
+class Codec:
+    """The contract every registered codec keeps; the daemons, record files, the array
+    API, numcodecs and zarr reach codecs through it and the registry alone.
+
+    A codec is built from its config (``from_config(get_config())`` is the same
+    codec), turns a :class:`Grid` into record text and back, and gives its stream
+    coders.  Its records say whose they are in their first line: the registry asks
+    each codec whether it :meth:`claims` a record, which tells the shape it declares
+    before anything is decoded, and :meth:`for_record` gives the codec that decodes it.
+    """
+
+    #: Registry key; changes whenever the encoded format does.
+    codec_id: str = ""
+    #: What its records are called (``record_kind``), and their first line described.
+    kind: str = ""
+    header_help: str = ""
+    #: Whether a record's header holds its origin, pose and camera (else a record
+    #: file's sidecar supplies them).
+    header_places: bool = False
+
+    def encode(self, grid: Grid) -> str:
+        raise NotImplementedError
+
+    def decode(self, text: str, source: str = "record", *, max_samples: "int | None" = None) -> Grid:
+        raise NotImplementedError
+
+    def get_config(self) -> dict:
+        raise NotImplementedError
+
+    @classmethod
+    def from_config(cls, config: dict) -> "Codec":
+        return cls(**config)
+
+    def stream_encoder(self, key_interval: int = 1):
+        """Every frame coded alone, unless a codec keeps state between frames."""
+        return _frame_stream(self, key_interval)
+
+    def stream_decoder(self):
+        return FrameStreamDecoder(self)
+
+    @classmethod
+    def claims(cls, first_line: str) -> bool:
+        """Whether a record beginning with ``first_line`` is this codec's."""
+        return False
+
+    @classmethod
+    def declared_shape(cls, first_line: str, source: str = "record") -> "tuple[int, int]":
+        """(rows, cols) the record says it decodes to, from its first line alone: a
+        reader holds it to a budget before decoding allocates for it."""
+        raise NotImplementedError
+
+    @classmethod
+    def for_record(cls, text: str, source: str = "record", *, config: "dict | None" = None,
+                   name: "str | None" = None, transform: "str | None" = None) -> "Codec":
+        """The codec that decodes ``text``, a record this class claims: from its
+        header, else its sidecar's ``config``, the file's ``name`` or a user's
+        ``transform`` (RecordError when those do not apply)."""
+        if transform is not None:
+            raise RecordError(f"a {cls.kind} record names its own settings; --transform {transform} does not "
+                              "apply", None, source)
+        return cls.from_config({k: v for k, v in config.items() if k != "id"}) if config else cls()
+
+
+def record_codec(text, source="record"):
+    """The registered :class:`Codec` class whose records begin as ``text`` does (the
+    first registered that claims it); RecordError naming what line 1 is instead."""
+    first = record_lines(text, source)[0]
+    for cls in _REGISTRY.values():
+        if cls.claims(first):
+            return cls
+    kinds = [cls.header_help for cls in _REGISTRY.values() if cls.header_help]
+    raise RecordError(f"not a surfpatch record: line 1 is neither {' nor '.join(kinds)}, it begins {first[:40]!r}",
+                      None, source)
+
+
+def declared_shape(text, source="record"):
+    """(rows, cols) a record declares, by the codec that claims it."""
+    first = text.split("\n", 1)[0].rstrip("\r")
+    return record_codec(first, source).declared_shape(first, source)
 
 
 def registered_codecs():
@@ -83,10 +172,12 @@ def get_codec(config):
 
 
 @register_codec
-class PaperCodec:
+class PaperCodec(Codec):
     """The paper's profile: Tables 1-3 ASCII records, exactly as the notes read them."""
 
     codec_id = "surfpatch.paper.v1"
+    kind = "paper"
+    header_help = "a paper header (k1 k2 D1 D2 Q)"
 
     def __init__(self, transform="dct", q=100, precision=None):
         if transform not in TRANSFORMS:
@@ -99,36 +190,71 @@ class PaperCodec:
         """Record text of ``grid``."""
         return dumps(grid, self.transform, self.q, self.precision)
 
-    def decode(self, text, source="record", origin_mm=(0.0, 0.0), pose=None):
+    def decode(self, text, source="record", origin_mm=(0.0, 0.0), pose=None, *, max_samples=MAX_SAMPLES):
         """Grid of record ``text``; the header's Q must match the codec's."""
-        grid, header = loads(text, self.transform, source=source)
+        try:
+            grid, header = loads(text, self.transform, source=source, max_samples=max_samples)
+        except RecordError as exc:
+            if self.transform_from is None:
+                raise
+            raise _with_transform_hint(exc, text, self.transform, self.transform_from, max_samples) from None
         if header.q != self.q:
             raise RecordError(f"header has Q={header.q} but the codec says Q={self.q}", 1, source)
         return grid.replace(origin_mm=origin_mm, pose=grid.pose if pose is None else pose)
 
-    def stream_encoder(self, key_interval=1):
-        return _frame_stream(self, key_interval)
-
-    def stream_decoder(self):
-        return FrameStreamDecoder(self)
+    #: Where :meth:`for_record` found the transform (None: a config said it).
+    transform_from = None
 
     def get_config(self):
         return {"id": self.codec_id, "transform": self.transform, "q": self.q, "precision": self.precision}
 
     @classmethod
-    def from_config(cls, config):
-        return cls(**config)
+    def claims(cls, first_line):
+        words = first_line.split()
+        if len(words) != 5:
+            return False
+        try:
+            [float(w) for w in words[:2]] + [int(w) for w in words[2:]]
+        except ValueError:
+            return False
+        return True
+
+    @classmethod
+    def declared_shape(cls, first_line, source="record"):
+        words = first_line.split()
+        return int(words[2]), int(words[3])
+
+    @classmethod
+    def for_record(cls, text, source="record", *, config=None, name=None, transform=None):
+        """The header names no transform: ``transform`` (--transform) says it, else the
+        sidecar's ``config``, else the suffix of ``name`` (``.dft``, ``.dct``, ``.dwt``).
+        Any Q decodes: it is the header's."""
+        named = config.get("transform") if config else None
+        if transform is not None and named is not None and transform != named:
+            raise RecordError(f"--transform {transform} contradicts its sidecar ({named})", None, source)
+        suffix = PurePath(name).suffix.lower() if name else ""
+        chosen = transform or named or RECORD_SUFFIXES.get(suffix)
+        if chosen is None:
+            raise RecordError("a paper record, but cannot tell the transform: pass --transform, keep RECORD.json "
+                              "beside it, or name it .dft, .dct or .dwt", None, source)
+        q = int(text.split("\n", 1)[0].split()[4])
+        codec = cls(chosen, q if 1 <= q <= 100 else 100)      # a Q out of range: loads names it, with its line
+        codec.transform_from = ("--transform" if transform else "its sidecar" if named else f"its suffix {suffix}")
+        return codec
 
     def __repr__(self):
         return f"PaperCodec(transform={self.transform!r}, q={self.q}, precision={self.precision})"
 
 
 @register_codec
-class CompactCodec:
+class CompactCodec(Codec):
     """The compact profile (:mod:`.compact`): error-bounded, or the paper's transform
     with entropy-coded coefficients when ``transform`` is given."""
 
     codec_id = "surfpatch.compact.v3"
+    kind = "compact"
+    header_help = f"a compact header ({COMPACT_FORMAT_PREFIX}N ...)"
+    header_places = True
     #: The record format this codec writes; it reads every format this surfpatch reads.
     version = 3
 
@@ -153,10 +279,10 @@ class CompactCodec:
         return encode_compact(grid, self.max_error_mm, self.relative_error, self.transform, self.q, self.precision,
                               self.effort, self.version)
 
-    def decode(self, text, source="record", origin_mm=None, pose=None):
-        """Grid of a compact record (its header carries placement and settings)."""
+    def decode(self, text, source="record", origin_mm=None, pose=None, *, max_samples=MAX_SAMPLES):
+        """Grid of a compact record of any format (its header carries placement and settings)."""
         from .compact import decode_compact
-        grid = decode_compact(text, source)
+        grid = decode_compact(text, source, max_samples=max_samples)
         changes = {}
         if origin_mm is not None:
             changes["origin_mm"] = origin_mm
@@ -177,6 +303,25 @@ class CompactCodec:
         """Follows any compact stream: key frames, delta frames, transform mode."""
         from .compact import TemporalDecoder
         return TemporalDecoder()
+
+    @classmethod
+    def claims(cls, first_line):
+        return first_line.startswith(COMPACT_FORMAT_PREFIX)
+
+    @classmethod
+    def declared_shape(cls, first_line, source="record"):
+        from .compact.header import parse_compact_header
+        header = parse_compact_header(first_line, source)
+        return header.rows, header.cols
+
+    @classmethod
+    def for_record(cls, text, source="record", *, config=None, name=None, transform=None):
+        """Any compact codec decodes every compact format, and the header holds the
+        settings: the sidecar's config is not needed."""
+        if transform is not None:
+            raise RecordError(f"a compact record names its own settings; --transform {transform} does not apply",
+                              None, source)
+        return cls()
 
     def get_config(self):
         config = {"id": self.codec_id, "max_error_mm": self.max_error_mm, "relative_error": self.relative_error}
@@ -292,3 +437,19 @@ def choose_codec(profile, given, defaults=None, spell=_flag):
                  + f", effort {codec.effort}"
                  + (f", key frame every {stream['key_interval']}" if stream["key_interval"] > 1 else ""))
     return codec, stream, described
+
+
+def _with_transform_hint(error, text, transform, origin, limit):
+    """``error`` (a paper record that failed as ``transform``) saying which transform it
+    was read as and why, and which one it does parse as, if any (a DCT record named
+    .dft failed with "line 2: L must be an integer" and no word of the transform)."""
+    hint = f" (read as a {transform} record, from {origin}"
+    for other in TRANSFORMS:
+        if other != transform:
+            try:
+                loads(text, other, source="", max_samples=limit)
+            except RecordError:
+                continue
+            hint += f"; it parses as a {other} record: pass --transform {other} or rename it"
+            break
+    return RecordError(error.message + hint + ")", error.line, error.source)

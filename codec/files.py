@@ -23,10 +23,9 @@ import json
 from pathlib import Path
 
 from .camera import Camera
-from .codecs import PaperCodec
+from .codecs import declared_shape, record_codec, registered_codecs
 from .errors import InputError, RecordError
-from .names import COMPACT_FORMAT_PREFIX, COMPACT_SUFFIX, RECORD_SUFFIXES, TRANSFORMS
-from .records import record_lines
+from .names import COMPACT_SUFFIX, RECORD_SUFFIXES
 
 __all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
            "declared_shape", "read_record_text", "record_kind", "load_record"]
@@ -80,34 +79,9 @@ def read_record_text(path):
 
 
 def record_kind(text, source="record"):
-    """``"compact"`` or ``"paper"``, from the first line alone."""
-    first = record_lines(text, source)[0]
-    if first.startswith(COMPACT_FORMAT_PREFIX):
-        return "compact"
-    words = first.split()
-    if len(words) == 5:
-        try:
-            [float(w) for w in words[:2]] + [int(w) for w in words[2:]]
-        except ValueError:
-            pass
-        else:
-            return "paper"
-    raise RecordError(f"not a surfpatch record: line 1 is neither a compact header ({COMPACT_FORMAT_PREFIX}N ...) "
-                      f"nor a paper header (k1 k2 D1 D2 Q), it begins {first[:40]!r}", None, source)
-
-
-def declared_shape(text, source="record"):
-    """(rows, cols) a record says it decodes to, from its first line alone, so a
-    receiver can hold it to what the message promised before decoding allocates for
-    it (a 16 KB paper record can declare 8192 x 8192 empty rows)."""
-    first = text.split("\n", 1)[0].rstrip("\r")
-    if first.startswith(COMPACT_FORMAT_PREFIX):
-        from .compact.header import parse_compact_header
-        header = parse_compact_header(first, source)
-        return header.rows, header.cols
-    if record_kind(first, source) == "paper":
-        words = first.split()
-        return int(words[2]), int(words[3])
+    """What the codec that claims the record calls it (``"compact"``, ``"paper"``),
+    from its first line alone (:func:`~.codecs.record_codec`)."""
+    return record_codec(text, source).kind
 
 
 def _read_sidecar(record_path):
@@ -129,66 +103,27 @@ def _read_sidecar(record_path):
     return config, origin, pose, camera
 
 
-def _with_transform_hint(error, text, transform, origin, limit):
-    """``error`` (a paper record that failed as ``transform``) saying which transform it
-    was read as and why, and which one it does parse as, if any (a DCT record named
-    .dft failed with "line 2: L must be an integer" and no word of the transform)."""
-    from .records import loads
-    hint = f" (read as a {transform} record, from {origin}"
-    for other in TRANSFORMS:
-        if other != transform:
-            try:
-                loads(text, other, source="", max_samples=limit)
-            except RecordError:
-                continue
-            hint += f"; it parses as a {other} record: pass --transform {other} or rename it"
-            break
-    return RecordError(error.message + hint + ")", error.line, error.source)
-
-
-def _paper_transform(path, given, named, source):
-    """(transform, where it came from) of a paper record: ``given`` (--transform), else
-    its sidecar's ``named``, else its suffix."""
-    if given is not None and named is not None and given != named:
-        raise RecordError(f"--transform {given} contradicts its sidecar ({named})", None, source)
-    transform = given or named or RECORD_SUFFIXES.get(Path(path).suffix.lower())
-    if transform is None:
-        raise RecordError("a paper record, but cannot tell the transform: pass --transform, keep RECORD.json "
-                          "beside it, or name it .dft, .dct or .dwt", None, source)
-    return transform, "--transform" if given else "its sidecar" if named else f"its suffix {Path(path).suffix}"
-
-
 def load_record(path, transform=None, max_samples=None):
     """The :class:`~surfpatch.codec.Grid` a record file decodes to, in the input's own
     coordinates when its sidecar says where the patch was.
 
-    ``transform`` names a paper record's transform when neither the sidecar nor the
-    suffix does (and must agree with them when they do)."""
-    from .compact import decode_compact
-    from .records import MAX_SAMPLES, loads
+    The codec that claims the record's first line decodes it (the registry:
+    :func:`~.codecs.record_codec`), told its sidecar's config, the file's name and
+    ``transform`` (a paper record's transform, when neither the sidecar nor the
+    suffix names it; it must agree with them when they do)."""
+    from .records import MAX_SAMPLES
     limit = MAX_SAMPLES if max_samples is None else max_samples
     source = str(path)
     text = read_record_text(path)
-    kind = record_kind(text, source)
+    reader = record_codec(text, source)
     sidecar = _read_sidecar(path)
     config = sidecar[0] if sidecar else None
-    if kind == "compact":
-        if transform is not None:
-            raise RecordError(f"a compact record names its own settings; --transform {transform} does not apply",
-                              None, source)
-        if config is not None and config["id"] == PaperCodec.codec_id:
-            raise RecordError(f"its sidecar {sidecar_path(path).name} describes a paper record, but this is a "
-                              "compact one", None, source)
-        return decode_compact(text, source=source, max_samples=limit)
-    if config is not None and config["id"] != PaperCodec.codec_id:
+    if config is not None and not issubclass(registered_codecs().get(config["id"], type(None)), reader):
         raise RecordError(f"its sidecar {sidecar_path(path).name} describes a {config['id']} record, but this is "
-                          "a paper one (k1 k2 D1 D2 Q)", None, source)
-    transform, origin = _paper_transform(path, transform, config.get("transform") if config else None, source)
-    try:
-        grid, _ = loads(text, transform, source=source, max_samples=limit)
-    except RecordError as exc:
-        raise _with_transform_hint(exc, text, transform, origin, limit) from None
-    if sidecar is not None:
+                          f"a {reader.kind} one ({reader.header_help})", None, source)
+    codec = reader.for_record(text, source, config=config, name=Path(path).name, transform=transform)
+    grid = codec.decode(text, source, max_samples=limit)
+    if sidecar is not None and not reader.header_places:
         grid = grid.replace(origin_mm=sidecar[1], pose=grid.pose if sidecar[2] is None else sidecar[2],
                             camera=sidecar[3])
     return grid

@@ -10,7 +10,6 @@ import time
 from collections import OrderedDict
 
 from surfpatch.codec import densify, get_codec, output_rows
-from surfpatch.codec.files import declared_shape
 
 from .wire import WireError, unpack
 
@@ -98,7 +97,10 @@ def reconstruct_message(message, densify_m=0, method="laplace", streams=None, ti
     except UnicodeDecodeError:
         raise WireError("bad_record", "record payload is not ASCII") from None
     source = f"record {message.sensor}#{message.seq}"
-    declared = declared_shape(text, source)
+    first = text.split("\n", 1)[0].rstrip("\r")
+    if not type(codec).claims(first):
+        raise WireError("bad_record", f"the record is not a {codec.codec_id} record (its header says that codec)")
+    declared = codec.declared_shape(first, source)
     if list(declared) != list(message.header["shape"]):
         # Before decoding: what a record declares is what it allocates.
         raise WireError("bad_record", f"record declares {declared[0]} x {declared[1]}, its header "

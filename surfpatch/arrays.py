@@ -36,10 +36,9 @@ def frame_of(array):
 def compact_encode(array, max_error=0.0, relative_error=0.0, pitch_mm=(1.0, 1.0), camera=None, effort="fast"):
     """The compact record (ASCII bytes) of one depth frame; ``effort`` is ``fast``
     (real-time) or ``max`` (smaller, slower to encode)."""
-    from surfpatch.codec import Grid
-    from surfpatch.codec.compact import encode_compact
+    from surfpatch.codec import CompactCodec, Grid
     grid = Grid.of_frame(frame_of(array), *pitch_mm, camera=camera)
-    return encode_compact(grid, max_error, relative_error, effort=effort).encode("ascii")
+    return CompactCodec(max_error, relative_error, effort=effort).encode(grid).encode("ascii")
 
 
 #: The most samples a chunk decodes to without an ``out`` that says its size (the
@@ -52,19 +51,20 @@ def compact_decode(data, out=None, dtype=None, max_samples=MAX_SAMPLES):
     into ``out`` (uint16: 0 = invalid; float: NaN) of the frame's size, which is
     returned.  What the record declares is held to ``out``'s size, or to
     ``max_samples``, before anything is decoded (ValueError)."""
-    from surfpatch.codec import RecordError
-    from surfpatch.codec.compact import decode_compact
-    from surfpatch.codec.files import declared_shape
+    from surfpatch.codec import RecordError, record_codec
     try:
         text = bytes(data).decode("ascii")
     except UnicodeDecodeError:
         raise RecordError("a compact record is ASCII; these bytes are not", None, "array") from None
-    rows, cols = declared_shape(text, "array")
+    reader = record_codec(text, "array")                  # the registry: the codec that claims the record
+    if reader.kind != "compact":
+        raise RecordError(f"a chunk holds a compact record, and this is a {reader.kind} one", None, "array")
+    rows, cols = reader.declared_shape(text.split("\n", 1)[0], "array")
     limit = np.asarray(out).size if out is not None else max_samples
     if rows * cols > limit or (out is not None and rows * cols != limit):
         raise ValueError(f"the chunk's record declares {rows} x {cols} samples; "
                          + (f"out holds {limit}" if out is not None else f"more than the {limit} allowed"))
-    z = decode_compact(text, source="array").z_mm
+    z = reader.for_record(text, "array").decode(text, "array", max_samples=limit).z_mm
     if out is None and dtype is None:
         return z
     if out is None:

@@ -1,0 +1,99 @@
+"""The codec contract (issue 29): a new codec is one `Codec` subclass and one
+`register_codec`, and then every reader reaches it through the registry: record files
+(`load_record`, `surfpatch decode`), the receiver's reconstruction, `get_codec` from a
+config.  A toy codec proves it, in a process of its own so the registry of the rest of
+the suite is untouched."""
+
+import subprocess
+import sys
+
+import pytest
+
+from support import REPO
+from surfpatch.codec import CompactCodec, PaperCodec, RecordError, declared_shape, record_codec, register_codec
+
+TOY = r'''
+import json, sys
+import numpy as np
+from pathlib import Path
+from surfpatch.codec import Codec, Grid, RecordError, get_codec, load_record, register_codec, save_record
+
+
+@register_codec
+class ToyCodec(Codec):
+    """Integer mm, a line per row: "TOY rows cols" then the values, 0 for invalid."""
+    codec_id = "test.toy.v1"
+    kind = "toy"
+    header_help = "a toy header (TOY rows cols)"
+
+    def __init__(self, offset_mm=0):
+        self.offset_mm = int(offset_mm)
+
+    def encode(self, grid):
+        z = np.where(grid.valid, np.rint(grid.z_mm) + self.offset_mm, 0).astype(int)
+        return f"TOY {z.shape[0]} {z.shape[1]} {self.offset_mm}\n" + "".join(
+            " ".join(map(str, row)) + "\n" for row in z)
+
+    def decode(self, text, source="record", *, max_samples=None):
+        lines = text.splitlines()
+        rows, cols = self.declared_shape(lines[0], source)
+        z = np.array([[float(v) for v in line.split()] for line in lines[1:]]).reshape(rows, cols)
+        return Grid(np.where(z > 0, z - int(lines[0].split()[3]), np.nan))
+
+    def get_config(self):
+        return {"id": self.codec_id, "offset_mm": self.offset_mm}
+
+    @classmethod
+    def claims(cls, first_line):
+        return first_line.startswith("TOY ")
+
+    @classmethod
+    def declared_shape(cls, first_line, source="record"):
+        words = first_line.split()
+        return int(words[1]), int(words[2])
+
+
+work = Path(sys.argv[1])
+frame = np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]])
+codec = get_codec({"id": "test.toy.v1", "offset_mm": 7})              # a config rebuilds it
+record = codec.encode(Grid(frame))
+save_record(work / "frame.toy", record, codec, source="frame.npy")
+grid = load_record(work / "frame.toy")                               # a record file, by its first line
+assert np.array_equal(np.isnan(grid.z_mm), np.isnan(frame)) and np.nanmax(np.abs(grid.z_mm - frame)) == 0
+
+from surfpatch.cli import main
+assert main(["decode", str(work / "frame.toy"), "-o", str(work / "frame.npy")]) == 0      # the command line
+assert np.array_equal(np.load(work / "frame.npy"), frame, equal_nan=True)
+
+from surfpatch.daemon.reconstruct import reconstruct
+from surfpatch.daemon.wire import pack_record
+parts = pack_record(record, sensor="cam0", seq=0, capture_ns=1, shape=[2, 3], codec=codec.get_config())
+_, received = reconstruct(parts)                                     # the receiver, through the header's codec
+assert np.array_equal(received.z_mm, frame, equal_nan=True)
+_, dense = reconstruct(parts, densify_m=1)                           # and densified, like any grid
+assert dense.shape == (3, 3)
+print("toy ok")
+'''
+
+
+def test_a_new_codec_is_one_class_and_one_registration(tmp_path):
+    result = subprocess.run([sys.executable, "-c", TOY, str(tmp_path)], capture_output=True, text=True, cwd=REPO,
+                            timeout=300)
+    assert result.returncode == 0 and result.stdout.strip() == "toy ok", result.stderr[-3000:]
+
+
+def test_the_registry_tells_each_record_by_its_first_line():
+    compact = CompactCodec(1.0)
+    from surfpatch.codec import Grid
+    import numpy as np
+    grid = Grid(np.full((4, 6), 700.0))
+    assert record_codec(compact.encode(grid)) is CompactCodec
+    assert record_codec(PaperCodec("dct", 50).encode(grid)) is PaperCodec
+    assert declared_shape(compact.encode(grid)) == declared_shape(PaperCodec().encode(grid)) == (4, 6)
+    with pytest.raises(RecordError, match=r"neither a paper header \(k1 k2 D1 D2 Q\) nor a compact header"):
+        record_codec("hello\n")
+
+
+def test_only_codec_classes_register():
+    with pytest.raises(TypeError, match="a Codec subclass with a codec_id"):
+        register_codec(type("Loose", (), {"codec_id": "x"}))
