@@ -17,7 +17,8 @@ daemon can report rates per frame; the tests check them against the texts.
 
 import numpy as np
 
-__all__ = ["triangles", "round_for_print", "obj_text", "obj_chunks", "xyz_text", "xyz_chunks", "obj_size", "xyz_size",
+__all__ = ["triangles", "grid_triangles", "round_for_print", "obj_text", "obj_chunks", "xyz_text", "xyz_chunks",
+           "obj_size", "xyz_size",
            "ply_chunks"]
 
 _POWERS_OF_TEN = 10 ** np.arange(1, 19, dtype=np.int64)
@@ -50,6 +51,10 @@ EDGE_FOOTPRINTS = 20.0
 #: stay a few tens of MB whatever its size (one array pass over 33 M triangles of a
 #: 4096 x 4096 frame peaked at 6.5 GB).
 BLOCK = 1 << 16
+
+
+#: The name :mod:`surfpatch.codec` exports it under (the simulator's scenes use it).
+grid_triangles = triangles
 
 
 def short_triangles(tris, points, max_edge_mm):

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.codec.meshtext import triangles as grid_triangles
+from surfpatch.codec import grid_triangles
 from surfpatch.codec.names import UNITS
 from surfpatch.errors import InputError, import_extra
 
@@ -144,7 +144,7 @@ def make_scene(name, units=None):
     path = Path(name)
     if not path.suffix:
         raise InputError(f"unknown scene {name!r}: choose {', '.join(BUILTIN_SCENES)} or a mesh file")
-    from surfpatch.codec.mesh import load_mesh
+    from surfpatch.codec import load_mesh
     if not path.is_file():
         raise InputError(f"{path}: no such mesh file")
     vertices, tris = load_mesh(path)

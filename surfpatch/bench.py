@@ -17,7 +17,6 @@ import time
 import numpy as np
 
 from surfpatch.codec import CompactCodec, PaperCodec, load_grid
-from surfpatch.codec.compact import TemporalDecoder, TemporalEncoder
 from surfpatch.errors import SurfpatchError, import_extra
 
 __all__ = ["run_bench", "bar_table", "plot_bench", "jpegxl_calls", "PEERS", "FAST_FACTOR", "COMPACT_EFFORTS"]
@@ -247,7 +246,8 @@ def _temporal_rows(sequence, max_errors):
         if len(members) < 2:
             continue
         for e, r in [(float(e), 0.0) for e in max_errors] + [ZDEPTH_BOUND]:
-            encoder, decoder = TemporalEncoder(e, r, key_interval=len(members)), TemporalDecoder()
+            codec = CompactCodec(e, r)                  # its stream coders: delta frames against the last
+            encoder, decoder = codec.stream_encoder(key_interval=len(members)), codec.stream_decoder()
             for path, grid in members:
                 started = time.perf_counter()
                 try:

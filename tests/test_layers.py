@@ -206,3 +206,19 @@ def test_test_modules_share_helpers_through_support_not_each_other():
                      [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
             imports += [f"{path.name}: {name}" for name in names if name.split(".")[0].startswith("test_")]
     assert imports == []
+
+
+def test_outside_the_codec_only_its_front_door_is_imported():
+    """The daemons, the simulator and the application reach codecs through
+    ``surfpatch.codec`` (the contract and its registry) and its ``names``, never a
+    codec's modules: then a new codec is one class and one registration (issue 29)."""
+    inside = []
+    for name, path in _modules().items():
+        if name == "surfpatch.codec" or name.startswith("surfpatch.codec."):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):          # function-level imports too
+            modules = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                       [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
+            inside += [f"{name}: {m}" for m in modules
+                       if m.startswith("surfpatch.codec.") and m != "surfpatch.codec.names"]
+    assert inside == []
