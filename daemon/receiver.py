@@ -37,11 +37,11 @@ from .delivery import ReliableReceiver, describe_event
 from .frames import grid_frame
 from .lifecycle import TooManyParts, host_name, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, held_gauge, new_registry, reason_counter
-from .outputs import SAVE_FORMATS, LastGrids, SavedFiles, check_outputs
+from .outputs import SAVE_FORMATS, check_outputs
 from .pipeline import Arrival, Pipeline
-from .recorder import MAX_STAMP_NS
-from .reconstruct import MAX_STREAMS, StreamDecoders, not_a_record, reconstruct, reconstruct_message, stream_key
+from .reconstruct import StreamDecoders, not_a_record, reconstruct, reconstruct_message, stream_key
 from .security import CurveServer, check_keys, make_curve_client
+from .sinks import Frame, open_sinks
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
@@ -100,12 +100,12 @@ class Receiver(Daemon):
                                  "waited (the backlog held --queue), by sensor", ["sensor"], registry=r)
         self.streams = StreamDecoders()          # (sensor, codec config) -> its stream decoder, the last 64
         self.backlog = deque()                   # arrived, waiting for a worker
-        self.saved = SavedFiles(settings["out"], settings["keep-last"], progress=self.watchdog.tick)
-        self.last_grid = LastGrids(MAX_STREAMS)
         held_gauge("surfpatch_receiver_held", "what the receiver holds, each bounded", {
             "rays_cache_bytes": rays_cache_bytes, "stream_decoders": lambda: len(self.streams),
             "backlog_records": lambda: len(self.backlog)}, r)
-        self.sub = self.jsonl = self.recorder = self.pipeline = self.checkpoint = self.quarantine = None
+        self.sub = self.jsonl = self.pipeline = self.checkpoint = self.quarantine = None
+        self.sinks = []                          # where each reconstructed frame goes (.sinks)
+        self.max_capture_ns = None               # the latest stamp every sink can store
         self.links = {}
         self.reason_metrics = {"error": self.m_errors}
 
@@ -157,12 +157,17 @@ class Receiver(Daemon):
             self._rebind_publisher(s["publish"])
         if s["out"]:
             self.jsonl = open(Path(s["out"]) / "frames.jsonl", "a", buffering=1)
-        if s["record"]:
-            from .recorder import McapRecorder
-            try:
-                self.recorder = McapRecorder(s["record"], s["record-encoding"], s["record-points"], self.log.warning)
-            except OSError as exc:
-                raise SurfpatchError(f"receiver: --record {s['record']}: {exc.strerror or exc}") from None
+        self.open_outputs()
+
+    def open_outputs(self):
+        """The sinks the settings ask for (:mod:`.sinks`), and the latest capture stamp
+        all of them can store."""
+        s = self.settings
+        try:
+            self.sinks = open_sinks(s, lambda: self.publisher, self.log.warning, self.watchdog.tick)
+        except OSError as exc:
+            raise SurfpatchError(f"receiver: --record {s['record']}: {exc.strerror or exc}") from None
+        self.max_capture_ns = min((k.max_capture_ns for k in self.sinks if k.max_capture_ns), default=None)
 
     def _rebind_publisher(self, endpoint):
         zmq = self.zmq
@@ -185,12 +190,14 @@ class Receiver(Daemon):
         if self.jsonl is not None:
             self.jsonl.write(json.dumps(entry) + "\n")
 
-    def _save(self, message, grid, types=None):
-        """Write the --save files; return what failed, as one line (None: nothing)."""
-        failed = self.saved.write(message, grid, types or self.settings["save"])
-        for ext, exc in failed:
-            self._count("error", "save_failed", f"--save {ext}: {exc}", sensor=message.sensor, seq=message.seq)
-        return "; ".join(f"--save {ext}: {exc}" for ext, exc in failed) or None
+    def _sink_failures(self, sink, failures, item=None, message=None):
+        """Count and log a sink's failures; a sink that quarantines keeps the record."""
+        where = {"sensor": message.sensor, "seq": message.seq} if message is not None else {}
+        for reason, line in failures:
+            self._count("error", reason, line, **where)
+        if failures and sink.quarantines and item is not None:
+            self._quarantine(item.parts, failures[0][0], "; ".join(line for _, line in failures), item.received_ns,
+                             **where, **item.delivery_fields())
 
     def _quarantine(self, parts, reason, error, received_ns, **fields):
         """Keep a record a sink could not store under --out/quarantine/, with why."""
@@ -217,7 +224,7 @@ class Receiver(Daemon):
             message = unpack(parts)
             if message.kind != "record":
                 raise not_a_record(message)
-            if self.recorder is not None and message.capture_ns > MAX_STAMP_NS:
+            if self.max_capture_ns is not None and message.capture_ns > self.max_capture_ns:
                 raise WireError("bad_header", f"capture_ns {message.capture_ns} is after 2038-01-19, past what a "
                                               "ROS 2 stamp (int32 seconds) in --record holds")
         except WireError as exc:
@@ -240,7 +247,7 @@ class Receiver(Daemon):
         publish = self.publisher is not None
         # The rays of a camera (an undistortion over every pixel) are worked out here, off
         # the main loop, when a sink will need them: the sinks then find them cached.
-        rays = bool({"pcd", "points", "ply", "obj"} & set(s["save"])) or (s["record"] and s["record-points"])
+        rays = any(sink.needs_rays for sink in self.sinks)
         message = item.message
 
         def work(decoded):
@@ -280,20 +287,9 @@ class Receiver(Daemon):
     def _to_sinks(self, item, grid, timings, published):
         message = item.message
         delivery = item.delivery_fields()
-        if self.settings["save-last"]:
-            self.last_grid.keep(message, grid)
-        failed = self._save(message, grid) if self.settings["save"] else None
-        if failed:
-            self._quarantine(item.parts, "save_failed", failed, item.received_ns, sensor=message.sensor,
-                             seq=message.seq, **delivery)
-        if self.recorder is not None:
-            try:
-                self.recorder.write(message.sensor, message.seq, message.capture_ns, grid)
-            except OSError as exc:               # a full disk: counted, and the frame still goes on
-                self._count("error", "record_failed", f"--record: {exc.strerror}", sensor=message.sensor,
-                            seq=message.seq)
-        if self.publisher is not None:
-            self.publisher.send_multipart(published, copy=False)
+        frame = Frame(message, grid, published)
+        for sink in self.sinks:
+            self._sink_failures(sink, sink.write(frame), item, message)
         latency_ms = (time.time_ns() - message.capture_ns) / 1e6
         self.counts["records"] += 1
         self.m_records.labels(self.m_sensor(message.sensor)).inc()
@@ -403,8 +399,8 @@ class Receiver(Daemon):
         return f"records {c['records']}, gaps {c['sequence_gaps']}, behind {c['drop:behind']}, errors {errors}"
 
     def _finish(self):
-        for message, grid in self.last_grid.values():
-            self._save(message, grid, self.settings["save"] or ["ply"])
+        for sink in self.sinks:
+            self._sink_failures(sink, sink.finish())
 
     def _receive_live(self):
         """Everything the SUB holds, into the backlog: ZeroMQ's queue never fills, so its
@@ -496,5 +492,8 @@ class Receiver(Daemon):
             sock.close(linger=0)
         if self.jsonl is not None:
             self.jsonl.close()
-        if self.recorder is not None:
-            self.recorder.close()                # the MCAP summary and index
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except OSError as exc:               # the others still close
+                self.log.error(f"{type(sink).__name__}: closing failed: {exc.strerror or exc}")

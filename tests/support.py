@@ -80,6 +80,21 @@ def wait_delivered(out, count, timeout_s=60):
     raise AssertionError(f"{len(delivered(out))} of {count} records delivered after {timeout_s} s")
 
 
+def in_process_receiver(out, **changes):
+    """A receiver daemon built in this process, without sockets, writing into ``out``
+    with its sinks open: give it records with ``handle(parts)``."""
+    from surfpatch.daemon import config as cfg
+    from surfpatch.daemon.receiver import Receiver
+    settings = cfg.resolve(cfg.RECEIVER_SETTINGS, {"connect": ["tcp://127.0.0.1:1"], "out": str(out), **changes},
+                           environ={})
+    Path(out).mkdir(exist_ok=True)
+    receiver = Receiver(settings, emit=lambda event: None)
+    receiver.jsonl = open(Path(out) / "frames.jsonl", "a", buffering=1)
+    receiver.publisher = None
+    receiver.open_outputs()                      # its sinks, as the running daemon opens them
+    return receiver
+
+
 def free_port():
     """A TCP port on 127.0.0.1 that was free a moment ago."""
     import socket

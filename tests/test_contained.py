@@ -9,15 +9,15 @@ import time
 import numpy as np
 import pytest
 
-from support import synthetic_frame
+from support import in_process_receiver, synthetic_frame
 from surfpatch.codec import Camera, CompactCodec, Grid
 from surfpatch.codec import camera as camera_module
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.encoder import encode_frame
 from surfpatch.daemon.pipeline import Pipeline
 from surfpatch.daemon.reconstruct import MAX_STREAMS
-from surfpatch.daemon.receiver import Receiver
-from surfpatch.daemon.recorder import MAX_STAMP_NS, McapRecorder
+from surfpatch.daemon.recorder import MAX_STAMP_NS
+from surfpatch.daemon.sinks import Sink
 from surfpatch.daemon.wire import pack_frame
 
 CONFIG = CompactCodec(1.0).get_config()
@@ -25,13 +25,7 @@ CAMERA = {"fx": 60.0, "fy": 60.0, "cx": 31.5, "cy": 23.5, "width": 64, "height":
 
 
 def _receiver(tmp_path, **changes):
-    settings = cfg.resolve(cfg.RECEIVER_SETTINGS, {"connect": ["tcp://127.0.0.1:1"], "out": str(tmp_path / "rx"),
-                                                   **changes}, environ={})
-    (tmp_path / "rx").mkdir(exist_ok=True)
-    receiver = Receiver(settings, emit=lambda event: None)
-    receiver.jsonl = open(tmp_path / "rx" / "frames.jsonl", "a", buffering=1)
-    receiver.publisher = None
-    return receiver
+    return in_process_receiver(tmp_path / "rx", **changes)
 
 
 def _record(seq, sensor="cam0", capture_ns=1_700_000_000_000_000_000, **fields):
@@ -49,13 +43,13 @@ def test_stamps_after_2038_and_seqs_past_2_32_do_not_stop_a_recording_receiver(t
     sequence is u32) and exit 1."""
     from mcap.reader import make_reader
     receiver = _receiver(tmp_path, record=str(tmp_path / "rx.mcap"))
-    receiver.recorder = McapRecorder(tmp_path / "rx.mcap")
     receiver.handle(_record(0))
     receiver.handle(_record(1, capture_ns=MAX_STAMP_NS + 1))                 # 2038-01-19T03:14:08Z
     receiver.handle(_record(2, capture_ns=2 ** 63 - 1))
     receiver.handle(_record(2 ** 40))
     receiver.handle(_record(2 ** 40 + 1, capture_ns=MAX_STAMP_NS))           # the last stamp it holds
-    receiver.recorder.close()
+    for sink in receiver.sinks:
+        sink.close()
     receiver.jsonl.close()
     assert receiver.counts["records"] == 3 and receiver.counts["error:bad_header"] == 2
     lines = _lines(tmp_path)
@@ -70,16 +64,16 @@ def test_stamps_after_2038_and_seqs_past_2_32_do_not_stop_a_recording_receiver(t
 def test_a_sink_that_raises_counts_that_record_as_internal_and_the_stream_goes_on(tmp_path, caplog):
     receiver = _receiver(tmp_path)
 
-    class Broken:
-        def write(self, *args):
+    class Broken(Sink):
+        def write(self, frame):
             raise KeyError("a bug in a sink")
-    receiver.recorder = Broken()
+    receiver.sinks = [Broken()]
     from surfpatch.daemon.checkpoint import Quarantine
     receiver.quarantine = Quarantine(tmp_path / "rx" / "quarantine", 1 << 20)
     receiver.log.propagate = True
     with caplog.at_level(logging.ERROR, logger="surfpatch.receiver"):
         receiver.handle(_record(0))
-    receiver.recorder = None
+    receiver.sinks = []
     receiver.handle(_record(1))
     receiver.jsonl.close()
     assert receiver.counts["error:internal"] == 1 and receiver.counts["records"] == 1
@@ -124,8 +118,9 @@ def test_many_sensor_names_keep_a_bounded_number_of_decoders_and_grids(tmp_path)
         receiver.handle(_record(0, sensor=f"cam{index}"))
     receiver.jsonl.close()
     assert receiver.counts["records"] == 2 * MAX_STREAMS
-    assert len(receiver.streams) == MAX_STREAMS and len(receiver.last_grid.values()) == MAX_STREAMS
-    assert receiver.last_grid.values()[-1][0].sensor == f"cam{2 * MAX_STREAMS - 1}"
+    (files,) = receiver.sinks
+    assert len(receiver.streams) == MAX_STREAMS and len(files.last.values()) == MAX_STREAMS
+    assert files.last.values()[-1][0].sensor == f"cam{2 * MAX_STREAMS - 1}"
 
 
 def test_the_pool_keeps_no_ordering_state_for_streams_with_nothing_pending():

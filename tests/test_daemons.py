@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import zmq
 
-from support import free_port, frame_parts, synthetic_frame, tear_down, wait_for_log
+from support import free_port, frame_parts, in_process_receiver, synthetic_frame, tear_down, wait_for_log
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.encoder import codec_choice, encode_frame
 from surfpatch.daemon.lifecycle import sd_notify
-from surfpatch.daemon.receiver import Receiver, reconstruct
+from surfpatch.daemon.receiver import reconstruct
 from surfpatch.daemon.wire import SIGNATURE, pack_frame
 
 
@@ -339,12 +339,7 @@ def test_under_journald_each_log_line_carries_its_priority(tmp_path):
 # ------------------------------------------------------------- receiver alone
 
 def _receiver(tmp_path, **changes):
-    settings = cfg.resolve(cfg.RECEIVER_SETTINGS, {"connect": ["tcp://127.0.0.1:1"], "out": str(tmp_path),
-                                                   **changes}, environ={})
-    receiver = Receiver(settings, emit=lambda event: None)
-    receiver.jsonl = open(tmp_path / "frames.jsonl", "a", buffering=1)
-    receiver.publisher = None
-    return receiver
+    return in_process_receiver(tmp_path, **changes)
 
 
 def test_receiver_counts_gaps_and_bad_records(tmp_path):
