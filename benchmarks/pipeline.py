@@ -43,7 +43,7 @@ import zmq
 
 from surfpatch.codec import get_codec, profile_codec
 from surfpatch.daemon.encoder import encode_frame
-from surfpatch.daemon.frames import frame_grid
+from surfpatch.daemon.grids import frame_grid
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.receiver import reconstruct
 from surfpatch.daemon.replay import open_publisher, publish_stream

@@ -33,7 +33,7 @@ _EXPORTS = {
     "load_record": ".files", "save_record": ".files",
     "load_grid": ".loaders", "save_grid": ".loaders", "is_mesh_path": ".loaders", "load_mesh": ".mesh",
     "grid_triangles": ".meshtext",
-    "compression_rate": ".metrics", "error_stats": ".metrics", "reference_sizes": ".metrics",
+    "compression_rate": ".measures", "error_stats": ".measures", "reference_sizes": ".measures",
     "DEFAULT_PRECISION": ".records", "dumps": ".records", "loads": ".records",
     "warm_up": ".warm",
 }

@@ -11,7 +11,7 @@ import time
 from .codecs import PaperCodec
 from .densification import densify
 from .loaders import load_grid
-from .metrics import compression_rate, error_stats, reference_sizes
+from .measures import compression_rate, error_stats, reference_sizes
 
 __all__ = ["load_dense", "sparse_rows", "evaluate"]
 

@@ -41,7 +41,7 @@ from surfpatch.codec.names import CODEC_OPTIONS
 from . import config
 from .base import Daemon
 from .delivery import ReliableSender
-from .frames import frame_grid
+from .grids import frame_grid
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, SpoolCollector, new_registry, reason_counter
 from .pool import TASK_ID, PoolError, WorkerPool

@@ -34,7 +34,7 @@ from . import config
 from .base import Daemon
 from .checkpoint import Checkpoint, Quarantine
 from .delivery import ReliableReceiver, describe_event
-from .frames import grid_frame
+from .grids import grid_frame
 from .lifecycle import TooManyParts, host_name, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, held_gauge, new_registry, reason_counter
 from .outputs import SAVE_FORMATS, check_outputs

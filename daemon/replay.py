@@ -11,7 +11,7 @@ after their slot are counted as late.
 import sys
 import time
 
-from .frames import grid_frame
+from .grids import grid_frame
 from .wire import pack_frame
 
 __all__ = ["open_publisher", "publish_stream", "replay_frames", "MAX_STAMP_STEP_S"]

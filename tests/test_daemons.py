@@ -652,7 +652,7 @@ def test_compact_frames_flow_over_real_sockets(tmp_path, effort):
 
 def test_frame_grid_and_grid_frame_agree_on_the_conventions():
     """uint16: 0 is invalid; float: NaN and infinities are; and back to the wire."""
-    from surfpatch.daemon.frames import frame_grid, grid_frame
+    from surfpatch.daemon.grids import frame_grid, grid_frame
     from surfpatch.daemon.wire import unpack
     depth = synthetic_frame(3)
     message = unpack(pack_frame(depth, sensor="cam0", seq=0, capture_ns=1, pitch_mm=(1.5, 2.0)))
