@@ -77,6 +77,15 @@ class DaemonProcess:
             self.process.wait()
         self.log.close()
 
+    def cpu_now_s(self):
+        """CPU seconds the running process has used so far (its threads; Linux's
+        /proc), or None where that cannot be read: what its start cost, to take away."""
+        try:
+            fields = open(f"/proc/{self.process.pid}/stat").read().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")     # utime + stime
+
     def stop(self, timeout_s=15):
         """SIGTERM, wait (reaping with wait4 for the CPU time of the process and its
         workers: :attr:`cpu_s`), and return its summary event."""

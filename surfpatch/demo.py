@@ -37,6 +37,10 @@ __all__ = ["DemoSettings", "run_demo", "demo_verdict", "render_frames", "start_p
            "summarise", "DaemonExited"]
 
 
+#: How long the demo waits for a daemon's READY: its workers' start-timeout-s (300 s) and a margin.
+START_WAIT_S = 330
+
+
 class DaemonExited(SurfpatchError):
     """A daemon of the demo stopped while it should have been running."""
 
@@ -184,15 +188,19 @@ def start_pipeline(settings, context, sim_endpoint, out):
     subscriber.setsockopt(zmq.RCVHWM, 10000)
     subscriber.setsockopt(zmq.SUBSCRIBE, b"frame.")
     try:
-        encoder_endpoint = encoder.wait_for("ready", 60)["publish"]
+        # As long as a first start may take (the kernels compiled on a busy machine: the
+        # encoder's start-timeout-s); a daemon that exits ends the wait at once.
+        encoder_endpoint = encoder.wait_for("ready", START_WAIT_S)["publish"]
         receiver = DaemonProcess(["receiver", "--connect", encoder_endpoint, "--publish", "tcp://127.0.0.1:*",
                                   "--wait-subscribers", "1", "--out", str(out), "--save-last",
                                   "--workers", str(settings.workers), "--densify",
                                   str(settings.densify), "--method", settings.method, "--log-format", "json"],
                                  out / "receiver.log")
-        subscriber.connect(receiver.wait_for("ready", 60)["publish"])
-        receiver.wait_for("publishing", 30)
-        encoder.wait_for("ingesting", 30)
+        subscriber.connect(receiver.wait_for("ready", START_WAIT_S)["publish"])
+        receiver.wait_for("publishing", 60)
+        encoder.wait_for("ingesting", 60)
+        for daemon in (encoder, receiver):
+            daemon.cpu_at_stream_s = daemon.cpu_now_s()
     except BaseException:
         for daemon in (encoder, receiver):
             if daemon is not None:
@@ -286,7 +294,12 @@ def _until(stop, items):
 
 
 def _per_frame_cpu_ms(daemon, frames):
-    return round(1e3 * daemon.cpu_s / max(1, frames), 2) if daemon is not None and daemon.cpu_s is not None else None
+    """CPU a frame, from the stream's start (imports and kernel loading are a start-up
+    cost: counted in, a 12-frame demo's receiver seemed to need 136 ms a frame)."""
+    if daemon is None or daemon.cpu_s is None:
+        return None
+    started = getattr(daemon, "cpu_at_stream_s", None) or 0.0
+    return round(1e3 * max(0.0, daemon.cpu_s - started) / max(1, frames), 2)
 
 
 def summarise(settings, rendered, measured, encoder, receiver, encoder_summary, receiver_summary, out):

@@ -191,6 +191,7 @@ def test_simulate_publishes_live(tmp_path):
 def test_demo_runs_the_whole_pipeline(tmp_path):
     result = surfpatch("demo", "--frames", "12", "--fps", "10", "--size", "160x120", "--out", tmp_path / "demo",
                        "--json")
+    assert result.stdout.strip(), result.stderr[-3000:]        # a summary, whatever became of the frames
     summary = json.loads(result.stdout)
     for key in ("frames_sent", "frames_encoded", "frames_reconstructed", "frames_dropped", "errors",
                 "bytes_per_frame", "ratio_vs_raw", "ratio_vs_obj", "rmse_mm", "latency_p50_ms", "latency_p99_ms"):
