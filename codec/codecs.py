@@ -259,9 +259,9 @@ class CompactCodec(Codec):
     version = 3
 
     def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None, effort="fast"):
-        from .compact.bound import _check_bound, _check_effort
-        self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
-        self.effort, _ = _check_effort(effort, self.version)
+        from .compact.bound import check_bound, check_effort
+        self.max_error_mm, self.relative_error = check_bound(max_error_mm, relative_error)
+        self.effort, _ = check_effort(effort, self.version)
         if transform is not None and transform not in TRANSFORMS:
             raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
         if transform is not None and self.effort != "fast":

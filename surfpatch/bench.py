@@ -19,7 +19,8 @@ import numpy as np
 from surfpatch.codec import CompactCodec, PaperCodec, load_grid
 from surfpatch.errors import SurfpatchError, import_extra
 
-__all__ = ["run_bench", "bar_table", "plot_bench", "jpegxl_calls", "PEERS", "FAST_FACTOR", "COMPACT_EFFORTS"]
+__all__ = ["run_bench", "bar_table", "plot_bench", "codec_styles", "peer_library", "jpegxl_calls", "PEERS",
+           "FAST_FACTOR", "COMPACT_EFFORTS"]
 
 PAPER_Q = (100, 50, 20)
 #: The compact rows and the effort of each: the default, and the learned contexts.
@@ -144,7 +145,8 @@ PEERS = {"jpegls": _peer_jpegls, "lerc": _peer_lerc, "sz3": _peer_sz3, "zfp": _p
          **{f"jpegxl-{effort}": _peer_jpegxl(effort) for effort in JPEGXL_EFFORTS}}
 
 
-def _imagecodecs():
+def peer_library():
+    """imagecodecs, which runs the peers, or None when it is not installed."""
     try:
         import imagecodecs
     except ImportError:
@@ -174,7 +176,7 @@ def _row(path, codec, setting, nbytes, figures, encode_ms, decode_ms, bound_mm, 
 
 def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers=True, progress=None):
     """Rows of figures, one per (file, codec, setting); see the module doc."""
-    ic = _imagecodecs() if peers else None
+    ic = peer_library() if peers else None
     rows = []
     sequence = []          # (path, grid) of frames for the temporal run, in order
     for index, path in enumerate(files):

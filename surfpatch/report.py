@@ -117,11 +117,11 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
                "means": _means(rows, transforms, qualities, densify_m, methods)}
     frames = [d["input"] for d in described if d["depth_frame"]]
     if bench and frames:
-        from surfpatch.bench import _imagecodecs, run_bench
+        from surfpatch.bench import peer_library, run_bench
         if progress:
             print(f"report: rate-distortion runs on {len(frames)} depth frame(s)", file=sys.stderr)
         results["rate_distortion"] = run_bench(frames, temporal=False, peers=True)
-        results["rate_distortion_peers"] = _imagecodecs() is not None
+        results["rate_distortion_peers"] = peer_library() is not None
     figures = []
     if rows:
         figures.append(_rmse_figure(results, out / "rmse_vs_q.png"))

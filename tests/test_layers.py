@@ -222,3 +222,25 @@ def test_outside_the_codec_only_its_front_door_is_imported():
             inside += [f"{name}: {m}" for m in modules
                        if m.startswith("surfpatch.codec.") and m != "surfpatch.codec.names"]
     assert inside == []
+
+
+def test_no_module_imports_another_packages_private_names():
+    """A name with a leading underscore is its package's own: siblings may share it,
+    nothing outside may import it (the numba kernel modules, _walk and the rest, are
+    modules of the codec, not names).  Benchmarks are not checked yet (issue 29)."""
+    kernels = {name[:-3] for name in KERNEL_NAMES} | {"_rvl"}
+    found = []
+    for name, path in _modules().items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            base = package
+            for _ in range(max(node.level - 1, 0)):
+                base = base.rpartition(".")[0]
+            target = (f"{base}.{node.module}" if node.module else base) if node.level else node.module or ""
+            for alias in node.names:
+                private = alias.name.startswith("_") and not alias.name.startswith("__")
+                if private and alias.name not in kernels and target.rpartition(".")[0] != package:
+                    found.append(f"{name}: {alias.name} from {target}")
+    assert found == []

@@ -239,7 +239,8 @@ def _reference_index(reference_z, levels, unit, shape, source, integral=False):
     return _nearest(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int32), ref_valid
 
 
-def _check_bound(max_error_mm, relative_error):
+def check_bound(max_error_mm, relative_error):
+    """``(max_error_mm, relative_error)`` as floats, checked (ValueError naming the bad one)."""
     max_error_mm = float(max_error_mm)
     relative_error = float(relative_error)
     if not (np.isfinite(max_error_mm) and max_error_mm >= 0):
@@ -249,7 +250,7 @@ def _check_bound(max_error_mm, relative_error):
     return max_error_mm, relative_error
 
 
-def _check_effort(effort, version=VERSION):
+def check_effort(effort, version=VERSION):
     """``effort`` and ``version`` checked: a version this surfpatch writes, and an
     effort it has (format 2 has only the fixed contexts of ``fast``)."""
     if version not in VERSIONS:
@@ -265,8 +266,8 @@ def _check_effort(effort, version=VERSION):
 def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False,
                   reference_integral=False, effort="fast", version=VERSION):
     """(record text, reconstructed z or None, payload CRC, unit) in bound mode."""
-    max_error_mm, relative_error = _check_bound(max_error_mm, relative_error)
-    effort, version = _check_effort(effort, version)
+    max_error_mm, relative_error = check_bound(max_error_mm, relative_error)
+    effort, version = check_effort(effort, version)
     unit, levels, image, valid, table, low = _quantise(grid, max_error_mm, relative_error)
     if np.abs(np.asarray(levels, dtype=np.float64)).max(initial=0.0) * unit > MAX_DEPTH_MM:
         raise InputError(f"z values beyond {MAX_DEPTH_MM:g} mm cannot be coded (no decoder takes them)")

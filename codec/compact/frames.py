@@ -5,7 +5,7 @@ import numpy as np
 from ..errors import RecordError
 from ..grid import Grid
 from ..records import MAX_SAMPLES, TRANSFORMS
-from .bound import MAX_DEPTH_MM, _bound_decode, _check_effort, _encode_bound
+from .bound import MAX_DEPTH_MM, _bound_decode, check_effort, _encode_bound
 from .header import VERSION, _split
 from .transform import _decode_transform, _encode_transform
 
@@ -20,7 +20,7 @@ def encode_compact(grid, max_error_mm=0.0, relative_error=0.0, transform=None, q
     ``effort`` (bound mode): ``fast``, real-time, or ``max``, contexts learned for
     the frame (:mod:`.contexts`).  ``version``: the format to write, 3 or (for
     readers that predate 3) 2, which has only effort fast."""
-    effort, version = _check_effort(effort, version)
+    effort, version = check_effort(effort, version)
     if transform is None:
         return _encode_bound(grid, max_error_mm, relative_error, effort=effort, version=version)[0]
     if transform not in TRANSFORMS:

@@ -4,7 +4,7 @@ import zlib
 
 from ..errors import RecordError
 from ..records import MAX_SAMPLES
-from .bound import _check_bound, _check_effort, _encode_bound
+from .bound import check_bound, check_effort, _encode_bound
 from .frames import _decode
 from .header import VERSION, _split
 
@@ -25,8 +25,8 @@ class TemporalEncoder:
     """
 
     def __init__(self, max_error_mm=0.0, relative_error=0.0, key_interval=30, effort="fast", version=VERSION):
-        self.max_error_mm, self.relative_error = _check_bound(max_error_mm, relative_error)
-        self.effort, self.version = _check_effort(effort, version)
+        self.max_error_mm, self.relative_error = check_bound(max_error_mm, relative_error)
+        self.effort, self.version = check_effort(effort, version)
         if int(key_interval) < 1:
             raise ValueError(f"key interval must be at least 1 frame, got {key_interval}")
         self.key_interval = int(key_interval)
