@@ -29,7 +29,7 @@ __all__ = ["Codec", "PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec",
            "profile_codec", "PROFILES", "choose_codec", "OptionConflict", "CODEC_DEFAULTS", "FrameStreamEncoder",
            "FrameStreamDecoder", "encode", "decode"]
 
-_REGISTRY = {}
+_REGISTRY: "dict[str, type[Codec]]" = {}
 
 
 def register_codec(cls):

@@ -36,7 +36,7 @@ class Grid:
     k2_mm: float = 1.0
     origin_mm: tuple = (0.0, 0.0)
     pose: np.ndarray = field(default_factory=lambda: np.eye(4))
-    camera: Camera = None
+    camera: "Camera | None" = None
 
     def __post_init__(self):
         z = np.asarray(self.z_mm, dtype=np.float64)

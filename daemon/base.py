@@ -34,7 +34,7 @@ class Daemon:
     machine-readable events (JSON lines on stdout from the command line)."""
 
     name = "daemon"                      # the subclass's: "encoder", "receiver"
-    settings_table = ()                  # the subclass's: its config.Setting rows
+    settings_table: list = []            # the subclass's: its config.Setting rows
     poll_ms = 100
 
     def __init__(self, settings, reload_settings=None, emit=print):

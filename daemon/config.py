@@ -20,7 +20,7 @@ from dataclasses import dataclass
 try:
     import tomllib
 except ModuleNotFoundError:           # Python 3.10: the same parser as a package
-    import tomli as tomllib
+    import tomli as tomllib  # type: ignore[no-redef]
 
 import tomli_w
 
@@ -81,11 +81,11 @@ class Setting:
     default: object
     help: str
     check: object = None
-    metavar: str = None
+    metavar: "str | None" = None
     reloadable: bool = False     # takes effect on SIGHUP
     #: ``(other setting, its values)``: this one applies only when the other has one
     #: of them (``None``: when the other is set at all); set otherwise, it is refused.
-    needs: tuple = None
+    needs: "tuple | None" = None
 
     @property
     def env(self):

@@ -38,7 +38,7 @@ class Frame:
     ``--publish`` sends (packed by the worker; None when nothing publishes)."""
     message: object
     grid: object
-    published: list = None
+    published: "list | None" = None
 
 
 class Sink:
@@ -47,7 +47,7 @@ class Sink:
     #: Whether a failure keeps the record in --out/quarantine.
     quarantines = False
     needs_rays = False
-    max_capture_ns = None
+    max_capture_ns: "int | None" = None
 
     def write(self, frame):
         return []

@@ -317,8 +317,8 @@ class Delivery:
     seq: int
     extra: int
     parts: list = field(default_factory=list, repr=False)      # rec: the record's four frames
-    name: str = None           # hello: the name the receiver claims
-    reason: str = None         # gap: why
+    name: "str | None" = None           # hello: the name the receiver claims
+    reason: "str | None" = None         # gap: why
 
 
 def pack_delivery(kind, epoch, seq, extra=0, parts=(), name=None, reason=None):

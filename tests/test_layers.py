@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from support import REPO
 
 NUMERIC_ONLY = {"zmq", "msgpack", "open3d", "numba"}
@@ -244,3 +246,12 @@ def test_no_module_imports_another_packages_private_names():
                 if private and alias.name not in kernels and target.rpartition(".")[0] != package:
                     found.append(f"{name}: {alias.name} from {target}")
     assert found == []
+
+
+def test_mypy_finds_nothing_in_the_codec_and_the_daemons():
+    """The codec and the daemons type-check (mypy, imports outside them taken as they
+    come); issue 29 asks for strict mode on the codec next."""
+    pytest.importorskip("mypy")
+    result = subprocess.run([sys.executable, "-m", "mypy", "--ignore-missing-imports", "--no-error-summary",
+                             "codec", "daemon"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-1000:]

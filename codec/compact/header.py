@@ -43,12 +43,12 @@ class CompactHeader:
     relative_error: float = 0.0
     unit_mm: float = 1.0
     frame: str = "key"
-    ref: int = None
-    q: int = None
-    precision: int = None
+    ref: "int | None" = None
+    q: "int | None" = None
+    precision: "int | None" = None
     origin_mm: tuple = (0.0, 0.0)
-    pose: np.ndarray = None
-    camera: Camera = None
+    pose: "np.ndarray | None" = None
+    camera: "Camera | None" = None
     version: int = VERSION
     effort: str = "fast"
 
