@@ -157,9 +157,9 @@ def peer_library():
 # --------------------------------------------------------------------------- the run
 
 def _frame(path):
-    """(grid, uint16 frame for the peers or None) of a file, or of a recording's frame
-    (a ``(name, grid)`` pair)."""
-    grid = path[1] if isinstance(path, tuple) else load_grid(path)
+    """(grid, uint16 frame for the peers or None) of a file, a source's frame (with
+    ``load()``), or a recording's frame (a ``(name, grid)`` pair)."""
+    grid = path[1] if isinstance(path, tuple) else path.load() if hasattr(path, "load") else load_grid(path)
     z = grid.z_mm
     values = z[~np.isnan(z)]
     integral = values.size and np.all(values == np.rint(values)) and values.min() >= 1 and values.max() < 65536
@@ -179,10 +179,10 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
     ic = peer_library() if peers else None
     rows = []
     sequence = []          # (path, grid) of frames for the temporal run, in order
-    for index, path in enumerate(files):
+    for index, item in enumerate(files):
+        path = item[0] if isinstance(item, tuple) else item.name if hasattr(item, "load") else item
         try:
-            grid, raw = _frame(path)
-            path = path[0] if isinstance(path, tuple) else path
+            grid, raw = _frame(item)
         except SurfpatchError as error:          # reported on its row; the other files go on
             rows.append({"file": str(path), "codec": "-", "setting": "-", "error": str(error)})
             continue

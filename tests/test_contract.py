@@ -1,8 +1,8 @@
-"""The codec contract (issue 29): a new codec is one `Codec` subclass and one
-`register_codec`, and then every reader reaches it through the registry: record files
-(`load_record`, `surfpatch decode`), the receiver's reconstruction, `get_codec` from a
-config.  A toy codec proves it, in a process of its own so the registry of the rest of
-the suite is untouched."""
+"""The seams (issue 29): a new codec is one `Codec` subclass and one `register_codec`,
+and then every reader reaches it through the registry (record files, `surfpatch
+decode`, the receiver, `get_codec`); a new source of frames is one class and one
+`register_source`, and then `encode` and `bench` read it.  Toy ones prove it, each in a
+process of its own so the registries of the rest of the suite are untouched."""
 
 import subprocess
 import sys
@@ -80,6 +80,63 @@ def test_a_new_codec_is_one_class_and_one_registration(tmp_path):
     result = subprocess.run([sys.executable, "-c", TOY, str(tmp_path)], capture_output=True, text=True, cwd=REPO,
                             timeout=300)
     assert result.returncode == 0 and result.stdout.strip() == "toy ok", result.stderr[-3000:]
+
+
+TOY_SOURCE = r'''
+import sys
+from pathlib import Path
+import numpy as np
+from surfpatch.codec import Grid, load_record
+from surfpatch.sources import register_source
+
+
+@register_source
+class ToySource:
+    """"toy:N": N frames of a tilted plane, as an SDK camera would give them."""
+    kind, has_stamps, skipped = "toy camera", True, {}
+
+    @classmethod
+    def claims(cls, path):
+        return str(path).startswith("toy:")
+
+    def __init__(self, path, options):
+        self.count, self.stem, self.what = int(str(path)[4:]), "toy", "toy frames"
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def describe(self):
+        return f"a toy camera, {self.count} frames"
+
+    def frames(self):
+        from surfpatch.sources import SourceFrame
+        for index in range(self.count):
+            z = 600.0 + index + np.add.outer(np.arange(24.0), np.arange(32.0))
+            yield SourceFrame(f"toy#{index}", index, lambda z=z: Grid(z), lambda z=z: (z.astype(np.uint16), {}),
+                              capture_ns=index)
+
+
+from surfpatch.cli import main
+out = Path(sys.argv[1])
+assert main(["encode", "toy:3", "-o", str(out / "records"), "--profile", "compact"]) == 0
+names = sorted(p.name for p in (out / "records").glob("*.spc"))
+assert names == ["toy_000000.spc", "toy_000001.spc", "toy_000002.spc"], names
+assert np.array_equal(load_record(out / "records" / "toy_000002.spc").z_mm,
+                      602.0 + np.add.outer(np.arange(24.0), np.arange(32.0)))
+assert main(["bench", "toy:2", "--no-peers", "--no-temporal", "--max-error", "1", "--recording-frames", "2",
+             "--json"]) == 0
+assert main(["encode", "toy:2", "frame.png", "-o", str(out / "x")]) == 2      # one stream at a time
+print("toy source ok")
+'''
+
+
+def test_a_new_source_is_one_class_and_one_registration(tmp_path):
+    result = subprocess.run([sys.executable, "-c", TOY_SOURCE, str(tmp_path)], capture_output=True, text=True,
+                            cwd=REPO, timeout=300)
+    assert result.returncode == 0 and result.stdout.strip().endswith("toy source ok"), result.stderr[-3000:]
 
 
 def test_the_registry_tells_each_record_by_its_first_line():

@@ -5,7 +5,7 @@ import os
 import sys
 from pathlib import Path
 
-from .common import UsageError, add_recording_options, int_in, list_of, open_recording
+from .common import UsageError, add_recording_options, int_in, list_of
 
 
 def register(commands):
@@ -97,8 +97,8 @@ def _plot(rows, plot):
 
 
 def _check_recording_options(args):
-    from surfpatch.bags import is_recording
-    if not any(is_recording(path) for path in args.files):
+    from surfpatch.sources import is_stream
+    if not any(is_stream(path) for path in args.files):
         given = [flag for flag, value in (("--topic", args.topic), ("--camera-info-topic", args.camera_info_topic),
                                           ("--recording-frames", args.recording_frames)) if value is not None]
         if given:
@@ -106,19 +106,21 @@ def _check_recording_options(args):
 
 
 def _inputs(args):
-    """The files, with each recording in them replaced by its first frames as
-    ``("RECORDING#NNNNNN", grid)`` pairs."""
-    from surfpatch.bags import is_recording
+    """What to bench, through the sources' front door: each file's frame (loaded in the
+    run, so one that cannot be read is that row's error), and each recording's first
+    ``--recording-frames`` frames as ``("RECORDING#NNNNNN", grid)`` pairs."""
+    from itertools import islice
+
+    from surfpatch.sources import SourceOptions, open_source
+    options = SourceOptions.of(args)
     inputs = []
-    for path in args.files:
-        if not is_recording(path):
-            inputs.append(path)
+    for path in args.files:                      # (the recording options were checked for all of them)
+        source = open_source([path], options, command="bench", alone=False)
+        if source.kind == "files":
+            inputs.extend(source.frames())
             continue
-        with open_recording(args, path) as recording:
-            for index, frame in enumerate(recording.frames()):
-                if index == (args.recording_frames or 30):
-                    break
-                inputs.append((f"{path}#{index:06d}", frame.grid()))
+        with source:
+            inputs += [(frame.name, frame.load()) for frame in islice(source.frames(), args.recording_frames or 30)]
     return inputs
 
 

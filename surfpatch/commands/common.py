@@ -144,12 +144,6 @@ def add_recording_options(parser):
     return group
 
 
-def open_recording(args, path):
-    """The :class:`~surfpatch.bags.DepthRecording` of ``path`` with the options' topics."""
-    from surfpatch.bags import DepthRecording
-    return DepthRecording(path, args.topic, args.camera_info_topic, getattr(args, "depth_scale", None))
-
-
 def add_codec_options(parser, compact=False):
     group = parser.add_argument_group("codec (paper profile)")
     group.add_argument("--transform", choices=TRANSFORMS, default=None if compact else "dct",
@@ -259,14 +253,6 @@ def each(pairs, work):
     if failed:
         print(f"surfpatch: {failed} of {len(pairs)} inputs failed", file=sys.stderr)
     return 2 if failed else 0
-
-
-def load_input(args, path=None, m=0):
-    from surfpatch.camera_files import read_intrinsics
-    from surfpatch.codec import load_dense
-    camera = read_intrinsics(args.intrinsics) if getattr(args, "intrinsics", None) else None
-    return load_dense(path or args.input, m, args.plane_spacing, args.sample_spacing, pitch_mm=args.pitch,
-                      align=args.align, units=args.units, camera=camera, depth_scale=getattr(args, "depth_scale", None))
 
 
 def publish_to(endpoint, send):

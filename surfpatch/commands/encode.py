@@ -2,10 +2,10 @@
 
 import sys
 
-from surfpatch.codec.names import COMPACT_SUFFIX, EFFORTS, INPUT_SUFFIXES, PROFILE_NAMES
+from surfpatch.codec.names import COMPACT_SUFFIX, EFFORTS, PROFILE_NAMES
 
-from .common import (UsageError, add_codec_options, add_input_options, add_recording_options, each, expand, fraction,
-                     load_input, non_negative_mm, open_recording, targets)
+from .common import (UsageError, add_codec_options, add_input_options, add_recording_options, each, fraction,
+                     non_negative_mm, targets)
 
 
 def register(commands):
@@ -54,49 +54,46 @@ def _encoder_codec(args):
 
 
 def cmd_encode(args):
-    from surfpatch.bags import is_recording
     from surfpatch.codec import save_record
+    from surfpatch.sources import SourceOptions, open_source
     codec, settings = _encoder_codec(args)
-    if any(is_recording(path) for path in args.inputs):
-        return _encode_recording(args, codec, settings)
+    source = open_source(args.inputs, SourceOptions.of(args), command="encode")
+    if source.kind != "files":
+        return _encode_stream(args, source, codec, settings)
     suffix = COMPACT_SUFFIX if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
-    files, several = expand(args.inputs, INPUT_SUFFIXES, "inputs")
 
-    def encode_one(source, target):
-        grid = load_input(args, source)
+    def encode_one(path, target):
+        grid = source.load(path)
         record = codec.encode(grid)
-        save_record(target, record, codec, source=source, origin_mm=grid.origin_mm, pose=grid.pose,
+        save_record(target, record, codec, source=path, origin_mm=grid.origin_mm, pose=grid.pose,
                     camera=grid.camera)
         rows, cols = grid.shape
         print(f"{target}: {len(record)} bytes, {rows} planes x {cols} samples, {settings}", file=sys.stderr)
 
-    return each(targets(files, several, args.output, lambda path: path.stem + suffix), encode_one)
+    return each(targets(source.files, source.several, args.output, lambda path: path.stem + suffix), encode_one)
 
 
-def _encode_recording(args, codec, settings):
-    """Each frame of one recording to ``OUTPUT/<stem>_<index>.<suffix>``, in order."""
+def _encode_stream(args, source, codec, settings):
+    """Each frame of one recording (or other stream) to ``OUTPUT/<stem>_<index>.<suffix>``,
+    in order."""
     from pathlib import Path
 
     from surfpatch.codec import save_record
-    if len(args.inputs) != 1:
-        raise UsageError("encode takes one recording at a time (a ROS bag, a ROS 2 bag folder or an .mcap file)")
-    if args.intrinsics:
-        raise UsageError("a recording's camera is its CameraInfo; --intrinsics is for depth images")
-    source, out = Path(args.inputs[0]), Path(args.output)
+    out = Path(args.output)
     suffix = COMPACT_SUFFIX if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
-    with open_recording(args, source) as recording:
+    with source:
         if out.exists() and not out.is_dir():
-            raise UsageError(f"{out}: a recording's frames go into a folder, and this is a file")
+            raise UsageError(f"{out}: a {source.kind}'s frames go into a folder, and this is a file")
         count = 0
-        for index, frame in enumerate(recording.frames()):
-            grid = frame.grid(args.pitch)
+        for frame in source.frames():
+            grid = frame.load()
             out.mkdir(parents=True, exist_ok=True)          # once a frame has been read: nothing half-made
-            target = out / f"{source.stem}_{index:06d}{suffix}"
-            save_record(target, codec.encode(grid), codec, source=f"{source}#{recording.topic}@{frame.capture_ns}",
+            target = out / f"{source.stem}_{frame.index:06d}{suffix}"
+            save_record(target, codec.encode(grid), codec, source=f"{frame.name}@{frame.capture_ns}",
                         camera=grid.camera)
             count += 1
-        skipped = recording.skipped
-    print(f"{out}: {count} records of {recording.topic}, {settings}"
-          + (f"; {skipped.count} messages skipped ({', '.join(sorted(skipped.reasons))})" if skipped.count else ""),
+    skipped = source.skipped
+    print(f"{out}: {count} records of {source.what}, {settings}"
+          + (f"; {sum(skipped.values())} messages skipped ({', '.join(sorted(skipped))})" if skipped else ""),
           file=sys.stderr)
     return 0

@@ -2,7 +2,7 @@
 
 import json
 
-from .common import add_codec_options, add_densify_options, add_input_options, json_safe, load_input
+from .common import add_codec_options, add_densify_options, add_input_options, json_safe
 
 
 def register(commands):
@@ -23,7 +23,8 @@ def register(commands):
 
 def cmd_eval(args):
     from surfpatch.codec import evaluate
-    dense = load_input(args, m=args.densify)
+    from surfpatch.sources import FileSource, SourceOptions
+    dense = FileSource([args.input], SourceOptions.of(args, densify_m=args.densify)).load(args.input)
     result = evaluate(dense, args.transform, args.q, args.densify, args.method, args.precision)
     result = json_safe({"input": str(args.input), **result})
     if args.json:

@@ -3,8 +3,7 @@ to encoders, as a scanner would."""
 
 import sys
 
-from .common import (UsageError, add_camera_options, add_recording_options, bind_endpoint, expand, open_recording,
-                     positive_float, publish_to)
+from .common import UsageError, add_camera_options, add_recording_options, bind_endpoint, positive_float, publish_to
 
 
 def register(commands):
@@ -35,43 +34,25 @@ def register(commands):
 
 
 def cmd_replay(args):
-    from surfpatch.bags import is_recording
+    from surfpatch.codec.names import GRID_SUFFIXES
+    from surfpatch.daemon.replay import publish_stream
+    from surfpatch.sources import SourceOptions, open_source
     if args.fps is not None and args.realtime:
         raise UsageError("--fps and --realtime: --realtime keeps the recorded spacing, so --fps would be ignored")
-    args.fps = args.fps or 30.0
-    if any(is_recording(path) for path in args.files):
-        return _replay_recording(args)
-    if args.topic or args.camera_info_topic or args.realtime:
-        raise UsageError("--topic, --camera-info-topic and --realtime are for a recording (a ROS bag or MCAP)")
-    from surfpatch.camera_files import read_intrinsics
-    from surfpatch.codec import load_grid
-    from surfpatch.codec.names import GRID_SUFFIXES
-    from surfpatch.daemon.replay import publish_stream, replay_frames
-    files, _ = expand(args.files, GRID_SUFFIXES, "depth frames")
-    camera = read_intrinsics(args.intrinsics) if args.intrinsics else None
-    for path in files:                           # every file must load before anything is sent
-        load_grid(path, allow_empty=True, camera=camera, depth_scale=args.depth_scale)
-    publish_to(args.endpoint, lambda socket: publish_stream(
-        socket, replay_frames(files, args.depth_scale, camera), args.fps, args.sensor, args.wait, len(files)))
-    return 0
-
-
-def _replay_recording(args):
-    from surfpatch.daemon.replay import publish_stream
-    if args.intrinsics:
-        raise UsageError("a recording's camera is its CameraInfo; --intrinsics is for depth images")
-    if len(args.files) != 1:
-        raise UsageError("replay takes one recording at a time (a ROS bag, a ROS 2 bag folder or an .mcap file)")
-    recording = open_recording(args, args.files[0])
-    with recording:                              # opened (topics found) before anything is bound or sent
-        print(f"{args.files[0]}: {recording.topic}, camera from {recording.camera_topic or 'nowhere (none)'}",
-              file=sys.stderr)
-        frames = ((frame.depth_mm, frame.wire_fields()) for frame in recording.frames())
+    source = open_source(args.files, SourceOptions.of(args, allow_empty=True), command="replay",
+                         suffixes=GRID_SUFFIXES, what="depth frames")
+    if args.realtime and not source.has_stamps:
+        raise UsageError("--realtime keeps a recording's timing, and files have none: give --fps")
+    with source:                                 # opened (topics found) before anything is bound or sent
+        for frame in source.frames() if source.count else ():
+            frame.load()                         # every file must load before anything is sent
+        print(source.describe(), file=sys.stderr)
         publish_to(args.endpoint, lambda socket: {
-            **publish_stream(socket, frames, args.fps, args.sensor, args.wait, None, realtime=args.realtime),
-            "messages_skipped": recording.skipped.reasons})
-    if recording.skipped.count:
-        reasons = ", ".join(f"{count} {reason}" for reason, count in sorted(recording.skipped.reasons.items()))
-        print(f"surfpatch: warning: {args.files[0]}: {recording.skipped.count} messages skipped ({reasons})",
+            **publish_stream(socket, (frame.wire() for frame in source.frames()), args.fps or 30.0, args.sensor,
+                             args.wait, source.count, realtime=args.realtime),
+            "messages_skipped": source.skipped})
+    if source.skipped:
+        reasons = ", ".join(f"{count} {reason}" for reason, count in sorted(source.skipped.items()))
+        print(f"surfpatch: warning: {args.files[0]}: {sum(source.skipped.values())} messages skipped ({reasons})",
               file=sys.stderr)
     return 0

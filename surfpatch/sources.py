@@ -1,0 +1,199 @@
+"""Where frames come from: one front door for every command that reads them.
+
+``open_source(inputs, options)`` looks at what a user named and returns the source
+that reads it, so no command tells recordings from files itself::
+
+    with open_source(["my.bag"], SourceOptions(depth_scale=1000.0)) as source:
+        print(source.describe())                  # what it is, on one line
+        for frame in source.frames():             # SourceFrame, in order
+            grid = frame.load()                   # the Grid (SurfpatchError: this frame only)
+            depth, fields = frame.wire()          # or as a scanner sends it
+    source.skipped                                # {reason: count}: what could not be read
+
+The kinds:
+
+- :class:`FileSource`: depth frames (uint16 PNG/TIFF), grids (.npy/.npz), range grids
+  and meshes, and folders of them (sorted by name; what a folder holds besides is
+  named on stderr), each loaded as ``encode`` loads it (the options' camera, depth
+  scale, pitch, units and mesh resampling).  A file that fails fails alone.
+- :class:`RecordingSource`: one ROS 1 bag, ROS 2 bag folder or MCAP file's depth
+  topic, each frame with the CameraInfo beside it and its header stamp; a message that
+  cannot be read is skipped and counted.
+
+A new kind of source (an SDK camera, a live stream) is a class with ``claims(path)``,
+``frames()``, ``describe()``, ``what``, ``stem``, ``count``, ``has_stamps``, ``skipped``
+and the context manager, registered with :func:`register_source`: ``encode``,
+``replay`` and ``bench`` then read it (``tests/test_contract.py`` adds a toy one).
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from surfpatch.codec.names import INPUT_SUFFIXES
+
+from .commands.common import UsageError, expand
+
+__all__ = ["SourceOptions", "SourceFrame", "FileSource", "RecordingSource", "open_source", "register_source", "is_stream"]
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    """How frames are read (the commands' input options; None: the file's own)."""
+    camera: "dict | None" = None                 # a Camera config (--intrinsics), for depth images
+    depth_scale: "float | None" = None           # units per metre of 16-bit depth
+    pitch_mm: "tuple | None" = None
+    units: "str | None" = None
+    plane_spacing_mm: float = 3.0                # meshes: resampling
+    sample_spacing_mm: float = 0.25
+    align: str = "pca"
+    densify_m: int = 0                           # keep every (m+1)-th row: what eval encodes
+    topic: "str | None" = None                   # recordings
+    camera_info_topic: "str | None" = None
+    allow_empty: bool = False                    # a frame with nothing in view is still a frame (replay)
+
+    @classmethod
+    def of(cls, args, **changes):
+        """The options of parsed command-line ``args`` (what each command has of them)."""
+        from surfpatch.camera_files import read_intrinsics
+        intrinsics = getattr(args, "intrinsics", None)
+        values = {"camera": read_intrinsics(intrinsics) if intrinsics else None,
+                  **{field: getattr(args, name) for field, name in (
+                      ("depth_scale", "depth_scale"), ("pitch_mm", "pitch"), ("units", "units"),
+                      ("plane_spacing_mm", "plane_spacing"), ("sample_spacing_mm", "sample_spacing"),
+                      ("align", "align"), ("topic", "topic"), ("camera_info_topic", "camera_info_topic"))
+                     if getattr(args, name, None) is not None}}
+        return cls(**{**values, **changes})
+
+
+@dataclass
+class SourceFrame:
+    """One frame of a source: ``name`` (a file's path, or ``RECORDING#NNNNNN``),
+    ``index`` (its place in the source), and how to read it."""
+    name: str
+    index: int
+    _load: object
+    _wire: object
+    capture_ns: "int | None" = None              # a recording's header stamp
+
+    def load(self):
+        """Its :class:`~surfpatch.codec.Grid` (SurfpatchError for this frame alone)."""
+        return self._load()
+
+    def wire(self):
+        """(depth array, wire header fields): the frame as a scanner sends it."""
+        return self._wire()
+
+
+class FileSource:
+    """Files and folders of frames, grids or meshes (see the module doc)."""
+
+    kind = "files"
+    has_stamps = False                           # no capture times: sent at a rate
+
+    def __init__(self, paths, options, suffixes=INPUT_SUFFIXES, what="inputs", alone=True):
+        if alone and (options.topic or options.camera_info_topic):     # (with recordings beside it, they are theirs)
+            raise UsageError("--topic and --camera-info-topic are for a recording (a ROS bag or MCAP), and no "
+                             "input is one")
+        self.options = options
+        self.files, self.several = expand(paths, suffixes, what)
+        self.count = len(self.files)             # frames it holds (None: not known before reading)
+        self.skipped = {}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def describe(self):
+        return f"{len(self.files)} file{'s' if len(self.files) != 1 else ''}"
+
+    def load(self, path):
+        from surfpatch.codec import load_dense
+        o = self.options
+        return load_dense(path, o.densify_m, o.plane_spacing_mm, o.sample_spacing_mm, pitch_mm=o.pitch_mm,
+                          align=o.align, units=o.units, camera=o.camera, depth_scale=o.depth_scale,
+                          allow_empty=o.allow_empty)
+
+    def frames(self):
+        from surfpatch.daemon.grids import grid_frame
+        for index, path in enumerate(self.files):
+            yield SourceFrame(str(path), index, lambda path=path: self.load(path),
+                              lambda path=path: grid_frame(self.load(path)))
+
+
+_STREAMS: list = []
+
+
+def register_source(cls):
+    """Register a stream source (a class decorator): ``cls.claims(path)`` says whether
+    it reads ``path``, and ``cls(path, options)`` opens it.  :func:`open_source` asks
+    each registered kind before taking the inputs as files."""
+    _STREAMS.append(cls)
+    return cls
+
+
+@register_source
+class RecordingSource:
+    """One recording's depth topic (see the module doc)."""
+
+    kind = "recording"
+    has_stamps = True                            # each frame's header stamp
+
+    @classmethod
+    def claims(cls, path):
+        from surfpatch.bags import is_recording
+        return is_recording(path)
+
+    def __init__(self, path, options):
+        from surfpatch.bags import DepthRecording
+        self.path, self.options = Path(path), options
+        self.recording = DepthRecording(path, options.topic, options.camera_info_topic, options.depth_scale)
+        self.count = None
+        self.stem = self.path.stem               # what its frames' outputs are named after
+
+    def __enter__(self):
+        self.recording.__enter__()               # the topics found before anything is read
+        return self
+
+    def __exit__(self, *exc):
+        return self.recording.__exit__(*exc)
+
+    @property
+    def skipped(self):
+        return self.recording.skipped.reasons
+
+    @property
+    def what(self):
+        """What its frames are, in a message: the recording's topic."""
+        return self.recording.topic
+
+    def describe(self):
+        return f"{self.path}: {self.recording.topic}, camera from {self.recording.camera_topic or 'nowhere (none)'}"
+
+    def frames(self):
+        for index, frame in enumerate(self.recording.frames()):
+            yield SourceFrame(f"{self.path}#{index:06d}", index, lambda frame=frame: frame.grid(self.options.pitch_mm),
+                              lambda frame=frame: (frame.depth_mm, frame.wire_fields()), frame.capture_ns)
+
+
+def is_stream(path):
+    """Whether a registered stream source (a recording, a camera) reads ``path``."""
+    return any(kind.claims(path) for kind in _STREAMS)
+
+
+def open_source(inputs, options, *, command="this command", suffixes=INPUT_SUFFIXES, what="inputs", alone=True):
+    """The source of what ``inputs`` name: one recording, or files and folders.
+    UsageError (one line) for what cannot be read together; ``alone=False`` when
+    recordings are read beside these inputs (a recording's options are then theirs)."""
+    for kind in _STREAMS:
+        streams = [path for path in inputs if kind.claims(path)]
+        if not streams:
+            continue
+        if len(inputs) != 1:
+            raise UsageError(f"{command} takes one {kind.kind} at a time"
+                             + (" (a ROS bag, a ROS 2 bag folder or an .mcap file)" if kind is RecordingSource else ""))
+        if options.camera is not None:
+            raise UsageError(f"a {kind.kind}'s camera is its own; --intrinsics is for depth images")
+        return kind(streams[0], options)
+    return FileSource(inputs, options, suffixes, what, alone)
