@@ -70,14 +70,20 @@ def delivered(out):
 
 
 def wait_delivered(out, count, timeout_s=60):
-    """The first ``count`` or more lines of ``out``/frames.jsonl, waiting for them."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    """The first ``count`` or more lines of ``out``/frames.jsonl, waiting for them as
+    long as they keep coming: it fails when ``timeout_s`` pass with no new line (a
+    loaded machine delivers slower, not less), or after ten times that in all."""
+    started = last_progress = time.monotonic()
+    seen = 0
+    while time.monotonic() - last_progress < timeout_s and time.monotonic() - started < 10 * timeout_s:
         lines = delivered(out)
         if len(lines) >= count:
             return lines
+        if len(lines) > seen:
+            seen, last_progress = len(lines), time.monotonic()
         time.sleep(0.05)
-    raise AssertionError(f"{len(delivered(out))} of {count} records delivered after {timeout_s} s")
+    raise AssertionError(f"{len(delivered(out))} of {count} records delivered; none for {timeout_s} s "
+                         f"({time.monotonic() - started:.0f} s in all)")
 
 
 def in_process_receiver(out, **changes):

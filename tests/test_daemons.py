@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zmq
 
-from support import free_port, frame_parts, in_process_receiver, synthetic_frame, tear_down, wait_for_log
+from support import free_port, frame_parts, in_process_receiver, synthetic_frame, tear_down, wait_delivered, wait_for_log
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.process import DaemonProcess
@@ -82,22 +82,11 @@ def pipeline(tmp_path):
         yield parts
 
 
-def _wait_lines(path, count, timeout_s=60):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.is_file():
-            lines = [json.loads(line) for line in path.read_text().splitlines()]
-            if len(lines) >= count:
-                return lines
-        time.sleep(0.05)
-    raise AssertionError(f"{path}: fewer than {count} lines after {timeout_s} s")
-
-
 def test_frames_flow_through_encoder_and_receiver_in_order(pipeline):
     scanner, encoder, receiver, out = pipeline
     for seq in range(20):
         scanner.send_multipart(frame_parts(seq))
-    lines = _wait_lines(out / "frames.jsonl", 20)
+    lines = wait_delivered(out, 20)
     assert [line["seq"] for line in lines] == list(range(20)) and all(line["ok"] for line in lines)
     assert all(line["shape"] == [48, 64] and line["latency_ms"] > 0 for line in lines)
     for seq in (0, 7, 19):
@@ -147,7 +136,7 @@ def test_malformed_frames_are_counted_and_good_frames_all_arrive(pipeline):
         scanner.send_multipart(frame_parts(seq))
         expected[reason] = expected.get(reason, 0) + 1
         seq += 1
-    lines = _wait_lines(out / "frames.jsonl", seq)
+    lines = wait_delivered(out, seq)
     assert [line["seq"] for line in lines] == list(range(seq))
     # Memory stays flat under a flood of large hostile frames (1 MiB each, wrong size).
     time.sleep(0.5)
@@ -156,7 +145,7 @@ def test_malformed_frames_are_counted_and_good_frames_all_arrive(pipeline):
     for _ in range(300):
         scanner.send_multipart(junk)
     scanner.send_multipart(frame_parts(seq))
-    _wait_lines(out / "frames.jsonl", seq + 1)
+    wait_delivered(out, seq + 1)
     assert _rss_kib(encoder.process.pid) - before < 40_000        # KiB: 300 MiB went through
     expected["size_mismatch"] += 300
     summary = encoder.stop()
@@ -635,7 +624,7 @@ def test_compact_frames_flow_over_real_sockets(tmp_path, effort):
                           "--effort", effort) as (scanner, encoder, receiver, out):
         for seq in range(12):
             scanner.send_multipart(frame_parts(seq))
-        lines = _wait_lines(out / "frames.jsonl", 12)
+        lines = wait_delivered(out, 12)
         assert [line["seq"] for line in lines] == list(range(12)) and all(line["ok"] for line in lines)
         offline_encoder = TemporalEncoder(1.0, key_interval=5, effort=effort)
         offline_decoder = TemporalDecoder()
