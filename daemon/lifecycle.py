@@ -175,13 +175,24 @@ def network_socket(context, kind, linger_ms=0):
     """A socket that may cross hosts: ZeroMQ heartbeats notice a frozen or vanished peer
     within seconds (ping every 1 s, give up after 5 s without traffic), a peer that does
     not finish its handshake within 5 s is closed, reconnection
-    backs off from 0.2 s to 5 s, and LINGER is bounded so close() never hangs."""
+    backs off from 0.2 s to 5 s, and LINGER is bounded so close() never hangs.
+
+    A PULL socket gets TCP keepalives instead of heartbeats (a dead peer is found within
+    about 25 s): its owner stops reading to push the sender back, libzmq then stops
+    reading the connection too, the peer's PONG waits behind the frames, and a heartbeat
+    would drop the link after 5 s with every frame in it (54-60 of 400 were lost so
+    under load, in a "lossless" ingest)."""
     import zmq
     sock = context.socket(kind)
     sock.setsockopt(zmq.LINGER, linger_ms)
-    sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
-    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 5000)
-    sock.setsockopt(zmq.HEARTBEAT_TTL, 5000)
+    if kind == zmq.PULL:
+        for option, value in ((zmq.TCP_KEEPALIVE, 1), (zmq.TCP_KEEPALIVE_IDLE, 10), (zmq.TCP_KEEPALIVE_INTVL, 5),
+                              (zmq.TCP_KEEPALIVE_CNT, 3)):
+            sock.setsockopt(option, value)
+    else:
+        sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
+        sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 5000)
+        sock.setsockopt(zmq.HEARTBEAT_TTL, 5000)
     # A connection that never completes its greeting (an idle raw TCP client) is closed
     # after 5 s, not libzmq's 30: a thousand of them cannot hold descriptors for long.
     sock.setsockopt(zmq.HANDSHAKE_IVL, 5000)

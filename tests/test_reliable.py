@@ -153,6 +153,10 @@ def test_pull_ingest_is_pushed_back_while_the_spool_is_full(tmp_path):
                     blocked = True
                     break
         assert blocked and sent < 1000                  # pushed back, nothing dropped
+        # Pushed back longer than a ZeroMQ heartbeat allows (5 s): 0.6's PULL link timed
+        # out, and the 54-60 frames in it were lost (it showed under load, when the
+        # receiver took that long to start).
+        time.sleep(8)
         receiver = _receiver(tmp_path, endpoint)
         while sent < 400:
             scanner.send_multipart(big_frame(sent))       # blocks while full
@@ -160,6 +164,7 @@ def test_pull_ingest_is_pushed_back_while_the_spool_is_full(tmp_path):
         lines = wait_delivered(tmp_path / "rx", sent, 120)
         assert [line["seq"] for line in lines] == list(range(sent))
         assert not encoder.stop()["drops"]
+        assert "closed the link" not in (tmp_path / "encoder.log").read_text()
     finally:
         tear_down((encoder, receiver), [scanner], context)
 
