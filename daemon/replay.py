@@ -11,10 +11,9 @@ after their slot are counted as late.
 import sys
 import time
 
-from .grids import grid_frame
 from .wire import pack_frame
 
-__all__ = ["open_publisher", "publish_stream", "replay_frames", "MAX_STAMP_STEP_S"]
+__all__ = ["open_publisher", "publish_stream", "MAX_STAMP_STEP_S"]
 
 #: With --realtime, the longest wait between two recorded stamps that is kept; a longer
 #: one (or a stamp going back) is a jump, and the timeline starts again there.
@@ -86,13 +85,3 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
             "elapsed_s": round(elapsed, 3),
             # N frames span N - 1 frame periods, from the first send to the last.
             "achieved_fps": round((sent - 1) / elapsed, 2) if sent > 1 and elapsed > 0 else None}
-
-
-def replay_frames(paths, depth_scale=None, camera=None):
-    """(depth, header fields) of recorded frames: uint16 mm where the values allow,
-    float32 otherwise; the pitch and camera from the file or its sidecar, unless
-    ``camera`` (a :class:`~surfpatch.codec.Camera` config) is given."""
-    from surfpatch.codec import load_grid
-    for path in paths:
-        # A frame with nothing in view is still a frame.
-        yield grid_frame(load_grid(path, allow_empty=True, camera=camera, depth_scale=depth_scale))
