@@ -54,7 +54,7 @@ class Codec:
 
     #: Registry key; changes whenever the encoded format does.
     codec_id: str = ""
-    #: What its records are called (``record_kind``), and their first line described.
+    #: What its records are called (in messages), and their first line described.
     kind: str = ""
     header_help: str = ""
     #: Whether a record's header holds its origin, pose and camera (else a record

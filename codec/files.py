@@ -23,12 +23,12 @@ import json
 from pathlib import Path
 
 from .camera import Camera
-from .codecs import declared_shape, record_codec, registered_codecs
+from .codecs import record_codec, registered_codecs
 from .errors import InputError, RecordError
 from .names import COMPACT_SUFFIX, RECORD_SUFFIXES
 
 __all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
-           "declared_shape", "read_record_text", "record_kind", "load_record"]
+           "read_record_text", "load_record"]
 
 #: A paper record of a 640 x 480 frame is about 2.3 MB; nothing sane is 50 times that.
 MAX_RECORD_BYTES = 128 * 2 ** 20
@@ -76,12 +76,6 @@ def read_record_text(path):
         return data.decode("ascii")
     except UnicodeDecodeError as exc:
         raise RecordError(f"not ASCII text (byte {exc.start}), so not a record", None, str(path)) from None
-
-
-def record_kind(text, source="record"):
-    """What the codec that claims the record calls it (``"compact"``, ``"paper"``),
-    from its first line alone (:func:`~.codecs.record_codec`)."""
-    return record_codec(text, source).kind
 
 
 def _read_sidecar(record_path):

@@ -40,6 +40,7 @@ class DaemonProcess:
         self.events = queue.Queue()
         self.seen = []
         self.cpu_s = None
+        self.cpu_mark_s = None           # cpu_now_s() at mark_cpu(): what to take away from cpu_s
         threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self):
@@ -85,6 +86,10 @@ class DaemonProcess:
         except OSError:
             return None
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")     # utime + stime
+
+    def mark_cpu(self):
+        """Note the CPU used so far (say, once started), to count only what comes after."""
+        self.cpu_mark_s = self.cpu_now_s()
 
     def stop(self, timeout_s=15):
         """SIGTERM, wait (reaping with wait4 for the CPU time of the process and its

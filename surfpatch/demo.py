@@ -37,10 +37,6 @@ __all__ = ["DemoSettings", "run_demo", "demo_verdict", "render_frames", "start_p
            "summarise", "DaemonExited"]
 
 
-#: How long the demo waits for a daemon's READY: its workers' start-timeout-s (300 s) and a margin.
-START_WAIT_S = 330
-
-
 class DaemonExited(SurfpatchError):
     """A daemon of the demo stopped while it should have been running."""
 
@@ -65,6 +61,12 @@ def check_running(daemons):
         status = daemon.process.poll()
         if status is not None:
             raise _exited(name, daemon, status)
+
+
+def _encoder_defaults():
+    """The encoder daemon's default settings (the demo's codec and start-up follow them)."""
+    from surfpatch.daemon.config import ENCODER_SETTINGS
+    return {s.name: s.default for s in ENCODER_SETTINGS}
 
 
 @dataclass(frozen=True)
@@ -99,9 +101,7 @@ class DemoSettings:
     def codec(self):
         """(codec config, stream settings, description) the encoder daemon will use."""
         from surfpatch.codec import choose_codec
-        from surfpatch.daemon.config import ENCODER_SETTINGS
-        defaults = {s.name: s.default for s in ENCODER_SETTINGS}
-        codec, stream, described = choose_codec(self.profile, self._given(), defaults)
+        codec, stream, described = choose_codec(self.profile, self._given(), _encoder_defaults())
         return codec.get_config(), stream, described
 
     def codec_args(self):
@@ -161,8 +161,9 @@ def render_frames(settings, say):
     started = time.perf_counter()
     for index in range(settings.frames):
         frame = simulator.render(index)
-        if index == 0 and simulator.why_empty(frame):        # nothing to stream: said before the daemons start
-            raise InputError(simulator.why_empty(frame))
+        empty = simulator.why_empty(frame) if index == 0 else None
+        if empty:                                # nothing to stream: said before the daemons start
+            raise InputError(empty)
         depth.append(frame.depth_uint16())
         fields.append({"pitch_mm": frame_pitch_mm(frame, simulator.camera), "pose": np.asarray(frame.meta["pose"]),
                        **({"camera": camera} if camera is not None else {})})
@@ -189,18 +190,19 @@ def start_pipeline(settings, context, sim_endpoint, out):
     subscriber.setsockopt(zmq.SUBSCRIBE, b"frame.")
     try:
         # As long as a first start may take (the kernels compiled on a busy machine: the
-        # encoder's start-timeout-s); a daemon that exits ends the wait at once.
-        encoder_endpoint = encoder.wait_for("ready", START_WAIT_S)["publish"]
+        # encoder's start-timeout-s, and a margin); a daemon that exits ends the wait at once.
+        start_wait_s = _encoder_defaults()["start-timeout-s"] + 30
+        encoder_endpoint = encoder.wait_for("ready", start_wait_s)["publish"]
         receiver = DaemonProcess(["receiver", "--connect", encoder_endpoint, "--publish", "tcp://127.0.0.1:*",
                                   "--wait-subscribers", "1", "--out", str(out), "--save-last",
                                   "--workers", str(settings.workers), "--densify",
                                   str(settings.densify), "--method", settings.method, "--log-format", "json"],
                                  out / "receiver.log")
-        subscriber.connect(receiver.wait_for("ready", START_WAIT_S)["publish"])
+        subscriber.connect(receiver.wait_for("ready", start_wait_s)["publish"])
         receiver.wait_for("publishing", 60)
         encoder.wait_for("ingesting", 60)
         for daemon in (encoder, receiver):
-            daemon.cpu_at_stream_s = daemon.cpu_now_s()
+            daemon.mark_cpu()                    # the stream starts: start-up CPU is not a frame's
     except BaseException:
         for daemon in (encoder, receiver):
             if daemon is not None:
@@ -298,8 +300,7 @@ def _per_frame_cpu_ms(daemon, frames):
     cost: counted in, a 12-frame demo's receiver seemed to need 136 ms a frame)."""
     if daemon is None or daemon.cpu_s is None:
         return None
-    started = getattr(daemon, "cpu_at_stream_s", None) or 0.0
-    return round(1e3 * max(0.0, daemon.cpu_s - started) / max(1, frames), 2)
+    return round(1e3 * max(0.0, daemon.cpu_s - (daemon.cpu_mark_s or 0.0)) / max(1, frames), 2)
 
 
 def summarise(settings, rendered, measured, encoder, receiver, encoder_summary, receiver_summary, out):

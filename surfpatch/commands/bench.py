@@ -51,12 +51,12 @@ def cmd_bench(args):
     table = bar_table(rows, args.max_error)
     unread = [r for r in rows if r["codec"] == "-"]
     if args.json:                               # the results first: a failed plot loses none of them
-        print(json.dumps({"runs": rows, "bar": table}, indent=1), flush=True)
+        print(json.dumps({"runs": rows, "bar": table}, indent=1))
     else:
         _print_runs(rows)
         print()
         _print_bar(table)
-        sys.stdout.flush()
+    sys.stdout.flush()
     for r in unread:
         print(f"surfpatch: error: {r['error']}", file=sys.stderr)
     if table and not any(t["peer_bytes"] for t in table):
