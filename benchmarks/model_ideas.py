@@ -45,8 +45,8 @@ from numba import njit
 
 from surfpatch.codec import load_grid
 from surfpatch.codec.compact import encode_compact
-from surfpatch.codec.compact.bound import _step_arrays
-from surfpatch.codec.compact.levels import _quantise
+from surfpatch.codec.compact.bound import step_arrays
+from surfpatch.codec.compact.levels import quantise
 
 FRAMES = ["kinect_pcl/capture0001_depth_mm.png", "kinect_pcl/person_depth_mm.png",
           "kinect_pcl/frame_20121214T142255.814212_depth.tiff", "azure_kinect_zdepth/TestVector0_Room0.png",
@@ -274,11 +274,11 @@ def _two_before(residuals, rows, cols, axes, halves):
 
 def ideas(path):
     grid = load_grid(path)
-    _, _, image, valid, table, low = _quantise(grid, 0.0, 0.0)
+    _, _, image, valid, table, low = quantise(grid, 0.0, 0.0)
     index = np.where(valid, table[np.clip(image - low, 0, table.size - 1)], 0) if table.size else image.copy()
     index = index.astype(np.int64)
     rows, cols = index.shape
-    axes, halves = _step_arrays(rows, cols)
+    axes, halves = step_arrays(rows, cols)
     residuals, contexts = _walk_residuals(index, valid.copy(), axes, halves)
     mask = valid.ravel() & (contexts >= 0)
     r, c = residuals[mask], contexts[mask]

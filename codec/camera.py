@@ -206,7 +206,7 @@ def _work_out_rays(camera):
         x = np.broadcast_to(columns[None, :], (camera.height, camera.width))
         y = np.broadcast_to(rows[:, None], (camera.height, camera.width))
         return x, y
-    from ._rays import undistort_pixels
+    from .kernels.rays import undistort_pixels
     x, y = np.empty((camera.height, camera.width)), np.empty((camera.height, camera.width))
     undistort_pixels(camera.fx, camera.fy, camera.cx, camera.cy, np.array(camera.distortion, np.float64),
                      _UNDISTORT_ITERATIONS, _UNDISTORT_TOLERANCE, _UNDISTORT_RESIDUAL, x, y)
@@ -244,11 +244,11 @@ def undistort(x_d, y_d, distortion):
     but to convergence: each point to 1e-12 of a normalised unit (OpenCV stops after
     five rounds), in at most 50 rounds.  A point that does not converge and does not
     distort back onto ``x_d, y_d`` (to 1e-9) is NaN: beyond the fold of a strongly
-    distorted lens no ray maps there.  Any shape; compiled (:mod:`._rays`)."""
+    distorted lens no ray maps there.  Any shape; compiled (:mod:`.kernels.rays`)."""
     x_d, y_d = np.broadcast_arrays(np.asarray(x_d, dtype=np.float64), np.asarray(y_d, dtype=np.float64))
     if not distortion:
         return x_d.copy(), y_d.copy()
-    from ._rays import undistort_points
+    from .kernels.rays import undistort_points
     x, y = np.empty(x_d.shape), np.empty(x_d.shape)
     undistort_points(np.ravel(x_d), np.ravel(y_d), np.array(distortion, np.float64), _UNDISTORT_ITERATIONS,
                      _UNDISTORT_TOLERANCE, _UNDISTORT_RESIDUAL, x.reshape(-1), y.reshape(-1))

@@ -24,7 +24,7 @@ dy = k1 / (m + 1) across rows and dx = k2 along them::
 with Dirichlet data: the two planes above and below, and at the two ends of each new
 row the values interpolated linearly between the planes' end samples.  Solved
 exactly (to rounding) by a sine transform across the strip and a tridiagonal solve
-along it (:mod:`._densify`): O(m) work a new sample, no iteration.
+along it (:mod:`.kernels.densify`): O(m) work a new sample, no iteration.
 
 ``cubic``: the paper's proposed improvement, a cubic (4-point Lagrange) polynomial
 through 4 consecutive planes, evaluated column by column at the new rows.  The
@@ -40,7 +40,7 @@ every core) whose working memory beyond the output grid is one strip's spectrum
 
 import numpy as np
 
-from ._densify import CUBIC, LAPLACE, densify_kernel
+from .kernels.densify import CUBIC, LAPLACE, densify_kernel
 from .grid import Grid
 from .meshtext import EDGE_FOOTPRINTS
 from .names import METHODS

@@ -15,8 +15,8 @@ from support import EXAMPLES, GOLDEN, golden_grid
 from surfpatch.codec import CompactCodec, Grid, InputError, PaperCodec, RecordError, get_codec, load_grid
 from surfpatch.codec.compact import (FORMAT, TemporalDecoder, TemporalEncoder, decode_compact, encode_compact,
                                      parse_compact_header, seal_record)
-from surfpatch.codec.armour import ALPHABETS, armour, armoured_length, dearmour
-from surfpatch.codec.entropy import pack_streams, unpack_streams
+from surfpatch.codec.compact.armour import ALPHABETS, armour, armoured_length, dearmour
+from surfpatch.codec.compact.entropy import pack_streams, unpack_streams
 from surfpatch.codec.names import EFFORTS
 
 
@@ -320,19 +320,20 @@ def comb_tree(properties):
 
 
 def test_a_context_tree_gives_every_cell_one_context():
-    from surfpatch.codec import _walk
+    from surfpatch.codec.compact.kernels import walk
     from surfpatch.codec.compact.contexts import read_contexts
     # Split on stride (0 | 1, 2), then the right side on west (<= 3 | > 3): three leaves.
     table, n_contexts = read_contexts(b"\x01\x00\x00\x03\x03\x00\x00")
-    table = table.reshape(_walk.CELL_SHAPE)
+    table = table.reshape(walk.CELL_SHAPE)
     assert n_contexts == 3 and np.all(table[0] == 0)
     assert np.all(table[1:, :, :4] == 1) and np.all(table[1:, :, 4:] == 2)
     assert read_contexts(comb_tree([(1, 24), (2, 7)]))[1] == 168           # the largest trees are fine
 
 
 def test_the_entropy_layer_and_its_kernels_agree_on_the_alphabet():
-    from surfpatch.codec import _rans, entropy
-    assert entropy.MAX_TOKENS == _rans.MAX_TOKENS
+    from surfpatch.codec.compact import entropy
+    from surfpatch.codec.compact.kernels import rans
+    assert entropy.MAX_TOKENS == rans.MAX_TOKENS
 
 
 def test_the_coder_divides_by_multiplying_exactly():
@@ -342,21 +343,21 @@ def test_the_coder_divides_by_multiplying_exactly():
     and the ends of the range."""
     from numba import njit
 
-    from surfpatch.codec import _rans
+    from surfpatch.codec.compact.kernels import rans
 
     @njit
     def worst(frequencies, states):
-        multiplier, shift = _rans.reciprocals(frequencies)
+        multiplier, shift = rans.reciprocals(frequencies)
         mismatches = 0
         for e in range(frequencies.size):
             f = np.uint64(frequencies[e])
             for x in states:
                 for y in (x // f * f - np.uint64(1), x // f * f, x // f * f + np.uint64(1), x):
-                    if y < np.uint64(1 << 32) and _rans.quotient(y, f, multiplier[e], shift[e]) != y // f:
+                    if y < np.uint64(1 << 32) and rans.quotient(y, f, multiplier[e], shift[e]) != y // f:
                         mismatches += 1
         return mismatches
 
-    frequencies = np.arange(1, _rans.PROB_SCALE + 1, dtype=np.int64)
+    frequencies = np.arange(1, rans.PROB_SCALE + 1, dtype=np.int64)
     states = np.concatenate([np.arange(2 ** 16, 2 ** 16 + 64), np.arange(2 ** 32 - 64, 2 ** 32),
                              np.random.default_rng(2).integers(2 ** 16, 2 ** 32, 256)]).astype(np.uint64)
     assert worst(frequencies, states) == 0
@@ -413,17 +414,17 @@ def test_temporal_frames_decode_within_the_bound_and_resume_after_a_loss():
 @pytest.mark.parametrize("levels", [[700], [500, 503, 509, 530, 531, 900], list(range(100, 5000, 7))])
 def test_reference_indices_by_table_equal_the_nearest_level(levels):
     """A delta frame in 1 mm units maps an integer reference to the current levels
-    through a table; it must pick exactly the level :func:`_nearest` picks (ties to
+    through a table; it must pick exactly the level :func:`nearest_level` picks (ties to
     the lower one), inside the level range, below and above it."""
-    from surfpatch.codec.compact.bound import _reference_index
-    from surfpatch.codec.compact.levels import _nearest
+    from surfpatch.codec.compact.bound import reference_index
+    from surfpatch.codec.compact.levels import nearest_level
     levels = np.array(levels, np.int64)
     rng = np.random.default_rng(3)
     reference = rng.integers(levels[0] - 50, levels[-1] + 50, (40, 30)).astype(float)
     reference[rng.random(reference.shape) < 0.1] = np.nan
-    index, valid = _reference_index(reference, levels, 1.0, reference.shape, "test", integral=True)
+    index, valid = reference_index(reference, levels, 1.0, reference.shape, "test", integral=True)
     assert np.array_equal(valid, ~np.isnan(reference))
-    assert np.array_equal(index[valid], _nearest(levels, reference[valid]))
+    assert np.array_equal(index[valid], nearest_level(levels, reference[valid]))
 
 
 def test_temporal_coders_know_when_their_reference_is_integral():
@@ -452,8 +453,8 @@ def test_a_moving_scene_is_coded_once_per_frame_and_delta_frames_return_when_it_
     moving = [Grid(rng.integers(500, 4000, (24, 32)).astype(float)) for _ in range(40)]
     still = [moving[-1]] * 12
     calls = []
-    real = streams._encode_bound
-    monkeypatch.setattr(streams, "_encode_bound", lambda *args, **kw: calls.append(1) or real(*args, **kw))
+    real = streams.encode_bound
+    monkeypatch.setattr(streams, "encode_bound", lambda *args, **kw: calls.append(1) or real(*args, **kw))
     # Lossless: at 1 mm the noise frames' sizes wander by 2 %, so a delta try wins now
     # and then (against a smaller key frame) and resets the wait, as it should.
     encoder, decoder = TemporalEncoder(0.0, key_interval=8), TemporalDecoder()
@@ -681,9 +682,10 @@ def test_warm_up_compiles_every_kernel_a_depth_cameras_stream_uses():
     import subprocess
     import sys
     # A fresh interpreter: nothing else ran.
-    code = ("from surfpatch.codec import _tree, _walk, warm_up\nwarm_up()\n"
-            "print(sorted(n for n in ('scan', 'scan_depth', 'count_values', 'mark_present', 'cover_levels', "
-            "'encode_walk', 'decode_walk', 'reference_index', 'reconstruct') if not getattr(_walk, n).signatures)"
-            " + [n for n in ('occupied_cells', 'grow_tree') if not getattr(_tree, n).signatures])")
+    code = ("from surfpatch.codec import warm_up\nfrom surfpatch.codec.compact.kernels import quantiser, tree, walk\n"
+            "warm_up()\nprint(sorted(n for n in ('scan', 'scan_depth', 'count_values', 'mark_present', 'cover_levels', "
+            "'reference_index', 'reconstruct') if not getattr(quantiser, n).signatures)"
+            " + [n for n in ('encode_walk', 'decode_walk') if not getattr(walk, n).signatures]"
+            " + [n for n in ('occupied_cells', 'grow_tree') if not getattr(tree, n).signatures])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", f"compiled only on the first real frame: {out.strip()}"

@@ -12,8 +12,12 @@ import pytest
 from support import REPO
 
 NUMERIC_ONLY = {"zmq", "msgpack", "open3d", "numba"}
-KERNEL_NAMES = ("_walk.py", "_rans.py", "_armour.py", "_tree.py", "_densify.py", "_rays.py")
-ALLOWED = {"mesh.py": {"open3d"}, **{name: {"numba"} for name in KERNEL_NAMES}}
+ALLOWED = {"mesh.py": {"open3d"}}
+
+
+def _is_kernel(path):
+    """The numba kernels live in ``kernels`` packages (codec/kernels, codec/compact/kernels)."""
+    return path.parent.name == "kernels"
 
 
 def _imports(path):
@@ -28,7 +32,7 @@ def _imports(path):
 def test_codec_never_imports_the_wire_and_keeps_open3d_and_numba_in_their_modules():
     for path in sorted((REPO / "codec").rglob("*.py")):
         found = set(_imports(path)) & NUMERIC_ONLY
-        allowed = ALLOWED.get(path.name, set())
+        allowed = {"numba"} if _is_kernel(path) else ALLOWED.get(path.name, set())
         assert found <= allowed, f"{path.name} imports {sorted(found - allowed)}"
 
 
@@ -77,7 +81,7 @@ def test_project_modules_are_our_own_and_daemon_is_not_shadowed(tmp_path):
 PACKAGE_DIRS = {"surfpatch": REPO / "surfpatch", "surfpatch.codec": REPO / "codec",
                 "surfpatch.daemon": REPO / "daemon", "surfpatch.simulators": REPO / "simulators"}
 #: Numba kernels: sequential loops over every sample, long and branchy on purpose.
-KERNELS = {REPO / "codec" / n for n in KERNEL_NAMES}
+KERNELS = {path for path in (REPO / "codec").rglob("*.py") if _is_kernel(path)}
 PRODUCT_AND_BENCHMARKS = [REPO / "codec", REPO / "daemon", REPO / "simulators", REPO / "surfpatch",
                           REPO / "benchmarks"]
 
@@ -230,7 +234,7 @@ def test_no_module_imports_another_packages_private_names():
     """A name with a leading underscore is its package's own: siblings may share it,
     nothing outside may import it (the numba kernel modules, _walk and the rest, are
     modules of the codec, not names).  Benchmarks are not checked yet (issue 29)."""
-    kernels = {name[:-3] for name in KERNEL_NAMES} | {"_rvl"}
+    kernels = {"_rvl"}
     found = []
     for name, path in _modules().items():
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]

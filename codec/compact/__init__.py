@@ -25,10 +25,10 @@ Python's shortest round-trip repr, so a camera reads back exactly.
    frames, ``max_error / 8`` otherwise) are covered greedily by the fewest
    reconstruction levels that keep every value within its bound, each at the
    count-weighted mean of the values it covers (more levels where the fewest would
-   leave a larger RMSE than a uniform quantiser's: :func:`._walk.cover_levels`); each
+   leave a larger RMSE than a uniform quantiser's: :func:`.kernels.quantiser.cover_levels`); each
    sample becomes the index of its nearest level.  With bound 0 the levels are the distinct
    values themselves, a per-frame dictionary: a Kinect frame has a few hundred.
-2. *Walk* (:mod:`._walk`).  The index image is coded coarse to fine, like an
+2. *Walk* (:mod:`.kernels.walk`).  The index image is coded coarse to fine, like an
    integer lifting scheme without the update step: each step halves the stride along
    one axis, and each new sample is predicted from its two neighbours on the coarser
    lattice (their mean when both are valid, the valid one otherwise).  The mask is
@@ -51,7 +51,7 @@ between the head and the residuals.  The decoder reads the effort from the heade
 **Formats.**  Format 3 (surfpatch 0.5) is format 2 (0.2 - 0.4) with the base-91
 armour instead of base 85 (23.1 % over the bytes instead of 25 %), the ``effort``
 word and effort max, and at either effort: the uncertain mask flags in contexts of
-the validity of the samples coded before them in their step (``_walk.FLAG_CONTEXTS``),
+the validity of the samples coded before them in their step (``walk.FLAG_CONTEXTS``),
 the residual section's tables with one count for all contexts (the walk gives each
 value its context), and the mask gaps sent without a sign bit.  Both are read;
 ``version=2`` writes format 2 byte for byte as 0.4 did, for readers that predate 3

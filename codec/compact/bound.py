@@ -1,6 +1,6 @@
 """Error-bounded mode (``mode=bound``): the coarse-to-fine walk over level indices.
 
-The index image is coded coarse to fine (:mod:`.._walk`); the payload is the head
+The index image is coded coarse to fine (:mod:`.kernels.walk`); the payload is the head
 section (first sample, levels, mask streams), at effort max the context tree
 (:mod:`.contexts`), and then the residual section in walk order (:mod:`..entropy`).
 A delta frame predicts from its reference frame.
@@ -11,21 +11,21 @@ import zlib
 
 import numpy as np
 
-from .. import _walk
-from ..entropy import (MAX_TOKENS, encode_section, join_sections, pack_streams, read_section, split_sections,
+from .kernels import quantiser, walk
+from .entropy import (MAX_TOKENS, encode_section, join_sections, pack_streams, read_section, split_sections,
                        unpack_streams)
 from ..errors import InputError, RecordError
 from ..names import EFFORTS
 from .contexts import learn_contexts, read_contexts
-from .header import VERSION, VERSIONS, _header_for, seal_record
-from .levels import _REFERENCE_TABLE_SPAN, MAX_LEVELS, _nearest, _quantise, _work
+from .header import VERSION, VERSIONS, header_for, seal_record
+from .levels import REFERENCE_TABLE_SPAN, MAX_LEVELS, nearest_level, quantise, work_array
 
 # The head section's streams.
 _CTX_LEVELS = 0               # first sample and levels
 _CTX_SURPRISES = 1            # gaps between mask exceptions where both neighbours agreed (in format
                               # 3 as the signed value whose zigzag is the gap: see _gap_stream)
 _CTX_UNCERTAIN = 2            # the same exception flags, bit by bit, where they did not: one
-                              # stream in format 2, one per _walk.FLAG_CONTEXTS context in 3
+                              # stream in format 2, one per walk.FLAG_CONTEXTS context in 3
 
 
 def _gap_stream(gaps, version):
@@ -49,13 +49,13 @@ def _flag_streams(uncertain, version):
     if version < 3:
         return [uncertain & 1]
     contexts = (uncertain >> 1).astype(np.uint8)          # 8-bit keys: numpy's stable sort is a radix sort
-    counts = np.bincount(contexts, minlength=_walk.FLAG_CONTEXTS)
+    counts = np.bincount(contexts, minlength=walk.FLAG_CONTEXTS)
     ordered = (uncertain & 1)[np.argsort(contexts, kind="stable")]
     return np.split(ordered, np.cumsum(counts)[:-1])
 
 
 @functools.lru_cache(maxsize=32)
-def _step_arrays(rows, cols):
+def step_arrays(rows, cols):
     """(axis, half stride) of each step of the walk, coarse to fine: each step halves
     the stride along columns (axis 1), then along rows (axis 0)."""
     axes, halves = [], []
@@ -74,7 +74,7 @@ def _step_arrays(rows, cols):
     return np.array(axes, np.int64), np.array(halves, np.int64)
 
 
-def _rank_in_context(context, n_contexts):
+def rank_in_context(context, n_contexts):
     """Position of each element among the earlier elements of its own context."""
     counts = np.bincount(context, minlength=n_contexts)
     order = np.argsort(context.astype(np.uint16), kind="stable")     # a radix sort for 16-bit keys
@@ -84,7 +84,7 @@ def _rank_in_context(context, n_contexts):
 
 
 def _reference_arrays(reference):
-    """The walks' reference arguments: None and None for a key frame (see :mod:`._walk`)."""
+    """The walks' reference arguments: None and None for a key frame (see :mod:`.kernels.walk`)."""
     if reference is None:
         return None, None
     ref_index, ref_valid = reference
@@ -93,22 +93,22 @@ def _reference_arrays(reference):
 
 def _walk_encode(image, valid, table, low, reference=None, learned=False, version=VERSION):
     """(residual sections, mask exception gaps, uncertain mask flags) of an image
-    from :func:`_quantise` (and its reference index image and mask, if delta): the
+    from :func:`quantise` (and its reference index image and mask, if delta): the
     residual section, after the context tree's with ``learned`` contexts (effort max).
 
     The walk writes each invalid sample's prediction into ``image`` (a copy would
     cost a pass over the frame) and each valid sample's level index: afterwards it
     is the index image, though only its valid samples mean anything."""
-    residual_base, temporal_base, n_contexts = _walk.layout(reference is not None)
+    residual_base, temporal_base, n_contexts = walk.layout(reference is not None)
     ref_index, ref_valid = _reference_arrays(reference)
     n = image.size
-    symbols = _work("symbols", n, np.uint16)
-    raw, nbits = _work("raw", n, np.int64), _work("nbits", n, np.uint8)
-    exceptions, uncertain = _work("exceptions", n, np.int64), _work("uncertain", n, np.int64)
+    symbols = work_array("symbols", n, np.uint16)
+    raw, nbits = work_array("raw", n, np.int64), work_array("nbits", n, np.uint8)
+    exceptions, uncertain = work_array("exceptions", n, np.int64), work_array("uncertain", n, np.int64)
     histogram = np.zeros((n_contexts, MAX_TOKENS), np.int64)
-    tokens, cells = (_work("tokens", image.shape, np.uint8), _work("cells", n, np.uint32)) if learned else (None, None)
-    n_res, n_raw, n_exceptions, n_uncertain = _walk.encode_walk(
-        image, valid, *_step_arrays(*image.shape), ref_index, ref_valid,
+    tokens, cells = (work_array("tokens", image.shape, np.uint8), work_array("cells", n, np.uint32)) if learned else (None, None)
+    n_res, n_raw, n_exceptions, n_uncertain = walk.encode_walk(
+        image, valid, *step_arrays(*image.shape), ref_index, ref_valid,
         residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain, table, low,
         tokens, cells)
     sections = []
@@ -117,7 +117,7 @@ def _walk_encode(image, valid, table, low, reference=None, learned=False, versio
         symbols[:n_res] += (cell_contexts[cells[:n_res]] * MAX_TOKENS).astype(np.uint16)
         histogram = np.bincount(symbols[:n_res], minlength=n_contexts * MAX_TOKENS).reshape(n_contexts, MAX_TOKENS)
         sections.append(tree)
-    sections.append(encode_section(symbols, raw, nbits, n_res, n_raw, histogram, _work("words", n + 4, np.uint16),
+    sections.append(encode_section(symbols, raw, nbits, n_res, n_raw, histogram, work_array("words", n + 4, np.uint16),
                                    total_only=version >= 3))
     gaps = np.diff(exceptions[:n_exceptions], prepend=-1) - 1
     return sections, gaps, uncertain[:n_uncertain]
@@ -127,7 +127,7 @@ def _walk_decode(section, gaps, flag_streams, shape, first_value, first_valid, r
                  cell_contexts=None):
     """z in mm (NaN = invalid) of a residual section and the head's mask streams;
     ``cell_contexts`` is the context of every cell with learned contexts."""
-    residual_base, temporal_base, _ = _walk.layout(reference is not None)
+    residual_base, temporal_base, _ = walk.layout(reference is not None)
     rows, cols = shape
     bits = np.concatenate(flag_streams)
     flag_starts = np.concatenate([[0], np.cumsum([len(f) for f in flag_streams])]).astype(np.int64)
@@ -136,12 +136,12 @@ def _walk_decode(section, gaps, flag_streams, shape, first_value, first_valid, r
     exceptions = np.cumsum(gaps + 1) - 1
     ref_index, ref_valid = _reference_arrays(reference)
     z = np.empty(shape)
-    status = _walk.decode_walk(
-        (rows, cols), int(first_value), bool(first_valid), *_step_arrays(rows, cols), exceptions, bits, flag_starts,
+    status = walk.decode_walk(
+        (rows, cols), int(first_value), bool(first_valid), *step_arrays(rows, cols), exceptions, bits, flag_starts,
         ref_index, ref_valid, residual_base, temporal_base, levels, float(unit), section.counts,
         section.freq, section.cum, section.symbol, section.words, section.raw,
-        _work("filled", shape, np.int32), _work("decoded valid", shape, bool), z,
-        None if cell_contexts is None else _work("decoded tokens", shape, np.uint8), cell_contexts)
+        work_array("filled", shape, np.int32), work_array("decoded valid", shape, bool), z,
+        None if cell_contexts is None else work_array("decoded tokens", shape, np.uint8), cell_contexts)
     if status:
         raise RecordError(_DECODE_FAULTS[status], None, source)
     return z
@@ -188,12 +188,12 @@ def _bound_payload(image, valid, levels, table, low, reference=None, learned=Fal
 MAX_DEPTH_MM = 1e15
 
 
-def _bound_decode(header, payload, reference, source, reference_integral=False):
+def decode_bound(header, payload, reference, source, reference_integral=False):
     delta = reference is not None
     rows, cols = header.rows, header.cols
     learned = header.effort == "max"
     head_bytes, *tree_bytes, section_bytes = split_sections(payload, 3 if learned else 2, source)
-    n_flag_streams = _walk.FLAG_CONTEXTS if header.version >= 3 else 1
+    n_flag_streams = walk.FLAG_CONTEXTS if header.version >= 3 else 1
     head, gaps, *flag_streams = unpack_streams(head_bytes, _CTX_UNCERTAIN + n_flag_streams,
                                                2 * rows * cols + MAX_LEVELS + 2, source)
     if head.size < 3 or head[0] not in (0, 1):
@@ -206,37 +206,37 @@ def _bound_decode(header, payload, reference, source, reference_integral=False):
             raise RecordError(f"the payload's levels at unit={header.unit_mm!r} are not depths (beyond "
                               f"{MAX_DEPTH_MM:g} mm)", 1, source)
     cell_contexts = None
-    n_contexts = _walk.layout(delta)[2]
+    n_contexts = walk.layout(delta)[2]
     if learned:
         cell_contexts, n_contexts = read_contexts(tree_bytes[0], source)
     section = read_section(section_bytes, n_contexts, rows * cols, source, total_only=header.version >= 3)
     ref = None
     if delta:
-        ref = _reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
+        ref = reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
     return _walk_decode(section, _gaps_of(gaps, header.version), flag_streams, (rows, cols), int(head[1]),
                         bool(head[0]), ref, levels, header.unit_mm, source, cell_contexts)
 
 
-def _reference_index(reference_z, levels, unit, shape, source, integral=False):
+def reference_index(reference_z, levels, unit, shape, source, integral=False):
     """Index of the current level nearest to each reference value (the lower one on
     a tie), and the reference mask.
 
     ``integral`` says the reference holds integers (it is a frame decoded in 1 mm
     units: the temporal coders know).  Then, in 1 mm units again, a table over the
-    level range and a compiled pass (:func:`._walk.reference_index`) give the same
-    indices as :func:`_nearest`, ten times faster; any other reference takes
-    :func:`_nearest`."""
+    level range and a compiled pass (:func:`.kernels.quantiser.reference_index`) give the same
+    indices as :func:`nearest_level`, ten times faster; any other reference takes
+    :func:`nearest_level`."""
     if reference_z.shape != shape:
         raise RecordError(f"the reference frame is {reference_z.shape[0]}x{reference_z.shape[1]}, "
                           f"this frame {shape[0]}x{shape[1]}", 1, source)
     low, high = int(levels[0]), int(levels[-1])
-    if integral and unit == 1.0 and high - low < _REFERENCE_TABLE_SPAN:
-        table = _nearest(levels, np.arange(low, high + 1)).astype(np.int32)
-        index, ref_valid = _work("ref index", shape, np.int32), _work("ref valid", shape, bool)
-        _walk.reference_index(np.ascontiguousarray(reference_z, np.float64), float(low), table, index, ref_valid)
+    if integral and unit == 1.0 and high - low < REFERENCE_TABLE_SPAN:
+        table = nearest_level(levels, np.arange(low, high + 1)).astype(np.int32)
+        index, ref_valid = work_array("ref index", shape, np.int32), work_array("ref valid", shape, bool)
+        quantiser.reference_index(np.ascontiguousarray(reference_z, np.float64), float(low), table, index, ref_valid)
         return index, ref_valid
     ref_valid = ~np.isnan(reference_z)
-    return _nearest(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int32), ref_valid
+    return nearest_level(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int32), ref_valid
 
 
 def check_bound(max_error_mm, relative_error):
@@ -263,23 +263,23 @@ def check_effort(effort, version=VERSION):
     return effort, version
 
 
-def _encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False,
+def encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False,
                   reference_integral=False, effort="fast", version=VERSION):
     """(record text, reconstructed z or None, payload CRC, unit) in bound mode."""
     max_error_mm, relative_error = check_bound(max_error_mm, relative_error)
     effort, version = check_effort(effort, version)
-    unit, levels, image, valid, table, low = _quantise(grid, max_error_mm, relative_error)
+    unit, levels, image, valid, table, low = quantise(grid, max_error_mm, relative_error)
     if np.abs(np.asarray(levels, dtype=np.float64)).max(initial=0.0) * unit > MAX_DEPTH_MM:
         raise InputError(f"z values beyond {MAX_DEPTH_MM:g} mm cannot be coded (no decoder takes them)")
-    header = _header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit,
+    header = header_for(grid, "bound", max_error_mm=max_error_mm, relative_error=relative_error, unit_mm=unit,
                          effort=effort, version=version)
     ref = None
     if reference is not None:
-        ref = _reference_index(reference, levels, unit, grid.shape, "reference", reference_integral)
+        ref = reference_index(reference, levels, unit, grid.shape, "reference", reference_integral)
         header.frame, header.ref = "delta", reference_crc
     payload = _bound_payload(image, valid, levels, table, low, ref, effort == "max", version)
     z = None
     if reconstruct:
         z = np.empty(grid.shape)
-        _walk.reconstruct(image, valid, levels, float(unit), z)
+        quantiser.reconstruct(image, valid, levels, float(unit), z)
     return seal_record(header, payload), z, zlib.crc32(payload), unit

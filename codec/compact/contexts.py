@@ -1,10 +1,10 @@
 """Learned residual contexts (``effort=max``): a tree per frame, as JPEG XL's MA trees.
 
 At effort ``fast`` a residual's context is fixed: its stride class and how much its
-two neighbours differ (:mod:`.._walk`).  At effort ``max`` the walk also notes each
-sample's *cell* (``_walk.CELL_SHAPE``: that fixed context, the token classes of the
+two neighbours differ (:mod:`.kernels.walk`).  At effort ``max`` the walk also notes each
+sample's *cell* (``walk.CELL_SHAPE``: that fixed context, the token classes of the
 two samples coded before it in its step and of its neighbours), the encoder grows a
-tree over the cells for the frame (:mod:`.._tree`), and the tree's leaves are the
+tree over the cells for the frame (:mod:`.kernels.tree`), and the tree's leaves are the
 contexts.  The tree travels in the payload as its own section, in preorder, a byte
 a node::
 
@@ -19,14 +19,14 @@ table of every cell's context before it decodes a sample.
 
 import numpy as np
 
-from .. import _tree, _walk
+from .kernels import tree, walk
 from ..errors import RecordError
 
 __all__ = ["learn_contexts", "read_contexts", "MAX_CONTEXTS"]
 
 #: Leaves a tree may have (a context and token share a 16-bit symbol).
 MAX_CONTEXTS = 255
-_SIZES = np.array(_walk.CELL_SHAPE, np.int64)
+_SIZES = np.array(walk.CELL_SHAPE, np.int64)
 
 
 def learn_contexts(cells, tokens):
@@ -35,9 +35,9 @@ def learn_contexts(cells, tokens):
     # Histograms as wide as the largest token: most frames use a third of the 64, and
     # the tree's search runs over every token column.
     width = int(tokens.max()) + 1 if tokens.size else 1
-    numbers, histograms = _tree.occupied_cells(cells, tokens, int(np.prod(_SIZES)), width)
-    properties = np.stack(np.unravel_index(numbers, _walk.CELL_SHAPE), axis=1).astype(np.int64)
-    nodes = _tree.grow_tree(properties, histograms, _SIZES, MAX_CONTEXTS)
+    numbers, histograms = tree.occupied_cells(cells, tokens, int(np.prod(_SIZES)), width)
+    properties = np.stack(np.unravel_index(numbers, walk.CELL_SHAPE), axis=1).astype(np.int64)
+    nodes = tree.grow_tree(properties, histograms, _SIZES, MAX_CONTEXTS)
     data = bytearray()
     for node in nodes:
         data += b"\0" if node < 0 else bytes([node // 256 + 1, node % 256])
@@ -49,7 +49,7 @@ def learn_contexts(cells, tokens):
 def read_contexts(data, source="record"):
     """(context of every cell, flattened, int32; number of contexts) of a tree
     section; RecordError for anything that is not a whole, valid tree."""
-    table = np.full(_walk.CELL_SHAPE, -1, np.int32)
+    table = np.full(walk.CELL_SHAPE, -1, np.int32)
     position, n_contexts, n_splits = 0, 0, 0
     # Depth first: each entry is the box of cells (low, high per property) a node covers.
     stack = [(np.zeros(_SIZES.size, np.int64), _SIZES - 1)]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
-from ..armour import armour, dearmour
+from .armour import armour, dearmour
 from ..errors import InputError, RecordError
 from ..names import COMPACT_FORMAT_PREFIX, EFFORTS
 from ..quality import check_q
@@ -243,7 +243,7 @@ def seal_record(header, payload):
     return header.dumps() + "\n" + armour(payload, VERSIONS[header.version]) + "\n"
 
 
-def _split(text, source, max_samples):
+def split_record(text, source, max_samples):
     if not isinstance(text, str):
         raise RecordError("a record is text", None, source)
     if not text.isascii():
@@ -261,6 +261,6 @@ def _split(text, source, max_samples):
     return header, payload
 
 
-def _header_for(grid, mode, **fields):
+def header_for(grid, mode, **fields):
     return CompactHeader(mode, grid.shape[0], grid.shape[1], grid.k1_mm, grid.k2_mm, 0, 0,
                          origin_mm=grid.origin_mm, pose=grid.pose, camera=grid.camera, **fields)

@@ -2,7 +2,7 @@
 
 The distinct input values, in integer units (1 mm for integer-mm frames,
 ``max_error / 8`` otherwise), are covered by levels that keep every value within its
-bound (:func:`.._walk.cover_levels`: the fewest, each at the count-weighted mean of
+bound (:func:`.kernels.quantiser.cover_levels`: the fewest, each at the count-weighted mean of
 what it covers, more where the fewest would leave a larger RMSE than a uniform
 quantiser's); each sample becomes the index of its nearest level.
 """
@@ -11,8 +11,8 @@ import threading
 
 import numpy as np
 
-from .. import _walk
-from ..entropy import MAX_MAGNITUDE
+from .kernels import quantiser
+from .entropy import MAX_MAGNITUDE
 from ..errors import InputError
 
 __all__ = ["MAX_LEVELS"]
@@ -23,7 +23,7 @@ _FLOAT_UNIT_FRACTION = 8       # a non-integer grid is counted in units of max_e
 _WORK = threading.local()
 
 
-def _work(name, shape, dtype):
+def work_array(name, shape, dtype):
     """A work array kept for the next frame of the same shape (per thread): fresh
     memory is slow to touch the first time, and a stream's frames share a shape."""
     pool = _WORK.__dict__.setdefault("pool", {})
@@ -48,21 +48,21 @@ def _cover(values, counts, max_error_units, relative_error, half):
     ``values`` are sorted distinct integers and ``counts`` how many samples take each
     (None when the bound merges no values).  The bound b(u) never grows faster than
     u, so the values a level L covers above it end where u - L > b(u), at
-    max(L + b_min, (L - half (1 + R)) / (1 - R)) (:func:`._walk.cover_levels`).
+    max(L + b_min, (L - half (1 + R)) / (1 - R)) (:func:`.kernels.quantiser.cover_levels`).
     """
     if not _merges(max_error_units, relative_error, half, values[-1]):
         if values.size > MAX_LEVELS:
             raise InputError(f"the grid has {values.size} distinct values; a record holds at most {MAX_LEVELS} "
                              "levels: give a larger max error")
         return values.copy()
-    levels = _walk.cover_levels(np.ascontiguousarray(values, np.int64), np.ascontiguousarray(counts, np.int64),
+    levels = quantiser.cover_levels(np.ascontiguousarray(values, np.int64), np.ascontiguousarray(counts, np.int64),
                                 float(max_error_units), float(relative_error), float(half), MAX_LEVELS + 1)
     if len(levels) > MAX_LEVELS:
         raise InputError(f"the bound needs more than {MAX_LEVELS} levels over this grid's range")
     return levels
 
 
-def _nearest(levels, units):
+def nearest_level(levels, units):
     """Index of the level nearest to each value (the lower one on a tie)."""
     index = np.searchsorted(levels, units)
     if levels.size == 1:
@@ -76,7 +76,7 @@ def _within_bound(decoded, values, max_error_mm, relative_error):
 
 
 _NO_TABLE = np.zeros(0, np.int32)
-_REFERENCE_TABLE_SPAN = 1 << 20        # level ranges a delta frame's reference is mapped through by table
+REFERENCE_TABLE_SPAN = 1 << 20        # level ranges a delta frame's reference is mapped through by table
 
 
 def _integer_levels(counts, low, max_error_mm, relative_error):
@@ -91,27 +91,27 @@ def _integer_levels(counts, low, max_error_mm, relative_error):
         # only at values the frame has), ten times faster than a search per value.
         table = (np.cumsum(counts != 0) - 1).astype(np.int32)
     else:
-        table = _nearest(levels, np.arange(low, low + counts.size)).astype(np.int32)
+        table = nearest_level(levels, np.arange(low, low + counts.size)).astype(np.int32)
     if not _within_bound(levels[table[distinct]], distinct + low, max_error_mm, relative_error):
         raise AssertionError("error bound could not be met; this is a bug")
     return levels, table
 
 
-def _quantise(grid, max_error_mm, relative_error):
+def quantise(grid, max_error_mm, relative_error):
     """(unit_mm, levels, image, valid, table, low) for a grid, with the bound checked.
 
     ``image`` (int32) holds each valid sample's level index, or, when ``table`` is
     not empty, its value: its level index is then ``table[value - low]``, which the
-    walk looks up as it reaches the sample (:func:`._walk.encode_walk`; a separate
+    walk looks up as it reaches the sample (:func:`.kernels.walk.encode_walk`; a separate
     pass cost a tenth of the encode).  The image and mask are this thread's work
     arrays: they hold until its next frame of the same shape."""
-    valid, image = _work("valid", grid.shape, bool), _work("image", grid.shape, np.int32)
+    valid, image = work_array("valid", grid.shape, bool), work_array("image", grid.shape, np.int32)
     if grid.depth_mm is not None:                      # a depth camera's integers, as they came
-        count, low, high = _walk.scan_depth(np.ascontiguousarray(grid.depth_mm), valid, image)
+        count, low, high = quantiser.scan_depth(np.ascontiguousarray(grid.depth_mm), valid, image)
         fits = True
     else:
         z = np.ascontiguousarray(grid.z_mm, np.float64)
-        count, fits, low, high = _walk.scan(z, valid, image)
+        count, fits, low, high = quantiser.scan(z, valid, image)
     if count == 0:
         image[:] = 0
         return 1.0, np.zeros(1, np.int64), image, valid, _NO_TABLE, 0
@@ -121,20 +121,20 @@ def _quantise(grid, max_error_mm, relative_error):
         low, span = int(low), int(high - low) + 1
         if _merges(max_error_mm, relative_error, 0.0, high):
             # The levels are placed by how many samples take each value.
-            counts = _work("counts", _walk.TABLE_SPAN + 1, np.int64)
+            counts = work_array("counts", quantiser.TABLE_SPAN + 1, np.int64)
             counts[low:low + span] = 0
-            _walk.count_values(image, counts)
+            quantiser.count_values(image, counts)
         else:
-            counts = _work("present", _walk.TABLE_SPAN + 1, bool)
+            counts = work_array("present", quantiser.TABLE_SPAN + 1, bool)
             counts[low:low + span] = False
-            _walk.mark_present(image, counts)
+            quantiser.mark_present(image, counts)
         levels, table = _integer_levels(counts[low:low + span], low, max_error_mm, relative_error)
         return 1.0, levels, image, valid, table, low
-    integral, low, high = _walk.value_range(z, valid)
+    integral, low, high = quantiser.value_range(z, valid)
     if integral and high - low < 4 * count + 65536:
         low, span = int(low), int(high - low) + 1
-        levels, table = _integer_levels(_walk.histogram(z, valid, low, span), low, max_error_mm, relative_error)
-        _walk.assign_levels(z, valid, table, low, image)
+        levels, table = _integer_levels(quantiser.histogram(z, valid, low, span), low, max_error_mm, relative_error)
+        quantiser.assign_levels(z, valid, table, low, image)
         return 1.0, levels, image, valid, _NO_TABLE, 0
     values = z[valid]
     image[:] = 0
@@ -152,7 +152,7 @@ def _quantise(grid, max_error_mm, relative_error):
                              f"max error of {max_error_mm} mm")
         units = units.astype(np.int64)
         levels = _cover(*np.unique(units, return_counts=True), max_error_mm / unit, relative_error, half)
-        index = _nearest(levels, units)
+        index = nearest_level(levels, units)
         if _within_bound(levels[index] * unit, values, max_error_mm, relative_error):
             image[valid] = index
             return unit, levels, image, valid, _NO_TABLE, 0

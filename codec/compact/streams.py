@@ -4,9 +4,9 @@ import zlib
 
 from ..errors import RecordError
 from ..records import MAX_SAMPLES
-from .bound import check_bound, check_effort, _encode_bound
-from .frames import _decode
-from .header import VERSION, _split
+from .bound import check_bound, check_effort, encode_bound
+from .frames import decode_parts
+from .header import VERSION, split_record
 
 __all__ = ["TemporalEncoder", "TemporalDecoder"]
 
@@ -82,9 +82,9 @@ class TemporalEncoder:
         """(text, reconstructed z, payload CRC, unit) of a key frame, or of a delta
         frame against ``reference`` (the kept reference tuple)."""
         if reference is None:
-            return _encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True, effort=self.effort,
+            return encode_bound(grid, self.max_error_mm, self.relative_error, reconstruct=True, effort=self.effort,
                                  version=self.version)
-        return _encode_bound(grid, self.max_error_mm, self.relative_error, reference[0], reference[1], True,
+        return encode_bound(grid, self.max_error_mm, self.relative_error, reference[0], reference[1], True,
                              reference[3], self.effort, self.version)
 
 
@@ -104,7 +104,7 @@ class TemporalDecoder:
 
     def decode(self, text, source="record"):
         try:
-            header, payload = _split(text, source, self.max_samples)
+            header, payload = split_record(text, source, self.max_samples)
             reference, integral = None, False
             if header.mode == "bound" and header.frame == "delta":
                 if self._reference is None or self._reference[1] != header.ref:
@@ -112,11 +112,11 @@ class TemporalDecoder:
                                       "frame decoded (a record was lost): waiting for the next key frame",
                                       1, source)
                 reference, integral = self._reference[0], self._reference[2]
-            grid = _decode(header, payload, reference, source, integral)
+            grid = decode_parts(header, payload, reference, source, integral)
         except RecordError:
             self._reference = None
             raise
         # A bound-mode frame in 1 mm units decodes to integers, which lets the next
-        # delta frame map its reference by table (see _reference_index).
+        # delta frame map its reference by table (see reference_index).
         self._reference = (grid.z_mm, zlib.crc32(payload), header.mode == "bound" and header.unit_mm == 1.0)
         return grid

@@ -8,13 +8,13 @@ exactly the grid the paper record decodes to, at a fraction of its size.
 
 import numpy as np
 
-from ..entropy import MAX_MAGNITUDE, pack_streams, unpack_streams
+from .entropy import MAX_MAGNITUDE, pack_streams, unpack_streams
 from ..errors import InputError, RecordError
 from ..grid import fill_row_gaps, row_spans
 from ..quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept
 from ..records import resolve_precision, row_coefficients, row_samples
-from .bound import _rank_in_context
-from .header import VERSION, _header_for, seal_record
+from .bound import rank_in_context
+from .header import VERSION, header_for, seal_record
 
 _FREQ_CLASSES = 12
 
@@ -42,7 +42,7 @@ def _coefficient_contexts(transform, lengths, q):
     return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
-def _encode_transform(grid, transform, q, precision, version=VERSION):
+def encode_transform(grid, transform, q, precision, version=VERSION):
     q = check_q(q)
     precision = resolve_precision(transform, precision)
     z = fill_row_gaps(grid.z_mm)
@@ -76,11 +76,11 @@ def _encode_transform(grid, transform, q, precision, version=VERSION):
     streams[1] = np.diff(lengths, prepend=0)
     streams[2] = np.zeros(0, np.int64)
     payload = pack_streams(streams)
-    header = _header_for(grid, transform, q=q, precision=precision, version=version)
+    header = header_for(grid, transform, q=q, precision=precision, version=version)
     return seal_record(header, payload)
 
 
-def _decode_transform(header, payload, source):
+def decode_transform(header, payload, source):
     rows, cols = header.rows, header.cols
     n_contexts = 3 + 2 * _FREQ_CLASSES
     streams = unpack_streams(payload, n_contexts, 4 * rows * cols + 2 * rows, source)
@@ -98,7 +98,7 @@ def _decode_transform(header, payload, source):
     counts = np.bincount(contexts, minlength=n_contexts)
     if any(streams[c].size != counts[c] for c in range(3, n_contexts)):
         raise RecordError("the payload's coefficient counts do not match its row spans", None, source)
-    rank, _ = _rank_in_context(contexts, n_contexts)
+    rank, _ = rank_in_context(contexts, n_contexts)
     offsets = np.concatenate([[0], np.cumsum([s.size for s in streams[3:]])[:-1]])
     flat = np.concatenate(streams[3:]) if contexts.size else np.zeros(0, np.int64)
     coefficients = flat[offsets[contexts - 3] + rank] if contexts.size else flat

@@ -1,7 +1,7 @@
 """Compiled learning of a frame's context tree (effort max; see :mod:`.compact.contexts`).
 
 The samples of a frame fall into *cells*: tuples of small integer properties (see
-``_walk.CELL_SHAPE``).  A tree splits the property space on one property at a time
+``walk.CELL_SHAPE``).  A tree splits the property space on one property at a time
 (``value <= threshold`` goes left), and its leaves are the contexts the residuals
 are coded in, as JPEG XL's MA trees are.  It is grown greedily, depth first, from
 each cell's token histogram: a node is split where the split saves the most bits

@@ -20,7 +20,7 @@ so no changed character decodes to the same bytes unnoticed.
 
 import numpy as np
 
-from .errors import RecordError
+from ..errors import RecordError
 
 __all__ = ["armour", "dearmour", "armoured_length", "ALPHABETS"]
 
@@ -47,24 +47,24 @@ def armour(data, base):
     """Text of ``data`` in base 85 or 91 (see the module doc); base 85 writes the same
     characters as ``base64.b85encode(data)``.  Compiled loops: the standard
     library's is pure Python."""
-    from . import _armour
+    from .kernels import radix
     raw = np.frombuffer(bytes(data), np.uint8)
-    encode = _armour.encode85 if base == 85 else _armour.encode91
+    encode = radix.encode85 if base == 85 else radix.encode91
     return encode(raw, _ALPHABET[base]).tobytes().decode("ascii")
 
 
 def dearmour(text, base, n_bytes, source="record"):
     """The ``n_bytes`` bytes of :func:`armour` text; RecordError for text of another
     length, a character outside the alphabet, or a spelling armour() never writes."""
-    from . import _armour
+    from .kernels import radix
     raw = np.frombuffer(text.encode("ascii", "replace"), np.uint8)
     if raw.size != armoured_length(n_bytes, base):
         raise RecordError(f"payload has {raw.size} characters, the header's bytes={n_bytes} needs "
                           f"{armoured_length(n_bytes, base)}: the record is truncated or padded", 2, source)
     if base == 85:
-        data, status, bad = _armour.decode85(raw, _DIGIT[85])
+        data, status, bad = radix.decode85(raw, _DIGIT[85])
     else:
-        data, status, bad = _armour.decode91(raw, _DIGIT[91], n_bytes)
+        data, status, bad = radix.decode91(raw, _DIGIT[91], n_bytes)
     if status == 1:
         raise RecordError(f"payload character {bad + 1} ({chr(raw[bad])!r}) is not base-{base}", None, source)
     if status == 2:
@@ -72,7 +72,7 @@ def dearmour(text, base, n_bytes, source="record"):
     if status == 3:
         raise RecordError("payload's padding bits are not zero: the record was changed", None, source)
     tail = raw.size % 5
-    if base == 85 and tail and not np.array_equal(_armour.encode85(data[data.size - tail + 1:], _ALPHABET[85]),
+    if base == 85 and tail and not np.array_equal(radix.encode85(data[data.size - tail + 1:], _ALPHABET[85]),
                                                   raw[raw.size - tail:]):
         # A short last group has several spellings of the same bytes; only the one
         # armour() writes is accepted, so a changed character is never let through.

@@ -28,7 +28,7 @@ into a token and raw bits, as in JPEG XL's hybrid integers: u < 16 is its own to
 larger u with k + 1 significant bits is token 12 + k followed by its k low bits, sent
 as they are.  A context's table is the frequency of its tokens rounded to quarter
 steps of log2 (under 0.002 bits per token), so it costs a few dozen bytes; both sides
-turn it into the same 12-bit frequencies for the rANS coder (:mod:`._rans`).
+turn it into the same 12-bit frequencies for the rANS coder (:mod:`.kernels.rans`).
 
 Several sections in one payload are :func:`join_sections`: each but the last
 prefixed by its length as a varint.
@@ -39,20 +39,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import RecordError
+from ..errors import RecordError
 
 __all__ = ["pack_streams", "unpack_streams", "encode_section", "read_section", "Section", "join_sections",
            "split_sections", "MAX_MAGNITUDE", "MAX_TOKENS"]
 
 MAX_MAGNITUDE = 2 ** 46          # |v| below this
 _ABSENT = 127
-MAX_TOKENS = 16 + 48             # tokens per context (_rans.MAX_TOKENS, without loading numba)
+MAX_TOKENS = 16 + 48             # tokens per context (kernels.rans.MAX_TOKENS, without loading numba)
 
 
 def _kernels():
     # Compiled on first use (and cached on disk): reading a paper record never loads numba.
-    from . import _rans
-    return _rans
+    from .kernels import rans
+    return rans
 
 
 # --------------------------------------------------------------------------- varints

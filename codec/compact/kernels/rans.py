@@ -2,7 +2,7 @@
 
 * ``split_value`` / ``join_value``: JPEG XL-style hybrid integers.  A signed v is
   zigzagged to u >= 0; u < 16 is its own token; a larger u with k + 1 significant bits
-  is token 12 + k and its k low bits, sent raw.  The walk (:mod:`._walk`) uses the
+  is token 12 + k and its k low bits, sent raw.  The walk (:mod:`.walk`) uses the
   same two helpers, so every section of a payload tokenises alike.
 * ``rans_encode`` / ``rans_decode``: a static range-ANS coder (Duda's rANS, in the
   byte-free 32-bit-state, 16-bit-word form of Giesen's ``rans64``/``ransword``):
@@ -15,7 +15,7 @@
 * ``write_tables`` / ``read_tables``: a section's side information (per-context
   counts and table codes, layout in :mod:`.entropy`).
 
-Work arrays are the caller's (``compact.levels._work``): touching freshly allocated memory
+Work arrays are the caller's (``compact.levels.work_array``): touching freshly allocated memory
 costs as much, on this kind of machine, as coding into it.
 """
 
