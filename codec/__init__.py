@@ -14,7 +14,7 @@ Names load on first use (PEP 562), so ``import surfpatch.codec`` and its
 command line's ``--help`` stays instant.
 """
 
-from surfpatch.lazy import lazy_exports
+from surfpatch.base import lazy_exports
 
 from .errors import InputError, RecordError, SurfpatchError  # noqa: F401  (public, in __all__)
 from .names import METHODS, TRANSFORMS  # noqa: F401  (public, in __all__)

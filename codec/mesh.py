@@ -20,7 +20,7 @@ coordinates, so decoded output can be written where the mesh was.
 
 import numpy as np
 
-from surfpatch.errors import import_extra
+from surfpatch.base import import_extra
 
 from .errors import InputError
 from .grid import Grid

@@ -21,7 +21,7 @@ Signal handlers only set flags (:class:`.lifecycle.Signals`); the loop acts on t
 import time
 from collections import Counter
 
-from surfpatch.errors import SurfpatchError
+from surfpatch.base import SurfpatchError
 
 from .lifecycle import SequenceGaps, Signals, Watchdog, bind_retrying, network_socket, open_context, \
     raise_descriptor_limit, sd_notify, setup_logging

@@ -25,7 +25,7 @@ except ModuleNotFoundError:           # Python 3.10: the same parser as a packag
 import tomli_w
 
 from surfpatch.codec.names import EFFORTS
-from surfpatch.errors import SurfpatchError
+from surfpatch.base import SurfpatchError
 
 from .endpoints import check_endpoint
 from .pool import WORKER_KINDS

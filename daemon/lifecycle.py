@@ -158,7 +158,7 @@ def open_context(open_sockets, name):
     SurfpatchError naming the daemon."""
     import zmq
 
-    from surfpatch.errors import SurfpatchError
+    from surfpatch.base import SurfpatchError
     context = zmq.Context()
     try:
         open_sockets(context)

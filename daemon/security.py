@@ -34,7 +34,7 @@ import stat
 import time
 from pathlib import Path
 
-from surfpatch.errors import SurfpatchError
+from surfpatch.base import SurfpatchError
 
 __all__ = ["generate_keys", "load_secret", "load_public", "resolve_path", "CurveServer", "make_curve_client",
            "check_keys", "ZAP_DOMAIN", "KeyFileError"]

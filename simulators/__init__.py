@@ -10,7 +10,7 @@ files or a live ZeroMQ stream (:mod:`.output`).  open3d is imported when a simul
 built, not when this package is imported.
 """
 
-from surfpatch.lazy import lazy_exports
+from surfpatch.base import lazy_exports
 
 #: public name -> the module that defines it (loaded on first use, PEP 562, so that
 #: :mod:`.names` costs nothing: the command line builds its options from it)
@@ -25,7 +25,7 @@ __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 def build_simulator(scene="tabletop", camera="pinhole", sensor="structured-light", *, size=(640, 480),
                     intrinsics=None, pitch_mm=0.5, pose="fixed", speed=None, fps=30.0, seed=0, units=None):
     """A :class:`.render.Simulator` from names and numbers (what `surfpatch simulate` takes)."""
-    from surfpatch.errors import InputError
+    from surfpatch.base import InputError
 
     from .cameras import POSES, OrthoCamera, PinholeCamera
     from .render import Simulator

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surfpatch.errors import import_extra
+from surfpatch.base import import_extra
 
 from .cameras import pose_at
 

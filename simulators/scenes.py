@@ -26,7 +26,7 @@ import numpy as np
 
 from surfpatch.codec import grid_triangles
 from surfpatch.codec.names import UNITS
-from surfpatch.errors import InputError, import_extra
+from surfpatch.base import InputError, import_extra
 
 from .names import SCENE_NAMES
 

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.errors import SurfpatchError
+from surfpatch.base import SurfpatchError
 
 __all__ = ["BagError", "BagFrame", "DepthRecording", "RECORDING_SUFFIXES", "is_recording"]
 

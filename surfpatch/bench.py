@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from surfpatch.codec import CompactCodec, PaperCodec, load_grid
-from surfpatch.errors import SurfpatchError, import_extra
+from surfpatch.base import SurfpatchError, import_extra
 
 __all__ = ["run_bench", "bar_table", "plot_bench", "codec_styles", "peer_library", "jpegxl_calls", "PEERS",
            "FAST_FACTOR", "COMPACT_EFFORTS"]

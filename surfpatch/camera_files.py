@@ -11,7 +11,7 @@
 
 Each gives the camera's config without the depth scale (``--depth-scale``) and,
 for ``FX,FY,CX,CY``, without the image size, which the frame then supplies.
-Anything malformed is a one-line :class:`~surfpatch.errors.SurfpatchError` naming
+Anything malformed is a one-line :class:`~surfpatch.base.SurfpatchError` naming
 the file.
 """
 
@@ -19,7 +19,7 @@ import json
 import math
 from pathlib import Path
 
-from surfpatch.errors import SurfpatchError
+from surfpatch.base import SurfpatchError
 
 __all__ = ["read_intrinsics"]
 

@@ -34,7 +34,7 @@ def build_parser():
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
-    from surfpatch.errors import SurfpatchError
+    from surfpatch.base import SurfpatchError
     try:
         return args.func(args)
     except (SurfpatchError, UsageError) as exc:

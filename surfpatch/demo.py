@@ -29,7 +29,7 @@ import numpy as np
 
 from surfpatch.codec import Grid, reference_sizes
 from surfpatch.daemon.process import DaemonProcess
-from surfpatch.errors import SurfpatchError
+from surfpatch.base import SurfpatchError
 from surfpatch.daemon.replay import open_publisher, publish_stream
 from surfpatch.daemon.wire import frame_array, unpack
 
@@ -151,7 +151,7 @@ def _progress(text):
 
 def render_frames(settings, say):
     from surfpatch.simulators import build_simulator, frame_pitch_mm
-    from surfpatch.errors import InputError
+    from surfpatch.base import InputError
     simulator = build_simulator(settings.scene, settings.camera, settings.sensor, size=settings.size,
                                 pose=settings.pose, fps=settings.fps, seed=settings.seed, units=settings.units)
     say(f"rendering {settings.frames} frames ({settings.scene}, {settings.camera} {settings.size[0]}x"

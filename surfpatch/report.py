@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from surfpatch.codec import PaperCodec, SurfpatchError, evaluate, is_mesh_path, load_dense
-from surfpatch.errors import import_extra
+from surfpatch.base import import_extra
 
 __all__ = ["run_report", "PAPER_RANGES"]
 

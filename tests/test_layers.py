@@ -120,8 +120,8 @@ def _top_level_imports(name, path):
 
 
 def _wing(module):
-    if module in ("surfpatch.errors", "surfpatch.lazy"):
-        return "errors"              # the base: imports nothing of ours
+    if module == "surfpatch.base" or module.startswith("surfpatch.base."):
+        return "base"                # the floor: imports nothing of ours
     for wing in ("surfpatch.codec", "surfpatch.daemon", "surfpatch.simulators"):
         if module == wing or module.startswith(wing + "."):
             return wing.rpartition(".")[2]
@@ -163,8 +163,25 @@ def test_no_import_loop_between_modules_or_wings():
     for name, imported in graph.items():
         wings.setdefault(_wing(name), set()).update(_wing(m) for m in imported if _wing(m) != _wing(name))
     assert _cycle(wings) is None, f"wings import each other in a loop: {' -> '.join(_cycle(wings))}"
-    assert wings.get("codec", set()) <= {"errors"}       # the codec needs only its numerics
+    assert wings.get("codec", set()) <= {"base"}         # the codec needs only its numerics
     assert "app" not in set().union(*wings.values())     # nothing but the app imports the app
+
+
+def test_the_base_package_imports_nothing_above_it():
+    """surfpatch.base is the floor: no import of it, at its top or inside a function,
+    reaches another surfpatch package (nor does the ``surfpatch`` package's own
+    ``__init__``, which every import of a layer runs first)."""
+    found = []
+    for name, path in _modules().items():
+        if name != "surfpatch" and _wing(name) != "base":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found += [f"{name}: {a.name}" for a in node.names if a.name.startswith("surfpatch")]
+            elif isinstance(node, ast.ImportFrom) and (node.level > 1 or (node.module or "").startswith("surfpatch")):
+                found.append(f"{name}: {'.' * node.level}{node.module or ''}")
+    assert found == []
+    assert _wing("surfpatch.base.errors") == "base" and _wing("surfpatch.errors") == "app"
 
 
 def test_the_loop_detector_finds_a_loop():

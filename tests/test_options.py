@@ -11,7 +11,7 @@ import pytest
 from support import REPO, one_error, run
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.encoder import check_settings
-from surfpatch.errors import SurfpatchError
+from surfpatch.base import SurfpatchError
 
 OPTIONS = {"transform": "dwt", "q": "50", "precision": "3", "max-error": "1", "relative-error": "0.01",
            "effort": "max"}

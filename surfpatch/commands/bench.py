@@ -70,7 +70,7 @@ def cmd_bench(args):
 def _check_plot(plot, files):
     """UsageError now for a --plot that cannot be written (no folder, not writable, no
     matplotlib), rather than after the bench has run."""
-    from surfpatch.errors import import_extra
+    from surfpatch.base import import_extra
     target = Path(plot)
     if any(target.resolve() == Path(path).resolve() for path in files):
         raise UsageError(f"--plot {plot}: that is one of the input frames")
@@ -85,7 +85,7 @@ def _check_plot(plot, files):
 def _plot(rows, plot):
     """0 when the plot is written; else a warning and :data:`PLOT_FAILED`."""
     from surfpatch.bench import plot_bench
-    from surfpatch.errors import SurfpatchError
+    from surfpatch.base import SurfpatchError
     try:
         plot_bench(rows, plot)
     except (OSError, SurfpatchError) as exc:

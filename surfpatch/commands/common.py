@@ -239,7 +239,7 @@ def each(pairs, work):
     """Run ``work(input, output)`` on every pair.  One pair: its error stops the
     command (status 2).  Several: a failure is reported on its line and the rest
     go on; the status is 2 when any failed."""
-    from surfpatch.errors import SurfpatchError
+    from surfpatch.base import SurfpatchError
     if len(pairs) == 1:
         work(*pairs[0])
         return 0
