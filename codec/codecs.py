@@ -20,7 +20,8 @@ from pathlib import PurePath
 
 from .errors import RecordError, SurfpatchError
 from .grid import Grid
-from .names import CODEC_OPTIONS, COMPACT_FORMAT_PREFIX, RECORD_SUFFIXES
+from .names import COMPACT_FORMAT_PREFIX, RECORD_SUFFIXES
+from .params import CODEC_DEFAULTS, CODEC_OPTIONS, CODEC_PARAMS
 from .quality import check_q
 from .records import MAX_SAMPLES, TRANSFORMS, dumps, loads, record_lines, resolve_precision
 
@@ -179,9 +180,7 @@ class PaperCodec(Codec):
     header_help = "a paper header (k1 k2 D1 D2 Q)"
 
     def __init__(self, transform="dct", q=100, precision=None):
-        if transform not in TRANSFORMS:
-            raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
-        self.transform = transform
+        self.transform = CODEC_PARAMS["transform"].check(transform)
         self.q = check_q(q)
         self.precision = resolve_precision(transform, precision)
 
@@ -261,8 +260,8 @@ class CompactCodec(Codec):
         from .compact.bound import check_bound, check_effort
         self.max_error_mm, self.relative_error = check_bound(max_error_mm, relative_error)
         self.effort, _ = check_effort(effort, self.version)
-        if transform is not None and transform not in TRANSFORMS:
-            raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
+        if transform is not None:
+            CODEC_PARAMS["transform"].check(transform)
         if transform is not None and self.effort != "fast":
             raise ValueError("the effort is a bound-mode setting: transform mode codes the paper's coefficients "
                              "one way")
@@ -382,11 +381,6 @@ def profile_codec(profile, *, transform="dct", q=100, precision=None, max_error_
     raise ValueError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
 
 
-#: The value of each codec option a user leaves out (``surfpatch encode``'s; the
-#: encoder daemon states its own in its settings table).
-CODEC_DEFAULTS = {"transform": "dct", "q": 100, "precision": None, "max-error": 0.0, "relative-error": 0.0,
-                  "effort": "fast", "key-interval": 1}
-
 _WHY_IGNORED = {   # mode -> (verb for one option, for several, why)
     "paper": ("needs", "need", "--profile compact: the paper profile keeps its Q rule"),
     "compact": ("goes", "go", "with --transform: a compact record without one is bounded by --max-error instead"),
@@ -406,7 +400,7 @@ def _flag(name):
 def choose_codec(profile, given, defaults=None, spell=_flag):
     """``(codec, stream settings, description)`` of ``profile`` with the options a user gave.
 
-    ``given`` maps option names (:data:`~.names.CODEC_OPTIONS`) to the values the user
+    ``given`` maps option names (:data:`~.params.CODEC_OPTIONS`) to the values the user
     set, and only those; ``defaults`` are the front door's values for the rest
     (:data:`CODEC_DEFAULTS` where it has none).  ``--transform`` with the compact profile
     codes that transform's coefficients.  An option the result would ignore raises

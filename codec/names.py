@@ -2,12 +2,13 @@
 
 The command line builds its options from these (``surfpatch --help`` loads no
 numerics), and the modules that implement each choice import them from here, so
-there is one list of each.
+there is one list of each.  The codec's settings are declared beside them, in
+:mod:`.params`, which imports nothing but these.
 """
 
 __all__ = ["TRANSFORMS", "METHODS", "ALIGNMENTS", "PROFILE_NAMES", "UNITS", "IMAGE_SUFFIXES", "GRID_SUFFIXES",
            "MESH_SUFFIXES", "INPUT_SUFFIXES", "OUTPUT_SUFFIXES", "RECORD_SUFFIXES", "COMPACT_SUFFIX",
-           "COMPACT_FORMAT_PREFIX", "EFFORTS", "CODEC_OPTIONS"]
+           "COMPACT_FORMAT_PREFIX", "EFFORTS"]
 
 #: The paper's row transforms (Tables 1-3).
 TRANSFORMS = ("dft", "dct", "dwt")
@@ -37,14 +38,3 @@ COMPACT_FORMAT_PREFIX = "surfpatch-compact/"
 #: every frame real-time; ``max`` learns the frame's residual contexts (slower to
 #: encode, a little slower to decode, smaller).  The record says which made it.
 EFFORTS = ("fast", "max")
-
-#: The codec options each way of coding takes, by the names the command line
-#: (``--max-error``) and the encoder daemon's settings (``max-error``) share.  A compact
-#: record with a transform codes the paper's coefficients instead of bounding the
-#: error.  Every front door refuses an option the way it codes would ignore
-#: (:func:`surfpatch.codec.choose_codec`), so none is ever silently dropped.
-CODEC_OPTIONS = {
-    "paper": ("transform", "q", "precision"),
-    "compact": ("max-error", "relative-error", "effort", "key-interval"),
-    "compact transform": ("transform", "q", "precision"),
-}

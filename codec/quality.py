@@ -18,6 +18,8 @@ floating-point rounding can move a count.
 
 import pywt
 
+from .params import CODEC_PARAMS
+
 __all__ = ["check_q", "dft_terms", "dft_kept", "dct_kept", "dwt_lengths", "dwt_kept",
            "DWT_WAVELET", "DWT_MODE", "DWT_LEVELS"]
 
@@ -28,10 +30,9 @@ _DB4_FILTER_LEN = pywt.Wavelet(DWT_WAVELET).dec_len
 
 
 def check_q(q):
-    """Return Q as an int, or raise ValueError if it is not an integer in 1..100."""
-    if isinstance(q, bool) or int(q) != q or not 1 <= int(q) <= 100:
-        raise ValueError(f"quality Q must be an integer from 1 to 100, got {q!r}")
-    return int(q)
+    """Return Q as an int, or raise ValueError if it is not an integer in 1..100
+    (its declaration, :data:`.params.CODEC_PARAMS`)."""
+    return int(CODEC_PARAMS["q"].check(q, "quality Q"))
 
 
 def dft_terms(n_samples):

@@ -38,6 +38,7 @@ from .errors import RecordError
 from .grid import Grid, fill_row_gaps, row_spans
 from .meshtext import round_for_print
 from .names import TRANSFORMS
+from .params import CODEC_PARAMS
 from .quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept, dwt_lengths
 from .transforms import dct_rows, dft_rows, dwt_rows, idct_rows, idft_rows, idwt_rows
 
@@ -128,10 +129,8 @@ def _join(*parts):
 
 def resolve_precision(transform, precision):
     """The decimal places for ``transform``: ``precision``, or the transform's default."""
-    precision = DEFAULT_PRECISION[transform] if precision is None else int(precision)
-    if not 0 <= precision <= 12:
-        raise ValueError(f"precision must be 0..12 decimal places, got {precision}")
-    return precision
+    precision = CODEC_PARAMS["precision"].check(precision)
+    return DEFAULT_PRECISION[transform] if precision is None else int(precision)
 
 
 def row_coefficients(transform, segments, q):

@@ -24,7 +24,7 @@ except ModuleNotFoundError:           # Python 3.10: the same parser as a packag
 
 import tomli_w
 
-from surfpatch.codec.names import EFFORTS
+from surfpatch.codec.params import CODEC_PARAMS
 from surfpatch.base import SurfpatchError
 
 from .endpoints import check_endpoint
@@ -53,15 +53,6 @@ def _between(low, high):
     return check
 
 
-def _lossless_or_between(low, high):
-    """0 (lossless), or a bound from ``low``: a positive bound below it cannot be coded
-    (z values overflow the levels) and would fail every float frame."""
-    def check(value):
-        if value != 0 and not low <= value <= high:
-            raise ValueError(f"must be 0 (lossless) or {low:g}..{high:g}")
-    return check
-
-
 def _endpoints(value):
     """Endpoints to connect to (:mod:`.endpoints`)."""
     for endpoint in value:
@@ -87,34 +78,54 @@ class Setting:
     #: of them (``None``: when the other is set at all); set otherwise, it is refused.
     needs: "tuple | None" = None
 
+    @classmethod
+    def of_codec(cls, name, default=None, applies=""):
+        """The reloadable setting of codec parameter ``name``, from its declaration
+        (:data:`surfpatch.codec.params.CODEC_PARAMS`): its type, check, metavar and help;
+        ``default`` is the daemon's (None: the codec's), ``applies`` says to which profile."""
+        param = CODEC_PARAMS[name]
+
+        def check(value):
+            param.parse(value)
+        check.options = param.choices
+        return cls(name, param.type, param.default if default is None else default,
+                   f"{applies}: {param.help}" if applies else param.help, check, param.metavar, reloadable=True)
+
     @property
     def env(self):
         return "SURFPATCH_" + self.name.upper().replace("-", "_")
 
     def convert(self, value, layer):
         try:
-            if self.type is list:
-                if isinstance(value, str):
-                    value = [v.strip() for v in value.split(",") if v.strip()]
-                if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                    raise ValueError("must be a list of strings")
-            elif self.type is bool:
-                if isinstance(value, str):
-                    lowered = value.lower()
-                    if lowered not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
-                        raise ValueError("must be true or false")
-                    value = lowered in ("1", "true", "yes", "on")
-                elif not isinstance(value, bool):
-                    raise ValueError("must be true or false")
-            elif value is not None:
-                if self.type in (int, float) and isinstance(value, bool):
-                    raise ValueError(f"must be a {self.type.__name__}")
-                value = self.type(value)
+            value = self._typed(value)
             if self.check is not None and value is not None:
                 self.check(value)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{self.name} (from {layer}): {exc}") from None
         return value
+
+    def _typed(self, value):
+        """``value`` (a TOML value, or text from the environment) as the setting's type."""
+        if self.type is list:
+            if isinstance(value, str):
+                value = [v.strip() for v in value.split(",") if v.strip()]
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise ValueError("must be a list of strings")
+            return value
+        if self.type is bool:
+            if isinstance(value, bool):
+                return value
+            lowered = value.lower() if isinstance(value, str) else None
+            if lowered not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+                raise ValueError("must be true or false")
+            return lowered in ("1", "true", "yes", "on")
+        if value is None:
+            return None
+        if self.type in (int, float) and isinstance(value, bool):
+            raise ValueError(f"must be a {self.type.__name__}")
+        if self.type is int and isinstance(value, float) and not value.is_integer():
+            raise ValueError(f"must be an integer, got {value!r}")      # q = 2.5 is not Q 2
+        return self.type(value)
 
 
 _RELIABLE = ("delivery", ("reliable",))
@@ -171,26 +182,22 @@ ENCODER_SETTINGS = [
     Setting("profile", str, "compact", "codec profile: compact (error-bounded, entropy-coded, still ASCII) or "
             "paper (the paper's Tables 1-3 text, with --transform and --q)", _choice("paper", "compact"),
             reloadable=True),
-    Setting("max-error", float, 1.0, "compact: every valid sample decodes within MM (0: lossless)",
-            _lossless_or_between(1e-6, 1e6),
-            reloadable=True, metavar="MM"),
-    Setting("relative-error", float, 0.0, "compact: ...or within R * depth where larger, max(MM, R z)",
-            _between(0, 0.999), reloadable=True, metavar="R"),
+    # The codec's settings are its declarations (surfpatch.codec.params), as the command
+    # line's options are: the same type, check and help.  Default 1 mm, where a codec
+    # built without a bound is lossless.
+    Setting.of_codec("max-error", 1.0, "compact"),
+    Setting.of_codec("relative-error", None, "compact"),
     # Default fast: max learns each frame's contexts, 4 to 8 times fast's encode time
     # (results/effort_targets.md: 10-18 ms a frame), which leaves a 30 fps stream on two
     # worker threads little headroom; its records are 2.9-14.9 % smaller (13 real frames).
-    Setting("effort", str, "fast", "compact: fast (real-time) or max (contexts learned per frame: records "
-            "0.85-0.97 of fast's size on the real frames benched, 10-18 ms a 640 x 480 frame to encode)",
-            _choice(*EFFORTS), reloadable=True),
-    Setting("key-interval", int, 1, "compact: code a sensor's frames against the previous one, with a key "
-            "frame every N (1: every frame stands alone)", _between(1, 100000), reloadable=True, metavar="N"),
-    Setting("transform", str, "dct", "paper: row transform", _choice("dft", "dct", "dwt"), reloadable=True),
+    Setting.of_codec("effort", None, "compact"),
+    Setting.of_codec("key-interval", None, "compact"),
+    Setting.of_codec("transform", None, "paper, or compact with a transform"),
     # Default 20: the highest paper-profile Q that sustains 30 fps of 640 x 480 frames on two
     # cores with headroom (results/pipeline_paper_q*.md: 50 fps at Q = 20, 30 at Q = 50 with
     # none to spare, 25 at Q = 100).
-    Setting("q", int, 20, "paper: quality, percentage of coefficients kept", _between(1, 100), reloadable=True),
-    Setting("precision", int, None, "paper: decimal places (default: per transform)", _between(0, 12),
-            reloadable=True),
+    Setting.of_codec("q", 20, "paper, or compact with a transform"),
+    Setting.of_codec("precision", None, "paper, or compact with a transform"),
     Setting("workers", int, 2, "encoders working at once (threads or processes, see worker-kind)", _between(1, 64),
             metavar="N"),
     # Threads by default: a frame is handed over by reference and the kernels release
@@ -283,7 +290,8 @@ def add_arguments(parser, table):
         options = getattr(setting.check, "options", None)
         metavar = setting.metavar or ("{" + ",".join(options) + "}" if options else None)
         kwargs = {"dest": setting.name.replace("-", "_"), "default": None, "metavar": metavar,
-                  "help": f"{setting.help} (default: {format_value(setting.default)}; env {setting.env})"}
+                  "help": f"{setting.help} (default: {format_value(setting.default)}; env {setting.env})"
+                  .replace("%", "%%")}
         if setting.type is list:
             parser.add_argument(flag, action="append", **kwargs)
         elif setting.type is bool:

@@ -36,7 +36,7 @@ import time
 import msgpack
 
 from surfpatch.codec import SurfpatchError, choose_codec, get_codec, warm_up
-from surfpatch.codec.names import CODEC_OPTIONS
+from surfpatch.codec.params import CODEC_PARAMS
 
 from . import config
 from .base import Daemon
@@ -57,7 +57,7 @@ def codec_choice(settings):
     """``(codec config, stream settings, description)`` of resolved :class:`.config.Settings`:
     the config travels in every record header, the key interval stays here.  A codec
     setting the choice would ignore, from any layer, is refused (``encode``'s rule)."""
-    names = dict.fromkeys(name for options in CODEC_OPTIONS.values() for name in options)   # in order
+    names = list(CODEC_PARAMS)
     given = {n: settings[n] for n in names if n in settings.given}
     codec, stream, described = choose_codec(settings["profile"], given, {n: settings[n] for n in names},
                                             settings.spell)

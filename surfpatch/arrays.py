@@ -19,7 +19,24 @@ The numcodecs and zarr codecs (:mod:`surfpatch.storage`) are built on these thre
 
 import numpy as np
 
-__all__ = ["compact_encode", "compact_decode", "compact_check", "frame_of", "MAX_SAMPLES"]
+__all__ = ["compact_encode", "compact_decode", "compact_check", "frame_of", "store_settings", "STORE_SETTINGS",
+           "MAX_SAMPLES"]
+
+#: The compact codec's settings a chunk store's config holds (numcodecs', zarr's), by
+#: their Python names (:attr:`surfpatch.codec.params.Param.key`).
+STORE_SETTINGS = ("max_error", "relative_error", "effort")
+
+
+def store_settings(owner, **given):
+    """The settings of a numcodecs or zarr config, each checked by the codec's
+    declaration of it (:data:`surfpatch.codec.params.CODEC_PARAMS`, the check every front
+    door shares) and the rest at their defaults; ``owner`` names the codec in errors."""
+    from surfpatch.codec.params import CODEC_PARAMS
+    params = {p.key: p for p in CODEC_PARAMS.values() if p.key in STORE_SETTINGS}
+    unknown = sorted(set(given) - set(params))
+    if unknown:
+        raise TypeError(f"{owner} has no setting {unknown[0]!r}: its settings are {', '.join(STORE_SETTINGS)}")
+    return {key: params[key].check(given.get(key, params[key].default), f"{owner} {key}") for key in STORE_SETTINGS}
 
 
 def frame_of(array):

@@ -19,22 +19,22 @@ chunk decodes within the bound, the invalid set exactly (:mod:`surfpatch.arrays`
 import numpy as np
 from numcodecs.abc import Codec
 
-from .arrays import compact_decode, compact_encode
+from .arrays import compact_decode, compact_encode, store_settings
 
 __all__ = ["SurfpatchCompact"]
 
 
 class SurfpatchCompact(Codec):
-    """numcodecs codec: a chunk (one depth frame) to its compact record's bytes."""
+    """numcodecs codec: a chunk (one depth frame) to its compact record's bytes.
+
+    Its settings are the compact codec's (``max_error`` in mm, ``relative_error``,
+    ``effort``: :data:`~surfpatch.arrays.STORE_SETTINGS`, declared once in
+    :mod:`surfpatch.codec.params`) and the chunks' ``dtype``; its config is those."""
 
     codec_id = "surfpatch_compact"
 
-    def __init__(self, max_error=0.0, relative_error=0.0, dtype="<u2", effort="fast"):
-        from surfpatch.codec.names import EFFORTS
-        self.max_error, self.relative_error = float(max_error), float(relative_error)
-        if effort not in EFFORTS:
-            raise ValueError(f"surfpatch_compact effort must be one of {', '.join(EFFORTS)}, not {effort!r}")
-        self.effort = effort
+    def __init__(self, *, dtype="<u2", **settings):
+        vars(self).update(store_settings(self.codec_id, **settings))
         self.dtype = np.dtype(dtype).str
         if np.dtype(self.dtype) != np.uint16 and np.dtype(self.dtype).kind != "f":
             raise ValueError(f"surfpatch_compact stores uint16 or float depth, not {self.dtype}")

@@ -5,27 +5,27 @@ from dataclasses import dataclass
 import numpy as np
 from zarr.abc.codec import ArrayBytesCodec
 
-from .arrays import compact_decode, compact_encode
+from .arrays import STORE_SETTINGS, compact_decode, compact_encode, store_settings
 
 __all__ = ["CompactArrayCodec"]
 
 
 @dataclass(frozen=True)
 class CompactArrayCodec(ArrayBytesCodec):
-    """zarr v3 array-to-bytes codec: each chunk, one depth frame, as a compact record."""
+    """zarr v3 array-to-bytes codec: each chunk, one depth frame, as a compact record.
+
+    Its settings, keyword-only, are the compact codec's (:data:`~surfpatch.arrays.STORE_SETTINGS`,
+    declared once in :mod:`surfpatch.codec.params`); the fields below are the same
+    names, for the dataclass's equality and hash (``tests/test_storage.py`` holds them to it)."""
 
     is_fixed_size = False
-    max_error: float = 0.0
-    relative_error: float = 0.0
-    effort: str = "fast"
+    max_error: float
+    relative_error: float
+    effort: str
 
-    def __init__(self, *, max_error=0.0, relative_error=0.0, effort="fast"):
-        from surfpatch.codec.names import EFFORTS
-        if effort not in EFFORTS:
-            raise ValueError(f"surfpatch.compact effort must be one of {', '.join(EFFORTS)}, not {effort!r}")
-        object.__setattr__(self, "max_error", float(max_error))
-        object.__setattr__(self, "relative_error", float(relative_error))
-        object.__setattr__(self, "effort", effort)
+    def __init__(self, **settings):
+        for key, value in store_settings("surfpatch.compact", **settings).items():
+            object.__setattr__(self, key, value)
 
     @classmethod
     def from_dict(cls, data):
@@ -35,8 +35,7 @@ class CompactArrayCodec(ArrayBytesCodec):
 
     def to_dict(self):
         return {"name": "surfpatch.compact",
-                "configuration": {"max_error": self.max_error, "relative_error": self.relative_error,
-                                  "effort": self.effort}}
+                "configuration": {key: getattr(self, key) for key in STORE_SETTINGS}}
 
     async def _decode_single(self, chunk_bytes, chunk_spec):
         frame = np.empty(chunk_spec.shape, chunk_spec.dtype.to_native_dtype())

@@ -301,7 +301,8 @@ def test_compact_errors_exit_2_with_one_line(tmp_path):
     _assert_clean_error(surfpatch("encode", tmp_path / "frac.npy", "-o", tmp_path / "x", "--profile", "compact"),
                         "integer-mm")
     result = surfpatch("encode", KINECT, "-o", tmp_path / "x", "--profile", "compact", "--relative-error", "1.5")
-    assert result.returncode == 2 and "relative error must be >= 0 and < 1" in result.stderr.strip().split("\n")[-1]
+    assert result.returncode == 2 and result.stderr.strip().split("\n")[-1].endswith(
+        "error: argument --relative-error: must be in [0, 1), got '1.5'")
     surfpatch("encode", KINECT, "-o", tmp_path / "ok.spc", "--profile", "compact")
     text = (tmp_path / "ok.spc").read_text()
     (tmp_path / "cut.spc").write_text(text[:len(text) // 2] + "\n")

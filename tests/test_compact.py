@@ -508,7 +508,7 @@ def test_the_codec_object_travels_as_config():
     assert again.encode(grid) == codec.encode(grid) and "effort=max" in codec.encode(grid)
     with pytest.raises(ValueError, match="relative error"):
         CompactCodec(1.0, 1.5)
-    with pytest.raises(ValueError, match="unknown effort 'warp'"):
+    with pytest.raises(ValueError, match="effort must be one of fast, max, got 'warp'"):
         CompactCodec(1.0, effort="warp")
     with pytest.raises(ValueError, match="effort is a bound-mode setting"):
         CompactCodec(transform="dct", effort="max")

@@ -231,10 +231,16 @@ def test_test_modules_share_helpers_through_support_not_each_other():
     assert imports == []
 
 
+#: The codec's modules that import nothing heavy, which the command line's parser and the
+#: daemons' settings tables are built from: its names and choices, its parameters.
+LIGHT_CODEC_MODULES = ("surfpatch.codec.names", "surfpatch.codec.params")
+
+
 def test_outside_the_codec_only_its_front_door_is_imported():
     """The daemons, the simulator and the application reach codecs through
-    ``surfpatch.codec`` (the contract and its registry) and its ``names``, never a
-    codec's modules: then a new codec is one class and one registration (issue 29)."""
+    ``surfpatch.codec`` (the contract and its registry), its ``names`` and its
+    ``params``, never a codec's modules: then a new codec is one class and one
+    registration (issue 29)."""
     inside = []
     for name, path in _modules().items():
         if name == "surfpatch.codec" or name.startswith("surfpatch.codec."):
@@ -243,7 +249,7 @@ def test_outside_the_codec_only_its_front_door_is_imported():
             modules = ([a.name for a in node.names] if isinstance(node, ast.Import) else
                        [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
             inside += [f"{name}: {m}" for m in modules
-                       if m.startswith("surfpatch.codec.") and m != "surfpatch.codec.names"]
+                       if m.startswith("surfpatch.codec.") and m not in LIGHT_CODEC_MODULES]
     assert inside == []
 
 

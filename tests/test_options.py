@@ -123,3 +123,109 @@ def test_a_mistyped_environment_setting_is_refused_with_the_nearest_name():
         cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={"SURFPATCH_NOTHING_LIKE_IT": "1"})
     # One environment may serve both daemons: the receiver's setting is no typo to the encoder.
     assert cfg.resolve(cfg.ENCODER_SETTINGS, {}, environ={"SURFPATCH_DENSIFY": "3", "SURFPATCH_DEBUG": "1"})
+
+
+# ------------------------------------------------------------------ parameters declared once (issue 29)
+
+def _trial_values(param):
+    """Text a user might give for ``param``: its edges, just past them, and nonsense."""
+    if param.choices:
+        return [*param.choices, "bogus", param.choices[0].upper()]
+    low, high = param.low, param.high
+    values = [low, high, low - 1, high + 1, (low + high) / 2, 0, -0.5, "nan", "inf", "x", "", "1e400"]
+    if param.type is int:
+        values += [low + 0.5, "2.5"]
+    if param.zero_allowed:
+        values += [low / 10, low * 10, "1e-300"]
+    return [v if isinstance(v, str) else repr(v) for v in values]
+
+
+#: The commands whose options are codec settings (``decode --transform`` names a record's,
+#: and bench's --max-error is a list, each item checked by the declaration).
+CODEC_COMMANDS = ("encode", "eval", "demo")
+
+
+def _encode_action(option):
+    import argparse
+
+    from surfpatch.cli import build_parser
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    return {name: next(a for a in sub._actions if option in a.option_strings)
+            for name, sub in commands.items()
+            if name in CODEC_COMMANDS and any(option in a.option_strings for a in sub._actions)}
+
+
+def _accepts(call, value):
+    import argparse
+    try:
+        call(value)
+    except (ValueError, TypeError, argparse.ArgumentTypeError, cfg.ConfigError):
+        return False
+    return True
+
+
+def test_every_front_door_takes_a_codec_setting_from_its_one_declaration():
+    """One declaration of each codec setting (codec/params.py): every command that has
+    the option, the encoder daemon's setting (TOML and environment alike), the codecs'
+    constructors and the numcodecs and zarr configs accept exactly the same values, and
+    the command line's and the daemon's help say what the declaration says."""
+    from surfpatch.arrays import STORE_SETTINGS, store_settings
+    from surfpatch.codec import CompactCodec, PaperCodec
+    from surfpatch.codec.params import CODEC_PARAMS
+    settings = {s.name: s for s in cfg.ENCODER_SETTINGS}
+    codec_of = {"transform": lambda v: PaperCodec(transform=v), "q": lambda v: PaperCodec(q=v),
+                "precision": lambda v: PaperCodec(precision=v), "max-error": lambda v: CompactCodec(max_error_mm=v),
+                "relative-error": lambda v: CompactCodec(relative_error=v), "effort": lambda v: CompactCodec(effort=v)}
+    checked = 0
+    for name, param in CODEC_PARAMS.items():
+        actions = _encode_action(f"--{name}")
+        assert actions, name
+        for command, action in actions.items():
+            assert action.help.replace("%%", "%").count(param.help) == 1, (command, name)
+            assert action.choices == param.choices and action.metavar == param.metavar, (command, name)
+        assert param.help in settings[name].help and settings[name].type is param.type
+        for text in _trial_values(param):
+            expected = _accepts(param.parse, text)
+            for command, action in actions.items():
+                parse = action.type or (lambda v: None if v in action.choices else int("choice"))
+                assert _accepts(parse, text) == expected, (command, name, text)
+            assert _accepts(lambda v: settings[name].convert(v, "env"), text) == expected, (name, text)
+            if text in ("", "x"):
+                continue
+            # A codec and a store take numbers, not text: they agree with the declaration's
+            # check of the number (6.0 is a precision; the text "6.0" is not).
+            value = text if param.choices else float(text)
+            expected = _accepts(param.parse, value)
+            if name in codec_of:
+                assert _accepts(codec_of[name], value) == expected, (name, text)
+            if param.key in STORE_SETTINGS:
+                assert _accepts(lambda v: store_settings("store", **{param.key: v}), value) == expected
+            checked += 1
+    assert checked == 68          # 9 choices and 59 numbers over the seven settings ("" and "x" apart)
+
+
+def test_the_demo_states_the_encoder_daemons_defaults():
+    defaults = {s.name: s.default for s in cfg.ENCODER_SETTINGS}
+    for name, action in _encode_action("--q").items() | _encode_action("--max-error").items():
+        if name == "demo":
+            option = action.option_strings[0][2:]
+            assert action.help.endswith(f"(default {defaults[option]})"), (option, action.help)
+
+
+def test_the_stores_configs_are_the_declared_settings():
+    import dataclasses
+
+    from surfpatch.arrays import STORE_SETTINGS
+    from surfpatch.storage import SurfpatchCompact
+    from surfpatch.zarr3 import CompactArrayCodec
+    config = SurfpatchCompact(max_error=2).get_config()
+    assert config == {"id": "surfpatch_compact", "max_error": 2.0, "relative_error": 0.0, "effort": "fast",
+                      "dtype": "<u2"}
+    assert tuple(f.name for f in dataclasses.fields(CompactArrayCodec)) == STORE_SETTINGS
+    assert CompactArrayCodec(max_error=2).to_dict()["configuration"] == {"max_error": 2.0, "relative_error": 0.0,
+                                                                         "effort": "fast"}
+    with pytest.raises(TypeError, match="surfpatch_compact has no setting 'max_error_mm'"):
+        SurfpatchCompact(max_error_mm=1)
+    with pytest.raises(ValueError, match=r"surfpatch.compact max_error must be 0 \(lossless\) or 1e-06..1e\+06 mm"):
+        CompactArrayCodec(max_error=1e-9)

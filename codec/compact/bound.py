@@ -15,7 +15,7 @@ from .kernels import quantiser, walk
 from .entropy import (MAX_TOKENS, encode_section, join_sections, pack_streams, read_section, split_sections,
                        unpack_streams)
 from ..errors import InputError, RecordError
-from ..names import EFFORTS
+from ..params import CODEC_PARAMS
 from .contexts import learn_contexts, read_contexts
 from .header import VERSION, VERSIONS, header_for, seal_record
 from .levels import REFERENCE_TABLE_SPAN, MAX_LEVELS, nearest_level, quantise, work_array
@@ -240,14 +240,10 @@ def reference_index(reference_z, levels, unit, shape, source, integral=False):
 
 
 def check_bound(max_error_mm, relative_error):
-    """``(max_error_mm, relative_error)`` as floats, checked (ValueError naming the bad one)."""
-    max_error_mm = float(max_error_mm)
-    relative_error = float(relative_error)
-    if not (np.isfinite(max_error_mm) and max_error_mm >= 0):
-        raise ValueError(f"max error must be a number of millimetres >= 0, got {max_error_mm}")
-    if not 0 <= relative_error < 1:
-        raise ValueError(f"relative error must be in [0, 1), got {relative_error}")
-    return max_error_mm, relative_error
+    """``(max_error_mm, relative_error)`` as floats, checked by their declarations
+    (:data:`..params.CODEC_PARAMS`; ValueError naming the bad one)."""
+    return (float(CODEC_PARAMS["max-error"].check(max_error_mm, "max error")),
+            float(CODEC_PARAMS["relative-error"].check(relative_error, "relative error")))
 
 
 def check_effort(effort, version=VERSION):
@@ -256,8 +252,7 @@ def check_effort(effort, version=VERSION):
     if version not in VERSIONS:
         raise ValueError(f"compact format version {version!r} is not one this surfpatch writes: "
                          f"{', '.join(map(str, VERSIONS))}")
-    if effort not in EFFORTS:
-        raise ValueError(f"unknown effort {effort!r}: choose one of {', '.join(EFFORTS)}")
+    CODEC_PARAMS["effort"].check(effort)
     if version == 2 and effort != "fast":
         raise ValueError(f"format 2 has only effort fast, not {effort!r}: write format 3 for it")
     return effort, version

@@ -5,7 +5,9 @@ import os
 import sys
 from pathlib import Path
 
-from .common import UsageError, add_recording_options, int_in, list_of
+from surfpatch.codec.params import CODEC_PARAMS
+
+from .common import UsageError, add_recording_options, codec_value, int_in, list_of
 
 
 def register(commands):
@@ -23,8 +25,9 @@ def register(commands):
                     "written.")
     bench.add_argument("files", nargs="+", metavar="FILES",
                        help="depth frames or grids; one that cannot be read is reported and skipped")
-    bench.add_argument("--max-error", type=list_of(float, what="max error"), default=[0.0, 1.0, 2.0],
-                       metavar="MM,MM,...", help="bounds to run at (default 0,1,2)")
+    bench.add_argument("--max-error", type=list_of(codec_value("max-error"), what="max error"),
+                       default=[0.0, 1.0, 2.0], metavar="MM,MM,...",
+                       help=f"bounds to run at, each {CODEC_PARAMS['max-error'].describe()} (default 0,1,2)")
     bench.add_argument("--json", action="store_true", help="print one JSON object (runs and the bar table)")
     bench.add_argument("--plot", metavar="PNG", help="draw ratio against measured max error per codec")
     bench.add_argument("--no-peers", action="store_true", help="only surfpatch's own profiles")
@@ -41,8 +44,6 @@ PLOT_FAILED = 3
 
 def cmd_bench(args):
     from surfpatch.bench import bar_table, run_bench
-    if any(e < 0 for e in args.max_error):
-        raise UsageError("--max-error: bounds must be >= 0 mm")
     if args.plot:
         _check_plot(args.plot, args.files)      # before a long run, not after it
     _check_recording_options(args)

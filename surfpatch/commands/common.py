@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from surfpatch.codec.names import ALIGNMENTS, METHODS, TRANSFORMS, UNITS
+from surfpatch.codec.names import ALIGNMENTS, METHODS, UNITS
 from surfpatch.simulators.names import CAMERA_NAMES, POSE_SPEEDS, SCENE_NAMES, SENSOR_NAMES
 
 
@@ -58,8 +58,6 @@ def positive_float(what):
 
 
 positive_mm = positive_float("a length in mm")
-non_negative_mm = float_in("a max error in mm", 0, float("inf"), low_open=False)
-fraction = float_in("a relative error", 0, 1, low_open=False)
 
 
 def pitch(text):
@@ -144,17 +142,42 @@ def add_recording_options(parser):
     return group
 
 
+def add_codec_option(group, name, default=None, shown=None, also="", applies=""):
+    """``--NAME``, made from the codec's declaration of the setting
+    (:data:`surfpatch.codec.params.CODEC_PARAMS`): its type, check, metavar and help are
+    the same in every command and in the encoder daemon.  ``default`` is the value the
+    command sets (None: left to the codec's rule, :func:`~surfpatch.codec.choose_codec`),
+    ``shown`` the default the help states (else the declared one), ``also`` what this
+    command adds to the help and ``applies`` to which profile it applies."""
+    from surfpatch.codec.params import CODEC_PARAMS
+    param = CODEC_PARAMS[name]
+    shown = param.default if shown is None else shown
+    text = (f"{applies}: " if applies else "") + param.help + (f"; {also}" if also else "") + (f" (default {shown})" if shown is not None else "")
+    group.add_argument(f"--{name}", type=None if param.choices else codec_value(name), choices=param.choices,
+                       default=default, metavar=param.metavar, help=text.replace("%", "%%"))
+
+
+def codec_value(name):
+    """An argparse type for codec setting ``name``: its declaration's check."""
+    from surfpatch.codec.params import CODEC_PARAMS
+    param = CODEC_PARAMS[name]
+
+    def parse(text):
+        try:
+            return param.parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return parse
+
+
 def add_codec_options(parser, compact=False):
+    """The paper profile's options; ``compact``: also with --profile compact, where a
+    transform codes its coefficients (the command's defaults are then the codec's rule)."""
     group = parser.add_argument_group("codec (paper profile)")
-    group.add_argument("--transform", choices=TRANSFORMS, default=None if compact else "dct",
-                       help="row transform (default dct" + ("; with --profile compact, codes that transform's "
-                                                           "coefficients instead of bounding the error)"
-                                                           if compact else ")"))
-    group.add_argument("--q", type=int_in(1, 100, "Q"), default=None if compact else 100,
-                       help="quality: percentage of coefficients kept, 1..100 (default 100)")
-    group.add_argument("--precision", type=int_in(0, 12, "precision"), default=None, metavar="N",
-                       help="decimal places of the coefficients (default: 5 for dft, 4 for dct and dwt, "
-                            "which keep Q=100 within 0.001 mm)")
+    add_codec_option(group, "transform", None if compact else "dct", also="with --profile compact, codes that "
+                     "transform's coefficients instead of bounding the error" if compact else "")
+    add_codec_option(group, "q", None if compact else 100)
+    add_codec_option(group, "precision")
 
 
 def add_scanner_options(parser):

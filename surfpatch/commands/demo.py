@@ -3,9 +3,9 @@
 import json
 import sys
 
-from surfpatch.codec.names import PROFILE_NAMES, TRANSFORMS
+from surfpatch.codec.names import PROFILE_NAMES
 
-from .common import add_densify_options, add_scanner_options, fraction, int_in, json_safe, non_negative_mm, positive_float
+from .common import add_codec_option, add_densify_options, add_scanner_options, int_in, json_safe, positive_float
 
 
 def register(commands):
@@ -23,17 +23,13 @@ def register(commands):
                                     "profile would ignore is refused)")
     group.add_argument("--profile", choices=PROFILE_NAMES, default="compact",
                        help="codec profile (default compact)")
-    group.add_argument("--transform", choices=TRANSFORMS, default=None,
-                       help="paper: row transform (default dct); compact: code this transform's coefficients "
-                            "instead of bounding the error")
-    group.add_argument("--q", type=int_in(1, 100, "Q"), default=None,
-                       help="with the paper profile or --transform: quality (default 20)")
-    group.add_argument("--max-error", type=non_negative_mm, default=None, metavar="MM",
-                       help="compact: bound in mm (default 1)")
-    group.add_argument("--relative-error", type=fraction, default=None, metavar="R",
-                       help="compact: depth-proportional bound (default 0)")
-    group.add_argument("--key-interval", type=int_in(1, 100000, "--key-interval"), default=None, metavar="N",
-                       help="compact: key frame every N, delta frames between (default 1)")
+    # The defaults shown are the encoder daemon's (tests/test_options.py holds them to its table).
+    add_codec_option(group, "transform", applies="paper", also="compact: codes this transform's coefficients "
+                     "instead of bounding the error")
+    add_codec_option(group, "q", shown=20, applies="paper or --transform")
+    add_codec_option(group, "max-error", shown=1.0, applies="compact")
+    add_codec_option(group, "relative-error", applies="compact")
+    add_codec_option(group, "key-interval", applies="compact")
     demo.add_argument("--workers", type=int_in(1, 64, "--workers"), default=2, metavar="N",
                       help="worker threads of the encoder and of the receiver, each (default 2)")
     add_densify_options(demo)

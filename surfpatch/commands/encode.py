@@ -2,10 +2,10 @@
 
 import sys
 
-from surfpatch.codec.names import COMPACT_SUFFIX, EFFORTS, PROFILE_NAMES
+from surfpatch.codec.names import COMPACT_SUFFIX, PROFILE_NAMES
 
-from .common import (UsageError, add_codec_options, add_input_options, add_recording_options, each, fraction,
-                     non_negative_mm, targets)
+from .common import (UsageError, add_codec_option, add_codec_options, add_input_options, add_recording_options, each,
+                     targets)
 
 
 def register(commands):
@@ -27,17 +27,8 @@ def register(commands):
                              "entropy-coded record that is still ASCII (two lines: settings, base-91 payload)")
     add_codec_options(encode, compact=True)
     group = encode.add_argument_group("compact profile")
-    group.add_argument("--max-error", type=non_negative_mm, default=None, metavar="MM",
-                       help="every valid sample decodes within MM of the input (default 0: lossless, "
-                            "for integer-mm frames); the errors are centred on 0")
-    group.add_argument("--relative-error", type=fraction, default=None, metavar="R",
-                       help="...or within R * depth where that is larger: max(MM, R * z), the bound "
-                            "time-of-flight and structured-light noise calls for (default 0)")
-    group.add_argument("--effort", choices=EFFORTS, default=None,
-                       help="fast: real-time, 2-5 ms a 640 x 480 frame (default); max: contexts learned "
-                            "for each frame, records 2.9-14.9 %% smaller on the real frames benched, for 4-8 "
-                            "times the encode time (10-18 ms). The record says which made it; decoding needs no "
-                            "option")
+    for name in ("max-error", "relative-error", "effort"):
+        add_codec_option(group, name)
     add_input_options(encode)
     add_recording_options(encode)
     encode.set_defaults(func=cmd_encode)
