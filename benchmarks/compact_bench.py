@@ -1,6 +1,6 @@
 """The compact profile against the depth codecs on every real frame in ../shared/data.
 
-    python benchmarks/compact_bench.py [--data ../shared/data] [--out results]
+    python -m benchmarks.compact_bench [--data ../shared/data] [--out results]
 
 Writes results/compact_bench.json (every run), results/compact_bench.md (the bar per
 frame and bound, the Zdepth check, speed) and results/compact_bench.png.  The same

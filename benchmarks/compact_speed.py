@@ -1,6 +1,6 @@
 """Encode and decode time of the compact profile against JPEG-LS, frame by frame.
 
-    python benchmarks/compact_speed.py [--data ../shared/data] [--rounds 200] [--out results]
+    python -m benchmarks.compact_speed [--data ../shared/data] [--rounds 200] [--out results]
 
 Timings on a shared VM swing by a factor of two from second to second (another
 tenant on the same core), so one best-of-3 says little.  This script interleaves
@@ -46,7 +46,7 @@ def _codecs(grid, raw):
     uint16 frame, as the encoder daemon does and as JPEG-LS does here (the same
     record as the float grid's: ``test_compact.py`` checks it)."""
     import imagecodecs
-    frame = _depth_frame(grid)
+    frame = depth_frame(grid)
     for e in BOUNDS_MM:
         record = encode_compact(frame, e)
         yield f"compact e={e:g}", (lambda e=e: encode_compact(frame, e)), (lambda r=record: decode_compact(r))
@@ -59,7 +59,7 @@ def _codecs(grid, raw):
                (lambda d=data: imagecodecs.jpegls_decode(d)))
 
 
-def _depth_frame(grid):
+def depth_frame(grid):
     """The uint16 frame of an integer-mm grid, as a depth camera's frames arrive."""
     return Grid.of_depth(np.where(np.isnan(grid.z_mm), 0, grid.z_mm).astype(np.uint16), grid.k1_mm, grid.k2_mm)
 
@@ -94,7 +94,7 @@ def _cases(data):
         missing = [name for name in names if not (Path(data) / name).is_file()]
         if missing:
             sys.exit(f"{Path(data) / missing[0]}: missing frame")
-        grids = [_depth_frame(load_grid(Path(data) / name)) for name in names]
+        grids = [depth_frame(load_grid(Path(data) / name)) for name in names]
         codec, encode, decode = _stream(grids, stream)
         cases.append({"frame": names[0], "shape": "x".join(map(str, grids[0].shape)), "codec": codec,
                       "calls": (encode, decode), "ms": ([], [])})
@@ -145,7 +145,7 @@ def _write(rows, rounds, out):
             "python": platform.python_version()}
     (out / "compact_speed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
     lines = ["# Compact profile speed against JPEG-LS", "",
-             f"`python benchmarks/compact_speed.py --rounds {rounds}`: {rounds} interleaved rounds in shuffled "
+             f"`python -m benchmarks.compact_speed --rounds {rounds}`: {rounds} interleaved rounds in shuffled "
              "order, one thread; ms, median (10th-90th percentile); \"/ JPEG-LS\" is compact's median over "
              "JPEG-LS's at the same bound in the same rounds.", "",
              "| frame | shape | codec | encode ms | / JPEG-LS | decode ms | / JPEG-LS |",

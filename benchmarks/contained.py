@@ -17,7 +17,7 @@ import tracemalloc
 
 import numpy as np
 
-from faultlib import Sampler, Scanner, frame, free_port, kill, rss_kib, start_encoder, start_receiver, wait_delivered, \
+from .faultlib import Sampler, Scanner, frame, free_port, kill, rss_kib, start_encoder, start_receiver, wait_delivered, \
     wait_for_count
 from surfpatch.daemon.wire import pack_frame
 

@@ -5,9 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${PYTHON:-.venv/bin/python}
-"$py" benchmarks/pipeline.py > /dev/null                       # results/pipeline.{json,md}
+"$py" -m benchmarks.pipeline > /dev/null                       # results/pipeline.{json,md}
 for q in 20 50 100; do                                          # results/pipeline_paper_q*.{json,md}
-  "$py" benchmarks/pipeline.py --profile paper --q "$q" --rates "" --pipeline-rates "" --kinds threads \
+  "$py" -m benchmarks.pipeline --profile paper --q "$q" --rates "" --pipeline-rates "" --kinds threads \
     --sweep 10,15,20,25,30,40,50,60,90 --sweep-frames 300 --out "results/pipeline_paper_q$q.json" > /dev/null
 done
 # The demo's meshes and logs go to a scratch folder; only the summaries are kept.

@@ -1,6 +1,6 @@
 """Issue 15's targets for each compact effort, on every real frame at 0, 1 and 2 mm.
 
-    python benchmarks/effort_targets.py [--data ../shared/data] [--rounds 30] [--out results]
+    python -m benchmarks.effort_targets [--data ../shared/data] [--rounds 30] [--out results]
 
 The targets, armour included:
 
@@ -29,10 +29,10 @@ from pathlib import Path
 from time import perf_counter
 
 import numpy as np
-from compact_bench import FRAMES
-from compact_speed import _depth_frame, measure
+from .compact_bench import FRAMES
+from .compact_speed import depth_frame, measure
 
-from surfpatch.bench import _measure, jpegxl_calls
+from surfpatch.bench import jpegxl_calls, measure_decoded
 from surfpatch.codec import load_grid
 from surfpatch.codec.compact import decode_compact, encode_compact, warm_up
 
@@ -42,7 +42,7 @@ MAX_ENCODE_MS = 100.0
 
 
 def _check(decoded_mm, grid, e, what):
-    figures = _measure(grid.z_mm, decoded_mm)
+    figures = measure_decoded(grid.z_mm, decoded_mm)
     if not figures["mask_exact"]:
         sys.exit(f"{what}: the mask did not come back exactly")
     if figures["max_error_mm"] > e:
@@ -67,7 +67,7 @@ def _cases(data_folder):
         if not path.is_file():
             sys.exit(f"{path}: missing frame")
         grid = load_grid(path)
-        frame = _depth_frame(grid)
+        frame = depth_frame(grid)
         raw = frame.depth_mm
         for e in BOUNDS_MM:
             pair = {"frame": name, "max_error_mm": e, "bytes": {}, "ms": {}}
@@ -125,7 +125,7 @@ def _lines(pairs, rounds, machine):
     count = lambda key: sum(key(p) for p in pairs)                                         # noqa: E731
     worst = lambda key: max(p[key] for p in pairs)                                         # noqa: E731
     lines = ["# Compact efforts against their targets (issue 15)", "",
-             f"Written by `python benchmarks/effort_targets.py --rounds {rounds}` on every real frame in "
+             f"Written by `python -m benchmarks.effort_targets --rounds {rounds}` on every real frame in "
              f"`../shared/data` at 0, 1 and 2 mm; {machine}, one thread. Sizes are whole records (header line and "
              "base-91 armour included) and JPEG XL's and JPEG-LS's output; times are medians over interleaved "
              "rounds (JPEG XL 7: one call). Every output was decoded and checked: bound held, mask exact.", "",

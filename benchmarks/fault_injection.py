@@ -1,7 +1,7 @@
 """Fault injection and hostile input against the daemons, on loopback: the figures of
 issue 6.
 
-    python benchmarks/fault_injection.py [--out results] [--only NAME,...] [--quick]
+    python -m benchmarks.fault_injection [--out results] [--only NAME,...] [--quick]
 
 Each scenario starts real encoder and receiver processes (``surfpatch encoder`` /
 ``receiver``), streams synthetic 120 x 160 depth frames from a PUSH "scanner" at
@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-from faultlib import (FPS, Pacer, SHAPE, render, Sampler, Scanner, delivered, frame, free_port, kill, rss_kib, settled_tally,
+from .faultlib import (FPS, Pacer, SHAPE, render, Sampler, Scanner, delivered, frame, free_port, kill, rss_kib, settled_tally,
                      start_encoder, start_receiver, tally, wait_for_count)
-from hostile import SCENARIOS
+from .hostile import SCENARIOS
 from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.spool import ENTRY_MAGIC, Spool

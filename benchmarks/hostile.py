@@ -20,9 +20,9 @@ import tracemalloc
 import numpy as np
 import zmq
 
-from contained import SCENARIOS as CONTAINED
-from contained import THIRD_ROUND
-from faultlib import Pacer, Scanner, frame, start_encoder, start_receiver, wait_delivered
+from .contained import SCENARIOS as CONTAINED
+from .contained import THIRD_ROUND
+from .faultlib import Pacer, Scanner, frame, start_encoder, start_receiver, wait_delivered
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.wire import NO_SEQ, pack_delivery, pack_frame
 

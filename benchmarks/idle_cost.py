@@ -1,6 +1,6 @@
 """What an idle gap before a frame costs its encode, in one thread, no daemon.
 
-    python benchmarks/idle_cost.py [--frames 240] [--out results/idle_cost.json]
+    python -m benchmarks.idle_cost [--frames 240] [--out results/idle_cost.json]
 
 The encoder's CPU per frame at 30 fps is well above the same step run back to back
 (results/pipeline.md).  This separates the causes: the workers' step on the same
@@ -16,7 +16,6 @@ loop, the kernel, the host's other tenants); not cold data, and not the daemon's
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -25,8 +24,7 @@ import numpy as np
 from surfpatch.codec import profile_codec, warm_up
 from surfpatch.daemon.encoder import encode_frame
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pipeline import _frame_messages, render  # the same frames as the pipeline benchmark
+from .pipeline import frame_messages, render  # the same frames as the pipeline benchmark
 
 GAPS_MS = (0, 5, 15, 33, 66)
 
@@ -60,7 +58,7 @@ def main():
     args = parser.parse_args()
     warm_up()
     frames, fields = render(args.frames)
-    messages = _frame_messages(frames, fields, args.frames)
+    messages = frame_messages(frames, fields, args.frames)
     config = profile_codec("compact", max_error_mm=1.0).get_config()
     junk = np.zeros(4_000_000)                       # 32 MB, beyond every cache
 
@@ -81,7 +79,7 @@ def main():
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     lines = ["# What an idle gap costs a frame", "",
-             f"`python benchmarks/idle_cost.py`: the encoder workers' step (compact 1 mm, 640 x 480 structured "
+             f"`python -m benchmarks.idle_cost`: the encoder workers' step (compact 1 mm, 640 x 480 structured "
              f"light) in one thread, mean CPU ms over {args.frames} frames x {args.rounds} rounds after each kind of wait, "
              "the waits taking turns frame by frame.", "",
              "| gap before each frame ms | gap asleep | gap spinning |", "|---:|---:|---:|"]

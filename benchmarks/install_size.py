@@ -1,7 +1,7 @@
 """How big the core install is against the full one.
 
     python3 -m venv /tmp/core && /tmp/core/bin/pip install .         # the core install
-    python benchmarks/install_size.py --core /tmp/core --full .venv  # .venv: ./run's, [test] = [all] + tools
+    python -m benchmarks.install_size --core /tmp/core --full .venv  # .venv: ./run's, [test] = [all] + tools
 
 Measures each environment's site-packages on disk, its distributions, and the largest
 of them, and writes results/install_size.{json,md}.
@@ -57,7 +57,7 @@ def main():
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     core, full = result["core"], result["full"]
     lines = ["# The core install against the full one", "",
-             "`python benchmarks/install_size.py --core CORE --full FULL`: site-packages on disk, this machine "
+             "`python -m benchmarks.install_size --core CORE --full FULL`: site-packages on disk, this machine "
              "(Python 3.11, x86-64 Linux). The full environment is `./run`'s (`[test]`: every extra and the test "
              "tools).", "",
              "| environment | site-packages MB | distributions | open3d | matplotlib |", "|---|---:|---:|---|---|"]

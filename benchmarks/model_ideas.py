@@ -1,7 +1,7 @@
 """Issue 15's groundwork: where compact's bytes go against JPEG XL, and what single
 modelling ideas would buy, each measured alone on every real frame.
 
-    python benchmarks/model_ideas.py [--data ../shared/data] [--out results]
+    python -m benchmarks.model_ideas [--data ../shared/data] [--out results]
 
 Each idea is an estimate, not a format: the compact walk's residuals of the lossless
 index image (the walk of ``surfpatch.codec._walk``, re-run here with the numbers kept),

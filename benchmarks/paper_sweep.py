@@ -2,7 +2,7 @@
 Q, sparse (M = 0) and densified (M = 3, Laplace and cubic), through the same
 ``evaluate`` that ``surfpatch eval`` runs.
 
-    python benchmarks/paper_sweep.py [--data DIR] [--out results/paper_sweep]
+    python -m benchmarks.paper_sweep [--data DIR] [--out results/paper_sweep]
 
 Writes ``<out>.json`` (every figure) and ``<out>.md`` (tables).  Progress goes to stderr.
 """

@@ -1,9 +1,9 @@
 """The streaming pipeline in steady state: what the daemons cost beside their codec.
 
-    python benchmarks/pipeline.py [--frames 1800] [--rates 30,60,90] [--runs 3] [--workers 2]
+    python -m benchmarks.pipeline [--frames 1800] [--rates 30,60,90] [--runs 3] [--workers 2]
                                   [--kinds threads,processes] [--sweep 120,180,240,300]
                                   [--out results/pipeline.json]
-    python benchmarks/pipeline.py --render results/pipeline.json     # only the .md again
+    python -m benchmarks.pipeline --render results/pipeline.json     # only the .md again
 
 Frames: 640 x 480 structured-light tabletop frames from the simulator (30 distinct
 renders, cycled), compact profile at 1 mm.  In one run it measures:
@@ -103,7 +103,7 @@ def render(count):
     return frames, fields
 
 
-def _frame_messages(frames, fields, count):
+def frame_messages(frames, fields, count):
     return [pack_frame(depth, sensor="bench", seq=seq, capture_ns=time.time_ns(), **extra)
             for seq, (depth, extra) in enumerate(zip(frames[:count], fields[:count]))]
 
@@ -113,7 +113,7 @@ def in_process(frames, fields, config, densify_m=0):
     each frame straight after the last (caches warm)."""
     codec = get_codec(config)
     times = {"encode_frame": [], "reconstruct": [], "codec_encode": [], "codec_decode": [], "frame_grid": []}
-    for parts in _frame_messages(frames, fields, 60):
+    for parts in frame_messages(frames, fields, 60):
         for name, call in (("frame_grid", lambda: frame_grid(unpack(parts))),
                            ("encode_frame", lambda: encode_frame(parts, config))):
             started = time.process_time()
@@ -160,7 +160,7 @@ def in_process_paced(frames, fields, config, rates, workers, count=300, densify_
     """The same steps at the stream's pace, without a daemon: a frame that arrives
     after an idle gap finds the caches cold, and costs more than one straight after
     another (measured: 1.4 x for the encode step at 30 fps)."""
-    messages = _frame_messages(frames, fields, count)
+    messages = frame_messages(frames, fields, count)
     records = [encode_frame(parts, config)[0] for parts in messages]
     out = {}
     for rate in rates:
@@ -321,7 +321,7 @@ def render_md(result):
     every_rate = [entry for entries in (*result["encoder"].values(), result["pipeline"]) for entry in entries.values()]
     runs = f"medians of {len(every_rate[0]['runs'])} runs per rate" if every_rate else "one run per rate"
     lines = ["# The pipeline in steady state", "",
-             f"`python benchmarks/pipeline.py {result.get('command', '')}`: 640 x 480 structured-light frames, "
+             f"`python -m benchmarks.pipeline {result.get('command', '')}`: 640 x 480 structured-light frames, "
              f"{result.get('codec', 'compact 1 mm')}, {result['workers']} workers, {result['cpus']} cores; {runs}"
              + (f"; the receiver densifies (--densify {result['densify']})" if result.get("densify") else "") + ". "
              "CPU per frame is read from /proc after READY and before the stop (start-up excluded), for the daemon "

@@ -1,9 +1,9 @@
 """The receiver at the camera's rate: densification beside decoding, the receiver's
 sustained rate with densification on, a flood, and the demo.
 
-    python benchmarks/receiver.py [--rounds 30] [--rates 30,60,...,210] [--frames 600]
+    python -m benchmarks.receiver [--rounds 30] [--rates 30,60,...,210] [--frames 600]
                                   [--workers 2] [--out results/receiver.json]
-    python benchmarks/receiver.py --render results/receiver.json     # only the .md again
+    python -m benchmarks.receiver --render results/receiver.json     # only the .md again
 
 Frames: the nine real 640 x 480 Kinect frames of ``../shared/data/kinect_pcl`` (the
 simulator's tabletop frames without it), compact at 1 mm, with the Kinect's camera
@@ -235,7 +235,7 @@ def demo(logs, frames=300):
 # -------------------------------------------------------------------------- report
 def render_md(result):
     lines = ["# The receiver at the camera's rate", "",
-             f"`python benchmarks/receiver.py` on this machine ({result['machine']}); frames: {result['frames']}.",
+             f"`python -m benchmarks.receiver` on this machine ({result['machine']}); frames: {result['frames']}.",
              "Kernels: CPU time of one thread, median over "
              f"{result['rounds']} shuffled rounds; ratios are to the compact decode of the same record in the same "
              "round (targets: Laplace m = 3 <= 3, m = 1 <= 1.5, cubic m = 3 <= 1).", "",

@@ -1,6 +1,6 @@
 """A recorded stream through the pipeline: a 300-frame MCAP replayed at 30 fps.
 
-    python benchmarks/replay_mcap.py [--frames 300] [--fps 30] [--out results/replay_mcap.json]
+    python -m benchmarks.replay_mcap [--frames 300] [--fps 30] [--out results/replay_mcap.json]
 
 The input MCAP holds real Kinect frames (the 5-frame sweep in ../shared/data when it
 is there, else the bundled frame; cycled) as ``sensor_msgs/Image`` 16UC1 with their
@@ -120,7 +120,7 @@ def main():
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     md = ["# A recorded stream through the pipeline", "",
-          f"`python benchmarks/replay_mcap.py`: {args.frames} real Kinect frames ({', '.join(names)}, cycled) in an "
+          f"`python -m benchmarks.replay_mcap`: {args.frames} real Kinect frames ({', '.join(names)}, cycled) in an "
           f"MCAP (sensor_msgs/Image 16UC1 and CameraInfo), replayed with `surfpatch replay` at {args.fps:g} fps "
           "into a real encoder (compact, 1 mm) and receiver (`--record out.mcap`) on loopback.", "",
           "| frames sent | reconstructed | lost | errors | frames in the receiver's MCAP (rosbags) | "

@@ -1,6 +1,6 @@
 """Simulated frames beside real ones: the statistics of `surfpatch simulate --describe`.
 
-    python benchmarks/simulator_vs_real.py [--data DIR] [--out results/simulator]
+    python -m benchmarks.simulator_vs_real [--data DIR] [--out results/simulator]
 
 Renders the tabletop scene with the Kinect-like structured-light model and the
 time-of-flight model (640 x 480 pinhole, fx = fy = 525), sets their statistics beside

@@ -1,6 +1,6 @@
 """The temporal coder on consecutive frames: real pairs, and still scenes of the simulator.
 
-    python benchmarks/temporal_real.py [--data ../shared/data] [--out results] [--frames 30]
+    python -m benchmarks.temporal_real [--data ../shared/data] [--out results] [--frames 30]
 
 For each sequence and each max error (0, 1, 2 mm) the compact temporal coder runs with
 one key frame and the rest delta frames; every frame is also coded alone (the

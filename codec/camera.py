@@ -153,7 +153,7 @@ class Camera:
         return self.fx * x + self.cx, self.fy * y + self.cy
 
 
-class _RaysCache:
+class RaysCache:
     """Each camera's rays, least recently used first out, within ``limit_bytes`` (a
     camera's rays larger than that are worked out and not kept).  Thread-safe: a
     receiver's workers warm it while its main loop reads it."""
@@ -185,18 +185,18 @@ class _RaysCache:
             self.bytes = 0
 
 
-_RAYS = _RaysCache(RAYS_CACHE_BYTES)
+RAYS = RaysCache(RAYS_CACHE_BYTES)
 
 
 def rays_cache_bytes():
     """Bytes the rays of recent cameras hold now (at most :data:`RAYS_CACHE_BYTES`)."""
-    return _RAYS.bytes
+    return RAYS.bytes
 
 
 def _rays(camera):
     """A stream's frames share a camera: its rays are worked out once (an undistortion
     iterates over every pixel) and kept, within :data:`RAYS_CACHE_BYTES`."""
-    return _RAYS.get(camera)
+    return RAYS.get(camera)
 
 
 def _work_out_rays(camera):

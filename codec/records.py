@@ -82,7 +82,7 @@ _POW10 = 10 ** np.arange(0, 19, dtype=np.int64)
 _EXACT_LIMIT = 2.0 ** 53
 
 
-def _format_rows(values, precision):
+def format_rows(values, precision):
     """Fixed-point text of each row of a 2-D float array, one string per row.
 
     The same bytes as ``"%.{precision}f"`` of each value rounded with ``np.round``
@@ -175,15 +175,15 @@ def dumps(grid, transform, q, precision=None):
         spans = [f"{v1} {v2}" for v1, v2 in zip((first[rows] + 1).tolist(), (last[rows] + 1).tolist())]
         coefficients = row_coefficients(transform, segments, q)
         if transform == "dct":
-            body = _format_rows(coefficients, precision)
+            body = format_rows(coefficients, precision)
             row_lines = [_join(s, b) for s, b in zip(spans, body)]
         elif transform == "dwt":
             lengths_text = " ".join(map(str, dwt_lengths(n) + (n,)))
-            body = _format_rows(coefficients, precision)
+            body = format_rows(coefficients, precision)
             row_lines = [_join(s, lengths_text, b) for s, b in zip(spans, body)]
         else:
-            scalars = _format_rows(coefficients[:, :2], precision)
-            body = _format_rows(coefficients[:, 2:], precision)
+            scalars = format_rows(coefficients[:, :2], precision)
+            body = format_rows(coefficients[:, 2:], precision)
             row_lines = [_join(s, c, str(dft_kept(n, q)), b) for s, c, b in zip(spans, scalars, body)]
         for r, line in zip(rows.tolist(), row_lines):
             lines[r] = line

@@ -53,7 +53,7 @@ IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 INTEGER_ENCODINGS = ("16UC1", "mono16")
 _COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")      # format, depthParam[0], depthParam[1]
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: The largest image a message may decode to: the wire's bound on a frame's samples.
 MAX_IMAGE_SAMPLES = 1 << 24
 
@@ -195,7 +195,7 @@ class DepthRecording:
                 capture_ns = _stamp_ns(message.header)
                 depth_mm, scale = self._depth(message, connection.msgtype)
                 camera = self._camera(capture_ns, depth_mm.shape, message.header.frame_id, scale)
-            except _BadMessage as exc:
+            except BadMessage as exc:
                 if exc.reason == "unsupported_encoding" and not yielded:
                     encoding = getattr(message, "encoding", None) or getattr(message, "format", "?")
                     raise BagError(f"{self.path}: {self.topic} holds {encoding} images; surfpatch reads "
@@ -230,7 +230,7 @@ class DepthRecording:
     def _depth(self, message, msgtype):
         """(depth in mm, the source's units per metre) of an image message."""
         if msgtype == "sensor_msgs/msg/CompressedImage":
-            return _compressed_depth(message, self.depth_scale)
+            return compressed_depth(message, self.depth_scale)
         encoding = message.encoding
         rows, cols, step = int(message.height), int(message.width), int(message.step)
         data = np.asarray(message.data, dtype=np.uint8)
@@ -239,9 +239,9 @@ class DepthRecording:
         elif encoding == "32FC1":
             dtype, itemsize = (">f4" if message.is_bigendian else "<f4"), 4
         else:
-            raise _BadMessage("unsupported_encoding")
+            raise BadMessage("unsupported_encoding")
         if rows < 1 or cols < 1 or step < cols * itemsize or data.size != rows * step:
-            raise _BadMessage("bad_image")
+            raise BadMessage("bad_image")
         image = data.reshape(rows, step)[:, :cols * itemsize].copy().view(dtype).reshape(rows, cols)
         if encoding == "32FC1":
             return _metres_to_mm(image), 1000.0
@@ -263,17 +263,17 @@ class DepthRecording:
             # recording is wrong.
             self._mismatch = (f"{self.path}: the CameraInfo on {self.camera_topic} is {info.width} x {info.height}, "
                               f"the images on {self.topic} {shape[1]} x {shape[0]}")
-            raise _BadMessage("camera_size_mismatch")
+            raise BadMessage("camera_size_mismatch")
         try:
             if any(distortion) and (model not in ("plumb_bob", "rational_polynomial") or any(distortion[5:])):
                 raise InputError(f"distortion model {model} is not plumb_bob")
             return Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(info.width), int(info.height),
                           tuple(distortion[:5]), frame_id.lstrip("/") or info.header.frame_id.lstrip("/"), depth_scale)
         except InputError:
-            raise _BadMessage("bad_camera_info") from None
+            raise BadMessage("bad_camera_info") from None
 
 
-class _BadMessage(Exception):
+class BadMessage(Exception):
     def __init__(self, reason):
         super().__init__(reason)
         self.reason = reason
@@ -312,24 +312,24 @@ def _metres_to_mm(image):
     return depth.astype(np.float32)
 
 
-def _compressed_depth(message, depth_scale):
+def compressed_depth(message, depth_scale):
     """(depth in mm, units per metre) of a ``compressedDepth`` CompressedImage."""
     fmt = message.format
     if "compressedDepth" not in fmt:
-        raise _BadMessage("unsupported_encoding")
+        raise BadMessage("unsupported_encoding")
     data = bytes(np.asarray(message.data, dtype=np.uint8))
     if len(data) < _COMPRESSED_DEPTH_HEADER.size + 8:
-        raise _BadMessage("bad_image")
+        raise BadMessage("bad_image")
     _, depth_a, depth_b = _COMPRESSED_DEPTH_HEADER.unpack_from(data)
     body = data[_COMPRESSED_DEPTH_HEADER.size:]
     if "compressedDepth rvl" in fmt:
         quantised = _rvl_image(body)
     else:
-        if body[:8] != _PNG_MAGIC:
-            raise _BadMessage("bad_image")
+        if body[:8] != PNG_MAGIC:
+            raise BadMessage("bad_image")
         quantised = _png_pixels(body)
     if quantised.ndim != 2:
-        raise _BadMessage("bad_image")
+        raise BadMessage("bad_image")
     if fmt.split(";")[0].strip() == "32FC1":
         # Inverse depth quantised: z_m = a / (q - b), q = 0 invalid (compressed_depth_image_transport).
         q = quantised.astype(np.float32)
@@ -351,10 +351,10 @@ def _png_pixels(body):
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with Image.open(io.BytesIO(body)) as png:
                 if png.size[0] * png.size[1] > MAX_IMAGE_SAMPLES:
-                    raise _BadMessage("oversize")
+                    raise BadMessage("oversize")
                 return np.asarray(png)
     except Image.DecompressionBombError:
-        raise _BadMessage("oversize") from None
+        raise BadMessage("oversize") from None
 
 
 _RVL_FAULTS = {1: "its RVL code runs past the end of the message", 2: "its RVL runs overflow the image"}
@@ -368,13 +368,13 @@ def _rvl_image(body):
     cols, rows = struct.unpack_from("<II", body)
     words = np.frombuffer(body[8:len(body) - (len(body) - 8) % 4], dtype="<u4")
     if cols == 0 or rows == 0 or rows * cols > 5 * (len(body) + _COMPRESSED_DEPTH_HEADER.size):
-        raise _BadMessage("bad_image")
+        raise BadMessage("bad_image")
     image = np.empty(rows * cols, np.uint16)
     if _rvl_decode(words.astype(np.uint32), image):
-        raise _BadMessage("bad_image")
+        raise BadMessage("bad_image")
     return image.reshape(rows, cols)
 
 
 def _rvl_decode(words, out):
-    from surfpatch._rvl import rvl_decode
+    from surfpatch.rvl import rvl_decode
     return rvl_decode(words, out)

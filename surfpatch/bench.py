@@ -19,7 +19,7 @@ import numpy as np
 from surfpatch.codec import CompactCodec, PaperCodec, load_grid
 from surfpatch.base import SurfpatchError, import_extra
 
-__all__ = ["run_bench", "bar_table", "plot_bench", "codec_styles", "peer_library", "jpegxl_calls", "PEERS",
+__all__ = ["measure_decoded", "run_bench", "bar_table", "plot_bench", "codec_styles", "peer_library", "jpegxl_calls", "PEERS",
            "FAST_FACTOR", "COMPACT_EFFORTS"]
 
 PAPER_Q = (100, 50, 20)
@@ -40,7 +40,7 @@ def _timed(function, *args, repeat=3, **kwargs):
     return result, 1e3 * best
 
 
-def _measure(z, decoded):
+def measure_decoded(z, decoded):
     """(max error, RMSE, mask exact) of ``decoded`` against ``z`` (NaN = invalid)."""
     valid = ~np.isnan(z)
     back = ~np.isnan(decoded)
@@ -121,7 +121,7 @@ def _peer_jpegxl(effort):
 def _peer_rvl(ic, raw, e):
     """RVL, the ROS compressedDepth codec (Wilson 2017; surfpatch's implementation,
     word for word what compressed_depth_image_transport writes), on the quantised frame."""
-    from surfpatch._rvl import rvl_decode, rvl_encode
+    from surfpatch.rvl import rvl_decode, rvl_encode
     q, step = _quantised(raw, e)
     words, enc = _timed(rvl_encode, q.ravel())
     out = np.empty(q.size, np.uint16)
@@ -200,17 +200,17 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
                 rows.append({"file": str(path), "codec": name, "setting": setting, "error": str(error)})
                 continue
             back, dec = _timed(codec.decode, text)
-            rows.append(_row(path, name, setting, len(text), _measure(z, back.z_mm), enc, dec, e, samples,
+            rows.append(_row(path, name, setting, len(text), measure_decoded(z, back.z_mm), enc, dec, e, samples,
                              relative_error=r))
         for q in paper_q:
             codec = PaperCodec("dct", q)
             text, enc = _timed(codec.encode, grid, repeat=1)
             back, dec = _timed(codec.decode, text, repeat=1)
-            rows.append(_row(path, "paper-dct", f"Q={q}", len(text), _measure(z, back.z_mm), enc, dec, None, samples))
+            rows.append(_row(path, "paper-dct", f"Q={q}", len(text), measure_decoded(z, back.z_mm), enc, dec, None, samples))
             codec = CompactCodec(transform="dct", q=q)
             text, enc = _timed(codec.encode, grid, repeat=1)
             back, dec = _timed(codec.decode, text, repeat=1)
-            rows.append(_row(path, "compact-dct", f"Q={q}", len(text), _measure(z, back.z_mm), enc, dec, None,
+            rows.append(_row(path, "compact-dct", f"Q={q}", len(text), measure_decoded(z, back.z_mm), enc, dec, None,
                              samples))
         if ic is not None and raw is not None:
             for name, peer in PEERS.items():
@@ -222,7 +222,7 @@ def run_bench(files, max_errors=(0, 1, 2), paper_q=PAPER_Q, temporal=True, peers
                                      "error": f"{type(error).__name__}: {error}"})
                         continue
                     back = np.where(np.asarray(back) > 0, np.asarray(back, np.float64), np.nan)
-                    rows.append(_row(path, name, f"e={e:g}", len(data), _measure(z, back), enc, dec, float(e),
+                    rows.append(_row(path, name, f"e={e:g}", len(data), measure_decoded(z, back), enc, dec, float(e),
                                      samples))
         sequence.append((path, grid))
         if progress:
@@ -264,7 +264,7 @@ def _temporal_rows(sequence, max_errors):
                 dec = 1e3 * (time.perf_counter() - started)
                 frame = "delta" if " frame=delta " in text.split("\n", 1)[0] else "key"
                 setting = f"e={e:g}" + (f" R={r:g}" if r else "")
-                rows.append(_row(path, "compact-temporal", setting, len(text), _measure(grid.z_mm, back.z_mm),
+                rows.append(_row(path, "compact-temporal", setting, len(text), measure_decoded(grid.z_mm, back.z_mm),
                                  enc, dec, e, grid.z_mm.size, relative_error=r, frame=frame))
     return rows
 

@@ -196,7 +196,7 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
                 depth = np.where(depth == 0, 0, np.rint(params[0] / np.maximum(depth, 1) * 1000 + params[1]))
                 depth = depth.astype(np.uint16)
             if compressed == "rvl":
-                from surfpatch._rvl import rvl_encode
+                from surfpatch.rvl import rvl_encode
                 body = struct.pack("<II", depth.shape[1], depth.shape[0]) + rvl_encode(depth.ravel()).tobytes()
             else:
                 png = io.BytesIO()

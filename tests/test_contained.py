@@ -99,8 +99,8 @@ def test_a_hostile_pitch_with_densify_is_that_records_failure(tmp_path, pitch):
 
 def test_the_rays_of_many_cameras_stay_within_their_byte_limit(monkeypatch):
     """0.5 kept 8 cameras' rays whatever their size: 2.45 GB after 8 small records."""
-    cache = camera_module._RaysCache(limit_bytes=3 * 640 * 480 * 16)
-    monkeypatch.setattr(camera_module, "_RAYS", cache)
+    cache = camera_module.RaysCache(limit_bytes=3 * 640 * 480 * 16)
+    monkeypatch.setattr(camera_module, "RAYS", cache)
     for index in range(8):
         camera = Camera(500.0 + index, 500.0, 319.5, 239.5, 640, 480, distortion=(0.1, -0.05, 0.0, 0.0, 0.01))
         x, y = camera.rays()
@@ -280,12 +280,12 @@ def test_a_compressed_depth_png_is_held_to_the_frame_bound_before_it_is_decoded(
 
     def chunk(kind, data):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-    png = (bags._PNG_MAGIC + chunk(b"IHDR", struct.pack(">IIBBBBB", 13000, 13000, 16, 0, 0, 0, 0))
+    png = (bags.PNG_MAGIC + chunk(b"IHDR", struct.pack(">IIBBBBB", 13000, 13000, 16, 0, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(b"\0" * 1000)) + chunk(b"IEND", b""))
     for fmt in ("16UC1; compressedDepth png", "32FC1; compressedDepth png"):
         message = SimpleNamespace(format=fmt, data=np.frombuffer(bytes(12) + png, np.uint8))
-        with pytest.raises(bags._BadMessage) as caught:
-            bags._compressed_depth(message, None)
+        with pytest.raises(bags.BadMessage) as caught:
+            bags.compressed_depth(message, None)
         assert caught.value.reason == "oversize"
 
 
@@ -470,7 +470,7 @@ def test_a_strongly_distorted_camera_gets_rays_where_they_exist_and_nan_beyond_i
     camera = Camera(fx=0.4 * n, fy=0.4 * n, cx=n / 2, cy=n / 2, width=n, height=n, distortion=STRONG_DISTORTION)
     import tracemalloc
     Camera(**CAMERA, distortion=STRONG_DISTORTION).rays()         # the kernel loaded (its memory is not the rays')
-    camera_module._RAYS.clear()
+    camera_module.RAYS.clear()
     tracemalloc.start()
     x, y = camera.rays()
     peak_bytes = tracemalloc.get_traced_memory()[1]

@@ -253,26 +253,56 @@ def test_outside_the_codec_only_its_front_door_is_imported():
     assert inside == []
 
 
-def test_no_module_imports_another_packages_private_names():
-    """A name with a leading underscore is its package's own: siblings may share it,
-    nothing outside may import it (the numba kernel modules, _walk and the rest, are
-    modules of the codec, not names).  Benchmarks are not checked yet (issue 29)."""
-    kernels = {"_rvl"}
-    found = []
-    for name, path in _modules().items():
-        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-        for node in ast.walk(ast.parse(path.read_text())):
-            if not isinstance(node, ast.ImportFrom):
-                continue
-            base = package
-            for _ in range(max(node.level - 1, 0)):
-                base = base.rpartition(".")[0]
-            target = (f"{base}.{node.module}" if node.module else base) if node.level else node.module or ""
+def _private(name):
+    return name.startswith("_") and not name.startswith("__")
+
+
+def _private_uses(path, ours):
+    """Where ``path`` reaches another module's private name: ``from m import _x``, a
+    private module in an import (``m._k``), or ``m._x`` on a module it imported, for the
+    modules ``ours(module, level)`` says are the project's (not the standard library's
+    ``argparse._SubParsersAction``, the one way to walk a parser's subcommands)."""
+    tree = ast.parse(path.read_text())
+    found, modules = [], set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
             for alias in node.names:
-                private = alias.name.startswith("_") and not alias.name.startswith("__")
-                if private and alias.name not in kernels and target.rpartition(".")[0] != package:
-                    found.append(f"{name}: {alias.name} from {target}")
+                if ours(alias.name, 0):
+                    modules.add(alias.asname or alias.name.split(".")[0])
+                    found += [f"import {alias.name}"] if any(map(_private, alias.name.split("."))) else []
+        elif isinstance(node, ast.ImportFrom) and ours(node.module or "", node.level):
+            spelt = "." * node.level + (node.module or "")
+            found += [f"from {spelt}"] if any(map(_private, (node.module or "").split("."))) else []
+            found += [f"{alias.name} from {spelt}" for alias in node.names if _private(alias.name)]
+            modules |= {alias.asname or alias.name for alias in node.names}
+    found += [f"{node.value.id}.{node.attr}" for node in ast.walk(tree)
+              if isinstance(node, ast.Attribute) and _private(node.attr) and isinstance(node.value, ast.Name)
+              and node.value.id in modules]
+    return found
+
+
+def test_no_module_imports_another_modules_private_names():
+    """A name with a leading underscore is its module's own, and nothing else imports it:
+    not a sibling in the same package, not a benchmark, not a test (issue 29).  What
+    modules share is public; what a package keeps to itself lives in a sub-package
+    (``codec/compact/kernels``)."""
+    local = {path.stem for path in (REPO / "tests").glob("*.py")} | {path.stem for path in
+                                                                  (REPO / "benchmarks").glob("*.py")}
+
+    def ours(module, level):
+        return level > 0 or module.split(".")[0] in {"surfpatch", "benchmarks"} | local
+
+    found = [f"{path.relative_to(REPO)}: {use}" for path in _python_files() + sorted((REPO / "tests").rglob("*.py"))
+             for use in _private_uses(path, ours)]
     assert found == []
+
+
+def test_the_private_name_check_sees_each_way_in(tmp_path):
+    module = tmp_path / "m.py"
+    module.write_text("from .a import _b\nfrom surfpatch import _rvl\nimport surfpatch._k\n"
+                      "from surfpatch import bags\nbags._x\nimport argparse\nargparse._SubParsersAction\n")
+    assert _private_uses(module, lambda m, level: level > 0 or m.startswith("surfpatch")) == [
+        "_b from .a", "_rvl from surfpatch", "import surfpatch._k", "bags._x"]
 
 
 def test_mypy_finds_nothing_in_the_codec_and_the_daemons():

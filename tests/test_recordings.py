@@ -110,7 +110,7 @@ def test_mono16_is_millimetres_and_compressed_32fc1_inverse_depth_is_within_its_
 
 
 def test_rvl_round_trips_and_a_damaged_code_is_a_status_not_a_crash():
-    from surfpatch._rvl import rvl_decode, rvl_encode
+    from surfpatch.rvl import rvl_decode, rvl_encode
     for image in [*kinect_frames()[:2], np.zeros(640 * 480, np.uint16), np.arange(1, 5000, dtype=np.uint16)]:
         image = image.ravel()
         out = np.empty_like(image)

@@ -166,7 +166,7 @@ def test_whitespace_variants_are_accepted():
 def test_fast_fixed_point_matches_percent_formatting():
     """The vectorised writer prints exactly what %-formatting of np.round prints,
     including ties, tiny negatives, and values too large for the fast path."""
-    from surfpatch.codec.records import _format_rows
+    from surfpatch.codec.records import format_rows
     rng = np.random.default_rng(11)
     values = rng.normal(scale=3000, size=(7, 29))
     values[0, :8] = [-0.00001, 0.00004, -0.99996, 9.99995, 1e-9, 0.5, 1.5, -2.5]
@@ -174,8 +174,8 @@ def test_fast_fixed_point_matches_percent_formatting():
     for precision in (0, 1, 3, 4, 5, 8):
         template = " ".join([f"%.{precision}f"] * values.shape[1])
         expected = [template % tuple(r) for r in (np.round(values, precision) + 0.0).tolist()]
-        assert _format_rows(values, precision) == expected
-        assert _format_rows(values[2:], precision) == expected[2:]
+        assert format_rows(values, precision) == expected
+        assert format_rows(values[2:], precision) == expected[2:]
 
 
 @pytest.mark.parametrize("named, hint", [
