@@ -15,8 +15,8 @@ from surfpatch.base import lazy_exports
 #: public name -> the module that defines it (loaded on first use, PEP 562, so that
 #: :mod:`.names` costs nothing: the command line builds its options from it)
 _EXPORTS = {"OrthoCamera": ".cameras", "PinholeCamera": ".cameras", "POSES": ".cameras", "SENSORS": ".sensors",
-            "frame_stats": ".stats", "frame_pitch_mm": ".output", "write_frame": ".output",
-            "publish_frames": ".output"}
+            "frame_stats": ".stats", "frame_pitch_mm": ".output", "simulated_wire": ".output",
+            "write_frame": ".output", "publish_frames": ".output"}
 
 __all__ = ["build_simulator", *_EXPORTS]
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

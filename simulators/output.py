@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["frame_pitch_mm", "write_frame", "publish_frames"]
+__all__ = ["frame_pitch_mm", "simulated_wire", "write_frame", "publish_frames"]
 
 
 def frame_pitch_mm(frame, camera):
@@ -28,6 +28,15 @@ def frame_pitch_mm(frame, camera):
     valid = frame.depth_mm[~np.isnan(frame.depth_mm)]
     depth = float(np.median(valid)) if valid.size else 1000.0
     return (depth / camera.fy, depth / camera.fx)
+
+
+def simulated_wire(frame, camera):
+    """(uint16 depth, wire header fields) of a rendered frame, as a scanner sends it:
+    its pitch, pose and, for a pinhole camera, the codec's ``Camera``."""
+    fields = {"pitch_mm": frame_pitch_mm(frame, camera), "pose": np.asarray(frame.meta["pose"])}
+    if camera.kind == "pinhole":
+        fields["camera"] = camera.codec_camera()
+    return frame.depth_uint16(), fields
 
 
 def _sidecar(frame, camera, capture_ns):
@@ -62,15 +71,12 @@ def publish_frames(simulator, frames, socket, sensor_id="sim0", wait_s=10.0, pro
     from surfpatch.daemon.replay import publish_stream
 
     render_ms = []
-    camera = simulator.camera
-    extra = {"camera": camera.codec_camera()} if camera.kind == "pinhole" else {}
 
     def rendered():
         for index in range(frames):
             frame = simulator.render(index)
             render_ms.append(frame.render_ms)
-            yield frame.depth_uint16(), {"pitch_mm": frame_pitch_mm(frame, camera),
-                                         "pose": np.asarray(frame.meta["pose"]), **extra}
+            yield simulated_wire(frame, simulator.camera)
 
     summary = publish_stream(socket, rendered(), simulator.fps, sensor_id, wait_s, frames, progress)
     summary["render_ms_mean"] = round(float(np.mean(render_ms)), 1) if render_ms else None

@@ -150,28 +150,27 @@ def _progress(text):
 
 
 def render_frames(settings, say):
-    from surfpatch.simulators import build_simulator, frame_pitch_mm
-    from surfpatch.base import InputError
-    simulator = build_simulator(settings.scene, settings.camera, settings.sensor, size=settings.size,
-                                pose=settings.pose, fps=settings.fps, seed=settings.seed, units=settings.units)
-    say(f"rendering {settings.frames} frames ({settings.scene}, {settings.camera} {settings.size[0]}x"
-        f"{settings.size[1]}, {settings.sensor})")
-    depth, fields, truth = [], [], {}
-    camera = simulator.camera.codec_camera() if simulator.camera.kind == "pinhole" else None
+    """Every frame of the demo's scene, through the simulator's source (``sim:SCENE``, the
+    front door every command reads frames through); frame 0 with nothing in view is
+    refused before the daemons start."""
+    from surfpatch.sources import SourceOptions, open_source
+    options = SourceOptions(simulator={"frames": settings.frames, "camera": settings.camera,
+                                       "sensor": settings.sensor, "size": settings.size, "pose": settings.pose,
+                                       "fps": settings.fps, "seed": settings.seed, "units": settings.units})
+    depth, fields, truth, camera = [], [], {}, None
     started = time.perf_counter()
-    for index in range(settings.frames):
-        frame = simulator.render(index)
-        empty = simulator.why_empty(frame) if index == 0 else None
-        if empty:                                # nothing to stream: said before the daemons start
-            raise InputError(empty)
-        depth.append(frame.depth_uint16())
-        fields.append({"pitch_mm": frame_pitch_mm(frame, simulator.camera), "pose": np.asarray(frame.meta["pose"]),
-                       **({"camera": camera} if camera is not None else {})})
-        # With a fixed pose every frame has the same ground truth: keep one copy.
-        if settings.pose != "fixed" or not truth:
-            truth[index] = frame.ideal_mm.astype(np.float32)
-        if (index + 1) % max(1, settings.frames // 5) == 0:
-            say(f"  rendered {index + 1}/{settings.frames}")
+    with open_source([f"sim:{settings.scene}"], options, command="demo") as source:
+        say(f"rendering {source.describe()}, {settings.sensor}")
+        for frame in source.frames():
+            frame_depth, frame_fields = frame.wire()
+            depth.append(frame_depth)
+            fields.append(frame_fields)
+            camera = frame_fields.get("camera")
+            # With a fixed pose every frame has the same ground truth: keep one copy.
+            if settings.pose != "fixed" or not truth:
+                truth[frame.index] = frame.detail.ideal_mm.astype(np.float32)
+            if (frame.index + 1) % max(1, settings.frames // 5) == 0:
+                say(f"  rendered {frame.index + 1}/{settings.frames}")
     return Rendered(depth, fields, truth, 1e3 * (time.perf_counter() - started) / settings.frames, camera)
 
 

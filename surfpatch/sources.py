@@ -19,6 +19,9 @@ The kinds:
 - :class:`RecordingSource`: one ROS 1 bag, ROS 2 bag folder or MCAP file's depth
   topic, each frame with the CameraInfo beside it and its header stamp; a message that
   cannot be read is skipped and counted.
+- :class:`SimulatorSource`: ``sim:SCENE``, frames the simulator renders (the demo's
+  scanner), with the settings of ``options.simulator``; each frame's ``detail`` is the
+  rendered frame, its ground truth included.
 
 A new kind of source (an SDK camera, a live stream) is a class with ``claims(path)``,
 ``frames()``, ``describe()``, ``what``, ``stem``, ``count``, ``has_stamps``, ``skipped``
@@ -33,7 +36,8 @@ from surfpatch.codec.names import INPUT_SUFFIXES
 
 from .commands.common import UsageError, expand
 
-__all__ = ["SourceOptions", "SourceFrame", "FileSource", "RecordingSource", "open_source", "register_source", "is_stream"]
+__all__ = ["SourceOptions", "SourceFrame", "FileSource", "RecordingSource", "SimulatorSource", "open_source",
+           "register_source", "is_stream"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,9 @@ class SourceOptions:
     topic: "str | None" = None                   # recordings
     camera_info_topic: "str | None" = None
     allow_empty: bool = False                    # a frame with nothing in view is still a frame (replay)
+    #: ``sim:SCENE``: build_simulator's settings (camera, sensor, size, pose, fps, seed,
+    #: units) and ``frames``, how many to render.
+    simulator: "dict | None" = None
 
     @classmethod
     def of(cls, args, **changes):
@@ -74,6 +81,7 @@ class SourceFrame:
     _load: object
     _wire: object
     capture_ns: "int | None" = None              # a recording's header stamp
+    detail: object = None                        # what the source knows besides (a rendered frame's truth)
 
     def load(self):
         """Its :class:`~surfpatch.codec.Grid` (SurfpatchError for this frame alone)."""
@@ -175,6 +183,56 @@ class RecordingSource:
         for index, frame in enumerate(self.recording.frames()):
             yield SourceFrame(f"{self.path}#{index:06d}", index, lambda frame=frame: frame.grid(self.options.pitch_mm),
                               lambda frame=frame: (frame.depth_mm, frame.wire_fields()), frame.capture_ns)
+
+
+@register_source
+class SimulatorSource:
+    """``sim:SCENE``: frames rendered by the simulator (see the module doc), each when it
+    is reached; frame 0 with nothing in view is refused, saying why."""
+
+    kind = "simulator"
+    has_stamps = False                           # sent at a rate, stamped when sent
+    PREFIX = "sim:"
+    #: Frames rendered when the options do not say how many.
+    FRAMES = 30
+
+    @classmethod
+    def claims(cls, path):
+        return str(path).startswith(cls.PREFIX)
+
+    def __init__(self, path, options):
+        from surfpatch.simulators import build_simulator
+        settings = dict(options.simulator or {})
+        self.count = int(settings.pop("frames", self.FRAMES))
+        self.stem = str(path)[len(self.PREFIX):] or "tabletop"
+        self.what = f"the simulator's {self.stem}"
+        self.options, self.skipped = options, {}
+        self.simulator = build_simulator(self.stem, **settings)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def describe(self):
+        camera = self.simulator.camera
+        return f"{self.count} simulated frames of {self.stem} ({camera.kind} {camera.width}x{camera.height})"
+
+    def frames(self):
+        from surfpatch.base import InputError
+        from surfpatch.codec import Grid
+        from surfpatch.simulators import simulated_wire
+        for index in range(self.count):
+            rendered = self.simulator.render(index)
+            why = self.simulator.why_empty(rendered) if index == 0 and not self.options.allow_empty else None
+            if why:
+                raise InputError(why)
+            depth, fields = simulated_wire(rendered, self.simulator.camera)
+            yield SourceFrame(f"{self.PREFIX}{self.stem}#{index:06d}", index,
+                              lambda depth=depth, fields=fields: Grid.of_frame(depth, *fields["pitch_mm"],
+                                                                                camera=fields.get("camera")),
+                              lambda depth=depth, fields=fields: (depth, fields), detail=rendered)
 
 
 def is_stream(path):

@@ -139,6 +139,33 @@ def test_a_new_source_is_one_class_and_one_registration(tmp_path):
     assert result.returncode == 0 and result.stdout.strip().endswith("toy source ok"), result.stderr[-3000:]
 
 
+def test_the_simulator_is_a_source_like_the_others():
+    """``sim:SCENE`` through the one front door (what the demo streams): the frames the
+    simulator renders, each once, with its ground truth as ``detail``, and a grid that
+    is its wire frame's."""
+    import numpy as np
+    pytest.importorskip("open3d")
+    from surfpatch.base import InputError
+    from surfpatch.simulators import build_simulator
+    from surfpatch.sources import SimulatorSource, SourceOptions, open_source
+    settings = {"size": (64, 48), "seed": 3, "pose": "orbit"}
+    with open_source(["sim:tabletop"], SourceOptions(simulator={"frames": 3, **settings})) as source:
+        assert isinstance(source, SimulatorSource) and source.count == 3 and source.stem == "tabletop"
+        assert source.describe() == "3 simulated frames of tabletop (pinhole 64x48)"
+        frames = list(source.frames())
+    assert [f.index for f in frames] == [0, 1, 2] and frames[2].name == "sim:tabletop#000002"
+    again = build_simulator("tabletop", **settings)
+    for frame in frames:
+        depth, fields = frame.wire()
+        np.testing.assert_array_equal(depth, again.render(frame.index).depth_uint16())      # seeded: the same frames
+        assert depth.dtype == np.uint16 and fields["camera"].width == 64 and fields["pose"].shape == (4, 4)
+        np.testing.assert_array_equal(frame.load().z_mm, np.where(depth > 0, depth, np.nan))
+        assert frame.detail.ideal_mm.shape == (48, 64)
+    assert not np.array_equal(frames[0].wire()[0], frames[2].wire()[0])                  # the orbit moves
+    with pytest.raises(InputError, match="unknown sensor 'sonar'"):
+        open_source(["sim:tabletop"], SourceOptions(simulator={"sensor": "sonar"}))
+
+
 def test_the_registry_tells_each_record_by_its_first_line():
     compact = CompactCodec(1.0)
     from surfpatch.codec import Grid
