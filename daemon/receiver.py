@@ -41,7 +41,7 @@ from .outputs import SAVE_FORMATS, check_outputs
 from .pipeline import Arrival, Pipeline
 from .reconstruct import StreamDecoders, not_a_record, reconstruct, reconstruct_message, stream_key
 from .security import CurveServer, check_keys, make_curve_client
-from .sinks import Frame, open_sinks
+from .sinks import Frame, SinkContext, Sinks, open_sinks
 from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
@@ -104,8 +104,7 @@ class Receiver(Daemon):
             "rays_cache_bytes": rays_cache_bytes, "stream_decoders": lambda: len(self.streams),
             "backlog_records": lambda: len(self.backlog)}, r)
         self.sub = self.jsonl = self.pipeline = self.checkpoint = self.quarantine = None
-        self.sinks = []                          # where each reconstructed frame goes (.sinks)
-        self.max_capture_ns = None               # the latest stamp every sink can store
+        self.sinks = Sinks([])                   # where each reconstructed frame goes (.sinks)
         self.links = {}
         self.reason_metrics = {"error": self.m_errors}
 
@@ -164,10 +163,10 @@ class Receiver(Daemon):
         all of them can store."""
         s = self.settings
         try:
-            self.sinks = open_sinks(s, lambda: self.publisher, self.log.warning, self.watchdog.tick)
+            self.sinks = open_sinks(s, SinkContext(lambda: self.publisher, self.log.warning, self.watchdog.tick),
+                                    self.registry)
         except OSError as exc:
             raise SurfpatchError(f"receiver: --record {s['record']}: {exc.strerror or exc}") from None
-        self.max_capture_ns = min((k.max_capture_ns for k in self.sinks if k.max_capture_ns), default=None)
 
     def _rebind_publisher(self, endpoint):
         zmq = self.zmq
@@ -224,7 +223,7 @@ class Receiver(Daemon):
             message = unpack(parts)
             if message.kind != "record":
                 raise not_a_record(message)
-            if self.max_capture_ns is not None and message.capture_ns > self.max_capture_ns:
+            if self.sinks.max_capture_ns is not None and message.capture_ns > self.sinks.max_capture_ns:
                 raise WireError("bad_header", f"capture_ns {message.capture_ns} is after 2038-01-19, past what a "
                                               "ROS 2 stamp (int32 seconds) in --record holds")
         except WireError as exc:
@@ -247,7 +246,7 @@ class Receiver(Daemon):
         publish = self.publisher is not None
         # The rays of a camera (an undistortion over every pixel) are worked out here, off
         # the main loop, when a sink will need them: the sinks then find them cached.
-        rays = any(sink.needs_rays for sink in self.sinks)
+        rays = self.sinks.needs_rays
         message = item.message
 
         def work(decoded):
@@ -288,8 +287,8 @@ class Receiver(Daemon):
         message = item.message
         delivery = item.delivery_fields()
         frame = Frame(message, grid, published)
-        for sink in self.sinks:
-            self._sink_failures(sink, sink.write(frame), item, message)
+        for sink, failures in self.sinks.write(frame):
+            self._sink_failures(sink, failures, item, message)
         latency_ms = (time.time_ns() - message.capture_ns) / 1e6
         self.counts["records"] += 1
         self.m_records.labels(self.m_sensor(message.sensor)).inc()
@@ -399,8 +398,8 @@ class Receiver(Daemon):
         return f"records {c['records']}, gaps {c['sequence_gaps']}, behind {c['drop:behind']}, errors {errors}"
 
     def _finish(self):
-        for sink in self.sinks:
-            self._sink_failures(sink, sink.finish())
+        for sink, failures in self.sinks.finish():
+            self._sink_failures(sink, failures)
 
     def _receive_live(self):
         """Everything the SUB holds, into the backlog: ZeroMQ's queue never fills, so its

@@ -18,15 +18,29 @@ failures counted the same way) and ``close()`` last, always.
 A sink says what it needs of the workers: ``needs_rays`` (a camera's rays, worked
 out off the loop) and ``max_capture_ns`` (the latest capture stamp it can store; a
 later one is refused on arrival, before any work).
+
+Every sink has the same metrics, by its ``name`` (:class:`Sinks` keeps them):
+``surfpatch_receiver_sink_frames_total{sink}`` (frames it stored),
+``surfpatch_receiver_sink_failures_total{sink,reason}`` and
+``surfpatch_receiver_sink_write_seconds{sink}``.
+
+A new sink is a :class:`Sink` subclass and a factory registered with
+:func:`register_sink`: ``factory(settings, context)`` returns the sink when the
+settings ask for it, else None (``tests/test_contract.py`` adds a toy one).  What is
+not a sink: ``frames.jsonl``, the receiver's journal of every record (refused ones
+too), which the reliable checkpoint rotates and fsyncs with the acknowledgements; and
+``--out/quarantine``, where a record goes when a sink that ``quarantines`` fails it.
 """
 
+import time
 from dataclasses import dataclass
 
 from .outputs import LastGrids, SavedFiles
 from .recorder import MAX_STAMP_NS
 from .reconstruct import MAX_STREAMS
 
-__all__ = ["Frame", "Sink", "FilesSink", "RecordingSink", "PublishSink", "open_sinks", "METRIC_TYPES"]
+__all__ = ["Frame", "Sink", "Sinks", "SinkContext", "FilesSink", "RecordingSink", "PublishSink", "open_sinks",
+           "register_sink", "METRIC_TYPES"]
 
 #: --save types written from the camera's rays (its points).
 METRIC_TYPES = frozenset({"pcd", "points", "ply", "obj"})
@@ -44,6 +58,8 @@ class Frame:
 class Sink:
     """One output of the receiver; see the module doc."""
 
+    #: Its label in the metrics and the logs.
+    name = "sink"
     #: Whether a failure keeps the record in --out/quarantine.
     quarantines = False
     needs_rays = False
@@ -63,6 +79,7 @@ class FilesSink(Sink):
     """``--save`` files in ``--out`` (the last ``--keep-last`` of a sensor kept), and
     with ``--save-last`` each sensor's last frame again at a clean stop."""
 
+    name = "files"
     quarantines = True
 
     def __init__(self, out, types, keep_last=0, save_last=False, progress=None):
@@ -89,6 +106,7 @@ class FilesSink(Sink):
 class RecordingSink(Sink):
     """``--record``: the frames into a new MCAP file (:mod:`.recorder`)."""
 
+    name = "recording"
     max_capture_ns = MAX_STAMP_NS              # a ROS 2 stamp's int32 seconds
 
     def __init__(self, path, encoding, points, report):
@@ -112,6 +130,8 @@ class PublishSink(Sink):
     """``--publish``: each frame's message on the receiver's PUB socket; ``socket()``
     gives the socket of the moment (a revoked CURVE key rebinds it)."""
 
+    name = "publish"
+
     def __init__(self, socket):
         self.socket = socket
 
@@ -120,14 +140,104 @@ class PublishSink(Sink):
         return []
 
 
-def open_sinks(settings, publisher, report, progress):
-    """The sinks ``settings`` ask for, in the order they are written: files, the MCAP
-    recording, the PUB socket (``publisher()`` gives it)."""
-    s, sinks = settings, []
+@dataclass(frozen=True)
+class SinkContext:
+    """What the receiver lends its sinks: ``publisher()`` (its PUB socket of the
+    moment), ``report(line)`` (a warning in its log) and ``progress()`` (the watchdog's
+    tick, for long work on the loop)."""
+    publisher: object
+    report: object
+    progress: object
+
+
+_FACTORIES: list = []
+
+
+def register_sink(factory):
+    """Register ``factory(settings, context)``, which returns the sink the receiver's
+    settings ask for or None; sinks are written in the order they were registered."""
+    _FACTORIES.append(factory)
+    return factory
+
+
+@register_sink
+def _files(s, context):
     if s["out"] and (s["save"] or s["save-last"]):
-        sinks.append(FilesSink(s["out"], s["save"], s["keep-last"], s["save-last"], progress))
-    if s["record"]:
-        sinks.append(RecordingSink(s["record"], s["record-encoding"], s["record-points"], report))
-    if s["publish"]:
-        sinks.append(PublishSink(publisher))
-    return sinks
+        return FilesSink(s["out"], s["save"], s["keep-last"], s["save-last"], context.progress)
+    return None
+
+
+@register_sink
+def _recording(s, context):
+    return RecordingSink(s["record"], s["record-encoding"], s["record-points"], context.report) if s["record"] else None
+
+
+@register_sink
+def _publish(s, context):
+    return PublishSink(context.publisher) if s["publish"] else None
+
+
+def open_sinks(settings, context, registry=None):
+    """The :class:`Sinks` ``settings`` ask for, in registration order: files, the MCAP
+    recording, the PUB socket, then any registered since; their metrics in ``registry``."""
+    sinks = []
+    try:
+        for factory in _FACTORIES:
+            sink = factory(settings, context)
+            if sink is not None:
+                sinks.append(sink)
+    except BaseException:
+        for sink in sinks:                       # what opened before the failure is closed again
+            sink.close()
+        raise
+    return Sinks(sinks, registry)
+
+
+class Sinks:
+    """The receiver's sinks, each written in turn with its metrics kept (module doc)."""
+
+    def __init__(self, sinks, registry=None):
+        self.sinks = list(sinks)
+        self.needs_rays = any(sink.needs_rays for sink in self.sinks)
+        self.max_capture_ns = min((k.max_capture_ns for k in self.sinks if k.max_capture_ns), default=None)
+        self.frames = self.failures = self.seconds = None
+        if registry is not None:
+            from prometheus_client import Counter, Histogram
+            self.frames = Counter("surfpatch_receiver_sink_frames", "frames each sink stored", ["sink"],
+                                  registry=registry)
+            self.failures = Counter("surfpatch_receiver_sink_failures", "frames a sink could not store, by reason",
+                                    ["sink", "reason"], registry=registry)
+            self.seconds = Histogram("surfpatch_receiver_sink_write_seconds", "time each sink takes with a frame",
+                                     ["sink"], buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5),
+                                     registry=registry)
+            for sink in self.sinks:
+                self.frames.labels(sink.name)
+                self.seconds.labels(sink.name)
+
+    def __iter__(self):
+        return iter(self.sinks)
+
+    def __len__(self):
+        return len(self.sinks)
+
+    def write(self, frame):
+        """``[(sink, failures)]``: the frame to every sink, in order, timed and counted."""
+        results = []
+        for sink in self.sinks:
+            started = time.perf_counter()
+            failures = sink.write(frame)
+            results.append((sink, self._counted(sink, failures, time.perf_counter() - started)))
+        return results
+
+    def finish(self):
+        return [(sink, self._counted(sink, sink.finish())) for sink in self.sinks]
+
+    def _counted(self, sink, failures, seconds=None):
+        if self.frames is not None:
+            for reason, _ in failures:
+                self.failures.labels(sink.name, reason).inc()
+            if seconds is not None:
+                self.seconds.labels(sink.name).observe(seconds)
+                if not failures:
+                    self.frames.labels(sink.name).inc()
+        return failures

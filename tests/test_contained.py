@@ -17,7 +17,7 @@ from surfpatch.daemon.encoder import encode_frame
 from surfpatch.daemon.pipeline import Pipeline
 from surfpatch.daemon.reconstruct import MAX_STREAMS
 from surfpatch.daemon.recorder import MAX_STAMP_NS
-from surfpatch.daemon.sinks import Sink
+from surfpatch.daemon.sinks import Sink, Sinks
 from surfpatch.daemon.wire import pack_frame
 
 CONFIG = CompactCodec(1.0).get_config()
@@ -67,13 +67,13 @@ def test_a_sink_that_raises_counts_that_record_as_internal_and_the_stream_goes_o
     class Broken(Sink):
         def write(self, frame):
             raise KeyError("a bug in a sink")
-    receiver.sinks = [Broken()]
+    receiver.sinks = Sinks([Broken()])
     from surfpatch.daemon.checkpoint import Quarantine
     receiver.quarantine = Quarantine(tmp_path / "rx" / "quarantine", 1 << 20)
     receiver.log.propagate = True
     with caplog.at_level(logging.ERROR, logger="surfpatch.receiver"):
         receiver.handle(_record(0))
-    receiver.sinks = []
+    receiver.sinks = Sinks([])
     receiver.handle(_record(1))
     receiver.jsonl.close()
     assert receiver.counts["error:internal"] == 1 and receiver.counts["records"] == 1

@@ -139,6 +139,78 @@ def test_a_new_source_is_one_class_and_one_registration(tmp_path):
     assert result.returncode == 0 and result.stdout.strip().endswith("toy source ok"), result.stderr[-3000:]
 
 
+TOY_SINK = r'''
+import sys
+from pathlib import Path
+import numpy as np
+from surfpatch.codec import CompactCodec
+from surfpatch.daemon import config as cfg
+from surfpatch.daemon.checkpoint import Quarantine
+from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.receiver import Receiver
+from surfpatch.daemon.sinks import Sink, register_sink
+from surfpatch.daemon.wire import pack_frame
+
+
+class Tally(Sink):
+    """A toy output (a fusion or a live view would go here): it notes each frame and
+    cannot store seq 1."""
+    name, quarantines = "tally", True
+
+    def __init__(self):
+        self.seen, self.closed = [], False
+
+    def write(self, frame):
+        self.seen.append((frame.message.sensor, frame.message.seq, frame.grid.shape))
+        return [("save_failed", "tally: seq 1 does not fit")] if frame.message.seq == 1 else []
+
+    def close(self):
+        self.closed = True
+
+
+tally = Tally()
+
+
+@register_sink
+def toy(settings, context):
+    return tally if settings["out"] else None
+
+
+out = Path(sys.argv[1])
+settings = cfg.resolve(cfg.RECEIVER_SETTINGS, {"connect": ["tcp://127.0.0.1:1"], "out": str(out)}, environ={})
+receiver = Receiver(settings, emit=lambda event: None)
+receiver.jsonl = open(out / "frames.jsonl", "a", buffering=1)
+receiver.quarantine = Quarantine(out / "quarantine", 1 << 20)
+receiver.open_outputs()
+assert [sink.name for sink in receiver.sinks] == ["tally"]
+for seq in range(3):
+    depth = (600 + seq + np.add.outer(np.arange(24), np.arange(32))).astype(np.uint16)
+    parts, _ = encode_frame(pack_frame(depth, sensor="cam0", seq=seq, capture_ns=1_700_000_000_000_000_000 + seq),
+                            CompactCodec(1.0).get_config())
+    receiver.handle(parts)
+receiver.jsonl.close()
+assert tally.seen == [("cam0", 0, (24, 32)), ("cam0", 1, (24, 32)), ("cam0", 2, (24, 32))], tally.seen
+assert receiver.counts["records"] == 3 and receiver.counts["error:save_failed"] == 1
+assert receiver.counts["quarantined"] == 1 and len(list((out / "quarantine").glob("*.json"))) == 1
+value = receiver.registry.get_sample_value
+assert value("surfpatch_receiver_sink_frames_total", {"sink": "tally"}) == 2
+assert value("surfpatch_receiver_sink_failures_total", {"sink": "tally", "reason": "save_failed"}) == 1
+assert value("surfpatch_receiver_sink_write_seconds_count", {"sink": "tally"}) == 3
+for sink in receiver.sinks:
+    sink.close()
+assert tally.closed
+print("toy sink ok")
+'''
+
+
+def test_a_new_sink_is_one_class_and_one_registration(tmp_path):
+    """A sink registered from outside gets every reconstructed frame in order, its
+    failure is counted and quarantines the record, and its metrics are there."""
+    result = subprocess.run([sys.executable, "-c", TOY_SINK, str(tmp_path)], capture_output=True, text=True,
+                            cwd=REPO, timeout=300)
+    assert result.returncode == 0 and result.stdout.strip().endswith("toy sink ok"), result.stderr[-3000:]
+
+
 def test_the_simulator_is_a_source_like_the_others():
     """``sim:SCENE`` through the one front door (what the demo streams): the frames the
     simulator renders, each once, with its ground truth as ``detail``, and a grid that
