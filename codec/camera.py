@@ -21,11 +21,15 @@ import math
 import re
 import threading
 from collections import OrderedDict
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import InputError
+from .hints import FloatArray
 
 __all__ = ["Camera", "distort", "undistort", "MM_PER_M"]
 
@@ -40,7 +44,7 @@ _UNDISTORT_RESIDUAL = 1e-9            # an unconverged point within this of its 
 RAYS_CACHE_BYTES = 384 << 20
 
 
-def _finite(values):
+def _finite(values: "Iterable[object]") -> bool:
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
 
 
@@ -54,11 +58,11 @@ class Camera:
     cy: float
     width: int
     height: int
-    distortion: tuple = ()        # () or plumb_bob (k1, k2, p1, p2, k3)
+    distortion: "tuple[float, ...]" = ()        # () or plumb_bob (k1, k2, p1, p2, k3)
     frame_id: str = ""
     depth_scale: float = 1000.0   # source units per metre
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in ("fx", "fy", "cx", "cy", "depth_scale"):
             object.__setattr__(self, name, _number(getattr(self, name), name))
         if not (self.fx > 0 and self.fy > 0):
@@ -79,9 +83,9 @@ class Camera:
             raise InputError(f"camera frame_id {self.frame_id[:40]!r} must match [A-Za-z0-9_./-]{{1,128}}")
 
     # ------------------------------------------------------------- config
-    def get_config(self):
+    def get_config(self) -> "dict[str, Any]":
         """A plain dict (JSON and msgpack safe) that :meth:`from_config` reads back."""
-        config = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width,
+        config: "dict[str, Any]" = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width,
                   "height": self.height, "depth_scale": self.depth_scale}
         if self.distortion:
             config["distortion"] = list(self.distortion)
@@ -90,7 +94,7 @@ class Camera:
         return config
 
     @classmethod
-    def from_config(cls, config):
+    def from_config(cls, config: object) -> "Camera":
         """The camera of :meth:`get_config`'s dict; InputError names what is wrong."""
         if not isinstance(config, dict):
             raise InputError("a camera is a map of fx, fy, cx, cy, width, height")
@@ -110,13 +114,13 @@ class Camera:
                    tuple(distortion), frame_id, config.get("depth_scale", 1000.0))
 
     # ---------------------------------------------------------- geometry
-    def check_shape(self, shape):
+    def check_shape(self, shape: "Sequence[int]") -> None:
         """InputError unless a frame of ``shape`` (rows, cols) is this camera's image."""
         if tuple(shape) != (self.height, self.width):
             raise InputError(f"the camera is {self.width} x {self.height} pixels, the frame "
                              f"{shape[1]} x {shape[0]}")
 
-    def footprint_mm(self, depth_mm):
+    def footprint_mm(self, depth_mm: ArrayLike) -> "tuple[float, float]":
         """(row, column) pitch of a frame: one pixel's footprint at its median valid
         depth (NaN and 0 are invalid), or at 1 m when nothing is valid.  The
         summary pitch a pinhole frame carries (the simulator's convention)."""
@@ -125,19 +129,19 @@ class Camera:
         median_mm = float(np.median(valid)) if valid.size else 1000.0
         return median_mm / self.fy, median_mm / self.fx
 
-    def rows_scaled(self, factor, height):
+    def rows_scaled(self, factor: float, height: int) -> "Camera":
         """The camera of the same image with its rows ``factor`` times as dense and
         ``height`` of them (densification inserts rows between planes): row r'
         looks where row r' / factor did."""
         return Camera(self.fx, self.fy * factor, self.cx, self.cy * factor, self.width, height, self.distortion,
                       self.frame_id, self.depth_scale)
 
-    def rays(self):
+    def rays(self) -> "tuple[FloatArray, FloatArray]":
         """(x, y) of every pixel's ray at z = 1, each (height, width), distortion removed
         (read-only: kept for the next frame of the same camera)."""
         return _rays(self)
 
-    def points_m(self, z_mm):
+    def points_m(self, z_mm: ArrayLike) -> FloatArray:
         """The organised point cloud of a depth grid: (height, width, 3) in metres in
         the optical frame, NaN where the depth is invalid (NaN)."""
         z_mm = np.asarray(z_mm, dtype=np.float64)
@@ -146,7 +150,7 @@ class Camera:
         z_m = z_mm / MM_PER_M
         return np.stack([x * z_m, y * z_m, z_m], axis=-1)
 
-    def project(self, points_m):
+    def project(self, points_m: ArrayLike) -> "tuple[FloatArray, FloatArray]":
         """Pixel (u, v) of points (..., 3) in the optical frame, distortion applied."""
         points_m = np.asarray(points_m, dtype=np.float64)
         x, y = distort(points_m[..., 0] / points_m[..., 2], points_m[..., 1] / points_m[..., 2], self.distortion)
@@ -158,12 +162,12 @@ class RaysCache:
     camera's rays larger than that are worked out and not kept).  Thread-safe: a
     receiver's workers warm it while its main loop reads it."""
 
-    def __init__(self, limit_bytes):
+    def __init__(self, limit_bytes: int) -> None:
         self.limit_bytes, self.bytes = limit_bytes, 0
-        self._rays = OrderedDict()
+        self._rays: "OrderedDict[Camera, tuple[FloatArray, FloatArray]]" = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, camera):
+    def get(self, camera: Camera) -> "tuple[FloatArray, FloatArray]":
         with self._lock:
             if camera in self._rays:
                 self._rays.move_to_end(camera)
@@ -179,7 +183,7 @@ class RaysCache:
                     self.bytes -= _held_bytes(x) + _held_bytes(y)
         return rays
 
-    def clear(self):
+    def clear(self) -> None:
         with self._lock:
             self._rays.clear()
             self.bytes = 0
@@ -188,18 +192,18 @@ class RaysCache:
 RAYS = RaysCache(RAYS_CACHE_BYTES)
 
 
-def rays_cache_bytes():
+def rays_cache_bytes() -> int:
     """Bytes the rays of recent cameras hold now (at most :data:`RAYS_CACHE_BYTES`)."""
     return RAYS.bytes
 
 
-def _rays(camera):
+def _rays(camera: Camera) -> "tuple[FloatArray, FloatArray]":
     """A stream's frames share a camera: its rays are worked out once (an undistortion
     iterates over every pixel) and kept, within :data:`RAYS_CACHE_BYTES`."""
     return RAYS.get(camera)
 
 
-def _work_out_rays(camera):
+def _work_out_rays(camera: Camera) -> "tuple[FloatArray, FloatArray]":
     columns = (np.arange(camera.width, dtype=np.float64) - camera.cx) / camera.fx
     rows = (np.arange(camera.height, dtype=np.float64) - camera.cy) / camera.fy
     if not camera.distortion:           # x depends on the column only, y on the row: no image of rays
@@ -214,19 +218,19 @@ def _work_out_rays(camera):
     return x, y
 
 
-def _held_bytes(array):
+def _held_bytes(array: FloatArray) -> int:
     """Memory an array holds (a broadcast view holds only its base)."""
     return array.base.nbytes if array.base is not None and array.strides.count(0) else array.nbytes
 
 
-def _number(value, name):
+def _number(value: object, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
             or not math.isfinite(value):
         raise InputError(f"camera {name} {value!r} is not a finite number")
     return float(value)
 
 
-def distort(x, y, distortion):
+def distort(x: ArrayLike, y: ArrayLike, distortion: "Sequence[float]") -> "tuple[FloatArray, FloatArray]":
     """Normalised image coordinates with plumb_bob distortion applied (OpenCV's model)."""
     x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
     if not distortion:
@@ -238,7 +242,7 @@ def distort(x, y, distortion):
             y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
 
 
-def undistort(x_d, y_d, distortion):
+def undistort(x_d: ArrayLike, y_d: ArrayLike, distortion: "Sequence[float]") -> "tuple[FloatArray, FloatArray]":
     """Invert :func:`distort` (the normalised coordinates whose distortion gives
     ``x_d, y_d``) by fixed-point iteration, as OpenCV's ``undistortPoints`` does,
     but to convergence: each point to 1e-12 of a normalised unit (OpenCV stops after

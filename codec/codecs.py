@@ -17,9 +17,13 @@ format changes, its id changes, so old data never decodes with the wrong algorit
 """
 
 from pathlib import PurePath
+from collections.abc import Callable
+from typing import Any, Protocol, TypeVar
+
 
 from .errors import RecordError, SurfpatchError
 from .grid import Grid
+from .hints import FloatArray
 from .names import COMPACT_FORMAT_PREFIX, RECORD_SUFFIXES
 from .params import CODEC_DEFAULTS, CODEC_OPTIONS, CODEC_PARAMS
 from .quality import check_q
@@ -31,8 +35,28 @@ __all__ = ["Codec", "PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec",
 
 _REGISTRY: "dict[str, type[Codec]]" = {}
 
+C = TypeVar("C", bound="type[Codec]")
 
-def register_codec(cls):
+
+class StreamEncoder(Protocol):
+    """A sensor's frames in order to records (:meth:`Codec.stream_encoder`)."""
+
+    stateful: bool
+
+    def encode(self, grid: Grid, seq: "int | None" = None) -> str: ...
+
+    def reset(self) -> None: ...
+
+
+class StreamDecoder(Protocol):
+    """A sensor's records in order to grids (:meth:`Codec.stream_decoder`)."""
+
+    def decode(self, text: str, source: str = "record") -> Grid: ...
+
+    def reset(self) -> None: ...
+
+
+def register_codec(cls: C) -> C:
     """Register a :class:`Codec` subclass under its ``codec_id`` (a class decorator):
     its configs then rebuild it (:func:`get_codec`), and the records whose first line
     it :meth:`~Codec.claims` are read through it (:func:`record_codec`)."""
@@ -65,21 +89,22 @@ class Codec:
     def encode(self, grid: Grid) -> str:
         raise NotImplementedError
 
-    def decode(self, text: str, source: str = "record", *, max_samples: "int | None" = None) -> Grid:
+    def decode(self, text: str, source: str = "record", origin_mm: "tuple[float, float] | None" = None,
+               pose: "FloatArray | None" = None, *, max_samples: int = MAX_SAMPLES) -> Grid:
         raise NotImplementedError
 
-    def get_config(self) -> dict:
+    def get_config(self) -> "dict[str, Any]":
         raise NotImplementedError
 
     @classmethod
-    def from_config(cls, config: dict) -> "Codec":
+    def from_config(cls, config: "dict[str, Any]") -> "Codec":
         return cls(**config)
 
-    def stream_encoder(self, key_interval: int = 1):
+    def stream_encoder(self, key_interval: int = 1) -> StreamEncoder:
         """Every frame coded alone, unless a codec keeps state between frames."""
         return _frame_stream(self, key_interval)
 
-    def stream_decoder(self):
+    def stream_decoder(self) -> StreamDecoder:
         return FrameStreamDecoder(self)
 
     @classmethod
@@ -94,7 +119,7 @@ class Codec:
         raise NotImplementedError
 
     @classmethod
-    def for_record(cls, text: str, source: str = "record", *, config: "dict | None" = None,
+    def for_record(cls, text: str, source: str = "record", *, config: "dict[str, Any] | None" = None,
                    name: "str | None" = None, transform: "str | None" = None) -> "Codec":
         """The codec that decodes ``text``, a record this class claims: from its
         header, else its sidecar's ``config``, the file's ``name`` or a user's
@@ -105,7 +130,7 @@ class Codec:
         return cls.from_config({k: v for k, v in config.items() if k != "id"}) if config else cls()
 
 
-def record_codec(text, source="record"):
+def record_codec(text: str, source: str = "record") -> "type[Codec]":
     """The registered :class:`Codec` class whose records begin as ``text`` does (the
     first registered that claims it); RecordError naming what line 1 is instead."""
     first = record_lines(text, source)[0]
@@ -117,13 +142,13 @@ def record_codec(text, source="record"):
                       None, source)
 
 
-def declared_shape(text, source="record"):
+def declared_shape(text: str, source: str = "record") -> "tuple[int, int]":
     """(rows, cols) a record declares, by the codec that claims it."""
     first = text.split("\n", 1)[0].rstrip("\r")
     return record_codec(first, source).declared_shape(first, source)
 
 
-def registered_codecs():
+def registered_codecs() -> "dict[str, type[Codec]]":
     """The registered codec classes, by id."""
     return dict(_REGISTRY)
 
@@ -133,36 +158,36 @@ class FrameStreamEncoder:
 
     stateful = False
 
-    def __init__(self, codec):
+    def __init__(self, codec: Codec) -> None:
         self.codec = codec
 
-    def encode(self, grid, seq=None):
+    def encode(self, grid: Grid, seq: "int | None" = None) -> str:
         return self.codec.encode(grid)
 
-    def reset(self):
+    def reset(self) -> None:
         pass
 
 
 class FrameStreamDecoder:
     """The stream decoder of a frame codec: every record decoded alone."""
 
-    def __init__(self, codec):
+    def __init__(self, codec: Codec) -> None:
         self.codec = codec
 
-    def decode(self, text, source="record"):
+    def decode(self, text: str, source: str = "record") -> Grid:
         return self.codec.decode(text, source=source)
 
-    def reset(self):
+    def reset(self) -> None:
         pass
 
 
-def _frame_stream(codec, key_interval):
+def _frame_stream(codec: Codec, key_interval: int) -> FrameStreamEncoder:
     if int(key_interval) != 1:
         raise ValueError(f"{codec.codec_id} codes every frame alone: the key interval must be 1, got {key_interval}")
     return FrameStreamEncoder(codec)
 
 
-def get_codec(config):
+def get_codec(config: "dict[str, Any]") -> Codec:
     """The codec a config describes; ValueError for an unknown id."""
     config = dict(config)
     codec_id = config.pop("id", None)
@@ -179,16 +204,17 @@ class PaperCodec(Codec):
     kind = "paper"
     header_help = "a paper header (k1 k2 D1 D2 Q)"
 
-    def __init__(self, transform="dct", q=100, precision=None):
-        self.transform = CODEC_PARAMS["transform"].check(transform)
+    def __init__(self, transform: str = "dct", q: int = 100, precision: "int | None" = None) -> None:
+        self.transform = str(CODEC_PARAMS["transform"].check(transform))
         self.q = check_q(q)
         self.precision = resolve_precision(transform, precision)
 
-    def encode(self, grid):
+    def encode(self, grid: Grid) -> str:
         """Record text of ``grid``."""
         return dumps(grid, self.transform, self.q, self.precision)
 
-    def decode(self, text, source="record", origin_mm=(0.0, 0.0), pose=None, *, max_samples=MAX_SAMPLES):
+    def decode(self, text: str, source: str = "record", origin_mm: "tuple[float, float] | None" = (0.0, 0.0),
+               pose: "FloatArray | None" = None, *, max_samples: int = MAX_SAMPLES) -> Grid:
         """Grid of record ``text``; the header's Q must match the codec's."""
         try:
             grid, header = loads(text, self.transform, source=source, max_samples=max_samples)
@@ -198,16 +224,16 @@ class PaperCodec(Codec):
             raise _with_transform_hint(exc, text, self.transform, self.transform_from, max_samples) from None
         if header.q != self.q:
             raise RecordError(f"header has Q={header.q} but the codec says Q={self.q}", 1, source)
-        return grid.replace(origin_mm=origin_mm, pose=grid.pose if pose is None else pose)
+        return grid.replace(origin_mm=origin_mm or (0.0, 0.0), pose=grid.pose if pose is None else pose)
 
     #: Where :meth:`for_record` found the transform (None: a config said it).
-    transform_from = None
+    transform_from: "str | None" = None
 
-    def get_config(self):
+    def get_config(self) -> "dict[str, Any]":
         return {"id": self.codec_id, "transform": self.transform, "q": self.q, "precision": self.precision}
 
     @classmethod
-    def claims(cls, first_line):
+    def claims(cls, first_line: str) -> bool:
         words = first_line.split()
         if len(words) != 5:
             return False
@@ -218,12 +244,13 @@ class PaperCodec(Codec):
         return True
 
     @classmethod
-    def declared_shape(cls, first_line, source="record"):
+    def declared_shape(cls, first_line: str, source: str = "record") -> "tuple[int, int]":
         words = first_line.split()
         return int(words[2]), int(words[3])
 
     @classmethod
-    def for_record(cls, text, source="record", *, config=None, name=None, transform=None):
+    def for_record(cls, text: str, source: str = "record", *, config: "dict[str, Any] | None" = None,
+                   name: "str | None" = None, transform: "str | None" = None) -> "PaperCodec":
         """The header names no transform: ``transform`` (--transform) says it, else the
         sidecar's ``config``, else the suffix of ``name`` (``.dft``, ``.dct``, ``.dwt``).
         Any Q decodes: it is the header's."""
@@ -240,7 +267,7 @@ class PaperCodec(Codec):
         codec.transform_from = ("--transform" if transform else "its sidecar" if named else f"its suffix {suffix}")
         return codec
 
-    def __repr__(self):
+    def __repr__(self) -> str:
         return f"PaperCodec(transform={self.transform!r}, q={self.q}, precision={self.precision})"
 
 
@@ -256,7 +283,8 @@ class CompactCodec(Codec):
     #: The record format this codec writes; it reads every format this surfpatch reads.
     version = 3
 
-    def __init__(self, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None, effort="fast"):
+    def __init__(self, max_error_mm: float = 0.0, relative_error: float = 0.0, transform: "str | None" = None,
+                 q: int = 100, precision: "int | None" = None, effort: str = "fast") -> None:
         from .compact.bound import check_bound, check_effort
         self.max_error_mm, self.relative_error = check_bound(max_error_mm, relative_error)
         self.effort, _ = check_effort(effort, self.version)
@@ -267,28 +295,26 @@ class CompactCodec(Codec):
                              "one way")
         self.transform = transform
         self.q = check_q(q)
-        if transform is None:
-            self.precision = None
-        else:
-            self.precision = resolve_precision(transform, precision)
+        self.precision: "int | None" = None if transform is None else resolve_precision(transform, precision)
 
-    def encode(self, grid):
+    def encode(self, grid: Grid) -> str:
         from .compact import encode_compact
         return encode_compact(grid, self.max_error_mm, self.relative_error, self.transform, self.q, self.precision,
                               self.effort, self.version)
 
-    def decode(self, text, source="record", origin_mm=None, pose=None, *, max_samples=MAX_SAMPLES):
+    def decode(self, text: str, source: str = "record", origin_mm: "tuple[float, float] | None" = None,
+               pose: "FloatArray | None" = None, *, max_samples: int = MAX_SAMPLES) -> Grid:
         """Grid of a compact record of any format (its header carries placement and settings)."""
         from .compact import decode_compact
         grid = decode_compact(text, source, max_samples=max_samples)
-        changes = {}
+        changes: "dict[str, Any]" = {}
         if origin_mm is not None:
             changes["origin_mm"] = origin_mm
         if pose is not None:
             changes["pose"] = pose
         return grid.replace(**changes) if changes else grid
 
-    def stream_encoder(self, key_interval=1):
+    def stream_encoder(self, key_interval: int = 1) -> StreamEncoder:
         """Bound-mode frames against the previous one, a key frame every
         ``key_interval`` (:class:`.compact.TemporalEncoder`); with 1, or in transform
         mode, every frame alone."""
@@ -297,23 +323,24 @@ class CompactCodec(Codec):
             return TemporalEncoder(self.max_error_mm, self.relative_error, key_interval, self.effort, self.version)
         return _frame_stream(self, key_interval)
 
-    def stream_decoder(self):
+    def stream_decoder(self) -> StreamDecoder:
         """Follows any compact stream: key frames, delta frames, transform mode."""
         from .compact import TemporalDecoder
         return TemporalDecoder()
 
     @classmethod
-    def claims(cls, first_line):
+    def claims(cls, first_line: str) -> bool:
         return first_line.startswith(COMPACT_FORMAT_PREFIX)
 
     @classmethod
-    def declared_shape(cls, first_line, source="record"):
+    def declared_shape(cls, first_line: str, source: str = "record") -> "tuple[int, int]":
         from .compact.header import parse_compact_header
         header = parse_compact_header(first_line, source)
         return header.rows, header.cols
 
     @classmethod
-    def for_record(cls, text, source="record", *, config=None, name=None, transform=None):
+    def for_record(cls, text: str, source: str = "record", *, config: "dict[str, Any] | None" = None,
+                   name: "str | None" = None, transform: "str | None" = None) -> "CompactCodec":
         """Any compact codec decodes every compact format, and the header holds the
         settings: the sidecar's config is not needed."""
         if transform is not None:
@@ -321,8 +348,8 @@ class CompactCodec(Codec):
                               None, source)
         return cls()
 
-    def get_config(self):
-        config = {"id": self.codec_id, "max_error_mm": self.max_error_mm, "relative_error": self.relative_error}
+    def get_config(self) -> "dict[str, Any]":
+        config: "dict[str, Any]" = {"id": self.codec_id, "max_error_mm": self.max_error_mm, "relative_error": self.relative_error}
         if self.version >= 3 and self.transform is None:
             config["effort"] = self.effort
         if self.transform is not None:
@@ -330,12 +357,12 @@ class CompactCodec(Codec):
         return config
 
     @classmethod
-    def from_config(cls, config):
+    def from_config(cls, config: "dict[str, Any]") -> "CompactCodec":
         config = dict(config)
         config.pop("key_interval", None)      # 0.2.0 put this stream setting in the codec config
         return cls(**config)
 
-    def __repr__(self):
+    def __repr__(self) -> str:
         name = type(self).__name__
         if self.transform is None:
             effort = f", effort={self.effort!r}" if self.version >= 3 else ""
@@ -354,12 +381,13 @@ class CompactCodecV2(CompactCodec):
     version = 2
 
 
-def encode(grid: Grid, transform="dct", q=100, precision=None):
+def encode(grid: Grid, transform: str = "dct", q: int = 100, precision: "int | None" = None) -> str:
     """Encode a grid to record text in the paper profile."""
     return PaperCodec(transform, q, precision).encode(grid)
 
 
-def decode(text, transform, origin_mm=(0.0, 0.0), pose=None, source="record"):
+def decode(text: str, transform: str, origin_mm: "tuple[float, float]" = (0.0, 0.0), pose: "FloatArray | None" = None,
+           source: str = "record") -> Grid:
     """Decode paper-profile record text (any Q: it is read from the header)."""
     grid, _ = loads(text, transform, source=source)
     return grid.replace(origin_mm=origin_mm, pose=grid.pose if pose is None else pose)
@@ -369,8 +397,8 @@ def decode(text, transform, origin_mm=(0.0, 0.0), pose=None, source="record"):
 PROFILES = {"paper": PaperCodec, "compact": CompactCodec}
 
 
-def profile_codec(profile, *, transform="dct", q=100, precision=None, max_error_mm=0.0, relative_error=0.0,
-                  effort="fast"):
+def profile_codec(profile: str, *, transform: str = "dct", q: int = 100, precision: "int | None" = None,
+                  max_error_mm: float = 0.0, relative_error: float = 0.0, effort: str = "fast") -> Codec:
     """The codec of a named profile: the paper's with ``transform``, ``q`` and
     ``precision``; the compact bound mode with ``max_error_mm``, ``relative_error``
     and ``effort``."""
@@ -393,11 +421,12 @@ class OptionConflict(SurfpatchError):
     """Codec options the chosen way of coding would ignore (one line naming them)."""
 
 
-def _flag(name):
+def _flag(name: str) -> str:
     return f"--{name}"
 
 
-def choose_codec(profile, given, defaults=None, spell=_flag):
+def choose_codec(profile: str, given: "dict[str, Any]", defaults: "dict[str, Any] | None" = None,
+                 spell: "Callable[[str], str]" = _flag) -> "tuple[Codec, dict[str, int], str]":
     """``(codec, stream settings, description)`` of ``profile`` with the options a user gave.
 
     ``given`` maps option names (:data:`~.params.CODEC_OPTIONS`) to the values the user
@@ -432,7 +461,7 @@ def choose_codec(profile, given, defaults=None, spell=_flag):
     return codec, stream, described
 
 
-def _with_transform_hint(error, text, transform, origin, limit):
+def _with_transform_hint(error: RecordError, text: str, transform: str, origin: str, limit: int) -> RecordError:
     """``error`` (a paper record that failed as ``transform``) saying which transform it
     was read as and why, and which one it does parse as, if any (a DCT record named
     .dft failed with "line 2: L must be an integer" and no word of the transform)."""

@@ -41,7 +41,9 @@ every core) whose working memory beyond the output grid is one strip's spectrum
 import numpy as np
 
 from .kernels.densify import CUBIC, LAPLACE, densify_kernel
+from .camera import Camera
 from .grid import Grid
+from .hints import FloatArray
 from .meshtext import EDGE_FOOTPRINTS
 from .names import METHODS
 
@@ -52,12 +54,12 @@ __all__ = ["METHODS", "densify", "output_rows", "edge_per_mm", "PITCH_RANGE_MM",
 PITCH_RANGE_MM = (1e-100, 1e100)
 
 
-def output_rows(rows, m):
+def output_rows(rows: int, m: int) -> int:
     """Rows of a grid of ``rows`` planes densified with ``m`` new rows per gap."""
     return rows if m <= 0 or rows < 2 else (rows - 1) * (m + 1) + 1
 
 
-def edge_per_mm(camera):
+def edge_per_mm(camera: "Camera | None") -> float:
     """The depth-edge limit of a pinhole frame as a factor of the two depths' sum: a
     step ``|z1 - z2|`` over ``edge_per_mm(camera) * (z1 + z2)`` is an edge, which is
     :data:`.meshtext.EDGE_FOOTPRINTS` pixel footprints at the mean depth (the meshes'
@@ -65,7 +67,7 @@ def edge_per_mm(camera):
     return 0.0 if camera is None else EDGE_FOOTPRINTS / (2.0 * min(camera.fx, camera.fy))
 
 
-def densify(grid, m, method="laplace"):
+def densify(grid: Grid, m: int, method: str = "laplace") -> Grid:
     """Insert ``m`` rows between adjacent planes of ``grid``; returns a new Grid."""
     if method not in METHODS:
         raise ValueError(f"unknown densification method {method!r}: choose one of {', '.join(METHODS)}")
@@ -88,12 +90,12 @@ def densify(grid, m, method="laplace"):
     return Grid.decoded(dense, grid.k1_mm / (m + 1), grid.k2_mm, grid.origin_mm, grid.pose, camera)
 
 
-def warm_up():
+def warm_up() -> None:
     """Load (or compile) the kernel: one call compiles it for every method, m and grid."""
     densify(Grid(np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]])), 1)
 
 
-def _cubic_weights(m, planes):
+def _cubic_weights(m: int, planes: int) -> FloatArray:
     """(3, m, P) Lagrange weights of the new rows of a gap through the P = min(4,
     planes) planes of its stencil, by the gap's offset in the stencil (0 at the first
     gap, 1 inside, P - 2 at the last): w_p(t) = prod_{q != p} (t - q) / (p - q)."""

@@ -7,16 +7,20 @@ and with M > 0 densified back and compared with the dense grid.
 
 import dataclasses
 import time
+from os import PathLike
+from typing import Any
 
 from .codecs import PaperCodec
 from .densification import densify
+from .grid import Grid
 from .loaders import load_grid
 from .measures import compression_rate, error_stats, reference_sizes
 
 __all__ = ["load_dense", "sparse_rows", "evaluate"]
 
 
-def load_dense(path, m=0, plane_spacing_mm=3.0, sample_spacing_mm=0.25, **options):
+def load_dense(path: "str | PathLike[str]", m: int = 0, plane_spacing_mm: float = 3.0,
+               sample_spacing_mm: float = 0.25, **options: Any) -> Grid:
     """The dense grid of the experiment: a mesh is resampled with rows every
     plane_spacing/(m+1), so that every (m+1)-th row lies plane_spacing apart; a depth
     frame or scan is loaded as it is (``options`` go to :func:`load_grid`)."""
@@ -24,14 +28,15 @@ def load_dense(path, m=0, plane_spacing_mm=3.0, sample_spacing_mm=0.25, **option
                      **options)
 
 
-def sparse_rows(dense, m):
+def sparse_rows(dense: Grid, m: int) -> Grid:
     """Every (m+1)-th row of ``dense``: the planes that get encoded."""
     z = dense.z_mm[::m + 1]
     camera = None if dense.camera is None else dense.camera.rows_scaled(1 / (m + 1), z.shape[0])
     return dense.replace(z_mm=z, k1_mm=dense.k1_mm * (m + 1), camera=camera)
 
 
-def evaluate(dense, transform="dct", q=100, m=0, method="laplace", precision=None):
+def evaluate(dense: Grid, transform: str = "dct", q: int = 100, m: int = 0, method: str = "laplace",
+             precision: "int | None" = None) -> "dict[str, Any]":
     """Run encode / decode / densify on one dense grid; return the figures as a dict."""
     codec = PaperCodec(transform, q, precision)
     sparse = sparse_rows(dense, m)
@@ -43,7 +48,7 @@ def evaluate(dense, transform="dct", q=100, m=0, method="laplace", precision=Non
     decoded_at = time.perf_counter()
 
     sparse_err = error_stats(sparse, decoded)
-    result = {
+    result: "dict[str, Any]" = {
         "transform": transform, "q": codec.q, "precision": codec.precision,
         "densify": m, "method": method if m > 0 else None,
         "rows": sparse.shape[0], "cols": sparse.shape[1],

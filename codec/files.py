@@ -20,11 +20,16 @@ compact record of a format this version does not read, or text that is neither k
 """
 
 import json
+from collections.abc import Sequence
+from os import PathLike
 from pathlib import Path
+from typing import Any
 
 from .camera import Camera
-from .codecs import record_codec, registered_codecs
+from .codecs import Codec, record_codec, registered_codecs
 from .errors import InputError, RecordError
+from .grid import Grid
+from .hints import FloatArray
 from .names import COMPACT_SUFFIX, RECORD_SUFFIXES
 
 __all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
@@ -37,18 +42,21 @@ _MAGIC = {b"\x89PNG": "a PNG image", b"II*\x00": "a TIFF image", b"MM\x00*": "a 
           b"ply\r\n": "a PLY file"}
 
 
-def sidecar_path(record_path):
+def sidecar_path(record_path: "str | PathLike[str]") -> Path:
     """``RECORD.json``, the sidecar beside ``record_path``."""
     return Path(f"{record_path}.json")
 
 
-def save_record(path, record, codec, *, source=None, origin_mm=(0.0, 0.0), pose=None, camera=None):
+def save_record(path: "str | PathLike[str]", record: str, codec: "Codec | dict[str, Any]", *,
+                source: object = None, origin_mm: "Sequence[float]" = (0.0, 0.0),
+                pose: "Sequence[Sequence[float]] | FloatArray | None" = None,
+                camera: "Camera | None" = None) -> None:
     """Write record text to ``path`` and its sidecar (``codec``: the codec object or
     its config) beside it."""
-    config = codec.get_config() if hasattr(codec, "get_config") else dict(codec)
+    config = codec.get_config() if isinstance(codec, Codec) else dict(codec)
     path = Path(path)
     path.write_text(record)
-    sidecar = {"codec": config, "source": None if source is None else str(source),
+    sidecar: "dict[str, Any]" = {"codec": config, "source": None if source is None else str(source),
                "origin_mm": [float(v) for v in origin_mm],
                "pose": None if pose is None else [[float(v) for v in row] for row in pose]}
     if camera is not None:
@@ -56,7 +64,7 @@ def save_record(path, record, codec, *, source=None, origin_mm=(0.0, 0.0), pose=
     sidecar_path(path).write_text(json.dumps(sidecar, indent=2) + "\n")
 
 
-def read_record_text(path):
+def read_record_text(path: "str | PathLike[str]") -> str:
     """The text of a record file, refused with one line when it cannot be one."""
     path = Path(path)
     if path.is_dir():
@@ -78,7 +86,7 @@ def read_record_text(path):
         raise RecordError(f"not ASCII text (byte {exc.start}), so not a record", None, str(path)) from None
 
 
-def _read_sidecar(record_path):
+def _read_sidecar(record_path: "str | PathLike[str]") -> "tuple[dict[str, Any], tuple[float, ...], Any, Camera | None] | None":
     """(codec config, origin_mm, pose, camera) from the sidecar, or None when there is none."""
     path = sidecar_path(record_path)
     if not path.is_file():
@@ -97,7 +105,8 @@ def _read_sidecar(record_path):
     return config, origin, pose, camera
 
 
-def load_record(path, transform=None, max_samples=None):
+def load_record(path: "str | PathLike[str]", transform: "str | None" = None,
+                max_samples: "int | None" = None) -> Grid:
     """The :class:`~surfpatch.codec.Grid` a record file decodes to, in the input's own
     coordinates when its sidecar says where the patch was.
 

@@ -19,26 +19,30 @@ with no camera (meshes resampled by structured planes, range grids, orthographic
 frames) keep x and y from the pitch.
 """
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .camera import MM_PER_M, Camera
 from .errors import InputError
+from .hints import Array, BoolArray, FloatArray, IntArray
 
 __all__ = ["Grid", "row_spans", "fill_row_gaps"]
 
 
 @dataclass(eq=False)
 class Grid:
-    z_mm: np.ndarray
+    z_mm: FloatArray
     k1_mm: float = 1.0
     k2_mm: float = 1.0
-    origin_mm: tuple = (0.0, 0.0)
-    pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+    origin_mm: "tuple[float, float]" = (0.0, 0.0)
+    pose: FloatArray = field(default_factory=lambda: np.eye(4))
     camera: "Camera | None" = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         z = np.asarray(self.z_mm, dtype=np.float64)
         if z.ndim != 2:
             raise InputError(f"a grid needs a 2-D array of z values, got shape {z.shape}")
@@ -57,19 +61,21 @@ class Grid:
         _check_camera(self.camera, z.shape)
 
     @classmethod
-    def decoded(cls, z_mm, k1_mm, k2_mm, origin_mm, pose, camera=None):
+    def decoded(cls, z_mm: FloatArray, k1_mm: float, k2_mm: float, origin_mm: "Sequence[float]", pose: ArrayLike,
+                camera: "Camera | None" = None) -> "Grid":
         """A grid of a decoder's fresh float64 array (NaN = invalid, no infinities)
         and a placement its record's parser has checked: no copy, no second pass
         over the samples (which cost a decoder a tenth of its time)."""
         grid = cls.__new__(cls)
         grid.z_mm, grid.k1_mm, grid.k2_mm = z_mm, float(k1_mm), float(k2_mm)
-        grid.origin_mm, grid.pose = tuple(float(v) for v in origin_mm), np.asarray(pose, dtype=np.float64)
+        grid.origin_mm, grid.pose = _origin(origin_mm), np.asarray(pose, dtype=np.float64)
         _check_camera(camera, z_mm.shape)
         grid.camera = camera
         return grid
 
     @classmethod
-    def of_depth(cls, depth_mm, k1_mm, k2_mm, origin_mm=(0.0, 0.0), pose=None, camera=None):
+    def of_depth(cls, depth_mm: Array, k1_mm: float, k2_mm: float, origin_mm: "Sequence[float]" = (0.0, 0.0),
+                 pose: "ArrayLike | None" = None, camera: "Camera | None" = None) -> "Grid":
         """A grid of a depth camera's frame as it came: uint16 mm, 0 = invalid.
 
         The codecs that can take the integers as they are (compact) read
@@ -81,14 +87,14 @@ class Grid:
         grid = _DepthGrid.__new__(_DepthGrid)
         grid.depth_mm, grid._z = depth, None
         grid.k1_mm, grid.k2_mm = _pitch(k1_mm, "k1_mm"), _pitch(k2_mm, "k2_mm")
-        grid.origin_mm = tuple(float(v) for v in origin_mm)
+        grid.origin_mm = _origin(origin_mm)
         grid.pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
         _check_camera(camera, depth.shape)
         grid.camera = camera
         return grid
 
     @classmethod
-    def of_frame(cls, depth_mm, k1_mm, k2_mm, camera=None):
+    def of_frame(cls, depth_mm: Array, k1_mm: float, k2_mm: float, camera: "Camera | None" = None) -> "Grid":
         """A grid of a depth frame as a camera or a recording gives it: uint16 mm with
         0 invalid (kept as integers, :meth:`of_depth`), or float mm with NaN or an
         infinity invalid (float64 in one pass, no second copy)."""
@@ -102,32 +108,34 @@ class Grid:
         z[~np.isfinite(z)] = np.nan                         # infinities are as invalid as NaN
         return cls.decoded(z, _pitch(k1_mm, "k1_mm"), _pitch(k2_mm, "k2_mm"), (0.0, 0.0), np.eye(4), camera)
 
-    depth_mm = None             # uint16 mm, 0 = invalid, for a grid made by of_depth
+    depth_mm: "Array | None" = None      # uint16 mm, 0 = invalid, for a grid made by of_depth
 
     @property
-    def shape(self):
-        return self.z_mm.shape
+    def shape(self) -> "tuple[int, int]":
+        rows, cols = self.z_mm.shape
+        return rows, cols
 
     @property
-    def valid(self):
+    def valid(self) -> BoolArray:
         """Boolean mask of valid samples."""
         return ~np.isnan(self.z_mm)
 
-    def replace(self, z_mm=None, **changes):
+    def replace(self, z_mm: "FloatArray | None" = None, **changes: Any) -> "Grid":
         """A grid with the same placement and some fields changed."""
-        fields = dict(z_mm=self.z_mm if z_mm is None else z_mm, k1_mm=self.k1_mm,
-                      k2_mm=self.k2_mm, origin_mm=self.origin_mm, pose=self.pose, camera=self.camera)
+        fields: "dict[str, Any]" = dict(z_mm=self.z_mm if z_mm is None else z_mm, k1_mm=self.k1_mm,
+                                        k2_mm=self.k2_mm, origin_mm=self.origin_mm, pose=self.pose,
+                                        camera=self.camera)
         fields.update(changes)
         return Grid(**fields)
 
-    def xy_mm(self):
+    def xy_mm(self) -> "tuple[FloatArray, FloatArray]":
         """Column x positions (D2,) and row y positions (D1,) in the patch frame."""
         rows, cols = self.shape
         x = self.origin_mm[0] + np.arange(cols) * self.k2_mm
         y = self.origin_mm[1] + np.arange(rows) * self.k1_mm
         return x, y
 
-    def points_mm(self):
+    def points_mm(self) -> FloatArray:
         """The valid samples as an (n, 3) array in the input's own coordinates,
         in row-major order: back-projected through the camera when there is one
         (the optical frame, in mm), else x and y from the pitch."""
@@ -149,7 +157,7 @@ class Grid:
             return local
         return local @ self.pose[:3, :3].T + self.pose[:3, 3]
 
-    def organised_points_m(self):
+    def organised_points_m(self) -> FloatArray:
         """(rows, cols, 3) points in metres, NaN where invalid: a PCD's organised
         cloud.  Back-projected through the camera, or from the pitch without one."""
         if self.camera is not None:
@@ -164,14 +172,19 @@ class Grid:
         return points
 
 
-def _pitch(value, name):
+def _origin(values: "Sequence[float]") -> "tuple[float, float]":
+    x, y = (float(v) for v in values)
+    return x, y
+
+
+def _pitch(value: float, name: str) -> float:
     value = float(value)
     if not (np.isfinite(value) and value > 0):
         raise InputError(f"{name} must be a positive number of millimetres, got {value}")
     return value
 
 
-def _check_camera(camera, shape):
+def _check_camera(camera: "Camera | None", shape: "tuple[int, ...]") -> None:
     if camera is None:
         return
     if not isinstance(camera, Camera):
@@ -182,22 +195,26 @@ def _check_camera(camera, shape):
 class _DepthGrid(Grid):
     """A :meth:`Grid.of_depth` grid: ``z_mm`` comes from ``depth_mm`` when first read."""
 
+    depth_mm: Array
+    _z: "FloatArray | None"
+
     @property
-    def z_mm(self):
+    def z_mm(self) -> FloatArray:  # type: ignore[override]  # Grid's field, made here on first read
         if self._z is None:
             self._z = np.where(self.depth_mm == 0, np.nan, self.depth_mm)      # uint16 -> float64, 0 -> NaN
         return self._z
 
     @property
-    def shape(self):
-        return self.depth_mm.shape
+    def shape(self) -> "tuple[int, int]":
+        rows, cols = self.depth_mm.shape
+        return rows, cols
 
     @property
-    def valid(self):
+    def valid(self) -> BoolArray:
         return self.depth_mm != 0
 
 
-def row_spans(valid):
+def row_spans(valid: ArrayLike) -> "tuple[IntArray, IntArray]":
     """First and last valid column of each row, 0-based, as two int arrays.
 
     Rows with no valid sample get ``(-1, -1)``.  Vectorised over rows.
@@ -211,7 +228,7 @@ def row_spans(valid):
     return first, last
 
 
-def fill_row_gaps(z):
+def fill_row_gaps(z: ArrayLike) -> FloatArray:
     """Fill invalid samples strictly inside each row's valid span by linear
     interpolation along the row; samples outside the span stay NaN.
 

@@ -28,12 +28,16 @@ Sizes are checked from headers before anything large is read.
 
 import json
 import zipfile
+from collections.abc import Callable, Iterable, Sequence
+from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .errors import InputError
 from .grid import Grid
+from .hints import Array, FloatArray, IntArray
 from .camera import MM_PER_M
 from .meshtext import EDGE_FOOTPRINTS, obj_chunks, ply_chunks, short_triangles, triangles, xyz_chunks
 from .names import GRID_SUFFIXES, IMAGE_SUFFIXES, MESH_SUFFIXES, OUTPUT_SUFFIXES, UNITS
@@ -42,18 +46,20 @@ from .records import MAX_SAMPLES
 __all__ = ["load_grid", "save_grid", "GRID_SUFFIXES", "MESH_SUFFIXES", "OUTPUT_SUFFIXES", "UNITS"]
 
 
-def _fail(path, reason):
+def _fail(path: "str | PathLike[str]", reason: str) -> InputError:
     return InputError(f"{path}: {reason}")
 
 
-def is_mesh_path(path):
+def is_mesh_path(path: "str | PathLike[str]") -> bool:
     path = Path(path)
     suffix = path.suffix.lower()
     return suffix in MESH_SUFFIXES and not (suffix == ".ply" and _is_range_grid(path))
 
 
-def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca", units=None,
-              allow_empty=False, camera=None, depth_scale=None):
+def load_grid(path: "str | PathLike[str]", *, pitch_mm: "Sequence[float] | None" = None,
+              plane_spacing_mm: float = 3.0, sample_spacing_mm: float = 0.25, align: str = "pca",
+              units: "str | None" = None, allow_empty: bool = False, camera: "dict[str, Any] | None" = None,
+              depth_scale: "float | None" = None) -> Grid:
     """Load ``path`` as a :class:`Grid`.
 
     ``pitch_mm`` (row, column) overrides the pitch of a depth frame or array;
@@ -93,7 +99,8 @@ def load_grid(path, *, pitch_mm=None, plane_spacing_mm=3.0, sample_spacing_mm=0.
     return _placed(path, grid, suffix, mesh, pitch_mm, camera, depth_scale)
 
 
-def _placed(path, grid, suffix, mesh, pitch_mm, camera, depth_scale):
+def _placed(path: Path, grid: Grid, suffix: str, mesh: bool, pitch_mm: "Sequence[float] | None",
+            camera: "dict[str, Any] | None", depth_scale: "float | None") -> Grid:
     """A loaded grid with its camera and depth scale (depth images) and its pitch,
     from the arguments, else the sidecar beside the file."""
     # The sidecar is read once, and only when something is left to take from it.
@@ -108,7 +115,7 @@ def _placed(path, grid, suffix, mesh, pitch_mm, camera, depth_scale):
     return _with_pitch(grid, pitch_mm if pitch_mm is not None else _sidecar_pitch(path, sidecar))
 
 
-def _with_pitch(grid, pitch_mm):
+def _with_pitch(grid: Grid, pitch_mm: "Sequence[float] | None") -> Grid:
     """The grid with ``pitch_mm``; without one, a frame with a camera takes the pixel
     footprint at its median depth, and any other keeps its own."""
     if pitch_mm is None and grid.camera is not None and grid.valid.any():
@@ -116,7 +123,7 @@ def _with_pitch(grid, pitch_mm):
     return grid if pitch_mm is None else grid.replace(k1_mm=pitch_mm[0], k2_mm=pitch_mm[1])
 
 
-def _with_camera(path, grid, config, depth_scale):
+def _with_camera(path: Path, grid: Grid, config: "dict[str, Any] | None", depth_scale: "float | None") -> Grid:
     """A depth image's grid in mm by its depth scale, with its camera (if any)."""
     from .camera import Camera
     scale = float(depth_scale if depth_scale is not None else (config or {}).get("depth_scale", 1000.0))
@@ -135,7 +142,8 @@ def _with_camera(path, grid, config, depth_scale):
     return grid.replace(camera=camera)
 
 
-def _read(path, suffix, mesh, units, plane_spacing_mm, sample_spacing_mm, align):
+def _read(path: Path, suffix: str, mesh: bool, units: "str | None", plane_spacing_mm: float,
+          sample_spacing_mm: float, align: str) -> Grid:
     """The grid in a file, by its suffix (``mesh``: :func:`is_mesh_path`), in mm
     (``units``: see :func:`load_grid`)."""
     if suffix in IMAGE_SUFFIXES:
@@ -150,12 +158,12 @@ def _read(path, suffix, mesh, units, plane_spacing_mm, sample_spacing_mm, align)
         from .mesh import load_mesh, resample_mesh
         vertices, tris = load_mesh(path)
         return resample_mesh((vertices * UNITS[units or "mm"], tris), plane_spacing_mm, sample_spacing_mm,
-                             align=align, source=path, units=units or "mm")
+                             align=align, source=str(path), units=units or "mm")
     raise _fail(path, f"unsupported file type {suffix or '(none)'}: expected one of "
                       f"{', '.join(GRID_SUFFIXES + MESH_SUFFIXES)}")
 
 
-def _unit_hint(suffix, units):
+def _unit_hint(suffix: str, units: "str | None") -> str:
     """A hint for an input that came out empty: the unit, where the user can give one."""
     if suffix in IMAGE_SUFFIXES:
         return " (every pixel is 0, the invalid value)"
@@ -164,7 +172,7 @@ def _unit_hint(suffix, units):
     return ""
 
 
-def _scaled(grid, mm_per_unit):
+def _scaled(grid: Grid, mm_per_unit: float) -> Grid:
     """A grid whose lengths were read in file units, in mm."""
     if mm_per_unit == 1.0:
         return grid
@@ -173,7 +181,7 @@ def _scaled(grid, mm_per_unit):
                         origin_mm=tuple(v * mm_per_unit for v in grid.origin_mm))
 
 
-def _sidecar(path):
+def _sidecar(path: Path) -> "dict[str, Any]":
     """The ``<file>.json`` beside a frame as a dict ({} when there is none, or when it
     is somebody else's JSON: not ours to read)."""
     sidecar = Path(f"{path}.json")
@@ -184,7 +192,7 @@ def _sidecar(path):
     return meta if isinstance(meta, dict) else {}
 
 
-def _sidecar_pitch(path, sidecar):
+def _sidecar_pitch(path: Path, sidecar: "dict[str, Any]") -> "tuple[float, float] | None":
     """``pitch_mm`` of a frame's sidecar (:func:`_sidecar`), or None when it has none."""
     if "pitch_mm" not in sidecar:
         return None
@@ -198,7 +206,7 @@ def _sidecar_pitch(path, sidecar):
     return (k1, k2)
 
 
-def _check_size(path, shape):
+def _check_size(path: Path, shape: "tuple[int, ...]") -> None:
     if len(shape) != 2:
         raise _fail(path, f"expected a 2-D grid, got shape {tuple(shape)}")
     if shape[0] < 1 or shape[1] < 1:
@@ -207,7 +215,7 @@ def _check_size(path, shape):
         raise _fail(path, f"grid of {shape[0]} x {shape[1]} exceeds the limit of {MAX_SAMPLES} samples")
 
 
-def _depth_from_integers(path, array):
+def _depth_from_integers(path: Path, array: Array) -> FloatArray:
     if array.dtype.kind not in "ui":
         raise _fail(path, f"expected integer depth in mm, got {array.dtype}")
     if array.min(initial=0) < 0 or array.max(initial=0) > 65535:
@@ -217,7 +225,7 @@ def _depth_from_integers(path, array):
     return z
 
 
-def _load_image(path):
+def _load_image(path: Path) -> Grid:
     import warnings
 
     from PIL import Image
@@ -229,7 +237,7 @@ def _load_image(path):
         try:
             image = Image.open(path)
         except Image.DecompressionBombError:
-            raise _fail(path, f"its header declares more than {2 * Image.MAX_IMAGE_PIXELS} pixels, above the "
+            raise _fail(path, f"its header declares more than {2 * (Image.MAX_IMAGE_PIXELS or 0)} pixels, above the "
                               f"limit of {MAX_SAMPLES} samples") from None
     with image:
         width, height = image.size
@@ -240,7 +248,7 @@ def _load_image(path):
     return Grid(_depth_from_integers(path, array))
 
 
-def _load_npy(path):
+def _load_npy(path: Path) -> Grid:
     with open(path, "rb") as f:
         if f.read(6) != b"\x93NUMPY":
             raise _fail(path, "not a NumPy .npy file (no \\x93NUMPY magic)")
@@ -249,7 +257,7 @@ def _load_npy(path):
     return Grid(_array_to_z(path, np.asarray(array)))
 
 
-def _array_to_z(path, array):
+def _array_to_z(path: Path, array: Array) -> FloatArray:
     if array.dtype.kind == "f":
         z = np.array(array, dtype=np.float64)
         infinite = np.count_nonzero(np.isinf(z))
@@ -261,7 +269,7 @@ def _array_to_z(path, array):
     raise _fail(path, f"expected float z (NaN = invalid) or unsigned depth (0 = invalid), got {array.dtype}")
 
 
-def _npz_member_shape(archive, name):
+def _npz_member_shape(archive: "zipfile.ZipFile", name: str) -> "tuple[int, ...]":
     with archive.open(name) as member:
         major, _ = np.lib.format.read_magic(member)
         read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
@@ -269,7 +277,7 @@ def _npz_member_shape(archive, name):
     return shape
 
 
-def _load_npz(path):
+def _load_npz(path: Path) -> Grid:
     with zipfile.ZipFile(path) as archive:
         names = set(archive.namelist())
         if "z_mm.npy" not in names:
@@ -277,7 +285,7 @@ def _load_npz(path):
             raise _fail(path, f"no 'z_mm' array (found: {found})")
         _check_size(path, _npz_member_shape(archive, "z_mm.npy"))
     with np.load(path, allow_pickle=False) as data:
-        fields = {"z_mm": _array_to_z(path, data["z_mm"])}
+        fields: "dict[str, Any]" = {"z_mm": _array_to_z(path, data["z_mm"])}
         for key in ("k1_mm", "k2_mm"):
             if key in data:
                 fields[key] = float(data[key])
@@ -290,7 +298,7 @@ def _load_npz(path):
 
 # ------------------------------------------------------------- Stanford range grid
 
-def _read_ply_header(path):
+def _read_ply_header(path: Path) -> "tuple[list[str], int] | None":
     with open(path, "rb") as f:
         if f.readline(8).strip() != b"ply":   # LF or CRLF: bun045.ply has CRLF
             return None
@@ -305,7 +313,7 @@ def _read_ply_header(path):
     return None
 
 
-def _is_range_grid(path):
+def _is_range_grid(path: Path) -> bool:
     try:
         header = _read_ply_header(path)
     except OSError:
@@ -313,9 +321,18 @@ def _is_range_grid(path):
     return header is not None and any(line.startswith("element range_grid") for line in header[0])
 
 
-def _load_range_grid(path, mm_per_unit=1000.0):
-    header, offset = _read_ply_header(path)
-    info, elements, props = {}, [], {}
+def _ply_header(path: Path) -> "tuple[list[str], int]":
+    read = _read_ply_header(path)
+    if read is None:
+        raise _fail(path, "not a PLY file")
+    return read
+
+
+def _load_range_grid(path: Path, mm_per_unit: float = 1000.0) -> Grid:
+    header, offset = _ply_header(path)
+    info: "dict[str, str]" = {}
+    elements: "list[tuple[str, int]]" = []
+    props: "dict[str, list[str]]" = {}
     for line in header:
         t = line.split()
         if t[:1] == ["format"] and t[1:2] != ["ascii"]:
@@ -360,7 +377,7 @@ def _load_range_grid(path, mm_per_unit=1000.0):
     return _regular_grid(path, grid_xyz.reshape(rows, cols, 3))
 
 
-def _regular_grid(path, xyz):
+def _regular_grid(path: Path, xyz: FloatArray) -> Grid:
     """z(x, y) on the regular grid closest to a scanner's organised point grid."""
     x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
     dx = np.nanmedian(np.diff(x, axis=1))
@@ -380,7 +397,8 @@ def _regular_grid(path, xyz):
 
 # ----------------------------------------------------------------------- writers
 
-def save_grid(grid, path, precision=4, points=False, max_edge_mm=None, progress=None):
+def save_grid(grid: Grid, path: "str | PathLike[str]", precision: int = 4, points: bool = False,
+              max_edge_mm: "float | None" = None, progress: "Callable[[], object] | None" = None) -> None:
     """Write a grid by extension: .npy, .npz, .png (uint16 mm), .ply, .obj, .xyz (mm),
     .pcd (an organised point cloud in metres, NaN where invalid).
 
@@ -419,7 +437,7 @@ def save_grid(grid, path, precision=4, points=False, max_edge_mm=None, progress=
                progress)
 
 
-def _write(path, chunks, progress):
+def _write(path: Path, chunks: "Iterable[str | bytes]", progress: "Callable[[], object] | None") -> None:
     """Write text or bytes pieces to ``path`` as they come (a large mesh is never
     held whole)."""
     with open(path, "wb") as file:
@@ -429,26 +447,27 @@ def _write(path, chunks, progress):
                 progress()
 
 
-def _mesh_triangles(grid, vertices, max_edge_mm):
+def _mesh_triangles(grid: Grid, vertices: FloatArray, max_edge_mm: "float | None") -> IntArray:
     tris = triangles(grid.valid)
     if max_edge_mm is None and grid.camera is not None:
         depth_mm, focal_px = grid.z_mm[grid.valid], min(grid.camera.fx, grid.camera.fy)
 
-        def max_edge_mm(block):                 # EDGE_FOOTPRINTS pixel footprints at the triangle's depth
+        def by_depth(block: IntArray) -> FloatArray:  # EDGE_FOOTPRINTS pixel footprints at the triangle's depth
             return EDGE_FOOTPRINTS * depth_mm[block].mean(axis=1) / focal_px
+        return short_triangles(tris, vertices, by_depth)
     return tris if max_edge_mm is None else short_triangles(tris, vertices, max_edge_mm)
 
 
-def _save_pcd(grid, path):
+def _save_pcd(grid: Grid, path: Path) -> None:
     """An organised PCD (width x height, x y z float32 in metres, NaN = invalid), as
     PCL writes a depth camera's cloud; written by pypcd4."""
-    from pypcd4 import Encoding, PointCloud
+    from pypcd4 import Encoding, PointCloud  # type: ignore[attr-defined]
     rows, cols = grid.shape
     cloud = PointCloud.from_xyz_points(grid.organised_points_m().reshape(-1, 3).astype(np.float32))
     PointCloud(cloud.metadata.derive(width=cols, height=rows), cloud.pc_data).save(path, encoding=Encoding.BINARY)
 
 
-def _save_png(grid, path):
+def _save_png(grid: Grid, path: Path) -> None:
     from PIL import Image
 
     valid = grid.valid

@@ -1,13 +1,19 @@
 """Error and compression-rate metrics (paper, section 3; references from the notes)."""
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .meshtext import obj_size, triangles, xyz_size
+
+if TYPE_CHECKING:
+    from .grid import Grid
 
 __all__ = ["error_stats", "reference_sizes", "compression_rate"]
 
 
-def error_stats(reference, decoded):
+def error_stats(reference: "Grid | ArrayLike", decoded: "Grid | ArrayLike") -> "dict[str, float]":
     """RMSE and max absolute error in mm over samples valid in both grids.
 
     ``missing_points`` counts samples valid in the reference but not in the decoded
@@ -29,13 +35,13 @@ def error_stats(reference, decoded):
     }
 
 
-def reference_sizes(grid, precision):
+def reference_sizes(grid: "Grid", precision: int) -> "dict[str, int]":
     """Bytes of the OBJ and the ``x y z`` text of a grid's mesh (input coordinates)."""
     points = grid.points_mm()
     return {"obj_bytes": obj_size(points, triangles(grid.valid), precision),
             "xyz_bytes": xyz_size(points, precision)}
 
 
-def compression_rate(compressed_bytes, reference_bytes):
+def compression_rate(compressed_bytes: int, reference_bytes: int) -> float:
     """1 - compressed / reference: the paper's 'compression rate' (0.98 = 98 %)."""
     return 1.0 - compressed_bytes / reference_bytes if reference_bytes else float("nan")

@@ -18,25 +18,29 @@ The returned grid's ``pose`` maps the aligned patch frame back to the mesh's own
 coordinates, so decoded output can be written where the mesh was.
 """
 
+from os import PathLike
+from typing import Any
+
 import numpy as np
 
 from surfpatch.base import import_extra
 
 from .errors import InputError
 from .grid import Grid
+from .hints import FloatArray, IntArray
 from .names import ALIGNMENTS
 
 __all__ = ["load_mesh", "resample_mesh", "ALIGNMENTS"]
 
 
-def _open3d():
+def _open3d() -> Any:
     open3d = import_extra("open3d", "mesh", "reading a mesh")
     # Failures come back to us as values; keep open3d's own console chatter quiet.
     open3d.utility.set_verbosity_level(open3d.utility.VerbosityLevel.Error)
     return open3d
 
 
-def load_mesh(path):
+def load_mesh(path: "str | PathLike[str]") -> "tuple[FloatArray, IntArray]":
     """(vertices (n, 3) float64, triangles (t, 3) int) of a mesh file, via open3d."""
     o3d = _open3d()
     mesh = o3d.io.read_triangle_mesh(str(path))
@@ -49,7 +53,7 @@ def load_mesh(path):
     return vertices, tris
 
 
-def _alignment(vertices, tris):
+def _alignment(vertices: FloatArray, tris: IntArray) -> "tuple[FloatArray, FloatArray]":
     """Rotation R (rows = new x, y, z axes) and centre c: local = (v - c) @ R.T."""
     corners = vertices[tris]                                   # (t, 3, 3)
     normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
@@ -70,7 +74,8 @@ def _alignment(vertices, tris):
     return np.vstack([x_axis, y_axis, z_axis]), centre
 
 
-def resample_mesh(mesh, plane_spacing_mm=3.0, sample_spacing_mm=0.25, align="pca", source="mesh", units="mm"):
+def resample_mesh(mesh: "tuple[FloatArray, IntArray]", plane_spacing_mm: float = 3.0, sample_spacing_mm: float = 0.25,
+                  align: str = "pca", source: str = "mesh", units: str = "mm") -> Grid:
     """Grid of the visible surface of ``mesh`` = (vertices, triangles), in mm
     (``units``: what the file's lengths were read as, for the error of a mesh too
     small to cut)."""

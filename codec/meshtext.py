@@ -15,7 +15,11 @@ list, numbers in fixed point with the record's decimal places.  :func:`obj_size`
 daemon can report rates per frame; the tests check them against the texts.
 """
 
+from collections.abc import Callable, Iterator
+
 import numpy as np
+
+from .hints import BoolArray, FloatArray, IntArray
 
 __all__ = ["triangles", "grid_triangles", "round_for_print", "obj_text", "obj_chunks", "xyz_text", "xyz_chunks",
            "obj_size", "xyz_size",
@@ -24,7 +28,7 @@ __all__ = ["triangles", "grid_triangles", "round_for_print", "obj_text", "obj_ch
 _POWERS_OF_TEN = 10 ** np.arange(1, 19, dtype=np.int64)
 
 
-def triangles(valid):
+def triangles(valid: BoolArray) -> IntArray:
     """(t, 3) 0-based vertex indices of the mesh of a validity mask."""
     valid = np.asarray(valid, dtype=bool)
     count = int(valid.sum())
@@ -57,7 +61,8 @@ BLOCK = 1 << 16
 grid_triangles = triangles
 
 
-def short_triangles(tris, points, max_edge_mm):
+def short_triangles(tris: IntArray, points: FloatArray,
+                    max_edge_mm: "float | Callable[[IntArray], FloatArray]") -> IntArray:
     """The triangles whose every edge is at most ``max_edge_mm`` long: a number, or a
     function of a block of triangles giving one limit per triangle."""
     keep = np.empty(len(tris), dtype=bool)
@@ -71,7 +76,7 @@ def short_triangles(tris, points, max_edge_mm):
     return tris[keep]
 
 
-def round_for_print(values, precision):
+def round_for_print(values: FloatArray, precision: int) -> FloatArray:
     """Values rounded to ``precision`` decimals, ready for ``%.{precision}f``.
 
     Rounding first and adding 0.0 turns tiny negatives into +0.0, so they print as
@@ -80,12 +85,12 @@ def round_for_print(values, precision):
     return np.round(values, precision) + 0.0
 
 
-def obj_text(points, tris, precision):
+def obj_text(points: FloatArray, tris: IntArray, precision: int) -> str:
     """Wavefront OBJ text of vertices ``points`` (n, 3) and 0-based ``tris``."""
     return "".join(obj_chunks(points, tris, precision))
 
 
-def obj_chunks(points, tris, precision):
+def obj_chunks(points: FloatArray, tris: IntArray, precision: int) -> Iterator[str]:
     """:func:`obj_text` in pieces of :data:`BLOCK` lines (for a file: the text of a
     large mesh is never held whole)."""
     yield from xyz_chunks(points, precision, prefix="v ")
@@ -94,12 +99,12 @@ def obj_chunks(points, tris, precision):
         yield ("f %d %d %d\n" * len(block)) % tuple((block + 1).ravel().tolist())
 
 
-def xyz_text(points, precision):
+def xyz_text(points: FloatArray, precision: int) -> str:
     """Plain ``x y z`` lines of ``points`` (n, 3)."""
     return "".join(xyz_chunks(points, precision))
 
 
-def xyz_chunks(points, precision, prefix=""):
+def xyz_chunks(points: FloatArray, precision: int, prefix: str = "") -> Iterator[str]:
     """:func:`xyz_text` (each line after ``prefix``) in pieces of :data:`BLOCK` lines."""
     line = f"{prefix}%.{precision}f %.{precision}f %.{precision}f\n"
     for start in range(0, len(points), BLOCK):
@@ -107,12 +112,12 @@ def xyz_chunks(points, precision, prefix=""):
         yield (line * len(block)) % tuple(round_for_print(block, precision).ravel().tolist())
 
 
-def _int_digits(values):
+def _int_digits(values: IntArray) -> IntArray:
     """Decimal digits of non-negative integers (0 has one digit)."""
     return 1 + np.searchsorted(_POWERS_OF_TEN, values, side="right")
 
 
-def _fixed_chars(points, precision):
+def _fixed_chars(points: FloatArray, precision: int) -> int:
     """Total characters of all numbers of ``points`` printed as %.{precision}f."""
     values = round_for_print(np.asarray(points, dtype=np.float64), precision)
     whole = np.floor(np.abs(values)).astype(np.int64)
@@ -120,18 +125,18 @@ def _fixed_chars(points, precision):
     return int(chars.sum())
 
 
-def xyz_size(points, precision):
+def xyz_size(points: FloatArray, precision: int) -> int:
     """Bytes of :func:`xyz_text` (three numbers, two spaces and a newline a line)."""
     return _fixed_chars(points, precision) + 3 * len(points)
 
 
-def obj_size(points, tris, precision):
+def obj_size(points: FloatArray, tris: IntArray, precision: int) -> int:
     """Bytes of :func:`obj_text`."""
     face_chars = int(_int_digits(np.asarray(tris, dtype=np.int64) + 1).sum())
     return (_fixed_chars(points, precision) + 5 * len(points)) + (face_chars + 5 * len(tris))
 
 
-def ply_chunks(points, tris, units="mm"):
+def ply_chunks(points: FloatArray, tris: IntArray, units: str = "mm") -> Iterator[bytes]:
     """Binary little-endian PLY (float64 vertices, int32 triangle lists, none for a
     point cloud, the unit in a comment) in pieces of :data:`BLOCK` vertices or faces."""
     yield (f"ply\nformat binary_little_endian 1.0\ncomment surfpatch reconstruction ({units})\n"

@@ -17,6 +17,7 @@ codec's.
 """
 
 from dataclasses import dataclass
+from typing import Any
 
 from .names import EFFORTS, TRANSFORMS
 
@@ -58,7 +59,7 @@ class Param:
         """The codec constructor's argument and config key, with its unit (``max_error_mm``)."""
         return self.key + (f"_{self.unit}" if self.unit else "")
 
-    def parse(self, value: object) -> object:
+    def parse(self, value: object) -> Any:
         """``value`` (text from a command line or the environment, or a number) as this
         setting's type, checked; ValueError saying what it must be, without its name."""
         if value is None:
@@ -74,7 +75,7 @@ class Param:
             raise ValueError(f"must be {self.describe()}, got {value!r}")
         return number
 
-    def check(self, value: object, spelt: "str | None" = None) -> object:
+    def check(self, value: object, spelt: "str | None" = None) -> Any:
         """:meth:`parse`, its ValueError naming the setting as ``spelt`` (its name)."""
         try:
             return self.parse(value)

@@ -29,28 +29,28 @@ DWT_LEVELS = 3
 _DB4_FILTER_LEN = pywt.Wavelet(DWT_WAVELET).dec_len
 
 
-def check_q(q):
+def check_q(q: object) -> int:
     """Return Q as an int, or raise ValueError if it is not an integer in 1..100
     (its declaration, :data:`.params.CODEC_PARAMS`)."""
     return int(CODEC_PARAMS["q"].check(q, "quality Q"))
 
 
-def dft_terms(n_samples):
+def dft_terms(n_samples: int) -> int:
     """M, the number of (a_n, b_n) pairs of a real Fourier series of N samples."""
     return (n_samples - 1) // 2
 
 
-def dft_kept(n_samples, q):
+def dft_kept(n_samples: int, q: int) -> int:
     """L, how many b_n a DFT line keeps."""
     return dft_terms(n_samples) * q // 100
 
 
-def dct_kept(n_samples, q):
+def dct_kept(n_samples: int, q: int) -> int:
     """n, how many DCT coefficients a DCT line keeps (at least one)."""
     return max(1, n_samples * q // 100)
 
 
-def dwt_lengths(n_samples):
+def dwt_lengths(n_samples: int) -> "tuple[int, int, int, int]":
     """(L1, L2, L3, L4): lengths of A3, D3, D2, D1 for a row of N samples.
 
     Each level of a db4 'symmetric' decomposition maps a length n to
@@ -65,7 +65,7 @@ def dwt_lengths(n_samples):
     return (d3, d3, d2, d1)
 
 
-def dwt_kept(n_samples, q):
+def dwt_kept(n_samples: int, q: int) -> int:
     """n, how many entries of C = [A3 D3 D2 D1] a DWT line keeps."""
     lengths = dwt_lengths(n_samples)
     return max(lengths[0], sum(lengths) * q // 100)

@@ -36,6 +36,7 @@ import numpy as np
 
 from .errors import RecordError
 from .grid import Grid, fill_row_gaps, row_spans
+from .hints import FloatArray
 from .meshtext import round_for_print
 from .names import TRANSFORMS
 from .params import CODEC_PARAMS
@@ -65,14 +66,12 @@ class Header:
     cols: int
     q: int
 
-    def dumps(self):
+    def dumps(self) -> str:
         return f"{self.k1_mm!r} {self.k2_mm!r} {self.rows} {self.cols} {self.q}"
 
 
-def _check_transform(transform):
-    if transform not in TRANSFORMS:
-        raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
-    return transform
+def _check_transform(transform: str) -> None:
+    CODEC_PARAMS["transform"].check(transform)
 
 
 # --------------------------------------------------------------------------- writer
@@ -82,7 +81,7 @@ _POW10 = 10 ** np.arange(0, 19, dtype=np.int64)
 _EXACT_LIMIT = 2.0 ** 53
 
 
-def format_rows(values, precision):
+def format_rows(values: FloatArray, precision: int) -> "list[str]":
     """Fixed-point text of each row of a 2-D float array, one string per row.
 
     The same bytes as ``"%.{precision}f"`` of each value rounded with ``np.round``
@@ -123,17 +122,17 @@ def format_rows(values, precision):
     return text[:total].tobytes().decode("ascii").split("\n")[:-1]
 
 
-def _join(*parts):
+def _join(*parts: str) -> str:
     return " ".join(p for p in parts if p != "")
 
 
-def resolve_precision(transform, precision):
+def resolve_precision(transform: str, precision: "int | None") -> int:
     """The decimal places for ``transform``: ``precision``, or the transform's default."""
-    precision = CODEC_PARAMS["precision"].check(precision)
-    return DEFAULT_PRECISION[transform] if precision is None else int(precision)
+    checked = CODEC_PARAMS["precision"].check(precision)
+    return DEFAULT_PRECISION[transform] if checked is None else int(checked)
 
 
-def row_coefficients(transform, segments, q):
+def row_coefficients(transform: str, segments: FloatArray, q: int) -> FloatArray:
     """The coefficients a record keeps for each row of ``segments`` (rows of one
     length N), in the record's order: DCT B_1..B_n, DWT C_1..C_n (A3 D3 D2 D1),
     DFT a0 aN a_1..a_M b_1..b_L."""
@@ -146,7 +145,7 @@ def row_coefficients(transform, segments, q):
     return np.column_stack([a0, a_nyquist, a, b[:, :dft_kept(n, q)]])
 
 
-def row_samples(transform, coefficients, n):
+def row_samples(transform: str, coefficients: FloatArray, n: int) -> FloatArray:
     """Rows of N = ``n`` samples from :func:`row_coefficients`' layout (the inverse)."""
     if transform == "dct":
         return idct_rows(coefficients, n=n)
@@ -156,7 +155,7 @@ def row_samples(transform, coefficients, n):
     return idft_rows(coefficients[:, 0], coefficients[:, 1], coefficients[:, 2:2 + m], coefficients[:, 2 + m:], n)
 
 
-def dumps(grid, transform, q, precision=None):
+def dumps(grid: Grid, transform: str, q: int, precision: "int | None" = None) -> str:
     """Encode a :class:`Grid` as record text in the paper's format for ``transform``."""
     _check_transform(transform)
     q = check_q(q)
@@ -193,14 +192,14 @@ def dumps(grid, transform, q, precision=None):
 
 # --------------------------------------------------------------------------- reader
 
-def _int(token, what, line, source):
+def _int(token: str, what: str, line: int, source: str) -> int:
     try:
         return int(token)
     except ValueError:
         raise RecordError(f"{what} must be an integer, got {token!r}", line, source) from None
 
 
-def _floats(tokens, line, source):
+def _floats(tokens: "list[str]", line: int, source: str) -> FloatArray:
     try:
         values = np.asarray(tokens, dtype=np.float64)
     except ValueError:
@@ -212,7 +211,7 @@ def _floats(tokens, line, source):
     return values
 
 
-def _is_float(token):
+def _is_float(token: str) -> bool:
     try:
         float(token)
         return True
@@ -220,7 +219,7 @@ def _is_float(token):
         return False
 
 
-def parse_header(line, source="record", max_samples=MAX_SAMPLES):
+def parse_header(line: str, source: str = "record", max_samples: int = MAX_SAMPLES) -> Header:
     """Parse and validate the header line ``k1 k2 D1 D2 Q``."""
     tokens = line.split()
     if len(tokens) != 5:
@@ -240,7 +239,8 @@ def parse_header(line, source="record", max_samples=MAX_SAMPLES):
     return Header(float(k1), float(k2), rows, cols, q)
 
 
-def _parse_line(tokens, transform, header, line, source):
+def _parse_line(tokens: "list[str]", transform: str, header: Header, line: int,
+                source: str) -> "tuple[int, int, tuple[FloatArray]] | None":
     """Validate one data line; return (v1, v2, coefficient parts) or None for '0 0'."""
     if len(tokens) < 2:
         raise RecordError(f"a data line starts with 'v1 v2', got {len(tokens)} tokens", line, source)
@@ -255,7 +255,7 @@ def _parse_line(tokens, transform, header, line, source):
     n = v2 - v1 + 1
     q = header.q
 
-    def expect(count, layout):
+    def expect(count: int, layout: str) -> None:
         if len(tokens) != count:
             raise RecordError(f"expected {count} tokens ({layout}) for N={n} at Q={q}, got {len(tokens)}",
                               line, source)
@@ -287,7 +287,7 @@ def _parse_line(tokens, transform, header, line, source):
     return v1, v2, (values,)             # a0 aN a_1..a_M b_1..b_L: row_coefficients' layout
 
 
-def record_lines(text, source="record"):
+def record_lines(text: object, source: str = "record") -> "list[str]":
     """The lines of a record's text, as a text channel may have changed them: CRLF or
     LF line ends, and any number of blank lines at the end (an editor's, or an
     ``echo``'s).  Nothing else is forgiven: within a line every byte counts."""
@@ -303,7 +303,7 @@ def record_lines(text, source="record"):
     return lines
 
 
-def loads(text, transform, source="record", max_samples=MAX_SAMPLES):
+def loads(text: str, transform: str, source: str = "record", max_samples: int = MAX_SAMPLES) -> "tuple[Grid, Header]":
     """Decode record text in the paper's format for ``transform`` to a :class:`Grid`.
 
     Raises :class:`RecordError` on any malformed or inconsistent content.
@@ -314,7 +314,7 @@ def loads(text, transform, source="record", max_samples=MAX_SAMPLES):
     if len(lines) != header.rows + 1:
         raise RecordError(f"header declares D1={header.rows} rows but the record has {len(lines) - 1} data lines",
                           None, source)
-    groups = {}
+    groups: "dict[int, list[tuple[int, int, tuple[FloatArray]]]]" = {}
     for index, line_text in enumerate(lines[1:]):
         parsed = _parse_line(line_text.split(), transform, header, index + 2, source)
         if parsed is not None:

@@ -22,16 +22,18 @@ inverse exact.
 import warnings
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 # scipy.fft and pywt are imported where used: they cost an encoder that never runs the
 # paper profile 0.4 s of start-up.
 
 from .quality import DWT_LEVELS, DWT_MODE, DWT_WAVELET, dft_terms, dwt_lengths
+from .hints import FloatArray
 
 __all__ = ["dft_rows", "idft_rows", "dct_rows", "idct_rows", "dwt_rows", "idwt_rows"]
 
 
-def dft_rows(z, axis=-1):
+def dft_rows(z: ArrayLike, axis: int = -1) -> "tuple[FloatArray, FloatArray, FloatArray, FloatArray]":
     """Real Fourier series of each row: (a0, aN, a, b), a and b of length M."""
     import scipy.fft
     z = np.moveaxis(np.asarray(z, dtype=np.float64), axis, -1)
@@ -48,7 +50,7 @@ def dft_rows(z, axis=-1):
     return (a0, a_nyquist, np.moveaxis(a, -1, axis), np.moveaxis(b, -1, axis))
 
 
-def idft_rows(a0, a_nyquist, a, b, n, axis=-1):
+def idft_rows(a0: ArrayLike, a_nyquist: ArrayLike, a: ArrayLike, b: ArrayLike, n: int, axis: int = -1) -> FloatArray:
     """Rows of n samples from a real Fourier series (inverse of :func:`dft_rows`).
 
     ``b`` may be shorter than ``a``: the missing b_n are taken as zero.
@@ -70,20 +72,20 @@ def idft_rows(a0, a_nyquist, a, b, n, axis=-1):
     return np.moveaxis(z, -1, axis)
 
 
-def dct_rows(z, axis=-1):
+def dct_rows(z: ArrayLike, axis: int = -1) -> FloatArray:
     """Unitary DCT-II along ``axis`` (MATLAB ``dct``)."""
     import scipy.fft
     return scipy.fft.dct(np.asarray(z, dtype=np.float64), type=2, norm="ortho", axis=axis)
 
 
-def idct_rows(c, n=None, axis=-1):
+def idct_rows(c: ArrayLike, n: "int | None" = None, axis: int = -1) -> FloatArray:
     """Inverse of :func:`dct_rows`; a shorter ``c`` is zero-padded to ``n``."""
     import scipy.fft
     c = np.asarray(c, dtype=np.float64)
     return scipy.fft.idct(c, type=2, n=n, norm="ortho", axis=axis)
 
 
-def dwt_rows(z, axis=-1):
+def dwt_rows(z: ArrayLike, axis: int = -1) -> FloatArray:
     """3-level db4 decomposition of each row, flattened as C = [A3 D3 D2 D1]."""
     import pywt
     z = np.moveaxis(np.asarray(z, dtype=np.float64), axis, -1)
@@ -95,7 +97,7 @@ def dwt_rows(z, axis=-1):
     return np.moveaxis(np.concatenate(coeffs, axis=-1), -1, axis)
 
 
-def idwt_rows(c, n, axis=-1):
+def idwt_rows(c: ArrayLike, n: int, axis: int = -1) -> FloatArray:
     """Rows of n samples from C = [A3 D3 D2 D1] (inverse of :func:`dwt_rows`).
 
     A shorter ``c`` is zero-padded: the missing detail coefficients are zero.

@@ -6,7 +6,7 @@ from .densification import warm_up as warm_up_densify
 __all__ = ["warm_up"]
 
 
-def warm_up(densify=True):
+def warm_up(densify: bool = True) -> None:
     """The compact profile's kernels and (``densify``) the densifier's, each for every
     kind of input it compiles for, so the first real frame is not the slow one (a
     cold numba cache compiles for several seconds).  The daemons call it before

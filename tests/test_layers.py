@@ -306,9 +306,10 @@ def test_the_private_name_check_sees_each_way_in(tmp_path):
 
 
 def test_mypy_finds_nothing_in_the_codec_and_the_daemons():
-    """The codec and the daemons type-check (mypy, imports outside them taken as they
-    come); issue 29 asks for strict mode on the codec next."""
+    """The codec type-checks in mypy's strict mode (every function annotated; its numba
+    kernels excepted, pyproject's [tool.mypy]) and the daemons in its default mode."""
     pytest.importorskip("mypy")
-    result = subprocess.run([sys.executable, "-m", "mypy", "--ignore-missing-imports", "--no-error-summary",
-                             "codec", "daemon"], cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-1000:]
+    for args in (["--strict", "codec"], ["codec", "daemon"]):
+        result = subprocess.run([sys.executable, "-m", "mypy", "--no-error-summary", *args], cwd=REPO,
+                                capture_output=True, text=True, timeout=600)
+        assert result.returncode == 0, args + [result.stdout[-3000:] + result.stderr[-1000:]]

@@ -88,7 +88,7 @@ __all__ = ["FORMAT", "CompactHeader", "encode_compact", "decode_compact", "parse
            "TemporalEncoder", "TemporalDecoder", "MAX_LEVELS", "warm_up"]
 
 
-def warm_up():
+def warm_up() -> None:
     """Load (or, the first time, compile: several seconds) the compiled kernels, so
     the first real frame is not the slow one.  The daemons call it before READY."""
     z = np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]])

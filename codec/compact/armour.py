@@ -36,14 +36,14 @@ for _base, _chars in _ALPHABET.items():
     _DIGIT[_base][_chars] = np.arange(_base)
 
 
-def armoured_length(n_bytes, base):
+def armoured_length(n_bytes: int, base: int) -> int:
     """Characters the armour of ``n_bytes`` bytes takes."""
     if base == 85:
         return n_bytes + (n_bytes + 3) // 4
     return 8 * ((8 * n_bytes + 51) // 52)
 
 
-def armour(data, base):
+def armour(data: bytes, base: int) -> str:
     """Text of ``data`` in base 85 or 91 (see the module doc); base 85 writes the same
     characters as ``base64.b85encode(data)``.  Compiled loops: the standard
     library's is pure Python."""
@@ -53,7 +53,7 @@ def armour(data, base):
     return encode(raw, _ALPHABET[base]).tobytes().decode("ascii")
 
 
-def dearmour(text, base, n_bytes, source="record"):
+def dearmour(text: str, base: int, n_bytes: int, source: str = "record") -> bytes:
     """The ``n_bytes`` bytes of :func:`armour` text; RecordError for text of another
     length, a character outside the alphabet, or a spelling armour() never writes."""
     from .kernels import radix

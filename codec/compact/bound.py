@@ -12,13 +12,18 @@ import zlib
 import numpy as np
 
 from .kernels import quantiser, walk
-from .entropy import (MAX_TOKENS, encode_section, join_sections, pack_streams, read_section, split_sections,
+from .entropy import (MAX_TOKENS, Section, encode_section, join_sections, pack_streams, read_section, split_sections,
                        unpack_streams)
 from ..errors import InputError, RecordError
+from ..grid import Grid
+from ..hints import BoolArray, FloatArray, IntArray
 from ..params import CODEC_PARAMS
 from .contexts import learn_contexts, read_contexts
-from .header import VERSION, VERSIONS, header_for, seal_record
+from .header import VERSION, VERSIONS, CompactHeader, header_for, seal_record
 from .levels import REFERENCE_TABLE_SPAN, MAX_LEVELS, nearest_level, quantise, work_array
+
+#: A delta frame's reference as the walks take it: each sample's nearest level index, and its mask.
+Reference = tuple[IntArray, BoolArray]
 
 # The head section's streams.
 _CTX_LEVELS = 0               # first sample and levels
@@ -28,7 +33,7 @@ _CTX_UNCERTAIN = 2            # the same exception flags, bit by bit, where they
                               # stream in format 2, one per walk.FLAG_CONTEXTS context in 3
 
 
-def _gap_stream(gaps, version):
+def _gap_stream(gaps: IntArray, version: int) -> IntArray:
     """The head's stream of mask exception gaps.  A stream is of signed values, each
     zigzagged to a token; a gap is never negative, so format 3 sends the value whose
     zigzag is the gap, and a large gap loses no raw bit to a sign it cannot have."""
@@ -37,14 +42,14 @@ def _gap_stream(gaps, version):
     return np.where(gaps & 1, -((gaps + 1) >> 1), gaps >> 1)
 
 
-def _gaps_of(stream, version):
+def _gaps_of(stream: IntArray, version: int) -> IntArray:
     """The gaps of a head's gap stream (:func:`_gap_stream` undone)."""
     if version < 3:
         return stream
     return (stream << 1) ^ (stream >> 63)
 
 
-def _flag_streams(uncertain, version):
+def _flag_streams(uncertain: IntArray, version: int) -> "list[IntArray]":
     """The head's streams of uncertain mask flags (the walk's flag + 2 x context)."""
     if version < 3:
         return [uncertain & 1]
@@ -55,10 +60,11 @@ def _flag_streams(uncertain, version):
 
 
 @functools.lru_cache(maxsize=32)
-def step_arrays(rows, cols):
+def step_arrays(rows: int, cols: int) -> "tuple[IntArray, IntArray]":
     """(axis, half stride) of each step of the walk, coarse to fine: each step halves
     the stride along columns (axis 1), then along rows (axis 0)."""
-    axes, halves = [], []
+    axes: "list[int]" = []
+    halves: "list[int]" = []
     stride = 1
     while stride < max(rows, cols):
         stride *= 2
@@ -74,7 +80,7 @@ def step_arrays(rows, cols):
     return np.array(axes, np.int64), np.array(halves, np.int64)
 
 
-def rank_in_context(context, n_contexts):
+def rank_in_context(context: IntArray, n_contexts: int) -> "tuple[IntArray, IntArray]":
     """Position of each element among the earlier elements of its own context."""
     counts = np.bincount(context, minlength=n_contexts)
     order = np.argsort(context.astype(np.uint16), kind="stable")     # a radix sort for 16-bit keys
@@ -83,7 +89,7 @@ def rank_in_context(context, n_contexts):
     return rank, counts
 
 
-def _reference_arrays(reference):
+def _reference_arrays(reference: "Reference | None") -> "tuple[IntArray, BoolArray] | tuple[None, None]":
     """The walks' reference arguments: None and None for a key frame (see :mod:`.kernels.walk`)."""
     if reference is None:
         return None, None
@@ -91,7 +97,9 @@ def _reference_arrays(reference):
     return np.ascontiguousarray(ref_index, np.int32), np.ascontiguousarray(ref_valid)
 
 
-def _walk_encode(image, valid, table, low, reference=None, learned=False, version=VERSION):
+def _walk_encode(image: IntArray, valid: BoolArray, table: IntArray, low: int,
+                 reference: "Reference | None" = None, learned: bool = False,
+                 version: int = VERSION) -> "tuple[list[bytes], IntArray, IntArray]":
     """(residual sections, mask exception gaps, uncertain mask flags) of an image
     from :func:`quantise` (and its reference index image and mask, if delta): the
     residual section, after the context tree's with ``learned`` contexts (effort max).
@@ -111,8 +119,9 @@ def _walk_encode(image, valid, table, low, reference=None, learned=False, versio
         image, valid, *step_arrays(*image.shape), ref_index, ref_valid,
         residual_base, temporal_base, symbols, raw, nbits, histogram, exceptions, uncertain, table, low,
         tokens, cells)
-    sections = []
+    sections: "list[bytes]" = []
     if learned:
+        assert cells is not None                          # made above for a learned walk
         tree, cell_contexts, n_contexts = learn_contexts(cells[:n_res], symbols[:n_res])
         symbols[:n_res] += (cell_contexts[cells[:n_res]] * MAX_TOKENS).astype(np.uint16)
         histogram = np.bincount(symbols[:n_res], minlength=n_contexts * MAX_TOKENS).reshape(n_contexts, MAX_TOKENS)
@@ -123,8 +132,9 @@ def _walk_encode(image, valid, table, low, reference=None, learned=False, versio
     return sections, gaps, uncertain[:n_uncertain]
 
 
-def _walk_decode(section, gaps, flag_streams, shape, first_value, first_valid, reference, levels, unit, source,
-                 cell_contexts=None):
+def _walk_decode(section: Section, gaps: IntArray, flag_streams: "list[IntArray]", shape: "tuple[int, int]",
+                 first_value: int, first_valid: bool, reference: "Reference | None", levels: IntArray, unit: float,
+                 source: str, cell_contexts: "IntArray | None" = None) -> FloatArray:
     """z in mm (NaN = invalid) of a residual section and the head's mask streams;
     ``cell_contexts`` is the context of every cell with learned contexts."""
     residual_base, temporal_base, _ = walk.layout(reference is not None)
@@ -157,12 +167,12 @@ _DECODE_FAULTS = {1: "the payload has fewer residuals than its mask needs",
                   8: "the payload's raw bits are too long"}
 
 
-def _level_stream(levels):
+def _level_stream(levels: IntArray) -> IntArray:
     steps = np.diff(levels)
     return np.concatenate([levels[:1], steps[:1], np.diff(steps)]) if levels.size > 1 else levels.copy()
 
 
-def _levels_from_stream(stream, source):
+def _levels_from_stream(stream: IntArray, source: str) -> IntArray:
     if stream.size == 0:
         raise RecordError("the payload has no levels", None, source)
     if stream.size == 1:
@@ -173,7 +183,8 @@ def _levels_from_stream(stream, source):
     return np.concatenate([stream[:1], stream[0] + np.cumsum(steps)])
 
 
-def _bound_payload(image, valid, levels, table, low, reference=None, learned=False, version=VERSION):
+def _bound_payload(image: IntArray, valid: BoolArray, levels: IntArray, table: IntArray, low: int,
+                   reference: "Reference | None" = None, learned: bool = False, version: int = VERSION) -> bytes:
     """Payload: the head section (first sample, levels, mask streams), then with
     ``learned`` contexts the context tree, then the residual section in walk order."""
     sections, gaps, uncertain = _walk_encode(image, valid, table, low, reference, learned, version)
@@ -188,7 +199,8 @@ def _bound_payload(image, valid, levels, table, low, reference=None, learned=Fal
 MAX_DEPTH_MM = 1e15
 
 
-def decode_bound(header, payload, reference, source, reference_integral=False):
+def decode_bound(header: CompactHeader, payload: bytes, reference: "FloatArray | None", source: str,
+                 reference_integral: bool = False) -> FloatArray:
     delta = reference is not None
     rows, cols = header.rows, header.cols
     learned = header.effort == "max"
@@ -211,13 +223,14 @@ def decode_bound(header, payload, reference, source, reference_integral=False):
         cell_contexts, n_contexts = read_contexts(tree_bytes[0], source)
     section = read_section(section_bytes, n_contexts, rows * cols, source, total_only=header.version >= 3)
     ref = None
-    if delta:
+    if reference is not None:
         ref = reference_index(reference, levels, header.unit_mm, (rows, cols), source, reference_integral)
     return _walk_decode(section, _gaps_of(gaps, header.version), flag_streams, (rows, cols), int(head[1]),
                         bool(head[0]), ref, levels, header.unit_mm, source, cell_contexts)
 
 
-def reference_index(reference_z, levels, unit, shape, source, integral=False):
+def reference_index(reference_z: FloatArray, levels: IntArray, unit: float, shape: "tuple[int, int]", source: str,
+                    integral: bool = False) -> "Reference":
     """Index of the current level nearest to each reference value (the lower one on
     a tie), and the reference mask.
 
@@ -239,14 +252,14 @@ def reference_index(reference_z, levels, unit, shape, source, integral=False):
     return nearest_level(levels, np.where(ref_valid, reference_z, 0.0) / unit).astype(np.int32), ref_valid
 
 
-def check_bound(max_error_mm, relative_error):
+def check_bound(max_error_mm: float, relative_error: float) -> "tuple[float, float]":
     """``(max_error_mm, relative_error)`` as floats, checked by their declarations
     (:data:`..params.CODEC_PARAMS`; ValueError naming the bad one)."""
     return (float(CODEC_PARAMS["max-error"].check(max_error_mm, "max error")),
             float(CODEC_PARAMS["relative-error"].check(relative_error, "relative error")))
 
 
-def check_effort(effort, version=VERSION):
+def check_effort(effort: str, version: int = VERSION) -> "tuple[str, int]":
     """``effort`` and ``version`` checked: a version this surfpatch writes, and an
     effort it has (format 2 has only the fixed contexts of ``fast``)."""
     if version not in VERSIONS:
@@ -258,8 +271,9 @@ def check_effort(effort, version=VERSION):
     return effort, version
 
 
-def encode_bound(grid, max_error_mm, relative_error, reference=None, reference_crc=None, reconstruct=False,
-                  reference_integral=False, effort="fast", version=VERSION):
+def encode_bound(grid: Grid, max_error_mm: float, relative_error: float, reference: "FloatArray | None" = None,
+                 reference_crc: "int | None" = None, reconstruct: bool = False, reference_integral: bool = False,
+                 effort: str = "fast", version: int = VERSION) -> "tuple[str, FloatArray | None, int, float]":
     """(record text, reconstructed z or None, payload CRC, unit) in bound mode."""
     max_error_mm, relative_error = check_bound(max_error_mm, relative_error)
     effort, version = check_effort(effort, version)

@@ -21,6 +21,7 @@ import numpy as np
 
 from .kernels import tree, walk
 from ..errors import RecordError
+from ..hints import IntArray
 
 __all__ = ["learn_contexts", "read_contexts", "MAX_CONTEXTS"]
 
@@ -29,7 +30,7 @@ MAX_CONTEXTS = 255
 _SIZES = np.array(walk.CELL_SHAPE, np.int64)
 
 
-def learn_contexts(cells, tokens):
+def learn_contexts(cells: IntArray, tokens: IntArray) -> "tuple[bytes, IntArray, int]":
     """(tree section bytes, context of every cell, number of contexts) learned from
     the samples' ``cells`` and ``tokens``."""
     # Histograms as wide as the largest token: most frames use a third of the 64, and
@@ -38,15 +39,15 @@ def learn_contexts(cells, tokens):
     numbers, histograms = tree.occupied_cells(cells, tokens, int(np.prod(_SIZES)), width)
     properties = np.stack(np.unravel_index(numbers, walk.CELL_SHAPE), axis=1).astype(np.int64)
     nodes = tree.grow_tree(properties, histograms, _SIZES, MAX_CONTEXTS)
-    data = bytearray()
+    written = bytearray()
     for node in nodes:
-        data += b"\0" if node < 0 else bytes([node // 256 + 1, node % 256])
-    data = bytes(data)
+        written += b"\0" if node < 0 else bytes([node // 256 + 1, node % 256])
+    data = bytes(written)
     table, n_contexts = read_contexts(data, "the encoder")
     return data, table, n_contexts
 
 
-def read_contexts(data, source="record"):
+def read_contexts(data: bytes, source: str = "record") -> "tuple[IntArray, int]":
     """(context of every cell, flattened, int32; number of contexts) of a tree
     section; RecordError for anything that is not a whole, valid tree."""
     table = np.full(walk.CELL_SHAPE, -1, np.int32)

@@ -35,11 +35,14 @@ prefixed by its length as a varint.
 """
 
 import zlib
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ..errors import RecordError
+from ..hints import IntArray
 
 __all__ = ["pack_streams", "unpack_streams", "encode_section", "read_section", "Section", "join_sections",
            "split_sections", "MAX_MAGNITUDE", "MAX_TOKENS"]
@@ -48,16 +51,14 @@ MAX_MAGNITUDE = 2 ** 46          # |v| below this
 _ABSENT = 127
 MAX_TOKENS = 16 + 48             # tokens per context (kernels.rans.MAX_TOKENS, without loading numba)
 
-
-def _kernels():
+def _kernels() -> Any:
     # Compiled on first use (and cached on disk): reading a paper record never loads numba.
     from .kernels import rans
     return rans
 
-
 # --------------------------------------------------------------------------- varints
 
-def _varints(values):
+def _varints(values: "Iterable[int]") -> bytes:
     out = bytearray()
     for v in values:
         v = int(v)
@@ -67,14 +68,13 @@ def _varints(values):
         out.append(v)
     return bytes(out)
 
-
 class _Reader:
-    def __init__(self, data, source):
+    def __init__(self, data: bytes, source: str) -> None:
         self.data = data
         self.pos = 0
         self.source = source
 
-    def varint(self, limit):
+    def varint(self, limit: int) -> int:
         value = shift = 0
         while True:
             if self.pos >= len(self.data):
@@ -91,31 +91,28 @@ class _Reader:
             raise RecordError(f"payload declares {value}, more than the limit {limit}", None, self.source)
         return value
 
-    def take(self, count):
+    def take(self, count: int) -> bytes:
         if self.pos + count > len(self.data):
             raise RecordError("payload ends inside its side information", None, self.source)
         chunk = self.data[self.pos:self.pos + count]
         self.pos += count
         return chunk
 
-
-def join_sections(sections):
+def join_sections(sections: "list[bytes]") -> bytes:
     """One payload of several sections: each but the last prefixed by its length."""
     return b"".join(_varints([len(s)]) + s for s in sections[:-1]) + sections[-1]
 
-
-def split_sections(data, count, source="record"):
+def split_sections(data: bytes, count: int, source: str = "record") -> "list[bytes]":
     """The ``count`` sections of :func:`join_sections` bytes."""
     reader = _Reader(data, source)
-    sections = []
+    sections: "list[bytes]" = []
     for _ in range(count - 1):
         sections.append(reader.take(reader.varint(len(data))))
     return sections + [data[reader.pos:]]
 
-
 # --------------------------------------------------------------------------- tables
 
-def _tables(code):
+def _tables(code: IntArray) -> "tuple[IntArray, IntArray]":
     """(freq, cum) arrays, one row per context, for the rANS kernels."""
     rans = _kernels()
     present = code != _ABSENT
@@ -127,8 +124,8 @@ def _tables(code):
     freq[np.arange(code.shape[0]), top] += np.where(used, rans.PROB_SCALE - freq.sum(axis=1), 0)
     return freq, np.cumsum(freq, axis=1) - freq
 
-
-def encode_section(symbols, raw, nbits, n, n_raw, histogram, words, total_only=False):
+def encode_section(symbols: IntArray, raw: IntArray, nbits: IntArray, n: int, n_raw: int, histogram: IntArray,
+                   words: IntArray, total_only: bool = False) -> bytes:
     """Section bytes of the first ``n`` symbols (context * 64 + token, uint16) and
     their per-context token ``histogram``, and the first ``n_raw`` raw bit fields
     (their values and bit counts, in token order); ``words`` is a work array of at
@@ -142,8 +139,7 @@ def encode_section(symbols, raw, nbits, n, n_raw, histogram, words, total_only=F
     return (_varints([len(side_bytes)]) + side_bytes + _varints([n_words])
             + words[:n_words][::-1].astype("<u2").tobytes() + rans.pack_bits(raw, nbits, n_raw).tobytes())
 
-
-def pack_streams(streams):
+def pack_streams(streams: "Sequence[Sequence[int] | IntArray]") -> bytes:
     """Section bytes of a list of signed integer arrays, one per context, coded
     context by context (see the module doc)."""
     rans = _kernels()
@@ -158,19 +154,18 @@ def pack_streams(streams):
     return encode_section(symbols, raw, nbits, values.size, values.size, histogram,
                           np.empty(values.size + 4, np.uint16))
 
-
 @dataclass
 class Section:
     """A section read back: per-context counts, rANS tables, words and raw bytes."""
-    counts: np.ndarray
-    freq: np.ndarray
-    cum: np.ndarray
-    symbol: np.ndarray
-    words: np.ndarray
-    raw: np.ndarray
+    counts: IntArray
+    freq: IntArray
+    cum: IntArray
+    symbol: IntArray
+    words: IntArray
+    raw: IntArray
 
-
-def read_section(data, n_contexts, max_values, source="record", total_only=False):
+def read_section(data: bytes, n_contexts: int, max_values: int, source: str = "record",
+                 total_only: bool = False) -> Section:
     """The :class:`Section` of section bytes; RecordError on damage to its framing.
 
     ``max_values`` bounds every declared count, so a forged payload cannot make the
@@ -199,8 +194,7 @@ def read_section(data, n_contexts, max_values, source="record", total_only=False
     freq, cum = _tables(code)
     return Section(counts, freq, cum, rans.slot_table(freq, cum), words, raw)
 
-
-def unpack_streams(data, n_contexts, max_values, source="record"):
+def unpack_streams(data: bytes, n_contexts: int, max_values: int, source: str = "record") -> "list[IntArray]":
     """The context streams of :func:`pack_streams` bytes; RecordError on any damage."""
     rans = _kernels()
     section = read_section(data, n_contexts, max_values, source)

@@ -4,16 +4,18 @@ import numpy as np
 
 from ..errors import RecordError
 from ..grid import Grid
-from ..records import MAX_SAMPLES, TRANSFORMS
-from .bound import MAX_DEPTH_MM, decode_bound, check_effort, encode_bound
-from .header import VERSION, split_record
+from ..hints import FloatArray
+from ..params import CODEC_PARAMS
+from ..records import MAX_SAMPLES
+from .bound import MAX_DEPTH_MM, check_effort, decode_bound, encode_bound
+from .header import VERSION, CompactHeader, split_record
 from .transform import decode_transform, encode_transform
 
 __all__ = ["encode_compact", "decode_compact"]
 
 
-def encode_compact(grid, max_error_mm=0.0, relative_error=0.0, transform=None, q=100, precision=None,
-                   effort="fast", version=VERSION):
+def encode_compact(grid: Grid, max_error_mm: float = 0.0, relative_error: float = 0.0, transform: "str | None" = None,
+                   q: int = 100, precision: "int | None" = None, effort: str = "fast", version: int = VERSION) -> str:
     """Compact record text of ``grid``: error-bounded, or with ``transform`` the
     paper's transform with entropy-coded coefficients.
 
@@ -23,12 +25,12 @@ def encode_compact(grid, max_error_mm=0.0, relative_error=0.0, transform=None, q
     effort, version = check_effort(effort, version)
     if transform is None:
         return encode_bound(grid, max_error_mm, relative_error, effort=effort, version=version)[0]
-    if transform not in TRANSFORMS:
-        raise ValueError(f"unknown transform {transform!r}: choose one of {', '.join(TRANSFORMS)}")
+    CODEC_PARAMS["transform"].check(transform)
     return encode_transform(grid, transform, q, precision, version)
 
 
-def decode_compact(text, source="record", max_samples=MAX_SAMPLES, reference=None):
+def decode_compact(text: str, source: str = "record", max_samples: int = MAX_SAMPLES,
+                   reference: "FloatArray | None" = None) -> Grid:
     """Grid of a compact record; RecordError for anything malformed.
 
     A ``frame=delta`` record needs ``reference``, the previous decoded z array
@@ -38,7 +40,8 @@ def decode_compact(text, source="record", max_samples=MAX_SAMPLES, reference=Non
     return decode_parts(header, payload, reference, source)
 
 
-def decode_parts(header, payload, reference, source, reference_integral=False):
+def decode_parts(header: CompactHeader, payload: bytes, reference: "FloatArray | None", source: str,
+                 reference_integral: bool = False) -> Grid:
     if header.mode == "bound":
         if header.frame == "delta" and reference is None:
             raise RecordError("a delta frame needs its reference frame", 1, source)
@@ -48,4 +51,5 @@ def decode_parts(header, payload, reference, source, reference_integral=False):
         z = decode_transform(header, payload, source)
         if np.nanmax(np.abs(z), initial=0.0) > MAX_DEPTH_MM:      # (a re-sealed header's coefficients)
             raise RecordError(f"the record decodes to depths beyond {MAX_DEPTH_MM:g} mm", None, source)
-    return Grid.decoded(z, header.k1_mm, header.k2_mm, header.origin_mm, header.pose, header.camera)
+    pose = np.eye(4) if header.pose is None else header.pose
+    return Grid.decoded(z, header.k1_mm, header.k2_mm, header.origin_mm, pose, header.camera)

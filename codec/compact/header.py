@@ -7,13 +7,17 @@ length or CRC-32 disagrees with the header.
 """
 
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ..camera import Camera
 from .armour import armour, dearmour
 from ..errors import InputError, RecordError
+from ..grid import Grid
+from ..hints import FloatArray
 from ..names import COMPACT_FORMAT_PREFIX, EFFORTS
 from ..quality import check_q
 from ..records import MAX_SAMPLES, TRANSFORMS, record_lines
@@ -46,13 +50,13 @@ class CompactHeader:
     ref: "int | None" = None
     q: "int | None" = None
     precision: "int | None" = None
-    origin_mm: tuple = (0.0, 0.0)
-    pose: "np.ndarray | None" = None
+    origin_mm: "tuple[float, ...]" = (0.0, 0.0)
+    pose: "FloatArray | None" = None
     camera: "Camera | None" = None
     version: int = VERSION
     effort: str = "fast"
 
-    def dumps(self):
+    def dumps(self) -> str:
         words = [f"{COMPACT_FORMAT_PREFIX}{self.version}", f"mode={self.mode}", f"shape={self.rows}x{self.cols}",
                  f"k1={self.k1_mm!r}", f"k2={self.k2_mm!r}"]
         if self.mode == "bound":
@@ -73,7 +77,7 @@ class CompactHeader:
         return " ".join(words)
 
 
-def _camera_words(camera):
+def _camera_words(camera: "Camera | None") -> "list[str]":
     """The header words of a camera (none without one).  Floats as Python's repr, so
     they read back exactly; the image size is the record's shape."""
     if camera is None:
@@ -88,7 +92,7 @@ def _camera_words(camera):
     return words
 
 
-def _take_camera(header, words, source):
+def _take_camera(header: CompactHeader, words: "_Words", source: str) -> "Camera | None":
     intrinsics = words.take("camera", _floats(4), ())
     distortion = words.take("distortion", _floats(5), ())
     depth_scale = words.take("depth_scale", float, 1000.0)
@@ -98,12 +102,13 @@ def _take_camera(header, words, source):
             raise RecordError("header has distortion, depth_scale or frame_id without camera=", 1, source)
         return None
     try:
-        return Camera(*intrinsics, header.cols, header.rows, distortion, frame_id, depth_scale)
+        fx, fy, cx, cy = intrinsics
+        return Camera(fx, fy, cx, cy, header.cols, header.rows, distortion, frame_id, depth_scale)
     except InputError as exc:
         raise RecordError(f"header {exc}", 1, source) from None
 
 
-def _positive(value, name, source):
+def _positive(value: float, name: str, source: str) -> float:
     if not (np.isfinite(value) and value > 0):
         raise RecordError(f"header {name}={value!r} is not a positive number", 1, source)
     return value
@@ -113,16 +118,16 @@ class _Words:
     """A header line's ``key=value`` words, taken one by one and parsed; what is left
     at the end is unknown."""
 
-    def __init__(self, words, source):
+    def __init__(self, words: "list[str]", source: str) -> None:
         self.source = source
-        self.fields = {}
+        self.fields: "dict[str, str]" = {}
         for word in words:
             key, sep, value = word.partition("=")
             if not sep or not value or key in self.fields:
                 raise RecordError(f"header word {word[:40]!r} is not a single key=value", 1, source)
             self.fields[key] = value
 
-    def take(self, key, parse, default=None):
+    def take(self, key: str, parse: "Callable[[str], Any]", default: Any = None) -> Any:
         if key not in self.fields:
             if default is not None:
                 return default
@@ -134,8 +139,8 @@ class _Words:
             raise RecordError(f"header {key}={text[:40]!r} is not valid", 1, self.source) from None
 
 
-def _floats(count):
-    def parse(text):
+def _floats(count: int) -> "Callable[[str], tuple[float, ...]]":
+    def parse(text: str) -> "tuple[float, ...]":
         values = tuple(float(v) for v in text.split(","))
         if len(values) != count or not all(np.isfinite(values)):
             raise ValueError(text)
@@ -143,7 +148,7 @@ def _floats(count):
     return parse
 
 
-def _hex32(text):
+def _hex32(text: str) -> int:
     """A 32-bit value as the header writes it, 8 lowercase hex digits: any other
     spelling of the same number is refused, so no changed character is ignored."""
     if len(text) != 8 or text.strip("0123456789abcdef"):
@@ -151,7 +156,7 @@ def _hex32(text):
     return int(text, 16)
 
 
-def _shape(text):
+def _shape(text: str) -> "tuple[int, int]":
     rows, cols = (int(v) for v in text.split("x"))      # anything but two numbers: ValueError
     return rows, cols
 
@@ -159,7 +164,7 @@ def _shape(text):
 _READABLE = {f"{COMPACT_FORMAT_PREFIX}{version}": version for version in VERSIONS}
 
 
-def _check_format(first, source):
+def _check_format(first: str, source: str) -> int:
     """The version of a first word this surfpatch reads; RecordError saying what any
     other first word is."""
     if first in _READABLE:
@@ -174,7 +179,7 @@ def _check_format(first, source):
                       1, source)
 
 
-def _take_bound(header, words, source):
+def _take_bound(header: CompactHeader, words: "_Words", source: str) -> None:
     header.max_error_mm = words.take("max_error", float)
     header.relative_error = words.take("relative_error", float)
     header.unit_mm = _positive(words.take("unit", float), "unit", source)
@@ -191,14 +196,14 @@ def _take_bound(header, words, source):
             raise RecordError(f"header effort={header.effort[:40]!r} is not one of {', '.join(EFFORTS)}", 1, source)
 
 
-def _take_transform(header, words, source):
+def _take_transform(header: CompactHeader, words: "_Words", source: str) -> None:
     header.q = words.take("q", lambda t: check_q(int(t)))
     header.precision = words.take("precision", int)
     if not 0 <= header.precision <= 12:
         raise RecordError(f"header precision={header.precision} is not 0..12", 1, source)
 
 
-def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
+def parse_compact_header(line: str, source: str = "record", max_samples: int = MAX_SAMPLES) -> CompactHeader:
     """The :class:`CompactHeader` of a compact record's first line."""
     first, *rest = line.split(" ")
     version = _check_format(first, source)
@@ -229,13 +234,13 @@ def parse_compact_header(line, source="record", max_samples=MAX_SAMPLES):
     return header
 
 
-def _checksum(header_text, payload):
+def _checksum(header_text: str, payload: bytes) -> int:
     """CRC-32 of the header line before its crc32 word, then the binary payload:
     a changed setting is caught as surely as a changed payload byte."""
     return zlib.crc32(payload, zlib.crc32(header_text.rsplit(" crc32=", 1)[0].encode("ascii")))
 
 
-def seal_record(header, payload):
+def seal_record(header: CompactHeader, payload: bytes) -> str:
     """Record text of a header and its binary payload, with length and checksum set."""
     header.payload_bytes = len(payload)
     header.crc32 = 0
@@ -243,7 +248,7 @@ def seal_record(header, payload):
     return header.dumps() + "\n" + armour(payload, VERSIONS[header.version]) + "\n"
 
 
-def split_record(text, source, max_samples):
+def split_record(text: object, source: str, max_samples: int) -> "tuple[CompactHeader, bytes]":
     if not isinstance(text, str):
         raise RecordError("a record is text", None, source)
     if not text.isascii():
@@ -261,6 +266,6 @@ def split_record(text, source, max_samples):
     return header, payload
 
 
-def header_for(grid, mode, **fields):
+def header_for(grid: Grid, mode: str, **fields: Any) -> CompactHeader:
     return CompactHeader(mode, grid.shape[0], grid.shape[1], grid.k1_mm, grid.k2_mm, 0, 0,
                          origin_mm=grid.origin_mm, pose=grid.pose, camera=grid.camera, **fields)

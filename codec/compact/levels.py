@@ -10,10 +10,13 @@ quantiser's); each sample becomes the index of its nearest level.
 import threading
 
 import numpy as np
+import numpy.typing as npt
 
 from .kernels import quantiser
 from .entropy import MAX_MAGNITUDE
 from ..errors import InputError
+from ..grid import Grid
+from ..hints import Array, BoolArray, FloatArray, IntArray
 
 __all__ = ["MAX_LEVELS"]
 
@@ -23,7 +26,7 @@ _FLOAT_UNIT_FRACTION = 8       # a non-integer grid is counted in units of max_e
 _WORK = threading.local()
 
 
-def work_array(name, shape, dtype):
+def work_array(name: str, shape: "int | tuple[int, ...]", dtype: "npt.DTypeLike") -> Array:
     """A work array kept for the next frame of the same shape (per thread): fresh
     memory is slow to touch the first time, and a stream's frames share a shape."""
     pool = _WORK.__dict__.setdefault("pool", {})
@@ -35,13 +38,14 @@ def work_array(name, shape, dtype):
     return pool[key]
 
 
-def _merges(max_error_units, relative_error, half, top):
+def _merges(max_error_units: float, relative_error: float, half: float, top: int) -> bool:
     """Whether a bound can put two distinct values (integer units, the largest
     ``top``) on one level; when it cannot, the levels are the values themselves."""
     return max_error_units - half >= 1 or relative_error * (float(top) - half) - half >= 1
 
 
-def _cover(values, counts, max_error_units, relative_error, half):
+def _cover(values: IntArray, counts: "IntArray | None", max_error_units: float, relative_error: float,
+           half: float) -> IntArray:
     """Fewest levels with every value within its bound of one: greedy from the bottom,
     each level at the count-weighted mean of the values it covers.
 
@@ -62,7 +66,7 @@ def _cover(values, counts, max_error_units, relative_error, half):
     return levels
 
 
-def nearest_level(levels, units):
+def nearest_level(levels: IntArray, units: "FloatArray | IntArray") -> IntArray:
     """Index of the level nearest to each value (the lower one on a tie)."""
     index = np.searchsorted(levels, units)
     if levels.size == 1:
@@ -71,7 +75,7 @@ def nearest_level(levels, units):
     return np.where(np.abs(units - levels[index - 1]) <= np.abs(levels[index] - units), index - 1, index)
 
 
-def _within_bound(decoded, values, max_error_mm, relative_error):
+def _within_bound(decoded: Array, values: Array, max_error_mm: float, relative_error: float) -> bool:
     return bool(np.all(np.abs(decoded - values) <= np.maximum(max_error_mm, relative_error * np.abs(values))))
 
 
@@ -79,7 +83,8 @@ _NO_TABLE = np.zeros(0, np.int32)
 REFERENCE_TABLE_SPAN = 1 << 20        # level ranges a delta frame's reference is mapped through by table
 
 
-def _integer_levels(counts, low, max_error_mm, relative_error):
+def _integer_levels(counts: IntArray, low: int, max_error_mm: float,
+                    relative_error: float) -> "tuple[IntArray, IntArray]":
     """(levels, level index of every value low .. low + counts.size - 1) of an integer
     frame, from how many samples take each value (or just whether any does: a bool
     array, enough when the bound merges no values).  A sample's error is its value's,
@@ -97,7 +102,8 @@ def _integer_levels(counts, low, max_error_mm, relative_error):
     return levels, table
 
 
-def quantise(grid, max_error_mm, relative_error):
+def quantise(grid: Grid, max_error_mm: float,
+             relative_error: float) -> "tuple[float, IntArray, IntArray, BoolArray, IntArray, int]":
     """(unit_mm, levels, image, valid, table, low) for a grid, with the bound checked.
 
     ``image`` (int32) holds each valid sample's level index, or, when ``table`` is

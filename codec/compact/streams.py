@@ -3,6 +3,8 @@
 import zlib
 
 from ..errors import RecordError
+from ..grid import Grid
+from ..hints import FloatArray
 from ..records import MAX_SAMPLES
 from .bound import check_bound, check_effort, encode_bound
 from .frames import decode_parts
@@ -24,7 +26,8 @@ class TemporalEncoder:
     :func:`.encode_compact`, for every frame of the stream.
     """
 
-    def __init__(self, max_error_mm=0.0, relative_error=0.0, key_interval=30, effort="fast", version=VERSION):
+    def __init__(self, max_error_mm: float = 0.0, relative_error: float = 0.0, key_interval: int = 30,
+                 effort: str = "fast", version: int = VERSION) -> None:
         self.max_error_mm, self.relative_error = check_bound(max_error_mm, relative_error)
         self.effort, self.version = check_effort(effort, version)
         if int(key_interval) < 1:
@@ -32,9 +35,9 @@ class TemporalEncoder:
         self.key_interval = int(key_interval)
         self.reset()
 
-    def reset(self):
-        self._reference = None
-        self._last_seq = None
+    def reset(self) -> None:
+        self._reference: "tuple[FloatArray, int, tuple[float, float], bool] | None" = None
+        self._last_seq: "int | None" = None
         self._since_key = 0
         self._key_bytes = 0
         self._skip = 0              # key frames still to send before the next delta try
@@ -42,7 +45,7 @@ class TemporalEncoder:
 
     stateful = True
 
-    def encode(self, grid, seq=None):
+    def encode(self, grid: Grid, seq: "int | None" = None) -> str:
         """Record text of the next frame.  ``seq`` (the frame's sequence number, when
         known): a gap since the last one starts a key frame, as the receiver's
         reference may differ."""
@@ -74,11 +77,13 @@ class TemporalEncoder:
             self._since_key += 1
         else:
             self._since_key, self._key_bytes = 1, len(text)
+        assert z is not None                      # every frame of a stream is reconstructed
         self._reference = (z, crc, (grid.k1_mm, grid.k2_mm), unit == 1.0)   # 1 mm units: integer values
         return text
 
 
-    def _encode(self, grid, reference=None):
+    def _encode(self, grid: Grid, reference: "tuple[FloatArray, int, tuple[float, float], bool] | None" = None
+                ) -> "tuple[str, FloatArray | None, int, float]":
         """(text, reconstructed z, payload CRC, unit) of a key frame, or of a delta
         frame against ``reference`` (the kept reference tuple)."""
         if reference is None:
@@ -95,14 +100,14 @@ class TemporalDecoder:
     raises RecordError; decoding resumes at the next key frame.
     """
 
-    def __init__(self, max_samples=MAX_SAMPLES):
+    def __init__(self, max_samples: int = MAX_SAMPLES) -> None:
         self.max_samples = max_samples
         self.reset()
 
-    def reset(self):
-        self._reference = None
+    def reset(self) -> None:
+        self._reference: "tuple[FloatArray, int, bool] | None" = None
 
-    def decode(self, text, source="record"):
+    def decode(self, text: str, source: str = "record") -> Grid:
         try:
             header, payload = split_record(text, source, self.max_samples)
             reference, integral = None, False

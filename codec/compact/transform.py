@@ -10,16 +10,17 @@ import numpy as np
 
 from .entropy import MAX_MAGNITUDE, pack_streams, unpack_streams
 from ..errors import InputError, RecordError
-from ..grid import fill_row_gaps, row_spans
+from ..grid import Grid, fill_row_gaps, row_spans
+from ..hints import BoolArray, FloatArray, IntArray
 from ..quality import check_q, dct_kept, dft_kept, dft_terms, dwt_kept
 from ..records import resolve_precision, row_coefficients, row_samples
 from .bound import rank_in_context
-from .header import VERSION, header_for, seal_record
+from .header import VERSION, CompactHeader, header_for, seal_record
 
 _FREQ_CLASSES = 12
 
 
-def _coefficient_layout(transform, n, q):
+def _coefficient_layout(transform: str, n: int, q: int) -> "tuple[IntArray, BoolArray]":
     """(frequency, is_sine) of each stored coefficient of a row of n samples, in order."""
     if transform == "dct":
         k = np.arange(dct_kept(n, q))
@@ -33,7 +34,7 @@ def _coefficient_layout(transform, n, q):
     return freq, sine
 
 
-def _coefficient_contexts(transform, lengths, q):
+def _coefficient_contexts(transform: str, lengths: IntArray, q: int) -> IntArray:
     parts = []
     for n in lengths.tolist():
         freq, sine = _coefficient_layout(transform, n, q)
@@ -42,7 +43,7 @@ def _coefficient_contexts(transform, lengths, q):
     return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
-def encode_transform(grid, transform, q, precision, version=VERSION):
+def encode_transform(grid: Grid, transform: str, q: int, precision: "int | None", version: int = VERSION) -> str:
     q = check_q(q)
     precision = resolve_precision(transform, precision)
     z = fill_row_gaps(grid.z_mm)
@@ -50,7 +51,7 @@ def encode_transform(grid, transform, q, precision, version=VERSION):
     present = np.nonzero(first >= 0)[0]
     lengths = last[present] - first[present] + 1
     scale = 10.0 ** precision
-    rows_units = [None] * present.size
+    rows_units: "list[IntArray]" = [np.zeros(0, np.int64)] * present.size     # each row's, set below
     for n in np.unique(lengths):
         members = np.nonzero(lengths == n)[0]
         rows = present[members]
@@ -80,8 +81,10 @@ def encode_transform(grid, transform, q, precision, version=VERSION):
     return seal_record(header, payload)
 
 
-def decode_transform(header, payload, source):
+def decode_transform(header: CompactHeader, payload: bytes, source: str) -> FloatArray:
     rows, cols = header.rows, header.cols
+    q, precision = header.q, header.precision
+    assert q is not None and precision is not None        # a transform header's words (parse_compact_header)
     n_contexts = 3 + 2 * _FREQ_CLASSES
     streams = unpack_streams(payload, n_contexts, 4 * rows * cols + 2 * rows, source)
     if streams[0].size != rows:
@@ -94,7 +97,7 @@ def decode_transform(header, payload, source):
     first = v1[present] - 1
     if np.any(first < 0) or np.any(lengths < 1) or np.any(first + lengths > cols):
         raise RecordError(f"the payload has a row span outside 1..{cols}", None, source)
-    contexts = _coefficient_contexts(header.mode, lengths, header.q)
+    contexts = _coefficient_contexts(header.mode, lengths, q)
     counts = np.bincount(contexts, minlength=n_contexts)
     if any(streams[c].size != counts[c] for c in range(3, n_contexts)):
         raise RecordError("the payload's coefficient counts do not match its row spans", None, source)
@@ -102,11 +105,11 @@ def decode_transform(header, payload, source):
     offsets = np.concatenate([[0], np.cumsum([s.size for s in streams[3:]])[:-1]])
     flat = np.concatenate(streams[3:]) if contexts.size else np.zeros(0, np.int64)
     coefficients = flat[offsets[contexts - 3] + rank] if contexts.size else flat
-    sizes = np.array([_coefficient_layout(header.mode, n, header.q)[0].size for n in lengths.tolist()], np.int64)
+    sizes = np.array([_coefficient_layout(header.mode, n, q)[0].size for n in lengths.tolist()], np.int64)
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
     if starts.size:
         coefficients[starts] = np.cumsum(coefficients[starts])
-    values = coefficients / 10.0 ** header.precision
+    values = coefficients / 10.0 ** precision
     z = np.full((rows, cols), np.nan)
     for n in np.unique(lengths):
         members = np.nonzero(lengths == n)[0]

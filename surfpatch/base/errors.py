@@ -6,6 +6,8 @@ and log it and go on.  This module imports nothing, so ``surfpatch --help`` and 
 daemons' settings can use it without loading the numerics.
 """
 
+from types import ModuleType
+
 __all__ = ["SurfpatchError", "InputError", "RecordError", "import_extra"]
 
 
@@ -20,13 +22,13 @@ class InputError(SurfpatchError):
 class RecordError(SurfpatchError):
     """A malformed record.  ``line`` is the 1-based line number, or None."""
 
-    def __init__(self, message, line=None, source="record"):
+    def __init__(self, message: str, line: "int | None" = None, source: str = "record") -> None:
         self.message, self.line, self.source = message, line, source
         where = f"{source}: line {line}: " if line is not None else f"{source}: "
         super().__init__(where + message)
 
 
-def import_extra(module, extra, purpose, error=InputError):
+def import_extra(module: str, extra: str, purpose: str, error: "type[Exception]" = InputError) -> "ModuleType":
     """``module``, imported; if it is not installed, one line naming the extra that
     brings it (``pip install 'surfpatch[EXTRA]'``).  The core install leaves open3d
     (``mesh``) and matplotlib (``report``) out."""

@@ -3,17 +3,19 @@ and its small modules of names and errors, costs nothing until a function is use
 
 import importlib
 import sys
+from collections.abc import Callable
+from typing import Any
 
 __all__ = ["lazy_exports"]
 
 
-def lazy_exports(package, exports):
+def lazy_exports(package: str, exports: "dict[str, str]") -> "tuple[Callable[[str], Any], Callable[[], list[str]]]":
     """(``__getattr__``, ``__dir__``) for ``package`` whose public names are the keys of
     ``exports`` (name -> the relative module that defines it), plus what it already has.
     Call it from the package's ``__init__``, which is in ``sys.modules`` by then."""
     namespace = vars(sys.modules[package])
 
-    def __getattr__(name):
+    def __getattr__(name: str) -> Any:
         module = exports.get(name)
         if module is None:
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
@@ -21,7 +23,7 @@ def lazy_exports(package, exports):
         namespace[name] = value          # the next look-up is a plain attribute
         return value
 
-    def __dir__():
+    def __dir__() -> "list[str]":
         return sorted(set(namespace.get("__all__", ())) | set(exports))
 
     return __getattr__, __dir__

@@ -108,7 +108,7 @@ def _flag_context(valid, i, r, c, r0, c0, dr, dc, cols):
     return west * 3 + north
 
 
-def layout(delta):
+def layout(delta: bool) -> "tuple[int, int, int]":
     """(first spatial, first temporal context, number of contexts) of the residual section."""
     temporal = SPATIAL * STRIDES
     return 0, temporal, temporal + (TEMPORAL * STRIDES if delta else 0)
