@@ -24,7 +24,7 @@ _EXPORTS = {
     "Grid": ".grid", "Camera": ".camera", "rays_cache_bytes": ".camera",
     "encode": ".codecs", "decode": ".codecs", "PaperCodec": ".codecs", "CompactCodec": ".codecs",
     "CompactCodecV2": ".codecs",
-    "Codec": ".codecs", "get_codec": ".codecs", "register_codec": ".codecs", "registered_codecs": ".codecs",
+    "Codec": ".codecs", "StreamEncoder": ".codecs", "StreamDecoder": ".codecs", "get_codec": ".codecs", "register_codec": ".codecs", "registered_codecs": ".codecs",
     "record_codec": ".codecs", "declared_shape": ".codecs",
     "profile_codec": ".codecs", "PROFILES": ".codecs", "choose_codec": ".codecs", "OptionConflict": ".codecs",
     "CODEC_DEFAULTS": ".codecs",

@@ -29,7 +29,7 @@ from .params import CODEC_DEFAULTS, CODEC_OPTIONS, CODEC_PARAMS
 from .quality import check_q
 from .records import MAX_SAMPLES, TRANSFORMS, dumps, loads, record_lines, resolve_precision
 
-__all__ = ["Codec", "PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec", "register_codec", "registered_codecs",
+__all__ = ["Codec", "StreamEncoder", "StreamDecoder", "PaperCodec", "CompactCodec", "CompactCodecV2", "get_codec", "register_codec", "registered_codecs",
            "record_codec", "declared_shape", "profile_codec", "PROFILES", "choose_codec", "OptionConflict",
            "CODEC_DEFAULTS", "FrameStreamEncoder", "FrameStreamDecoder", "encode", "decode"]
 

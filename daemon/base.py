@@ -20,11 +20,17 @@ Signal handlers only set flags (:class:`.lifecycle.Signals`); the loop acts on t
 
 import time
 from collections import Counter
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from surfpatch.base import SurfpatchError
 
+from .config import Settings
 from .lifecycle import SequenceGaps, Signals, Watchdog, bind_retrying, network_socket, open_context, \
     raise_descriptor_limit, sd_notify, setup_logging
+
+if TYPE_CHECKING:
+    from .links import LinkWatch
 
 __all__ = ["Daemon"]
 
@@ -37,18 +43,23 @@ class Daemon:
     settings_table: list = []            # the subclass's: its config.Setting rows
     poll_ms = 100
 
-    def __init__(self, settings, reload_settings=None, emit=print):
+    def __init__(self, settings: Settings, reload_settings: "Callable[[], Settings] | None" = None,
+                 emit: "Callable[[Any], object]" = print) -> None:
         self.settings = settings
         self._reload_settings = reload_settings
         self.emit = emit
         self.log = setup_logging(f"surfpatch.{self.name}", settings["log-format"], settings["log-level"])
-        self.counts = Counter()          # plain mirror of the metrics, for the summary
-        self.reason_metrics = {}         # "error" / "drop" -> its labelled Prometheus counter
+        self.counts: "Counter[str]" = Counter()          # plain mirror of the metrics, for the summary
+        self.reason_metrics: "dict[str, Any]" = {}       # "error" / "drop" -> its labelled Prometheus counter
         self.sequences = SequenceGaps()
         self.subscribers = 0
         self._waiting = settings.get("wait-subscribers", 0) > 0
-        self.curve = self.publisher = self.metrics_server = self.poller = None
-        self.link_watches = []           # a LinkWatch per connecting socket (:mod:`.links`)
+        # Opened by run(): a CurveServer, the PUB/XPUB socket, the /metrics server, the poller.
+        self.curve: Any = None
+        self.publisher: Any = None
+        self.metrics_server: Any = None
+        self.poller: Any = None
+        self.link_watches: "list[LinkWatch]" = []        # one per connecting socket (:mod:`.links`)
         self.watchdog = Watchdog()       # ticked by the loop, and by long work in it (a large mesh)
 
     # ----------------------------------------------------------- the subclass's part
@@ -87,11 +98,11 @@ class Daemon:
     def _close_sockets(self):
         """Close the daemon's own sockets (the publisher is closed by :meth:`_close`)."""
 
-    def summary(self):
+    def summary(self) -> "dict[str, Any]":
         raise NotImplementedError
 
     # --------------------------------------------------------------------- shared
-    def run(self, signals=None):
+    def run(self, signals: "Signals | None" = None) -> int:
         """Serve until SIGTERM/SIGINT; return the exit status."""
         import zmq
         self.zmq = zmq
@@ -182,7 +193,7 @@ class Daemon:
         self.publisher = sock
         return sock
 
-    def reload(self):
+    def reload(self) -> None:
         """SIGHUP: the settings that reload, then the CURVE client keys.  A refused
         reload keeps everything that runs and is logged; a revoked key resets every
         session, since ZAP only runs at the handshake."""

@@ -27,10 +27,13 @@ import json
 import os
 import re
 from collections import deque
+from collections.abc import Callable, Iterable
+from os import PathLike
 from pathlib import Path
+from typing import Any, TextIO
 
 from .spool import write_atomically
-from .wire import pack_parts
+from .wire import Parts, pack_parts
 
 __all__ = ["Checkpoint", "Quarantine", "LOG_NAME"]
 
@@ -89,7 +92,8 @@ class Checkpoint:
 
     FILE = "position.json"
 
-    def __init__(self, folder, positions, log_bytes, max_log_bytes, problems=()):
+    def __init__(self, folder: "str | PathLike[str]", positions: "dict[str, tuple[int, int]]", log_bytes: int,
+                 max_log_bytes: int, problems: "Iterable[str]" = ()) -> None:
         self.folder = Path(folder)
         self.positions = positions
         self.log_bytes = log_bytes
@@ -97,7 +101,8 @@ class Checkpoint:
         self.problems = list(problems)          # what was wrong with the files found (the daemon logs them)
 
     @classmethod
-    def open(cls, folder, reliable=True, max_log_bytes=256 << 20, report=None):
+    def open(cls, folder: "str | PathLike[str]", reliable: bool = True, max_log_bytes: int = 256 << 20,
+             report: "Callable[[str], object] | None" = None) -> "Checkpoint":
         """The checkpoint in ``folder``.  A live receiver (not ``reliable``) has no
         position: its log only loses a torn last line, whatever a checkpoint from an
         earlier reliable run says.  ``report(line)`` is told what was wrong with the
@@ -120,11 +125,12 @@ class Checkpoint:
             _cut_torn_tail(log)
             if reliable:
                 positions = _positions_from_log(log)
-        for problem in problems if report is not None else ():
-            report(problem)
+        if report is not None:
+            for problem in problems:
+                report(problem)
         return cls(folder, positions, log_bytes, max_log_bytes, problems)
 
-    def rotated(self, log):
+    def rotated(self, log: "TextIO") -> "TextIO":
         """The log to write on: ``log``, or a new one when it passed ``max_log_bytes``
         (the old one is ``frames.jsonl.1``).  A live receiver calls it as it writes; a
         reliable one's :meth:`save` does."""
@@ -134,7 +140,7 @@ class Checkpoint:
         os.replace(self.folder / LOG_NAME, self.folder / f"{LOG_NAME}.1")
         return open(self.folder / LOG_NAME, "a", buffering=1)
 
-    def save(self, positions, log):
+    def save(self, positions: "dict[str, tuple[int, int]]", log: "TextIO") -> "TextIO":
         """Checkpoint ``positions`` with the open log file ``log`` (flushed and fsynced
         by the caller); return the log to write on (a new one when it rotated)."""
         self.positions = dict(positions)
@@ -166,17 +172,18 @@ def _on_disk(stem):
 class Quarantine:
     """``folder``: the records a sink could not store, the newest within ``max_bytes``."""
 
-    def __init__(self, folder, max_bytes):
+    def __init__(self, folder: "str | PathLike[str]", max_bytes: int) -> None:
         self.folder = Path(folder)
         self.max_bytes = max_bytes
-        self.kept = deque()                      # (stem, bytes), oldest first
+        self.kept: "deque[tuple[Path, int]]" = deque()     # (stem, bytes), oldest first
         self.evicted = 0
         if self.folder.is_dir():
             for path in sorted(self.folder.glob("*.msg")):
                 self.kept.append((path.with_suffix(""), _on_disk(path.with_suffix(""))))
         self.bytes = sum(size for _, size in self.kept)
 
-    def keep(self, parts, reason, error, received_ns, sensor=None, seq=None, **fields):
+    def keep(self, parts: Parts, reason: str, error: str, received_ns: int, sensor: "str | None" = None,
+             seq: "int | None" = None, **fields: Any) -> Path:
         """Store one message and why; return the path of its frames.  OSError (a full
         disk) goes to the caller, which counts it."""
         self.folder.mkdir(parents=True, exist_ok=True)

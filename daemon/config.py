@@ -14,8 +14,11 @@ setting the others make moot (``spool`` with ``delivery = "live"``, a setting's
 options (:func:`surfpatch.codec.choose_codec`): what any layer sets must take effect.
 """
 
+import argparse
 import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 try:
     import tomllib
@@ -71,7 +74,7 @@ class Setting:
     type: type
     default: object
     help: str
-    check: object = None
+    check: "Callable[[Any], object] | None" = None
     metavar: "str | None" = None
     reloadable: bool = False     # takes effect on SIGHUP
     #: ``(other setting, its values)``: this one applies only when the other has one
@@ -79,23 +82,23 @@ class Setting:
     needs: "tuple | None" = None
 
     @classmethod
-    def of_codec(cls, name, default=None, applies=""):
+    def of_codec(cls, name: str, default: Any = None, applies: str = "") -> "Setting":
         """The reloadable setting of codec parameter ``name``, from its declaration
         (:data:`surfpatch.codec.params.CODEC_PARAMS`): its type, check, metavar and help;
         ``default`` is the daemon's (None: the codec's), ``applies`` says to which profile."""
         param = CODEC_PARAMS[name]
 
-        def check(value):
+        def check(value: Any) -> None:
             param.parse(value)
-        check.options = param.choices
+        check.options = param.choices  # type: ignore[attr-defined]
         return cls(name, param.type, param.default if default is None else default,
                    f"{applies}: {param.help}" if applies else param.help, check, param.metavar, reloadable=True)
 
     @property
-    def env(self):
+    def env(self) -> str:
         return "SURFPATCH_" + self.name.upper().replace("-", "_")
 
-    def convert(self, value, layer):
+    def convert(self, value: Any, layer: str) -> Any:
         try:
             value = self._typed(value)
             if self.check is not None and value is not None:
@@ -283,13 +286,13 @@ RECEIVER_SETTINGS = [
 ]
 
 
-def add_arguments(parser, table):
+def add_arguments(parser: "argparse.ArgumentParser | argparse._ArgumentGroup", table: "list[Setting]") -> None:
     """argparse options for every setting of ``table``; unset options stay None."""
     for setting in table:
         flag = f"--{setting.name}"
         options = getattr(setting.check, "options", None)
         metavar = setting.metavar or ("{" + ",".join(options) + "}" if options else None)
-        kwargs = {"dest": setting.name.replace("-", "_"), "default": None, "metavar": metavar,
+        kwargs: "dict[str, Any]" = {"dest": setting.name.replace("-", "_"), "default": None, "metavar": metavar,
                   "help": f"{setting.help} (default: {format_value(setting.default)}; env {setting.env})"
                   .replace("%", "%%")}
         if setting.type is list:
@@ -367,17 +370,18 @@ class Settings(dict):
     came from (``--q``, the TOML file's path, ``SURFPATCH_Q``), for the checks that
     refuse a setting that would be ignored."""
 
-    def __init__(self, values, given=None):
+    def __init__(self, values: "dict[str, Any]", given: "dict[str, str] | None" = None) -> None:
         super().__init__(values)
         self.given = dict(given or {})
 
-    def spell(self, name):
+    def spell(self, name: str) -> str:
         """How a message names setting ``name``: as its layer spells it."""
         layer = self.given.get(name, f"--{name}")
         return layer if layer == f"--{name}" else f"{name} (from {layer})"
 
 
-def resolve(table, cli=None, environ=None):
+def resolve(table: "list[Setting]", cli: "dict[str, Any] | None" = None,
+            environ: "Mapping[str, str] | None" = None) -> Settings:
     """:class:`Settings`: defaults < TOML file < environment < command line; a setting
     set where its ``needs`` do not hold is a ConfigError."""
     cli = cli or {}
@@ -416,7 +420,7 @@ def _check_needs(table, settings):
                               f"here: drop it, or add {wanted}")
 
 
-def format_config(table, values):
+def format_config(table: "list[Setting]", values: Settings) -> str:
     """The resolved settings as TOML (what --print-config shows).  Settings left at
     their defaults are comments: read back, the file sets what was set, and nothing a
     profile or delivery mode would ignore (``q`` with compact, ``spool`` with live)."""

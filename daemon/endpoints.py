@@ -21,7 +21,7 @@ _SCHEMES = ("tcp", "ipc", "inproc")
 _HOST = re.compile(r"\[[0-9A-Fa-f:.%A-Za-z]+\]|[A-Za-z0-9_.-]+")
 
 
-def check_endpoint(endpoint, bind=False):
+def check_endpoint(endpoint: str, bind: bool = False) -> str:
     """``endpoint`` if a socket can ``bind`` (else connect) to it as written; a
     ValueError of one line saying what is wrong otherwise."""
     if not isinstance(endpoint, str) or "://" not in endpoint:

@@ -6,16 +6,18 @@ NaN = invalid) and header fields (``pitch_mm``, ``camera``); the codec works on 
 receiver's republished grids and replay agree on the conventions.
 """
 
+from typing import Any
+
 import numpy as np
 
 from surfpatch.codec import Grid
 
-from .wire import WireError, frame_array
+from .wire import Message, WireError, frame_array
 
 __all__ = ["frame_grid", "grid_frame"]
 
 
-def frame_grid(message):
+def frame_grid(message: Message) -> Grid:
     """The Grid of a validated frame message: invalid = 0 (uint16) or NaN (float).
 
     ``Grid.of_frame``: a uint16 frame stays the integers it came as (the compact
@@ -29,7 +31,7 @@ def frame_grid(message):
     return Grid.of_frame(depth, pitch[0], pitch[1], camera=message.camera)
 
 
-def grid_frame(grid, floats=False):
+def grid_frame(grid: Grid, floats: bool = False) -> "tuple[Any, dict[str, Any]]":
     """(depth array, header fields) of a grid for :func:`.wire.pack_frame`: uint16 mm
     where every valid value is an integer in 1..65535 (what a depth camera sends),
     float32 mm with NaN otherwise, or always with ``floats``."""

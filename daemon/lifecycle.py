@@ -17,17 +17,22 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import zmq
 
 __all__ = ["host_name", "raise_descriptor_limit", "sd_notify", "Signals", "Watchdog", "setup_logging", "open_context",
            "network_socket", "SequenceGaps", "recv_bounded", "TooManyParts", "bind_retrying"]
 
 
-def host_name():
+def host_name() -> str:
     """The host name as a receiver name (characters a name may not have become '-')."""
     return re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "receiver"
 
 
-def raise_descriptor_limit(cap=1 << 16):
+def raise_descriptor_limit(cap: int = 1 << 16) -> "int | None":
     """Raise the soft limit on open files to the hard one (at most ``cap``): a flood of
     idle connections took the last of 1,024 descriptors and the spool could open no
     file.  (The units set ``LimitNOFILE=65536`` themselves.)  Return the limit now."""
@@ -43,7 +48,7 @@ def raise_descriptor_limit(cap=1 << 16):
     return soft
 
 
-def sd_notify(message):
+def sd_notify(message: str) -> bool:
     """Send ``message`` (e.g. ``"READY=1"``) to systemd; True if it was sent."""
     address = os.environ.get("NOTIFY_SOCKET")
     if not address:
@@ -62,12 +67,12 @@ def sd_notify(message):
 class Signals:
     """Flags set by SIGTERM / SIGINT (``stop``) and SIGHUP (``reload``)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.stop = False
         self.reload = False
-        self.stop_signal = None
+        self.stop_signal: "int | None" = None
 
-    def install(self):
+    def install(self) -> "Signals":
         signal.signal(signal.SIGTERM, self._on_stop)
         signal.signal(signal.SIGINT, self._on_stop)
         signal.signal(signal.SIGHUP, self._on_reload)
@@ -82,14 +87,14 @@ class Signals:
 
 
 class Watchdog:
-    def __init__(self):
+    def __init__(self) -> None:
         usec = os.environ.get("WATCHDOG_USEC")
         pid = os.environ.get("WATCHDOG_PID")
-        enabled = usec and usec.isdigit() and (not pid or pid == str(os.getpid()))
-        self.interval_s = int(usec) / 2e6 if enabled else None
+        enabled = bool(usec and usec.isdigit() and (not pid or pid == str(os.getpid())))
+        self.interval_s = int(usec) / 2e6 if enabled and usec else None
         self._last = 0.0
 
-    def tick(self):
+    def tick(self) -> None:
         if self.interval_s is not None and time.monotonic() - self._last >= self.interval_s:
             sd_notify("WATCHDOG=1")
             self._last = time.monotonic()
@@ -139,7 +144,7 @@ def stderr_is_journal(environ=None, stream=None):
     return (status.st_dev, status.st_ino) == (device, inode)
 
 
-def setup_logging(name, log_format="plain", level="info"):
+def setup_logging(name: str, log_format: str = "plain", level: str = "info") -> logging.Logger:
     """A logger writing to stderr in plain text or JSON lines; ``extra={"fields": {...}}``
     adds structured fields.  Under journald each line carries its priority."""
     handler = logging.StreamHandler(sys.stderr)
@@ -152,7 +157,7 @@ def setup_logging(name, log_format="plain", level="info"):
     return logger
 
 
-def open_context(open_sockets, name):
+def open_context(open_sockets: "Callable[[zmq.Context[Any]], object]", name: str) -> "zmq.Context[Any]":
     """A ZeroMQ context with a daemon's sockets opened by ``open_sockets(context)``; on
     failure the context is destroyed and a bind/connect error becomes one clear
     SurfpatchError naming the daemon."""
@@ -171,7 +176,7 @@ def open_context(open_sockets, name):
     return context
 
 
-def network_socket(context, kind, linger_ms=0):
+def network_socket(context: "zmq.Context[Any]", kind: int, linger_ms: int = 0) -> "zmq.Socket[bytes]":
     """A socket that may cross hosts: ZeroMQ heartbeats notice a frozen or vanished peer
     within seconds (ping every 1 s, give up after 5 s without traffic), a peer that does
     not finish its handshake within 5 s is closed, reconnection
@@ -207,10 +212,10 @@ class SequenceGaps:
     A number lower than the last (a restarted scanner starting again at 0) is no gap;
     tracking goes on from it."""
 
-    def __init__(self):
-        self.last = {}
+    def __init__(self) -> None:
+        self.last: "dict[str, int]" = {}
 
-    def missing_before(self, sensor, seq):
+    def missing_before(self, sensor: str, seq: int) -> int:
         last = self.last.get(sensor)
         self.last[sensor] = seq
         return seq - last - 1 if last is not None and seq > last + 1 else 0
@@ -233,7 +238,8 @@ def _user_id(frame):
         return None
 
 
-def recv_bounded(sock, max_parts, flags=0, properties=None):
+def recv_bounded(sock: "zmq.Socket[bytes]", max_parts: int, flags: int = 0,
+                 properties: "dict[str, Any] | None" = None) -> "list[Any]":
     """The frames of the next message, at most ``max_parts`` of them: bytes, or for
     a frame over 64 KiB (a depth frame) a memoryview of ZeroMQ's own buffer, which
     spares the main thread a copy of every frame.
@@ -260,7 +266,7 @@ def recv_bounded(sock, max_parts, flags=0, properties=None):
     return parts
 
 
-def bind_retrying(sock, endpoint, timeout_s=5.0):
+def bind_retrying(sock: "zmq.Socket[bytes]", endpoint: str, timeout_s: float = 5.0) -> None:
     """Bind, retrying while the address is still held: a socket closed a moment ago (a
     re-created server socket) releases its port in ZeroMQ's I/O thread, not at once."""
     import errno

@@ -15,6 +15,11 @@ is reported as ``peer`` and left to libzmq.
 """
 
 import time
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import zmq
 
 __all__ = ["LinkWatch"]
 
@@ -23,7 +28,8 @@ class LinkWatch:
     """The monitor of ``sock``, which connects to ``endpoints``; ``report(kind,
     endpoint)`` hears ``"dropped"`` (reconnected here) or ``"peer"`` (libzmq retries)."""
 
-    def __init__(self, sock, endpoints, report, grace_s=0.5, clock=time.monotonic):
+    def __init__(self, sock: "zmq.Socket[bytes]", endpoints: "Iterable[str]", report: "Callable[[str, str], object]",
+                 grace_s: float = 0.5, clock: "Callable[[], float]" = time.monotonic) -> None:
         import zmq
         self.zmq = zmq
         self.sock = sock
@@ -32,9 +38,9 @@ class LinkWatch:
         self.grace_s = grace_s
         self.clock = clock
         self.monitor = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED | zmq.EVENT_CONNECT_RETRIED)
-        self.pending = []                  # (time, endpoint) of disconnects not yet retried
+        self.pending: "list[tuple[float, str]]" = []     # (time, endpoint) of disconnects not yet retried
 
-    def check(self):
+    def check(self) -> None:
         """Read the monitor; reconnect what libzmq gave up."""
         from zmq.utils.monitor import parse_monitor_message
         zmq = self.zmq
@@ -57,6 +63,6 @@ class LinkWatch:
             self.sock.connect(endpoint)
             self.report("dropped", endpoint)
 
-    def close(self):
+    def close(self) -> None:
         self.sock.disable_monitor()
         self.monitor.close(linger=0)

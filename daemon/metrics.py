@@ -10,7 +10,16 @@
   ``surfpatch_build_info{daemon, version, codec_id}``; no ``_created`` series.
 """
 
+from collections.abc import Callable, Iterable, Iterator
 from importlib import metadata
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from prometheus_client import CollectorRegistry, Counter, Gauge
+    from prometheus_client.core import Metric
+
+    from .delivery import ReliableSender
+    from .spool import Spool
 
 __all__ = ["new_registry", "reason_counter", "held_gauge", "SensorLabels", "MAX_SENSORS", "WIRE_REASONS",
            "SpoolCollector", "MetricsServer"]
@@ -23,7 +32,7 @@ WIRE_REASONS = ("bad_parts", "bad_signature", "bad_version", "bad_topic", "bad_h
                 "bad_checksum")
 
 
-def new_registry(daemon, codec_id=""):
+def new_registry(daemon: str, codec_id: str = "") -> "CollectorRegistry":
     """A registry of the daemon's own, with the process, platform and build metrics."""
     from prometheus_client import CollectorRegistry, Gauge, PlatformCollector, ProcessCollector
     from prometheus_client import disable_created_metrics
@@ -41,7 +50,8 @@ def new_registry(daemon, codec_id=""):
     return registry
 
 
-def reason_counter(name, documentation, reasons, registry):
+def reason_counter(name: str, documentation: str, reasons: "Iterable[str]",
+                   registry: "CollectorRegistry") -> "Counter":
     """A counter labelled by ``reason``, every known reason present at 0."""
     from prometheus_client import Counter
     counter = Counter(name, documentation, ["reason"], registry=registry)
@@ -50,7 +60,8 @@ def reason_counter(name, documentation, reasons, registry):
     return counter
 
 
-def held_gauge(name, documentation, sources, registry):
+def held_gauge(name: str, documentation: str, sources: "dict[str, Callable[[], float]]",
+               registry: "CollectorRegistry") -> "Gauge":
     """A gauge labelled ``what``, each value read at scrape time from ``sources[what]()``
     (what a daemon holds: cache bytes, decoders, queued records)."""
     from prometheus_client import Gauge
@@ -64,9 +75,9 @@ class SensorLabels:
     """The ``sensor`` label value of each sensor: its own name for the first
     :data:`MAX_SENSORS`, ``other`` after that."""
 
-    def __init__(self, limit=MAX_SENSORS):
+    def __init__(self, limit: int = MAX_SENSORS) -> None:
         self.limit = limit
-        self._known = set()
+        self._known: "set[str]" = set()
 
     def __call__(self, sensor):
         if sensor in self._known:
@@ -92,11 +103,11 @@ class SpoolCollector:
       ``..._resent_total`` (records sent again to a receiver that came back).
     Gaps the receivers are told of are ``surfpatch_encoder_drops_total{reason="spool_gap"}``."""
 
-    def __init__(self, spool, sender, clock=None):
+    def __init__(self, spool: "Spool", sender: "ReliableSender", clock: "Callable[[], float] | None" = None) -> None:
         import time
         self.spool, self.sender, self.clock = spool, sender, clock or time.monotonic    # the spool's ages
 
-    def collect(self):
+    def collect(self) -> "Iterator[Metric]":
         from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
         spool = self.spool
         segments = list(spool.segments)
@@ -135,7 +146,8 @@ class MetricsServer:
     a new one), and a request is read into at most 8 KiB.  A scrape answers while any
     number of clients sit idle."""
 
-    def __init__(self, registry, host, port, timeout_s=5.0, max_connections=64):
+    def __init__(self, registry: "CollectorRegistry", host: str, port: int, timeout_s: float = 5.0,
+                 max_connections: int = 64) -> None:
         import selectors
         import socket
         import threading
@@ -145,7 +157,7 @@ class MetricsServer:
         self.port = self.listener.getsockname()[1]
         self.selector = selectors.DefaultSelector()
         self.selector.register(self.listener, selectors.EVENT_READ)
-        self.clients = {}                                # socket -> [deadline, received, to send]
+        self.clients: "dict[socket.socket, list[Any]]" = {}   # socket -> [deadline, received, to send]
         self.failures = 0                                # turns that raised (each closed every client)
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._serve, name="metrics", daemon=True)
@@ -185,7 +197,7 @@ class MetricsServer:
         self.listener.close()
 
     @property
-    def alive(self):
+    def alive(self) -> bool:
         """Whether the server thread still serves (the daemons check, and restart it)."""
         return self.thread.is_alive()
 
@@ -232,6 +244,6 @@ class MetricsServer:
         self.clients[sock] = [now + self.timeout_s, b"", None]
         self.selector.register(sock, selectors.EVENT_READ)
 
-    def shutdown(self):
+    def shutdown(self) -> None:
         self._stop.set()
         self.thread.join(2)

@@ -2,9 +2,14 @@
 of each sensor kept), and the check of its output settings."""
 
 from collections import OrderedDict, deque
+from collections.abc import Callable, Iterable, Mapping
+from os import PathLike
 from pathlib import Path
+from typing import Any
 
-from surfpatch.codec import SurfpatchError, save_grid
+from surfpatch.codec import Grid, SurfpatchError, save_grid
+
+from .wire import Message
 
 __all__ = ["SAVE_FORMATS", "SAVE_MAX_SAMPLES", "SavedFiles", "LastGrids", "check_outputs"]
 
@@ -20,7 +25,7 @@ SAVE_FORMATS = ("npy", "png", "ply", "obj", "pcd", "points")
 SAVE_MAX_SAMPLES = {"obj": 1 << 20, "ply": 1 << 23}
 
 
-def check_outputs(s):
+def check_outputs(s: "Mapping[str, Any]") -> None:
     """SurfpatchError (one line) for output settings a receiver cannot start with."""
     for ext in s["save"]:
         if ext not in SAVE_FORMATS:
@@ -35,16 +40,18 @@ class SavedFiles:
     """Writes each frame's --save files as ``<sensor>_<seq>.<ext>``; ``keep`` > 0 keeps
     only the files of a sensor's last ``keep`` frames."""
 
-    def __init__(self, out, keep=0, progress=None):
-        self.out, self.keep, self.progress = Path(out) if out else None, keep, progress
-        self.history = {}                         # sensor -> deque of each frame's paths
+    def __init__(self, out: "str | PathLike[str]", keep: int = 0,
+                 progress: "Callable[[], object] | None" = None) -> None:
+        self.out, self.keep, self.progress = Path(out), keep, progress
+        self.history: "dict[str, deque[list[Path]]]" = {}      # sensor -> deque of each frame's paths
 
-    def write(self, message, grid, types):
+    def write(self, message: Message, grid: Grid, types: "Iterable[str]") -> "list[tuple[str, Exception]]":
         """Write the files; return the failures as (type, exception) pairs.  A frame a
         type cannot hold (a PNG of negative depths) or a full disk fails that type
         only: the others and the stream go on (exiting would crash-loop a reliable
         receiver on the same record for ever)."""
-        paths, failed = [], []
+        paths: "list[Path]" = []
+        failed: "list[tuple[str, Exception]]" = []
         for ext in types:
             name = f"{message.sensor}_{message.seq:08d}" + ("_points.ply" if ext == "points" else f".{ext}")
             path = self.out / name
@@ -72,15 +79,15 @@ class LastGrids:
     """--save-last: each sensor's last (message, grid), for the last ``limit`` sensors
     seen (a flood of sensor names must not keep a grid each)."""
 
-    def __init__(self, limit):
+    def __init__(self, limit: int) -> None:
         self.limit = limit
-        self._last = OrderedDict()
+        self._last: "OrderedDict[str, tuple[Message, Grid]]" = OrderedDict()
 
-    def keep(self, message, grid):
+    def keep(self, message: Message, grid: Grid) -> None:
         self._last[message.sensor] = (message, grid)
         self._last.move_to_end(message.sensor)
         while len(self._last) > self.limit:
             self._last.popitem(last=False)
 
-    def values(self):
+    def values(self) -> "list[tuple[Message, Grid]]":
         return list(self._last.values())

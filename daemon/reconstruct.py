@@ -8,10 +8,14 @@ and checks each message as it arrives).  Neither touches a socket or a file.
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 
-from surfpatch.codec import densify, get_codec, output_rows
+from surfpatch.codec import Grid, StreamDecoder, densify, get_codec, output_rows
 
-from .wire import WireError, unpack
+from .wire import Message, Parts, WireError, unpack
+
+#: A record stream: its sensor and its codec config (as text; None when it has none).
+StreamKey = tuple[str, "str | None"]
 
 __all__ = ["reconstruct", "reconstruct_message", "stream_key", "not_a_record", "StreamDecoders", "MAX_STREAMS"]
 
@@ -26,30 +30,31 @@ class StreamDecoders:
     dropped first (its next delta record is then refused until a key frame, as after
     a loss).  ``get`` and item assignment as a dict's; safe from several threads."""
 
-    def __init__(self, limit=MAX_STREAMS):
+    def __init__(self, limit: int = MAX_STREAMS) -> None:
         self.limit = limit
-        self._decoders = OrderedDict()
+        self._decoders: "OrderedDict[StreamKey, StreamDecoder]" = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key):
+    def get(self, key: "StreamKey") -> "StreamDecoder | None":
         with self._lock:
             decoder = self._decoders.get(key)
             if decoder is not None:
                 self._decoders.move_to_end(key)
             return decoder
 
-    def __setitem__(self, key, decoder):
+    def __setitem__(self, key: "StreamKey", decoder: "StreamDecoder") -> None:
         with self._lock:
             self._decoders[key] = decoder
             self._decoders.move_to_end(key)
             while len(self._decoders) > self.limit:
                 self._decoders.popitem(last=False)
 
-    def __len__(self):
+    def __len__(self) -> int:
         return len(self._decoders)
 
 
-def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None, max_samples=None):
+def reconstruct(parts: Parts, densify_m: int = 0, method: str = "laplace", streams: "StreamDecoders | None" = None,
+                timings: "dict[str, float] | None" = None, max_samples: "int | None" = None) -> "tuple[Message, Grid]":
     """Decode (and densify) one record message; return (message, grid).  ``timings``
     (a dict) gets ``decode_s`` and ``densify_s``.  A record whose grid, or densified
     grid, would have more than ``max_samples`` samples is refused (``over_budget``)
@@ -64,7 +69,7 @@ def reconstruct(parts, densify_m=0, method="laplace", streams=None, timings=None
     return message, reconstruct_message(message, densify_m, method, streams, timings, max_samples)
 
 
-def not_a_record(message):
+def not_a_record(message: Message) -> WireError:
     """The ``bad_topic`` WireError of a message that is no record, pointing at the
     likely mistake: frames come from a scanner's endpoint, not the encoder's."""
     hint = ("; frames come from a scanner (or replay, or simulate): connect the receiver to the encoder's "
@@ -72,7 +77,7 @@ def not_a_record(message):
     return WireError("bad_topic", f"the receiver takes record messages, not {message.kind} messages{hint}")
 
 
-def stream_key(message):
+def stream_key(message: Message) -> "StreamKey":
     """The stream a record message decodes in: its sensor and codec config (a stream
     decoder keeps the sensor's previous frame for records coded against it)."""
     try:
@@ -81,8 +86,9 @@ def stream_key(message):
         return message.sensor, None
 
 
-def reconstruct_message(message, densify_m=0, method="laplace", streams=None, timings=None, max_samples=None,
-                        decoded=None):
+def reconstruct_message(message: Message, densify_m: int = 0, method: str = "laplace",
+                        streams: "StreamDecoders | None" = None, timings: "dict[str, float] | None" = None,
+                        max_samples: "int | None" = None, decoded: "Callable[[], object] | None" = None) -> Grid:
     """:func:`reconstruct` of an unpacked message: its grid.  ``decoded()``, when given,
     is called once the stream decoder is done with the record (the rest, densification,
     needs no order)."""

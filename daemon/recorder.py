@@ -20,9 +20,13 @@ the frame's capture time.  :meth:`McapRecorder.close` writes the summary; a file
 short by a crash still holds every chunk written before it.
 """
 
+from collections.abc import Callable
+from os import PathLike
 from pathlib import Path
 
 import numpy as np
+
+from surfpatch.codec import Grid
 
 __all__ = ["McapRecorder", "RECORD_ENCODINGS", "MAX_STAMP_NS"]
 
@@ -39,7 +43,8 @@ MAX_STAMP_NS = (2 ** 31 - 1) * 10 ** 9 + 999_999_999
 class McapRecorder:
     """An MCAP file of reconstructed frames (see the module docstring)."""
 
-    def __init__(self, path, encoding="32FC1", points=False, report=None):
+    def __init__(self, path: "str | PathLike[str]", encoding: str = "32FC1", points: bool = False,
+                 report: "Callable[[str], object] | None" = None) -> None:
         from mcap.writer import CompressionType, Writer
         from rosbags.typesys import Stores, get_typestore
         if encoding not in RECORD_ENCODINGS:
@@ -51,7 +56,7 @@ class McapRecorder:
         self._writer.start(profile="ros2", library="surfpatch")
         self._schemas = {name: self._writer.register_schema(
             name, "ros2msg", self.store.generate_msgdef(name, ros_version=2)[0].encode()) for name in _TYPES}
-        self._channels = {}
+        self._channels: "dict[str, int]" = {}
         self.frames = 0
 
     def _channel(self, topic, msgtype):
@@ -64,7 +69,7 @@ class McapRecorder:
         self._writer.add_message(self._channel(topic, msgtype), log_time=stamp_ns, publish_time=stamp_ns,
                                  data=bytes(self.store.serialize_cdr(message, msgtype)), sequence=seq & 0xFFFFFFFF)
 
-    def write(self, sensor, seq, capture_ns, grid):
+    def write(self, sensor: str, seq: int, capture_ns: int, grid: Grid) -> None:
         """Record one reconstructed frame (a :class:`~surfpatch.codec.Grid`)."""
         types = self.store.types
         prefix = "/" + sensor.replace("-", "_") + "/depth"
@@ -89,7 +94,7 @@ class McapRecorder:
                         _point_cloud(types, header, grid.organised_points_m()), capture_ns, seq)
         self.frames += 1
 
-    def close(self):
+    def close(self) -> None:
         self._writer.finish()
         self._file.close()
 

@@ -10,8 +10,13 @@ after their slot are counted as late.
 
 import sys
 import time
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
 
 from .wire import pack_frame
+
+if TYPE_CHECKING:
+    import zmq
 
 __all__ = ["open_publisher", "publish_stream", "MAX_STAMP_STEP_S"]
 
@@ -20,7 +25,7 @@ __all__ = ["open_publisher", "publish_stream", "MAX_STAMP_STEP_S"]
 MAX_STAMP_STEP_S = 10.0
 
 
-def open_publisher(context, endpoint):
+def open_publisher(context: "zmq.Context[Any]", endpoint: str) -> "zmq.Socket[bytes]":
     """An XPUB socket bound to ``endpoint`` (``tcp://127.0.0.1:*`` picks a free port;
     the socket's ``last_endpoint`` says which)."""
     import zmq
@@ -35,7 +40,9 @@ def open_publisher(context, endpoint):
     return socket
 
 
-def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=None, progress=True, realtime=False):
+def publish_stream(socket: "zmq.Socket[bytes]", frames: "Iterable[tuple[Any, dict[str, Any]]]", fps: float,
+                   sensor_id: str = "sim0", wait_s: float = 10.0, total: "int | None" = None, progress: bool = True,
+                   realtime: bool = False) -> "dict[str, Any]":
     """Publish ``frames``, an iterable of (depth array, header fields), at ``fps`` on a
     bound XPUB ``socket`` (closed at the end); return a summary dict.
 
@@ -47,7 +54,7 @@ def publish_stream(socket, frames, fps, sensor_id="sim0", wait_s=10.0, total=Non
     import zmq
     try:
         if socket.poll(int(wait_s * 1000), zmq.POLLIN) == 0:
-            raise TimeoutError(f"{socket.last_endpoint.decode()}: no subscriber within {wait_s:g} s")
+            raise TimeoutError(f"{socket.getsockopt_string(zmq.LAST_ENDPOINT)}: no subscriber within {wait_s:g} s")
         socket.recv()                             # the subscription message
         period_s = 1.0 / fps
         start = time.monotonic()

@@ -87,7 +87,9 @@ lets be in flight beyond its acknowledgement.  In the spool a record is stored a
 
 import re
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import google_crc32c
 import msgpack
@@ -103,7 +105,7 @@ SIGNATURE = f"surfpatch/{PROTOCOL_MAJOR}".encode("ascii")
 MESSAGE_FRAMES = 4                         # every message has exactly this many frames
 MAX_HEADER_BYTES = 64 * 1024
 MAX_SAMPLES = 2 ** 24                      # 16.7 M samples: 4096 x 4096
-FRAME_DTYPES = {"<u2": np.dtype("<u2"), "<f4": np.dtype("<f4"), "<f8": np.dtype("<f8")}
+FRAME_DTYPES: "dict[str, np.dtype[Any]]" = {"<u2": np.dtype("<u2"), "<f4": np.dtype("<f4"), "<f8": np.dtype("<f8")}
 _DTYPE_KEYS = {np.uint16: "<u2", np.float32: "<f4", np.float64: "<f8"}
 KINDS = ("frame", "record")
 _SENSOR = re.compile(r"[A-Za-z0-9_-]{1,64}\Z")
@@ -112,10 +114,15 @@ _SENSOR = re.compile(r"[A-Za-z0-9_-]{1,64}\Z")
 _UNPACK_LIMITS = dict(max_array_len=32, max_map_len=32, max_str_len=256, max_bin_len=0, max_ext_len=0)
 
 
+#: A message's frames as they cross a socket: bytes, or any buffer of them (a
+#: ``zmq.Frame``, an array's memory).
+Parts = Sequence[Any]
+
+
 class WireError(ValueError):
     """A message that does not follow the wire format; ``reason`` names the check."""
 
-    def __init__(self, reason, message):
+    def __init__(self, reason: str, message: str) -> None:
         self.reason = reason
         super().__init__(message)
 
@@ -124,17 +131,17 @@ class WireError(ValueError):
 class Message:
     kind: str                  # "frame" or "record"
     sensor: str
-    header: dict
+    header: "dict[str, Any]"
     payload: bytes = field(repr=False)
-    camera: object = None      # the header's Camera, parsed once by unpack (None: no camera)
+    camera: Any = None         # the header's Camera, parsed once by unpack (None: no camera)
 
     @property
-    def seq(self):
-        return self.header["seq"]
+    def seq(self) -> int:
+        return int(self.header["seq"])
 
     @property
-    def capture_ns(self):
-        return self.header["capture_ns"]
+    def capture_ns(self) -> int:
+        return int(self.header["capture_ns"])
 
 
 def _check_sensor(sensor):
@@ -152,7 +159,8 @@ def _pack(kind, header, payload):
     return [f"{kind}.{sensor}".encode("ascii"), SIGNATURE, packed, payload]
 
 
-def pack_frame(z, *, sensor, seq, capture_ns, pitch_mm=None, camera=None, pose=None, **extra):
+def pack_frame(z: Any, *, sensor: str, seq: int, capture_ns: int, pitch_mm: "Sequence[float] | None" = None,
+               camera: Any = None, pose: Any = None, **extra: Any) -> "list[bytes]":
     """Multipart frames of a depth frame ``z`` (uint16 mm, or float32/float64 mm);
     ``camera`` a :class:`~surfpatch.codec.Camera` or its config."""
     z = np.asarray(z)
@@ -170,7 +178,8 @@ def pack_frame(z, *, sensor, seq, capture_ns, pitch_mm=None, camera=None, pose=N
     return _pack("frame", header, np.ascontiguousarray(z, dtype=FRAME_DTYPES[key]).tobytes())
 
 
-def pack_record(text, *, sensor, seq, capture_ns, shape, codec, **extra):
+def pack_record(text: "str | bytes", *, sensor: str, seq: int, capture_ns: int, shape: "Sequence[int]",
+                codec: "dict[str, Any]", **extra: Any) -> "list[bytes]":
     """Multipart frames of an ASCII record."""
     payload = text.encode("ascii") if isinstance(text, str) else bytes(text)
     header = {"sensor": sensor, "seq": int(seq), "capture_ns": int(capture_ns), "shape": list(shape),
@@ -260,7 +269,7 @@ def _check_geometry(header):
     return header_camera(header)
 
 
-def header_camera(header):
+def header_camera(header: "dict[str, Any]") -> Any:
     """The :class:`~surfpatch.codec.Camera` of a validated header, or None: its
     ``camera``, or an older sender's ``intrinsics`` at the frame's size.  A camera
     that is not one (not finite, not positive, another size) is ``bad_camera``."""
@@ -279,7 +288,7 @@ def header_camera(header):
     return camera
 
 
-def unpack(parts, checksum=True):
+def unpack(parts: Parts, checksum: bool = True) -> Message:
     """Validate a received multipart message and return a :class:`Message`.
     ``checksum=False`` skips the payload's CRC32C (and only that): for a message this
     process has already unpacked once."""
@@ -289,7 +298,7 @@ def unpack(parts, checksum=True):
     return Message(kind, sensor, header, payload, _check_geometry(header))
 
 
-def frame_array(message):
+def frame_array(message: Message) -> "np.ndarray[Any, Any]":
     """The depth frame of a validated frame message, as a read-only numpy array."""
     if message.kind != "frame":
         raise WireError("bad_topic", "not a frame message")
@@ -316,19 +325,20 @@ class Delivery:
     epoch: int
     seq: int
     extra: int
-    parts: list = field(default_factory=list, repr=False)      # rec: the record's four frames
+    parts: "list[bytes]" = field(default_factory=list, repr=False)      # rec: the record's four frames
     name: "str | None" = None           # hello: the name the receiver claims
     reason: "str | None" = None         # gap: why
 
 
-def pack_delivery(kind, epoch, seq, extra=0, parts=(), name=None, reason=None):
+def pack_delivery(kind: str, epoch: int, seq: int, extra: int = 0, parts: Parts = (), name: "str | None" = None,
+                  reason: "str | None" = None) -> "list[Any]":
     """Frames of a delivery envelope (see the module doc)."""
     optional = name if kind == "hello" else reason if kind == "gap" else None
     tail = list(parts) + ([optional.encode("ascii")] if optional else [])
     return [DELIVERY_SIGNATURE, kind.encode("ascii"), _DELIVERY.pack(epoch, seq, extra)] + tail
 
 
-def unpack_delivery(frames):
+def unpack_delivery(frames: Parts) -> Delivery:
     """The :class:`Delivery` of received envelope frames (a ROUTER's identity frame
     already removed); WireError for anything off."""
     if len(frames) < 3 or bytes(frames[0]) != DELIVERY_SIGNATURE:
@@ -343,7 +353,7 @@ def unpack_delivery(frames):
         raise WireError("bad_header", f"delivery header of {len(frames[2])} bytes, expected {_DELIVERY.size}")
     epoch, seq, extra = _DELIVERY.unpack(bytes(frames[2]))
     if kind in _OPTIONAL_FRAME:
-        words = {}
+        words: "dict[str, Any]" = {}
         if len(frames) > expected:
             word = bytes(frames[expected]).decode("ascii", "replace")
             if not NAME.match(word):
@@ -354,7 +364,7 @@ def unpack_delivery(frames):
     return Delivery(kind.decode(), epoch, seq, extra, [bytes(f) for f in frames[3:]])
 
 
-def pack_parts(parts):
+def pack_parts(parts: Parts) -> bytes:
     """One bytes object of a message's frames, for the spool."""
     out = [_COUNT.pack(len(parts))]
     for part in parts:
@@ -362,7 +372,7 @@ def pack_parts(parts):
     return b"".join(out)
 
 
-def unpack_parts(body, max_parts=4):
+def unpack_parts(body: bytes, max_parts: int = 4) -> "list[bytes]":
     """The frames of :func:`pack_parts` bytes; WireError when they do not add up."""
     if len(body) < _COUNT.size:
         raise WireError("bad_parts", "spooled message too short")
