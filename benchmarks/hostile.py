@@ -133,7 +133,7 @@ def _cost(record, m, method, budget):
 
 def record_budget(work):
     from surfpatch.codec import profile_codec
-    from surfpatch.daemon.encoder import encode_frame
+    from surfpatch.daemon.encoding import encode_frame
     config = profile_codec("compact", max_error_mm=1.0).get_config()
     budget = 1 << 24
 

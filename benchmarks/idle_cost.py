@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from surfpatch.codec import profile_codec, warm_up
-from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.encoding import encode_frame
 
 from .pipeline import frame_messages, render  # the same frames as the pipeline benchmark
 

@@ -42,7 +42,7 @@ import numpy as np
 import zmq
 
 from surfpatch.codec import get_codec, profile_codec
-from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.encoding import encode_frame
 from surfpatch.daemon.grids import frame_grid
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.receiver import reconstruct

@@ -40,7 +40,7 @@ import numpy as np
 import zmq
 
 from surfpatch.codec import Camera, CompactCodec, Grid, densify, warm_up
-from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.encoding import encode_frame
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.replay import open_publisher
 from surfpatch.daemon.wire import pack_frame, pack_record, unpack

@@ -59,9 +59,16 @@ import errno
 import logging
 import time
 from collections import OrderedDict
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-from .wire import NAME, NO_SEQ, START_BELOW, WireError, pack_delivery, unpack_delivery, unpack_parts
+from .wire import NAME, NO_SEQ, START_BELOW, Parts, WireError, pack_delivery, unpack_delivery, unpack_parts
+
+if TYPE_CHECKING:
+    import zmq
+
+    from .spool import Spool
 
 __all__ = ["ReliableSender", "ReliableReceiver", "Peer", "describe_event"]
 
@@ -92,9 +99,12 @@ class ReliableSender:
     ``ttl_s`` of silence.  ``max_record_bytes`` is the encoder's own limit, sent in
     every start."""
 
-    def __init__(self, socket, spool, count=lambda kind, reason, message=None, **fields: None, max_credit=1024,
-                 names=None, declared=(), ttl_s=3600.0, live_s=5.0, max_unacked=4096, max_receivers=256,
-                 max_record_bytes=0, clock=time.monotonic, log=None):
+    def __init__(self, socket: "zmq.Socket[bytes]", spool: "Spool",
+                 count: "Callable[..., object]" = lambda kind, reason, message=None, **fields: None,
+                 max_credit: int = 1024, names: "Callable[[str], str | None] | None" = None,
+                 declared: "Iterable[str]" = (), ttl_s: float = 3600.0, live_s: float = 5.0, max_unacked: int = 4096,
+                 max_receivers: int = 256, max_record_bytes: int = 0, clock: "Callable[[], float]" = time.monotonic,
+                 log: "Callable[[str], object] | None" = None) -> None:
         self.socket = socket
         self.spool = spool
         self.count = count
@@ -106,8 +116,8 @@ class ReliableSender:
         self.max_record_bytes = max_record_bytes
         self.clock = clock
         self.log = log or (lambda message: None)
-        self.peers = {}               # receiver name -> Peer
-        self.started = OrderedDict()  # names sent a start since the spool opened (the latest STARTED_NAMES)
+        self.peers: "dict[str, Peer]" = {}                     # receiver name -> Peer
+        self.started: "OrderedDict[str, None]" = OrderedDict()  # names sent a start since the spool opened
         self.resent = 0               # records sent again after a hello moved a receiver back
         self._opened_s = clock()      # receivers in acks.json from before are given a ttl from here
         for name in self.declared:
@@ -152,7 +162,7 @@ class ReliableSender:
                                                f"refused", receiver=name)
         return False
 
-    def handle(self, frames, user_id=None):
+    def handle(self, frames: Parts, user_id: "str | None" = None) -> None:
         """One message from a receiver (ROUTER frames: routing id first); ``user_id``
         its connection's ZAP user id (CURVE)."""
         if len(frames) < 2:
@@ -228,7 +238,7 @@ class ReliableSender:
         first = self.spool.next_stored(0)
         return self.spool.durable_seq if first is None else first
 
-    def expire(self):
+    def expire(self) -> "list[str]":
         """Forget receivers silent for ``ttl_s`` (declared ones stay): the spool no
         longer keeps records for them.  Return their names.  While the spool is full,
         silence costs an undeclared receiver its place after ``live_s`` already (a
@@ -281,7 +291,7 @@ class ReliableSender:
         peer.next_seq = last + 1
         return True
 
-    def pump(self, budget=256):
+    def pump(self, budget: int = 256) -> int:
         """Send what each receiver's credit allows (at most ``budget`` messages).  A
         receiver whose connection has gone is dropped from the peers (the spool keeps
         its position until it comes back or expires)."""
@@ -333,7 +343,8 @@ class ReliableReceiver:
     durable (:meth:`completed`), which is all a hello or an ack ever names: records
     in the daemon's hands but not yet stored stay in the encoder's spool."""
 
-    def __init__(self, socket, epoch=None, delivered=None, credit=64, hello_s=1.0, name=None, max_bytes=0):
+    def __init__(self, socket: "zmq.Socket[bytes]", epoch: "int | None" = None, delivered: "int | None" = None,
+                 credit: int = 64, hello_s: float = 1.0, name: "str | None" = None, max_bytes: int = 0) -> None:
         self.socket = socket
         self.name = name                        # what it claims to be (CURVE: its key decides)
         self.max_bytes = max_bytes              # the largest record it takes, advertised
@@ -352,27 +363,27 @@ class ReliableReceiver:
         self.socket.send_multipart(pack_delivery(kind, self.epoch or 0, seq, extra,
                                                  name=self.name if kind == "hello" else None))
 
-    def hello(self):
+    def hello(self) -> None:
         self._send("hello")
         self.counts["hellos"] += 1
         self.heard_s = time.monotonic()
 
-    def ack(self):
+    def ack(self) -> None:
         self._send("ack")
 
-    def completed(self, epoch, seq):
+    def completed(self, epoch: "int | None", seq: int) -> None:
         """The daemon has stored everything through ``seq`` of ``epoch``: the position
         its acks and hellos name from now on."""
         self.done_epoch, self.done = epoch, seq
 
-    def tick(self, busy=False):
+    def tick(self, busy: bool = False) -> None:
         """Say hello again after ``hello_s`` of silence (the encoder may have restarted),
         unless the daemon is ``busy`` with records it has (then the encoder is waiting
         for its acks, which are on their way)."""
         if not busy and time.monotonic() - self.heard_s > self.hello_s:
             self.hello()
 
-    def handle(self, frames):
+    def handle(self, frames: Parts) -> "tuple[str, Any] | None":
         """One message from the encoder: (kind, parts) to act on, or None.
 
         kind "rec": deliver ``parts`` (a record message) and then call :meth:`ack`;
@@ -415,7 +426,7 @@ class ReliableReceiver:
         return "rec", message.parts
 
 
-def describe_event(kind, body, endpoint):
+def describe_event(kind: str, body: "tuple[Any, ...]", endpoint: str) -> "tuple[int, str, dict[str, Any], str]":
     """(log level, message, log fields, the frames.jsonl error) of what
     :meth:`ReliableReceiver.handle` returned as ``gap``, ``epoch`` or ``rollback`` for
     ``endpoint``."""

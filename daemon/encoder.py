@@ -27,33 +27,34 @@ receiver within its credit (:mod:`.delivery`); a full spool stops PULL ingest an
 makes SUB ingest count ``spool_full`` drops.  With ``--curve-secret`` the publish
 socket is a CURVE server (:mod:`.security`).
 
-:func:`encode_frame` is the pure step (frame message in, record message out); the
-workers and the tests call it directly.
+Its workers run :func:`.encoding.worker_loop`, which codes each frame with
+:func:`.encoding.encode_frame`, the pure step (frame message in, record message out).
 """
 
 import time
+from collections.abc import Callable
+from typing import Any
 
 import msgpack
 
-from surfpatch.codec import SurfpatchError, choose_codec, get_codec, warm_up
+from surfpatch.codec import SurfpatchError, choose_codec, get_codec
 from surfpatch.codec.params import CODEC_PARAMS
 
 from . import config
 from .base import Daemon
 from .delivery import ReliableSender
-from .grids import frame_grid
+from .encoding import worker_loop
 from .lifecycle import TooManyParts, network_socket, recv_bounded
 from .metrics import WIRE_REASONS, SensorLabels, SpoolCollector, new_registry, reason_counter
-from .pool import TASK_ID, PoolError, WorkerPool
+from .pool import PoolError, WorkerPool
 from .security import CurveServer, check_keys, make_curve_client
 from .spool import Spool, SpoolError
-from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_parts, pack_record, unpack
+from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, WireError, pack_parts, unpack
 
-__all__ = ["encode_frame", "Encoder", "codec_choice", "check_settings", "StreamTable",
-           "worker_loop"]
+__all__ = ["Encoder", "codec_choice", "check_settings"]
 
 
-def codec_choice(settings):
+def codec_choice(settings: config.Settings) -> "tuple[dict[str, Any], dict[str, int], str]":
     """``(codec config, stream settings, description)`` of resolved :class:`.config.Settings`:
     the config travels in every record header, the key interval stays here.  A codec
     setting the choice would ignore, from any layer, is refused (``encode``'s rule)."""
@@ -64,7 +65,7 @@ def codec_choice(settings):
     return codec.get_config(), stream, described
 
 
-def check_settings(settings):
+def check_settings(settings: config.Settings) -> str:
     """Refuse settings the encoder cannot start with (SurfpatchError, one line), else
     describe its codec: what ``--check-config`` and the start-up check before opening anything."""
     s = settings
@@ -89,94 +90,6 @@ def check_settings(settings):
     except ValueError as exc:
         raise SurfpatchError(f"encoder: codec settings: {exc}") from None
     return described
-
-
-class StreamTable:
-    """A worker's stream encoders, one per sensor and settings: all of a sensor's
-    frames go to the same worker when its stream is stateful, so the reference is
-    always the frame this worker coded last.  At most ``limit`` streams are kept (the
-    least recently used goes), so a flood of sensor names cannot grow it."""
-
-    def __init__(self, limit=256):
-        self.limit = limit
-        self._streams = {}
-
-    def get(self, sensor, config, stream):
-        key = (sensor, repr(sorted(config.items())), repr(sorted(stream.items())))
-        coder = self._streams.pop(key, None)
-        if coder is None:
-            coder = get_codec(config).stream_encoder(**stream)
-            if len(self._streams) >= self.limit:
-                del self._streams[next(iter(self._streams))]
-        self._streams[key] = coder                    # most recently used last
-        return coder
-
-
-def encode_frame(parts, config, streams=None, stream=None, checked=False):
-    """Encode one frame message; return (record parts, figures).  Raises WireError
-    (reason = the failed check) or SurfpatchError.  ``streams`` (a worker's
-    :class:`StreamTable`) and ``stream`` (its settings) code the frame in its
-    sensor's stream; without them it is coded alone.  ``checked``: the encoder's main
-    loop has unpacked this message already, its payload's CRC32C included (a worker's
-    frame), so it is not computed again."""
-    message = unpack(parts, checksum=not checked)
-    if message.kind != "frame":
-        raise WireError("bad_topic", "the encoder takes frame messages")
-    grid = frame_grid(message)
-    if not grid.valid.any():
-        raise WireError("nan_flood", "frame has no valid sample")
-    started = time.perf_counter()
-    if streams is not None:
-        record = streams.get(message.sensor, config, stream or {}).encode(grid, message.seq)
-    else:
-        record = get_codec(config).encode(grid)
-    encode_ms = 1e3 * (time.perf_counter() - started)
-    header = message.header
-    extra = {k: header[k] for k in ("pose",) if k in header}
-    if grid.camera is not None:
-        extra["camera"] = grid.camera.get_config()       # a paper record cannot hold it; the header can
-    out = pack_record(record, sensor=message.sensor, seq=message.seq, capture_ns=message.capture_ns,
-                      shape=header["shape"], codec=config, encode_ms=round(encode_ms, 3),
-                      frame_bytes=len(message.payload), **extra)
-    return out, {"encode_ms": encode_ms, "record_bytes": len(record), "frame_bytes": len(message.payload)}
-
-
-def worker_loop(context, task_endpoints, result_endpoint, alive, handoff=None):
-    """A worker (:mod:`.pool`, a thread or a process): PULL tasks, encode, PUSH
-    results, until told to stop or until ``alive()`` is false.  A thread's frames are
-    in ``handoff`` (by task id), a process's on the socket after the spec."""
-    import zmq
-    tasks = context.socket(zmq.PULL)
-    tasks.setsockopt(zmq.LINGER, 0)
-    for endpoint in task_endpoints:                  # the shared queue and this worker's own
-        tasks.connect(endpoint)
-    results = context.socket(zmq.PUSH)
-    results.setsockopt(zmq.LINGER, 2000)
-    results.connect(result_endpoint)
-    warm_up(densify=False)                           # the compact kernels, loaded or compiled
-    results.send_multipart([b"hello"])               # imports done: ready for work
-    streams = StreamTable()
-    while True:
-        if not tasks.poll(1000):
-            if not alive():
-                break
-            continue
-        task = tasks.recv_multipart()
-        if task[0] == b"stop":
-            break
-        task_id, spec = task[0], msgpack.unpackb(task[1])
-        parts = task[2:] if handoff is None else handoff.pop(TASK_ID.unpack(task_id)[0], None)
-        if parts is None:
-            continue                                 # given up as encode_timeout meanwhile
-        try:
-            record_parts, figures = encode_frame(parts, spec["codec"], streams, spec["stream"], checked=True)
-            results.send_multipart([task_id, b"ok", msgpack.packb(figures)] + record_parts)
-        except WireError as exc:
-            results.send_multipart([task_id, b"error", exc.reason.encode(), str(exc).encode()[:500]])
-        except (SurfpatchError, ValueError, MemoryError) as exc:
-            results.send_multipart([task_id, b"error", b"encode_failed", str(exc).encode()[:500]])
-    tasks.close(linger=0)
-    results.close()
 
 
 #: What the encoder counts a frame or message under, besides the wire's reasons.
@@ -217,14 +130,17 @@ class Encoder(Daemon):
     name = "encoder"
     settings_table = config.ENCODER_SETTINGS
 
-    def __init__(self, settings, reload_settings=None, emit=print):
+    def __init__(self, settings: config.Settings, reload_settings: "Callable[[], config.Settings] | None" = None,
+                 emit: "Callable[[Any], object]" = print) -> None:
         super().__init__(settings, reload_settings, emit)
         self._set_codec(*codec_choice(settings)[:2])
         self.metrics = _Metrics(self.config["id"])
         self.registry = self.metrics.registry
         self.reason_metrics = {"error": self.metrics.errors, "drop": self.metrics.drops}
-        self.spool = self.sender = self.pool = None
-        self.ingest = []
+        self.spool: "Spool | None" = None
+        self.sender: "ReliableSender | None" = None
+        self.pool: "WorkerPool | None" = None
+        self.ingest: "list[Any]" = []                # the ingest sockets
         self._ingest_registered = False
         self._last_trim = 0.0
 
@@ -467,7 +383,7 @@ class Encoder(Daemon):
         return (f"frames in {c['frames_in']}, records out {c['records_out']}, errors {errors}, "
                 f"dropped {drops}, in flight {self.pool.inflight}")
 
-    def summary(self):
+    def summary(self) -> "dict[str, Any]":
         c = self.counts
         return {"event": "summary", "frames_in": c["frames_in"], "records_out": c["records_out"],
                 "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},

@@ -31,6 +31,13 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Hashable, Iterator
+from typing import Any
+
+from .wire import Message, Parts
+
+#: A worker's job: its task, the work, the event of the stream's task before it, its own event.
+Job = tuple["_Task", "Callable[[Callable[[], None]], Any]", "threading.Event | None", threading.Event]
 
 __all__ = ["Pipeline", "Arrival"]
 
@@ -38,13 +45,13 @@ __all__ = ["Pipeline", "Arrival"]
 class Pipeline:
     """``workers`` threads; results released in the order the work was submitted."""
 
-    def __init__(self, workers, name="reconstruct"):
+    def __init__(self, workers: int, name: str = "reconstruct") -> None:
         if workers < 1:
             raise ValueError(f"a pipeline needs at least one worker, got {workers}")
         self.workers = workers
-        self._tasks = queue.SimpleQueue()       # (task, work, before, turn); None stops a worker
-        self._queue = deque()                   # (item, task), in submission order
-        self._streams = {}                      # stream key -> the event its last submitted task sets
+        self._tasks: "queue.SimpleQueue[Job | None]" = queue.SimpleQueue()   # None stops a worker
+        self._queue: "deque[tuple[Any, _Task]]" = deque()          # (item, task), in submission order
+        self._streams: "dict[Hashable, threading.Event]" = {}     # stream -> the event its last task sets
         self._working = 0
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
@@ -57,21 +64,21 @@ class Pipeline:
             thread.start()
 
     @property
-    def wake_fd(self):
+    def wake_fd(self) -> int:
         """A file descriptor that becomes readable when a result is ready."""
         return self._wake_r
 
     @property
-    def inflight(self):
+    def inflight(self) -> int:
         """Tasks with work submitted and not yet released."""
         return self._working
 
     @property
-    def queued(self):
+    def queued(self) -> int:
         """Everything not yet released: the tasks and the places."""
         return len(self._queue)
 
-    def submit(self, item, work, stream=None):
+    def submit(self, item: Any, work: "Callable[[Callable[[], None]], Any]", stream: "Hashable | None" = None) -> None:
         """Run ``work(ready)`` on a worker; ``item`` comes back with its result.  Tasks
         with the same ``stream`` key run their part before ``ready()`` one at a time,
         in submission order."""
@@ -85,7 +92,7 @@ class Pipeline:
         self._tasks.put((task, work, before, turn))
         self._queue.append((item, task))
 
-    def place(self, item):
+    def place(self, item: Any) -> None:
         """``item`` comes back in its place in the order, with no result: what needs no
         work (a record refused on arrival, or dropped) keeps the output in arrival order."""
         task = _Task()
@@ -115,7 +122,7 @@ class Pipeline:
         except OSError:                           # full (a wake is pending anyway) or closed
             pass
 
-    def released(self):
+    def released(self) -> "Iterator[tuple[Any, Any, BaseException | None]]":
         """(item, result, exception) of the finished tasks at the head, in submission order."""
         try:
             while os.read(self._wake_r, 4096):
@@ -130,11 +137,11 @@ class Pipeline:
             yield item, task.result, task.error
 
     @property
-    def streams(self):
+    def streams(self) -> int:
         """Streams with a task pending (their ordering is kept until it is released)."""
         return len(self._streams)
 
-    def close(self, wait_s=2.0):
+    def close(self, wait_s: float = 2.0) -> None:
         """Stop the workers once what is running is done, waiting at most ``wait_s`` in
         all (a worker stuck in a record is abandoned: a daemon thread, it ends with the
         process).  Work not yet started is dropped."""
@@ -163,17 +170,20 @@ class Arrival:
 
     __slots__ = ("parts", "delivery", "received_ns", "message", "gap", "action")
 
-    def __init__(self, parts, delivery, received_ns, action=None):
+    def __init__(self, parts: "Parts | None", delivery: "tuple[str, int, int] | None", received_ns: int,
+                 action: "tuple[Any, ...] | None" = None) -> None:
         self.parts, self.delivery, self.received_ns, self.action = parts, delivery, received_ns, action
-        self.message, self.gap = None, 0
+        self.message: "Message | None" = None
+        self.gap = 0
 
-    def dropped(self):
+    def dropped(self) -> "Arrival":
         """This record as dropped (``behind``): what its log line needs, not its bytes."""
+        assert self.message is not None                   # only an unpacked record waits to be dropped
         self.action = ("behind", self.message.sensor, self.message.seq, len(self.message.payload))
         self.parts = self.message = None
         return self
 
-    def delivery_fields(self):
+    def delivery_fields(self) -> "dict[str, Any]":
         """Its log line's endpoint, epoch and spool_seq (reliable), or nothing."""
         return {} if self.delivery is None else dict(zip(("endpoint", "epoch", "spool_seq"), self.delivery))
 
@@ -181,6 +191,9 @@ class Arrival:
 class _Task:
     __slots__ = ("done", "result", "error", "work", "stream", "turn")
 
-    def __init__(self):
-        self.done, self.result, self.error, self.work = False, None, None, False
-        self.stream = self.turn = None
+    def __init__(self) -> None:
+        self.done, self.work = False, False
+        self.result: Any = None
+        self.error: "BaseException | None" = None
+        self.stream: "Hashable | None" = None
+        self.turn: "threading.Event | None" = None

@@ -43,6 +43,13 @@ import struct
 import threading
 import time
 import zlib
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, Any
+
+from .wire import Parts
+
+if TYPE_CHECKING:
+    import zmq
 
 __all__ = ["WorkerPool", "PoolError", "WORKER_KINDS", "TASK_ID"]
 
@@ -113,7 +120,8 @@ class _ThreadWorker:
 class WorkerPool:
     """``workers`` threads or processes (``kind``) running ``target``."""
 
-    def __init__(self, context, workers, target, kind="threads", start_timeout_s=300.0):
+    def __init__(self, context: "zmq.Context[Any]", workers: int, target: "Callable[..., object]",
+                 kind: str = "threads", start_timeout_s: float = 300.0) -> None:
         import zmq
         if kind not in WORKER_KINDS:
             raise ValueError(f"worker kind {kind!r}: expected one of {', '.join(WORKER_KINDS)}")
@@ -126,10 +134,10 @@ class WorkerPool:
         shared = self._endpoint(self._shared)
         self._own = [self._bound(zmq.PUSH, f"own-{index}") for index in range(workers)]
         self._args = [([shared, self._endpoint(sock)], result_endpoint) for sock in self._own]
-        self.handoff = {}              # threads: task id -> its frames, taken by the worker
+        self.handoff: "dict[int, Any]" = {}      # threads: task id -> its frames, taken by the worker
         self.workers = [self._spawn(index) for index in range(workers)]
-        self._pending = {}             # task id -> reply, or None while it is being encoded
-        self._submitted_at = {}
+        self._pending: "dict[int, list[bytes] | None]" = {}   # task id -> reply, None while it is encoded
+        self._submitted_at: "dict[int, float]" = {}
         self._next_id = self._next_release = 0
         self._wait_for_hellos(start_timeout_s)
 
@@ -172,11 +180,11 @@ class WorkerPool:
             raise PoolError(f"workers did not start within {timeout_s:g} s")
 
     @property
-    def inflight(self):
+    def inflight(self) -> int:
         """Tasks submitted and not yet released."""
         return len(self._pending)
 
-    def submit(self, spec, parts, pin=None):
+    def submit(self, spec: bytes, parts: Parts, pin: "str | None" = None) -> bool:
         """Queue a task: ``spec`` (bytes) and the frames ``parts``; ``pin`` sends it to
         the worker that key always goes to.  False when that worker cannot take it now
         (it is restarting): nothing was queued."""
@@ -200,7 +208,7 @@ class WorkerPool:
         self._submitted_at[task_id] = time.monotonic()
         return True
 
-    def collect(self):
+    def collect(self) -> None:
         """Take every reply that has arrived."""
         while self.results.poll(0):
             reply = self.results.recv_multipart()
@@ -210,7 +218,7 @@ class WorkerPool:
             if task_id in self._pending:
                 self._pending[task_id] = reply
 
-    def released(self, timeout_s):
+    def released(self, timeout_s: float) -> "Iterator[list[bytes]]":
         """The replies at the head of the queue, in submission order; a head that has
         waited longer than ``timeout_s`` is released as ``encode_timeout``."""
         now = time.monotonic()
@@ -225,16 +233,16 @@ class WorkerPool:
             self._next_release += 1
             yield reply
 
-    def restart_dead(self):
+    def restart_dead(self) -> "list[str]":
         """Start again every worker that died; return what each one was."""
-        dead = []
+        dead: "list[str]" = []
         for index, worker in enumerate(self.workers):
             if worker.exitcode is not None:
                 dead.append(worker.describe())
                 self.workers[index] = self._spawn(index)
         return dead
 
-    def close(self):
+    def close(self) -> None:
         """Tell every worker to stop (each has its own socket), wait 2 s, terminate the
         rest, close the sockets.  Tasks still pending are abandoned."""
         for sock in self._own:

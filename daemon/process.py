@@ -23,6 +23,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Mapping, Sequence
+from os import PathLike
+from typing import Any
 
 __all__ = ["DaemonProcess"]
 
@@ -33,14 +36,16 @@ class DaemonProcess:
     ``prefix`` goes before the interpreter (a sandbox wrapper, say) and ``env``
     replaces the environment."""
 
-    def __init__(self, args, log_path, prefix=(), env=None):
+    def __init__(self, args: "Sequence[str | PathLike[str]]", log_path: "str | PathLike[str]",
+                 prefix: "Sequence[str]" = (), env: "Mapping[str, str] | None" = None) -> None:
         self.log = open(log_path, "w")
+        self.command = str(args[0]) if args else "surfpatch"       # the daemon's subcommand, for messages
         self.process = subprocess.Popen([*prefix, sys.executable, "-m", "surfpatch", *args], stdout=subprocess.PIPE,
                                         stderr=self.log, text=True, env=env)
-        self.events = queue.Queue()
-        self.seen = []
-        self.cpu_s = None
-        self.cpu_mark_s = None           # cpu_now_s() at mark_cpu(): what to take away from cpu_s
+        self.events: "queue.Queue[dict[str, Any]]" = queue.Queue()
+        self.seen: "list[dict[str, Any]]" = []
+        self.cpu_s: "float | None" = None
+        self.cpu_mark_s: "float | None" = None   # cpu_now_s() at mark_cpu(): what to take away from cpu_s
         threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self):
@@ -50,7 +55,7 @@ class DaemonProcess:
             except ValueError:
                 pass
 
-    def wait_for(self, name, timeout_s):
+    def wait_for(self, name: str, timeout_s: float) -> "dict[str, Any]":
         """The first event called ``name`` (waiting at most ``timeout_s``); RuntimeError
         naming the log when the daemon exits or the time runs out first."""
         deadline = time.monotonic() + timeout_s
@@ -67,18 +72,17 @@ class DaemonProcess:
             self.seen.append(event)
             if event.get("event") == name:
                 return event
-        command = self.process.args[self.process.args.index("surfpatch") + 1]
-        raise RuntimeError(f"{command} did not report {name!r} (exit status {self.process.poll()}; "
+        raise RuntimeError(f"{self.command} did not report {name!r} (exit status {self.process.poll()}; "
                            f"see {self.log.name})")
 
-    def kill(self):
+    def kill(self) -> None:
         """SIGKILL the daemon if it still runs and reap it, then close its log."""
         if self.process.poll() is None:
             self.process.kill()
             self.process.wait()
         self.log.close()
 
-    def cpu_now_s(self):
+    def cpu_now_s(self) -> "float | None":
         """CPU seconds the running process has used so far (its threads; Linux's
         /proc), or None where that cannot be read: what its start cost, to take away."""
         try:
@@ -87,11 +91,11 @@ class DaemonProcess:
             return None
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")     # utime + stime
 
-    def mark_cpu(self):
+    def mark_cpu(self) -> None:
         """Note the CPU used so far (say, once started), to count only what comes after."""
         self.cpu_mark_s = self.cpu_now_s()
 
-    def stop(self, timeout_s=15):
+    def stop(self, timeout_s: float = 15) -> "dict[str, Any]":
         """SIGTERM, wait (reaping with wait4 for the CPU time of the process and its
         workers: :attr:`cpu_s`), and return its summary event."""
         self.process.send_signal(signal.SIGTERM)

@@ -26,7 +26,9 @@ import json
 import os
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from surfpatch.codec import SurfpatchError, rays_cache_bytes, warm_up
 
@@ -42,7 +44,7 @@ from .pipeline import Arrival, Pipeline
 from .reconstruct import StreamDecoders, not_a_record, reconstruct, reconstruct_message, stream_key
 from .security import CurveServer, check_keys, make_curve_client
 from .sinks import Frame, SinkContext, Sinks, open_sinks
-from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, WireError, pack_frame, unpack
+from .wire import CONTROL_FRAMES, MESSAGE_FRAMES, NAME, Parts, WireError, pack_frame, unpack
 
 __all__ = ["reconstruct", "Receiver", "check_settings", "SAVE_FORMATS"]
 
@@ -52,7 +54,7 @@ ERROR_REASONS = (*WIRE_REASONS, "bad_codec", "bad_record", "record_failed", "sav
                  "link_dropped", "over_budget", "quarantine_failed", "internal")
 
 
-def check_settings(settings):
+def check_settings(settings: config.Settings) -> None:
     """Refuse settings the receiver cannot start with (SurfpatchError, one line):
     what ``--check-config`` and the start-up both check before opening anything."""
     s = settings
@@ -77,7 +79,8 @@ class Receiver(Daemon):
     name = "receiver"
     settings_table = config.RECEIVER_SETTINGS
 
-    def __init__(self, settings, reload_settings=None, emit=print):
+    def __init__(self, settings: config.Settings, reload_settings: "Callable[[], config.Settings] | None" = None,
+                 emit: "Callable[[Any], object]" = print) -> None:
         super().__init__(settings, reload_settings, emit)
         check_settings(settings)
         from prometheus_client import Counter as PCounter, Histogram
@@ -99,13 +102,13 @@ class Receiver(Daemon):
         self.m_behind = PCounter("surfpatch_receiver_behind_records", "live records dropped because newer ones "
                                  "waited (the backlog held --queue), by sensor", ["sensor"], registry=r)
         self.streams = StreamDecoders()          # (sensor, codec config) -> its stream decoder, the last 64
-        self.backlog = deque()                   # arrived, waiting for a worker
+        self.backlog: "deque[Arrival]" = deque()   # arrived, waiting for a worker
         held_gauge("surfpatch_receiver_held", "what the receiver holds, each bounded", {
             "rays_cache_bytes": rays_cache_bytes, "stream_decoders": lambda: len(self.streams),
             "backlog_records": lambda: len(self.backlog)}, r)
         self.sub = self.jsonl = self.pipeline = self.checkpoint = self.quarantine = None
         self.sinks = Sinks([])                   # where each reconstructed frame goes (.sinks)
-        self.links = {}
+        self.links: "dict[Any, tuple[str, ReliableReceiver]]" = {}     # reliable: DEALER -> its encoder
         self.reason_metrics = {"error": self.m_errors}
 
     def _prepare(self):
@@ -158,9 +161,8 @@ class Receiver(Daemon):
             self.jsonl = open(Path(s["out"]) / "frames.jsonl", "a", buffering=1)
         self.open_outputs()
 
-    def open_outputs(self):
-        """The sinks the settings ask for (:mod:`.sinks`), and the latest capture stamp
-        all of them can store."""
+    def open_outputs(self) -> None:
+        """The sinks the settings ask for (:mod:`.sinks`), with their metrics."""
         s = self.settings
         try:
             self.sinks = open_sinks(s, SinkContext(lambda: self.publisher, self.log.warning, self.watchdog.tick),
@@ -261,7 +263,7 @@ class Receiver(Daemon):
                                              capture_ns=message.capture_ns, **fields)
         return work
 
-    def handle(self, parts, delivery=None):
+    def handle(self, parts: Parts, delivery: "tuple[str, int, int] | None" = None) -> None:
         """Reconstruct one message in this thread and feed the sinks, as the loop does through
         its workers; ``delivery`` (reliable: endpoint, epoch, seq) goes into its log line."""
         item = self._arrive(parts, delivery)
@@ -322,7 +324,7 @@ class Receiver(Daemon):
                        f"records were waiting", record_bytes=record_bytes, received_ns=item.received_ns,
                        gap_before=item.gap)
 
-    def summary(self):
+    def summary(self) -> "dict[str, Any]":
         c = self.counts
         summary = {"event": "summary", "messages_in": c["messages_in"], "records": c["records"],
                    "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},

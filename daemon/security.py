@@ -32,7 +32,13 @@ handshakes again and the revoked one is refused.
 import os
 import stat
 import time
+from collections.abc import Iterable, Mapping
+from os import PathLike
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import zmq
 
 from surfpatch.base import SurfpatchError
 
@@ -46,7 +52,7 @@ class KeyFileError(SurfpatchError):
     """A key file that is missing, unreadable, malformed or too open."""
 
 
-def resolve_path(path):
+def resolve_path(path: "str | PathLike[str]") -> Path:
     """``credential:NAME`` -> $CREDENTIALS_DIRECTORY/NAME; other paths as they are."""
     path = str(path)
     if path.startswith("credential:"):
@@ -57,7 +63,7 @@ def resolve_path(path):
     return Path(path)
 
 
-def generate_keys(folder, name):
+def generate_keys(folder: "str | PathLike[str]", name: str) -> "tuple[Path, Path]":
     """Write NAME.key (public) and NAME.key_secret (0600) into ``folder``; return their paths.
     Refuses to overwrite."""
     import zmq
@@ -103,16 +109,17 @@ def _load(path, need_secret):
     return public, secret
 
 
-def load_secret(path):
+def load_secret(path: "str | PathLike[str]") -> "tuple[bytes, bytes]":
     """(public, secret) of a secret key file, refused when group/others can read it."""
     return _load(path, True)
 
 
-def load_public(path):
+def load_public(path: "str | PathLike[str]") -> bytes:
     return _load(path, False)[0]
 
 
-def make_curve_client(socket, secret_file, server_key_file):
+def make_curve_client(socket: "zmq.Socket[bytes]", secret_file: "str | PathLike[str]",
+                      server_key_file: "str | PathLike[str]") -> None:
     """Make ``socket`` a CURVE client of the server whose public key is in ``server_key_file``."""
     public, secret = load_secret(secret_file)
     socket.curve_publickey, socket.curve_secretkey = public, secret
@@ -122,7 +129,8 @@ def make_curve_client(socket, secret_file, server_key_file):
 class CurveServer:
     """The ZAP authenticator of one context and the server keys."""
 
-    def __init__(self, context, secret_file, clients_folder):
+    def __init__(self, context: "zmq.Context[Any]", secret_file: "str | PathLike[str]",
+                 clients_folder: "str | PathLike[str]") -> None:
         from zmq.auth.thread import ThreadAuthenticator
         self.context = context
         self.public, self.secret = load_secret(secret_file)
@@ -141,11 +149,11 @@ class CurveServer:
             keys[load_public(path).decode("ascii")] = path.stem
         return keys
 
-    def name_of(self, user_id):
+    def name_of(self, user_id: "str | None") -> "str | None":
         """The client a connection's ZAP user id (its Z85 key) is, or None."""
         return self.clients.get(user_id)
 
-    def apply(self, socket):
+    def apply(self, socket: "zmq.Socket[bytes]") -> None:
         """Make ``socket`` a CURVE server that fails closed without ZAP."""
         import zmq
         socket.curve_secretkey, socket.curve_publickey = self.secret, self.public
@@ -153,7 +161,7 @@ class CurveServer:
         socket.zap_domain = ZAP_DOMAIN.encode()
         socket.setsockopt(zmq.ZAP_ENFORCE_DOMAIN, 1)
 
-    def reload(self):
+    def reload(self) -> bool:
         """Read the clients folder again; True when a key was removed (its sessions
         must be dropped: re-create the server socket)."""
         fresh = self._client_keys()
@@ -162,9 +170,9 @@ class CurveServer:
         self.auth.configure_curve(domain=ZAP_DOMAIN, location=str(self.clients_folder))
         return removed
 
-    def self_test(self, endpoint, socket_type, timeout_s=5.0):
+    def self_test(self, endpoint: str, socket_type: int, timeout_s: float = 5.0) -> bool:
         """Connect to ``endpoint`` with a throw-away key and expect the handshake to be
-        refused; raise SurfpatchError when it is not (the daemon must not start)."""
+        refused (True); raise SurfpatchError when it is not (the daemon must not start)."""
         import zmq
         from zmq.utils.monitor import recv_monitor_message
         endpoint = endpoint.replace("tcp://0.0.0.0:", "tcp://127.0.0.1:").replace("tcp://[::]:", "tcp://[::1]:")
@@ -192,11 +200,11 @@ class CurveServer:
             monitor.close(linger=0)
             client.close(linger=0)
 
-    def stop(self):
+    def stop(self) -> None:
         self.auth.stop()
 
 
-def check_keys(settings, daemon, public_keys):
+def check_keys(settings: "Mapping[str, Any]", daemon: str, public_keys: "Iterable[str]") -> None:
     """The key files the settings name are readable keys, and the secret one is not
     readable by group or others: --check-config says so, not the first start."""
     try:

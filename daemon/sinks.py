@@ -33,14 +33,27 @@ too), which the reliable checkpoint rotates and fsyncs with the acknowledgements
 """
 
 import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
+from os import PathLike
+from typing import TYPE_CHECKING, Any
+
+from surfpatch.codec import Grid
 
 from .outputs import LastGrids, SavedFiles
 from .recorder import MAX_STAMP_NS
 from .reconstruct import MAX_STREAMS
+from .wire import Message
+
+if TYPE_CHECKING:
+    from prometheus_client import CollectorRegistry
 
 __all__ = ["Frame", "Sink", "Sinks", "SinkContext", "FilesSink", "RecordingSink", "PublishSink", "open_sinks",
            "register_sink", "METRIC_TYPES"]
+
+#: A sink's failure to store a frame: (reason, one line), the reason one of the receiver's
+#: ERROR_REASONS.
+Failure = tuple[str, str]
 
 #: --save types written from the camera's rays (its points).
 METRIC_TYPES = frozenset({"pcd", "points", "ply", "obj"})
@@ -50,9 +63,9 @@ METRIC_TYPES = frozenset({"pcd", "points", "ply", "obj"})
 class Frame:
     """A reconstructed frame: the record's message, its grid, and the frame message
     ``--publish`` sends (packed by the worker; None when nothing publishes)."""
-    message: object
-    grid: object
-    published: "list | None" = None
+    message: Message
+    grid: Grid
+    published: "list[Any] | None" = None
 
 
 class Sink:
@@ -65,13 +78,13 @@ class Sink:
     needs_rays = False
     max_capture_ns: "int | None" = None
 
-    def write(self, frame):
+    def write(self, frame: Frame) -> "list[Failure]":
         return []
 
-    def finish(self):
+    def finish(self) -> "list[Failure]":
         return []
 
-    def close(self):
+    def close(self) -> None:
         pass
 
 
@@ -82,21 +95,22 @@ class FilesSink(Sink):
     name = "files"
     quarantines = True
 
-    def __init__(self, out, types, keep_last=0, save_last=False, progress=None):
+    def __init__(self, out: "str | PathLike[str]", types: "Iterable[str]", keep_last: int = 0, save_last: bool = False,
+                 progress: "Callable[[], object] | None" = None) -> None:
         self.types = list(types)
         self.files = SavedFiles(out, keep_last, progress=progress)
         self.last = LastGrids(MAX_STREAMS) if save_last else None
         self.needs_rays = bool(METRIC_TYPES & set(self.types))
 
-    def _write(self, message, grid, types):
+    def _write(self, message: Message, grid: Grid, types: "Iterable[str]") -> "list[Failure]":
         return [("save_failed", f"--save {ext}: {exc}") for ext, exc in self.files.write(message, grid, types)]
 
-    def write(self, frame):
+    def write(self, frame: Frame) -> "list[Failure]":
         if self.last is not None:
             self.last.keep(frame.message, frame.grid)
         return self._write(frame.message, frame.grid, self.types) if self.types else []
 
-    def finish(self):
+    def finish(self) -> "list[Failure]":
         if self.last is None:
             return []
         return [failure for message, grid in self.last.values()
@@ -109,12 +123,13 @@ class RecordingSink(Sink):
     name = "recording"
     max_capture_ns = MAX_STAMP_NS              # a ROS 2 stamp's int32 seconds
 
-    def __init__(self, path, encoding, points, report):
+    def __init__(self, path: "str | PathLike[str]", encoding: str, points: bool,
+                 report: "Callable[[str], object] | None") -> None:
         from .recorder import McapRecorder
         self.recorder = McapRecorder(path, encoding, points, report)
         self.needs_rays = bool(points)
 
-    def write(self, frame):
+    def write(self, frame: Frame) -> "list[Failure]":
         message = frame.message
         try:
             self.recorder.write(message.sensor, message.seq, message.capture_ns, frame.grid)
@@ -122,7 +137,7 @@ class RecordingSink(Sink):
             return [("record_failed", f"--record: {exc.strerror or exc}")]
         return []
 
-    def close(self):
+    def close(self) -> None:
         self.recorder.close()                # the MCAP summary and index
 
 
@@ -132,10 +147,10 @@ class PublishSink(Sink):
 
     name = "publish"
 
-    def __init__(self, socket):
+    def __init__(self, socket: "Callable[[], Any]") -> None:
         self.socket = socket
 
-    def write(self, frame):
+    def write(self, frame: Frame) -> "list[Failure]":
         self.socket().send_multipart(frame.published, copy=False)
         return []
 
@@ -145,15 +160,18 @@ class SinkContext:
     """What the receiver lends its sinks: ``publisher()`` (its PUB socket of the
     moment), ``report(line)`` (a warning in its log) and ``progress()`` (the watchdog's
     tick, for long work on the loop)."""
-    publisher: object
-    report: object
-    progress: object
+    publisher: "Callable[[], Any]"
+    report: "Callable[[str], object]"
+    progress: "Callable[[], object]"
 
 
-_FACTORIES: list = []
+#: What :func:`register_sink` takes: the sink ``settings`` ask for, or None.
+SinkFactory = Callable[["Mapping[str, Any]", SinkContext], "Sink | None"]
+
+_FACTORIES: "list[SinkFactory]" = []
 
 
-def register_sink(factory):
+def register_sink(factory: SinkFactory) -> SinkFactory:
     """Register ``factory(settings, context)``, which returns the sink the receiver's
     settings ask for or None; sinks are written in the order they were registered."""
     _FACTORIES.append(factory)
@@ -161,26 +179,27 @@ def register_sink(factory):
 
 
 @register_sink
-def _files(s, context):
+def _files(s: "Mapping[str, Any]", context: SinkContext) -> "Sink | None":
     if s["out"] and (s["save"] or s["save-last"]):
         return FilesSink(s["out"], s["save"], s["keep-last"], s["save-last"], context.progress)
     return None
 
 
 @register_sink
-def _recording(s, context):
+def _recording(s: "Mapping[str, Any]", context: SinkContext) -> "Sink | None":
     return RecordingSink(s["record"], s["record-encoding"], s["record-points"], context.report) if s["record"] else None
 
 
 @register_sink
-def _publish(s, context):
+def _publish(s: "Mapping[str, Any]", context: SinkContext) -> "Sink | None":
     return PublishSink(context.publisher) if s["publish"] else None
 
 
-def open_sinks(settings, context, registry=None):
+def open_sinks(settings: "Mapping[str, Any]", context: SinkContext,
+               registry: "CollectorRegistry | None" = None) -> "Sinks":
     """The :class:`Sinks` ``settings`` ask for, in registration order: files, the MCAP
     recording, the PUB socket, then any registered since; their metrics in ``registry``."""
-    sinks = []
+    sinks: "list[Sink]" = []
     try:
         for factory in _FACTORIES:
             sink = factory(settings, context)
@@ -196,11 +215,13 @@ def open_sinks(settings, context, registry=None):
 class Sinks:
     """The receiver's sinks, each written in turn with its metrics kept (module doc)."""
 
-    def __init__(self, sinks, registry=None):
+    def __init__(self, sinks: "Iterable[Sink]", registry: "CollectorRegistry | None" = None) -> None:
         self.sinks = list(sinks)
         self.needs_rays = any(sink.needs_rays for sink in self.sinks)
         self.max_capture_ns = min((k.max_capture_ns for k in self.sinks if k.max_capture_ns), default=None)
-        self.frames = self.failures = self.seconds = None
+        self.frames: Any = None
+        self.failures: Any = None
+        self.seconds: Any = None
         if registry is not None:
             from prometheus_client import Counter, Histogram
             self.frames = Counter("surfpatch_receiver_sink_frames", "frames each sink stored", ["sink"],
@@ -214,25 +235,25 @@ class Sinks:
                 self.frames.labels(sink.name)
                 self.seconds.labels(sink.name)
 
-    def __iter__(self):
+    def __iter__(self) -> "Iterator[Sink]":
         return iter(self.sinks)
 
-    def __len__(self):
+    def __len__(self) -> int:
         return len(self.sinks)
 
-    def write(self, frame):
+    def write(self, frame: Frame) -> "list[tuple[Sink, list[Failure]]]":
         """``[(sink, failures)]``: the frame to every sink, in order, timed and counted."""
-        results = []
+        results: "list[tuple[Sink, list[Failure]]]" = []
         for sink in self.sinks:
             started = time.perf_counter()
             failures = sink.write(frame)
             results.append((sink, self._counted(sink, failures, time.perf_counter() - started)))
         return results
 
-    def finish(self):
+    def finish(self) -> "list[tuple[Sink, list[Failure]]]":
         return [(sink, self._counted(sink, sink.finish())) for sink in self.sinks]
 
-    def _counted(self, sink, failures, seconds=None):
+    def _counted(self, sink: "Sink", failures: "list[Failure]", seconds: "float | None" = None) -> "list[Failure]":
         if self.frames is not None:
             for reason, _ in failures:
                 self.failures.labels(sink.name, reason).inc()

@@ -60,7 +60,9 @@ import struct
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from os import PathLike
 from pathlib import Path
+from typing import IO
 
 import google_crc32c
 
@@ -83,7 +85,7 @@ class SpoolError(OSError):
 class _Segment:
     path: Path
     first_seq: int
-    entries: dict = field(default_factory=dict)     # seq -> (offset, size)
+    entries: "dict[int, tuple[int, int]]" = field(default_factory=dict)     # seq -> (offset, size)
     size: int = 0
     written_s: float = 0.0                          # when its last entry was written (monotonic clock)
 
@@ -105,21 +107,21 @@ SEQ_LIMIT = 1 << 62
 class Spool:
     """An open spool (one process at a time: the encoder)."""
 
-    def __init__(self, folder, max_bytes=1 << 30, max_age_s=3600.0):
+    def __init__(self, folder: "str | PathLike[str]", max_bytes: int = 1 << 30, max_age_s: float = 3600.0) -> None:
         self.folder = Path(folder)
         self.max_bytes = int(max_bytes)
         self.max_age_s = float(max_age_s)
-        self.segments = []                  # oldest first; a seq with no entry is a gap
-        self.acks = {}                      # receiver id -> highest seq acknowledged
+        self.segments: "list[_Segment]" = []       # oldest first; a seq with no entry is a gap
+        self.acks: "dict[str, int]" = {}           # receiver id -> highest seq acknowledged
         self.counts = {"recovered": 0, "torn_tail_bytes": 0, "corrupt_entries": 0, "evicted": 0, "trimmed": 0}
-        self._file = None
-        self._spare = None                  # next.spare, open for appending
-        self._readers = OrderedDict()       # segment path -> open file, least recently read first
+        self._file: "IO[bytes] | None" = None
+        self._spare: "IO[bytes] | None" = None     # next.spare, open for appending
+        self._readers: "OrderedDict[Path, IO[bytes]]" = OrderedDict()  # least recently read first
         self._folder_fd = None
         self._uncommitted = 0
         self._acks_changed = False
         self._roll = False                  # the next append starts a new segment (after a write error)
-        self.problems = []                  # what was wrong with the files found, moved aside (the encoder logs it)
+        self.problems: "list[str]" = []     # what was wrong with the files found, moved aside (the encoder logs it)
         self.next_seq = self.durable_seq = 0
         self.opened_seq = 0                 # next_seq when it opened: later seqs were issued by this opening
         # Segments roll over well before the byte bound: only whole segments are
@@ -128,7 +130,7 @@ class Spool:
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def open(cls, folder, max_bytes=1 << 30, max_age_s=3600.0):
+    def open(cls, folder: "str | PathLike[str]", max_bytes: int = 1 << 30, max_age_s: float = 3600.0) -> "Spool":
         spool = cls(folder, max_bytes, max_age_s)
         spool._open()
         return spool
@@ -254,13 +256,13 @@ class Spool:
 
     # ------------------------------------------------------------------ writing
     @property
-    def stored_bytes(self):
+    def stored_bytes(self) -> int:
         return sum(s.size for s in self.segments)
 
-    def full(self):
+    def full(self) -> bool:
         return self.stored_bytes >= self.max_bytes
 
-    def append(self, body):
+    def append(self, body: bytes) -> int:
         """Write one entry (not yet durable: see :meth:`commit`); return its seq."""
         if len(body) > MAX_ENTRY_BYTES:
             raise ValueError(f"a spool entry holds at most {MAX_ENTRY_BYTES} bytes, got {len(body)}")
@@ -333,7 +335,7 @@ class Spool:
         else:
             os.fsync(self._folder_fd)
 
-    def commit(self):
+    def commit(self) -> int:
         """Make every appended entry durable (fsync); return how many were committed.
         ``durable_seq`` is then the first seq not yet stored: only seqs below it may
         be sent."""
@@ -362,7 +364,7 @@ class Spool:
             self._file.close()
             self._file = None
 
-    def close(self):
+    def close(self) -> None:
         self._close_file()
         self._save_acks()
         for file in [self._spare, *self._readers.values()]:
@@ -374,7 +376,7 @@ class Spool:
             self._folder_fd = None
 
     # ------------------------------------------------------------------ reading
-    def next_stored(self, seq):
+    def next_stored(self, seq: int) -> "int | None":
         """The smallest stored seq >= ``seq``, or None: the seqs before it are a gap."""
         for segment in self.segments:
             if segment.entries and segment.last_seq >= seq:
@@ -383,7 +385,7 @@ class Spool:
                         return candidate
         return None
 
-    def read(self, seq):
+    def read(self, seq: int) -> "bytes | None":
         """The body of entry ``seq``; None when it has none (damaged, evicted, trimmed)."""
         for segment in reversed(self.segments):
             if segment.first_seq <= seq:
@@ -393,7 +395,7 @@ class Spool:
                 writing = self._file is not None and segment is self.segments[-1]
                 offset, size = place
                 try:
-                    reader = self._file if writing else self._reader(segment.path)
+                    reader = self._file if writing and self._file is not None else self._reader(segment.path)
                     reader.seek(offset + _HEAD.size + _NAME.size)
                     return reader.read(size)
                 except OSError as exc:           # no descriptor left (a connection flood), a lost disk
@@ -411,13 +413,13 @@ class Spool:
         return reader
 
     # ------------------------------------------------------------------ acks and trimming
-    def acknowledge(self, receiver, seq):
+    def acknowledge(self, receiver: str, seq: int) -> None:
         """Record that ``receiver`` has every entry up to ``seq``."""
         if seq > self.acks.get(receiver, -1):
             self.acks[receiver] = min(seq, self.next_seq - 1)
             self._acks_changed = True
 
-    def forget(self, receiver):
+    def forget(self, receiver: str) -> None:
         """Keep nothing more for ``receiver`` (it expired)."""
         if self.acks.pop(receiver, None) is not None:
             self._acks_changed = True
@@ -429,7 +431,7 @@ class Spool:
         except OSError:
             pass                            # receivers restate their position when they connect
 
-    def trim(self, now_s=None):
+    def trim(self, now_s: "float | None" = None) -> int:
         """Delete segments every receiver has acknowledged, and segments older than
         max_age_s (their unacknowledged entries counted as evicted); never the open one.
         Ages are on the monotonic clock (``now_s``: a ``time.monotonic()`` reading)."""
@@ -462,8 +464,9 @@ class Spool:
         return removed
 
 
-def write_atomically(path, text):
+def write_atomically(path: "str | PathLike[str]", text: str) -> None:
     """Replace ``path`` with ``text``: written beside it, fsynced, renamed, the folder fsynced."""
+    path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
     with open(tmp, "w") as f:
         f.write(text)

@@ -13,7 +13,7 @@ from support import in_process_receiver, synthetic_frame
 from surfpatch.codec import Camera, CompactCodec, Grid
 from surfpatch.codec import camera as camera_module
 from surfpatch.daemon import config as cfg
-from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.encoding import encode_frame
 from surfpatch.daemon.pipeline import Pipeline
 from surfpatch.daemon.reconstruct import MAX_STREAMS
 from surfpatch.daemon.recorder import MAX_STAMP_NS

@@ -146,7 +146,7 @@ import numpy as np
 from surfpatch.codec import CompactCodec
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.checkpoint import Quarantine
-from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.encoding import encode_frame
 from surfpatch.daemon.receiver import Receiver
 from surfpatch.daemon.sinks import Sink, register_sink
 from surfpatch.daemon.wire import pack_frame

@@ -16,7 +16,8 @@ from support import free_port, frame_parts, in_process_receiver, synthetic_frame
 from surfpatch.codec import Grid, PaperCodec, SurfpatchError
 from surfpatch.daemon import config as cfg
 from surfpatch.daemon.process import DaemonProcess
-from surfpatch.daemon.encoder import codec_choice, encode_frame
+from surfpatch.daemon.encoder import codec_choice
+from surfpatch.daemon.encoding import encode_frame
 from surfpatch.daemon.lifecycle import sd_notify
 from surfpatch.daemon.receiver import reconstruct
 from surfpatch.daemon.wire import SIGNATURE, pack_frame
@@ -590,7 +591,7 @@ def test_compact_settings_make_the_compact_codec():
 
 
 def test_compact_temporal_records_decode_per_sensor_and_recover_from_a_loss():
-    from surfpatch.daemon.encoder import StreamTable
+    from surfpatch.daemon.encoding import StreamTable
     state, decoders = StreamTable(), {}
 
     def still_frame(seq):                  # a still scene: delta frames pay

@@ -16,7 +16,7 @@ import zmq
 from support import delivered, frame_parts, free_port, synthetic_frame, tear_down, wait_delivered, wait_metric
 from surfpatch.codec import Grid, output_rows, profile_codec
 from surfpatch.daemon.checkpoint import Checkpoint, Quarantine
-from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.encoding import encode_frame
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.receiver import reconstruct
 from surfpatch.daemon.wire import NO_SEQ, WireError, pack_delivery, pack_frame, unpack, unpack_parts

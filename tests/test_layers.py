@@ -305,6 +305,31 @@ def test_the_private_name_check_sees_each_way_in(tmp_path):
         "_b from .a", "_rvl from surfpatch", "import surfpatch._k", "bags._x"]
 
 
+def _unannotated(function):
+    arguments = function.args
+    named = [*arguments.posonlyargs, *arguments.args, *arguments.kwonlyargs,
+             *filter(None, (arguments.vararg, arguments.kwarg))]
+    return function.returns is None or any(a.annotation is None for a in named if a.arg not in ("self", "cls"))
+
+
+def test_the_daemons_public_api_is_annotated():
+    """Every function a daemon module exports (its ``__all__``), and every public method
+    of the classes it exports, says its types (the codec's whole API does: mypy strict)."""
+    bare = []
+    for path in sorted((REPO / "daemon").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        exported = next((set(ast.literal_eval(node.value)) for node in tree.body if isinstance(node, ast.Assign)
+                         and any(getattr(target, "id", "") == "__all__" for target in node.targets)), set())
+        for node in tree.body:
+            if isinstance(node, ast.FunctionDef) and node.name in exported and _unannotated(node):
+                bare.append(f"{path.name}: {node.name}")
+            if isinstance(node, ast.ClassDef) and node.name in exported:
+                bare += [f"{path.name}: {node.name}.{item.name}" for item in node.body
+                         if isinstance(item, ast.FunctionDef) and _unannotated(item)
+                         and (not item.name.startswith("_") or item.name == "__init__")]
+    assert bare == []
+
+
 def test_mypy_finds_nothing_in_the_codec_and_the_daemons():
     """The codec type-checks in mypy's strict mode (every function annotated; its numba
     kernels excepted, pyproject's [tool.mypy]) and the daemons in its default mode."""

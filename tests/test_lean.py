@@ -28,7 +28,7 @@ def test_the_codec_and_the_daemons_step_need_neither_open3d_nor_matplotlib():
     result = run_lean(f"""
 import numpy as np
 from surfpatch.codec import load_grid, profile_codec
-from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.encoding import encode_frame
 from surfpatch.daemon.receiver import reconstruct
 from surfpatch.daemon.wire import pack_frame
 from surfpatch.bags import DepthRecording

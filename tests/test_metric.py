@@ -200,7 +200,7 @@ def test_the_camera_survives_the_daemons_step_in_either_profile(profile):
     """A paper record cannot hold the camera, so the record message's header carries
     it; a compact record carries it itself. The receiver's grid has it either way."""
     from surfpatch.codec import profile_codec
-    from surfpatch.daemon.encoder import encode_frame
+    from surfpatch.daemon.encoding import encode_frame
     from surfpatch.daemon.receiver import reconstruct
     from surfpatch.daemon.wire import pack_frame
     camera = Camera(525.0, 525.0, 319.5, 239.5, 640, 480, (0.1, -0.2, 0.0, 0.001, 0.0), "kinect_optical", 1000.0)

@@ -7,7 +7,7 @@ import zmq
 
 from support import frame_parts
 from surfpatch.codec import get_codec, profile_codec
-from surfpatch.daemon.encoder import worker_loop
+from surfpatch.daemon.encoding import worker_loop
 from surfpatch.daemon.pool import WorkerPool
 from surfpatch.daemon.wire import unpack
 

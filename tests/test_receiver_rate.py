@@ -15,7 +15,7 @@ import zmq
 
 from support import REPO, delivered, wait_delivered
 from surfpatch.codec import CompactCodec
-from surfpatch.daemon.encoder import encode_frame
+from surfpatch.daemon.encoding import encode_frame
 from surfpatch.daemon.pipeline import Pipeline
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.wire import pack_frame, pack_record, unpack
