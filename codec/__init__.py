@@ -14,6 +14,8 @@ Names load on first use (PEP 562), so ``import surfpatch.codec`` and its
 command line's ``--help`` stays instant.
 """
 
+from typing import TYPE_CHECKING
+
 from surfpatch.base import lazy_exports
 
 from .errors import InputError, RecordError, SurfpatchError  # noqa: F401  (public, in __all__)
@@ -40,3 +42,19 @@ _EXPORTS = {
 
 __all__ = sorted([*_EXPORTS, "TRANSFORMS", "METHODS", "SurfpatchError", "InputError", "RecordError"])
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+
+if TYPE_CHECKING:                # what a type checker sees of the names loaded on first use
+    from .camera import Camera, rays_cache_bytes
+    from .codecs import (CODEC_DEFAULTS, Codec, CompactCodec, CompactCodecV2, OptionConflict, PROFILES,
+                         PaperCodec, StreamDecoder, StreamEncoder, choose_codec, declared_shape, decode,
+                         encode, get_codec, profile_codec, record_codec, register_codec, registered_codecs)
+    from .densification import densify, output_rows
+    from .experiment import evaluate, load_dense, sparse_rows
+    from .files import load_record, save_record
+    from .grid import Grid
+    from .loaders import is_mesh_path, load_grid, save_grid
+    from .measures import compression_rate, error_stats, reference_sizes
+    from .mesh import load_mesh
+    from .meshtext import grid_triangles
+    from .records import DEFAULT_PRECISION, dumps, loads
+    from .warm import warm_up

@@ -44,7 +44,7 @@ def grid_frame(grid: Grid, floats: bool = False) -> "tuple[Any, dict[str, Any]]"
             depth = np.where(valid, z, 0).astype(np.uint16)
     if depth is None:
         depth = z.astype(np.float32)
-    fields = {"pitch_mm": (grid.k1_mm, grid.k2_mm)}
+    fields: "dict[str, Any]" = {"pitch_mm": (grid.k1_mm, grid.k2_mm)}
     if grid.camera is not None:
         fields["camera"] = grid.camera
     return depth, fields

@@ -3,6 +3,7 @@ when a mesh is used; numba only in the compiled kernels, loaded when a compact r
 is coded or a grid densified); the project's daemon is surfpatch.daemon, never a bare `daemon`."""
 
 import ast
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -330,11 +331,31 @@ def test_the_daemons_public_api_is_annotated():
     assert bare == []
 
 
-def test_mypy_finds_nothing_in_the_codec_and_the_daemons():
+def _package_tree(root):
+    """The installed package layout (pyproject's package-dir) as links under ``root``: a
+    type checker then reads surfpatch.codec and surfpatch.daemon by their own names, and
+    the daemons against the codec's types (the editable install's import hook is code,
+    which mypy does not run)."""
+    tree = root / "surfpatch"
+    tree.mkdir()
+    for path in (REPO / "surfpatch").iterdir():
+        if path.name != "__pycache__":
+            (tree / path.name).symlink_to(path)
+    for package, folder in PACKAGE_DIRS.items():
+        if package != "surfpatch":
+            (tree / package.rpartition(".")[2]).symlink_to(folder)
+    return root
+
+
+def test_mypy_finds_nothing_in_the_codec_and_the_daemons(tmp_path):
     """The codec type-checks in mypy's strict mode (every function annotated; its numba
-    kernels excepted, pyproject's [tool.mypy]) and the daemons in its default mode."""
+    kernels excepted, pyproject's [tool.mypy]) and the daemons in its default mode,
+    against the codec's own types."""
     pytest.importorskip("mypy")
-    for args in (["--strict", "codec"], ["codec", "daemon"]):
-        result = subprocess.run([sys.executable, "-m", "mypy", "--no-error-summary", *args], cwd=REPO,
-                                capture_output=True, text=True, timeout=600)
+    root = _package_tree(tmp_path)
+    for args in (["--strict", "-p", "surfpatch.codec"], ["-p", "surfpatch.daemon"]):
+        result = subprocess.run([sys.executable, "-m", "mypy", "--config-file", str(REPO / "pyproject.toml"),
+                                 "--cache-dir", str(tmp_path / ".mypy_cache"), "--no-error-summary", *args],
+                                cwd=root, env={**os.environ, "MYPYPATH": str(root)}, capture_output=True,
+                                text=True, timeout=600)
         assert result.returncode == 0, args + [result.stdout[-3000:] + result.stderr[-1000:]]
