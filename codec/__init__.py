@@ -44,17 +44,18 @@ __all__ = sorted([*_EXPORTS, "TRANSFORMS", "METHODS", "SurfpatchError", "InputEr
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 if TYPE_CHECKING:                # what a type checker sees of the names loaded on first use
-    from .camera import Camera, rays_cache_bytes
-    from .codecs import (CODEC_DEFAULTS, Codec, CompactCodec, CompactCodecV2, OptionConflict, PROFILES,
-                         PaperCodec, StreamDecoder, StreamEncoder, choose_codec, declared_shape, decode,
-                         encode, get_codec, profile_codec, record_codec, register_codec, registered_codecs)
-    from .densification import densify, output_rows
-    from .experiment import evaluate, load_dense, sparse_rows
-    from .files import load_record, save_record
-    from .grid import Grid
-    from .loaders import is_mesh_path, load_grid, save_grid
-    from .measures import compression_rate, error_stats, reference_sizes
-    from .mesh import load_mesh
-    from .meshtext import grid_triangles
-    from .records import DEFAULT_PRECISION, dumps, loads
-    from .warm import warm_up
+    from .camera import Camera, rays_cache_bytes  # noqa: F401
+    from .codecs import CODEC_DEFAULTS, Codec, CompactCodec, CompactCodecV2, OptionConflict, PROFILES  # noqa: F401
+    from .codecs import PaperCodec, StreamDecoder, StreamEncoder, choose_codec, declared_shape, decode  # noqa: F401
+    from .codecs import encode, get_codec, profile_codec, record_codec, register_codec  # noqa: F401
+    from .codecs import registered_codecs  # noqa: F401
+    from .densification import densify, output_rows  # noqa: F401
+    from .experiment import evaluate, load_dense, sparse_rows  # noqa: F401
+    from .files import load_record, save_record  # noqa: F401
+    from .grid import Grid  # noqa: F401
+    from .loaders import is_mesh_path, load_grid, save_grid  # noqa: F401
+    from .measures import compression_rate, error_stats, reference_sizes  # noqa: F401
+    from .mesh import load_mesh  # noqa: F401
+    from .meshtext import grid_triangles  # noqa: F401
+    from .records import DEFAULT_PRECISION, dumps, loads  # noqa: F401
+    from .warm import warm_up  # noqa: F401
