@@ -46,10 +46,10 @@ import zlib
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any
 
-from .wire import Parts
-
 if TYPE_CHECKING:
     import zmq
+
+    from .wire import Parts            # (not at run time: the settings table imports this module)
 
 __all__ = ["WorkerPool", "PoolError", "WORKER_KINDS", "TASK_ID"]
 
@@ -184,7 +184,7 @@ class WorkerPool:
         """Tasks submitted and not yet released."""
         return len(self._pending)
 
-    def submit(self, spec: bytes, parts: Parts, pin: "str | None" = None) -> bool:
+    def submit(self, spec: bytes, parts: "Parts", pin: "str | None" = None) -> bool:
         """Queue a task: ``spec`` (bytes) and the frames ``parts``; ``pin`` sends it to
         the worker that key always goes to.  False when that worker cannot take it now
         (it is restarting): nothing was queued."""
