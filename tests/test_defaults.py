@@ -416,7 +416,7 @@ def test_pitch_applies_to_frames_and_arrays_not_to_a_meshs_planes(tmp_path):
 
 @pytest.mark.parametrize("hostile", ['C:\\spool "main"', "a\\b", 'quote " inside', "tab\tand\nnewline", "ünïcode"])
 def test_print_config_is_toml_that_reads_back_as_the_same_settings(tmp_path, hostile):
-    import tomllib
+    tomllib = pytest.importorskip("tomllib" if sys.version_info >= (3, 11) else "tomli")
 
     from surfpatch.daemon.config import ENCODER_SETTINGS, format_config, resolve
     endpoint = f"ipc:///tmp/{hostile}"                   # a list of strings, quoted the same way

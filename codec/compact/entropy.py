@@ -112,6 +112,13 @@ def split_sections(data: bytes, count: int, source: str = "record") -> "list[byt
 
 # --------------------------------------------------------------------------- tables
 
+def _deflate_raw(data: bytes) -> bytes:
+    """Raw DEFLATE (no zlib header) at level 9: the same bytes as Python 3.11's
+    ``zlib.compress(data, 9, wbits=-15)``, whose keyword 3.10 lacks."""
+    deflater = zlib.compressobj(9, zlib.DEFLATED, -15)
+    return deflater.compress(data) + deflater.flush()
+
+
 def _tables(code: IntArray) -> "tuple[IntArray, IntArray]":
     """(freq, cum) arrays, one row per context, for the rANS kernels."""
     rans = _kernels()
@@ -135,7 +142,7 @@ def encode_section(symbols: IntArray, raw: IntArray, nbits: IntArray, n: int, n_
     code, side = rans.write_tables(histogram, _ABSENT, total_only)
     freq, cum = _tables(code)
     n_words = rans.rans_encode(symbols, n, freq, cum, words) if n else 0
-    side_bytes = zlib.compress(side.tobytes(), 9, wbits=-15)
+    side_bytes = _deflate_raw(side.tobytes())
     return (_varints([len(side_bytes)]) + side_bytes + _varints([n_words])
             + words[:n_words][::-1].astype("<u2").tobytes() + rans.pack_bits(raw, nbits, n_raw).tobytes())
 
