@@ -217,15 +217,17 @@ def test_the_stores_configs_are_the_declared_settings():
     import dataclasses
 
     from surfpatch.arrays import STORE_SETTINGS
+    pytest.importorskip("numcodecs")
     from surfpatch.storage import SurfpatchCompact
-    from surfpatch.zarr3 import CompactArrayCodec
     config = SurfpatchCompact(max_error=2).get_config()
     assert config == {"id": "surfpatch_compact", "max_error": 2.0, "relative_error": 0.0, "effort": "fast",
                       "dtype": "<u2"}
+    with pytest.raises(TypeError, match="surfpatch_compact has no setting 'max_error_mm'"):
+        SurfpatchCompact(max_error_mm=1)
+    pytest.importorskip("zarr", reason="zarr 3 needs Python 3.11 or later")
+    from surfpatch.zarr3 import CompactArrayCodec
     assert tuple(f.name for f in dataclasses.fields(CompactArrayCodec)) == STORE_SETTINGS
     assert CompactArrayCodec(max_error=2).to_dict()["configuration"] == {"max_error": 2.0, "relative_error": 0.0,
                                                                          "effort": "fast"}
-    with pytest.raises(TypeError, match="surfpatch_compact has no setting 'max_error_mm'"):
-        SurfpatchCompact(max_error_mm=1)
     with pytest.raises(ValueError, match=r"surfpatch.compact max_error must be 0 \(lossless\) or 1e-06..1e\+06 mm"):
         CompactArrayCodec(max_error=1e-9)

@@ -1,5 +1,7 @@
 """The compact profile for arrays, numcodecs and zarr, with the real libraries."""
 
+import importlib
+import importlib.util
 import subprocess
 import sys
 
@@ -11,7 +13,9 @@ from support import EXAMPLES, SHARED_DATA
 from surfpatch.arrays import compact_check, compact_decode, compact_encode
 
 numcodecs = pytest.importorskip("numcodecs")
-zarr = pytest.importorskip("zarr")
+#: zarr 3 needs Python 3.11 (3.2 needs 3.12): on 3.10 the numcodecs codec is tested alone.
+zarr = importlib.import_module("zarr") if importlib.util.find_spec("zarr") else None
+needs_zarr = pytest.mark.skipif(zarr is None, reason="zarr 3 is not installed (it needs Python 3.11 or later)")
 
 
 def depth_stack():
@@ -61,12 +65,18 @@ def test_a_pitch_that_is_not_positive_is_refused_not_written_into_a_record_no_de
 
 
 def test_numcodecs_finds_the_codec_by_its_entry_point_in_a_fresh_interpreter():
-    code = ("import numcodecs, zarr.registry\n"
+    code = ("import numcodecs\n"
             "codec = numcodecs.get_codec({'id': 'surfpatch_compact', 'max_error': 1.0})\n"
-            "print(type(codec).__module__, codec.get_config()['max_error'])\n"
-            "print(zarr.registry.get_codec_class('surfpatch.compact').__module__)")
+            "print(type(codec).__module__, codec.get_config()['max_error'])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["surfpatch.storage", "1.0", "surfpatch.zarr3"]
+    assert out == ["surfpatch.storage", "1.0"]
+
+
+@needs_zarr
+def test_zarr_finds_the_codec_by_its_entry_point_in_a_fresh_interpreter():
+    code = "import zarr.registry\nprint(zarr.registry.get_codec_class('surfpatch.compact').__module__)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["surfpatch.zarr3"]
 
 
 def test_the_numcodecs_codec_keeps_the_bound_and_the_mask_frame_by_frame():
@@ -82,7 +92,6 @@ def test_the_numcodecs_codec_keeps_the_bound_and_the_mask_frame_by_frame():
 
 
 def test_the_effort_travels_in_the_config_and_old_configs_mean_fast():
-    from surfpatch.zarr3 import CompactArrayCodec
     frame = depth_stack()[0]
     codec = numcodecs.get_codec({"id": "surfpatch_compact", "max_error": 1.0, "effort": "max"})
     assert numcodecs.get_codec(codec.get_config()).effort == "max"
@@ -90,12 +99,18 @@ def test_the_effort_travels_in_the_config_and_old_configs_mean_fast():
     assert b" effort=max " in data.split(b"\n")[0] and within(codec.decode(data), frame, 1.0)
     fast = numcodecs.get_codec({"id": "surfpatch_compact", "max_error": 1.0})       # a 0.4 array's config
     assert fast.effort == "fast" and len(fast.encode(frame)) > len(data)
-    assert CompactArrayCodec.from_dict({"name": "surfpatch.compact", "configuration": {"max_error": 1.0}}).effort \
-        == "fast"
     with pytest.raises(ValueError, match="effort must be one of fast, max"):
         numcodecs.get_codec({"id": "surfpatch_compact", "effort": "warp"})
 
 
+@needs_zarr
+def test_a_zarr_config_without_an_effort_means_fast():
+    from surfpatch.zarr3 import CompactArrayCodec
+    assert CompactArrayCodec.from_dict({"name": "surfpatch.compact", "configuration": {"max_error": 1.0}}).effort \
+        == "fast"
+
+
+@needs_zarr
 @pytest.mark.parametrize("max_error", [0.0, 1.0])
 def test_a_zarr_store_of_real_frames_reads_back_within_the_bound(tmp_path, max_error):
     from surfpatch.zarr3 import CompactArrayCodec
@@ -114,6 +129,7 @@ def test_a_zarr_store_of_real_frames_reads_back_within_the_bound(tmp_path, max_e
     assert stored < stack.nbytes / 5                                       # and it is compressed
 
 
+@needs_zarr
 def test_zarr_refuses_chunks_of_several_frames_with_the_shape_to_use(tmp_path):
     from surfpatch.zarr3 import CompactArrayCodec
     array = zarr.create_array(tmp_path / "bad.zarr", shape=(4, 48, 64), chunks=(2, 48, 64), dtype="uint16",
