@@ -145,7 +145,7 @@ class Grid:
             self.camera.check_shape(self.z_mm.shape)
             valid = self.valid
             z_m = self.z_mm[valid].astype(np.float64) / MM_PER_M
-            local = np.empty((z_m.size, 3))
+            local: FloatArray = np.empty((z_m.size, 3))
             for axis, ray in enumerate(self.camera.rays()):
                 local[:, axis] = ray[valid] * z_m * MM_PER_M
             local[:, 2] = z_m * MM_PER_M

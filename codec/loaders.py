@@ -270,9 +270,10 @@ def _array_to_z(path: Path, array: Array) -> FloatArray:
 
 
 def _npz_member_shape(archive: "zipfile.ZipFile", name: str) -> "tuple[int, ...]":
+    npy: Any = np.lib.format            # (typed in numpy 2.4's stubs, untyped in 2.2's)
     with archive.open(name) as member:
-        major, _ = np.lib.format.read_magic(member)
-        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        major, _ = npy.read_magic(member)
+        read = npy.read_array_header_1_0 if major == 1 else npy.read_array_header_2_0
         shape, _, _ = read(member)
     return shape
 

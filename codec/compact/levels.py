@@ -157,7 +157,8 @@ def quantise(grid: Grid, max_error_mm: float,
             raise InputError(f"z values up to {np.abs(values).max():.6g} mm are too large for a "
                              f"max error of {max_error_mm} mm")
         units = units.astype(np.int64)
-        levels = _cover(*np.unique(units, return_counts=True), max_error_mm / unit, relative_error, half)
+        distinct, counts = np.unique(units, return_counts=True)
+        levels = _cover(distinct, counts, max_error_mm / unit, relative_error, half)
         index = nearest_level(levels, units)
         if _within_bound(levels[index] * unit, values, max_error_mm, relative_error):
             image[valid] = index
