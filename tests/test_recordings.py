@@ -162,6 +162,16 @@ def test_the_command_line_refuses_bad_recordings_in_one_line(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+def test_encode_of_a_recording_with_no_readable_frame_fails_and_writes_nothing(tmp_path, capsys):
+    """0.6 exited 0 with "0 records": a script took the empty folder for success."""
+    frames = kinect_frames()[:3]
+    path = write_depth_bag(tmp_path / "bad.bag", "ros1", frames, corrupt=(0, 1, 2))
+    one_error(capsys, "encode", path, "-o", tmp_path / "records", "--profile", "compact",
+              expect=["no frame of /camera/depth/image_raw could be read: 3 messages skipped (bad_message)",
+                      "nothing written"])
+    assert not (tmp_path / "records").exists()
+
+
 def test_encode_takes_a_recording_frame_by_frame_with_its_camera(tmp_path, capsys):
     from surfpatch.codec import load_record
     frames = kinect_frames()

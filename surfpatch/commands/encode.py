@@ -84,7 +84,10 @@ def _encode_stream(args, source, codec, settings):
                         camera=grid.camera)
             count += 1
     skipped = source.skipped
-    print(f"{out}: {count} records of {source.what}, {settings}"
-          + (f"; {sum(skipped.values())} messages skipped ({', '.join(sorted(skipped))})" if skipped else ""),
+    reasons = f"{sum(skipped.values())} messages skipped ({', '.join(sorted(skipped))})" if skipped else ""
+    if count == 0:                               # exit 0 for an empty result read as success in a script
+        raise UsageError(f"{source.describe()}: no frame of {source.what} could be read"
+                         + (f": {reasons}" if reasons else "") + "; nothing written")
+    print(f"{out}: {count} records of {source.what}, {settings}" + (f"; {reasons}" if reasons else ""),
           file=sys.stderr)
     return 0
