@@ -67,13 +67,13 @@ class Param:
                 return None
             raise ValueError(f"must be {self.describe()}, got none")
         if self.choices is not None:
-            if value not in self.choices:
-                raise ValueError(f"must be one of {', '.join(self.choices)}, got {value!r}")
-            return value
-        number = self._number(value)
-        if not self._in_range(number):
-            raise ValueError(f"must be {self.describe()}, got {value!r}")
-        return number
+            if value in self.choices:
+                return value
+        else:
+            number = self._number(value)
+            if number is not None and self._in_range(number):
+                return number
+        raise ValueError(f"must be {self.describe()}, got {value!r}")
 
     def check(self, value: object, spelt: "str | None" = None) -> Any:
         """:meth:`parse`, its ValueError naming the setting as ``spelt`` (its name)."""
@@ -95,15 +95,16 @@ class Param:
             return f"0 (lossless) or {span}{unit}"
         return f"{kind} {span}{unit}" if self.type is int else f"{span}{unit}"
 
-    def _number(self, value: object) -> "int | float":
+    def _number(self, value: object) -> "int | float | None":
+        """``value`` as the setting's type, or None when it is not one (True, "x", 2.5 for a Q)."""
         if isinstance(value, bool):
-            raise ValueError(f"must be {self.describe()}, got {value!r}")
+            return None
         try:
-            number = self.type(value)
+            number: "int | float" = self.type(value)
         except (TypeError, ValueError, OverflowError):
-            raise ValueError(f"must be {self.describe()}, got {value!r}") from None
+            return None
         if self.type is int and not isinstance(value, str) and number != value:
-            raise ValueError(f"must be {self.describe()}, got {value!r}")       # 2.5 is not a Q
+            return None
         return number
 
     def _in_range(self, number: "int | float") -> bool:
