@@ -49,9 +49,9 @@ def cmd_encode(args):
     from surfpatch.sources import SourceOptions, open_source
     codec, settings = _encoder_codec(args)
     source = open_source(args.inputs, SourceOptions.of(args), command="encode")
-    if source.kind != "files":
-        return _encode_stream(args, source, codec, settings)
     suffix = COMPACT_SUFFIX if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
+    if source.kind != "files":
+        return _encode_stream(args, source, codec, settings, suffix)
 
     def encode_one(path, target):
         grid = source.load(path)
@@ -64,14 +64,13 @@ def cmd_encode(args):
     return each(targets(source.files, source.several, args.output, lambda path: path.stem + suffix), encode_one)
 
 
-def _encode_stream(args, source, codec, settings):
-    """Each frame of one recording (or other stream) to ``OUTPUT/<stem>_<index>.<suffix>``,
+def _encode_stream(args, source, codec, settings, suffix):
+    """Each frame of one recording (or other stream) to ``OUTPUT/<stem>_<index><suffix>``,
     in order."""
     from pathlib import Path
 
     from surfpatch.codec import save_record
     out = Path(args.output)
-    suffix = COMPACT_SUFFIX if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
     with source:
         if out.exists() and not out.is_dir():
             raise UsageError(f"{out}: a {source.kind}'s frames go into a folder, and this is a file")
