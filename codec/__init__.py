@@ -23,7 +23,7 @@ from .names import METHODS, TRANSFORMS  # noqa: F401  (public, in __all__)
 
 #: public name -> the module that defines it
 _EXPORTS = {
-    "Grid": ".grid", "Camera": ".camera", "rays_cache_bytes": ".camera",
+    "Grid": ".grid", "Camera": ".camera", "DISTORTION_MODELS": ".camera", "rays_cache_bytes": ".camera",
     "encode": ".codecs", "decode": ".codecs", "PaperCodec": ".codecs", "CompactCodec": ".codecs",
     "CompactCodecV2": ".codecs",
     "Codec": ".codecs", "StreamEncoder": ".codecs", "StreamDecoder": ".codecs", "get_codec": ".codecs", "register_codec": ".codecs", "registered_codecs": ".codecs",
@@ -44,7 +44,7 @@ __all__ = sorted([*_EXPORTS, "TRANSFORMS", "METHODS", "SurfpatchError", "InputEr
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 if TYPE_CHECKING:                # what a type checker sees of the names loaded on first use
-    from .camera import Camera, rays_cache_bytes  # noqa: F401
+    from .camera import DISTORTION_MODELS, Camera, rays_cache_bytes  # noqa: F401
     from .codecs import CODEC_DEFAULTS, Codec, CompactCodec, CompactCodecV2, OptionConflict, PROFILES  # noqa: F401
     from .codecs import PaperCodec, StreamDecoder, StreamEncoder, choose_codec, declared_shape, decode  # noqa: F401
     from .codecs import encode, get_codec, profile_codec, record_codec, register_codec  # noqa: F401

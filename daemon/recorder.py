@@ -119,7 +119,7 @@ def _camera_info(types, header, camera):
     k = np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], np.float64)
     roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
     return types["sensor_msgs/msg/CameraInfo"](
-        header=header, height=camera.height, width=camera.width, distortion_model="plumb_bob",
+        header=header, height=camera.height, width=camera.width, distortion_model=camera.distortion_model,
         d=np.array(camera.distortion or (0.0,) * 5, np.float64), k=k, r=np.eye(3).ravel(),
         p=np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0], np.float64), binning_x=0, binning_y=0, roi=roi)
 

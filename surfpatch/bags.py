@@ -28,7 +28,15 @@ encoding                          depth
 The frame's camera comes from the ``sensor_msgs/CameraInfo`` beside the image topic
 (``<namespace>/camera_info``; a RealSense ``.bag``'s ``.../info/camera_info``; else a
 recording's only CameraInfo topic) or ``camera_info_topic``: the latest one recorded at
-or before the frame, else the first.  Its header stamp is the frame's ``capture_ns``.
+or before the frame, else the first; its distortion in any of the models of
+:mod:`surfpatch.codec.camera` (plumb_bob, rational_polynomial, equidistant).  ``camera``
+(a camera config, as ``--intrinsics`` gives; the frame supplies a size it lacks)
+replaces the recording's own.  The image's header stamp is the frame's ``capture_ns``.
+
+Integer depth counts the source's units: ``depth_scale`` of them a metre when given,
+else what a RealSense ``.bag`` recorded as its depth sensor's *Depth Units* option
+(``/device_0/sensor_N/option/Depth Units/value``, metres a unit: 0.001 for a D435,
+0.0001 for a D405), else 1000 (millimetres, the ROS convention for ``16UC1``).
 A message that cannot be read (corrupt, another size than its camera, an encoding
 we do not read) is counted in ``skipped`` and left out; where the recording itself
 stops being readable (a damaged chunk or database page) the rest is one
@@ -105,9 +113,12 @@ def is_recording(path):
 class DepthRecording:
     """One depth topic of a recording, as :class:`BagFrame` s."""
 
-    def __init__(self, path, topic=None, camera_info_topic=None, depth_scale=None):
+    def __init__(self, path, topic=None, camera_info_topic=None, depth_scale=None, camera=None):
         self.path = Path(path)
-        self._topic, self._camera_info_topic, self.depth_scale = topic, camera_info_topic, depth_scale
+        self._topic, self._camera_info_topic, self._depth_scale = topic, camera_info_topic, depth_scale
+        self._camera_override = camera
+        self.depth_scale = depth_scale          # units per metre of integer depth, once open
+        self.depth_units_topic = None           # where it came from, when the recording said
         self.skipped = _Skipped()
         self._reader = None
         self._mismatch = None                   # why the last frame's size did not fit its CameraInfo
@@ -124,9 +135,12 @@ class DepthRecording:
             raise BagError(f"{self.path}: not a ROS bag or MCAP recording ({_first_line(exc)})") from None
         self._reader = reader
         try:
+            self._check_override()
             self.topic, self.connection = self._depth_connection()
-            self.camera_topic, self._cameras = self._camera_infos()
+            self.camera_topic, self._cameras = (None, []) if self._camera_override else self._camera_infos()
             self._camera_stamps = [stamp for stamp, _ in self._cameras]
+            if self._depth_scale is None:
+                self.depth_units_topic, self.depth_scale = self._depth_units()
         except BaseException:
             reader.close()
             raise
@@ -183,6 +197,35 @@ class DepthRecording:
         messages.sort(key=lambda pair: pair[0])
         return chosen[0].topic, messages
 
+    def _check_override(self):
+        from surfpatch.codec import Camera, InputError
+        if self._camera_override is None:
+            return
+        try:
+            Camera.from_config({"width": 1, "height": 1, **self._camera_override})
+        except InputError as exc:
+            raise BagError(f"--intrinsics for {self.path}: {exc}") from None
+
+    def _depth_units(self):
+        """(topic, units per metre) of a RealSense recording's Depth Units option for
+        the depth sensor, or (None, None) when it has none."""
+        parts = self.topic.split("/")
+        if len(parts) < 3 or not parts[1].startswith("device_") or not parts[2].startswith("sensor_"):
+            return None, None
+        topic = "/".join(parts[:3]) + "/option/Depth Units/value"
+        chosen = [c for c in self._reader.connections if c.topic == topic]
+        for connection, raw in self._messages(chosen[:1]):
+            try:
+                metres = float(self._reader.deserialize(raw, connection.msgtype).data)
+            except Exception:
+                self.skipped.add("bad_depth_units")
+                continue
+            if not (1e-7 <= metres <= 1.0):      # 0.1 um to 1 m a unit: a hostile or broken option
+                raise BagError(f"{self.path}: {topic} says {metres:g} m a depth unit; give --depth-scale")
+            # A float32 option (0.001 is 0.0010000000475): its 6 significant digits are the scale.
+            return topic, float(f"{1.0 / metres:.6g}")
+        return None, None
+
     # ------------------------------------------------------------- frames
     def frames(self):
         """The depth frames, in recorded order; bad messages counted in ``skipped``.
@@ -231,6 +274,7 @@ class DepthRecording:
         """(depth in mm, the source's units per metre) of an image message."""
         if msgtype == "sensor_msgs/msg/CompressedImage":
             return compressed_depth(message, self.depth_scale)
+        scale = self.depth_scale or 1000.0
         encoding = message.encoding
         rows, cols, step = int(message.height), int(message.width), int(message.step)
         data = np.asarray(message.data, dtype=np.uint8)
@@ -245,11 +289,20 @@ class DepthRecording:
         image = data.reshape(rows, step)[:, :cols * itemsize].copy().view(dtype).reshape(rows, cols)
         if encoding == "32FC1":
             return _metres_to_mm(image), 1000.0
-        return _integers_to_mm(image, self.depth_scale or 1000.0), self.depth_scale or 1000.0
+        return _integers_to_mm(image, scale), scale
 
     def _camera(self, capture_ns, shape, frame_id, depth_scale):
         """The camera of a frame: the latest CameraInfo at or before it, else the first."""
         from surfpatch.codec import Camera, InputError
+        if self._camera_override is not None:
+            config = {"width": shape[1], "height": shape[0], "frame_id": frame_id.lstrip("/"),
+                      "depth_scale": depth_scale, **self._camera_override}
+            camera = Camera.from_config(config)     # checked when the option was read
+            if (camera.height, camera.width) != tuple(shape):
+                self._mismatch = (f"{self.path}: --intrinsics is {camera.width} x {camera.height}, the images on "
+                                  f"{self.topic} {shape[1]} x {shape[0]}")
+                raise BadMessage("camera_size_mismatch")
+            return camera
         if not self._cameras:
             return None
         # The stamps are sorted: a binary search, as a long recording has one per frame.
@@ -257,7 +310,6 @@ class DepthRecording:
         info = self._cameras[index - 1 if index else 0][1]
         k = _field(info, "k", "K")
         distortion = [float(v) for v in _field(info, "d", "D")]
-        model = info.distortion_model
         if (int(info.height), int(info.width)) != tuple(shape):
             # One odd message is skipped; if every one disagrees, frames() says the
             # recording is wrong.
@@ -265,10 +317,9 @@ class DepthRecording:
                               f"the images on {self.topic} {shape[1]} x {shape[0]}")
             raise BadMessage("camera_size_mismatch")
         try:
-            if any(distortion) and (model not in ("plumb_bob", "rational_polynomial") or any(distortion[5:])):
-                raise InputError(f"distortion model {model} is not plumb_bob")
             return Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(info.width), int(info.height),
-                          tuple(distortion[:5]), frame_id.lstrip("/") or info.header.frame_id.lstrip("/"), depth_scale)
+                          tuple(distortion), frame_id.lstrip("/") or info.header.frame_id.lstrip("/"), depth_scale,
+                          info.distortion_model)
         except InputError:
             raise BadMessage("bad_camera_info") from None
 

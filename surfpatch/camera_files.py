@@ -6,8 +6,9 @@
   ``width``, ``height`` and ``intrinsic_matrix``, the 3 x 3 matrix column by column;
 * a ROS ``camera_info`` YAML, the format ``camera_calibration`` writes and
   ``camera_info_manager`` reads: ``image_width``, ``image_height``, ``camera_matrix``
-  (row by row), ``distortion_model`` and ``distortion_coefficients``
-  (``plumb_bob``: k1 k2 p1 p2 k3).
+  (row by row), ``distortion_model`` and ``distortion_coefficients`` (``plumb_bob``:
+  k1 k2 p1 p2 k3; ``rational_polynomial``: k1 k2 p1 p2 k3 k4 k5 k6; ``equidistant``:
+  k1 k2 k3 k4).
 
 Each gives the camera's config without the depth scale (``--depth-scale``) and,
 for ``FX,FY,CX,CY``, without the image size, which the frame then supplies.
@@ -22,10 +23,6 @@ from pathlib import Path
 from surfpatch.base import SurfpatchError
 
 __all__ = ["read_intrinsics"]
-
-#: Distortion models a camera can carry: ROS's names for Brown-Conrady.
-_PLUMB_BOB = ("plumb_bob", "rational_polynomial")
-
 
 def read_intrinsics(text):
     """The camera config (a dict for ``Camera.from_config``, maybe without width and
@@ -73,10 +70,12 @@ def _ros_yaml(document):
     model = document.get("distortion_model", "plumb_bob")
     coefficients = (document.get("distortion_coefficients") or {}).get("data") or []
     if any(coefficients):
-        if model not in _PLUMB_BOB or len(coefficients) < 5 or any(coefficients[5:]):
-            raise SurfpatchError(f"distortion model {model} with {len(coefficients)} coefficients: surfpatch "
-                                 "carries plumb_bob (k1 k2 p1 p2 k3)")
-        config["distortion"] = [float(v) for v in coefficients[:5]]
+        from surfpatch.codec import DISTORTION_MODELS
+        if DISTORTION_MODELS.get(model) != len(coefficients):
+            raise ValueError(f"distortion model {model} with {len(coefficients)} coefficients: surfpatch reads "
+                             + ", ".join(f"{name} ({count})" for name, count in DISTORTION_MODELS.items()))
+        config["distortion"] = [float(v) for v in coefficients]
+        config["distortion_model"] = model
     if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in matrix):
         raise ValueError("camera_matrix holds a value that is not a finite number")
     return config

@@ -147,6 +147,7 @@ class RecordingSource:
 
     kind = "recording"
     has_stamps = True                            # each frame's header stamp
+    takes_camera = True                          # --intrinsics replaces its CameraInfo
 
     @classmethod
     def claims(cls, path):
@@ -156,7 +157,8 @@ class RecordingSource:
     def __init__(self, path, options):
         from surfpatch.bags import DepthRecording
         self.path, self.options = Path(path), options
-        self.recording = DepthRecording(path, options.topic, options.camera_info_topic, options.depth_scale)
+        self.recording = DepthRecording(path, options.topic, options.camera_info_topic, options.depth_scale,
+                                        options.camera)
         self.count = None
         self.stem = self.path.stem               # what its frames' outputs are named after
 
@@ -177,7 +179,11 @@ class RecordingSource:
         return self.recording.topic
 
     def describe(self):
-        return f"{self.path}: {self.recording.topic}, camera from {self.recording.camera_topic or 'nowhere (none)'}"
+        recording = self.recording
+        camera = "--intrinsics" if self.options.camera is not None else recording.camera_topic or "nowhere (none)"
+        scale = f", {recording.depth_scale:g} units a metre from {recording.depth_units_topic}" \
+            if recording.depth_units_topic else ""
+        return f"{self.path}: {recording.topic}, camera from {camera}{scale}"
 
     def frames(self):
         for index, frame in enumerate(self.recording.frames()):
@@ -192,6 +198,7 @@ class SimulatorSource:
 
     kind = "simulator"
     has_stamps = False                           # sent at a rate, stamped when sent
+    takes_camera = False                         # its camera is the scene's
     PREFIX = "sim:"
     #: Frames rendered when the options do not say how many.
     FRAMES = 30
@@ -251,7 +258,7 @@ def open_source(inputs, options, *, command="this command", suffixes=INPUT_SUFFI
         if len(inputs) != 1:
             raise UsageError(f"{command} takes one {kind.kind} at a time"
                              + (" (a ROS bag, a ROS 2 bag folder or an .mcap file)" if kind is RecordingSource else ""))
-        if options.camera is not None:
-            raise UsageError(f"a {kind.kind}'s camera is its own; --intrinsics is for depth images")
+        if options.camera is not None and not kind.takes_camera:
+            raise UsageError(f"a {kind.kind}'s camera is its own; --intrinsics is for depth images and recordings")
         return kind(streams[0], options)
     return FileSource(inputs, options, suffixes, what, alone)

@@ -165,13 +165,15 @@ KINECT_INTRINSICS = dict(fx=525.0, fy=525.0, cx=319.5, cy=239.5)
 
 def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encoding="16UC1", compressed=False,
                     camera_size=None, start_ns=1_700_000_000_000_000_000, period_ns=33_333_333, corrupt=(),
-                    info_topic=None):
+                    info_topic=None, lens=("plumb_bob", (0.0,) * 5), depth_units=None):
     """A recording of depth ``frames`` (uint16 mm arrays) with rosbags: ``kind`` is
     ``ros1`` (a .bag), ``sqlite3`` or ``mcap`` (ROS 2 bag folders), with a CameraInfo
     beside the image topic.  ``encoding`` 32FC1 writes metres; ``compressed`` a
     compressedDepth topic (``<topic>/compressedDepth``), PNG (True) or ``"rvl"``; ``corrupt`` the indices
     of frames written as garbage bytes; ``info_topic`` the CameraInfo topic (default:
-    beside the image topic)."""
+    beside the image topic); ``lens`` its (distortion_model, coefficients);
+    ``depth_units`` a RealSense Depth Units option (metres a unit) for the topic's
+    ``/device_0/sensor_0``."""
     import io
     import struct
 
@@ -220,10 +222,10 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
                       KINECT_INTRINSICS["cy"], 0, 0, 1], np.float64)
         p = np.array([k[0], 0, k[2], 0, 0, k[4], k[5], 0, 0, 0, 1, 0], np.float64)
         roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-        matrices = dict(D=np.zeros(5), K=k, R=np.eye(3).ravel(), P=p) if ros1 else \
-            dict(d=np.zeros(5), k=k, r=np.eye(3).ravel(), p=p)
+        d = np.array(lens[1], np.float64)
+        matrices = dict(D=d, K=k, R=np.eye(3).ravel(), P=p) if ros1 else dict(d=d, k=k, r=np.eye(3).ravel(), p=p)
         return types["sensor_msgs/msg/CameraInfo"](header=header(stamp_ns), height=rows, width=cols,
-                                                   distortion_model="plumb_bob", binning_x=0, binning_y=0, roi=roi,
+                                                   distortion_model=lens[0], binning_x=0, binning_y=0, roi=roi,
                                                    **matrices)
 
     if ros1:
@@ -240,6 +242,11 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
         images = writer.add_connection(image_topic, msgtype, typestore=store)
         infos = writer.add_connection(info_topic or topic.rsplit("/", 1)[0] + "/camera_info",
                                       "sensor_msgs/msg/CameraInfo", typestore=store)
+        if depth_units is not None:          # as the RealSense SDK records its options, once at the start
+            units = writer.add_connection("/device_0/sensor_0/option/Depth Units/value", "std_msgs/msg/Float32",
+                                          typestore=store)
+            writer.write(units, start_ns, serialize(types["std_msgs/msg/Float32"](data=depth_units),
+                                                    "std_msgs/msg/Float32"))
         for index, depth in enumerate(frames):
             stamp_ns = start_ns + index * period_ns
             writer.write(infos, stamp_ns, serialize(camera_info(stamp_ns, rows, cols), "sensor_msgs/msg/CameraInfo"))

@@ -53,6 +53,92 @@ def test_a_distorted_camera_projects_its_points_back_to_their_pixels():
     assert np.abs(u - cols).max() < 1e-6 and np.abs(v - rows).max() < 1e-6
 
 
+# Lenses of the other two models, with coefficients of the size their cameras report:
+# an Azure Kinect's depth camera (rational_polynomial, 640 x 576 NFOV) and a RealSense
+# T265's fisheye (equidistant, 848 x 800: Kannala-Brandt k1..k4).
+AZURE = dict(fx=504.2, fy=504.3, cx=322.8, cy=334.5, width=640, height=576, distortion_model="rational_polynomial",
+             distortion=(6.51, 4.62, -1.2e-05, -4.3e-05, 0.24, 6.83, 6.81, 1.29))
+T265 = dict(fx=286.2, fy=287.2, cx=421.8, cy=399.4, width=848, height=800, distortion_model="equidistant",
+            distortion=(-0.0111, 0.0512, -0.0484, 0.0095))
+
+
+def _opencv_lens(camera):
+    matrix = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]])
+    return matrix, np.array(camera.distortion)
+
+
+@pytest.mark.parametrize("lens", [AZURE, T265, {**KINECT, "distortion": FREIBURG1_DISTORTION}],
+                         ids=["rational_polynomial", "equidistant", "plumb_bob"])
+def test_each_distortion_model_projects_as_opencv_does(lens):
+    cv2 = pytest.importorskip("cv2")
+    camera = Camera(**lens)
+    rng = np.random.default_rng(7)
+    # Points within 60 degrees of the axis, 0.3-5 m away: inside every one of these lenses.
+    angle, azimuth = rng.uniform(0, np.radians(60), 2000), rng.uniform(0, 2 * np.pi, 2000)
+    rays = np.stack([np.sin(angle) * np.cos(azimuth), np.sin(angle) * np.sin(azimuth), np.cos(angle)], axis=-1)
+    points = rays * rng.uniform(0.3, 5.0, (2000, 1))
+    u, v = camera.project(points)
+    matrix, coefficients = _opencv_lens(camera)
+    if camera.distortion_model == "equidistant":
+        reference, _ = cv2.fisheye.projectPoints(points[:, None, :], np.zeros(3), np.zeros(3), matrix, coefficients)
+    else:
+        reference, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), matrix, coefficients)
+    reference = reference.reshape(-1, 2)
+    assert np.abs(u - reference[:, 0]).max() < 1e-6 and np.abs(v - reference[:, 1]).max() < 1e-6
+    assert np.abs(u - (camera.fx * points[:, 0] / points[:, 2] + camera.cx)).max() > 5   # the lens matters
+
+
+@pytest.mark.parametrize("lens", [AZURE, T265], ids=["rational_polynomial", "equidistant"])
+def test_each_distortion_model_undistorts_as_opencv_does_and_every_pixel_round_trips(lens):
+    cv2 = pytest.importorskip("cv2")
+    camera = Camera(**lens)
+    x, y = camera.rays()
+    valid = np.isfinite(x)
+    if camera.distortion_model == "equidistant":
+        # A ray for every pixel inside the image of the 90-degree cone (z > 0), none outside.
+        v, u = np.mgrid[0:camera.height, 0:camera.width]
+        radius = np.hypot((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy)
+        edge = distort(np.array([1e12]), np.array([0.0]), camera.distortion, "equidistant")[0][0]
+        assert valid[radius < 0.999 * edge].all() and not valid[radius > edge].any() and valid.mean() > 0.7
+    else:
+        assert valid.all()
+    v, u = np.nonzero(valid)
+    u_back, v_back = camera.project(np.stack([x[valid], y[valid], np.ones(valid.sum())], axis=-1))
+    assert np.abs(u_back - u).max() < 1e-6 and np.abs(v_back - v).max() < 1e-6
+    # OpenCV's own inverse, iterated to convergence, agrees to 1e-7 of a normalised unit.
+    matrix, coefficients = _opencv_lens(camera)
+    pixels = np.stack([u, v], axis=-1).astype(np.float64)[::97, None, :]
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-15)
+    if camera.distortion_model == "equidistant":
+        reference = cv2.fisheye.undistortPoints(pixels, matrix, coefficients, criteria=criteria)
+    else:
+        iterated = getattr(cv2, "undistortPointsIter", None)           # OpenCV 4's name; 5 folds it in
+        reference = iterated(pixels, matrix, coefficients, None, None, criteria) if iterated else \
+            cv2.undistortPoints(pixels, matrix, coefficients, None, None, None, criteria)
+    reference = reference.reshape(-1, 2)
+    # OpenCV marks a point it cannot invert -1e6 (the fisheye's last pixels before 90
+    # degrees, where tan is steep); elsewhere the two agree to 1e-7, relative far off axis.
+    kept = (reference > -1e5).all(axis=1)
+    assert kept.mean() > 0.99
+    scale = np.maximum(1.0, np.abs(reference[kept]))
+    assert (np.abs(x[valid][::97][kept] - reference[kept, 0]) / scale[:, 0]).max() < 1e-7
+    assert (np.abs(y[valid][::97][kept] - reference[kept, 1]) / scale[:, 1]).max() < 1e-7
+
+
+def test_a_lens_has_one_spelling_and_unknown_models_are_refused():
+    plumb = Camera(**{**AZURE, "distortion_model": "plumb_bob", "distortion": AZURE["distortion"][:5]})
+    assert Camera(**{**AZURE, "distortion": AZURE["distortion"][:5] + (0.0, 0.0, 0.0)}) == plumb
+    assert Camera(**{**T265, "distortion": (0.0,) * 4}).distortion_model == "plumb_bob"      # no lens at all
+    for camera in (Camera(**AZURE), Camera(**T265), plumb):
+        assert Camera.from_config(camera.get_config()) == camera
+    assert "distortion_model" not in plumb.get_config()
+    with pytest.raises(InputError, match="distortion model 'kannala_brandt': surfpatch reads plumb_bob, "
+                                         "rational_polynomial, equidistant"):
+        Camera(**{**T265, "distortion_model": "kannala_brandt"})
+    with pytest.raises(InputError, match="has 5 coefficients; equidistant has 4"):
+        Camera(**{**T265, "distortion": FREIBURG1_DISTORTION})
+
+
 def test_the_config_round_trips_exactly():
     camera = Camera(**KINECT, distortion=FREIBURG1_DISTORTION, frame_id="camera_depth_optical_frame",
                     depth_scale=5000.0)

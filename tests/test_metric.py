@@ -97,6 +97,17 @@ def test_the_camera_files_of_open3d_and_ros_give_the_same_camera(tmp_path):
     from_yaml = load_grid(KINECT, camera=read_intrinsics(str(tmp_path / "kinect.yaml"))).camera
     assert from_json == Camera(525.0, 525.0, 319.5, 239.5, 640, 480)
     assert from_yaml == Camera(525.0, 525.0, 319.5, 239.5, 640, 480, (0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
+    # camera_calibration's fisheye model, and a count that is no model's: one line naming the file.
+    fisheye = ROS_YAML.replace("plumb_bob", "equidistant").replace("cols: 5", "cols: 4").replace(
+        "[0.2624, -0.9531, -0.0054, 0.0026, 1.1633]", "[-0.0111, 0.0512, -0.0484, 0.0095]")
+    (tmp_path / "fisheye.yaml").write_text(fisheye)
+    from_fisheye = load_grid(KINECT, camera=read_intrinsics(str(tmp_path / "fisheye.yaml"))).camera
+    assert (from_fisheye.distortion_model, from_fisheye.distortion) == ("equidistant", (-0.0111, 0.0512, -0.0484, 0.0095))
+    (tmp_path / "odd.yaml").write_text(ROS_YAML.replace("plumb_bob", "rational_polynomial"))
+    from surfpatch.base import SurfpatchError
+    with pytest.raises(SurfpatchError, match="odd.yaml: not a camera file .*distortion model rational_polynomial "
+                                             "with 5 coefficients: surfpatch reads plumb_bob \\(5\\)"):
+        read_intrinsics(str(tmp_path / "odd.yaml"))
 
 
 def test_a_paper_record_keeps_its_camera_in_the_sidecar(tmp_path, capsys):

@@ -72,6 +72,91 @@ def test_a_realsense_bag_finds_its_camera_under_info(tmp_path):
         assert [frame.camera.fx for frame in recording.frames()] == [525.0, 525.0]
 
 
+REALSENSE_TOPICS = dict(topic="/device_0/sensor_0/Depth_0/image/data",
+                        info_topic="/device_0/sensor_0/Depth_0/info/camera_info")
+
+
+@pytest.mark.parametrize("units, scale", [(0.001, 1000.0), (0.0001, 10000.0), (0.0005, 2000.0)])
+def test_a_realsense_bag_s_depth_units_say_what_its_integers_count(tmp_path, units, scale):
+    """0.6 read a D405's 0.0001 m units as mm: clouds ten times too far."""
+    frames = kinect_frames()[:2]
+    path = write_depth_bag(tmp_path / "d4xx.bag", "ros1", frames, depth_units=units, **REALSENSE_TOPICS)
+    with DepthRecording(path) as recording:
+        read = list(recording.frames())
+        assert recording.depth_units_topic == "/device_0/sensor_0/option/Depth Units/value"
+        assert recording.depth_scale == scale
+    assert [frame.camera.depth_scale for frame in read] == [scale, scale]
+    if scale == 1000.0:
+        assert read[0].depth_mm.dtype == np.uint16 and np.array_equal(read[0].depth_mm, frames[0])
+    else:
+        assert np.array_equal(np.nan_to_num(read[0].depth_mm), (frames[0] * (1000.0 / scale)).astype(np.float32))
+    with DepthRecording(path, depth_scale=1000.0) as recording:        # --depth-scale: the user knows better
+        assert recording.depth_units_topic is None and next(recording.frames()).camera.depth_scale == 1000.0
+
+
+def test_a_hostile_depth_units_option_is_one_line(tmp_path):
+    path = write_depth_bag(tmp_path / "odd.bag", "ros1", kinect_frames()[:1], depth_units=1e-30, **REALSENSE_TOPICS)
+    with pytest.raises(BagError, match="Depth Units/value says 1e-30 m a depth unit; give --depth-scale"):
+        DepthRecording(path).__enter__()
+
+
+AZURE_LENS = ("rational_polynomial", (0.51, -2.7, 1.2e-4, -4.3e-05, 1.47, 0.39, -2.53, 1.4))
+FISHEYE_LENS = ("equidistant", (-0.0111, 0.0512, -0.0484, 0.0095))
+
+
+@pytest.mark.parametrize("kind", ["ros1", "mcap"])
+@pytest.mark.parametrize("lens", [AZURE_LENS, FISHEYE_LENS], ids=["rational_polynomial", "equidistant"])
+def test_rational_polynomial_and_equidistant_cameras_are_carried_and_undistorted(tmp_path, kind, lens, capsys):
+    """0.6 dropped every frame of an Azure Kinect's rational_polynomial CameraInfo."""
+    cv2 = pytest.importorskip("cv2")
+    frames = kinect_frames()[:2]
+    path = write_depth_bag(bag_path(tmp_path, kind), kind, frames, lens=lens)
+    with DepthRecording(path) as recording:
+        read = list(recording.frames())
+        assert recording.skipped.count == 0
+    camera = read[0].camera
+    assert (camera.distortion_model, camera.distortion) == lens
+    # The record carries the lens exactly, and decode's cloud is OpenCV's undistortion of the pixels.
+    status, _ = run(capsys, "encode", path, "--profile", "compact", "-o", tmp_path / "rec")
+    records = sorted((tmp_path / "rec").glob("*.spc"))
+    assert status == 0 and len(records) == 2
+    from surfpatch.codec import load_record
+    assert load_record(records[0]).camera == camera
+    status, _ = run(capsys, "decode", records[0], "--points", "-o", tmp_path / "cloud.ply")
+    assert status == 0
+    o3d = pytest.importorskip("open3d")
+    points = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "cloud.ply")).points)
+    rows, cols = np.nonzero(frames[0] > 0)
+    matrix = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]])
+    pixels = np.stack([cols, rows], axis=-1).astype(np.float64)[:, None, :]
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+    if lens[0] == "equidistant":
+        rays = cv2.fisheye.undistortPoints(pixels, matrix, np.array(lens[1]), criteria=criteria)
+    else:
+        iterated = getattr(cv2, "undistortPointsIter", None)
+        rays = iterated(pixels, matrix, np.array(lens[1]), None, None, criteria) if iterated else \
+            cv2.undistortPoints(pixels, matrix, np.array(lens[1]), None, None, None, criteria)
+    z_m = frames[0][rows, cols] / 1000.0
+    expected = np.concatenate([rays.reshape(-1, 2) * z_m[:, None], z_m[:, None]], axis=1)
+    assert points.shape == expected.shape
+    # Lossless compact record: the cloud is OpenCV's to float32 and 1e-7 of a normalised unit.
+    assert np.abs(points - expected).max() < 1e-5
+
+
+def test_intrinsics_replace_a_recording_s_camera(tmp_path, capsys):
+    frames = kinect_frames()[:1]
+    path = write_depth_bag(tmp_path / "plain.bag", "ros1", frames)
+    with DepthRecording(path, camera={"fx": 600.0, "fy": 601.0, "cx": 320.0, "cy": 240.0}) as recording:
+        camera = next(recording.frames()).camera
+    assert (camera.fx, camera.fy, camera.width, camera.height) == (600.0, 601.0, 640, 480)
+    with pytest.raises(BagError, match="--intrinsics is 320 x 240, the images on /camera/depth/image_raw 640 x 480"):
+        with DepthRecording(path, camera={"fx": 600.0, "fy": 601.0, "cx": 160.0, "cy": 120.0, "width": 320,
+                                          "height": 240}) as recording:
+            list(recording.frames())
+    status, _ = run(capsys, "encode", path, "--intrinsics", "600,601,320,240", "-o", tmp_path / "out")
+    assert status == 0
+
+
 def test_the_camera_info_topic_can_be_named_and_a_wrong_name_lists_the_real_ones(tmp_path):
     frames = kinect_frames()[:1]
     path = write_depth_bag(tmp_path / "odd.bag", "ros1", frames, info_topic="/calibration/depth_info")

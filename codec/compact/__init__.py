@@ -14,7 +14,8 @@ is rejected, never decoded to a wrong grid.  Optional header words
 are ``origin=x,y`` and ``pose=<16 numbers>`` (only when not the defaults), for a
 temporal frame ``frame=delta ref=<crc32 of the reference frame's payload>``, and for a
 pinhole depth frame its camera: ``camera=fx,fy,cx,cy`` (pixels; the image size is the
-shape), then ``distortion=k1,k2,p1,p2,k3`` (plumb_bob), ``depth_scale=S`` (the source's
+shape), then ``distortion=k1,k2,...`` with ``distortion_model=NAME`` when the model is
+not plumb_bob (:mod:`..camera`: 5, 8 or 4 coefficients), ``depth_scale=S`` (the source's
 units per metre, when not 1000) and ``frame_id=NAME`` when it has them.  Numbers are
 Python's shortest round-trip repr, so a camera reads back exactly.
 

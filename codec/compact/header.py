@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import Camera
+from ..camera import DISTORTION_MODELS, Camera
 from .armour import armour, dearmour
 from ..errors import InputError, RecordError
 from ..grid import Grid
@@ -85,6 +85,8 @@ def _camera_words(camera: "Camera | None") -> "list[str]":
     words = ["camera=" + ",".join(repr(v) for v in (camera.fx, camera.fy, camera.cx, camera.cy))]
     if camera.distortion:
         words.append("distortion=" + ",".join(repr(v) for v in camera.distortion))
+        if camera.distortion_model != "plumb_bob":
+            words.append(f"distortion_model={camera.distortion_model}")
     if camera.depth_scale != 1000.0:
         words.append(f"depth_scale={camera.depth_scale!r}")
     if camera.frame_id:
@@ -94,18 +96,22 @@ def _camera_words(camera: "Camera | None") -> "list[str]":
 
 def _take_camera(header: CompactHeader, words: "_Words", source: str) -> "Camera | None":
     intrinsics = words.take("camera", _floats(4), ())
-    distortion = words.take("distortion", _floats(5), ())
+    distortion = words.take("distortion", _floats(*sorted(set(DISTORTION_MODELS.values()))), ())
+    model = words.take("distortion_model", str, "plumb_bob")
     depth_scale = words.take("depth_scale", float, 1000.0)
     frame_id = words.take("frame_id", str, "")
     if not intrinsics:
-        if distortion or depth_scale != 1000.0 or frame_id:
+        if distortion or depth_scale != 1000.0 or frame_id or model != "plumb_bob":
             raise RecordError("header has distortion, depth_scale or frame_id without camera=", 1, source)
         return None
+    if model != "plumb_bob" and not distortion:
+        raise RecordError(f"header has distortion_model={model} without distortion=", 1, source)
     try:
         fx, fy, cx, cy = intrinsics
-        return Camera(fx, fy, cx, cy, header.cols, header.rows, distortion, frame_id, depth_scale)
+        camera = Camera(fx, fy, cx, cy, header.cols, header.rows, distortion, frame_id, depth_scale, model)
     except InputError as exc:
         raise RecordError(f"header {exc}", 1, source) from None
+    return camera
 
 
 def _positive(value: float, name: str, source: str) -> float:
@@ -139,10 +145,10 @@ class _Words:
             raise RecordError(f"header {key}={text[:40]!r} is not valid", 1, self.source) from None
 
 
-def _floats(count: int) -> "Callable[[str], tuple[float, ...]]":
+def _floats(*counts: int) -> "Callable[[str], tuple[float, ...]]":
     def parse(text: str) -> "tuple[float, ...]":
         values = tuple(float(v) for v in text.split(","))
-        if len(values) != count or not all(np.isfinite(values)):
+        if len(values) not in counts or not all(np.isfinite(values)):
             raise ValueError(text)
         return values
     return parse

@@ -125,11 +125,14 @@ def add_camera_options(group):
     """A depth image's camera and depth scale (`encode`, `eval` and `replay` alike)."""
     group.add_argument("--intrinsics", default=None, metavar="FX,FY,CX,CY|FILE",
                        help="16-bit depth images: the pinhole camera, in pixels or as a file (Open3D "
-                            "PinholeCameraIntrinsic .json, ROS camera_info .yaml); default: the frame's sidecar "
-                            "<frame>.json 'intrinsics' (what simulate writes), else none (a height field)")
+                            "PinholeCameraIntrinsic .json, ROS camera_info .yaml: plumb_bob, rational_polynomial "
+                            "or equidistant distortion); default: the frame's sidecar <frame>.json 'intrinsics' "
+                            "(what simulate writes), else none (a height field).  For a recording it replaces "
+                            "the recorded CameraInfo")
     group.add_argument("--depth-scale", type=positive_float("a depth scale (units per metre)"), default=None,
                        metavar="S", help="16-bit depth images and 16UC1/mono16 recordings: units per metre "
-                                         "(default: the camera's, else 1000, mm; TUM 5000, RealSense D405 10000)")
+                                         "(default: the camera's, a RealSense bag's Depth Units, else 1000, mm; "
+                                         "TUM 5000, RealSense D405 10000)")
 
 
 def add_recording_options(parser):
