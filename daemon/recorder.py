@@ -16,8 +16,11 @@ topic                       type                         what
 Messages are serialised to CDR by ``rosbags`` and written by ``mcap``'s writer with
 their ``ros2msg`` schemas, so Foxglove, ``ros2 bag`` (rosbag2's MCAP plugin),
 ``rosbags`` and ``mcap`` read the file.  Each message's log time and header stamp are
-the frame's capture time.  :meth:`McapRecorder.close` writes the summary; a file cut
-short by a crash still holds every chunk written before it.
+the frame's capture time.  Chunks are written as they fill (1 MiB, zstd; a 640 x 480
+image fills one) and flushed to the file at once; :meth:`McapRecorder.close` writes the
+summary.  A file cut short by a kill has no summary, but holds every finished chunk,
+which ``surfpatch encode`` and ``replay`` (:mod:`surfpatch.salvage`) and the mcap
+library's stream reader recover.
 """
 
 from collections.abc import Callable
@@ -93,6 +96,9 @@ class McapRecorder:
             self._write(prefix + "/points", "sensor_msgs/msg/PointCloud2",
                         _point_cloud(types, header, grid.organised_points_m()), capture_ns, seq)
         self.frames += 1
+        # The chunks the writer has finished reach the file now, not when the buffer
+        # fills: after a kill every one of them is there for a reader to recover.
+        self._file.flush()
 
     def close(self) -> None:
         self._writer.finish()

@@ -105,9 +105,14 @@ class _Skipped:
 
 def is_recording(path):
     """Whether ``path`` is a recording :class:`DepthRecording` reads: a ROS 1 bag, an
-    ``.mcap`` file or a ROS 2 bag folder (one with metadata.yaml)."""
+    ``.mcap`` file or a ROS 2 bag folder (one with metadata.yaml, or, as ``ros2 bag
+    record`` leaves it when killed, without one but with its ``.mcap`` or ``.db3``)."""
     path = Path(path)
-    return path.suffix.lower() in RECORDING_SUFFIXES or (path.is_dir() and (path / "metadata.yaml").is_file())
+    if path.suffix.lower() in RECORDING_SUFFIXES:
+        return True
+    if not path.is_dir():
+        return False
+    return (path / "metadata.yaml").is_file() or any(p.suffix in (".mcap", ".db3") for p in path.iterdir())
 
 
 class DepthRecording:
@@ -119,6 +124,8 @@ class DepthRecording:
         self._camera_override = camera
         self.depth_scale = depth_scale          # units per metre of integer depth, once open
         self.depth_units_topic = None           # where it came from, when the recording said
+        self.damage = None                      # why it was read without its index, when it was
+        self.messages_read = None               # the complete messages it then held
         self.skipped = _Skipped()
         self._reader = None
         self._mismatch = None                   # why the last frame's size did not fit its CameraInfo
@@ -132,7 +139,12 @@ class DepthRecording:
             reader = AnyReader([self.path])
             reader.open()
         except (AnyReaderError, Exception) as exc:       # rosbags raises several kinds for a non-bag
-            raise BagError(f"{self.path}: not a ROS bag or MCAP recording ({_first_line(exc)})") from None
+            # A recording cut short (no index, footer or metadata.yaml): what it holds whole.
+            from surfpatch.salvage import salvage
+            reader = salvage(self.path, _first_line(exc))
+            if reader is None:
+                raise BagError(f"{self.path}: not a ROS bag or MCAP recording ({_first_line(exc)})") from None
+            self.damage, self.messages_read = reader.damage, reader.messages_read
         self._reader = reader
         try:
             self._check_override()

@@ -18,14 +18,16 @@ The kinds:
   scale, pitch, units and mesh resampling).  A file that fails fails alone.
 - :class:`RecordingSource`: one ROS 1 bag, ROS 2 bag folder or MCAP file's depth
   topic, each frame with the CameraInfo beside it and its header stamp; a message that
-  cannot be read is skipped and counted.
+  cannot be read is skipped and counted, and a recording cut short gives the complete
+  messages it holds (``damage`` says so in one line).
 - :class:`SimulatorSource`: ``sim:SCENE``, frames the simulator renders (the demo's
   scanner), with the settings of ``options.simulator``; each frame's ``detail`` is the
   rendered frame, its ground truth included.
 
 A new kind of source (an SDK camera, a live stream) is a class with ``claims(path)``,
-``frames()``, ``describe()``, ``what``, ``stem``, ``count``, ``has_stamps``, ``skipped``
-and the context manager, registered with :func:`register_source`: ``encode``,
+``frames()``, ``describe()``, ``what``, ``stem``, ``count``, ``has_stamps``,
+``takes_camera`` (whether ``--intrinsics`` may replace its camera), ``skipped``,
+``damage`` and the context manager, registered with :func:`register_source`: ``encode``,
 ``replay`` and ``bench`` then read it (``tests/test_contract.py`` adds a toy one).
 """
 
@@ -97,6 +99,8 @@ class FileSource:
 
     kind = "files"
     has_stamps = False                           # no capture times: sent at a rate
+    takes_camera = True
+    damage = None                                # a file that cannot be read is its own error
 
     def __init__(self, paths, options, suffixes=INPUT_SUFFIXES, what="inputs", alone=True):
         if alone and (options.topic or options.camera_info_topic):     # (with recordings beside it, they are theirs)
@@ -178,6 +182,15 @@ class RecordingSource:
         """What its frames are, in a message: the recording's topic."""
         return self.recording.topic
 
+    @property
+    def damage(self):
+        """One line on a recording read without its index (cut short, say), else None."""
+        recording = self.recording
+        if recording.damage is None:
+            return None
+        return (f"{self.path} is damaged ({recording.damage}): read the {recording.messages_read} complete "
+                "messages it holds")
+
     def describe(self):
         recording = self.recording
         camera = "--intrinsics" if self.options.camera is not None else recording.camera_topic or "nowhere (none)"
@@ -199,6 +212,7 @@ class SimulatorSource:
     kind = "simulator"
     has_stamps = False                           # sent at a rate, stamped when sent
     takes_camera = False                         # its camera is the scene's
+    damage = None
     PREFIX = "sim:"
     #: Frames rendered when the options do not say how many.
     FRAMES = 30

@@ -165,7 +165,7 @@ KINECT_INTRINSICS = dict(fx=525.0, fy=525.0, cx=319.5, cy=239.5)
 
 def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encoding="16UC1", compressed=False,
                     camera_size=None, start_ns=1_700_000_000_000_000_000, period_ns=33_333_333, corrupt=(),
-                    info_topic=None, lens=("plumb_bob", (0.0,) * 5), depth_units=None):
+                    info_topic=None, lens=("plumb_bob", (0.0,) * 5), depth_units=None, chunks=None):
     """A recording of depth ``frames`` (uint16 mm arrays) with rosbags: ``kind`` is
     ``ros1`` (a .bag), ``sqlite3`` or ``mcap`` (ROS 2 bag folders), with a CameraInfo
     beside the image topic.  ``encoding`` 32FC1 writes metres; ``compressed`` a
@@ -173,7 +173,8 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
     of frames written as garbage bytes; ``info_topic`` the CameraInfo topic (default:
     beside the image topic); ``lens`` its (distortion_model, coefficients);
     ``depth_units`` a RealSense Depth Units option (metres a unit) for the topic's
-    ``/device_0/sensor_0``."""
+    ``/device_0/sensor_0``; ``chunks`` a ROS 1 bag's chunk compression (``bz2``,
+    ``lz4``; default stored plain, as ``rosbag record`` does)."""
     import io
     import struct
 
@@ -231,6 +232,8 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
     if ros1:
         from rosbags.rosbag1 import Writer
         writer, serialize = Writer(path), store.serialize_ros1
+        if chunks:
+            writer.set_compression(Writer.CompressionFormat[chunks.upper()])
     else:
         from rosbags.rosbag2 import StoragePlugin, Writer
         plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3

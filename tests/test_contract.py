@@ -93,7 +93,7 @@ from surfpatch.sources import register_source
 @register_source
 class ToySource:
     """"toy:N": N frames of a tilted plane, as an SDK camera would give them."""
-    kind, has_stamps, skipped = "toy camera", True, {}
+    kind, has_stamps, takes_camera, skipped, damage = "toy camera", True, False, {}, None
 
     @classmethod
     def claims(cls, path):

@@ -408,6 +408,94 @@ def test_the_record_encoding_16uc1_writes_millimetres(tmp_path):
     assert np.array_equal(np.frombuffer(message.data.tobytes(), "<u2").reshape(480, 640), depth)
 
 
+CUT_RECORDINGS = ["ros1", "ros1-bz2", "ros1-lz4", "sqlite3", "mcap", "mcap-file"]
+
+
+def cut_recording(tmp_path, variant, frames, keep=0.6):
+    """A recording of ``frames`` cut to ``keep`` of its bytes, as a full disk or a
+    killed recorder leaves it; (what to open, the storage file cut)."""
+    kind, _, detail = variant.partition("-")
+    path = write_depth_bag(bag_path(tmp_path, kind), kind, frames, chunks=detail if kind == "ros1" else None)
+    storage = path if path.is_file() else next(p for p in path.iterdir() if p.suffix in (".db3", ".mcap"))
+    data = storage.read_bytes()
+    storage.write_bytes(data[:int(len(data) * keep)])
+    return (storage if detail == "file" else path), storage
+
+
+@pytest.mark.parametrize("variant", CUT_RECORDINGS)
+def test_a_recording_cut_short_gives_its_complete_messages(tmp_path, variant, capsys):
+    """0.6 refused them whole ("File end magic is invalid", "Bag index looks damaged")."""
+    frames = kinect_frames() * 2
+    path, _ = cut_recording(tmp_path, variant, frames)
+    with DepthRecording(path) as recording:
+        read = list(recording.frames())
+        assert recording.damage and recording.messages_read >= len(read)
+    # A prefix of what was recorded, every frame whole and with its camera.
+    assert 0 < len(read) < len(frames)
+    for index, frame in enumerate(read):
+        assert frame.capture_ns == 1_700_000_000_000_000_000 + index * 33_333_333
+        assert np.array_equal(frame.depth_mm, frames[index]) and frame.camera == KINECT_CAMERA
+    status, lines = run(capsys, "encode", path, "-o", tmp_path / "records", "--profile", "compact")
+    assert status == 0 and len(list((tmp_path / "records").glob("*.spc"))) == len(read)
+    assert lines[0] == f"surfpatch: warning: {path} is damaged ({recording.damage}): read the " \
+                       f"{recording.messages_read} complete messages it holds"
+
+
+@pytest.mark.parametrize("kind", ["sqlite3", "mcap"])
+def test_a_ros2_bag_folder_a_killed_recorder_left_without_metadata_reads_whole(tmp_path, kind):
+    """``ros2 bag record`` writes metadata.yaml on a clean stop only."""
+    frames = kinect_frames()
+    folder = write_depth_bag(bag_path(tmp_path, kind), kind, frames)
+    (folder / "metadata.yaml").unlink()
+    with DepthRecording(folder) as recording:
+        read = list(recording.frames())
+        assert recording.damage and recording.topic == "/camera/depth/image_raw"
+    assert [np.array_equal(frame.depth_mm, original) for frame, original in zip(read, frames)] == [True] * len(frames)
+
+
+def test_lengths_in_a_damaged_bag_are_checked_against_the_file_before_anything_is_read(tmp_path):
+    import tracemalloc
+    hostile = tmp_path / "hostile.bag"
+    # A record header that says 4 GB, then a chunk whose data says 4 GB: 40 bytes of file.
+    hostile.write_bytes(b"#ROSBAG V2.0\n" + (0xFFFFFFF0).to_bytes(4, "little") + b"\0" * 8
+                        + (8).to_bytes(4, "little") + (4).to_bytes(4, "little") + b"op=\x05"
+                        + (0xFFFFFFF0).to_bytes(4, "little"))
+    with pytest.raises(BagError, match="hostile.bag: not a ROS bag or MCAP recording"):
+        DepthRecording(hostile).__enter__()
+    # (rosbags' own reader asks for the 4 GB, which the OS lends untouched and takes back;
+    # the salvage asks for nothing a length says.)
+    from surfpatch.salvage import salvage
+    tracemalloc.start()
+    assert salvage(hostile, "its index is damaged") is None
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 64 << 20
+
+
+@pytest.mark.processes
+def test_a_killed_receiver_s_record_gives_every_frame_it_finished(tmp_path):
+    """The recorder flushes each finished chunk: after SIGKILL a reader recovers them."""
+    script = f"""
+import os, signal
+import numpy as np
+from surfpatch.codec import Camera, Grid
+from surfpatch.daemon.recorder import McapRecorder
+camera = Camera(525.0, 525.0, 319.5, 239.5, 640, 480, frame_id="camera_depth_optical_frame")
+recorder = McapRecorder({str(tmp_path / "killed.mcap")!r})
+for index in range(6):
+    z_mm = np.full((480, 640), 1000.0 + index)
+    recorder.write("replay", index, 1_700_000_000_000_000_000 + index, Grid.of_frame(z_mm, 1.0, 1.0, camera=camera))
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
+    assert result.returncode == -9, result.stderr.decode()[-2000:]
+    with DepthRecording(tmp_path / "killed.mcap") as recording:
+        read = list(recording.frames())
+        assert recording.damage
+    # Each 1.2 MB image fills a chunk of its own: all six are there, the last CameraInfo may not be.
+    assert [int(np.nanmax(frame.depth_mm)) for frame in read] == [1000 + index for index in range(6)]
+
+
 @pytest.mark.parametrize("kind", ["sqlite3", "mcap"])
 def test_a_recording_damaged_in_its_middle_gives_the_frames_before_and_counts_the_rest(tmp_path, kind):
     """0.6: sqlite's CorruptError, rosbags' ReaderError (a torn MCAP chunk) came out of

@@ -84,6 +84,8 @@ def _encode_stream(args, source, codec, settings, suffix):
             count += 1
     skipped = source.skipped
     reasons = f"{sum(skipped.values())} messages skipped ({', '.join(sorted(skipped))})" if skipped else ""
+    if source.damage:
+        print(f"surfpatch: warning: {source.damage}", file=sys.stderr)
     if count == 0:                               # exit 0 for an empty result read as success in a script
         raise UsageError(f"{source.describe()}: no frame of {source.what} could be read"
                          + (f": {reasons}" if reasons else "") + "; nothing written")

@@ -51,6 +51,8 @@ def cmd_replay(args):
             **publish_stream(socket, (frame.wire() for frame in source.frames()), args.fps or 30.0, args.sensor,
                              args.wait, source.count, realtime=args.realtime),
             "messages_skipped": source.skipped})
+    if source.damage:
+        print(f"surfpatch: warning: {source.damage}", file=sys.stderr)
     if source.skipped:
         reasons = ", ".join(f"{count} {reason}" for reason, count in sorted(source.skipped.items()))
         print(f"surfpatch: warning: {args.files[0]}: {sum(source.skipped.values())} messages skipped ({reasons})",
