@@ -146,7 +146,7 @@ class Encoder(Daemon):
 
     def _set_codec(self, config, stream):
         self.config, self.stream = config, stream
-        self._task_spec = msgpack.packb({"codec": config, "stream": stream})
+        self._task_settings = {"codec": config, "stream": stream}
         # A stateful stream keeps each sensor on one worker (its reference is there).
         self._pinned = get_codec(config).stream_encoder(**stream).stateful
 
@@ -288,6 +288,7 @@ class Encoder(Daemon):
 
     def _accept(self, parts):
         """Validate one ingested message; dispatch it or count why not."""
+        received_ns = time.time_ns()                 # the frame enters the pipeline: latency counts from here
         self.counts["frames_in"] += 1
         self.metrics.frames_in.inc()
         self.metrics.bytes_in.inc(sum(len(p) for p in parts))
@@ -311,7 +312,8 @@ class Encoder(Daemon):
             self._count("drop", "behind", "encoder behind: frame dropped", **where)
         elif self.spool is not None and self.spool.full():
             self._count("drop", "spool_full", "spool full (receivers behind): frame dropped", **where)
-        elif not self.pool.submit(self._task_spec, parts, pin=message.sensor if self._pinned else None):
+        elif not self.pool.submit(msgpack.packb({**self._task_settings, "received_ns": received_ns}), parts,
+                                  pin=message.sensor if self._pinned else None):
             # A stateful stream: the sensor's own worker is restarting.
             self._count("drop", "worker_unavailable", "sensor's worker restarting: frame dropped", **where)
 

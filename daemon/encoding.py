@@ -40,13 +40,15 @@ class StreamTable:
 
 
 def encode_frame(parts: Parts, config: "dict[str, Any]", streams: "StreamTable | None" = None,
-                 stream: "dict[str, Any] | None" = None, checked: bool = False) -> "tuple[list[bytes], dict[str, Any]]":
+                 stream: "dict[str, Any] | None" = None, checked: bool = False,
+                 received_ns: "int | None" = None) -> "tuple[list[bytes], dict[str, Any]]":
     """Encode one frame message; return (record parts, figures).  Raises WireError
     (reason = the failed check) or SurfpatchError.  ``streams`` (a worker's
     :class:`StreamTable`) and ``stream`` (its settings) code the frame in its
     sensor's stream; without them it is coded alone.  ``checked``: the encoder's main
     loop has unpacked this message already, its payload's CRC32C included (a worker's
-    frame), so it is not computed again."""
+    frame), so it is not computed again.  ``received_ns``: when the encoder took the
+    frame in (wall clock), which the record carries for the receiver's latency."""
     message = unpack(parts, checksum=not checked)
     if message.kind != "frame":
         raise WireError("bad_topic", "the encoder takes frame messages")
@@ -61,6 +63,8 @@ def encode_frame(parts: Parts, config: "dict[str, Any]", streams: "StreamTable |
     encode_ms = 1e3 * (time.perf_counter() - started)
     header = message.header
     extra = {k: header[k] for k in ("pose",) if k in header}
+    if received_ns is not None:
+        extra["received_ns"] = int(received_ns)
     if grid.camera is not None:
         extra["camera"] = grid.camera.get_config()       # a paper record cannot hold it; the header can
     out = pack_record(record, sensor=message.sensor, seq=message.seq, capture_ns=message.capture_ns,
@@ -98,7 +102,8 @@ def worker_loop(context: Any, task_endpoints: "Sequence[str]", result_endpoint: 
         if parts is None:
             continue                                 # given up as encode_timeout meanwhile
         try:
-            record_parts, figures = encode_frame(parts, spec["codec"], streams, spec["stream"], checked=True)
+            record_parts, figures = encode_frame(parts, spec["codec"], streams, spec["stream"], checked=True,
+                                                 received_ns=spec.get("received_ns"))
             results.send_multipart([task_id, b"ok", msgpack.packb(figures)] + record_parts)
         except WireError as exc:
             results.send_multipart([task_id, b"error", exc.reason.encode(), str(exc).encode()[:500]])

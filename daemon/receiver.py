@@ -97,7 +97,7 @@ class Receiver(Daemon):
         self.m_decode = Histogram("surfpatch_receiver_decode_seconds", "record decode time", buckets=steps, registry=r)
         self.m_densify = Histogram("surfpatch_receiver_densify_seconds", "densification time per record (with "
                                    "--densify)", buckets=steps, registry=r)
-        self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "capture to reconstructed",
+        self.m_latency = Histogram("surfpatch_receiver_latency_seconds", "encoder intake to reconstructed",
                                    buckets=(0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5), registry=r)
         self.m_behind = PCounter("surfpatch_receiver_behind_records", "live records dropped because newer ones "
                                  "waited (the backlog held --queue), by sensor", ["sensor"], registry=r)
@@ -291,7 +291,7 @@ class Receiver(Daemon):
         frame = Frame(message, grid, published)
         for sink, failures in self.sinks.write(frame):
             self._sink_failures(sink, failures, item, message)
-        latency_ms = (time.time_ns() - message.capture_ns) / 1e6
+        latency_ms = (time.time_ns() - message.entered_ns) / 1e6     # a replay's stamps are years old
         self.counts["records"] += 1
         self.m_records.labels(self.m_sensor(message.sensor)).inc()
         self.m_latency.observe(latency_ms / 1e3)

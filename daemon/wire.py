@@ -22,7 +22,11 @@ key              type      meaning
 ===============  ========  =====================================================
 sensor           str       sensor id, ``[A-Za-z0-9_-]{1,64}``; equals the topic's
 seq              int       sequence number per sensor, from 0
-capture_ns       int       capture time, ns since the Unix epoch
+capture_ns       int       capture time, ns since the Unix epoch (a replayed frame
+                           keeps its recorded stamp)
+received_ns      int       records, optional: when the encoder took the frame in, ns
+                           since the Unix epoch; the receiver's latency counts from it
+                           (from ``capture_ns`` without it)
 shape            [int,int] rows, columns
 dtype            str       frames: ``<u2`` (mm, 0 = invalid), ``<f4``, ``<f8`` (mm, NaN =
                            invalid); records: ``ascii``
@@ -30,9 +34,10 @@ units            str       ``mm``
 pitch_mm         [f, f]    optional: row and column pitch of a regular grid
 camera           map       optional: the pinhole camera of a depth frame, as
                            ``Camera.get_config()``: fx, fy, cx, cy (pixels), width
-                           and height (= shape), and optionally distortion
-                           (plumb_bob k1 k2 p1 p2 k3), frame_id, depth_scale
-                           (source units per metre)
+                           and height (= shape), and optionally distortion and
+                           distortion_model (plumb_bob k1 k2 p1 p2 k3, else
+                           rational_polynomial, 8, or equidistant, 4), frame_id,
+                           depth_scale (source units per metre)
 intrinsics       map       optional, older senders: fx, fy, cx, cy; read as a
                            camera of the frame's size
 pose             [16 f]    optional: camera-to-world 4 x 4, row-major
@@ -143,6 +148,12 @@ class Message:
     def capture_ns(self) -> int:
         return int(self.header["capture_ns"])
 
+    @property
+    def entered_ns(self) -> int:
+        """When the frame entered the pipeline: the encoder's ``received_ns``, else
+        (an older encoder) its capture time."""
+        return int(self.header.get("received_ns", self.header["capture_ns"]))
+
 
 def _check_sensor(sensor):
     if not isinstance(sensor, str) or not _SENSOR.match(sensor):
@@ -228,6 +239,8 @@ def _header(packed, sensor):
         raise WireError("bad_topic", f"topic sensor {sensor!r} differs from header sensor {header['sensor']!r}")
     if _expect(header, "seq", int) < 0 or _expect(header, "capture_ns", int) < 0:
         raise WireError("bad_header", "seq and capture_ns must be non-negative")
+    if "received_ns" in header and _expect(header, "received_ns", int) < 0:
+        raise WireError("bad_header", "received_ns must be non-negative")
     shape = _expect(header, "shape", list)
     if len(shape) != 2 or not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in shape):
         raise WireError("bad_shape", f"shape must be two positive integers, got {shape!r}")

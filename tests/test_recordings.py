@@ -315,6 +315,8 @@ def test_a_replayed_recording_comes_out_as_open3ds_clouds_and_an_mcap(tmp_path, 
         assert replay.returncode == 0, replay.stderr
         lines = wait_delivered(tmp_path / "rx", len(frames))
         assert all(line["ok"] for line in lines) and len(delivered(tmp_path / "rx")) == len(frames)
+        # Latency counts from the encoder's intake, not the 2023 stamps (0.6: 3e10 ms, all in +Inf).
+        assert all(0 < line["latency_ms"] < 120_000 for line in lines), [line["latency_ms"] for line in lines]
         assert receiver.stop()["records"] == len(frames)
         receiver = None
     finally:
@@ -338,7 +340,9 @@ def test_a_replayed_recording_comes_out_as_open3ds_clouds_and_an_mcap(tmp_path, 
                   if c.topic == "/replay/depth/image"]
     assert counts == {"/replay/depth/image": len(frames), "/replay/depth/camera_info": len(frames),
                       "/replay/depth/points": len(frames)}
-    for message, depth in zip(images, frames):
+    for index, (message, depth) in enumerate(zip(images, frames)):
+        stamp = message.header.stamp                                    # the recorded stamps, kept
+        assert stamp.sec * 10 ** 9 + stamp.nanosec == 1_700_000_000_000_000_000 + index * 33_333_333
         z_m = np.frombuffer(message.data.tobytes(), "<f4").reshape(480, 640)
         assert message.encoding == "32FC1" and message.header.frame_id == "camera_depth_optical_frame"
         assert np.array_equal(np.isnan(z_m), depth == 0)

@@ -68,6 +68,8 @@ REJECTIONS = [
     ("bad_header", lambda p: _with_header(p, seq=-1)),
     ("bad_header", lambda p: _with_header(p, seq=True)),
     ("bad_header", lambda p: _with_header(p, capture_ns="now")),
+    ("bad_header", lambda p: _with_header(p, received_ns=-5)),
+    ("bad_header", lambda p: _with_header(p, received_ns=1.5)),
     ("bad_shape", lambda p: _with_header(p, shape=[3])),
     ("bad_shape", lambda p: _with_header(p, shape=[3, 0])),
     ("oversize", lambda p: _with_header(p, shape=[100000, 100000])),
@@ -85,8 +87,21 @@ REJECTIONS = [
     ("bad_camera", lambda p: _with_header(p, camera={**Camera(525, 525, 1.5, 1.0, 4, 3).get_config(),
                                                      "depth_scale": 0})),
     ("bad_camera", lambda p: _with_header(p, camera="kinect")),
+    ("bad_camera", lambda p: _with_header(p, camera={**Camera(525, 525, 1.5, 1.0, 4, 3).get_config(),
+                                                     "distortion": [0.1] * 4, "distortion_model": "tilted"})),
+    ("bad_camera", lambda p: _with_header(p, camera={**Camera(525, 525, 1.5, 1.0, 4, 3).get_config(),
+                                                     "distortion": [0.1] * 5, "distortion_model": "equidistant"})),
     ("bad_camera", lambda p: _with_header(p, camera=None, intrinsics={"fx": 0, "fy": 525, "cx": 1, "cy": 1})),
 ]
+
+
+def test_every_distortion_model_travels_and_a_record_says_when_the_encoder_took_the_frame_in():
+    fisheye = Camera(286.2, 287.2, 1.5, 1.0, 4, 3, (-0.0111, 0.0512, -0.0484, 0.0095), "fish", 1000.0, "equidistant")
+    z = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    assert unpack(pack_frame(z, sensor="s", seq=0, capture_ns=5, camera=fisheye)).camera == fisheye
+    record = dict(sensor="s", seq=0, capture_ns=5, shape=(1, 1), codec={"id": "x"})
+    assert unpack(pack_record("r", received_ns=9, **record)).entered_ns == 9
+    assert unpack(pack_record("r", **record)).entered_ns == 5                # an older encoder's record
 
 
 def test_the_camera_travels_and_an_older_senders_intrinsics_are_read_at_the_frames_size():
