@@ -66,8 +66,9 @@ def write_frame(frame, camera, out_dir, fmt="png", start_ns=0):
 
 
 def publish_frames(simulator, frames, socket, sensor_id="sim0", wait_s=10.0, progress=True):
-    """Render and publish ``frames`` frames on a bound XPUB ``socket`` (closed at the
-    end), paced at the simulator's fps; return a summary dict (sent, late, timings)."""
+    """Render and publish ``frames`` frames on a bound XPUB or PUSH ``socket``
+    (``daemon.replay.open_publisher``; closed at the end), paced at the simulator's
+    fps; return a summary dict (sent, late, timings)."""
     from surfpatch.daemon.replay import publish_stream
 
     render_ms = []

@@ -2,6 +2,7 @@
 built here with rosbags from the real Kinect frames, replayed through a real encoder
 and receiver, and the receiver's MCAP read back with rosbags and mcap."""
 
+import json
 import subprocess
 import sys
 
@@ -354,6 +355,49 @@ def test_a_replayed_recording_comes_out_as_open3ds_clouds_and_an_mcap(tmp_path, 
                  make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
                  if channel.topic.endswith("info")]
     assert len(infos) == len(frames) and list(infos[0].k) == [525.0, 0.0, 319.5, 0.0, 525.0, 239.5, 0.0, 0.0, 1.0]
+
+
+@pytest.mark.processes
+def test_replay_mode_push_feeds_a_pull_ingest_and_waits_for_it_losing_nothing(tmp_path):
+    """0.6's replay only bound PUB: an encoder in pull mode saw a socket type mismatch.
+    Here the replay starts first and pushes far faster than one worker encodes: its
+    frames wait in its queue for the encoder instead of being dropped."""
+    frames = kinect_frames() * 8
+    bag = write_depth_bag(tmp_path / "many.bag", "ros1", frames)
+    port = free_port()
+    replay = subprocess.Popen([sys.executable, "-m", "surfpatch", "replay", str(bag), "--mode", "push", "--endpoint",
+                               f"tcp://127.0.0.1:{port}", "--fps", "1000", "--wait", "120"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    encoder = DaemonProcess(["encoder", "--ingest", f"tcp://127.0.0.1:{port}", "--ingest-mode", "pull", "--publish",
+                             "tcp://127.0.0.1:*", "--workers", "1", "--queue", "2", "--wait-subscribers", "1"],
+                            tmp_path / "encoder.log")
+    receiver = None
+    try:
+        endpoint = encoder.wait_for("ready", 60)["publish"]
+        receiver = DaemonProcess(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx")], tmp_path / "rx.log")
+        receiver.wait_for("ready", 60)
+        out, err = replay.communicate(timeout=180)
+        assert replay.returncode == 0, err
+        lines = wait_delivered(tmp_path / "rx", len(frames))
+        assert [line["seq"] for line in lines] == list(range(len(frames))) and all(line["ok"] for line in lines)
+        summary = encoder.stop()
+        assert summary["frames_in"] == len(frames) and not summary["drops"], summary
+        assert json.loads(out.strip().splitlines()[-1])["frames_sent"] == len(frames)
+        assert "publishing (push) on" in err
+    finally:
+        replay.kill()
+        encoder.kill()
+        if receiver is not None:
+            receiver.kill()
+
+
+def test_a_push_replay_that_no_encoder_takes_from_ends_in_one_line(tmp_path, capsys):
+    frame = tmp_path / "f.png"
+    Image.fromarray(kinect_frames()[0]).save(frame)
+    status, lines = run(capsys, "replay", frame, "--mode", "push", "--endpoint", f"tcp://127.0.0.1:{free_port()}",
+                        "--wait", "0.3")
+    assert status == 2 and lines[-1].startswith("surfpatch: error: tcp://127.0.0.1:")
+    assert lines[-1].endswith("no encoder took frame 0 within 0.3 s (0 sent)")
 
 
 def test_the_receiver_never_records_over_a_file_and_a_restart_records_beside_it(tmp_path):

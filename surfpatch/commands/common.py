@@ -281,21 +281,31 @@ def each(pairs, work):
     return 2 if failed else 0
 
 
-def publish_to(endpoint, send):
-    """Bind an XPUB socket on ``endpoint``, run ``send(socket)``, print its summary."""
+def add_publish_mode(parser):
+    """``--mode pub|push``: how a source offers its frames to encoders."""
+    parser.add_argument("--mode", choices=("pub", "push"), default="pub",
+                        help="pub (default): bind XPUB for encoders with --ingest-mode sub, and wait for a "
+                             "subscriber; push: bind PUSH for --ingest-mode pull, losing nothing: each frame "
+                             "waits until an encoder takes it (--wait seconds at most)")
+
+
+def publish_to(endpoint, send, mode="pub", wait_s=10.0):
+    """Bind an XPUB (or PUSH) socket on ``endpoint``, run ``send(socket)``, print its summary."""
     import zmq
 
     from surfpatch.codec import InputError
     from surfpatch.daemon.replay import open_publisher
     context = zmq.Context()
     try:
-        socket = open_publisher(context, endpoint)
-        print(f"publishing on {socket.last_endpoint.decode()}, waiting for a subscriber", file=sys.stderr)
+        socket = open_publisher(context, endpoint, mode, wait_s)
+        peer = "a subscriber" if mode == "pub" else "an encoder to pull"
+        print(f"publishing ({mode}) on {socket.last_endpoint.decode()}, waiting for {peer}", file=sys.stderr)
         summary = send(socket)
     except zmq.ZMQError as exc:
         raise InputError(f"{endpoint}: {exc}") from None
     except TimeoutError as exc:
         raise InputError(str(exc)) from None
     finally:
-        context.destroy(linger=2000)         # bounded, whatever is still open
+        # Bounded, whatever is still open; a PUSH socket has delivered its queue on close.
+        context.destroy(linger=2000)
     print(json.dumps(summary))

@@ -3,13 +3,15 @@ to encoders, as a scanner would."""
 
 import sys
 
-from .common import UsageError, add_camera_options, add_recording_options, bind_endpoint, positive_float, publish_to
+from .common import (UsageError, add_camera_options, add_publish_mode, add_recording_options, bind_endpoint,
+                     positive_float, publish_to)
 
 
 def register(commands):
     replay = commands.add_parser(
         "replay", help="publish recorded depth frames (a ROS bag or MCAP, or PNG/TIFF/npz files) to encoders",
-        description="Bind ENDPOINT (XPUB), wait until a subscriber is present, publish FILES in order as "
+        description="Bind ENDPOINT (XPUB; PUSH with --mode push), wait until a subscriber is present, "
+                    "publish FILES in order as "
                     "frame.<sensor> messages at --fps (or, for a recording, with --realtime at its recorded "
                     "timing), and exit when all are sent. A recording is a ROS 1 bag (RealSense .bag files too), "
                     "a ROS 2 bag folder (sqlite3 or MCAP) or an .mcap file: its depth topic (sensor_msgs/Image "
@@ -28,6 +30,7 @@ def register(commands):
     replay.add_argument("--fps", type=positive_float("--fps"), default=None, metavar="F",
                         help="frames per second to publish at (default 30; not with --realtime)")
     replay.add_argument("--sensor", default="replay", metavar="NAME", help="sensor id (default replay)")
+    add_publish_mode(replay)
     replay.add_argument("--wait", type=positive_float("--wait"), default=30.0, metavar="S",
                         help="seconds to wait for a subscriber (default 30)")
     replay.set_defaults(func=cmd_replay)
@@ -50,7 +53,7 @@ def cmd_replay(args):
         publish_to(args.endpoint, lambda socket: {
             **publish_stream(socket, (frame.wire() for frame in source.frames()), args.fps or 30.0, args.sensor,
                              args.wait, source.count, realtime=args.realtime),
-            "messages_skipped": source.skipped})
+            "messages_skipped": source.skipped}, args.mode, args.wait)
     if source.damage:
         print(f"surfpatch: warning: {source.damage}", file=sys.stderr)
     if source.skipped:

@@ -6,7 +6,8 @@ from pathlib import Path
 
 from surfpatch.simulators.names import FRAME_FORMATS
 
-from .common import UsageError, add_scanner_options, bind_endpoint, int_in, intrinsics, positive_float, publish_to
+from .common import (UsageError, add_publish_mode, add_scanner_options, bind_endpoint, int_in, intrinsics,
+                     positive_float, publish_to)
 
 
 def register(commands):
@@ -36,6 +37,7 @@ def register(commands):
                           help="sensor id on the wire (topic frame.NAME, default sim0)")
     simulate.add_argument("--wait", type=positive_float("--wait"), default=10.0, metavar="S",
                           help="with --publish: seconds to wait for a subscriber (default 10)")
+    add_publish_mode(simulate)
     simulate.add_argument("--describe", action="store_true",
                           help="print the sensor model and the statistics of frame 0 (fraction invalid, "
                                "distinct values, flat-patch noise, render time) as JSON")
@@ -75,7 +77,7 @@ def cmd_simulate(args):
                 print(f"rendered {index + 1}/{args.frames} frames into {out}", file=sys.stderr)
     if args.publish:
         publish_to(args.publish, lambda socket: publish_frames(simulator, args.frames, socket, args.sensor_id,
-                                                               args.wait))
+                                                               args.wait), args.mode, args.wait)
     return 0
 
 
