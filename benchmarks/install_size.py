@@ -1,7 +1,8 @@
 """How big the core install is against the full one.
 
-    python3 -m venv /tmp/core && /tmp/core/bin/pip install .         # the core install
-    python -m benchmarks.install_size --core /tmp/core --full .venv  # .venv: ./run's, [test] = [all] + tools
+    python3 -m venv /tmp/core && /tmp/core/bin/pip install .          # the core install
+    python3 -m venv /tmp/mesh && /tmp/mesh/bin/pip install '.[mesh]'  # and so on, one per extra
+    python -m benchmarks.install_size --env core=/tmp/core --env '[mesh]=/tmp/mesh' ... --env '[test]=.venv'
 
 Measures each environment's site-packages on disk, its distributions, and the largest
 of them, and writes results/install_size.{json,md}.
@@ -49,19 +50,21 @@ def describe(venv):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--core", type=Path, required=True, help="a venv with `pip install .`")
-    parser.add_argument("--full", type=Path, required=True, help="a venv with everything (./run's .venv)")
+    parser.add_argument("--env", action="append", required=True, metavar="LABEL=VENV",
+                        help="an environment to measure, e.g. core=/tmp/core or '[mesh]=/tmp/mesh' (repeat; the "
+                             "first is the core install, the last the full one)")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "install_size.json")
     args = parser.parse_args()
-    result = {"core": describe(args.core), "full": describe(args.full)}
+    result = {label: describe(Path(venv)) for label, _, venv in (env.partition("=") for env in args.env)}
     args.out.write_text(json.dumps(result, indent=1) + "\n")
-    core, full = result["core"], result["full"]
-    lines = ["# The core install against the full one", "",
-             "`python -m benchmarks.install_size --core CORE --full FULL`: site-packages on disk, this machine "
-             "(Python 3.11, x86-64 Linux). The full environment is `./run`'s (`[test]`: every extra and the test "
-             "tools).", "",
-             "| environment | site-packages MB | distributions | open3d | matplotlib |", "|---|---:|---:|---|---|"]
-    for label, entry in (("core (`pip install surfpatch`)", core), ("full (`./run`)", full)):
+    labels = list(result)
+    core, full = result[labels[0]], result[labels[-1]]
+    lines = ["# What each install weighs", "",
+             "`python -m benchmarks.install_size --env LABEL=VENV ...`: site-packages on disk, this machine "
+             "(Python 3.11, x86-64 Linux), each environment a fresh venv with `pip install` of the project and "
+             "the extra named (the last is `./run`'s, `[test]`: every extra and the test tools).", "",
+             "| install | site-packages MB | distributions | open3d | matplotlib |", "|---|---:|---:|---|---|"]
+    for label, entry in result.items():
         has = entry["has"]
         lines.append(f"| {label} | {entry['site_packages_bytes'] / 1e6:.0f} | {entry['distributions']} | "
                      f"{'yes' if has['open3d-cpu'] or has['open3d'] else 'no'} | {'yes' if has['matplotlib'] else 'no'} |")

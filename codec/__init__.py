@@ -32,7 +32,7 @@ _EXPORTS = {
     "CODEC_DEFAULTS": ".codecs",
     "densify": ".densification", "output_rows": ".densification",
     "evaluate": ".experiment", "load_dense": ".experiment", "sparse_rows": ".experiment",
-    "load_record": ".files", "save_record": ".files",
+    "load_record": ".files", "save_record": ".files", "decode_record_text": ".files", "record_text": ".files",
     "load_grid": ".loaders", "save_grid": ".loaders", "is_mesh_path": ".loaders", "load_mesh": ".mesh",
     "grid_triangles": ".meshtext",
     "compression_rate": ".measures", "error_stats": ".measures", "reference_sizes": ".measures",
@@ -51,7 +51,7 @@ if TYPE_CHECKING:                # what a type checker sees of the names loaded 
     from .codecs import registered_codecs  # noqa: F401
     from .densification import densify, output_rows  # noqa: F401
     from .experiment import evaluate, load_dense, sparse_rows  # noqa: F401
-    from .files import load_record, save_record  # noqa: F401
+    from .files import decode_record_text, load_record, record_text, save_record  # noqa: F401
     from .grid import Grid  # noqa: F401
     from .loaders import is_mesh_path, load_grid, save_grid  # noqa: F401
     from .measures import compression_rate, error_stats, reference_sizes  # noqa: F401

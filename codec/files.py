@@ -32,8 +32,8 @@ from .grid import Grid
 from .hints import FloatArray
 from .names import COMPACT_SUFFIX, RECORD_SUFFIXES
 
-__all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record",
-           "read_record_text", "load_record"]
+__all__ = ["MAX_RECORD_BYTES", "RECORD_SUFFIXES", "COMPACT_SUFFIX", "sidecar_path", "save_record", "record_text",
+           "read_record_text", "load_record", "decode_record_text"]
 
 #: A paper record of a 640 x 480 frame is about 2.3 MB; nothing sane is 50 times that.
 MAX_RECORD_BYTES = 128 * 2 ** 20
@@ -71,19 +71,25 @@ def read_record_text(path: "str | PathLike[str]") -> str:
         raise RecordError("is a folder, not a record", None, str(path))
     if not path.is_file():
         raise RecordError("no such file" if not path.exists() else "not a regular file", None, str(path))
-    size = path.stat().st_size
-    if size > MAX_RECORD_BYTES:
+    if path.stat().st_size > MAX_RECORD_BYTES:
         raise RecordError(f"larger than the {MAX_RECORD_BYTES // 2 ** 20} MiB a record may be", None, str(path))
-    if size == 0:
-        raise RecordError("empty file, not a record", None, str(path))
-    data = path.read_bytes()
+    return record_text(path.read_bytes(), str(path))
+
+
+def record_text(data: bytes, source: str, what: str = "file") -> str:
+    """The text of a record's bytes (a file's, or a pipe's, at most
+    MAX_RECORD_BYTES + 1 of them read), refused with one line when it cannot be one."""
+    if len(data) > MAX_RECORD_BYTES:
+        raise RecordError(f"larger than the {MAX_RECORD_BYTES // 2 ** 20} MiB a record may be", None, source)
+    if not data:
+        raise RecordError(f"empty {what}, not a record", None, source)
     for magic, what in _MAGIC.items():
         if data.startswith(magic):
-            raise RecordError(f"{what}, not a record (encode it first: surfpatch encode)", None, str(path))
+            raise RecordError(f"{what}, not a record (encode it first: surfpatch encode)", None, source)
     try:
         return data.decode("ascii")
     except UnicodeDecodeError as exc:
-        raise RecordError(f"not ASCII text (byte {exc.start}), so not a record", None, str(path)) from None
+        raise RecordError(f"not ASCII text (byte {exc.start}), so not a record", None, source) from None
 
 
 def _read_sidecar(record_path: "str | PathLike[str]") -> "tuple[dict[str, Any], tuple[float, ...], Any, Camera | None] | None":
@@ -114,17 +120,24 @@ def load_record(path: "str | PathLike[str]", transform: "str | None" = None,
     :func:`~.codecs.record_codec`), told its sidecar's config, the file's name and
     ``transform`` (a paper record's transform, when neither the sidecar nor the
     suffix names it; it must agree with them when they do)."""
-    from .records import MAX_SAMPLES
-    limit = MAX_SAMPLES if max_samples is None else max_samples
     source = str(path)
     text = read_record_text(path)
-    reader = record_codec(text, source)
     sidecar = _read_sidecar(path)
+    return decode_record_text(text, source, transform, max_samples, sidecar, Path(path).name)
+
+
+def decode_record_text(text: str, source: str, transform: "str | None" = None, max_samples: "int | None" = None,
+                       sidecar: "Any" = None, name: str = "") -> Grid:
+    """The :class:`~surfpatch.codec.Grid` of a record's text from anywhere (a pipe: no
+    sidecar, no file name, so a paper record needs ``transform``), as :func:`load_record`."""
+    from .records import MAX_SAMPLES
+    limit = MAX_SAMPLES if max_samples is None else max_samples
+    reader = record_codec(text, source)
     config = sidecar[0] if sidecar else None
     if config is not None and not issubclass(registered_codecs().get(config["id"], type(None)), reader):
-        raise RecordError(f"its sidecar {sidecar_path(path).name} describes a {config['id']} record, but this is "
+        raise RecordError(f"its sidecar {sidecar_path(source).name} describes a {config['id']} record, but this is "
                           f"a {reader.kind} one ({reader.header_help})", None, source)
-    codec = reader.for_record(text, source, config=config, name=Path(path).name, transform=transform)
+    codec = reader.for_record(text, source, config=config, name=name, transform=transform)
     grid = codec.decode(text, source, max_samples=limit)
     if sidecar is not None and not reader.header_places:
         grid = grid.replace(origin_mm=sidecar[1], pose=grid.pose if sidecar[2] is None else sidecar[2],

@@ -1,4 +1,9 @@
-"""What a receiver keeps in ``--out`` besides its frames: its position and its quarantine.
+"""What a receiver keeps in ``--out`` besides its frames: its position, its lock and its quarantine.
+
+``.surfpatch-receiver.lock`` is held (``flock``, exclusive) by the one receiver that
+writes the folder: a second receiver on the same ``--out`` is refused at start with one
+line naming the first one's pid, instead of both interleaving one frames.jsonl.  The
+kernel drops the lock with its process, so a killed receiver leaves nothing to clean.
 
 ``position.json`` (reliable delivery) is the receiver's checkpoint, rewritten
 atomically after the delivery log is fsynced and before each acknowledgement::
@@ -35,9 +40,33 @@ from typing import Any, TextIO
 from .spool import write_atomically
 from .wire import Parts, pack_parts
 
-__all__ = ["Checkpoint", "Quarantine", "LOG_NAME"]
+__all__ = ["Checkpoint", "Quarantine", "LOG_NAME", "LOCK_NAME", "lock_folder"]
 
 LOG_NAME = "frames.jsonl"
+LOCK_NAME = ".surfpatch-receiver.lock"
+
+
+def lock_folder(folder: "str | PathLike[str]") -> "TextIO":
+    """The open lock file of ``folder`` (made if missing), locked for this process
+    (keep it open); SurfpatchError when another process holds it."""
+    import fcntl
+
+    from surfpatch.base import SurfpatchError
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    lock = open(Path(folder) / LOCK_NAME, "a+")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.seek(0)
+        holder = lock.read().strip() or "?"
+        lock.close()
+        raise SurfpatchError(f"receiver: --out {folder} is in use by another receiver (pid {holder}); give each "
+                             "receiver a folder of its own") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{os.getpid()}\n")
+    lock.flush()
+    return lock
 _TAIL_BYTES = 1 << 16
 
 

@@ -164,14 +164,20 @@ class MetricsServer:
         self.thread.start()
 
     def _answer(self, request):
-        from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-        line = request.split(b"\r\n", 1)[0].split()
+        from prometheus_client.exposition import choose_encoder
+        head_line, *header_lines = request.split(b"\r\n")
+        line = head_line.split()
         if len(line) < 2 or line[0] not in (b"GET", b"HEAD"):
             return b"HTTP/1.1 405 Method Not Allowed\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
         if line[1].split(b"?")[0] not in (b"/metrics", b"/"):
             return b"HTTP/1.1 404 Not Found\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
-        body = generate_latest(self.registry)
-        head = (f"HTTP/1.1 200 OK\r\nContent-Type: {CONTENT_TYPE_LATEST}\r\nContent-Length: {len(body)}\r\n"
+        # Prometheus asks for OpenMetrics (Accept: application/openmetrics-text); anything
+        # else gets the classic text format, as prometheus_client's own server does.
+        accept = next((value for name, _, value in (h.partition(b":") for h in header_lines)
+                       if name.strip().lower() == b"accept"), b"")
+        encoder, content_type = choose_encoder(accept.decode("latin-1").strip())
+        body = encoder(self.registry)
+        head = (f"HTTP/1.1 200 OK\r\nContent-Type: {content_type}\r\nContent-Length: {len(body)}\r\n"
                 f"Connection: close\r\n\r\n").encode()
         return head + (body if line[0] == b"GET" else b"")
 

@@ -38,7 +38,9 @@ def check_outputs(s: "Mapping[str, Any]") -> None:
 
 class SavedFiles:
     """Writes each frame's --save files as ``<sensor>_<seq>.<ext>``; ``keep`` > 0 keeps
-    only the files of a sensor's last ``keep`` frames."""
+    only the files of a sensor's last ``keep`` frames.  A file is never written over:
+    when the name is taken (a second replay's seqs start at 0 again) the frame is
+    ``<sensor>_<seq>.1.<ext>``, ``.2``, and so on."""
 
     def __init__(self, out: "str | PathLike[str]", keep: int = 0,
                  progress: "Callable[[], object] | None" = None) -> None:
@@ -53,8 +55,7 @@ class SavedFiles:
         paths: "list[Path]" = []
         failed: "list[tuple[str, Exception]]" = []
         for ext in types:
-            name = f"{message.sensor}_{message.seq:08d}" + ("_points.ply" if ext == "points" else f".{ext}")
-            path = self.out / name
+            path = _free(self.out, f"{message.sensor}_{message.seq:08d}", "_points.ply" if ext == "points" else f".{ext}")
             limit = SAVE_MAX_SAMPLES.get(ext)
             if limit is not None and grid.z_mm.size > limit:
                 failed.append((ext, SurfpatchError(f"a grid of {grid.z_mm.size} samples is over the {limit} "
@@ -73,6 +74,14 @@ class SavedFiles:
                 for old in history.popleft():
                     old.unlink(missing_ok=True)
         return failed
+
+
+def _free(folder: Path, stem: str, suffix: str) -> Path:
+    path, number = folder / f"{stem}{suffix}", 0
+    while path.exists():
+        number += 1
+        path = folder / f"{stem}.{number}{suffix}"
+    return path
 
 
 class LastGrids:

@@ -34,7 +34,7 @@ from surfpatch.codec import SurfpatchError, rays_cache_bytes, warm_up
 
 from . import config
 from .base import Daemon
-from .checkpoint import Checkpoint, Quarantine
+from .checkpoint import Checkpoint, Quarantine, lock_folder
 from .delivery import ReliableReceiver, describe_event
 from .grids import grid_frame
 from .lifecycle import TooManyParts, host_name, network_socket, recv_bounded
@@ -106,7 +106,7 @@ class Receiver(Daemon):
         held_gauge("surfpatch_receiver_held", "what the receiver holds, each bounded", {
             "rays_cache_bytes": rays_cache_bytes, "stream_decoders": lambda: len(self.streams),
             "backlog_records": lambda: len(self.backlog)}, r)
-        self.sub = self.jsonl = self.pipeline = self.checkpoint = self.quarantine = None
+        self.sub = self.jsonl = self.pipeline = self.checkpoint = self.quarantine = self.out_lock = None
         self.sinks = Sinks([])                   # where each reconstructed frame goes (.sinks)
         self.links: "dict[Any, tuple[str, ReliableReceiver]]" = {}     # reliable: DEALER -> its encoder
         self.reason_metrics = {"error": self.m_errors}
@@ -126,7 +126,7 @@ class Receiver(Daemon):
         self.pipeline = Pipeline(s["workers"])
         if s["out"]:
             out = Path(s["out"])
-            out.mkdir(parents=True, exist_ok=True)
+            self.out_lock = lock_folder(out)     # one receiver a folder: refused before anything in it is touched
             # The position (reliable) and the log's length: read in O(1), whatever the uptime.
             self.checkpoint = Checkpoint.open(out, reliable=s["delivery"] == "reliable", report=self.log.error)
             self.quarantine = Quarantine(out / "quarantine", s["quarantine-max-mb"] << 20)

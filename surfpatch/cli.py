@@ -40,6 +40,11 @@ def main(argv=None):
     except (SurfpatchError, UsageError) as exc:
         print(f"surfpatch: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # `surfpatch decode r.spc -o - --format xyz | head`: the reader has all it wanted.
+        # Quiet, as a shell tool is, with a shell's status for it (128 + SIGPIPE).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as exc:
         where = exc.filename if exc.filename else "I/O"
         print(f"surfpatch: error: {where}: {exc.strerror or exc}", file=sys.stderr)

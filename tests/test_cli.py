@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support import EXAMPLES
+from support import EXAMPLES, one_error, run
 from surfpatch.bench import PEERS
 from surfpatch.codec import dumps, load_grid
 
@@ -377,3 +377,57 @@ def test_simulate_warns_of_a_scene_it_cannot_see_and_writes_strict_json(tmp_path
     assert last.startswith("surfpatch: error: frame 0 of the scene plane_m has no valid depth") and "--units m" in last
     assert not (tmp_path / "demo").exists()
     _assert_clean_error(surfpatch("simulate", "--units", "m", "--describe"), "--units is for a mesh file")
+
+
+# ------------------------------------------------------------------ shell conventions
+def _surfpatch(*args, stdin=b""):
+    return subprocess.run([sys.executable, "-m", "surfpatch", *map(str, args)], input=stdin, capture_output=True,
+                          timeout=300)
+
+
+@pytest.mark.processes
+def test_dash_is_stdin_and_stdout_and_gives_the_same_bytes_as_files(tmp_path):
+    """0.6 wrote files named '-' and '-.json', and read a file named '-'."""
+    camera = ["--intrinsics", "525,525,319.5,239.5"]
+    assert _surfpatch("encode", KINECT, "--profile", "compact", *camera, "-o", tmp_path / "k.spc").returncode == 0
+    assert _surfpatch("decode", tmp_path / "k.spc", "-o", tmp_path / "k.pcd").returncode == 0
+    encoded = _surfpatch("encode", "-", "--profile", "compact", *camera, "-o", "-", stdin=KINECT.read_bytes())
+    assert encoded.returncode == 0 and encoded.stdout == (tmp_path / "k.spc").read_bytes(), encoded.stderr
+    decoded = _surfpatch("decode", "-", "-o", "-", "--format", "pcd", stdin=encoded.stdout)
+    assert decoded.returncode == 0 and decoded.stdout == (tmp_path / "k.pcd").read_bytes(), decoded.stderr
+    assert not list(Path.cwd().glob("-*")) and sorted(p.name for p in tmp_path.iterdir()) == [
+        "k.pcd", "k.spc", "k.spc.json"]
+    # The reader of a pipe stops early: quiet, with a shell's status for SIGPIPE.
+    head = subprocess.run(f"{sys.executable} -m surfpatch decode {tmp_path / 'k.spc'} -o - --format xyz | head -c 10",
+                          shell=True, capture_output=True, timeout=300, executable="/bin/bash")
+    assert len(head.stdout) == 10 and b"error" not in head.stderr, head.stderr
+
+
+def test_stdin_that_is_no_record_or_frame_and_a_paper_record_without_its_transform_are_one_line(tmp_path, capsys,
+                                                                                                  monkeypatch):
+    import io
+    paper = tmp_path / "k.dct"
+    assert run(capsys, "encode", KINECT, "--q", "20", "-o", paper)[0] == 0
+    for data, args, expect in (
+            (b"", ("decode", "-", "-o", tmp_path / "o.npz"), "<stdin>: empty input, not a record"),
+            (paper.read_bytes(), ("decode", "-", "-o", tmp_path / "o.npz"), "cannot tell the transform: pass "
+                                                                           "--transform"),
+            (b"hello", ("encode", "-", "-o", tmp_path / "o.spc"), "stdin: not a depth frame or grid"),
+            (KINECT.read_bytes(), ("encode", "-", KINECT, "-o", tmp_path / "o"), "stdin holds one frame or grid")):
+        monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(data)))
+        one_error(capsys, *args, expect=expect)
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(paper.read_bytes())))
+    assert run(capsys, "decode", "-", "--transform", "dct", "-o", tmp_path / "o.npz")[0] == 0
+
+
+def test_a_point_cloud_without_a_camera_says_what_its_x_and_y_are(tmp_path, capsys):
+    """0.6 wrote a pixel-index relief in 'metres' without a word."""
+    record = tmp_path / "k.spc"
+    assert run(capsys, "encode", KINECT, "--profile", "compact", "-o", record)[0] == 0
+    status, lines = run(capsys, "decode", record, "-o", tmp_path / "k.pcd")
+    assert status == 0 and lines[0].startswith(f"surfpatch: warning: {record}: no camera in the record: the cloud's "
+                                               "x and y come from the grid's pitch (1 x 1 mm a sample)")
+    assert run(capsys, "encode", KINECT, "--profile", "compact", "--intrinsics", "525,525,319.5,239.5", "-o",
+               record)[0] == 0
+    status, lines = run(capsys, "decode", record, "-o", tmp_path / "k.pcd")
+    assert status == 0 and not any("warning" in line for line in lines)

@@ -5,6 +5,8 @@ import json
 import os
 import signal
 import socket
+import subprocess
+import sys
 import time
 
 import msgpack
@@ -385,6 +387,44 @@ def test_a_record_its_save_type_cannot_hold_is_counted_and_the_stream_goes_on(tm
     assert not (tmp_path / "cam0_00000000.png").exists()
 
 
+def test_a_second_stream_into_the_same_folder_writes_beside_the_first_never_over_it(tmp_path):
+    """0.6: a second replay (its seqs from 0 again) overwrote the first one's files."""
+    receiver = _receiver(tmp_path, save=["npy"])
+    for replay in range(3):
+        for seq in range(2):
+            parts, _ = encode_frame(pack_frame(synthetic_frame(replay), sensor="cam0", seq=seq, capture_ns=1), CONFIG)
+            receiver.handle(parts)
+    receiver.jsonl.close()
+    assert sorted(p.name for p in tmp_path.glob("cam0_*.npy")) == [
+        "cam0_00000000.1.npy", "cam0_00000000.2.npy", "cam0_00000000.npy",
+        "cam0_00000001.1.npy", "cam0_00000001.2.npy", "cam0_00000001.npy"]
+    first, third = np.load(tmp_path / "cam0_00000000.npy"), np.load(tmp_path / "cam0_00000000.2.npy")
+    assert not np.array_equal(np.nan_to_num(first), np.nan_to_num(third))      # each replay's own frames
+
+
+@pytest.mark.processes
+def test_a_second_receiver_on_one_out_is_refused_in_one_line(tmp_path):
+    """0.6 ran both, interleaving one frames.jsonl."""
+    first = DaemonProcess(["receiver", "--connect", "tcp://127.0.0.1:1", "--out", str(tmp_path / "rx")],
+                          tmp_path / "first.log")
+    try:
+        first.wait_for("ready", 60)
+        second = subprocess.run([sys.executable, "-m", "surfpatch", "receiver", "--connect", "tcp://127.0.0.1:1",
+                                 "--out", str(tmp_path / "rx")], capture_output=True, text=True, timeout=120)
+        lines = second.stderr.strip().splitlines()
+        assert second.returncode == 2 and len(lines) == 1, second.stderr
+        assert f"--out {tmp_path / 'rx'} is in use by another receiver (pid {first.process.pid})" in lines[0]
+    finally:
+        first.stop()
+    # The kernel dropped the lock with the first receiver: a third starts.
+    third = DaemonProcess(["receiver", "--connect", "tcp://127.0.0.1:1", "--out", str(tmp_path / "rx")],
+                          tmp_path / "third.log")
+    try:
+        third.wait_for("ready", 60)
+    finally:
+        third.stop()
+
+
 def test_receiver_metrics_time_decode_and_densify_and_bound_the_sensor_label(tmp_path):
     from prometheus_client import generate_latest
     from prometheus_client.parser import text_string_to_metric_families
@@ -530,7 +570,17 @@ def test_metrics_endpoint_counts_frames_errors_and_latency(tmp_path):
             if 'surfpatch_encoder_errors_total{reason="bad_parts"} 1.0' in text or time.monotonic() > deadline:
                 break
             time.sleep(0.1)
+        # Prometheus asks for OpenMetrics, and gets it (0.6 ignored Accept).
+        request = urllib.request.Request(f"http://127.0.0.1:{port}/metrics", headers={
+            "Accept": "application/openmetrics-text;version=1.0.0,text/plain;version=0.0.4;q=0.5"})
+        with urllib.request.urlopen(request, timeout=5) as answer:
+            open_metrics, content_type = answer.read().decode(), answer.headers["Content-Type"]
         encoder.stop()
+    from prometheus_client.openmetrics.parser import text_string_to_metric_families as open_metrics_families
+    assert content_type.startswith("application/openmetrics-text") and open_metrics.endswith("# EOF\n")
+    received = {family.name: family for family in open_metrics_families(open_metrics)}["surfpatch_encoder_frames_received"]
+    assert received.type == "counter" and [sample.value for sample in received.samples
+                                           if sample.name.endswith("_total")] == [4]
     from prometheus_client.parser import text_string_to_metric_families
 
     from surfpatch import __version__

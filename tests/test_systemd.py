@@ -50,7 +50,8 @@ def test_unit_essentials(name):
     for line in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "StartLimitIntervalSec=0", "DynamicUser=yes",
                  "ProtectSystem=strict", "StateDirectory=", "NoNewPrivileges=yes",
                  "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6", "SystemCallFilter=@system-service",
-                 "--config /etc/surfpatch/", "MemoryMax=", "IPAddressDeny=any", "IPAddressAllow=localhost"):
+                 "--config /etc/surfpatch/", "MemoryMax=", "IPAddressDeny=any", "IPAddressAllow=localhost",
+                 "ExecStartPre=/opt/surfpatch/bin/surfpatch warm-up", "CacheDirectory="):
         assert line in text, line
 
 
@@ -150,6 +151,12 @@ def test_the_daemons_run_under_the_units_restrictions(tmp_path):
         return {**os.environ, "SANDBOX_WRITABLE": writable, "NUMBA_CACHE_DIR": str(tmp_path / f"{daemon}-cache"),
                 "HOME": str(tmp_path / f"{daemon}-state")}
 
+    # ExecStartPre: warm-up fills each unit's cache, read-only everywhere else.
+    for daemon in ("encoder", "receiver"):
+        warm = subprocess.run([*prefix, sys.executable, "-m", "surfpatch", "warm-up"], capture_output=True, text=True,
+                              env=env(daemon), timeout=600)
+        assert warm.returncode == 0 and "warm-up: every kernel compiled or loaded in" in warm.stderr, warm.stderr
+        assert list((tmp_path / f"{daemon}-cache").rglob("*.nbi")), f"no numba index in {daemon}-cache"
     context = zmq.Context()
     scanner = context.socket(zmq.PUSH)
     scanner.setsockopt(zmq.LINGER, 0)

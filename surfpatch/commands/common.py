@@ -240,6 +240,47 @@ def expand(paths, suffixes, what):
     return files, several
 
 
+#: ``-`` for a file on the command line: stdin as an input, stdout as an output.
+STDIO = "-"
+#: The most a pipe is read for one input (a float64 .npz of the largest frame is 134 MB).
+MAX_STDIN_BYTES = 512 << 20
+#: What an input on stdin is, by its first bytes.
+_STDIN_KINDS = ((b"\x89PNG", ".png"), (b"II*\x00", ".tif"), (b"MM\x00*", ".tif"), (b"\x93NUMPY", ".npy"),
+                (b"PK\x03\x04", ".npz"))
+
+
+def read_stdin(limit=MAX_STDIN_BYTES):
+    """Everything on stdin, at most ``limit`` bytes (UsageError past it)."""
+    data = sys.stdin.buffer.read(limit + 1)
+    if len(data) > limit:
+        raise UsageError(f"stdin: more than the {limit >> 20} MiB one input may be")
+    return data
+
+
+def stdin_as_file(folder):
+    """stdin's frame or grid as a file in ``folder``, named by what its bytes are."""
+    data = read_stdin()
+    suffix = next((suffix for magic, suffix in _STDIN_KINDS if data.startswith(magic)), None)
+    if suffix is None:
+        raise UsageError("stdin: not a depth frame or grid (PNG, TIFF, .npy or .npz)" if data else "stdin: empty")
+    path = Path(folder) / f"stdin{suffix}"
+    path.write_bytes(data)
+    return path
+
+
+def write_to_stdout(write, suffix):
+    """Run ``write(path)`` on a scratch file with ``suffix`` (the writers choose their
+    format by it), then copy that file to stdout."""
+    import shutil
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix="surfpatch-") as scratch:
+        path = Path(scratch) / f"stdout{suffix}"
+        write(path)
+        with open(path, "rb") as written:
+            shutil.copyfileobj(written, sys.stdout.buffer)
+        sys.stdout.buffer.flush()
+
+
 def targets(files, several, output, name_of):
     """(input, output path) pairs: ``output`` itself for one input, else a file in the
     folder ``output`` named by ``name_of(input)``.  Refuses to write over an input."""

@@ -21,6 +21,14 @@ def register(commands):
         sub.add_argument("--print-config", action="store_true", help="print the resolved settings as TOML and exit")
         sub.add_argument("--check-config", action="store_true", help="validate the settings and exit")
         sub.set_defaults(func=cmd_daemon, table=table, daemon=name)
+    warm = commands.add_parser(
+        "warm-up", help="compile every kernel into numba's cache, so the daemons start fast",
+        description="Load, or the first time compile, every numba kernel surfpatch has (the compact codec's, the "
+                    "densifier's and the undistortion's) into numba's cache: NUMBA_CACHE_DIR when set (the systemd "
+                    "units set it to their CacheDirectory and run this as ExecStartPre), else __pycache__ beside "
+                    "the installed modules. With an empty cache it takes about 30 s on two cores; afterwards a "
+                    "daemon is READY in about a second. Run it once after installing or upgrading.")
+    warm.set_defaults(func=cmd_warm_up)
 
 
 def _emit(event):
@@ -45,3 +53,16 @@ def cmd_daemon(args):
         print(f"{args.daemon} configuration is valid" + (f": {described}" if described else ""), file=sys.stderr)
         return 0
     return Daemon(settings, reload_settings=lambda: resolve(args.table, cli), emit=_emit).run()
+
+
+def cmd_warm_up(args):
+    import os
+    import time
+
+    from surfpatch.codec import warm_up
+    started = time.monotonic()
+    warm_up()
+    cache = os.environ.get("NUMBA_CACHE_DIR") or "__pycache__ beside the installed modules"
+    print(f"warm-up: every kernel compiled or loaded in {time.monotonic() - started:.1f} s (cache: {cache})",
+          file=sys.stderr)
+    return 0

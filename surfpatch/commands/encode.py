@@ -4,8 +4,8 @@ import sys
 
 from surfpatch.codec.names import COMPACT_SUFFIX, PROFILE_NAMES
 
-from .common import (UsageError, add_codec_option, add_codec_options, add_input_options, add_recording_options, each,
-                     targets)
+from .common import (STDIO, UsageError, add_codec_option, add_codec_options, add_input_options, add_recording_options,
+                     each, stdin_as_file, targets)
 
 
 def register(commands):
@@ -15,13 +15,15 @@ def register(commands):
                     "--profile compact, an error-bounded compact record. Writes RECORD and RECORD.json, the "
                     "sidecar with the codec settings and the patch's pose. With several inputs or a folder, "
                     "-o is a folder and each record is named after its input (.dft/.dct/.dwt, or .spc for "
-                    "compact); an input that fails is reported and the others are still encoded.")
+                    "compact); an input that fails is reported and the others are still encoded. INPUT - reads "
+                    "one frame or grid from stdin (PNG, TIFF, .npy, .npz); -o - writes the record to stdout, "
+                    "without a sidecar (a compact record's header carries its camera and pose).")
     encode.add_argument("inputs", nargs="+", metavar="INPUT",
                         help="depth frame (.png/.tif, uint16 mm), grid (.npy/.npz), range-grid .ply, "
-                             "mesh (.obj/.ply/.stl/.off), or a folder of them")
+                             "mesh (.obj/.ply/.stl/.off), or a folder of them; - for stdin")
     encode.add_argument("-o", "--output", required=True, metavar="RECORD",
                         help="record file to write (suggested suffix: .dft, .dct, .dwt, or .spc for compact); "
-                             "a folder with several inputs")
+                             "a folder with several inputs; - for stdout")
     encode.add_argument("--profile", choices=PROFILE_NAMES, default="paper",
                         help="paper: the paper's Tables 1-3 text (default); compact: an error-bounded, "
                              "entropy-coded record that is still ASCII (two lines: settings, base-91 payload)")
@@ -45,13 +47,39 @@ def _encoder_codec(args):
 
 
 def cmd_encode(args):
+    if STDIO in args.inputs:
+        import tempfile
+        if len(args.inputs) != 1:
+            raise UsageError("encode -: stdin holds one frame or grid; give it alone")
+        with tempfile.TemporaryDirectory(prefix="surfpatch-") as scratch:
+            args.inputs = [str(stdin_as_file(scratch))]
+            return _encode(args)
+    return _encode(args)
+
+
+def _encode(args):
     from surfpatch.codec import save_record
     from surfpatch.sources import SourceOptions, open_source
     codec, settings = _encoder_codec(args)
     source = open_source(args.inputs, SourceOptions.of(args), command="encode")
     suffix = COMPACT_SUFFIX if args.profile == "compact" else f".{getattr(codec, 'transform', 'dct')}"
     if source.kind != "files":
+        if args.output == STDIO:
+            raise UsageError(f"-o - writes one record; a {source.kind}'s frames go into a folder")
         return _encode_stream(args, source, codec, settings, suffix)
+    if args.output == STDIO:
+        if source.several:
+            raise UsageError("-o - writes one record; several inputs need a folder")
+        grid = source.load(source.files[0])
+        record = codec.encode(grid)
+        placed = grid.camera is not None or tuple(grid.origin_mm) != (0.0, 0.0) or grid.pose.tolist() != \
+            [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+        if args.profile != "compact" and placed:
+            print("surfpatch: warning: -o - writes no sidecar, so this paper record leaves its camera, origin and "
+                  "pose behind (--profile compact carries them in its header)", file=sys.stderr)
+        sys.stdout.write(record)
+        sys.stdout.flush()
+        return 0
 
     def encode_one(path, target):
         grid = source.load(path)
