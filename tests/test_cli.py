@@ -431,3 +431,21 @@ def test_a_point_cloud_without_a_camera_says_what_its_x_and_y_are(tmp_path, caps
                record)[0] == 0
     status, lines = run(capsys, "decode", record, "-o", tmp_path / "k.pcd")
     assert status == 0 and not any("warning" in line for line in lines)
+
+
+def test_progress_is_drawn_on_a_terminal_only_and_cleared_for_the_summary():
+    import io
+
+    from surfpatch.commands.common import Progress
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    for stream, drawn in ((Terminal(), True), (io.StringIO(), False)):
+        progress = Progress("encoding /camera/depth", 3, stream=stream, interval_s=0.0)
+        for _ in range(3):
+            progress.step()
+        progress.close()
+        expected = "\rencoding /camera/depth: 1/3\rencoding /camera/depth: 2/3\rencoding /camera/depth: 3/3\r\x1b[K"
+        assert stream.getvalue() == (expected if drawn else "")

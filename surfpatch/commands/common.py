@@ -240,6 +240,33 @@ def expand(paths, suffixes, what):
     return files, several
 
 
+class Progress:
+    """``WHAT: N/TOTAL`` on stderr, rewritten in place at most every ``interval_s``,
+    when stderr is a terminal; a log or a pipe gets nothing from it (each command's
+    own summary line says what was done)."""
+
+    def __init__(self, what, total=None, stream=None, interval_s=0.5):
+        import time
+        self.what, self.total, self.stream = what, total, stream or sys.stderr
+        self.interval_s, self.count, self._clock = interval_s, 0, time.monotonic
+        self.shown, self._last = self.stream.isatty(), -interval_s
+        self._drawn = False
+
+    def step(self):
+        self.count += 1
+        now = self._clock()
+        if self.shown and now - self._last >= self.interval_s:
+            of = f"/{self.total}" if self.total else ""
+            self.stream.write(f"\r{self.what}: {self.count}{of}")
+            self.stream.flush()
+            self._last, self._drawn = now, True
+
+    def close(self):
+        if self._drawn:
+            self.stream.write("\r\x1b[K")           # the line cleared for the summary that follows
+            self.stream.flush()
+
+
 #: ``-`` for a file on the command line: stdin as an input, stdout as an output.
 STDIO = "-"
 #: The most a pipe is read for one input (a float64 .npz of the largest frame is 134 MB).

@@ -4,7 +4,7 @@ import sys
 
 from surfpatch.codec.names import COMPACT_SUFFIX, PROFILE_NAMES
 
-from .common import (STDIO, UsageError, add_codec_option, add_codec_options, add_input_options, add_recording_options,
+from .common import (STDIO, Progress, UsageError, add_codec_option, add_codec_options, add_input_options, add_recording_options,
                      each, stdin_as_file, targets)
 
 
@@ -102,7 +102,7 @@ def _encode_stream(args, source, codec, settings, suffix):
     with source:
         if out.exists() and not out.is_dir():
             raise UsageError(f"{out}: a {source.kind}'s frames go into a folder, and this is a file")
-        count = 0
+        count, progress = 0, Progress(f"encoding {source.what}", source.count)
         for frame in source.frames():
             grid = frame.load()
             out.mkdir(parents=True, exist_ok=True)          # once a frame has been read: nothing half-made
@@ -110,6 +110,8 @@ def _encode_stream(args, source, codec, settings, suffix):
             save_record(target, codec.encode(grid), codec, source=f"{frame.name}@{frame.capture_ns}",
                         camera=grid.camera)
             count += 1
+            progress.step()
+        progress.close()
     skipped = source.skipped
     reasons = f"{sum(skipped.values())} messages skipped ({', '.join(sorted(skipped))})" if skipped else ""
     if source.damage:
