@@ -54,7 +54,7 @@ import numpy as np
 
 from surfpatch.base import SurfpatchError
 
-__all__ = ["BagError", "BagFrame", "DepthRecording", "RECORDING_SUFFIXES", "is_recording"]
+__all__ = ["BagError", "BagFrame", "DepthRecording", "RECORDING_SUFFIXES", "is_recording", "units_to_mm"]
 
 RECORDING_SUFFIXES = (".bag", ".mcap", ".db3")
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -133,10 +133,13 @@ class DepthRecording:
     # ------------------------------------------------------------ opening
     def __enter__(self):
         from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.typesys import Stores, get_typestore
         if not self.path.exists():
             raise BagError(f"{self.path}: no such recording")
         try:
-            reader = AnyReader([self.path])
+            # A ROS 2 bag without type definitions (a bare .db3, as the RealSense SDK
+            # records) is read with the standard ROS 2 messages.
+            reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
             reader.open()
         except (AnyReaderError, Exception) as exc:       # rosbags raises several kinds for a non-bag
             # A recording cut short (no index, footer or metadata.yaml): what it holds whole.
@@ -220,13 +223,16 @@ class DepthRecording:
 
     def _depth_units(self):
         """(topic, units per metre) of a RealSense recording's Depth Units option for
-        the depth sensor, or (None, None) when it has none."""
+        the depth sensor, or (None, None) when it has none: a ``.bag``'s Float32 on
+        ``.../option/Depth Units/value``, or the String (a number) that the SDK's ROS 2
+        ``.db3`` recordings hold on ``.../option/Depth_Units/value``."""
         parts = self.topic.split("/")
         if len(parts) < 3 or not parts[1].startswith("device_") or not parts[2].startswith("sensor_"):
             return None, None
-        topic = "/".join(parts[:3]) + "/option/Depth Units/value"
-        chosen = [c for c in self._reader.connections if c.topic == topic]
+        topics = ["/".join(parts[:3]) + f"/option/{name}/value" for name in ("Depth Units", "Depth_Units")]
+        chosen = [c for c in self._reader.connections if c.topic in topics]
         for connection, raw in self._messages(chosen[:1]):
+            topic = connection.topic
             try:
                 metres = float(self._reader.deserialize(raw, connection.msgtype).data)
             except Exception:
@@ -301,7 +307,7 @@ class DepthRecording:
         image = data.reshape(rows, step)[:, :cols * itemsize].copy().view(dtype).reshape(rows, cols)
         if encoding == "32FC1":
             return _metres_to_mm(image), 1000.0
-        return _integers_to_mm(image, scale), scale
+        return units_to_mm(image, scale), scale
 
     def _camera(self, capture_ns, shape, frame_id, depth_scale):
         """The camera of a frame: the latest CameraInfo at or before it, else the first."""
@@ -354,8 +360,9 @@ def _stamp_ns(header):
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
-def _integers_to_mm(image, depth_scale):
-    """uint16 mm as they are when the source counts mm, float32 mm (NaN = invalid)
+def units_to_mm(image, depth_scale):
+    """Integer depth in the source's units (``depth_scale`` a metre; 0 = invalid) as
+    mm: uint16 as they are when the source counts mm, float32 (NaN = invalid)
     otherwise."""
     if depth_scale == 1000.0:
         return image.astype(np.uint16, copy=False)
@@ -399,7 +406,7 @@ def compressed_depth(message, depth_scale):
         with np.errstate(divide="ignore"):
             depth_m = np.where(q == 0, np.nan, depth_a / (q - depth_b))
         return _metres_to_mm(depth_m), 1000.0
-    return _integers_to_mm(quantised.astype(np.uint16), depth_scale or 1000.0), depth_scale or 1000.0
+    return units_to_mm(quantised.astype(np.uint16), depth_scale or 1000.0), depth_scale or 1000.0
 
 
 def _png_pixels(body):

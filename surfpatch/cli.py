@@ -11,11 +11,11 @@ import os
 import sys
 
 from surfpatch import __version__
-from surfpatch.commands import bench, daemons, decode, demo, encode, evaluate, keys, replay, report, simulate
+from surfpatch.commands import bench, camera, daemons, decode, demo, encode, evaluate, keys, replay, report, simulate
 from surfpatch.commands.common import UsageError
 
 #: The subcommands, in the order ``--help`` lists them.
-COMMANDS = (encode, decode, evaluate, simulate, daemons, keys, demo, replay, report, bench)
+COMMANDS = (encode, decode, evaluate, simulate, daemons, keys, demo, replay, camera, report, bench)
 
 
 def build_parser():

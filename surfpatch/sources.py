@@ -140,8 +140,11 @@ _STREAMS: list = []
 def register_source(cls):
     """Register a stream source (a class decorator): ``cls.claims(path)`` says whether
     it reads ``path``, and ``cls(path, options)`` opens it.  :func:`open_source` asks
-    each registered kind before taking the inputs as files."""
+    each registered kind before taking the inputs as files, those named by a
+    ``PREFIX`` (``sim:``, ``realsense:``) first, so ``realsense:rec.db3`` is the SDK's
+    and ``rec.db3`` the recording reader's."""
     _STREAMS.append(cls)
+    _STREAMS.sort(key=lambda kind: not hasattr(kind, "PREFIX"))
     return cls
 
 
@@ -276,3 +279,8 @@ def open_source(inputs, options, *, command="this command", suffixes=INPUT_SUFFI
             raise UsageError(f"a {kind.kind}'s camera is its own; --intrinsics is for depth images and recordings")
         return kind(streams[0], options)
     return FileSource(inputs, options, suffixes, what, alone)
+
+
+# Sources in modules of their own register themselves when loaded (their SDKs load
+# only when a frame is asked for).
+import surfpatch.realsense  # noqa: E402,F401

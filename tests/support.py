@@ -159,6 +159,17 @@ def one_error(capsys, *args, expect):
 
 # ------------------------------------------------------------------ recordings
 
+def kinect_depth_frames():
+    """The Kinect sweep from ../shared/data when it is there (uint16 mm), else the
+    bundled frame and two shifted copies of it (a user's clone)."""
+    from PIL import Image
+    sweep = sorted((SHARED_DATA / "kinect_pcl").glob("capture000*_depth_mm.png"))
+    if sweep:
+        return [np.asarray(Image.open(path)) for path in sweep[:5]]
+    frame = np.asarray(Image.open(EXAMPLES / "kinect_capture0001_depth_mm.png"))
+    return [frame, np.roll(frame, 3, axis=1), np.roll(frame, -2, axis=0)]
+
+
 #: The PCL / TUM Kinect intrinsics of the Kinect frames.
 KINECT_INTRINSICS = dict(fx=525.0, fy=525.0, cx=319.5, cy=239.5)
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from support import (EXAMPLES, KINECT_INTRINSICS, SHARED_DATA, delivered, free_port, one_error, run, usage_error,
+from support import (KINECT_INTRINSICS, delivered, free_port, kinect_depth_frames, one_error, run, usage_error,
                      wait_delivered, write_depth_bag)
 from surfpatch.bags import BagError, DepthRecording
 from surfpatch.codec import Camera
@@ -21,14 +21,7 @@ pytest.importorskip("rosbags")
 KINECT_CAMERA = Camera(**KINECT_INTRINSICS, width=640, height=480, frame_id="camera_depth_optical_frame")
 
 
-def kinect_frames():
-    """The Kinect sweep from ../shared/data when it is there, else the bundled frame
-    and two shifted copies of it (a user's clone)."""
-    sweep = sorted((SHARED_DATA / "kinect_pcl").glob("capture000*_depth_mm.png"))
-    if sweep:
-        return [np.asarray(Image.open(path)) for path in sweep[:5]]
-    frame = np.asarray(Image.open(EXAMPLES / "kinect_capture0001_depth_mm.png"))
-    return [frame, np.roll(frame, 3, axis=1), np.roll(frame, -2, axis=0)]
+kinect_frames = kinect_depth_frames
 
 
 def bag_path(tmp_path, kind):
