@@ -1,6 +1,6 @@
 """Depth frames out of recordings: ROS 1 bags, ROS 2 bags (sqlite3 or MCAP), ``.mcap``
-files and RealSense ``.bag`` files (ROS 1 format), read with ``rosbags`` (pure Python,
-no ROS install).
+files, bare ``.db3`` files and RealSense recordings (``.bag``, ROS 1; ``.db3``, what SDK
+2.56 and later write), read with ``rosbags`` (pure Python, no ROS install).
 
 ::
 
@@ -34,9 +34,13 @@ or before the frame, else the first; its distortion in any of the models of
 replaces the recording's own.  The image's header stamp is the frame's ``capture_ns``.
 
 Integer depth counts the source's units: ``depth_scale`` of them a metre when given,
-else what a RealSense ``.bag`` recorded as its depth sensor's *Depth Units* option
-(``/device_0/sensor_N/option/Depth Units/value``, metres a unit: 0.001 for a D435,
-0.0001 for a D405), else 1000 (millimetres, the ROS convention for ``16UC1``).
+else what a RealSense recording holds as its depth sensor's *Depth Units* option
+(metres a unit: 0.001 for a D435, 0.0001 for a D405; a ``.bag``'s Float32 on
+``/device_0/sensor_N/option/Depth Units/value``, or the text the SDK's ``.db3`` has on
+``.../option/Depth_Units/value``), else 1000 (millimetres, the ROS convention for
+``16UC1``).  A recording that cannot be opened whole (cut short: no index, footer or
+metadata.yaml) is read front to back by :mod:`surfpatch.salvage`, and ``damage`` says
+why.
 A message that cannot be read (corrupt, another size than its camera, an encoding
 we do not read) is counted in ``skipped`` and left out; where the recording itself
 stops being readable (a damaged chunk or database page) the rest is one

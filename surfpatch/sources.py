@@ -28,9 +28,12 @@ A new kind of source (an SDK camera, a live stream) is a class with ``claims(pat
 ``frames()``, ``describe()``, ``what``, ``stem``, ``count``, ``has_stamps``,
 ``takes_camera`` (whether ``--intrinsics`` may replace its camera), ``skipped``,
 ``damage`` and the context manager, registered with :func:`register_source`: ``encode``,
-``replay`` and ``bench`` then read it (``tests/test_contract.py`` adds a toy one).
+``replay`` and ``bench`` then read it (``tests/test_contract.py`` adds a toy one).  A
+module of sources outside this one (:mod:`surfpatch.realsense`, or another package's)
+is named under the ``surfpatch.sources`` entry point group and imported on first use.
 """
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -135,6 +138,26 @@ class FileSource:
 
 
 _STREAMS: list = []
+#: The entry point group of source modules: each registers its kinds when imported
+#: (surfpatch's own RealSense source is one; another package can add its camera).
+SOURCE_ENTRY_POINTS = "surfpatch.sources"
+_plugins_loaded = False
+
+
+def _stream_kinds():
+    """The registered kinds, the entry points' modules imported on first use (their
+    SDKs load later still, when a camera is opened).  One that fails to import is
+    named in one line and left out."""
+    global _plugins_loaded
+    if not _plugins_loaded:
+        _plugins_loaded = True
+        from importlib.metadata import entry_points
+        for entry in entry_points(group=SOURCE_ENTRY_POINTS):
+            try:
+                entry.load()
+            except Exception as exc:            # a broken plugin must not take the built-in sources with it
+                print(f"surfpatch: warning: source {entry.name} ({entry.value}) did not load: {exc}", file=sys.stderr)
+    return _STREAMS
 
 
 def register_source(cls):
@@ -143,8 +166,9 @@ def register_source(cls):
     each registered kind before taking the inputs as files, those named by a
     ``PREFIX`` (``sim:``, ``realsense:``) first, so ``realsense:rec.db3`` is the SDK's
     and ``rec.db3`` the recording reader's."""
-    _STREAMS.append(cls)
-    _STREAMS.sort(key=lambda kind: not hasattr(kind, "PREFIX"))
+    if cls not in _STREAMS:
+        _STREAMS.append(cls)
+        _STREAMS.sort(key=lambda kind: not hasattr(kind, "PREFIX"))
     return cls
 
 
@@ -261,14 +285,14 @@ class SimulatorSource:
 
 def is_stream(path):
     """Whether a registered stream source (a recording, a camera) reads ``path``."""
-    return any(kind.claims(path) for kind in _STREAMS)
+    return any(kind.claims(path) for kind in _stream_kinds())
 
 
 def open_source(inputs, options, *, command="this command", suffixes=INPUT_SUFFIXES, what="inputs", alone=True):
     """The source of what ``inputs`` name: one recording, or files and folders.
     UsageError (one line) for what cannot be read together; ``alone=False`` when
     recordings are read beside these inputs (a recording's options are then theirs)."""
-    for kind in _STREAMS:
+    for kind in _stream_kinds():
         streams = [path for path in inputs if kind.claims(path)]
         if not streams:
             continue
@@ -280,7 +304,3 @@ def open_source(inputs, options, *, command="this command", suffixes=INPUT_SUFFI
         return kind(streams[0], options)
     return FileSource(inputs, options, suffixes, what, alone)
 
-
-# Sources in modules of their own register themselves when loaded (their SDKs load
-# only when a frame is asked for).
-import surfpatch.realsense  # noqa: E402,F401

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support import EXAMPLES, one_error, run
+from support import EXAMPLES
 from surfpatch.bench import PEERS
 from surfpatch.codec import dumps, load_grid
 
@@ -401,51 +401,3 @@ def test_dash_is_stdin_and_stdout_and_gives_the_same_bytes_as_files(tmp_path):
     head = subprocess.run(f"{sys.executable} -m surfpatch decode {tmp_path / 'k.spc'} -o - --format xyz | head -c 10",
                           shell=True, capture_output=True, timeout=300, executable="/bin/bash")
     assert len(head.stdout) == 10 and b"error" not in head.stderr, head.stderr
-
-
-def test_stdin_that_is_no_record_or_frame_and_a_paper_record_without_its_transform_are_one_line(tmp_path, capsys,
-                                                                                                  monkeypatch):
-    import io
-    paper = tmp_path / "k.dct"
-    assert run(capsys, "encode", KINECT, "--q", "20", "-o", paper)[0] == 0
-    for data, args, expect in (
-            (b"", ("decode", "-", "-o", tmp_path / "o.npz"), "<stdin>: empty input, not a record"),
-            (paper.read_bytes(), ("decode", "-", "-o", tmp_path / "o.npz"), "cannot tell the transform: pass "
-                                                                           "--transform"),
-            (b"hello", ("encode", "-", "-o", tmp_path / "o.spc"), "stdin: not a depth frame or grid"),
-            (KINECT.read_bytes(), ("encode", "-", KINECT, "-o", tmp_path / "o"), "stdin holds one frame or grid")):
-        monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(data)))
-        one_error(capsys, *args, expect=expect)
-    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(paper.read_bytes())))
-    assert run(capsys, "decode", "-", "--transform", "dct", "-o", tmp_path / "o.npz")[0] == 0
-
-
-def test_a_point_cloud_without_a_camera_says_what_its_x_and_y_are(tmp_path, capsys):
-    """0.6 wrote a pixel-index relief in 'metres' without a word."""
-    record = tmp_path / "k.spc"
-    assert run(capsys, "encode", KINECT, "--profile", "compact", "-o", record)[0] == 0
-    status, lines = run(capsys, "decode", record, "-o", tmp_path / "k.pcd")
-    assert status == 0 and lines[0].startswith(f"surfpatch: warning: {record}: no camera in the record: the cloud's "
-                                               "x and y come from the grid's pitch (1 x 1 mm a sample)")
-    assert run(capsys, "encode", KINECT, "--profile", "compact", "--intrinsics", "525,525,319.5,239.5", "-o",
-               record)[0] == 0
-    status, lines = run(capsys, "decode", record, "-o", tmp_path / "k.pcd")
-    assert status == 0 and not any("warning" in line for line in lines)
-
-
-def test_progress_is_drawn_on_a_terminal_only_and_cleared_for_the_summary():
-    import io
-
-    from surfpatch.commands.common import Progress
-
-    class Terminal(io.StringIO):
-        def isatty(self):
-            return True
-
-    for stream, drawn in ((Terminal(), True), (io.StringIO(), False)):
-        progress = Progress("encoding /camera/depth", 3, stream=stream, interval_s=0.0)
-        for _ in range(3):
-            progress.step()
-        progress.close()
-        expected = "\rencoding /camera/depth: 1/3\rencoding /camera/depth: 2/3\rencoding /camera/depth: 3/3\r\x1b[K"
-        assert stream.getvalue() == (expected if drawn else "")

@@ -514,27 +514,39 @@ def test_lengths_in_a_damaged_bag_are_checked_against_the_file_before_anything_i
 
 
 @pytest.mark.processes
-def test_a_killed_receiver_s_record_gives_every_frame_it_finished(tmp_path):
-    """The recorder flushes each finished chunk: after SIGKILL a reader recovers them."""
-    script = f"""
-import os, signal
-import numpy as np
-from surfpatch.codec import Camera, Grid
-from surfpatch.daemon.recorder import McapRecorder
-camera = Camera(525.0, 525.0, 319.5, 239.5, 640, 480, frame_id="camera_depth_optical_frame")
-recorder = McapRecorder({str(tmp_path / "killed.mcap")!r})
-for index in range(6):
-    z_mm = np.full((480, 640), 1000.0 + index)
-    recorder.write("replay", index, 1_700_000_000_000_000_000 + index, Grid.of_frame(z_mm, 1.0, 1.0, camera=camera))
-os.kill(os.getpid(), signal.SIGKILL)
-"""
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
-    assert result.returncode == -9, result.stderr.decode()[-2000:]
+def test_a_killed_receiver_s_record_gives_every_frame_it_reconstructed(tmp_path):
+    """The recorder flushes each finished chunk (a 640 x 480 image fills one): after a
+    SIGKILL, with no summary written, a reader recovers every frame the receiver logged."""
+    frames = kinect_frames()
+    bag = write_depth_bag(tmp_path / "in.bag", "ros1", frames)
+    port = free_port()
+    encoder = DaemonProcess(["encoder", "--ingest", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
+                             "--wait-subscribers", "1"], tmp_path / "encoder.log")
+    receiver = None
+    try:
+        endpoint = encoder.wait_for("ready", 60)["publish"]
+        receiver = DaemonProcess(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx"), "--record",
+                                  str(tmp_path / "killed.mcap")], tmp_path / "rx.log")
+        receiver.wait_for("ready", 60)
+        encoder.wait_for("ingesting", 30)
+        replay = subprocess.run([sys.executable, "-m", "surfpatch", "replay", str(bag), "--endpoint",
+                                 f"tcp://127.0.0.1:{port}", "--fps", "30"], capture_output=True, text=True, timeout=120)
+        assert replay.returncode == 0, replay.stderr
+        lines = wait_delivered(tmp_path / "rx", len(frames))
+        receiver.kill()                                     # SIGKILL: no summary, no goodbye
+        receiver = None
+    finally:
+        encoder.kill()
+        if receiver is not None:
+            receiver.kill()
     with DepthRecording(tmp_path / "killed.mcap") as recording:
         read = list(recording.frames())
-        assert recording.damage
-    # Each 1.2 MB image fills a chunk of its own: all six are there, the last CameraInfo may not be.
-    assert [int(np.nanmax(frame.depth_mm)) for frame in read] == [1000 + index for index in range(6)]
+        assert recording.damage                             # no footer: read without its index
+    assert len(read) == len(lines) == len(frames)
+    for frame, original in zip(read, frames):              # the encoder's default bound: 1 mm
+        depth = np.asarray(frame.depth_mm, np.float64)
+        assert np.array_equal(np.isnan(depth) | (depth == 0), original == 0)
+        assert np.nanmax(np.abs(depth - original)[original > 0]) <= 1.0 + 1e-3
 
 
 @pytest.mark.parametrize("kind", ["sqlite3", "mcap"])
