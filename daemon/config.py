@@ -132,6 +132,7 @@ class Setting:
 
 
 _RELIABLE = ("delivery", ("reliable",))
+_FUSE = ("fuse", None)
 
 _COMMON = [
     Setting("config", str, None, "TOML file of settings (flat table of these names)", metavar="FILE"),
@@ -261,6 +262,25 @@ RECEIVER_SETTINGS = [
             "(as every --save type, or ply)"),
     Setting("keep-last", int, 0, "keep only the files of the last N frames per sensor (0: keep all)",
             _between(0, 10 ** 9), metavar="N", needs=("save", None)),
+    Setting("fuse", str, None, "fuse every frame with a camera into one surface: tsdf, a TSDF volume (Open3D, the "
+            "mesh extra), its mesh in --fuse-out", _choice("tsdf")),
+    Setting("voxel-mm", float, 8.0, "--fuse: the volume's voxel size in mm", _between(0.1, 1000.0), metavar="MM",
+            needs=_FUSE),
+    Setting("fuse-out", str, None, "--fuse: the fused mesh (.ply, mm, in the poses' world frame; a point cloud "
+            "beside it), written atomically every --fuse-every fused frames and at a clean stop (default: "
+            "--out/scene.ply)", metavar="FILE", needs=_FUSE),
+    Setting("fuse-every", int, 30, "--fuse: write the mesh every N fused frames (0: only at a clean stop)",
+            _between(0, 10 ** 9), metavar="N", needs=_FUSE),
+    Setting("fuse-poses", str, "record", "--fuse: each frame's camera-to-world pose: record (the record's pose; "
+            "none: a camera that does not move) or a TUM trajectory file (timestamp tx ty tz qx qy qz qw, matched "
+            "to the capture times)", metavar="record|FILE", needs=_FUSE),
+    Setting("fuse-pose-tolerance-ms", float, 20.0, "--fuse-poses FILE: the farthest a pose's stamp may be from "
+            "its frame's", _between(0.0, 10000.0), metavar="MS", needs=_FUSE),
+    Setting("fuse-max-blocks", int, 8192, "--fuse: the most voxel blocks (16^3 voxels, 32 KiB each: 8192 is "
+            "256 MiB); a frame that needs more is not fused (over_budget)", _between(1, 1 << 20), metavar="N",
+            needs=_FUSE),
+    Setting("fuse-depth-max-m", float, 5.0, "--fuse: depth beyond this is not fused", _between(0.01, 100.0),
+            metavar="M", needs=_FUSE),
     Setting("densify", int, 0, "new rows between adjacent planes", _between(0, 64), metavar="M", reloadable=True),
     Setting("method", str, "laplace", "densification method", _choice("laplace", "cubic"), reloadable=True),
     Setting("publish", str, None, "endpoint to bind for reconstructed grids (PUB, frame.<sensor>)", _endpoint,

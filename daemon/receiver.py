@@ -165,7 +165,7 @@ class Receiver(Daemon):
         """The sinks the settings ask for (:mod:`.sinks`), with their metrics."""
         s = self.settings
         try:
-            self.sinks = open_sinks(s, SinkContext(lambda: self.publisher, self.log.warning, self.watchdog.tick),
+            self.sinks = open_sinks(s, SinkContext(lambda: self.publisher, self.log.warning, self.watchdog.tick, self.registry),
                                     self.registry)
         except OSError as exc:
             raise SurfpatchError(f"receiver: --record {s['record']}: {exc.strerror or exc}") from None
@@ -329,7 +329,7 @@ class Receiver(Daemon):
         summary = {"event": "summary", "messages_in": c["messages_in"], "records": c["records"],
                    "errors": {k[6:]: v for k, v in c.items() if k.startswith("error:")},
                    "drops": {k[5:]: v for k, v in c.items() if k.startswith("drop:")},
-                   "sequence_gaps": c["sequence_gaps"], "quarantined": c["quarantined"]}
+                   "sequence_gaps": c["sequence_gaps"], "quarantined": c["quarantined"], **self.sinks.summary()}
         if self.links:
             summary["delivery"] = {**{k: c[k] for k in ("spool_gap_records", "epoch_changes", "spool_rollbacks")},
                                    **{k: sum(link.counts[k] for _, link in self.links.values())

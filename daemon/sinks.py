@@ -87,6 +87,10 @@ class Sink:
     def close(self) -> None:
         pass
 
+    def summary(self) -> "dict[str, Any]":
+        """What the receiver's summary says of it (nothing: {})."""
+        return {}
+
 
 class FilesSink(Sink):
     """``--save`` files in ``--out`` (the last ``--keep-last`` of a sensor kept), and
@@ -158,17 +162,32 @@ class PublishSink(Sink):
 @dataclass(frozen=True)
 class SinkContext:
     """What the receiver lends its sinks: ``publisher()`` (its PUB socket of the
-    moment), ``report(line)`` (a warning in its log) and ``progress()`` (the watchdog's
-    tick, for long work on the loop)."""
+    moment), ``report(line)`` (a warning in its log), ``progress()`` (the watchdog's
+    tick, for long work on the loop) and ``registry`` (its metrics, for a sink's own)."""
     publisher: "Callable[[], Any]"
     report: "Callable[[str], object]"
     progress: "Callable[[], object]"
+    registry: "CollectorRegistry | None" = None
 
 
 #: What :func:`register_sink` takes: the sink ``settings`` ask for, or None.
 SinkFactory = Callable[["Mapping[str, Any]", SinkContext], "Sink | None"]
 
 _FACTORIES: "list[SinkFactory]" = []
+#: The entry point group of sink modules outside this one (``--fuse`` is
+#: :mod:`.fusion`); each registers its factories when imported, on the first open.
+SINK_ENTRY_POINTS = "surfpatch.sinks"
+_plugins_loaded = False
+
+
+def _factories() -> "list[SinkFactory]":
+    global _plugins_loaded
+    if not _plugins_loaded:
+        _plugins_loaded = True
+        from importlib.metadata import entry_points
+        for entry in entry_points(group=SINK_ENTRY_POINTS):
+            entry.load()                     # a sink that cannot load fails the receiver's start: it was asked for
+    return _FACTORIES
 
 
 def register_sink(factory: SinkFactory) -> SinkFactory:
@@ -201,7 +220,7 @@ def open_sinks(settings: "Mapping[str, Any]", context: SinkContext,
     recording, the PUB socket, then any registered since; their metrics in ``registry``."""
     sinks: "list[Sink]" = []
     try:
-        for factory in _FACTORIES:
+        for factory in _factories():
             sink = factory(settings, context)
             if sink is not None:
                 sinks.append(sink)
@@ -252,6 +271,10 @@ class Sinks:
 
     def finish(self) -> "list[tuple[Sink, list[Failure]]]":
         return [(sink, self._counted(sink, sink.finish())) for sink in self.sinks]
+
+    def summary(self) -> "dict[str, Any]":
+        """``{sink name: its summary}`` of the sinks that have one."""
+        return {sink.name: said for sink in self.sinks if (said := sink.summary())}
 
     def _counted(self, sink: "Sink", failures: "list[Failure]", seconds: "float | None" = None) -> "list[Failure]":
         if self.frames is not None:

@@ -93,6 +93,8 @@ class DemoSettings:
     method: str = "laplace"
     seed: int = 0
     out_dir: str = "demo-output"
+    fuse: str = None             # "tsdf": the receiver fuses the frames into out_dir/scene.ply
+    voxel_mm: float = 8.0
 
     def _given(self):
         return {"transform": self.transform, "q": self.q, "max-error": self.max_error,
@@ -110,6 +112,13 @@ class DemoSettings:
 
     def describe(self):
         return self.codec()[2]
+
+    def fuse_args(self, out):
+        """The receiver's --fuse options: the scene once, at its clean stop."""
+        if not self.fuse:
+            return []
+        return ["--fuse", self.fuse, "--voxel-mm", str(self.voxel_mm), "--fuse-out", str(Path(out) / "scene.ply"),
+                "--fuse-every", "0", "--fuse-depth-max-m", "10"]
 
     def summary_settings(self):
         config, stream, _ = self.codec()
@@ -195,7 +204,8 @@ def start_pipeline(settings, context, sim_endpoint, out):
         receiver = DaemonProcess(["receiver", "--connect", encoder_endpoint, "--publish", "tcp://127.0.0.1:*",
                                   "--wait-subscribers", "1", "--out", str(out), "--save-last",
                                   "--workers", str(settings.workers), "--densify",
-                                  str(settings.densify), "--method", settings.method, "--log-format", "json"],
+                                  str(settings.densify), "--method", settings.method, "--log-format", "json",
+                                  *settings.fuse_args(out)],
                                  out / "receiver.log")
         subscriber.connect(receiver.wait_for("ready", start_wait_s)["publish"])
         receiver.wait_for("publishing", 60)
@@ -350,7 +360,21 @@ def summarise(settings, rendered, measured, encoder, receiver, encoder_summary, 
         "render_ms_mean": round(rendered.render_ms, 1),
         "settings": settings.summary_settings(),
         "output": str(out),
+        **({"fusion": _scene_in_its_units(out, settings, receiver_summary.get("fusion"))} if settings.fuse else {}),
     }
+
+
+def _scene_in_its_units(out, settings, fusion):
+    """The receiver's fusion counts; its scene.ply (mm) rewritten in the scene's own
+    units (a mesh file in metres, --units m), so it lies over the mesh it came from."""
+    if fusion and settings.units == "m" and (out / "scene.ply").is_file():
+        import open3d as o3d
+        for path, read, write in ((out / "scene.ply", o3d.io.read_triangle_mesh, o3d.io.write_triangle_mesh),
+                                  (out / "scene_points.ply", o3d.io.read_point_cloud, o3d.io.write_point_cloud)):
+            geometry = read(str(path))
+            geometry.scale(1e-3, center=(0.0, 0.0, 0.0))
+            write(str(path), geometry)
+    return {**(fusion or {}), "units": settings.units or "mm"}
 
 
 def run_demo(progress=True, **options):

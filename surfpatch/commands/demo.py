@@ -33,6 +33,11 @@ def register(commands):
     demo.add_argument("--workers", type=int_in(1, 64, "--workers"), default=2, metavar="N",
                       help="worker threads of the encoder and of the receiver, each (default 2)")
     add_densify_options(demo)
+    demo.add_argument("--fuse", choices=("tsdf",), default=None,
+                      help="the receiver fuses every frame into one surface, DIR/scene.ply, in the scene's own "
+                           "coordinates and units (use a moving --pose, e.g. orbit; needs open3d)")
+    demo.add_argument("--voxel-mm", type=positive_float("--voxel-mm"), default=8.0, metavar="MM",
+                      help="--fuse: the voxel size (default 8; a face wants 1.5)")
     demo.add_argument("--out", default="demo-output", metavar="DIR", help="output folder (default demo-output)")
     demo.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     demo.set_defaults(func=cmd_demo)
@@ -66,4 +71,4 @@ def _run_demo(args, run_demo):
                     workers=args.workers,
                     densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,
                     profile=args.profile, max_error=args.max_error, relative_error=args.relative_error,
-                    key_interval=args.key_interval)
+                    key_interval=args.key_interval, fuse=args.fuse, voxel_mm=args.voxel_mm)
