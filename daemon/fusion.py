@@ -336,9 +336,7 @@ def _rigid(pose: "np.ndarray | None") -> "np.ndarray | None":
 def _fusion(s: "Mapping[str, Any]", context: SinkContext) -> "Sink | None":
     if not s.get("fuse"):
         return None
-    out = s["fuse-out"] or (Path(s["out"]) / "scene.ply" if s["out"] else None)
-    if out is None:
-        raise SurfpatchError("receiver: --fuse needs --fuse-out FILE or --out DIR (for DIR/scene.ply)")
+    out = s["fuse-out"] or Path(s["out"]) / "scene.ply"        # one of them: checked with the outputs
     poses = s["fuse-poses"]
     trajectory = None if poses == "record" else Trajectory.read(poses, s["fuse-pose-tolerance-ms"])
     return FusionSink(out, s["voxel-mm"], s["fuse-max-blocks"], s["fuse-every"], trajectory, s["fuse-depth-max-m"],

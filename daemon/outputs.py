@@ -34,6 +34,21 @@ def check_outputs(s: "Mapping[str, Any]") -> None:
         raise SurfpatchError("receiver: --save and --save-last need --out DIR")
     if s["record"] and not Path(s["record"]).resolve().parent.is_dir():
         raise SurfpatchError(f"receiver: --record {s['record']}: its folder does not exist")
+    if s.get("fuse"):
+        _check_fusion(s)
+
+
+def _check_fusion(s: "Mapping[str, Any]") -> None:
+    import importlib.util
+    if not (s["fuse-out"] or s["out"]):
+        raise SurfpatchError("receiver: --fuse needs --fuse-out FILE or --out DIR (for DIR/scene.ply)")
+    if s["fuse-out"] and not Path(s["fuse-out"]).resolve().parent.is_dir():
+        raise SurfpatchError(f"receiver: --fuse-out {s['fuse-out']}: its folder does not exist")
+    if s["fuse-poses"] != "record" and not Path(s["fuse-poses"]).is_file():
+        raise SurfpatchError(f"receiver: --fuse-poses {s['fuse-poses']}: no such trajectory file (or give record)")
+    if importlib.util.find_spec("open3d") is None:
+        raise SurfpatchError("receiver: --fuse needs open3d, which is not installed here: pip install "
+                             "'surfpatch[mesh]'")
 
 
 class SavedFiles:

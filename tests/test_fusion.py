@@ -167,3 +167,19 @@ def test_demo_fuse_writes_the_scene_over_the_mesh_it_was_rendered_from(tmp_path)
     vertices = np.asarray(o3d.io.read_triangle_mesh(str(tmp_path / "demo" / "scene.ply")).vertices)
     distances = scene_distances(simulator, vertices)
     assert len(vertices) > 1000 and np.median(distances) < 1.0 and (distances <= 2.0).mean() > 0.99
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({}, "--fuse needs --fuse-out FILE or --out DIR"),
+    ({"out": "OUT", "fuse-poses": "missing.txt"}, "--fuse-poses missing.txt: no such trajectory file"),
+    ({"fuse-out": "nowhere/scene.ply"}, "--fuse-out nowhere/scene.ply: its folder does not exist")])
+def test_fuse_settings_a_receiver_cannot_start_with_are_one_line(tmp_path, changes, message, monkeypatch):
+    from surfpatch.codec import SurfpatchError
+    from surfpatch.daemon import config as cfg
+    from surfpatch.daemon.receiver import check_settings
+    monkeypatch.chdir(tmp_path)
+    values = {"connect": ["tcp://127.0.0.1:1"], "fuse": "tsdf", **{k: (str(tmp_path / v) if k == "out" else v)
+                                                                 for k, v in changes.items()}}
+    settings = cfg.resolve(cfg.RECEIVER_SETTINGS, values, environ={})
+    with pytest.raises(SurfpatchError, match=message):
+        check_settings(settings)

@@ -2,6 +2,7 @@
 built here with rosbags from the real Kinect frames, replayed through a real encoder
 and receiver, and the receiver's MCAP read back with rosbags and mcap."""
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -286,6 +287,30 @@ def open3d_cloud(depth):
         o3d.geometry.Image(depth), intrinsic, depth_scale=1000.0, depth_trunc=1e9).points)
 
 
+@contextlib.contextmanager
+def replayed(tmp_path, bag, count, encoder_args, receiver_args):
+    """An encoder and a receiver (into tmp_path/rx) with ``bag`` replayed through them at
+    30 fps: (receiver, its first ``count`` frames.jsonl lines); both killed at the end."""
+    port = free_port()
+    encoder = DaemonProcess(["encoder", "--ingest", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
+                             "--wait-subscribers", "1", *encoder_args], tmp_path / "encoder.log")
+    receiver = None
+    try:
+        endpoint = encoder.wait_for("ready", 60)["publish"]
+        receiver = DaemonProcess(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx"), *receiver_args],
+                                 tmp_path / "rx.log")
+        receiver.wait_for("ready", 60)
+        encoder.wait_for("ingesting", 30)
+        replay = subprocess.run([sys.executable, "-m", "surfpatch", "replay", str(bag), "--endpoint",
+                                 f"tcp://127.0.0.1:{port}", "--fps", "30"], capture_output=True, text=True, timeout=120)
+        assert replay.returncode == 0, replay.stderr
+        yield receiver, wait_delivered(tmp_path / "rx", count)
+    finally:
+        encoder.kill()
+        if receiver is not None:
+            receiver.kill()
+
+
 @pytest.mark.parametrize("kind, encoding, compressed, max_error", [
     ("ros1", "16UC1", False, "0"), ("sqlite3", "32FC1", False, "1"), ("mcap", "16UC1", True, "1")])
 def test_a_replayed_recording_comes_out_as_open3ds_clouds_and_an_mcap(tmp_path, kind, encoding, compressed,
@@ -294,29 +319,12 @@ def test_a_replayed_recording_comes_out_as_open3ds_clouds_and_an_mcap(tmp_path, 
     from rosbags.highlevel import AnyReader
     frames = kinect_frames()
     bag = write_depth_bag(bag_path(tmp_path, kind), kind, frames, encoding=encoding, compressed=compressed)
-    port = free_port()
-    encoder = DaemonProcess(["encoder", "--ingest", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
-                             "--max-error", max_error, "--wait-subscribers", "1"], tmp_path / "encoder.log")
-    receiver = None
-    try:
-        endpoint = encoder.wait_for("ready", 60)["publish"]
-        receiver = DaemonProcess(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx"), "--save", "pcd",
-                                  "--record", str(tmp_path / "out.mcap"), "--record-points"], tmp_path / "rx.log")
-        receiver.wait_for("ready", 60)
-        encoder.wait_for("ingesting", 30)
-        replay = subprocess.run([sys.executable, "-m", "surfpatch", "replay", str(bag), "--endpoint",
-                                 f"tcp://127.0.0.1:{port}", "--fps", "30"], capture_output=True, text=True, timeout=120)
-        assert replay.returncode == 0, replay.stderr
-        lines = wait_delivered(tmp_path / "rx", len(frames))
+    with replayed(tmp_path, bag, len(frames), ["--max-error", max_error],
+                  ["--save", "pcd", "--record", str(tmp_path / "out.mcap"), "--record-points"]) as (receiver, lines):
         assert all(line["ok"] for line in lines) and len(delivered(tmp_path / "rx")) == len(frames)
         # Latency counts from the encoder's intake, not the 2023 stamps (0.6: 3e10 ms, all in +Inf).
         assert all(0 < line["latency_ms"] < 120_000 for line in lines), [line["latency_ms"] for line in lines]
         assert receiver.stop()["records"] == len(frames)
-        receiver = None
-    finally:
-        encoder.kill()
-        if receiver is not None:
-            receiver.kill()
     bound_m = float(max_error) / 1000
     for seq, depth in enumerate(frames):
         cloud = PointCloud.from_path(tmp_path / "rx" / f"replay_{seq:08d}.pcd")
@@ -519,26 +527,8 @@ def test_a_killed_receiver_s_record_gives_every_frame_it_reconstructed(tmp_path)
     SIGKILL, with no summary written, a reader recovers every frame the receiver logged."""
     frames = kinect_frames()
     bag = write_depth_bag(tmp_path / "in.bag", "ros1", frames)
-    port = free_port()
-    encoder = DaemonProcess(["encoder", "--ingest", f"tcp://127.0.0.1:{port}", "--publish", "tcp://127.0.0.1:*",
-                             "--wait-subscribers", "1"], tmp_path / "encoder.log")
-    receiver = None
-    try:
-        endpoint = encoder.wait_for("ready", 60)["publish"]
-        receiver = DaemonProcess(["receiver", "--connect", endpoint, "--out", str(tmp_path / "rx"), "--record",
-                                  str(tmp_path / "killed.mcap")], tmp_path / "rx.log")
-        receiver.wait_for("ready", 60)
-        encoder.wait_for("ingesting", 30)
-        replay = subprocess.run([sys.executable, "-m", "surfpatch", "replay", str(bag), "--endpoint",
-                                 f"tcp://127.0.0.1:{port}", "--fps", "30"], capture_output=True, text=True, timeout=120)
-        assert replay.returncode == 0, replay.stderr
-        lines = wait_delivered(tmp_path / "rx", len(frames))
+    with replayed(tmp_path, bag, len(frames), [], ["--record", str(tmp_path / "killed.mcap")]) as (receiver, lines):
         receiver.kill()                                     # SIGKILL: no summary, no goodbye
-        receiver = None
-    finally:
-        encoder.kill()
-        if receiver is not None:
-            receiver.kill()
     with DepthRecording(tmp_path / "killed.mcap") as recording:
         read = list(recording.frames())
         assert recording.damage                             # no footer: read without its index
