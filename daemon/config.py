@@ -133,6 +133,7 @@ class Setting:
 
 _RELIABLE = ("delivery", ("reliable",))
 _FUSE = ("fuse", None)
+_LIVE = ("live-view", None)
 
 _COMMON = [
     Setting("config", str, None, "TOML file of settings (flat table of these names)", metavar="FILE"),
@@ -281,6 +282,15 @@ RECEIVER_SETTINGS = [
             needs=_FUSE),
     Setting("fuse-depth-max-m", float, 5.0, "--fuse: depth beyond this is not fused", _between(0.01, 100.0),
             metavar="M", needs=_FUSE),
+    Setting("live-view", int, None, "serve the reconstructed frames to Foxglove (foxglove-sdk, the live extra) on "
+            "ws://--live-view-host:PORT: each sensor's points and depth (0: any free port)", _between(0, 65535),
+            metavar="PORT"),
+    Setting("live-view-host", str, "127.0.0.1", "--live-view: the address to serve on", metavar="HOST",
+            needs=_LIVE),
+    Setting("live-view-fps", float, 10.0, "--live-view: at most this many frames a sensor a second (the others "
+            "are counted, not sent)", _between(0.01, 1000.0), metavar="F", needs=_LIVE),
+    Setting("live-view-stride", int, 2, "--live-view: every Nth pixel each way in the point clouds",
+            _between(1, 64), metavar="N", needs=_LIVE),
     Setting("densify", int, 0, "new rows between adjacent planes", _between(0, 64), metavar="M", reloadable=True),
     Setting("method", str, "laplace", "densification method", _choice("laplace", "cubic"), reloadable=True),
     Setting("publish", str, None, "endpoint to bind for reconstructed grids (PUB, frame.<sensor>)", _endpoint,

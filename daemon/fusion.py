@@ -37,7 +37,6 @@ import bisect
 import math
 import os
 import threading
-from collections import Counter
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -46,7 +45,7 @@ import numpy as np
 
 from surfpatch.codec import Grid, SurfpatchError
 
-from .sinks import Frame, Sink, SinkContext, register_sink
+from .sinks import Frame, Outcomes, Sink, SinkContext, register_sink
 
 __all__ = ["FUSE_METHODS", "FusionSink", "TsdfVolume", "Trajectory", "pinhole_depth"]
 
@@ -216,14 +215,9 @@ class FusionSink(Sink):
         self.out = Path(out)
         self.volume = TsdfVolume(voxel_mm, max_blocks, depth_max_m)
         self.every, self.trajectory, self.report = every, trajectory, report
-        self.counts: "Counter[str]" = Counter({outcome: 0 for outcome in OUTCOMES})
-        self._metric = None
-        if registry is not None:
-            from prometheus_client import Counter as PCounter
-            self._metric = PCounter("surfpatch_receiver_fusion_frames", "frames offered to --fuse, by outcome",
-                                    ["outcome"], registry=registry)
-            for outcome in OUTCOMES:
-                self._metric.labels(outcome)
+        self.outcomes = Outcomes("surfpatch_receiver_fusion_frames", "frames offered to --fuse, by outcome", OUTCOMES,
+                                 registry)
+        self.counts = self.outcomes.counts
         self._slot: "tuple[Grid, np.ndarray] | None" = None
         self._wake = threading.Condition()
         self._busy = self._stopping = False
@@ -231,25 +225,20 @@ class FusionSink(Sink):
         self._thread = threading.Thread(target=self._run, name="fusion", daemon=True)
         self._thread.start()
 
-    def _tally(self, outcome: str) -> None:
-        self.counts[outcome] += 1
-        if self._metric is not None:
-            self._metric.labels(outcome).inc()
-
     def write(self, frame: Frame) -> "list[tuple[str, str]]":
         grid = frame.grid
         if grid.camera is None:
-            self._tally("no_camera")
+            self.outcomes.add("no_camera")
             return []
         pose = _rigid(_record_pose(frame) if self.trajectory is None
                       else self.trajectory.pose_at(frame.message.capture_ns))
         if pose is None:
-            self._tally("no_pose")
+            self.outcomes.add("no_pose")
             return []
         item = (grid, np.asarray(pose, dtype=np.float64))       # the splat, if any, is the thread's work
         with self._wake:
             if self._slot is not None:
-                self._tally("behind")           # the one waiting gives way to the newer frame
+                self.outcomes.add("behind")           # the one waiting gives way to the newer frame
             self._slot = item
             self._wake.notify()
         return []
@@ -265,11 +254,11 @@ class FusionSink(Sink):
             grid, pose = item
             try:
                 fused = self.volume.integrate(pinhole_depth(grid), grid.camera, pose)
-                self._tally("fused" if fused else "over_budget")
+                self.outcomes.add("fused" if fused else "over_budget")
                 if self.every and self.counts["fused"] - self._written_at >= self.every:
                     self._write_outputs()
             except Exception as exc:           # noqa: BLE001 (counted; the stream goes on)
-                self._tally("failed")
+                self.outcomes.add("failed")
                 if self.report is not None:
                     self.report(f"--fuse: {type(exc).__name__}: {exc}")
             finally:

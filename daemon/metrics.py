@@ -51,10 +51,10 @@ def new_registry(daemon: str, codec_id: str = "") -> "CollectorRegistry":
 
 
 def reason_counter(name: str, documentation: str, reasons: "Iterable[str]",
-                   registry: "CollectorRegistry") -> "Counter":
-    """A counter labelled by ``reason``, every known reason present at 0."""
+                   registry: "CollectorRegistry", label: str = "reason") -> "Counter":
+    """A counter labelled by ``label`` (``reason``), every known value present at 0."""
     from prometheus_client import Counter
-    counter = Counter(name, documentation, ["reason"], registry=registry)
+    counter = Counter(name, documentation, [label], registry=registry)
     for reason in reasons:
         counter.labels(reason)
     return counter

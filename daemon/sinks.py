@@ -48,7 +48,7 @@ from .wire import Message
 if TYPE_CHECKING:
     from prometheus_client import CollectorRegistry
 
-__all__ = ["Frame", "Sink", "Sinks", "SinkContext", "FilesSink", "RecordingSink", "PublishSink", "open_sinks",
+__all__ = ["Frame", "Sink", "Sinks", "SinkContext", "Outcomes", "FilesSink", "RecordingSink", "PublishSink", "open_sinks",
            "register_sink", "METRIC_TYPES"]
 
 #: A sink's failure to store a frame: (reason, one line), the reason one of the receiver's
@@ -90,6 +90,25 @@ class Sink:
     def summary(self) -> "dict[str, Any]":
         """What the receiver's summary says of it (nothing: {})."""
         return {}
+
+
+class Outcomes:
+    """What a sink did with each frame, by outcome: ``counts`` for its summary and,
+    given a registry, the counter ``name{outcome}`` (every outcome present at 0)."""
+
+    def __init__(self, name: str, documentation: str, outcomes: "Iterable[str]",
+                 registry: "CollectorRegistry | None" = None) -> None:
+        from collections import Counter
+        self.counts: "Counter[str]" = Counter({outcome: 0 for outcome in outcomes})
+        self.metric = None
+        if registry is not None:
+            from .metrics import reason_counter
+            self.metric = reason_counter(name, documentation, self.counts, registry, label="outcome")
+
+    def add(self, outcome: str) -> None:
+        self.counts[outcome] += 1
+        if self.metric is not None:
+            self.metric.labels(outcome).inc()
 
 
 class FilesSink(Sink):
