@@ -132,7 +132,8 @@ def plot(rows, path):
                       label="compact (0, 1, 2, 5 mm)")
             for row in coded:
                 axis.annotate(f"{row['bound_mm']:g} mm", (row["bits_per_frame"] / 8e3, row[key]), fontsize=8)
-            axis.axhline(raw[key], color="grey", linestyle="--", label=f"raw frames ({raw['bits_per_frame'] / 8e3:.0f} KB)")
+            axis.axhline(raw[key], color="grey", linestyle="--",
+                         label=f"raw frames ({raw['bits_per_frame'] / 8e3:.0f} KB)")
         axis.set_xlabel("record KB per frame")
         axis.set_ylabel("fused surface's Chamfer distance to the scene (mm)")
         axis.set_title(scene)
@@ -167,7 +168,8 @@ def main():
         ratio = row["f_score_5mm"] / raw["f_score_5mm"] - 1 if raw.get("f_score_5mm") else float("nan")
         lines.append(f"| {row['scene']} | {row['input']} | {row['bits_per_frame'] / 8e3:.1f} | "
                      f"{row['accuracy_mean_mm']:.2f} | {row['completeness_mean_mm']:.2f} | {row['chamfer_mm']:.2f} | "
-                     f"{row['f_score_2mm']:.4f} | {row['f_score_5mm']:.4f} | {ratio:+.2%} | {row['integrate_ms']:.0f} |")
+                     f"{row['f_score_2mm']:.4f} | {row['f_score_5mm']:.4f} | {ratio:+.2%} | "
+                     f"{row['integrate_ms']:.0f} |")
     plot(rows, args.out.with_suffix(".png"))
     lines += ["", f"![fused error against bits per frame]({args.out.with_suffix('.png').name})"]
     args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")

@@ -148,7 +148,8 @@ def _lens_map(camera: Any) -> "tuple[np.ndarray, np.ndarray]":
         inside = (columns >= 0) & (columns < camera.width) & (rows >= 0) & (rows < camera.height)
         if len(_LENS_MAPS) >= 4:
             _LENS_MAPS.pop(next(iter(_LENS_MAPS)))
-        _LENS_MAPS[camera] = (np.where(inside, rows, -1).astype(np.int64), np.where(inside, columns, 0).astype(np.int64))
+        _LENS_MAPS[camera] = (np.where(inside, rows, -1).astype(np.int64),
+                              np.where(inside, columns, 0).astype(np.int64))
     return _LENS_MAPS[camera]
 
 

@@ -59,8 +59,8 @@ class LiveViewSink(Sink):
         self.period_s, self.stride = 1.0 / fps, stride
         self.channels: "dict[str, tuple[Any, Any]]" = {}
         self.last_sent: "dict[str, float]" = {}
-        self.outcomes = Outcomes("surfpatch_receiver_live_view_frames", "frames offered to --live-view, by outcome", OUTCOMES,
-                                 registry)
+        self.outcomes = Outcomes("surfpatch_receiver_live_view_frames", "frames offered to --live-view, by outcome",
+                                 OUTCOMES, registry)
         self.counts = self.outcomes.counts
         float32 = self.messages.PackedElementFieldNumericType.Float32
         self.fields = [self.messages.PackedElementField(name=axis, offset=4 * index, type=float32)

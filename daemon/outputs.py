@@ -70,7 +70,8 @@ class SavedFiles:
         paths: "list[Path]" = []
         failed: "list[tuple[str, Exception]]" = []
         for ext in types:
-            path = _free(self.out, f"{message.sensor}_{message.seq:08d}", "_points.ply" if ext == "points" else f".{ext}")
+            suffix = "_points.ply" if ext == "points" else f".{ext}"
+            path = _free(self.out, f"{message.sensor}_{message.seq:08d}", suffix)
             limit = SAVE_MAX_SAMPLES.get(ext)
             if limit is not None and grid.z_mm.size > limit:
                 failed.append((ext, SurfpatchError(f"a grid of {grid.z_mm.size} samples is over the {limit} "

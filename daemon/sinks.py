@@ -48,7 +48,8 @@ from .wire import Message
 if TYPE_CHECKING:
     from prometheus_client import CollectorRegistry
 
-__all__ = ["Frame", "Sink", "Sinks", "SinkContext", "Outcomes", "FilesSink", "RecordingSink", "PublishSink", "open_sinks",
+__all__ = ["Frame", "Sink", "Sinks", "SinkContext", "Outcomes", "FilesSink", "RecordingSink", "PublishSink",
+           "open_sinks",
            "register_sink", "METRIC_TYPES"]
 
 #: A sink's failure to store a frame: (reason, one line), the reason one of the receiver's

@@ -33,7 +33,8 @@ def write_realsense_recording(path, frames, units_m=0.001, model="brown_conrady"
     intrinsics.model = getattr(rs.distortion, model)
     intrinsics.coeffs = list(coefficients) + [0.0] * (5 - len(coefficients))
     stream = rs.video_stream()
-    stream.type, stream.index, stream.uid, stream.fps, stream.bpp, stream.fmt = rs.stream.depth, 0, 0, 30, 2, rs.format.z16
+    stream.type, stream.fmt = rs.stream.depth, rs.format.z16
+    stream.index, stream.uid, stream.fps, stream.bpp = 0, 0, 30, 2
     stream.width, stream.height, stream.intrinsics = cols, rows, intrinsics
     profile = sensor.add_video_stream(stream)
     sensor.add_read_only_option(rs.option.depth_units, units_m)

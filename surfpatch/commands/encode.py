@@ -4,8 +4,8 @@ import sys
 
 from surfpatch.codec.names import COMPACT_SUFFIX, PROFILE_NAMES
 
-from .common import (STDIO, Progress, UsageError, add_codec_option, add_codec_options, add_input_options, add_recording_options,
-                     each, stdin_as_file, targets)
+from .common import (STDIO, Progress, UsageError, add_codec_option, add_codec_options, add_input_options,
+                     add_recording_options, each, stdin_as_file, targets)
 
 
 def register(commands):
