@@ -7,7 +7,8 @@ frame at its pose; its mesh is the scene::
 
 * **Poses** (``--fuse-poses``): ``record``, the record's own camera-to-world ``pose``
   (its header's ``pose=``, or the wire header's, where the encoder carries the frame's;
-  the identity when it has none: a camera that does not move), or a TUM trajectory
+  the identity when it has none: a camera that does not move, unless the sensor's
+  earlier frames had poses: then it is ``no_pose``), or a TUM trajectory
   file (``timestamp tx ty tz qx qy qz qw`` a line, seconds and metres, the camera in
   the world, as TUM's benchmark and most SLAM systems write it), each frame taking the
   pose whose stamp is nearest its capture time, within ``--fuse-pose-tolerance-ms``.
@@ -45,6 +46,7 @@ import numpy as np
 
 from surfpatch.codec import Grid, SurfpatchError
 
+from .poses import pose_mm, rigid
 from .sinks import Frame, Outcomes, Sink, SinkContext, register_sink
 
 __all__ = ["FUSE_METHODS", "FusionSink", "TsdfVolume", "Trajectory", "pinhole_depth"]
@@ -85,7 +87,10 @@ class Trajectory:
                 values = [float(v) for v in line.split()]
                 if len(values) != 8 or not all(math.isfinite(v) for v in values) or values[0] < 0:
                     raise ValueError
-                rows.append((int(round(values[0] * 1e9)), _pose_mm(values[1:4], values[4:8])))
+                pose = pose_mm(values[1:4], values[4:8])
+                if pose is None:
+                    raise ValueError
+                rows.append((int(round(values[0] * 1e9)), pose))
             except ValueError:
                 raise SurfpatchError(f"--fuse-poses {path}: line {number} is not 'timestamp tx ty tz qx qy qz qw' "
                                      "(seconds, metres, a unit quaternion)") from None
@@ -100,20 +105,6 @@ class Trajectory:
         nearest = min((i for i in (index - 1, index) if 0 <= i < len(self.stamps_ns)),
                       key=lambda i: abs(self.stamps_ns[i] - capture_ns))
         return self.poses_mm[nearest] if abs(self.stamps_ns[nearest] - capture_ns) <= self.tolerance_ns else None
-
-
-def _pose_mm(translation_m: "list[float]", quaternion: "list[float]") -> np.ndarray:
-    x, y, z, w = quaternion
-    norm = math.sqrt(x * x + y * y + z * z + w * w)
-    if not 0.9 < norm < 1.1:                 # not a rotation, whatever its rounding
-        raise ValueError("not a unit quaternion")
-    x, y, z, w = x / norm, y / norm, z / norm, w / norm
-    pose = np.eye(4)
-    pose[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
-    pose[:3, 3] = np.asarray(translation_m) * MM_PER_M
-    return pose
 
 
 def pinhole_depth(grid: Grid) -> np.ndarray:
@@ -223,16 +214,33 @@ class FusionSink(Sink):
         self._wake = threading.Condition()
         self._busy = self._stopping = False
         self._written_at = 0
+        self._posed: "set[str]" = set()          # sensors whose frames came with a pose
         self._thread = threading.Thread(target=self._run, name="fusion", daemon=True)
         self._thread.start()
+
+    def _record_pose(self, frame: Frame) -> "np.ndarray | None":
+        """A record's camera-to-world pose: its grid's (a compact record's ``pose=``), else
+        the wire header's (where the encoder puts the frame's), else the identity (a
+        camera that does not move) - unless its sensor's frames had poses before: then a
+        frame without one has none."""
+        sensor = frame.message.sensor
+        if not np.array_equal(frame.grid.pose, np.eye(4)):
+            pose = frame.grid.pose
+        elif frame.message.header.get("pose") is not None:
+            pose = np.reshape(np.asarray(frame.message.header["pose"], dtype=np.float64), (4, 4))
+        else:
+            return None if sensor in self._posed else np.eye(4)
+        if len(self._posed) < 1024:                # a flood of sensor names keeps at most this many
+            self._posed.add(sensor)
+        return pose
 
     def write(self, frame: Frame) -> "list[tuple[str, str]]":
         grid = frame.grid
         if grid.camera is None:
             self.outcomes.add("no_camera")
             return []
-        pose = _rigid(_record_pose(frame) if self.trajectory is None
-                      else self.trajectory.pose_at(frame.message.capture_ns))
+        pose = rigid(self._record_pose(frame) if self.trajectory is None
+                     else self.trajectory.pose_at(frame.message.capture_ns))
         if pose is None:
             self.outcomes.add("no_pose")
             return []
@@ -302,24 +310,6 @@ class FusionSink(Sink):
     def summary(self) -> "dict[str, Any]":
         return {**self.counts, "blocks": self.volume.blocks, "block_budget": self.volume.max_blocks,
                 "out": str(self.out)}
-
-
-def _record_pose(frame: Frame) -> np.ndarray:
-    """A record's camera-to-world pose: its grid's (a compact record's ``pose=``), else
-    the wire header's (where the encoder puts the frame's), else the identity."""
-    if not np.array_equal(frame.grid.pose, np.eye(4)):
-        return frame.grid.pose
-    header_pose = frame.message.header.get("pose")
-    return np.eye(4) if header_pose is None else np.reshape(np.asarray(header_pose, dtype=np.float64), (4, 4))
-
-
-def _rigid(pose: "np.ndarray | None") -> "np.ndarray | None":
-    """``pose`` if it is a rigid transform (finite, a rotation, 0 0 0 1 below), else
-    None: a hostile header's pose is no pose, not a smear across the volume."""
-    if pose is None or not np.isfinite(pose).all() or not np.allclose(pose[3], (0, 0, 0, 1)):
-        return None
-    rotation = pose[:3, :3]
-    return pose if np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) and np.linalg.det(rotation) > 0 else None
 
 
 @register_sink

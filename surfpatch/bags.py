@@ -32,6 +32,10 @@ or before the frame, else the first; its distortion in any of the models of
 :mod:`surfpatch.codec.camera` (plumb_bob, rational_polynomial, equidistant).  ``camera``
 (a camera config, as ``--intrinsics`` gives; the frame supplies a size it lacks)
 replaces the recording's own.  The image's header stamp is the frame's ``capture_ns``.
+With ``/tf`` or ``/tf_static`` in the recording, each frame's ``pose_mm`` is where its
+image's frame was (:mod:`surfpatch.tf_tree`) in ``world_frame`` (default: the tree's
+root, ``map`` or ``odom`` usually); a frame the transforms do not reach has none and is
+counted in ``unposed``.
 
 Integer depth counts the source's units: ``depth_scale`` of them a metre when given,
 else what a RealSense recording holds as its depth sensor's *Depth Units* option
@@ -63,6 +67,7 @@ __all__ = ["BagError", "BagFrame", "DepthRecording", "RECORDING_SUFFIXES", "is_r
 RECORDING_SUFFIXES = (".bag", ".mcap", ".db3")
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+TF_TYPE = "tf2_msgs/msg/TFMessage"
 INTEGER_ENCODINGS = ("16UC1", "mono16")
 _COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")      # format, depthParam[0], depthParam[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -77,24 +82,29 @@ class BagError(SurfpatchError):
 @dataclass
 class BagFrame:
     """A depth frame in mm (uint16, 0 = invalid, when the source counts mm; float32
-    with NaN otherwise), its camera, and its header stamp."""
+    with NaN otherwise), its camera, its header stamp, and where its camera was (a
+    camera-to-world pose in mm, from the recording's /tf; None without one)."""
     depth_mm: np.ndarray
     camera: object
     capture_ns: int
+    pose_mm: object = None
 
     def wire_fields(self):
         """Header fields of its frame message (``daemon.wire.pack_frame``): the camera,
-        the stamp, and the pitch as the pixel footprint at the median depth."""
+        the stamp, the pitch as the pixel footprint at the median depth, the pose."""
         fields = {"capture_ns": self.capture_ns}
         if self.camera is not None:
             fields.update(camera=self.camera, pitch_mm=self.camera.footprint_mm(self.depth_mm))
+        if self.pose_mm is not None:
+            fields["pose"] = self.pose_mm
         return fields
 
     def grid(self, pitch_mm=None):
         """The codec :class:`~surfpatch.codec.Grid` of the frame."""
         from surfpatch.codec import Grid
         k1, k2 = pitch_mm or self.wire_fields().get("pitch_mm", (1.0, 1.0))
-        return Grid.of_frame(self.depth_mm, k1, k2, camera=self.camera)
+        grid = Grid.of_frame(self.depth_mm, k1, k2, camera=self.camera)
+        return grid if self.pose_mm is None else grid.replace(pose=self.pose_mm)
 
 
 @dataclass
@@ -122,7 +132,7 @@ def is_recording(path):
 class DepthRecording:
     """One depth topic of a recording, as :class:`BagFrame` s."""
 
-    def __init__(self, path, topic=None, camera_info_topic=None, depth_scale=None, camera=None):
+    def __init__(self, path, topic=None, camera_info_topic=None, depth_scale=None, camera=None, world_frame=None):
         self.path = Path(path)
         self._topic, self._camera_info_topic, self._depth_scale = topic, camera_info_topic, depth_scale
         self._camera_override = camera
@@ -130,6 +140,9 @@ class DepthRecording:
         self.depth_units_topic = None           # where it came from, when the recording said
         self.damage = None                      # why it was read without its index, when it was
         self.messages_read = None               # the complete messages it then held
+        self._world_frame, self._tree = world_frame, None
+        self.tf_topics = []                     # /tf and /tf_static, when it has them
+        self.unposed = 0                        # frames the transforms did not place
         self.skipped = _Skipped()
         self._reader = None
         self._mismatch = None                   # why the last frame's size did not fit its CameraInfo
@@ -160,6 +173,7 @@ class DepthRecording:
             self._camera_stamps = [stamp for stamp, _ in self._cameras]
             if self._depth_scale is None:
                 self.depth_units_topic, self.depth_scale = self._depth_units()
+            self._tree = self._transforms()
         except BaseException:
             reader.close()
             raise
@@ -225,6 +239,29 @@ class DepthRecording:
         except InputError as exc:
             raise BagError(f"--intrinsics for {self.path}: {exc}") from None
 
+    def _transforms(self):
+        """The recording's /tf and /tf_static (tf2_msgs/TFMessage) as a
+        :class:`~surfpatch.tf_tree.TransformTree`, or None when it has neither."""
+        from surfpatch.tf_tree import TransformTree
+        chosen = [c for c in self._reader.connections if c.topic in ("/tf", "/tf_static") and c.msgtype == TF_TYPE]
+        if not chosen:
+            return None
+        tree = TransformTree(self._world_frame)
+        for connection, raw in self._messages(chosen):
+            try:
+                message = self._reader.deserialize(raw, connection.msgtype)
+            except Exception:                           # a corrupt one is left out, like a frame
+                self.skipped.add("bad_transform")
+                continue
+            for stamped in message.transforms:
+                move, turn = stamped.transform.translation, stamped.transform.rotation
+                tree.add(stamped.header.frame_id, stamped.child_frame_id, _stamp_ns(stamped.header),
+                         (move.x, move.y, move.z), (turn.x, turn.y, turn.z, turn.w), connection.topic == "/tf_static")
+        if tree.refused:
+            self.skipped.reasons["bad_transform"] = self.skipped.reasons.get("bad_transform", 0) + tree.refused
+        self.tf_topics = sorted({c.topic for c in chosen})
+        return tree
+
     def _depth_units(self):
         """(topic, units per metre) of a RealSense recording's Depth Units option for
         the depth sensor, or (None, None) when it has none: a ``.bag``'s Float32 on
@@ -273,9 +310,18 @@ class DepthRecording:
                 self.skipped.add("bad_message")
                 continue
             yielded = True
-            yield BagFrame(depth_mm, camera, capture_ns)
+            yield BagFrame(depth_mm, camera, capture_ns, self._pose(message.header.frame_id, camera, capture_ns))
         if not yielded and self._mismatch is not None:
             raise BagError(self._mismatch)
+
+    def _pose(self, frame_id, camera, capture_ns):
+        """Where the frame's camera was, from /tf: the image's frame, else its camera's."""
+        if self._tree is None:
+            return None
+        pose = self._tree.pose_mm(frame_id or getattr(camera, "frame_id", ""), capture_ns)
+        if pose is None:
+            self.unposed += 1
+        return pose
 
     def _messages(self, connections):
         """(connection, raw message) of ``connections`` in recorded order, up to where the

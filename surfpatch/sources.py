@@ -58,6 +58,7 @@ class SourceOptions:
     densify_m: int = 0                           # keep every (m+1)-th row: what eval encodes
     topic: "str | None" = None                   # recordings
     camera_info_topic: "str | None" = None
+    world_frame: "str | None" = None             # recordings: the /tf frame poses are in
     allow_empty: bool = False                    # a frame with nothing in view is still a frame (replay)
     #: ``sim:SCENE``: build_simulator's settings (camera, sensor, size, pose, fps, seed,
     #: units) and ``frames``, how many to render.
@@ -72,7 +73,8 @@ class SourceOptions:
                   **{field: getattr(args, name) for field, name in (
                       ("depth_scale", "depth_scale"), ("pitch_mm", "pitch"), ("units", "units"),
                       ("plane_spacing_mm", "plane_spacing"), ("sample_spacing_mm", "sample_spacing"),
-                      ("align", "align"), ("topic", "topic"), ("camera_info_topic", "camera_info_topic"))
+                      ("align", "align"), ("topic", "topic"), ("camera_info_topic", "camera_info_topic"),
+                      ("world_frame", "world_frame"))
                      if getattr(args, name, None) is not None}}
         return cls(**{**values, **changes})
 
@@ -189,7 +191,7 @@ class RecordingSource:
         from surfpatch.bags import DepthRecording
         self.path, self.options = Path(path), options
         self.recording = DepthRecording(path, options.topic, options.camera_info_topic, options.depth_scale,
-                                        options.camera)
+                                        options.camera, options.world_frame)
         self.count = None
         self.stem = self.path.stem               # what its frames' outputs are named after
 
@@ -223,7 +225,8 @@ class RecordingSource:
         camera = "--intrinsics" if self.options.camera is not None else recording.camera_topic or "nowhere (none)"
         scale = f", {recording.depth_scale:g} units a metre from {recording.depth_units_topic}" \
             if recording.depth_units_topic else ""
-        return f"{self.path}: {recording.topic}, camera from {camera}{scale}"
+        poses = f", poses from {' and '.join(recording.tf_topics)}" if recording.tf_topics else ""
+        return f"{self.path}: {recording.topic}, camera from {camera}{scale}{poses}"
 
     def frames(self):
         for index, frame in enumerate(self.recording.frames()):

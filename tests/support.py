@@ -176,7 +176,7 @@ KINECT_INTRINSICS = dict(fx=525.0, fy=525.0, cx=319.5, cy=239.5)
 
 def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encoding="16UC1", compressed=False,
                     camera_size=None, start_ns=1_700_000_000_000_000_000, period_ns=33_333_333, corrupt=(),
-                    info_topic=None, lens=("plumb_bob", (0.0,) * 5), depth_units=None, chunks=None):
+                    info_topic=None, lens=("plumb_bob", (0.0,) * 5), depth_units=None, chunks=None, transforms=()):
     """A recording of depth ``frames`` (uint16 mm arrays) with rosbags: ``kind`` is
     ``ros1`` (a .bag), ``sqlite3`` or ``mcap`` (ROS 2 bag folders), with a CameraInfo
     beside the image topic.  ``encoding`` 32FC1 writes metres; ``compressed`` a
@@ -185,7 +185,8 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
     beside the image topic); ``lens`` its (distortion_model, coefficients);
     ``depth_units`` a RealSense Depth Units option (metres a unit) for the topic's
     ``/device_0/sensor_0``; ``chunks`` a ROS 1 bag's chunk compression (``bz2``,
-    ``lz4``; default stored plain, as ``rosbag record`` does)."""
+    ``lz4``; default stored plain, as ``rosbag record`` does); ``transforms`` (stamp ns,
+    parent, child, 4 x 4 pose in mm, static) on /tf and /tf_static."""
     import io
     import struct
 
@@ -256,6 +257,7 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
         images = writer.add_connection(image_topic, msgtype, typestore=store)
         infos = writer.add_connection(info_topic or topic.rsplit("/", 1)[0] + "/camera_info",
                                       "sensor_msgs/msg/CameraInfo", typestore=store)
+        _write_transforms(writer, store, serialize, transforms, header)
         if depth_units is not None:          # as the RealSense SDK records its options, once at the start
             units = writer.add_connection("/device_0/sensor_0/option/Depth Units/value", "std_msgs/msg/Float32",
                                           typestore=store)
@@ -268,6 +270,43 @@ def write_depth_bag(path, kind, frames, topic="/camera/depth/image_raw", encodin
             data = b"\x07" * 40 if index in corrupt else serialize(message, msgtype)
             writer.write(images, stamp_ns, data)
     return path
+
+
+def quaternion_xyzw(rotation):
+    """The unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
+    m = np.asarray(rotation, dtype=np.float64)
+    trace = np.trace(m)
+    if trace > 0:
+        s = 2 * np.sqrt(1 + trace)
+        return ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4)
+    i = int(np.argmax(np.diag(m)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = 2 * np.sqrt(1 + m[i, i] - m[j, j] - m[k, k])
+    q = np.empty(4)
+    q[i], q[j], q[k], q[3] = s / 4, (m[j, i] + m[i, j]) / s, (m[k, i] + m[i, k]) / s, (m[k, j] - m[j, k]) / s
+    return tuple(q)
+
+
+def _write_transforms(writer, store, serialize, transforms, header):
+    if not transforms:
+        return
+    if "tf2_msgs/msg/TFMessage" not in store.types:          # ROS 1's store leaves tf2_msgs out
+        from rosbags.typesys import get_types_from_msg
+        store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    types = store.types
+    topics = {}
+    for stamp_ns, parent, child, pose_mm, static in transforms:
+        topic = "/tf_static" if static else "/tf"
+        if topic not in topics:
+            topics[topic] = writer.add_connection(topic, "tf2_msgs/msg/TFMessage", typestore=store)
+        x, y, z, w = quaternion_xyzw(np.asarray(pose_mm)[:3, :3])
+        move = types["geometry_msgs/msg/Vector3"](*(np.asarray(pose_mm)[:3, 3] / 1000.0))
+        transform = types["geometry_msgs/msg/Transform"](move, types["geometry_msgs/msg/Quaternion"](x, y, z, w))
+        stamped_header = header(stamp_ns)
+        stamped_header.frame_id = parent
+        stamped = types["geometry_msgs/msg/TransformStamped"](stamped_header, child, transform)
+        writer.write(topics[topic], stamp_ns, serialize(types["tf2_msgs/msg/TFMessage"]([stamped]),
+                                                        "tf2_msgs/msg/TFMessage"))
 
 
 def usage_error(capsys, *args, expect):

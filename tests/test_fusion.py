@@ -94,9 +94,13 @@ def test_what_is_not_fused_is_counted_by_reason(tmp_path):
     for hostile in (np.diag([2.0, 2.0, 2.0, 1.0]), np.full((4, 4), np.nan)):   # no rotation, not finite
         sink.write(Frame(unpack(pack_frame(frames[0].depth_uint16(), sensor="s", seq=1, capture_ns=1, pose=hostile)),
                          grid))
-    assert sink.finish() == []
+    posed = unpack(pack_frame(frames[0].depth_uint16(), sensor="moving", seq=0, capture_ns=1,
+                              pose=np.asarray(frames[1].meta["pose"])))
+    sink.write(Frame(posed, grid))                   # over the budget too, but its sensor now has poses,
+    sink.write(Frame(unpack(pack_frame(frames[0].depth_uint16(), sensor="moving", seq=1, capture_ns=2)), grid))
+    assert sink.finish() == []                       # so its next frame without one has none
     sink.close()
-    assert {k: v for k, v in sink.counts.items() if v} == {"no_pose": 3, "no_camera": 1, "over_budget": 1}
+    assert {k: v for k, v in sink.counts.items() if v} == {"no_pose": 4, "no_camera": 1, "over_budget": 2}
     summary = sink.summary()
     assert summary["blocks"] == 0 and summary["block_budget"] == 1
 

@@ -142,6 +142,9 @@ def add_recording_options(parser):
                        help="the depth image topic (default: the recording's only depth topic)")
     group.add_argument("--camera-info-topic", default=None, metavar="TOPIC",
                        help="the CameraInfo topic (default: camera_info beside the image topic)")
+    group.add_argument("--world-frame", default=None, metavar="FRAME",
+                       help="with /tf in the recording: the frame each frame's camera pose is in (default: the "
+                            "root of the transform tree, map or odom usually)")
     return group
 
 
