@@ -108,9 +108,10 @@ class FileSource:
     damage = None                                # a file that cannot be read is its own error
 
     def __init__(self, paths, options, suffixes=INPUT_SUFFIXES, what="inputs", alone=True):
-        if alone and (options.topic or options.camera_info_topic):     # (with recordings beside it, they are theirs)
-            raise UsageError("--topic and --camera-info-topic are for a recording (a ROS bag or MCAP), and no "
-                             "input is one")
+        if alone and (options.topic or options.camera_info_topic or options.world_frame):
+            # (with recordings beside it, they are theirs)
+            raise UsageError("--topic, --camera-info-topic and --world-frame are for a recording (a ROS bag or "
+                             "MCAP), and no input is one")
         self.options = options
         self.files, self.several = expand(paths, suffixes, what)
         self.count = len(self.files)             # frames it holds (None: not known before reading)

@@ -78,3 +78,9 @@ def test_fusing_by_the_recording_s_tf_gives_the_surface_the_rendered_poses_give(
         meshes.append(np.asarray(volume.mesh_and_points()[0].vertices))
     assert len(meshes[0]) == len(meshes[1]) > 5000
     assert np.abs(np.sort(meshes[0], axis=0) - np.sort(meshes[1], axis=0)).max() < 1e-3
+
+
+def test_world_frame_without_a_recording_is_refused_in_one_line(tmp_path, capsys):
+    from support import EXAMPLES, one_error
+    one_error(capsys, "encode", EXAMPLES / "kinect_capture0001_depth_mm.png", "--world-frame", "map", "-o",
+              tmp_path / "k.spc", expect="--world-frame are for a recording")

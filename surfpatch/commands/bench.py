@@ -101,6 +101,7 @@ def _check_recording_options(args):
     from surfpatch.sources import is_stream
     if not any(is_stream(path) for path in args.files):
         given = [flag for flag, value in (("--topic", args.topic), ("--camera-info-topic", args.camera_info_topic),
+                                          ("--world-frame", args.world_frame),
                                           ("--recording-frames", args.recording_frames)) if value is not None]
         if given:
             raise UsageError(f"{', '.join(given)}: for a recording (a ROS bag or MCAP), and no input is one")
