@@ -5,7 +5,7 @@ those poses gives the surface the record's own poses give."""
 import numpy as np
 import pytest
 
-from support import kinect_depth_frames, write_depth_bag  # noqa: F401
+from support import EXAMPLES, one_error, write_depth_bag
 from surfpatch.bags import DepthRecording
 from surfpatch.tf_tree import TransformTree
 
@@ -81,6 +81,5 @@ def test_fusing_by_the_recording_s_tf_gives_the_surface_the_rendered_poses_give(
 
 
 def test_world_frame_without_a_recording_is_refused_in_one_line(tmp_path, capsys):
-    from support import EXAMPLES, one_error
     one_error(capsys, "encode", EXAMPLES / "kinect_capture0001_depth_mm.png", "--world-frame", "map", "-o",
               tmp_path / "k.spc", expect="--world-frame are for a recording")
