@@ -354,14 +354,22 @@ class ReliableReceiver:
         self.credit = credit
         self.hello_s = hello_s
         self.heard_s = 0.0
-        self.counts = {"duplicates": 0, "out_of_order": 0, "gap_seqs": 0, "hellos": 0}
+        self.counts = {"duplicates": 0, "out_of_order": 0, "gap_seqs": 0, "hellos": 0, "unsent": 0}
 
     def _send(self, kind):
+        """A hello or an ack, never blocking: a DEALER with no connection (its CURVE key
+        refused, the encoder down) would wait for one for ever, and this receiver with it
+        (a refused receiver hung so before READY, under load).  One not sent is no loss: both name the
+        position cumulatively, and a hello goes again after ``hello_s`` of silence."""
+        import zmq
         durable = self.epoch is not None and self.done_epoch == self.epoch and self.done >= 0
         seq = self.done if durable else NO_SEQ
         extra = self.credit | (min(self.max_bytes >> 10, 0xFFFFFFFF) << 32)
-        self.socket.send_multipart(pack_delivery(kind, self.epoch or 0, seq, extra,
-                                                 name=self.name if kind == "hello" else None))
+        try:
+            self.socket.send_multipart(pack_delivery(kind, self.epoch or 0, seq, extra,
+                                                     name=self.name if kind == "hello" else None), zmq.NOBLOCK)
+        except zmq.Again:
+            self.counts["unsent"] += 1
 
     def hello(self) -> None:
         self._send("hello")

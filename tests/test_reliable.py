@@ -12,7 +12,7 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
-from support import frame_parts, synthetic_frame, tear_down, wait_delivered
+from support import frame_parts, free_port, synthetic_frame, tear_down, wait_delivered
 from surfpatch.daemon.delivery import ReliableReceiver, ReliableSender
 from surfpatch.daemon.process import DaemonProcess
 from surfpatch.daemon.spool import ENTRY_MAGIC, Spool, SpoolError
@@ -583,3 +583,23 @@ def test_a_spool_with_no_descriptor_left_stores_rolls_over_sends_and_trims(tmp_p
     again = Spool.open(tmp_path / "spool")
     assert again.next_stored(0) == 6 and [again.read(seq) for seq in (6, 7, 8)] == [body(n) for n in (6, 7, 8)]
 
+
+
+def test_a_hello_with_nowhere_to_go_is_counted_not_waited_for():
+    """A DEALER whose connection is refused (an unknown CURVE key) has no pipe: a
+    blocking hello hung the receiver before READY, under load."""
+    from surfpatch.daemon.delivery import ReliableReceiver
+    context = zmq.Context()
+    dealer = context.socket(zmq.DEALER)
+    dealer.setsockopt(zmq.IMMEDIATE, 1)                # no pipe until a connection is made: as when it is refused
+    dealer.setsockopt(zmq.LINGER, 0)
+    dealer.connect(f"tcp://127.0.0.1:{free_port()}")
+    try:
+        link = ReliableReceiver(dealer, name="rx1")
+        started = time.monotonic()
+        link.hello()
+        link.ack()
+        assert time.monotonic() - started < 1.0 and link.counts["unsent"] == 2 and link.counts["hellos"] == 1
+    finally:
+        dealer.close()
+        context.destroy(linger=0)
