@@ -567,7 +567,11 @@ def test_metrics_endpoint_counts_frames_errors_and_latency(tmp_path):
         deadline = time.monotonic() + 10
         while True:
             text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
-            if 'surfpatch_encoder_errors_total{reason="bad_parts"} 1.0' in text or time.monotonic() > deadline:
+            # The counters move after the sends the test saw: wait for both (under load the
+            # third record's count came a scrape late).
+            settled = ('surfpatch_encoder_errors_total{reason="bad_parts"} 1.0' in text
+                       and 'surfpatch_encoder_records_published_total{sensor="cam0"} 3.0' in text)
+            if settled or time.monotonic() > deadline:
                 break
             time.sleep(0.1)
         # Prometheus asks for OpenMetrics, and gets it (0.6 ignored Accept).
