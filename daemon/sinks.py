@@ -197,16 +197,11 @@ _FACTORIES: "list[SinkFactory]" = []
 #: The entry point group of sink modules outside this one (``--fuse`` is
 #: :mod:`.fusion`); each registers its factories when imported, on the first open.
 SINK_ENTRY_POINTS = "surfpatch.sinks"
-_plugins_loaded = False
 
 
 def _factories() -> "list[SinkFactory]":
-    global _plugins_loaded
-    if not _plugins_loaded:
-        _plugins_loaded = True
-        from importlib.metadata import entry_points
-        for entry in entry_points(group=SINK_ENTRY_POINTS):
-            entry.load()                     # a sink that cannot load fails the receiver's start: it was asked for
+    from surfpatch.base import load_entry_points
+    load_entry_points(SINK_ENTRY_POINTS)     # a sink that cannot load fails the receiver's start: it was asked for
     return _FACTORIES
 
 

@@ -144,22 +144,16 @@ _STREAMS: list = []
 #: The entry point group of source modules: each registers its kinds when imported
 #: (surfpatch's own RealSense source is one; another package can add its camera).
 SOURCE_ENTRY_POINTS = "surfpatch.sources"
-_plugins_loaded = False
 
 
 def _stream_kinds():
     """The registered kinds, the entry points' modules imported on first use (their
     SDKs load later still, when a camera is opened).  One that fails to import is
-    named in one line and left out."""
-    global _plugins_loaded
-    if not _plugins_loaded:
-        _plugins_loaded = True
-        from importlib.metadata import entry_points
-        for entry in entry_points(group=SOURCE_ENTRY_POINTS):
-            try:
-                entry.load()
-            except Exception as exc:            # a broken plugin must not take the built-in sources with it
-                print(f"surfpatch: warning: source {entry.name} ({entry.value}) did not load: {exc}", file=sys.stderr)
+    named in one line and left out: a broken plugin must not take the built-in sources
+    with it."""
+    from surfpatch.base import load_entry_points
+    load_entry_points(SOURCE_ENTRY_POINTS, lambda entry, exc: print(
+        f"surfpatch: warning: source {entry.name} ({entry.value}) did not load: {exc}", file=sys.stderr))
     return _STREAMS
 
 

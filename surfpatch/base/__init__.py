@@ -4,6 +4,6 @@ codec, the simulators, the daemons and the application all import it and none of
 is below another because of it (``tests/test_layers.py``)."""
 
 from .errors import InputError, RecordError, SurfpatchError, import_extra
-from .lazy import lazy_exports
+from .lazy import lazy_exports, load_entry_points
 
-__all__ = ["SurfpatchError", "InputError", "RecordError", "import_extra", "lazy_exports"]
+__all__ = ["SurfpatchError", "InputError", "RecordError", "import_extra", "lazy_exports", "load_entry_points"]

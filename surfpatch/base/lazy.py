@@ -6,7 +6,26 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["lazy_exports"]
+__all__ = ["lazy_exports", "load_entry_points"]
+
+_loaded_groups: "set[str]" = set()
+
+
+def load_entry_points(group: str, failed: "Callable[[Any, Exception], object] | None" = None) -> None:
+    """Import every module named under the entry point ``group``, once a process (each
+    registers what it holds as it is imported).  ``failed(entry, exc)`` hears of one
+    that does not import, and the rest still load; without it the error is raised."""
+    if group in _loaded_groups:
+        return
+    _loaded_groups.add(group)
+    from importlib.metadata import entry_points
+    for entry in entry_points(group=group):
+        try:
+            entry.load()
+        except Exception as exc:
+            if failed is None:
+                raise
+            failed(entry, exc)
 
 
 def lazy_exports(package: str, exports: "dict[str, str]") -> "tuple[Callable[[str], Any], Callable[[], list[str]]]":
