@@ -33,25 +33,38 @@ of the outer planes is invalid at a column (or, in a pinhole frame, across a dep
 edge from its neighbour), that column falls back to the linear interpolation
 between the two bounding planes.
 
-Both run in one compiled pass (``nogil``: a receiver's worker threads densify on
+``directional`` (ours): at each column the new rows follow the direction along which the
+two planes agree best, a weighted average over the lines from column j - d above to
+j + d below (d = -4 .. 4), each weighted by 1 / (mean disagreement over 3 columns + a
+floor)^4 (:mod:`.kernels.densify` has the definition).  Where a silhouette, a ridge or
+the side of a nose crosses a gap at a slant, the new rows follow it instead of
+averaging across it; on planes it is exact, and where the surface varies across the rows
+only it is the linear interpolation.  Its new samples are exactly Laplace's (the same
+links and edges), so the two are compared sample for sample.  On every real input but one
+it has the lowest error of the three (``results/densifiers.md``); Laplace stays the
+default because on the Azure Kinect room frame the cubic is lower.
+
+All three run in one compiled pass (``nogil``: a receiver's worker threads densify on
 every core) whose working memory beyond the output grid is one strip's spectrum
 (``m`` x columns) and, without a camera, one bridged copy of the planes.
 """
 
 import numpy as np
 
-from .kernels.densify import CUBIC, LAPLACE, densify_kernel
+from .kernels.densify import CUBIC, DIRECTIONAL, LAPLACE, densify_kernel
 from .camera import Camera
 from .grid import Grid
 from .hints import FloatArray
 from .meshtext import EDGE_FOOTPRINTS
 from .names import METHODS
 
-__all__ = ["METHODS", "densify", "output_rows", "edge_per_mm", "PITCH_RANGE_MM", "warm_up"]
+__all__ = ["METHODS", "densify", "output_rows", "edge_per_mm", "PITCH_RANGE_MM", "DIRECTIONAL_REACH",
+           "DIRECTIONAL_SHARPNESS", "warm_up"]
 
 #: Spacings the stencil can weigh: 1 / pitch^2 times depths and sums of them stay
 #: far inside float64 (a hostile header's 1e-300 mm overflowed the old solve).
 PITCH_RANGE_MM = (1e-100, 1e100)
+_KERNEL_METHODS = {"laplace": LAPLACE, "cubic": CUBIC, "directional": DIRECTIONAL}
 
 
 def output_rows(rows: int, m: int) -> int:
@@ -67,11 +80,23 @@ def edge_per_mm(camera: "Camera | None") -> float:
     return 0.0 if camera is None else EDGE_FOOTPRINTS / (2.0 * min(camera.fx, camera.fy))
 
 
-def densify(grid: Grid, m: int, method: str = "laplace") -> Grid:
-    """Insert ``m`` rows between adjacent planes of ``grid``; returns a new Grid."""
+#: The directional fill's reach (D: directions -D .. D columns) and sharpness (S: how
+#: strongly the best-agreeing direction wins), chosen by leave-one-out over the real
+#: inputs (``benchmarks/densifiers.py``, ``results/densifiers.md``).
+DIRECTIONAL_REACH, DIRECTIONAL_SHARPNESS = 4, 4
+REACH_RANGE, SHARPNESS_RANGE = (0, 16), (1, 8)
+
+
+def densify(grid: Grid, m: int, method: str = "laplace", *, reach: int = DIRECTIONAL_REACH,
+            sharpness: int = DIRECTIONAL_SHARPNESS) -> Grid:
+    """Insert ``m`` rows between adjacent planes of ``grid``; returns a new Grid.
+    ``reach`` and ``sharpness`` tune the ``directional`` method (module doc)."""
     if method not in METHODS:
         raise ValueError(f"unknown densification method {method!r}: choose one of {', '.join(METHODS)}")
-    m = int(m)
+    m, reach, sharpness = int(m), int(reach), int(sharpness)
+    if not (REACH_RANGE[0] <= reach <= REACH_RANGE[1] and SHARPNESS_RANGE[0] <= sharpness <= SHARPNESS_RANGE[1]):
+        raise ValueError(f"densify: reach {reach} and sharpness {sharpness} must be within "
+                         f"{REACH_RANGE[0]}..{REACH_RANGE[1]} and {SHARPNESS_RANGE[0]}..{SHARPNESS_RANGE[1]}")
     if m < 0:
         raise ValueError(f"the number of new rows per gap must be >= 0, got {m}")
     if m == 0 or grid.shape[0] < 2:
@@ -83,8 +108,8 @@ def densify(grid: Grid, m: int, method: str = "laplace") -> Grid:
                          "weights 1 / pitch^2 stay finite")
     z = np.ascontiguousarray(grid.z_mm, dtype=np.float64)
     dense = np.empty((output_rows(z.shape[0], m), z.shape[1]))
-    densify_kernel(z, m, CUBIC if method == "cubic" else LAPLACE, dy, dx, edge_per_mm(grid.camera),
-                   grid.camera is None, _cubic_weights(m, z.shape[0]), dense)
+    densify_kernel(z, m, _KERNEL_METHODS[method], dy, dx, edge_per_mm(grid.camera),
+                   grid.camera is None, _cubic_weights(m, z.shape[0]), reach, sharpness, dense)
     camera = None if grid.camera is None else grid.camera.rows_scaled(m + 1, dense.shape[0])
     # The kernel writes finite values or NaN only: the grid takes its array as it is.
     return Grid.decoded(dense, grid.k1_mm / (m + 1), grid.k2_mm, grid.origin_mm, grid.pose, camera)
@@ -92,7 +117,7 @@ def densify(grid: Grid, m: int, method: str = "laplace") -> Grid:
 
 def warm_up() -> None:
     """Load (or compile) the kernel: one call compiles it for every method, m and grid."""
-    densify(Grid(np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]])), 1)
+    densify(Grid(np.array([[500.0, 501.0, np.nan], [502.0, 503.0, 504.0]])), 1, "directional")
 
 
 def _cubic_weights(m: int, planes: int) -> FloatArray:

@@ -12,8 +12,9 @@ __all__ = ["TRANSFORMS", "METHODS", "ALIGNMENTS", "PROFILE_NAMES", "UNITS", "IMA
 
 #: The paper's row transforms (Tables 1-3).
 TRANSFORMS = ("dft", "dct", "dwt")
-#: Densification methods (section 2.5): the paper's Laplace fill, its proposed cubic.
-METHODS = ("laplace", "cubic")
+#: Densification methods (section 2.5): the paper's Laplace fill, its proposed cubic, and
+#: ours, the directional fill that follows edges crossing a gap at a slant.
+METHODS = ("laplace", "cubic", "directional")
 #: How a mesh is turned before it is cut into structured planes.
 ALIGNMENTS = ("pca", "none")
 #: The profiles a user picks by name (``--profile``).

@@ -1,5 +1,6 @@
 """Section 2.5 densification: Laplace against its equation and a direct solve, cubic
-against cubics, both against 0.5.0's solver, and no bridging in pinhole frames."""
+against cubics, both against 0.5.0's solver, the directional fill against its
+definition, and no bridging in pinhole frames."""
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ from hypothesis.extra.numpy import arrays
 
 import reference_densify
 from support import shared
-from surfpatch.codec import Camera, Grid, densify
+from surfpatch.codec import METHODS, Camera, Grid, densify
 from surfpatch.codec.densification import output_rows
 from surfpatch.codec.grid import fill_row_gaps, row_spans
 
@@ -100,7 +101,7 @@ def _direct_laplace(top, bottom, left, right, dy, dx):
     return np.linalg.solve(a, rhs).reshape(m, w)
 
 
-@pytest.mark.parametrize("method", ["laplace", "cubic"])
+@pytest.mark.parametrize("method", ["laplace", "cubic"])      # directional: exact on planes only
 def test_densify_reproduces_bilinear_harmonic(method):
     """u = a x + b y + c x y is harmonic and linear in y at fixed x, so the linear end
     conditions are exact too: the whole densified grid equals u."""
@@ -124,7 +125,7 @@ def test_new_rows_only_over_the_overlap_of_spans():
     z[0, :2] = np.nan       # plane 0 valid on columns 2..9
     z[1, 7:] = np.nan       # plane 1 valid on columns 0..6
     z[2, :] = np.nan        # plane 2 empty: no rows below plane 1
-    for method in ("laplace", "cubic"):
+    for method in METHODS:
         out = densify(Grid(z, 2.0, 1.0), 2, method)
         assert out.shape == (7, 10)
         for row in (1, 2):
@@ -204,7 +205,7 @@ def _camera_grid(z):
     return Grid(z, 1.0, 1.0, camera=Camera(**CAMERA, width=cols, height=rows))
 
 
-@pytest.mark.parametrize("method", ["laplace", "cubic"])
+@pytest.mark.parametrize("method", METHODS)
 def test_an_invalid_band_between_two_depths_stays_a_hole(method):
     """A person at 1 m left of a shadow band, the wall at 2 m right of it: without a
     camera the band is bridged (the paper's reading); a pinhole frame keeps it empty."""
@@ -221,7 +222,7 @@ def test_an_invalid_band_between_two_depths_stays_a_hole(method):
     assert dense.valid[:, :25].all() and dense.valid[:, 32:].all()
 
 
-@pytest.mark.parametrize("method", ["laplace", "cubic"])
+@pytest.mark.parametrize("method", METHODS)
 def test_a_depth_edge_along_the_rows_is_not_smoothed_across(method):
     """No hole at all, but a step from 1 m to 2 m between two columns: the Laplace runs
     split there, so the new rows on each side keep their own depth."""
@@ -236,7 +237,7 @@ def test_a_depth_edge_along_the_rows_is_not_smoothed_across(method):
     assert np.abs(bare.z_mm[:, 19] - (1000 + np.arange(bare.shape[0]) * 0.125)).max() > 10    # bled across
 
 
-@pytest.mark.parametrize("method", ["laplace", "cubic"])
+@pytest.mark.parametrize("method", METHODS)
 def test_a_depth_edge_between_planes_gets_no_new_rows(method):
     z = np.full((10, 30), 1000.0)
     z[5:] = 3000.0                                                # planes 4 and 5 straddle an edge
@@ -254,6 +255,115 @@ def test_the_cubic_falls_back_to_linear_across_an_edge_in_its_stencil():
     dense = densify(_camera_grid(z), 3, "cubic").z_mm
     # Gap 1 (planes 1-2) would reach plane 0 with the cubic: it is linear instead.
     np.testing.assert_allclose(dense[5:8, 0], 1002.0 + np.array([0.5, 1.0, 1.5]), atol=1e-9)
+
+
+# ---------------------------------------------------------------- the directional fill
+
+
+def _directional_reference(grid, m, reach=4, sharpness=4, window=1, eps_per_mm=1e-4):
+    """The definition in :mod:`surfpatch.codec.kernels.densify`, sample by sample, on a
+    grid without holes or camera (so every column is linked and nothing is bridged)."""
+    z, (n, cols) = grid.z_mm, grid.shape
+    out = np.full((output_rows(n, m), cols), np.nan)
+    out[::m + 1] = z
+
+    def read(row, x):
+        if x < 0 or x > cols - 1:
+            return np.nan
+        left = int(np.floor(x))
+        return row[left] if x == left else (left + 1 - x) * row[left] + (x - left) * row[left + 1]
+
+    for g in range(n - 1):
+        top, bottom = z[g], z[g + 1]
+        for j in range(cols):
+            weights = {}
+            for d in range(-reach, reach + 1):
+                pairs = [(j + w - d, j + w + d) for w in range(-window, window + 1)]
+                inside = [(u, v) for u, v in pairs if 0 <= u < cols and 0 <= v < cols]
+                if d and len(inside) < len(pairs):
+                    continue
+                cost = np.mean([abs(top[u] - bottom[v]) for u, v in inside])
+                weights[d] = 1 / (cost + eps_per_mm * (abs(top[j]) + abs(bottom[j])) + 1e-12) ** sharpness
+            for i in range(1, m + 1):
+                t = i / (m + 1)
+                total = weight = 0.0
+                for d, w in weights.items():
+                    a, b = read(top, j - 2 * d * t), read(bottom, j + 2 * d * (1 - t))
+                    if not np.isnan(a + b):
+                        total, weight = total + w * ((1 - t) * a + t * b), weight + w
+                out[g * (m + 1) + i, j] = total / weight
+    return out
+
+
+@pytest.mark.parametrize("m", [1, 3, 4])
+def test_the_directional_fill_is_its_definition(m):
+    rng = np.random.default_rng(11)
+    z = 800 + np.cumsum(rng.normal(0, 3, (6, 23)), axis=1)
+    grid = Grid(z, 3.0, 1.0)
+    np.testing.assert_allclose(densify(grid, m, "directional").z_mm, _directional_reference(grid, m),
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(densify(grid, m, "directional", reach=2, sharpness=2).z_mm,
+                               _directional_reference(grid, m, 2, 2), rtol=0, atol=1e-9)
+
+
+def test_the_directional_fill_is_exact_on_planes_with_and_without_a_camera():
+    u = lambda X, Y: 600.0 + 0.4 * X - 0.3 * Y
+    dense, sparse = _dense_and_sparse(u, 10, 50, 3.0, 1.0, 3)
+    np.testing.assert_allclose(densify(sparse, 3, "directional").z_mm, dense, rtol=0, atol=1e-9)
+    framed = densify(_camera_grid(sparse.z_mm).replace(k1_mm=3.0), 3, "directional")
+    np.testing.assert_allclose(framed.z_mm, dense, rtol=0, atol=1e-9)
+
+
+def test_the_directional_fill_is_linear_where_the_surface_varies_across_rows_only():
+    """Every line through a sample reads the same two depths: the fill is the linear
+    interpolation, where the cubic follows the curvature (and Laplace too, here)."""
+    u = lambda X, Y: 500.0 + 0.02 * Y ** 2 + 0 * X
+    dense, sparse = _dense_and_sparse(u, 8, 30, 3.0, 0.5, 3)
+    t = (np.arange(dense.shape[0]) % 4) / 4
+    top = np.repeat(sparse.z_mm, 4, axis=0)[:dense.shape[0]]
+    bottom = np.repeat(np.vstack([sparse.z_mm[1:], sparse.z_mm[-1:]]), 4, axis=0)[:dense.shape[0]]
+    np.testing.assert_allclose(densify(sparse, 3, "directional").z_mm, (1 - t[:, None]) * top + t[:, None] * bottom,
+                               rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("d", [1, 2, 4])
+def test_the_directional_fill_follows_an_edge_that_crosses_the_gap_at_a_slant(d):
+    """A 40 mm step whose edge moves 2 d columns a gap (a silhouette at a slant; no
+    camera, so the fills cross it): only along the line from j - d to j + d do the
+    planes agree, so the new rows put the edge where it is (to within a tenth of the
+    step, where every line reads whole columns: the lines that jump the edge weigh
+    in a little); the vertical fills (Laplace, the cubic) smear it over 2 d columns."""
+    rows, cols, m = 5, 60, 3
+    y = np.arange(output_rows(rows, m)) / (m + 1)                   # in gaps
+    x = np.arange(cols)
+    edge = 20 + 2 * d * y[:, None]
+    dense = 1000.0 + 40.0 * np.clip(x[None, :] - edge + 0.5, 0, 1)   # a one-column ramp at the edge
+    grid = Grid(dense[::m + 1], 3.0, 1.0)
+    error = {method: np.abs(densify(grid, m, method).z_mm - dense)[:, 5:55] for method in METHODS}
+    if d % 2 == 0:
+        assert error["directional"].max() < 0.1 * 40
+    assert np.sqrt(np.mean(error["directional"] ** 2)) < 0.7 * min(np.sqrt(np.mean(error[k] ** 2))
+                                                                  for k in ("laplace", "cubic"))
+    assert min(error["laplace"].max(), error["cubic"].max()) > 10.0
+
+
+def test_the_directional_fill_fills_exactly_laplaces_samples_on_real_frames():
+    """Holes, camera edges and bridges: the directional fill's samples are Laplace's,
+    and none is inside an invalid band."""
+    from PIL import Image
+    depth = np.asarray(Image.open(shared("kinect_pcl/capture0001_depth_mm.png"))).astype(float)
+    z = np.where(depth == 0, np.nan, depth)[::4]
+    for grid in (Grid(z, 4.0, 1.0), _camera_grid(z).replace(k1_mm=4.0)):
+        holes = np.isnan(densify(grid, 3, "laplace").z_mm)
+        directional = densify(grid, 3, "directional").z_mm
+        np.testing.assert_array_equal(np.isnan(directional), holes)
+        np.testing.assert_array_equal(directional[::4], grid.z_mm)
+
+
+@pytest.mark.parametrize("reach, sharpness", [(-1, 4), (17, 4), (4, 0), (4, 9)])
+def test_directional_settings_outside_their_range_are_refused(reach, sharpness):
+    with pytest.raises(ValueError, match="reach"):
+        densify(Grid(np.full((3, 4), 500.0)), 1, "directional", reach=reach, sharpness=sharpness)
 
 
 @pytest.mark.parametrize("pitch", [1e-300, 1e-150, 1e150, 1e300])

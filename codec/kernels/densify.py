@@ -24,19 +24,41 @@ Cubic: the 4-point Lagrange polynomial through the planes around the gap (stenci
 shifted inward at the first and last gap), where all of them are valid (and, for a
 camera frame, each neighbouring pair within the edge limit); else the linear
 interpolation between the two bounding planes.
+
+Directional: at each linked column j of a gap, every direction d = -D .. D (a line
+from column j - d on the upper plane to j + d on the lower, through column j half-way)
+is scored by how well the two planes agree along it, over the columns j - W .. j + W::
+
+    cost_d = mean_w |top[j + w - d] - bottom[j + w + d]|
+
+and a new sample at fraction t of the gap is the average, over the directions, of the
+linear interpolation along each line through it (upper plane at column j - 2 d t, lower
+at j + 2 d (1 - t), each read linearly between its two neighbours), weighted by
+``1 / (cost_d + eps)^S`` with ``eps = EPS_PER_MM * (|top[j]| + |bottom[j]|)``.  A
+direction is left out where any sample it reads is invalid, outside the grid, or (in a
+camera frame) across a depth edge from its neighbour or its partner on the other plane;
+the vertical one (d = 0) is always in.  Where the planes agree along an oblique line (a
+silhouette, a ridge, the side of a nose crossing the gap at a slant) the new rows follow
+it instead of averaging across it; on a plane every line gives the same value, so the
+fill is exact there.  The new samples are exactly where Laplace puts them.
 """
 
 import numpy as np
 from numba import njit
 
-LAPLACE, CUBIC = 0, 1
+LAPLACE, CUBIC, DIRECTIONAL = 0, 1, 2
+#: The directional fill's window (W columns each way).
+WINDOW = 1
+#: Its cost floor, per mm of depth: below about 0.1 mm at 500 mm two lines count as
+#: equally good, so noise does not pick one.
+EPS_PER_MM = 1e-4
 #: Multiply-adds may be fused (FMA) and loops vectorised; nothing that assumes the
 #: absence of NaN, which marks every invalid sample.
 _FAST = {"contract"}
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
-def densify_kernel(z, m, method, dy, dx, edge_per_mm, bridge, weights, out):
+def densify_kernel(z, m, method, dy, dx, edge_per_mm, bridge, weights, reach, sharpness, out):
     """Fill ``out`` ((n - 1)(m + 1) + 1, cols) from the planes ``z`` (n, cols), NaN
     invalid: plane row r at output row r (m + 1) as it is, and the new rows between.
     ``bridge``: the new rows see each plane with its holes inside its valid span
@@ -44,22 +66,27 @@ def densify_kernel(z, m, method, dy, dx, edge_per_mm, bridge, weights, out):
     z1, z2 are *linked* only if ``|z1 - z2| <= edge_per_mm * (z1 + z2)`` (no depth
     edge between them); 0: whenever both are valid.  ``weights`` (3, m, P) are the
     cubic's Lagrange weights by the gap's offset in its stencil of P planes (P = 2:
-    linear only)."""
+    linear only).  ``reach`` (D) and ``sharpness`` (S): the directional fill's."""
     n, cols = z.shape
     planes = _bridged(z) if bridge else z
     if method == LAPLACE:
         tables = _sine_tables(m, dy, dx, cols)
         spectrum = np.empty((cols, m))
+    if method == DIRECTIONAL:
+        weights_d, sums = np.empty((2 * reach + 1, cols)), np.empty((3, cols))
     linked = np.empty(cols, dtype=np.bool_)
     joined = np.empty(cols, dtype=np.bool_)      # column j and j + 1 in one run, or a cubic's stencil usable
     for g in range(n - 1):
         base = g * (m + 1)
         out[base] = z[g]
         top, bottom = planes[g], planes[g + 1]
-        if method == LAPLACE or edge_per_mm > 0.0:
+        if method != CUBIC or edge_per_mm > 0.0:
             _link(top, bottom, edge_per_mm, linked)
         if method == CUBIC:
             _cubic_gap(planes, g, m, weights, edge_per_mm, linked, joined, out)
+            continue
+        if method == DIRECTIONAL:
+            _directional_gap(top, bottom, linked, edge_per_mm, m, base, reach, sharpness, weights_d, sums, out)
             continue
         _linear_gap(top, bottom, linked, edge_per_mm, m, base, out)
         _along(top, bottom, linked, edge_per_mm, joined)
@@ -265,3 +292,96 @@ def _cubic_gap(planes, g, m, weights, edge_per_mm, linked, usable, out):
             for j in range(cols):
                 value = w0 * p0[j] + w1 * p1[j] + w2 * p2[j] + w3 * p3[j]
                 row[j] = (1 - t) * top[j] + t * bottom[j] if np.isnan(value) else value
+
+
+@njit(cache=True, inline="always")
+def _sharpened(cost, sharpness):
+    """``1 / cost^sharpness`` by multiplications."""
+    weight = 1.0
+    for _ in range(sharpness):
+        weight *= cost
+    return 1.0 / weight
+
+
+@njit(cache=True, inline="always")
+def _direction_weights(top, bottom, linked, reach, sharpness, weights, steps):
+    """``weights[k, j]``: what direction d = k - reach weighs at column j (0: left out).
+    ``steps`` (cols): scratch for |top[u - d] - bottom[u + d]| along the row, NaN where
+    either is invalid or outside the grid; a window of 2 WINDOW + 1 of them is the cost
+    (the vertical's over its valid ones, any other's only if all are valid)."""
+    cols = top.shape[0]
+    for k in range(2 * reach + 1):
+        d = k - reach
+        for u in range(cols):
+            steps[u] = abs(top[u - d] - bottom[u + d]) if 0 <= u - d < cols and 0 <= u + d < cols else np.nan
+        for j in range(cols):
+            total, terms = 0.0, 0
+            if d == 0:
+                for u in range(max(0, j - WINDOW), min(cols, j + WINDOW + 1)):
+                    if steps[u] == steps[u]:
+                        total += steps[u]
+                        terms += 1
+            elif WINDOW <= j < cols - WINDOW:
+                for u in range(j - WINDOW, j + WINDOW + 1):
+                    total += steps[u]            # NaN when any is: then no weight
+                terms = 2 * WINDOW + 1
+            eps = EPS_PER_MM * (abs(top[j]) + abs(bottom[j])) + 1e-12
+            weight = _sharpened(total / terms + eps, sharpness) if terms > 0 and linked[j] else 0.0
+            weights[k, j] = weight if weight == weight else 0.0
+
+
+@njit(cache=True, inline="always")
+def _along_line(top, bottom, weights, d, t, edge_per_mm, total, weight):
+    """Add direction d's reads at fraction t to ``total`` and ``weight``: the upper plane
+    at column j - 2 d t, the lower at j + 2 d (1 - t), each linear between its two
+    neighbour columns (the same fraction for every j), where both are valid, inside the
+    grid and (edge test) linked to their neighbour and to each other.  Written out, not
+    through a helper returning NaN: that took 12 times as long."""
+    cols = top.shape[0]
+    shift_top, shift_bottom = -2.0 * d * t, 2.0 * d * (1.0 - t)
+    offset_top, offset_bottom = int(np.floor(shift_top)), int(np.floor(shift_bottom))
+    frac_top, frac_bottom = shift_top - offset_top, shift_bottom - offset_bottom
+    step_top, step_bottom = (1 if frac_top > 0.0 else 0), (1 if frac_bottom > 0.0 else 0)
+    first = max(0, -offset_top, -offset_bottom)
+    last = min(cols - 1 - offset_top - step_top, cols - 1 - offset_bottom - step_bottom)
+    for j in range(first, last + 1):
+        w = weights[j]
+        if w == 0.0:
+            continue
+        a0, a1 = top[j + offset_top], top[j + offset_top + step_top]
+        b0, b1 = bottom[j + offset_bottom], bottom[j + offset_bottom + step_bottom]
+        a = (1.0 - frac_top) * a0 + frac_top * a1
+        b = (1.0 - frac_bottom) * b0 + frac_bottom * b1
+        if edge_per_mm > 0.0:
+            usable = (abs(a0 - a1) <= edge_per_mm * (a0 + a1)) & (abs(b0 - b1) <= edge_per_mm * (b0 + b1)) \
+                & (abs(a - b) <= edge_per_mm * (a + b))
+        else:
+            usable = (a == a) & (b == b)         # both valid (NaN is not equal to itself)
+        if usable:
+            total[j] += w * ((1 - t) * a + t * b)
+            weight[j] += w
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _directional_gap(top, bottom, linked, edge_per_mm, m, base, reach, sharpness, weights, sums, out):
+    """The new rows of one gap by the directional fill (module doc); NaN where not
+    linked.  Direction by direction along whole rows: a line's reads sit at the same
+    fraction of a column for every j (``weights``, ``sums``: scratch, (2 reach + 1,
+    cols) and (3, cols))."""
+    cols = top.shape[0]
+    _direction_weights(top, bottom, linked, reach, sharpness, weights, sums[2])
+    total, weight = sums[0], sums[1]
+    for i in range(m):
+        t = (i + 1) / (m + 1)
+        row = out[base + 1 + i]
+        for j in range(cols):
+            total[j] = weights[reach, j] * ((1 - t) * top[j] + t * bottom[j])
+            weight[j] = weights[reach, j]
+        for k in range(2 * reach + 1):
+            if k != reach:
+                _along_line(top, bottom, weights[k], k - reach, t, edge_per_mm, total, weight)
+        for j in range(cols):
+            if linked[j]:
+                row[j] = total[j] / weight[j] if weight[j] > 0.0 else (1 - t) * top[j] + t * bottom[j]
+            else:
+                row[j] = np.nan

@@ -211,8 +211,9 @@ def add_densify_options(parser):
     group.add_argument("--densify", type=int_in(0, 64, "--densify"), default=0, metavar="M",
                        help="insert M new rows between adjacent planes (default 0: none; the paper uses 3)")
     group.add_argument("--method", choices=METHODS, default="laplace",
-                       help="laplace: the paper's Laplace fill; cubic: its proposed 4-plane cubic "
-                            "(default laplace)")
+                       help="laplace: the paper's Laplace fill; cubic: its proposed 4-plane cubic; "
+                            "directional: follows edges that cross a gap at a slant, the lowest error on 8 of "
+                            "the 9 real inputs (results/densifiers.md) (default laplace)")
 
 
 def json_safe(figures):
