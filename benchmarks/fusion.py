@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from surfpatch.fusion_report import fusion_figure
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 #: scene, voxel mm, frames, orbit speed deg/s (30 fps), F-score thresholds mm
@@ -118,31 +120,6 @@ def run_scene(o3d, name, voxel_mm, count, speed, bounds, units=None):
     return rows
 
 
-def plot(rows, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    scenes = sorted({row["scene"] for row in rows})
-    fig, axes = plt.subplots(1, len(scenes), figsize=(5 * len(scenes), 4), squeeze=False)
-    for axis, scene in zip(axes[0], scenes):
-        coded = [row for row in rows if row["scene"] == scene and row["bound_mm"] is not None]
-        raw = next(row for row in rows if row["scene"] == scene and row["bound_mm"] is None)
-        for key, style in (("chamfer_mm", "o-"),):
-            axis.plot([row["bits_per_frame"] / 8e3 for row in coded], [row[key] for row in coded], style,
-                      label="compact (0, 1, 2, 5 mm)")
-            for row in coded:
-                axis.annotate(f"{row['bound_mm']:g} mm", (row["bits_per_frame"] / 8e3, row[key]), fontsize=8)
-            axis.axhline(raw[key], color="grey", linestyle="--",
-                         label=f"raw frames ({raw['bits_per_frame'] / 8e3:.0f} KB)")
-        axis.set_xlabel("record KB per frame")
-        axis.set_ylabel("fused surface's Chamfer distance to the scene (mm)")
-        axis.set_title(scene)
-        axis.legend(fontsize=8)
-    fig.suptitle("TSDF fusion of a simulated orbit: reconstruction error against bits per frame", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bounds", default="0,1,2,5", help="compact max errors, mm")
@@ -170,7 +147,7 @@ def main():
                      f"{row['accuracy_mean_mm']:.2f} | {row['completeness_mean_mm']:.2f} | {row['chamfer_mm']:.2f} | "
                      f"{row['f_score_2mm']:.4f} | {row['f_score_5mm']:.4f} | {ratio:+.2%} | "
                      f"{row['integrate_ms']:.0f} |")
-    plot(rows, args.out.with_suffix(".png"))
+    fusion_figure(rows, args.out.with_suffix(".png"))       # the figure surfpatch report --fusion draws
     lines += ["", f"![fused error against bits per frame]({args.out.with_suffix('.png').name})"]
     args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from surfpatch.codec import PaperCodec, SurfpatchError, evaluate, is_mesh_path, load_dense
+from surfpatch.codec import METHODS, PaperCodec, SurfpatchError, evaluate, is_mesh_path, load_dense
 from surfpatch.base import import_extra
 
 __all__ = ["run_report", "PAPER_RANGES"]
 
 TRANSFORM_COLOURS = {"dft": "tab:blue", "dct": "tab:red", "dwt": "tab:green"}   # the paper's colours
-METHOD_STYLES = {"laplace": "-", "cubic": "--"}
+METHOD_STYLES = {"laplace": "-", "cubic": "--", "directional": "-."}
 ERROR_QUALITIES = (100, 50)
 # The paper's published ranges (notes, last section), as (low, high) fractions.
 PAPER_RANGES = {
@@ -80,11 +80,14 @@ def _name(path, taken):
 
 
 def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100),
-               transforms=("dft", "dct", "dwt"), densify_m=3, methods=("laplace", "cubic"),
-               plane_spacing_mm=3.0, sample_spacing_mm=0.25, progress=True, bench=True):
-    """Run the sweep and write the report into ``out_dir``; return results.json's content."""
+               transforms=("dft", "dct", "dwt"), densify_m=3, methods=METHODS,
+               plane_spacing_mm=3.0, sample_spacing_mm=0.25, progress=True, bench=True, fusion=None):
+    """Run the sweep and write the report into ``out_dir``; return results.json's content.
+    ``fusion``: a fusion result file (``python -m benchmarks.fusion``) to draw beside it."""
     matplotlib = import_extra("matplotlib", "report", "the report", SurfpatchError)
     matplotlib.use("Agg")
+    from surfpatch.fusion_report import fusion_figure, read_fusion
+    fusion_rows = None if fusion is None else read_fusion(fusion)     # a bad file fails before the sweep
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -128,6 +131,9 @@ def run_report(inputs, out_dir, qualities=(5, 10, 20, 30, 40, 50, 60, 70, 80, 90
         figures.append(_rate_figure(results, out / "rate_vs_q.png"))
     if results.get("rate_distortion"):
         figures.append(_rate_distortion_figure(results, out / "rate_distortion.png"))
+    if fusion_rows is not None:
+        results["fusion"] = fusion_rows
+        figures.append(fusion_figure(fusion_rows, out / "fusion.png"))
     (out / "results.json").write_text(json.dumps(_finite(results), indent=1, allow_nan=False) + "\n")
     _index_html(results, out)
     if failures:
@@ -433,6 +439,17 @@ def _index_html(results, out):
                  "<th>transform</th><th>this run</th><th>paper</th></tr>" + "".join(
                      "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in table)
                  + "</table>")
+    if results.get("fusion"):
+        from surfpatch.fusion_report import fusion_table
+        parts.append("<h2>One scene from many frames: fusion against bits per frame</h2><p>The frames of a simulated "
+                     "orbit fused into one TSDF surface (as <code>receiver --fuse tsdf</code>), raw and after a "
+                     "compact record at each bound; the Chamfer distance and the F-scores at 2 and 5 mm are against "
+                     "the scene's mesh, the dashed lines the raw frames'. From <code>python -m benchmarks.fusion"
+                     "</code>'s results.</p><img src='fusion.png' alt='fusion against bits per frame'>")
+        head = ("scene", "input", "KB/frame", "Chamfer mm", "F-score 2 mm", "F-score 5 mm", "F5 vs raw")
+        cells = ["".join(f"<td>{html.escape(c)}</td>" for c in row) for row in fusion_table(results["fusion"])]
+        parts.append("<table><tr>" + "".join(f"<th>{c}</th>" for c in head) + "</tr>"
+                     + "".join(f"<tr>{row}</tr>" for row in cells) + "</table>")
     if errors:
         parts.append("<h2>Reconstructed surfaces and error surfaces</h2><p>For each input at Q = 100 and 50: left, "
                      "the decoded sparse surface, shaded; right, the signed error decoded - input in mm, red above "

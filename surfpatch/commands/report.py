@@ -26,18 +26,21 @@ def register(commands):
     report.add_argument("--densify", type=int_in(0, 64, "--densify"), default=3, metavar="M",
                         help="new rows between planes for the densified runs (default 3; 0: none)")
     report.add_argument("--method", type=list_of(str, METHODS, "method"), default=list(METHODS),
-                        metavar="M,M", help="densification methods (default laplace,cubic)")
+                        metavar="M,M", help="densification methods (default " + ",".join(METHODS) + ")")
     report.add_argument("--plane-spacing", type=positive_mm, default=3.0, metavar="MM",
                         help="meshes: distance between encoded planes (default 3)")
     report.add_argument("--sample-spacing", type=positive_mm, default=0.25, metavar="MM",
                         help="meshes: distance along a plane (default 0.25)")
+    report.add_argument("--fusion", metavar="FILE", default=None,
+                        help="also draw the fused-scene figures (fusion.png: reconstruction error against bits per "
+                             "frame) from FILE, what python -m benchmarks.fusion writes (results/fusion.json)")
     report.set_defaults(func=cmd_report)
 
 
 def cmd_report(args):
     from surfpatch.report import run_report
     results = run_report(args.inputs, args.out, args.q, args.transforms, args.densify, args.method,
-                         args.plane_spacing, args.sample_spacing)
+                         args.plane_spacing, args.sample_spacing, fusion=args.fusion)
     print(f"{args.out}/index.html: {len(results['inputs'])} inputs, {len(results['rows'])} runs, "
           f"{len(results['failures'])} failed", file=sys.stderr)
     return 0 if results["inputs"] else 2
