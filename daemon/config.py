@@ -27,6 +27,7 @@ except ModuleNotFoundError:           # Python 3.10: the same parser as a packag
 
 import tomli_w
 
+from surfpatch.codec.names import METHODS
 from surfpatch.codec.params import CODEC_PARAMS
 from surfpatch.base import SurfpatchError
 
@@ -133,7 +134,7 @@ class Setting:
 
 _RELIABLE = ("delivery", ("reliable",))
 _FUSE = ("fuse", None)
-_LIVE = ("live-view", None)
+_LIVE = (("live-view", "live-view-mcap"), None)
 
 _COMMON = [
     Setting("config", str, None, "TOML file of settings (flat table of these names)", metavar="FILE"),
@@ -283,16 +284,20 @@ RECEIVER_SETTINGS = [
     Setting("fuse-depth-max-m", float, 5.0, "--fuse: depth beyond this is not fused", _between(0.01, 100.0),
             metavar="M", needs=_FUSE),
     Setting("live-view", int, None, "serve the reconstructed frames to Foxglove (foxglove-sdk, the live extra) on "
-            "ws://--live-view-host:PORT: each sensor's points and depth (0: any free port)", _between(0, 65535),
+            "ws://--live-view-host:PORT: each sensor's points and depth, its pose and the fused scene (0: any free "
+            "port)", _between(0, 65535),
             metavar="PORT"),
+    Setting("live-view-mcap", str, None, "write what the live view shows (points, depth, camera poses, the fused "
+            "scene) into FILE, an MCAP in Foxglove's schemas (foxglove-sdk's own writer), with or without --live-view",
+            metavar="FILE"),
     Setting("live-view-host", str, "127.0.0.1", "--live-view: the address to serve on", metavar="HOST",
-            needs=_LIVE),
+            needs=("live-view", None)),
     Setting("live-view-fps", float, 10.0, "--live-view: at most this many frames a sensor a second (the others "
             "are counted, not sent)", _between(0.01, 1000.0), metavar="F", needs=_LIVE),
     Setting("live-view-stride", int, 2, "--live-view: every Nth pixel each way in the point clouds",
             _between(1, 64), metavar="N", needs=_LIVE),
     Setting("densify", int, 0, "new rows between adjacent planes", _between(0, 64), metavar="M", reloadable=True),
-    Setting("method", str, "laplace", "densification method", _choice("laplace", "cubic"), reloadable=True),
+    Setting("method", str, "laplace", "densification method", _choice(*METHODS), reloadable=True),
     Setting("publish", str, None, "endpoint to bind for reconstructed grids (PUB, frame.<sensor>)", _endpoint,
             metavar="ENDPOINT"),
     Setting("wait-subscribers", int, 0, "with --publish: start receiving only when N consumers have subscribed",
@@ -443,6 +448,13 @@ def _check_needs(table, settings):
         if setting.needs is None or setting.name not in settings.given:
             continue
         other, allowed = setting.needs
+        if isinstance(other, tuple):                 # any one of several settings
+            given = any(settings[name] is not None and settings[name] is not False for name in other)
+            if given:
+                continue
+            wanted = " or ".join(f"--{name}" for name in other)
+            raise ConfigError(f"{settings.spell(setting.name)} applies only with {wanted}, and would be ignored "
+                              f"here: drop it, or add {wanted}")
         value = settings[other]
         if (allowed is None and not value) or (allowed is not None and value not in allowed):
             wanted = f"--{other}" if allowed is None else f"--{other} {' or '.join(allowed)}"

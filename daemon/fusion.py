@@ -26,7 +26,9 @@ frame at its pose; its mesh is the scene::
   millimetres in the poses' world frame (the simulator's scene coordinates), with its
   point cloud beside it (``scene_points.ply``); both written every ``--fuse-every``
   fused frames and at a clean stop, each to a temporary beside it and renamed, so a
-  reader never sees half a file.
+  reader never sees half a file.  Each time, the mesh also goes to the other sinks as a
+  :class:`~.sinks.Scene` in metres (``--live-view`` shows it), cut to at most
+  :data:`SCENE_TRIANGLES` triangles by Open3D's quadric decimation.
 
 Counts (the receiver's summary, ``fusion``; the metric
 ``surfpatch_receiver_fusion_frames_total{outcome}``): ``fused`` and each reason a
@@ -47,9 +49,9 @@ import numpy as np
 from surfpatch.codec import Grid, SurfpatchError
 
 from .poses import pose_mm, rigid
-from .sinks import Frame, Outcomes, Sink, SinkContext, register_sink
+from .sinks import Frame, Outcomes, Scene, Sink, SinkContext, frame_pose, register_sink
 
-__all__ = ["FUSE_METHODS", "FusionSink", "TsdfVolume", "Trajectory", "pinhole_depth"]
+__all__ = ["FUSE_METHODS", "FusionSink", "TsdfVolume", "Trajectory", "pinhole_depth", "scene_of", "SCENE_TRIANGLES"]
 
 FUSE_METHODS = ("tsdf",)
 OUTCOMES = ("fused", "no_pose", "no_camera", "behind", "over_budget", "failed")
@@ -62,6 +64,9 @@ MM_PER_M = 1000.0
 #: The least TSDF weight a voxel needs to be surface: seen by one frame (Open3D's default
 #: of 3 drops what only one or two frames saw, the edges of a short scan).
 MIN_WEIGHT = 1.0
+#: The most triangles a scene handed to the other sinks has (a few MB in Foxglove's
+#: SceneUpdate); the written mesh keeps all of its own.
+SCENE_TRIANGLES = 100_000
 
 
 class Trajectory:
@@ -196,6 +201,15 @@ class TsdfVolume:
         return mesh, points
 
 
+def scene_of(mesh: Any, stamp_ns: int) -> Scene:
+    """A legacy Open3D mesh in mm as a :class:`~.sinks.Scene` in metres, decimated to at
+    most :data:`SCENE_TRIANGLES` triangles (the mesh itself is left as it is)."""
+    if len(mesh.triangles) > SCENE_TRIANGLES:
+        mesh = mesh.simplify_quadric_decimation(SCENE_TRIANGLES)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64) / MM_PER_M
+    return Scene(vertices.astype(np.float32), np.asarray(mesh.triangles, dtype=np.uint32), stamp_ns)
+
+
 class FusionSink(Sink):
     """``--fuse tsdf`` (see the module doc)."""
 
@@ -210,7 +224,8 @@ class FusionSink(Sink):
         self.outcomes = Outcomes("surfpatch_receiver_fusion_frames", "frames offered to --fuse, by outcome", OUTCOMES,
                                  registry)
         self.counts = self.outcomes.counts
-        self._slot: "tuple[Grid, np.ndarray] | None" = None
+        self._slot: "tuple[Grid, np.ndarray, int] | None" = None
+        self._newest_ns = 0                      # the capture time of the newest fused frame
         self._wake = threading.Condition()
         self._busy = self._stopping = False
         self._written_at = 0
@@ -224,11 +239,8 @@ class FusionSink(Sink):
         camera that does not move) - unless its sensor's frames had poses before: then a
         frame without one has none."""
         sensor = frame.message.sensor
-        if not np.array_equal(frame.grid.pose, np.eye(4)):
-            pose = frame.grid.pose
-        elif frame.message.header.get("pose") is not None:
-            pose = np.reshape(np.asarray(frame.message.header["pose"], dtype=np.float64), (4, 4))
-        else:
+        pose = frame_pose(frame)
+        if pose is None:
             return None if sensor in self._posed else np.eye(4)
         if len(self._posed) < 1024:                # a flood of sensor names keeps at most this many
             self._posed.add(sensor)
@@ -244,7 +256,7 @@ class FusionSink(Sink):
         if pose is None:
             self.outcomes.add("no_pose")
             return []
-        item = (grid, np.asarray(pose, dtype=np.float64))       # the splat, if any, is the thread's work
+        item = (grid, np.asarray(pose, dtype=np.float64), frame.message.capture_ns)   # the splat: the thread's work
         with self._wake:
             if self._slot is not None:
                 self.outcomes.add("behind")           # the one waiting gives way to the newer frame
@@ -260,10 +272,12 @@ class FusionSink(Sink):
                 if self._slot is None:
                     return
                 item, self._slot, self._busy = self._slot, None, True
-            grid, pose = item
+            grid, pose, capture_ns = item
             try:
                 fused = self.volume.integrate(pinhole_depth(grid), grid.camera, pose)
                 self.outcomes.add("fused" if fused else "over_budget")
+                if fused:
+                    self._newest_ns = max(self._newest_ns, capture_ns)
                 if self.every and self.counts["fused"] - self._written_at >= self.every:
                     self._write_outputs()
             except Exception as exc:           # noqa: BLE001 (counted; the stream goes on)
@@ -289,6 +303,7 @@ class FusionSink(Sink):
                 raise OSError(f"could not write {partial}")
             os.replace(partial, path)
         self._written_at = self.counts["fused"]
+        self.share_scene(scene_of(mesh, self._newest_ns))
 
     def finish(self) -> "list[tuple[str, str]]":
         """Fuse what is waiting, then write the mesh and the cloud (a clean stop)."""

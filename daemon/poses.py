@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["pose_mm", "rigid"]
+__all__ = ["pose_mm", "rigid", "quaternion_xyzw"]
 
 MM_PER_M = 1000.0
 
@@ -38,3 +38,25 @@ def rigid(pose: "np.ndarray | None") -> "np.ndarray | None":
         return None
     rotation = pose[:3, :3]
     return pose if np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) and np.linalg.det(rotation) > 0 else None
+
+
+def quaternion_xyzw(rotation: np.ndarray) -> "tuple[float, float, float, float]":
+    """The unit quaternion (x y z w, w >= 0) of a rotation matrix, :func:`pose_mm`'s
+    inverse (Shepperd's method: the largest of the four terms is the one divided by)."""
+    r = np.asarray(rotation, dtype=np.float64)
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = ((r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4)
+    elif r[0, 0] >= r[1, 1] and r[0, 0] >= r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = (s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s)
+    elif r[1, 1] >= r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = ((r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = ((r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4, (r[1, 0] - r[0, 1]) / s)
+    sign = -1.0 if q[3] < 0 else 1.0
+    x, y, z, w = (sign * v for v in q)
+    return x, y, z, w

@@ -24,6 +24,10 @@ Every sink has the same metrics, by its ``name`` (:class:`Sinks` keeps them):
 ``surfpatch_receiver_sink_failures_total{sink,reason}`` and
 ``surfpatch_receiver_sink_write_seconds{sink}``.
 
+A sink may also make a :class:`Scene` (fusion's surface, every ``--fuse-every`` frames)
+and hand it on with ``self.share_scene(scene)``; every other sink's ``scene(scene)``
+gets it (the live view shows it).  Most sinks ignore scenes.
+
 A new sink is a :class:`Sink` subclass and a factory registered with
 :func:`register_sink`: ``factory(settings, context)`` returns the sink when the
 settings ask for it, else None (``tests/test_contract.py`` adds a toy one).  What is
@@ -32,11 +36,14 @@ too), which the reliable checkpoint rotates and fsyncs with the acknowledgements
 ``--out/quarantine``, where a record goes when a sink that ``quarantines`` fails it.
 """
 
+import functools
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from os import PathLike
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from surfpatch.codec import Grid
 
@@ -48,9 +55,8 @@ from .wire import Message
 if TYPE_CHECKING:
     from prometheus_client import CollectorRegistry
 
-__all__ = ["Frame", "Sink", "Sinks", "SinkContext", "Outcomes", "FilesSink", "RecordingSink", "PublishSink",
-           "open_sinks",
-           "register_sink", "METRIC_TYPES"]
+__all__ = ["Frame", "Scene", "Sink", "Sinks", "SinkContext", "Outcomes", "FilesSink", "RecordingSink", "PublishSink",
+           "frame_pose", "open_sinks", "register_sink", "METRIC_TYPES"]
 
 #: A sink's failure to store a frame: (reason, one line), the reason one of the receiver's
 #: ERROR_REASONS.
@@ -67,6 +73,28 @@ class Frame:
     message: Message
     grid: Grid
     published: "list[Any] | None" = None
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A fused surface: ``vertices_m`` (N, 3) float32 metres in the world frame
+    ``frame_id``, ``triangles`` (T, 3) uint32 into them, and the capture time of the
+    newest frame in it."""
+    vertices_m: "np.ndarray"
+    triangles: "np.ndarray"
+    stamp_ns: int
+    frame_id: str = "world"
+
+
+def frame_pose(frame: Frame) -> "np.ndarray | None":
+    """A frame's camera-to-world pose (4 x 4, mm), if its record has one: its grid's
+    (a compact record's ``pose=``), else the wire header's (where the encoder puts the
+    frame's); None when neither is there."""
+    if not np.array_equal(frame.grid.pose, np.eye(4)):
+        return np.asarray(frame.grid.pose, dtype=np.float64)
+    if frame.message.header.get("pose") is not None:
+        return np.reshape(np.asarray(frame.message.header["pose"], dtype=np.float64), (4, 4))
+    return None
 
 
 class Sink:
@@ -91,6 +119,12 @@ class Sink:
     def summary(self) -> "dict[str, Any]":
         """What the receiver's summary says of it (nothing: {})."""
         return {}
+
+    def scene(self, scene: Scene) -> None:
+        """A scene another sink made (module doc); ignored unless a sink shows scenes."""
+
+    def share_scene(self, scene: Scene) -> None:
+        """Hand ``scene`` to the other sinks (:class:`Sinks` wires this up)."""
 
 
 class Outcomes:
@@ -251,6 +285,8 @@ class Sinks:
 
     def __init__(self, sinks: "Iterable[Sink]", registry: "CollectorRegistry | None" = None) -> None:
         self.sinks = list(sinks)
+        for sink in self.sinks:
+            sink.share_scene = functools.partial(self._share_scene, sink)     # type: ignore[method-assign]
         self.needs_rays = any(sink.needs_rays for sink in self.sinks)
         self.max_capture_ns = min((k.max_capture_ns for k in self.sinks if k.max_capture_ns), default=None)
         self.frames: Any = None
@@ -286,6 +322,11 @@ class Sinks:
 
     def finish(self) -> "list[tuple[Sink, list[Failure]]]":
         return [(sink, self._counted(sink, sink.finish())) for sink in self.sinks]
+
+    def _share_scene(self, source: Sink, scene: Scene) -> None:
+        for sink in self.sinks:
+            if sink is not source:
+                sink.scene(scene)
 
     def summary(self) -> "dict[str, Any]":
         """``{sink name: its summary}`` of the sinks that have one."""

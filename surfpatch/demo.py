@@ -95,6 +95,7 @@ class DemoSettings:
     out_dir: str = "demo-output"
     fuse: str = None             # "tsdf": the receiver fuses the frames into out_dir/scene.ply
     voxel_mm: float = 8.0
+    live_view: int = None        # a port: the receiver serves what it reconstructs to Foxglove
 
     def _given(self):
         return {"transform": self.transform, "q": self.q, "max-error": self.max_error,
@@ -114,11 +115,14 @@ class DemoSettings:
         return self.codec()[2]
 
     def fuse_args(self, out):
-        """The receiver's --fuse options: the scene once, at its clean stop."""
+        """The receiver's --fuse and --live-view options."""
+        live = [] if self.live_view is None else ["--live-view", str(self.live_view), "--live-view-fps", "30"]
         if not self.fuse:
-            return []
+            return live
+        # Watched live, the scene grows every 10 fused frames; else it is made once, at the stop.
+        every = "0" if self.live_view is None else "10"
         return ["--fuse", self.fuse, "--voxel-mm", str(self.voxel_mm), "--fuse-out", str(Path(out) / "scene.ply"),
-                "--fuse-every", "0", "--fuse-depth-max-m", "10"]
+                "--fuse-every", every, "--fuse-depth-max-m", "10", *live]
 
     def summary_settings(self):
         config, stream, _ = self.codec()
@@ -361,6 +365,7 @@ def summarise(settings, rendered, measured, encoder, receiver, encoder_summary, 
         "settings": settings.summary_settings(),
         "output": str(out),
         **({"fusion": _scene_in_its_units(out, settings, receiver_summary.get("fusion"))} if settings.fuse else {}),
+        **({"live_view": receiver_summary.get("live_view")} if settings.live_view is not None else {}),
     }
 
 
@@ -397,6 +402,9 @@ def run_demo(progress=True, **options):
         try:
             say(f"streaming {settings.frames} frames at {settings.fps:g} fps: {settings.describe()}, "
                 f"{settings.workers} workers")
+            if settings.live_view:
+                say(f"live view: open ws://127.0.0.1:{settings.live_view} in Foxglove (Open connection), "
+                    "add a 3D panel")
             measured = stream_and_measure(settings, rendered, sim_socket, subscriber, progress, daemons)
             encoder_summary, receiver_summary = _stop(daemons)
         except BaseException:

@@ -2,10 +2,12 @@
 record and from a TUM trajectory, what is not fused counted by reason, and a receiver
 that writes the scene."""
 
+import importlib.util
+
 import numpy as np
 import pytest
 
-from support import in_process_receiver
+from support import free_port, in_process_receiver
 
 o3d = pytest.importorskip("open3d")
 
@@ -160,9 +162,14 @@ def test_a_receiver_with_fuse_writes_the_scene_and_counts_in_its_summary(tmp_pat
 
 @pytest.mark.processes
 def test_demo_fuse_writes_the_scene_over_the_mesh_it_was_rendered_from(tmp_path):
+    """With --live-view too: what the receiver served is counted, and the scene went to the view."""
     from surfpatch.demo import run_demo
     summary = run_demo(progress=False, frames=20, fps=10.0, scene="face", pose="orbit", sensor="ideal",
-                       fuse="tsdf", voxel_mm=2.0, out_dir=str(tmp_path / "demo"))
+                       fuse="tsdf", voxel_mm=2.0, out_dir=str(tmp_path / "demo"),
+                       live_view=free_port() if importlib.util.find_spec("foxglove") else None)
+    if "live_view" in summary:
+        view = summary["live_view"]
+        assert view["sent"] + view["rate"] == summary["frames_reconstructed"] and view["scenes"] >= 1
     fusion = summary["fusion"]
     # Counted by reason: what the loop handed on was fused, or skipped because fusion was behind.
     assert fusion["fused"] >= 1 and fusion["fused"] + fusion["behind"] == summary["frames_reconstructed"]

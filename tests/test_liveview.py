@@ -1,6 +1,7 @@
 """--live-view: a real WebSocket client (``websockets``) subscribes to the receiver's
 Foxglove server, as Foxglove's app does, and decodes what it is sent with the
-protobuf schemas the server advertises."""
+protobuf schemas the server advertises; --live-view-mcap's file, read with the mcap
+library and decoded with the schemas it holds, has the poses and the fused scene."""
 
 import asyncio
 import base64
@@ -51,7 +52,7 @@ def test_a_foxglove_client_gets_each_frame_s_points_and_depth(tmp_path):
             info = json.loads(await asyncio.wait_for(socket.recv(), 10))
             receiver.handle(parts[0])                  # the sensor's channels appear with its first frame
             channels = {}
-            while len(channels) < 2:
+            while not {"/cam_0/points", "/cam_0/depth"} <= set(channels):
                 said = json.loads(await asyncio.wait_for(socket.recv(), 10))
                 channels.update({c["topic"]: c for c in said.get("channels", [])})
             await socket.send(json.dumps({"op": "subscribe", "subscriptions": [
@@ -70,7 +71,8 @@ def test_a_foxglove_client_gets_each_frame_s_points_and_depth(tmp_path):
     receiver.jsonl.close()
     assert info["op"] == "serverInfo" and summary["sent"] == 3 and summary["port"] == port
     assert {topic: c["schemaName"] for topic, c in channels.items()} == {
-        "/cam_0/points": "foxglove.PointCloud", "/cam_0/depth": "foxglove.RawImage"}
+        "/cam_0/points": "foxglove.PointCloud", "/cam_0/depth": "foxglove.RawImage",
+        "/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate"}
     classes = [message_class(channels["/cam_0/points"]), message_class(channels["/cam_0/depth"])]
     _, grid = reconstruct(parts[2])
     expected = grid.camera.points_m(grid.z_mm)[::4, ::4].reshape(-1, 3)
@@ -99,3 +101,73 @@ def test_frames_past_the_rate_are_counted_not_sent(tmp_path):
         sink.close()
     receiver.jsonl.close()
     assert (summary["sent"], summary["rate"]) == (1, 2)
+
+
+def _protobuf_messages(path):
+    """{topic: [(log_time, message)]} of an MCAP in protobuf, decoded with its own schemas."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from mcap.reader import make_reader
+    classes, out = {}, {}
+    with open(path, "rb") as stream:
+        for schema, channel, message in make_reader(stream).iter_messages():
+            assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
+            if schema.id not in classes:
+                pool = descriptor_pool.DescriptorPool()
+                for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                    pool.Add(file)
+                found = pool.FindMessageTypeByName(schema.name)
+                classes[schema.id] = (schema.name, message_factory.GetMessageClass(found))
+            name, cls = classes[schema.id]
+            out.setdefault(channel.topic, []).append((name, message.log_time, cls.FromString(message.data)))
+    return out
+
+
+def test_the_live_view_mcap_has_the_poses_and_the_fused_scene_in_foxglove_schemas(tmp_path):
+    o3d = pytest.importorskip("open3d")
+    from surfpatch.daemon.poses import pose_mm
+    simulator = build_simulator("face", camera="pinhole", sensor="ideal", pose="orbit", speed=40.0)
+    path = tmp_path / "live.mcap"
+    receiver = in_process_receiver(tmp_path, fuse="tsdf", **{"voxel-mm": 2.0, "fuse-every": 3,
+                                                              "live-view-mcap": str(path), "live-view-fps": 1000.0})
+    config = CompactCodec(max_error_mm=1.0).get_config()
+    poses = {}
+    for seq in range(6):
+        frame = simulator.render(seq)
+        depth, fields = simulated_wire(frame, simulator.camera)
+        parts, _ = encode_frame(pack_frame(depth, sensor="sim0", seq=seq, capture_ns=10 ** 9 + seq, **fields), config)
+        poses[10 ** 9 + seq] = np.reshape(fields["pose"], (4, 4))
+        receiver.handle(parts)
+    for sink, failures in receiver.sinks.finish():
+        assert failures == []
+    summary = receiver.summary()
+    for sink in receiver.sinks:
+        sink.close()
+    receiver.jsonl.close()
+    got = _protobuf_messages(path)
+    assert {topic: {name for name, _, _ in items} for topic, items in got.items()} == {
+        "/sim0/points": {"foxglove.PointCloud"}, "/sim0/depth": {"foxglove.RawImage"},
+        "/tf": {"foxglove.FrameTransforms"}, "/scene": {"foxglove.SceneUpdate"}}
+    assert len(got["/sim0/points"]) == len(got["/tf"]) == 6 == summary["live_view"]["sent"]
+    for _, log_time, message in got["/tf"]:            # each frame's camera in world, its record's pose
+        (transform,) = message.transforms
+        assert (transform.parent_frame_id, transform.child_frame_id) == ("world", "sim_optical_frame")
+        t, q = transform.translation, transform.rotation
+        np.testing.assert_allclose(pose_mm((t.x, t.y, t.z), (q.x, q.y, q.z, q.w)), poses[log_time], atol=1e-9)
+    # A scene every time fusion wrote its mesh; the last is the written mesh, in metres.
+    scenes = got["/scene"]
+    assert len(scenes) == summary["live_view"]["scenes"] >= 1
+    (entity,) = scenes[-1][2].entities
+    assert (entity.id, entity.frame_id) == ("fused", "world")
+    (triangles,) = entity.triangles
+    mesh = o3d.io.read_triangle_mesh(str(tmp_path / "scene.ply"))
+    assert len(mesh.triangles) <= 100_000
+    vertices = np.array([(p.x, p.y, p.z) for p in triangles.points])
+    np.testing.assert_allclose(vertices, np.asarray(mesh.vertices) / 1000.0, atol=1e-6)
+    assert np.array_equal(np.reshape(triangles.indices, (-1, 3)), np.asarray(mesh.triangles))
+
+
+def test_a_live_view_mcap_that_is_there_is_refused_in_one_line(tmp_path):
+    (tmp_path / "live.mcap").write_bytes(b"mine")
+    with pytest.raises(Exception, match=r"--live-view-mcap .*live.mcap"):
+        in_process_receiver(tmp_path, **{"live-view-mcap": str(tmp_path / "live.mcap")})
+    assert (tmp_path / "live.mcap").read_bytes() == b"mine"

@@ -92,6 +92,16 @@ def test_a_setting_the_others_make_moot_is_refused(table, given, expect):
     cfg.resolve(table, fixed, environ={})              # what it needs given: accepted
 
 
+def test_a_setting_two_others_use_needs_one_of_them(tmp_path):
+    """--live-view-fps and -stride shape both the server and the --live-view-mcap file."""
+    with pytest.raises(cfg.ConfigError, match="--live-view-fps applies only with --live-view or --live-view-mcap"):
+        cfg.resolve(cfg.RECEIVER_SETTINGS, {"live-view-fps": 5.0}, environ={})
+    for given in ({"live-view": 0}, {"live-view-mcap": str(tmp_path / "x.mcap")}):
+        assert cfg.resolve(cfg.RECEIVER_SETTINGS, {"live-view-fps": 5.0, **given}, environ={})["live-view-fps"] == 5.0
+    with pytest.raises(cfg.ConfigError, match="--live-view-host applies only with --live-view,"):
+        cfg.resolve(cfg.RECEIVER_SETTINGS, {"live-view-host": "0.0.0.0", "live-view-mcap": "x.mcap"}, environ={})
+
+
 def test_a_moot_setting_in_a_file_names_the_file(tmp_path):
     toml = tmp_path / "receiver.toml"
     toml.write_text('credit = 8\n')

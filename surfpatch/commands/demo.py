@@ -38,6 +38,10 @@ def register(commands):
                            "coordinates and units (use a moving --pose, e.g. orbit; needs open3d)")
     demo.add_argument("--voxel-mm", type=positive_float("--voxel-mm"), default=8.0, metavar="MM",
                       help="--fuse: the voxel size (default 8; a face wants 1.5)")
+    demo.add_argument("--live-view", type=int_in(0, 65535, "--live-view"), default=None, metavar="PORT",
+                      help="the receiver serves each frame's points and depth, the camera's pose and (with --fuse) "
+                           "the growing scene to Foxglove on ws://127.0.0.1:PORT (foxglove-sdk, the live extra); "
+                           "open Foxglove, Open connection, that address, and a 3D panel")
     demo.add_argument("--out", default="demo-output", metavar="DIR", help="output folder (default demo-output)")
     demo.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     demo.set_defaults(func=cmd_demo)
@@ -71,4 +75,5 @@ def _run_demo(args, run_demo):
                     workers=args.workers,
                     densify=args.densify, method=args.method, seed=args.seed, out_dir=args.out,
                     profile=args.profile, max_error=args.max_error, relative_error=args.relative_error,
-                    key_interval=args.key_interval, fuse=args.fuse, voxel_mm=args.voxel_mm)
+                    key_interval=args.key_interval, fuse=args.fuse, voxel_mm=args.voxel_mm,
+                    live_view=args.live_view)
