@@ -169,12 +169,14 @@ class Camera:
         (read-only: kept for the next frame of the same camera)."""
         return _rays(self)
 
-    def points_m(self, z_mm: ArrayLike) -> FloatArray:
+    def points_m(self, z_mm: ArrayLike, stride: int = 1) -> FloatArray:
         """The organised point cloud of a depth grid: (height, width, 3) in metres in
-        the optical frame, NaN where the depth is invalid (NaN)."""
+        the optical frame, NaN where the depth is invalid (NaN); with ``stride``, every
+        stride-th pixel each way only (the same values as the whole cloud's)."""
         z_mm = np.asarray(z_mm, dtype=np.float64)
         self.check_shape(z_mm.shape)
         x, y = self.rays()
+        x, y, z_mm = x[::stride, ::stride], y[::stride, ::stride], z_mm[::stride, ::stride]
         z_m = z_mm / MM_PER_M
         return np.stack([x * z_m, y * z_m, z_m], axis=-1)
 

@@ -48,7 +48,7 @@ import numpy as np
 
 from surfpatch.codec import Grid, SurfpatchError
 
-from .poses import pose_mm, rigid
+from .poses import MM_PER_M, pose_mm, rigid
 from .sinks import Frame, Outcomes, Scene, Sink, SinkContext, frame_pose, register_sink
 
 __all__ = ["FUSE_METHODS", "FusionSink", "TsdfVolume", "Trajectory", "pinhole_depth", "scene_of", "SCENE_TRIANGLES"]
@@ -60,7 +60,6 @@ BLOCK_RESOLUTION = 16
 BLOCK_BYTES = BLOCK_RESOLUTION ** 3 * 8
 #: The largest trajectory file read (a line is about 70 bytes: 3.8 M poses).
 MAX_TRAJECTORY_BYTES = 256 << 20
-MM_PER_M = 1000.0
 #: The least TSDF weight a voxel needs to be surface: seen by one frame (Open3D's default
 #: of 3 drops what only one or two frames saw, the edges of a short scan).
 MIN_WEIGHT = 1.0

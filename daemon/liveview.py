@@ -122,7 +122,7 @@ class LiveViewSink(Sink):
         m = self.messages
         stamp = m.Timestamp(sec=message.capture_ns // 10 ** 9, nsec=message.capture_ns % 10 ** 9)
         frame_id = grid.camera.frame_id or message.sensor
-        points = grid.camera.points_m(grid.z_mm)[::self.stride, ::self.stride].reshape(-1, 3)
+        points = grid.camera.points_m(grid.z_mm, self.stride).reshape(-1, 3)
         points = np.ascontiguousarray(points[np.isfinite(points[:, 2])], dtype="<f4")
         points_channel.log(m.PointCloud(timestamp=stamp, frame_id=frame_id, point_stride=12, fields=self.fields,
                                         data=points.tobytes()), log_time=message.capture_ns)

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["pose_mm", "rigid", "quaternion_xyzw"]
+__all__ = ["pose_mm", "rigid", "quaternion_xyzw", "MM_PER_M"]
 
 MM_PER_M = 1000.0
 

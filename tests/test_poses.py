@@ -83,3 +83,16 @@ def test_fusing_by_the_recording_s_tf_gives_the_surface_the_rendered_poses_give(
 def test_world_frame_without_a_recording_is_refused_in_one_line(tmp_path, capsys):
     one_error(capsys, "encode", EXAMPLES / "kinect_capture0001_depth_mm.png", "--world-frame", "map", "-o",
               tmp_path / "k.spc", expect="--world-frame are for a recording")
+
+
+def test_a_rotation_s_quaternion_gives_the_rotation_back_on_every_branch():
+    """quaternion_xyzw inverts pose_mm: large trace, and each axis's largest diagonal
+    (Shepperd's four branches), w kept >= 0."""
+    from scipy.spatial.transform import Rotation
+    from surfpatch.daemon.poses import pose_mm, quaternion_xyzw
+    rotations = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    rotations += list(Rotation.random(200, random_state=5).as_matrix())
+    for rotation in rotations:
+        q = quaternion_xyzw(rotation)
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        np.testing.assert_allclose(pose_mm((0, 0, 0), q)[:3, :3], rotation, atol=1e-12)
