@@ -24,6 +24,9 @@ simulator's tabletop frames without it), compact at 1 mm, with the Kinect's came
   or counted (behind, gap, error), the peak RSS, and how soon after the flood the
   new records come out.
 * **demo**: ``surfpatch demo --frames 300 --fps 30 --densify 3``.
+
+``--method directional`` runs the sustained and flood parts with the directional fill
+(``results/receiver_directional.md``).
 """
 
 import argparse
@@ -135,14 +138,14 @@ def peak_rss_mb(pid):
     return None
 
 
-def run_receiver(recs, schedule, workers, densify_m, logs, label):
+def run_receiver(recs, schedule, workers, densify_m, logs, label, method="laplace"):
     """Start a receiver, send ``schedule`` ((count, rate) phases) of records, and
     measure.  Returns the figures and the receiver's frames.jsonl lines."""
     context = zmq.Context()
     sender = open_publisher(context, "tcp://127.0.0.1:*")
     out = Path(tempfile.mkdtemp(prefix=f"{label}_", dir=logs))
     receiver = DaemonProcess(["receiver", "--connect", sender.getsockopt(zmq.LAST_ENDPOINT).decode(), "--out",
-                              str(out), "--densify", str(densify_m), "--workers", str(workers)],
+                              str(out), "--densify", str(densify_m), "--method", method, "--workers", str(workers)],
                              logs / f"{label}.log")
     try:
         receiver.wait_for("ready", 120)
@@ -192,10 +195,10 @@ def _lines(out):
     return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
-def sustained(recs, rates, count, workers, logs):
+def sustained(recs, rates, count, workers, logs, method="laplace"):
     rows = []
     for rate in rates:
-        figures, _, _ = run_receiver(recs, [(count, rate)], workers, 3, logs, f"sustained_{rate:g}")
+        figures, _, _ = run_receiver(recs, [(count, rate)], workers, 3, logs, f"sustained_{rate:g}", method)
         figures.update(rate_fps=rate, sustained=figures["reconstructed"] == figures["sent"])
         rows.append(figures)
         print(f"  {rate:g} fps: {figures['reconstructed']}/{figures['sent']} reconstructed, behind "
@@ -204,8 +207,8 @@ def sustained(recs, rates, count, workers, logs):
     return rows
 
 
-def flood(recs, workers, logs):
-    figures, lines, ends = run_receiver(recs, [(1000, 200.0), (10, 2.0)], workers, 3, logs, "flood")
+def flood(recs, workers, logs, method="laplace"):
+    figures, lines, ends = run_receiver(recs, [(1000, 200.0), (10, 2.0)], workers, 3, logs, "flood", method)
     flood_end_seq = ends[0][0]
     after = [line for line in lines if line.get("ok") and line["seq"] >= flood_end_seq]
     accounted = figures["reconstructed"] + figures["behind"] + figures["sequence_gaps"] + figures["errors"]
@@ -252,7 +255,9 @@ def render_md(result):
             met = sum(v <= TARGETS[case] for v in values)
             lines.append(f"- {case} ({label}): {min(values)}-{max(values)} x decode; target <= {TARGETS[case]}: "
                          f"{met} of {len(values)}")
-    lines += ["", f"## Sustained rate (`surfpatch receiver --densify 3 --workers {result['workers']}`)", "",
+    method = result.get("method", "laplace")
+    command = f"surfpatch receiver --densify 3 --method {method} --workers {result['workers']}"
+    lines += ["", f"## Sustained rate (`{command}`)", "",
               "| rate fps | sent | reconstructed | behind | gaps | CPU ms a frame | of it, main thread | p50 ms | "
               "p99 ms | peak RSS MB |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in result["sustained"]:
@@ -284,6 +289,7 @@ def main():
     parser.add_argument("--frames", type=int, default=600, help="records per sustained rate")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-demo", action="store_true")
+    parser.add_argument("--method", default="laplace", help="the receiver's --method in the sustained and flood runs")
     parser.add_argument("--out", default=str(ROOT / "results" / "receiver.json"))
     parser.add_argument("--render", metavar="JSON", help="only write the .md of a result file")
     args = parser.parse_args()
@@ -295,14 +301,15 @@ def main():
         logs = Path(tempfile.mkdtemp(prefix="receiver_bench_"))
         print("kernels", file=sys.stderr)
         result = {"machine": f"{os.cpu_count()} cores", "rounds": args.rounds, "workers": args.workers,
+                  "method": args.method,
                   "frames": f"{len(frames)} x 640 x 480, " + ("real Kinect frames" if DATA.exists() else "simulated")}
         result["kernels"] = kernels(frames, args.rounds)
         recs = records(frames)
         print("sustained", file=sys.stderr)
         result["sustained"] = sustained(recs, [float(r) for r in args.rates.split(",")], args.frames, args.workers,
-                                        logs)
+                                        logs, args.method)
         print("flood", file=sys.stderr)
-        result["flood"] = flood(recs, args.workers, logs)
+        result["flood"] = flood(recs, args.workers, logs, args.method)
         if not args.no_demo:
             result["demo"] = demo(logs)
         Path(args.out).write_text(json.dumps(result, indent=1) + "\n")

@@ -297,7 +297,9 @@ RECEIVER_SETTINGS = [
     Setting("live-view-stride", int, 2, "--live-view: every Nth pixel each way in the point clouds",
             _between(1, 64), metavar="N", needs=_LIVE),
     Setting("densify", int, 0, "new rows between adjacent planes", _between(0, 64), metavar="M", reloadable=True),
-    Setting("method", str, "laplace", "densification method", _choice(*METHODS), reloadable=True),
+    Setting("method", str, "laplace", "densification method: laplace (the paper's), cubic, or directional (lower "
+            "error on most real frames, 8-9 times Laplace's CPU: 20 fps of 640 x 480 at --densify 3 on 2 cores)",
+            _choice(*METHODS), reloadable=True),
     Setting("publish", str, None, "endpoint to bind for reconstructed grids (PUB, frame.<sensor>)", _endpoint,
             metavar="ENDPOINT"),
     Setting("wait-subscribers", int, 0, "with --publish: start receiving only when N consumers have subscribed",

@@ -212,8 +212,8 @@ def add_densify_options(parser):
                        help="insert M new rows between adjacent planes (default 0: none; the paper uses 3)")
     group.add_argument("--method", choices=METHODS, default="laplace",
                        help="laplace: the paper's Laplace fill; cubic: its proposed 4-plane cubic; "
-                            "directional: follows edges that cross a gap at a slant, the lowest error on 8 of "
-                            "the 9 real inputs (results/densifiers.md) (default laplace)")
+                            "directional: follows edges that cross a gap at a slant, the lowest error in 71 of 81 "
+                            "real cases (results/densifiers.md), for 8-9 times Laplace's time (default laplace)")
 
 
 def json_safe(figures):
