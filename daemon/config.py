@@ -446,22 +446,29 @@ def resolve(table: "list[Setting]", cli: "dict[str, Any] | None" = None,
 
 
 def _check_needs(table, settings):
+    """Refuse a setting given without what it needs: ``needs = (other, allowed)``, where
+    ``other`` is one setting or a tuple of them (any one will do) and ``allowed`` the
+    values it must have (None: any value that is set)."""
     for setting in table:
         if setting.needs is None or setting.name not in settings.given:
             continue
         other, allowed = setting.needs
-        if isinstance(other, tuple):                 # any one of several settings
-            given = any(settings[name] is not None and settings[name] is not False for name in other)
-            if given:
-                continue
-            wanted = " or ".join(f"--{name}" for name in other)
+        others = other if isinstance(other, tuple) else (other,)
+        if allowed is None:
+            met = any(_is_set(settings[name]) for name in others)
+            wanted = " or ".join(f"--{name}" for name in others)
+        else:
+            met = any(settings[name] in allowed for name in others)
+            wanted = " or ".join(f"--{name} {' or '.join(allowed)}" for name in others)
+        if not met:
             raise ConfigError(f"{settings.spell(setting.name)} applies only with {wanted}, and would be ignored "
                               f"here: drop it, or add {wanted}")
-        value = settings[other]
-        if (allowed is None and not value) or (allowed is not None and value not in allowed):
-            wanted = f"--{other}" if allowed is None else f"--{other} {' or '.join(allowed)}"
-            raise ConfigError(f"{settings.spell(setting.name)} applies only with {wanted}, and would be ignored "
-                              f"here: drop it, or add {wanted}")
+
+
+def _is_set(value):
+    """Whether a setting is on: given a value, True, or a non-empty list or text (0 is
+    a value: ``--live-view 0`` serves on any free port)."""
+    return value is not None and value is not False and not (isinstance(value, (str, list)) and not value)
 
 
 def format_config(table: "list[Setting]", values: Settings) -> str:

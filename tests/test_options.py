@@ -100,6 +100,9 @@ def test_a_setting_two_others_use_needs_one_of_them(tmp_path):
         assert cfg.resolve(cfg.RECEIVER_SETTINGS, {"live-view-fps": 5.0, **given}, environ={})["live-view-fps"] == 5.0
     with pytest.raises(cfg.ConfigError, match="--live-view-host applies only with --live-view,"):
         cfg.resolve(cfg.RECEIVER_SETTINGS, {"live-view-host": "0.0.0.0", "live-view-mcap": "x.mcap"}, environ={})
+    # Port 0 (any free port) is a live view: what needs one is taken with it.
+    assert cfg.resolve(cfg.RECEIVER_SETTINGS, {"live-view": 0, "live-view-host": "0.0.0.0"},
+                       environ={})["live-view-host"] == "0.0.0.0"
 
 
 def test_a_moot_setting_in_a_file_names_the_file(tmp_path):
