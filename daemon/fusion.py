@@ -26,9 +26,9 @@ frame at its pose; its mesh is the scene::
   millimetres in the poses' world frame (the simulator's scene coordinates), with its
   point cloud beside it (``scene_points.ply``); both written every ``--fuse-every``
   fused frames and at a clean stop, each to a temporary beside it and renamed, so a
-  reader never sees half a file.  Each time, the mesh also goes to the other sinks as a
-  :class:`~.sinks.Scene` in metres (``--live-view`` shows it), cut to at most
-  :data:`SCENE_TRIANGLES` triangles by Open3D's quadric decimation.
+  reader never sees half a file.  Each time, when another sink shows scenes
+  (``--live-view``), the mesh also goes to it as a :class:`~.sinks.Scene` in metres, cut
+  to at most :data:`SCENE_TRIANGLES` triangles by Open3D's quadric decimation.
 
 Counts (the receiver's summary, ``fusion``; the metric
 ``surfpatch_receiver_fusion_frames_total{outcome}``): ``fused`` and each reason a
@@ -302,7 +302,8 @@ class FusionSink(Sink):
                 raise OSError(f"could not write {partial}")
             os.replace(partial, path)
         self._written_at = self.counts["fused"]
-        self.share_scene(scene_of(mesh, self._newest_ns))
+        stamp_ns = self._newest_ns
+        self.share_scene(lambda: scene_of(mesh, stamp_ns))
 
     def finish(self) -> "list[tuple[str, str]]":
         """Fuse what is waiting, then write the mesh and the cloud (a clean stop)."""

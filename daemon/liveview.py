@@ -59,6 +59,7 @@ class LiveViewSink(Sink):
 
     name = "live_view"
     needs_rays = True
+    shows_scenes = True
 
     def __init__(self, host: str, port: "int | None", fps: float = 10.0, stride: int = 2, registry: Any = None,
                  mcap: "str | None" = None) -> None:

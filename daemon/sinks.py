@@ -25,8 +25,9 @@ Every sink has the same metrics, by its ``name`` (:class:`Sinks` keeps them):
 ``surfpatch_receiver_sink_write_seconds{sink}``.
 
 A sink may also make a :class:`Scene` (fusion's surface, every ``--fuse-every`` frames)
-and hand it on with ``self.share_scene(scene)``; every other sink's ``scene(scene)``
-gets it (the live view shows it).  Most sinks ignore scenes.
+and offer it with ``self.share_scene(make)``: when another sink ``shows_scenes`` (the
+live view), ``make()`` is called once and each such sink's ``scene(scene)`` gets it;
+when none does, the scene is never made.
 
 A new sink is a :class:`Sink` subclass and a factory registered with
 :func:`register_sink`: ``factory(settings, context)`` returns the sink when the
@@ -106,6 +107,8 @@ class Sink:
     quarantines = False
     needs_rays = False
     max_capture_ns: "int | None" = None
+    #: Whether it takes the scenes other sinks make (:meth:`scene`).
+    shows_scenes = False
 
     def write(self, frame: Frame) -> "list[Failure]":
         return []
@@ -121,10 +124,11 @@ class Sink:
         return {}
 
     def scene(self, scene: Scene) -> None:
-        """A scene another sink made (module doc); ignored unless a sink shows scenes."""
+        """A scene another sink made (module doc), for a sink that ``shows_scenes``."""
 
-    def share_scene(self, scene: Scene) -> None:
-        """Hand ``scene`` to the other sinks (:class:`Sinks` wires this up)."""
+    def share_scene(self, make: "Callable[[], Scene]") -> None:
+        """Offer the scene ``make()`` makes to the other sinks (:class:`Sinks` wires this
+        up; alone, a sink has no one to show it to)."""
 
 
 class Outcomes:
@@ -323,9 +327,11 @@ class Sinks:
     def finish(self) -> "list[tuple[Sink, list[Failure]]]":
         return [(sink, self._counted(sink, sink.finish())) for sink in self.sinks]
 
-    def _share_scene(self, source: Sink, scene: Scene) -> None:
-        for sink in self.sinks:
-            if sink is not source:
+    def _share_scene(self, source: Sink, make: "Callable[[], Scene]") -> None:
+        showing = [sink for sink in self.sinks if sink is not source and sink.shows_scenes]
+        if showing:                               # else the scene (a decimation, say) is never made
+            scene = make()
+            for sink in showing:
                 sink.scene(scene)
 
     def summary(self) -> "dict[str, Any]":

@@ -547,3 +547,37 @@ def test_a_receiver_given_a_scanners_frames_says_where_to_connect(tmp_path):
     assert receiver.counts["error:bad_topic"] == 1 and [line["ok"] for line in lines] == [False, True]
     assert "not frame messages; frames come from a scanner (or replay, or simulate): connect the receiver to the " \
            "encoder's --publish endpoint instead" in lines[0]["error"]
+
+
+def test_a_scene_is_made_only_when_a_sink_shows_scenes():
+    """Fusion offers its mesh every --fuse-every frames; the decimation that makes the
+    scene runs only when a sink (the live view) takes scenes, once for all of them."""
+    import numpy as np
+    from surfpatch.daemon.sinks import Scene
+
+    class Shows(Sink):
+        shows_scenes = True
+
+        def __init__(self):
+            self.got = []
+
+        def scene(self, scene):
+            self.got.append(scene)
+
+    made = []
+
+    def make():
+        made.append(1)
+        return Scene(np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.uint32), 7)
+
+    maker, plain = Sink(), Sink()
+    Sinks([maker, plain])
+    maker.share_scene(make)
+    assert made == []                                  # nobody shows scenes: never made
+    first, second = Shows(), Shows()
+    maker = Sink()
+    Sinks([maker, plain, first, second])
+    maker.share_scene(make)
+    assert len(made) == 1 and first.got == second.got and first.got[0].stamp_ns == 7
+    first.share_scene(make)                            # a sink is not shown its own scene
+    assert len(made) == 2 and len(first.got) == 1 and len(second.got) == 2
