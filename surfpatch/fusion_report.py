@@ -57,6 +57,8 @@ def _check_row(path: Path, number: int, row: Any) -> None:
     missing = [key for key in ROW_KEYS if not isinstance(row, dict) or key not in row]
     if missing:
         raise SurfpatchError(f"--fusion {path}: row {number} has no {', '.join(missing)}")
+    if not (isinstance(row["scene"], str) and isinstance(row["input"], str)):
+        raise SurfpatchError(f"--fusion {path}: row {number}'s scene and input are not names")
     numbers = [row[key] for key in ROW_KEYS[3:]] + ([] if row["bound_mm"] is None else [row["bound_mm"]])
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in numbers):
         raise SurfpatchError(f"--fusion {path}: row {number} has a figure that is not a finite number")

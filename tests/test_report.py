@@ -137,6 +137,7 @@ def test_the_fusion_curve_and_its_table_are_the_file_s_numbers(report):
 @pytest.mark.parametrize("content, message", [
     ("[]", "not a list of rows"), ("{nope", "not JSON"), ('[{"scene": "a"}]', "row 0 has no input, bound_mm"),
     (json.dumps([{**fusion_rows()[1], "chamfer_mm": "x"}]), "row 0 has a figure that is not a finite number"),
+    (json.dumps([{**fusion_rows()[0], "scene": ["a"]}]), "row 0's scene and input are not names"),
     (json.dumps(fusion_rows()[1:3]), "scene 'face' needs exactly one raw-frames row")])
 def test_a_fusion_file_that_is_not_one_is_refused_before_the_sweep(tmp_path, content, message):
     from surfpatch.codec import SurfpatchError
